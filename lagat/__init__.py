@@ -1,0 +1,1 @@
+"""LA-GAT: lane-aware graph-attention trajectory prediction (library part; never imports SUMO)."""

@@ -1,0 +1,63 @@
+"""The canonical trajectory table (DESIGN §3): the one shape every reader and the simulator produce.
+
+One row per vehicle per 0.1 s frame. ``x`` is longitudinal along travel, ``y`` lateral from the left road
+edge increasing to the right, both in metres of the vehicle centre. ``lane`` 1 = leftmost. Ids are ints and
+0 means "none" (never vehicle 0). ``location`` + ``recording`` + ``vehicle_id`` key a track.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+FRAME_RATE_HZ = 10.0
+DT = 1.0 / FRAME_RATE_HZ
+T_OBS = 30                      # history frames (3 s)
+HORIZON_STEPS = (10, 30, 50)    # 1 s, 3 s, 5 s at 10 Hz
+HORIZON_NAMES = {10: "1s", 30: "3s", 50: "5s"}
+NO_VEHICLE = 0
+
+CANONICAL_DTYPES: dict[str, str] = {
+    "location": "string",
+    "recording": "string",
+    "vehicle_id": "int64",
+    "frame": "int64",
+    "t": "float64",
+    "x": "float64",
+    "y": "float64",
+    "v": "float64",
+    "a": "float64",
+    "lane": "int64",
+    "lane_count": "int64",
+    "length": "float64",
+    "width": "float64",
+    "leader_id": "int64",
+    "follower_id": "int64",
+    "leader_gap": "float64",
+    "vclass": "int64",
+    "is_merge_lane": "bool",
+}
+CANONICAL_COLUMNS: list[str] = list(CANONICAL_DTYPES)
+TRACK_KEY = ["location", "recording", "vehicle_id"]
+
+
+class SchemaError(ValueError):
+    """A table does not have the canonical shape; the message names the column and first bad row."""
+
+
+def empty_canonical() -> pd.DataFrame:
+    """An empty table with canonical columns and dtypes."""
+    return pd.DataFrame({c: pd.Series(dtype=d) for c, d in CANONICAL_DTYPES.items()})
+
+
+def to_canonical(df: pd.DataFrame, source: str = "<table>") -> pd.DataFrame:
+    """Order and cast columns to the canonical schema, failing loudly on a missing column or NaN position."""
+    missing = [c for c in CANONICAL_COLUMNS if c not in df.columns]
+    if missing:
+        raise SchemaError(f"{source}: missing canonical column(s) {missing}")
+    out = df[CANONICAL_COLUMNS].copy()
+    for col in ("x", "y", "v", "t"):
+        bad = ~np.isfinite(out[col].to_numpy(dtype=float))
+        if bad.any():
+            row = int(np.flatnonzero(bad)[0])
+            raise SchemaError(f"{source}: column {col!r} row {row}: non-finite value {out[col].iloc[row]!r}")
+    return out.astype(CANONICAL_DTYPES)
