@@ -1,0 +1,261 @@
+"""Batch scenario sweeps: a grid of runs, each its own process, on a local pool or a Ray cluster.
+
+libsumo allows one simulation per process, so every run is a ``python -m sim_bridge.run`` subprocess that
+writes its normal run folder; the sweep only plans, launches, collects and tabulates. A failing run is
+recorded with its error and the sweep goes on; a re-run skips runs whose folder already holds a complete
+(non-partial) metrics.json.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import itertools
+import json
+import os
+import subprocess
+import sys
+import time
+import tomllib
+from concurrent.futures import ThreadPoolExecutor, as_completed
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import pandas as pd
+from tqdm import tqdm
+
+from sim_bridge.run_folder import write_atomic
+
+SPEC_KEYS = {"sweep", "grid"}
+SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
+GRID_KEYS = {"scenario", "demand_scale", "seed", "predictor", "driver"}
+
+
+class SweepSpecError(ValueError):
+    """The sweep spec is malformed; the message names the file and key."""
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """One point of the grid: everything needed to launch and name one run."""
+
+    scenario: str
+    seed: int
+    demand_scale: float = 1.0
+    predictor: str = "none"
+    driver: tuple[tuple[str, float], ...] = ()
+    duration: float | None = None
+    extra_args: tuple[str, ...] = ()
+
+    @property
+    def run_id(self) -> str:
+        """Readable and stable: the same grid point always maps to the same folder (enables resume)."""
+        parts = [self.scenario, f"ds{self.demand_scale:g}", f"seed{self.seed}", f"p-{self.predictor}"]
+        if self.driver:
+            digest = hashlib.sha1(repr(self.driver).encode()).hexdigest()[:6]
+            parts.append("drv-" + "-".join(f"{k.split('.')[-1]}{v:g}" for k, v in self.driver) + f"-{digest}")
+        return "__".join(parts)
+
+    def command(self, out_dir: Path) -> list[str]:
+        """The ``sim_bridge.run`` command line of this run."""
+        cmd = [sys.executable, "-m", "sim_bridge.run", "--scenario", self.scenario, "--seed", str(self.seed),
+               "--out", str(out_dir), "--demand-scale", f"{self.demand_scale:g}"]
+        if self.duration is not None:
+            cmd += ["--duration", f"{self.duration:g}"]
+        if self.predictor == "none":
+            cmd += ["--no-predict"]
+        else:
+            cmd += ["--predictors", self.predictor]
+        for key, value in self.driver:
+            cmd += ["--set", f"{key}={value:g}"]
+        return cmd + list(self.extra_args)
+
+
+@dataclass
+class SweepSpec:
+    """A parsed sweep file."""
+
+    name: str
+    runs: list[RunSpec] = field(default_factory=list)
+
+
+def _as_list(value: object, path: Path, key: str, kind: type) -> list:
+    values = value if isinstance(value, list) else [value]
+    for v in values:
+        ok = isinstance(v, kind) or (kind is float and isinstance(v, int) and not isinstance(v, bool))
+        if not ok or isinstance(v, bool):
+            raise SweepSpecError(f"{path}: key {key!r}: value {v!r} is not a {kind.__name__}")
+    return [kind(v) for v in values]
+
+
+def load_spec(path: Path) -> SweepSpec:
+    """Parse and validate a sweep TOML file into the list of runs of its grid."""
+    try:
+        raw = tomllib.loads(path.read_text())
+    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raise SweepSpecError(f"{path}: cannot read sweep spec: {exc}") from exc
+    for section, allowed in (("", SPEC_KEYS), ("sweep", SWEEP_KEYS), ("grid", GRID_KEYS)):
+        table = raw if not section else raw.get(section, {})
+        unknown = sorted(set(table) - allowed)
+        if unknown:
+            where = f"[{section}] " if section else ""
+            raise SweepSpecError(f"{path}: unknown key {where}{unknown[0]!r} (allowed: {sorted(allowed)})")
+    sweep, grid = raw.get("sweep", {}), raw.get("grid", {})
+    if "scenario" not in grid:
+        raise SweepSpecError(f"{path}: key 'grid.scenario' is required")
+    scenarios = _as_list(grid["scenario"], path, "grid.scenario", str)
+    seeds = _as_list(grid.get("seed", [sweep.get("base_seed", 0)]), path, "grid.seed", int)
+    scales = _as_list(grid.get("demand_scale", [1.0]), path, "grid.demand_scale", float)
+    predictors = _as_list(grid.get("predictor", ["none"]), path, "grid.predictor", str)
+    driver_axes = [[(k, v) for v in _as_list(vals, path, f"grid.driver.{k}", float)]
+                   for k, vals in sorted(grid.get("driver", {}).items())]
+    duration = sweep.get("duration")
+    if duration is not None:
+        duration = _as_list(duration, path, "sweep.duration", float)[0]
+    extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
+    runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
+                    duration=duration, extra_args=extra)
+            for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]
+    return SweepSpec(name=str(sweep.get("name", path.stem)), runs=runs)
+
+
+def is_finished(run_dir: Path) -> bool:
+    """A run is finished when its metrics.json exists and is not marked partial."""
+    try:
+        metrics = json.loads((run_dir / "metrics.json").read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return metrics.get("partial") is False
+
+
+def execute(spec: RunSpec, out_root: str) -> dict:
+    """Run one grid point in its own process and return its sweep-table row (never raises)."""
+    run_dir = Path(out_root) / spec.run_id
+    row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
+    row.update({f"driver.{k}": v for k, v in spec.driver})
+    if is_finished(run_dir):
+        return {**row, "status": "skipped", **_flatten(json.loads((run_dir / "metrics.json").read_text()))}
+    run_dir.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    proc = subprocess.run(spec.command(run_dir), capture_output=True, text=True,
+                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    (run_dir / "sweep_stdout.log").write_text(proc.stdout + proc.stderr)
+    row["wall_s"] = round(time.perf_counter() - start, 3)
+    if proc.returncode != 0 or not is_finished(run_dir):
+        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
+        return {**row, "status": "failed", "returncode": proc.returncode, "error": tail[0][:500]}
+    return {**row, "status": "ok", **_flatten(json.loads((run_dir / "metrics.json").read_text()))}
+
+
+def _flatten(metrics: dict, prefix: str = "") -> dict:
+    """Nested metrics.json → flat ``a.b.c`` columns for the sweep table."""
+    flat: dict = {}
+    for key, value in metrics.items():
+        name = f"{prefix}{key}"
+        if isinstance(value, dict):
+            flat.update(_flatten(value, name + "."))
+        elif not isinstance(value, list):
+            flat[name] = value
+    return flat
+
+
+def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
+    """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo."""
+    rows = []
+    with ThreadPoolExecutor(max_workers=workers) as pool:
+        futures = [pool.submit(execute, s, str(out_root)) for s in specs]
+        for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
+            rows.append(fut.result())
+    return rows
+
+
+def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: int) -> list[dict]:
+    """Same runs as Ray tasks (one CPU each); needs the optional ``ray`` extra."""
+    try:
+        import ray
+    except ImportError as exc:
+        raise SystemExit("the Ray backend needs the ray extra: pip install -e '.[ray]'") from exc
+    if not ray.is_initialized():
+        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+                 log_to_driver=False, configure_logging=False)
+    remote = ray.remote(num_cpus=1)(execute)
+    pending = [remote.remote(s, str(out_root)) for s in specs]
+    rows = []
+    with tqdm(total=len(pending), desc="sweep (ray)", unit="run") as bar:
+        while pending:
+            done, pending = ray.wait(pending, num_returns=1)
+            rows.extend(ray.get(done))
+            bar.update(len(done))
+    return rows
+
+
+def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
+    """Sweep table as CSV and parquet, sorted by run id for a stable layout."""
+    table = pd.DataFrame(rows).sort_values("run_id").reset_index(drop=True)
+    write_atomic(out_root / "sweep.csv", table.to_csv(index=False))
+    tmp = out_root / ".sweep.parquet.tmp"
+    table.to_parquet(tmp, index=False)
+    os.replace(tmp, out_root / "sweep.parquet")
+    return table
+
+
+def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
+    """Main metrics against the first swept parameter (the one with more than one value)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ok = table[table["status"].isin(["ok", "skipped"])]
+    axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
+                 if c in ok and ok[c].nunique() > 1]
+    metrics = [m for m in ["sumo_ssm.ttc_below_threshold", "sim.mean_speed_mps", "sim.collisions",
+                           "prediction.lagat.5s.ade"] if m in ok]
+    if ok.empty or not axes_cols or not metrics:
+        return None
+    x = axes_cols[0]
+    fig, axs = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
+    for ax, metric in zip(axs[0], metrics):
+        for (scenario, predictor), grp in ok.groupby(["scenario", "predictor"]):
+            means = grp.groupby(x)[metric].mean()
+            ax.plot(means.index, means.values, marker="o", label=f"{scenario} / {predictor}")
+        ax.set_xlabel(x)
+        ax.set_title(metric, fontsize=9)
+    axs[0][0].legend(fontsize=7)
+    fig.tight_layout()
+    path = out_root / "sweep.png"
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.sweep", description=__doc__)
+    parser.add_argument("spec", type=Path, help="sweep TOML (see scenarios/sweeps/demo.toml)")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
+    parser.add_argument("--out", type=Path, default=None, help="default results/sweeps/<name>")
+    parser.add_argument("--backend", choices=["local", "ray"], default="local")
+    parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    args = parser.parse_args(argv)
+    try:
+        spec = load_spec(args.spec)
+    except SweepSpecError as exc:
+        parser.error(str(exc))
+    out_root = args.out or Path("results") / "sweeps" / spec.name
+    out_root.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    if args.backend == "ray":
+        rows = run_ray(spec.runs, out_root, args.address, args.workers)
+    else:
+        rows = run_local(spec.runs, out_root, args.workers)
+    table = write_table(rows, out_root)
+    plot_table(table, out_root)
+    counts = table["status"].value_counts().to_dict()
+    print(f"sweep {spec.name}: {len(table)} runs {counts} in {time.perf_counter() - start:.1f} s → {out_root}")
+    cols = [c for c in ["run_id", "status", "sim.vehicles_inserted", "sim.mean_speed_mps",
+                        "sumo_ssm.ttc_below_threshold", "sim.collisions", "error"] if c in table]
+    print(table[cols].to_string(index=False))
+    return 0 if "failed" not in counts else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
