@@ -1,0 +1,546 @@
+"""Readers: NGSIM (.txt and combined CSV) and UTE-style CSV -> the canonical table (DESIGN §3) + DataReport.
+
+SUMO recordings in the NGSIM/UTE layouts (``sim_bridge.record``) go through exactly this code.
+Every reader checks its columns against the file (naming file, column, first bad row and value), converts to
+SI centre positions, then runs the shared harmonisation (``lagat.harmonise``).
+"""
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from . import harmonise
+from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS
+from .quality import QualityConfig, quality_filter
+from .report import DataError, DataReport
+from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
+
+FORMATS = ("ngsim_txt", "ngsim_csv", "ute")
+
+
+@dataclass(frozen=True)
+class LaneRoles:
+    """Dataset knowledge about a site's lanes (lane numbers 1 = leftmost)."""
+
+    merge_lanes: tuple[int, ...]
+    lane_count: int
+
+
+# Sites by a normalised key (lower case, letters and digits only). US-101: 1-5 mainline, 6 auxiliary,
+# 7 on-ramp, 8 off-ramp (merge lanes 6, 7); I-80: 1-6 mainline (1 = HOV), 7 on-ramp.
+LANE_ROLES: dict[str, LaneRoles] = {
+    "us101": LaneRoles(merge_lanes=(6, 7), lane_count=8),
+    "i80": LaneRoles(merge_lanes=(7,), lane_count=7),
+}
+
+
+@dataclass
+class ReaderOptions:
+    """Options of `read_trajectories` (all optional).
+
+    location / recording: override the tags (default: from the data or the file name).
+    merge_lanes: lane numbers that are merge/acceleration/ramp lanes (overrides the site table).
+    aliases: UTE column aliases, canonical name -> spellings, merged in front of ``formats.UTE_ALIASES``.
+    units: UTE only, "m" (default) or "ft" (feet data are converted; feet declared as metres is detected).
+    fps: UTE source frame rate when the file has no time column.
+    on_bad: "error" (default) stops at the first bad value; "drop" rejects bad rows, counted by reason.
+    resample: "linear" (default, exact grid times) or "nearest" (paper eq. 5 literally) for 24 fps data.
+    max_gap: gaps of at most this many 10 Hz frames are interpolated; longer gaps split the track.
+    x_offset: shift x per location so that x >= 0 (paper eq. 6).
+    quality: a `QualityConfig` to run the optional quality filter (off by default: raw data, as the paper).
+    """
+
+    location: str | None = None
+    recording: str | None = None
+    merge_lanes: list[int] | None = None
+    aliases: dict[str, list[str]] | None = None
+    units: str = "m"
+    fps: float = UTE_FPS
+    on_bad: str = "error"
+    resample: str = "linear"
+    max_gap: int = 3
+    x_offset: bool = True
+    quality: QualityConfig | None = None
+    default_length_m: float = 4.5
+    default_width_m: float = 1.8
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.on_bad not in ("error", "drop"):
+            raise ValueError(f"on_bad must be 'error' or 'drop', not {self.on_bad!r}")
+        if self.units not in ("m", "ft"):
+            raise ValueError(f"units must be 'm' or 'ft', not {self.units!r}")
+        if isinstance(self.quality, dict):
+            self.quality = QualityConfig(**self.quality)
+
+
+def site_key(location: str) -> str:
+    return re.sub(r"[^a-z0-9]", "", str(location).lower())
+
+
+def default_location(path: Path) -> str:
+    """Location from the path: a known NGSIM site named in it, else the file stem without ``_seed<N>``."""
+    for part in reversed(path.parts):
+        key = site_key(part)
+        for site in ("us101", "i80"):
+            if site in key:
+                return {"us101": "us-101", "i80": "i-80"}[site]
+    return re.sub(r"_seed\d+$", "", path.stem)
+
+
+def detect_format(path: str | Path) -> str:
+    """Format from the content: header names (CSV) or 18 numeric whitespace fields (NGSIM .txt)."""
+    path = Path(path)
+    with open(path, "r", errors="replace") as fh:
+        first = fh.readline()
+        while first and not first.strip():
+            first = fh.readline()
+    if not first.strip():
+        raise DataError(f"{path}: empty file")
+    if "," in first:
+        cols = {c.strip().strip('"').lower() for c in first.split(",")}
+        if {"local_x", "local_y", "frame_id"} <= cols:
+            return "ngsim_csv"
+        if _ute_field_of(cols, "vehicle_id") and _ute_field_of(cols, "x"):
+            return "ute"
+        raise DataError(f"{path}: cannot detect the format from the header {sorted(cols)[:8]}...; "
+                        f"pass format= one of {FORMATS}")
+    tokens = first.split()
+    if len(tokens) == len(NGSIM_TXT_COLUMNS) and all(_is_number(t) for t in tokens):
+        return "ngsim_txt"
+    raise DataError(f"{path}: cannot detect the format: line 1 has {len(tokens)} whitespace fields "
+                    f"(NGSIM .txt has {len(NGSIM_TXT_COLUMNS)} numbers) and no comma header")
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+def _ute_field_of(cols_lower: set[str], name: str, aliases: dict[str, list[str]] | None = None) -> bool:
+    names = (aliases or UTE_ALIASES)[name]
+    return any(a.lower() in cols_lower for a in names)
+
+
+def read_trajectories(path: str | Path, format: str | None = None, **opts) -> tuple[pd.DataFrame, DataReport]:
+    """Read one file into the harmonised canonical table (+ a ``segment`` column) and its DataReport."""
+    path = Path(path)
+    options = opts.pop("options", None) or ReaderOptions(**opts)
+    if not path.is_file():
+        raise DataError(f"{path}: no such file")
+    fmt = format or detect_format(path)
+    if fmt not in FORMATS:
+        raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")
+    report = DataReport(files=[str(path)], formats=[fmt])
+    reader = {"ngsim_txt": _read_ngsim_txt, "ngsim_csv": _read_ngsim_csv, "ute": _read_ute}[fmt]
+    raw, derive = reader(path, options, report)
+    return harmonise_table(raw, options, report, str(path), derive_neighbours=derive)
+
+
+def harmonise_table(raw: pd.DataFrame, options: ReaderOptions, report: DataReport, source: str,
+                    derive_neighbours: bool = False) -> tuple[pd.DataFrame, DataReport]:
+    """Shared steps after a format reader: dedupe, resample, neighbours, quality, gaps, lanes, x offset."""
+    report.frame_rate_hz = _measured_rate(raw)
+    df = harmonise.drop_duplicates(raw, report)
+    if abs(report.frame_rate_hz - FRAME_RATE_HZ) > 0.05 and np.isfinite(report.frame_rate_hz):
+        harmonise.check_time_steps(df, source)
+        df = harmonise.resample_to_grid(df, report, options.resample)
+        df = harmonise.drop_duplicates(df, report)
+    if derive_neighbours:
+        df = harmonise.derive_neighbours(df)
+    if options.quality is not None:
+        df = quality_filter(df, options.quality, report)
+    df = harmonise.fill_gaps(df, report, options.max_gap)
+    df = _lane_info(df, options, report)
+    if options.x_offset:
+        df = harmonise.apply_x_offset(df, report)
+    df = df.drop(columns=[c for c in ("_line",) if c in df])
+    canon = to_canonical(df, source)
+    canon["segment"] = df["segment"].to_numpy(dtype=np.int64)
+    report.summarise(canon)
+    return canon, report
+
+
+def _measured_rate(df: pd.DataFrame) -> float:
+    """Median time step inside tracks, as a rate (the source rate before resampling)."""
+    if len(df) < 2:
+        return float("nan")
+    s = df.sort_values(["location", "recording", "vehicle_id", "t"], kind="stable")
+    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1]) & \
+           (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1])
+    dt = np.diff(s["t"].to_numpy(dtype=float))[same]
+    dt = dt[dt > 0]
+    return float(1.0 / np.median(dt)) if len(dt) else float("nan")
+
+
+def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> pd.DataFrame:
+    """lane_count (the paper's l_max) and is_merge_lane from the options, the site table, or the data."""
+    df = df.copy()
+    obs_max = df.groupby(["location", "recording"], observed=True)["lane"].transform("max").to_numpy()
+    site = df["location"].astype(str).map(site_key).to_numpy()
+    counts = {key: role.lane_count for key, role in LANE_ROLES.items()}
+    table_count = pd.Series(site).map(counts).fillna(0).to_numpy(dtype=np.int64)
+    if ((table_count > 0) & (obs_max > table_count)).any():
+        report.notes.append("lanes above the site table's lane count found; lane_count raised to them")
+    df["lane_count"] = np.maximum(table_count, obs_max).astype(np.int64)
+    if options.merge_lanes is not None:
+        df["is_merge_lane"] = df["lane"].isin(list(options.merge_lanes)).to_numpy()
+    elif "is_merge_lane" not in df or df["is_merge_lane"].isna().all():
+        merge = np.zeros(len(df), dtype=bool)
+        for key, role in LANE_ROLES.items():
+            merge |= (site == key) & df["lane"].isin(role.merge_lanes).to_numpy()
+        df["is_merge_lane"] = merge
+    return df
+
+
+# ------------------------------------------------------------------------------------------- checks
+def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, first_line: int, options: ReaderOptions,
+             report: DataReport, nan_ok: tuple[str, ...] = ()) -> pd.DataFrame:
+    """Coerce ``columns`` to numbers; a non-numeric or NaN value is an error naming file, column and row.
+
+    With ``on_bad="drop"`` the bad rows are removed instead, each counted under its reason.
+    """
+    bad_rows = np.zeros(len(raw), dtype=bool)
+    for col in columns:
+        s = raw[col]
+        num = s if pd.api.types.is_numeric_dtype(s) else pd.to_numeric(s, errors="coerce")
+        num = num.astype(float)
+        non_numeric = (num.isna() & s.notna()).to_numpy()
+        missing = ~np.isfinite(num.to_numpy()) & ~non_numeric
+        if col in nan_ok:
+            missing[:] = False
+        for kind, mask in (("non-numeric", non_numeric), ("missing/NaN", missing)):
+            if mask.any():
+                if options.on_bad == "error":
+                    r = int(np.flatnonzero(mask)[0])
+                    raise DataError(f"{path}: column {col!r}, row {r + 1} (line {r + first_line}): "
+                                    f"{kind} value {s.iloc[r]!r}")
+                report.reject(f"{kind} {col}", int((mask & ~bad_rows).sum()))
+                bad_rows |= mask
+        raw[col] = num
+    if bad_rows.any():
+        raw = raw.loc[~bad_rows].reset_index(drop=True)
+    return raw
+
+
+def _check_values(raw: pd.DataFrame, rules: list[tuple[str, np.ndarray, str]], path: Path,
+                  options: ReaderOptions, report: DataReport) -> pd.DataFrame:
+    """Apply (column, bad-mask, why) rules: error on the first bad row, or drop and count."""
+    bad_rows = np.zeros(len(raw), dtype=bool)
+    for col, mask, why in rules:
+        if mask.any():
+            if options.on_bad == "error":
+                r = int(np.flatnonzero(mask)[0])
+                raise DataError(f"{path}: column {col!r}, line {int(raw['_line'].iloc[r])}: {why} "
+                                f"(value {raw[col].iloc[r]!r})")
+            report.reject(f"{col}: {why}", int((mask & ~bad_rows).sum()))
+            bad_rows |= mask
+    return raw.loc[~bad_rows].reset_index(drop=True) if bad_rows.any() else raw
+
+
+def _read_table(path: Path, **kw) -> pd.DataFrame:
+    try:
+        df = pd.read_csv(path, **kw)
+    except pd.errors.EmptyDataError:
+        raise DataError(f"{path}: empty file") from None
+    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise DataError(f"{path}: cannot parse: {exc}") from None
+    if df.empty:
+        raise DataError(f"{path}: no data rows")
+    return df
+
+
+# ------------------------------------------------------------------------------------------- NGSIM
+NGSIM_NUMERIC = ["Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", "v_length", "v_Width",
+                 "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding", "Following", "Space_Headway"]
+
+
+def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
+    first = open(path, "r", errors="replace").readline()
+    if "," in first:
+        hint = " (it has a comma header: looks like a UTE or NGSIM CSV file)" if first.strip() else ""
+        raise DataError(f"{path}: not an NGSIM .txt file: line 1 has commas{hint}")
+    raw = _read_table(path, sep=r"\s+", header=None, dtype=str, engine="c")
+    if raw.shape[1] != len(NGSIM_TXT_COLUMNS):
+        raise DataError(f"{path}: NGSIM .txt needs {len(NGSIM_TXT_COLUMNS)} whitespace columns, "
+                        f"found {raw.shape[1]} (line 1)")
+    raw.columns = NGSIM_TXT_COLUMNS
+    raw = raw.rename(columns={"v_Length": "v_length"})
+    raw["_line"] = np.arange(1, len(raw) + 1)
+    report.rows_read += len(raw)
+    raw = _numeric(raw, NGSIM_NUMERIC, path, 1, options, report)
+    location = options.location or default_location(path)
+    recording = pd.Series(options.recording or path.stem, index=raw.index, dtype="string")
+    return _ngsim_to_si(raw, pd.Series(location, index=raw.index, dtype="string"), recording, path,
+                        options, report), False
+
+
+def _recording_tags(offset_ms: np.ndarray) -> np.ndarray:
+    """Readable recording tag from Global_Time - 100*Frame_ID (ms): UTC start time when plausible."""
+    uniq, inv = np.unique(offset_ms, return_inverse=True)
+    tags = []
+    for off in uniq:
+        if 8.0e11 < off < 1.9e12:  # 1995..2030 in ms since the epoch
+            tags.append(pd.Timestamp(int(off), unit="ms", tz="UTC").strftime("%Y%m%dT%H%M%SZ"))
+        else:
+            tags.append(f"t0_{int(off)}ms")
+    return np.asarray(tags, dtype=object)[inv]
+
+
+def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
+    raw = _read_table(path, low_memory=False)
+    lower = {c.strip().lower(): c for c in raw.columns}
+    need = [c for c in NGSIM_CSV_COLUMNS if c in NGSIM_NUMERIC + ["Location"]]
+    missing = [c for c in need if c.lower() not in lower]
+    if missing:
+        looks_ute = _ute_field_of(set(lower), "vehicle_id") and _ute_field_of(set(lower), "x")
+        hint = "; the header looks like a UTE file: use format='ute'" if looks_ute else ""
+        raise DataError(f"{path}: NGSIM CSV column(s) {missing} missing (columns found: "
+                        f"{list(raw.columns)[:10]}...){hint}")
+    raw = raw.rename(columns={lower[c.lower()]: c for c in need})
+    raw["_line"] = np.arange(2, len(raw) + 2)
+    report.rows_read += len(raw)
+    raw = _numeric(raw, NGSIM_NUMERIC, path, 2, options, report)
+    loc_col = raw["Location"].astype("string")
+    bad_loc = loc_col.isna().to_numpy()
+    raw = _check_values(raw, [("Location", bad_loc, "missing location")], path, options, report)
+    location = pd.Series(options.location, index=raw.index, dtype="string") if options.location \
+        else raw["Location"].astype("string").str.strip()
+    offset = raw["Global_Time"].to_numpy(dtype=np.int64) - 100 * raw["Frame_ID"].to_numpy(dtype=np.int64)
+    recording = pd.Series(_recording_tags(offset), index=raw.index, dtype="string")
+    if options.recording:
+        recording = options.recording + "/" + recording
+    return _ngsim_to_si(raw, location, recording, path, options, report), False
+
+
+def _ngsim_to_si(raw: pd.DataFrame, location: pd.Series, recording: pd.Series, path: Path,
+                 options: ReaderOptions, report: DataReport) -> pd.DataFrame:
+    """NGSIM feet, front centre -> SI, vehicle centre; y = Local_X (lateral), x = Local_Y - length/2."""
+    frac_frame = raw["Frame_ID"].to_numpy() % 1 != 0
+    rules = [
+        ("Frame_ID", (raw["Frame_ID"].to_numpy() < 0) | frac_frame, "frame must be a non-negative integer"),
+        ("Vehicle_ID", raw["Vehicle_ID"].to_numpy() <= 0, "vehicle id must be a positive integer"),
+        ("Lane_ID", raw["Lane_ID"].to_numpy() < 1, "lane id must be >= 1"),
+        ("v_length", raw["v_length"].to_numpy() <= 0, "vehicle length must be > 0"),
+        ("v_Width", raw["v_Width"].to_numpy() <= 0, "vehicle width must be > 0"),
+        ("v_Vel", raw["v_Vel"].to_numpy() < 0, "negative speed"),
+    ]
+    raw = _check_values(raw.assign(_loc=location.to_numpy(), _rec=recording.to_numpy()), rules, path,
+                        options, report)
+    med_len = float(np.median(raw["v_length"].to_numpy()))
+    if med_len < 8.0:
+        raise DataError(f"{path}: column 'v_length': median vehicle length {med_len:.2f} is not plausible in "
+                        f"feet (cars are ~15 ft): the file looks like metres, but NGSIM layouts are feet")
+    length = raw["v_length"].to_numpy(dtype=float) * FEET
+    front = raw["Local_Y"].to_numpy(dtype=float) * FEET
+    lead = raw["Preceding"].to_numpy(dtype=np.int64)
+    df = pd.DataFrame({
+        "location": raw["_loc"].astype("string").to_numpy(),
+        "recording": raw["_rec"].astype("string").to_numpy(),
+        "vehicle_id": raw["Vehicle_ID"].to_numpy(dtype=np.int64),
+        "frame": raw["Frame_ID"].to_numpy(dtype=np.int64),
+        "t": raw["Frame_ID"].to_numpy(dtype=float) / FRAME_RATE_HZ,
+        "x": front - length / 2,
+        "y": raw["Local_X"].to_numpy(dtype=float) * FEET,
+        "v": raw["v_Vel"].to_numpy(dtype=float) * FEET,
+        "a": raw["v_Acc"].to_numpy(dtype=float) * FEET,
+        "lane": raw["Lane_ID"].to_numpy(dtype=np.int64),
+        "length": length,
+        "width": raw["v_Width"].to_numpy(dtype=float) * FEET,
+        "leader_id": lead,
+        "follower_id": raw["Following"].to_numpy(dtype=np.int64),
+        "leader_gap": np.where(lead != 0, raw["Space_Headway"].to_numpy(dtype=float) * FEET, 0.0),
+        "vclass": raw["v_Class"].to_numpy(dtype=np.int64),
+        "_line": raw["_line"].to_numpy(),
+    })
+    df["location"] = df["location"].astype("string")
+    df["recording"] = df["recording"].astype("string")
+    return df
+
+
+# ------------------------------------------------------------------------------------------- UTE
+def _resolve_aliases(columns: list[str], aliases: dict[str, list[str]]) -> dict[str, str]:
+    """Canonical field -> the file's column, exact spelling first, then case-insensitive."""
+    exact = set(columns)
+    lower = {c.strip().lower(): c for c in columns}
+    found: dict[str, str] = {}
+    for name, spellings in aliases.items():
+        for s in spellings:
+            if s in exact:
+                found[name] = s
+                break
+        else:
+            for s in spellings:
+                if s.lower() in lower:
+                    found[name] = lower[s.lower()]
+                    break
+    return found
+
+
+def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
+    aliases = {k: list(v) for k, v in UTE_ALIASES.items()}
+    for k, v in (options.aliases or {}).items():
+        aliases[k] = list(v) + [a for a in aliases.get(k, []) if a not in v]
+    raw = _read_table(path, low_memory=False)
+    col = _resolve_aliases(list(raw.columns), aliases)
+    required = ["vehicle_id", "x", "y", "lane"]
+    missing = [r for r in required if r not in col]
+    if "time" not in col and "frame" not in col:
+        missing.append("time|frame")
+    if missing:
+        lower = {c.lower() for c in raw.columns}
+        hint = "; the header looks like NGSIM: use format='ngsim_csv'" if {"local_x", "local_y"} <= lower else ""
+        tried = {m: aliases.get(m, aliases.get("time", [])) for m in missing}
+        raise DataError(f"{path}: UTE column(s) missing for {missing} (aliases tried: {tried}; columns found: "
+                        f"{list(raw.columns)[:12]}); pass aliases={{...}}{hint}")
+    raw["_line"] = np.arange(2, len(raw) + 2)
+    report.rows_read += len(raw)
+    numeric = [col[k] for k in ("vehicle_id", "frame", "time", "x", "y", "speed", "accel", "lane", "length",
+                                "width", "vclass", "leader_id", "follower_id", "leader_gap", "direction")
+               if k in col]
+    raw = _numeric(raw, numeric, path, 2, options, report)
+    scale = FEET if options.units == "ft" else 1.0
+    g = lambda k: raw[col[k]].to_numpy(dtype=float)  # noqa: E731
+    if "time" in col:
+        t = g("time")
+        frame = np.rint(g("frame")) if "frame" in col else np.rint(t * options.fps)
+    else:
+        frame = np.rint(g("frame"))
+        t = frame / options.fps
+    rules = [(col.get("time", col.get("frame")), t < 0, "negative time"),
+             (col["vehicle_id"], g("vehicle_id") <= 0, "vehicle id must be a positive integer"),
+             (col["lane"], g("lane") < 1, "lane id must be >= 1")]
+    if "frame" in col:
+        rules.append((col["frame"], g("frame") < 0, "negative frame"))
+    bad = np.zeros(len(raw), dtype=bool)
+    for _, m, _ in rules:
+        bad |= m
+    raw = _check_values(raw, rules, path, options, report)
+    t, frame = t[~bad], frame[~bad]
+    n = len(raw)
+    notes = report.notes
+    length = g("length") * scale if "length" in col else np.full(n, options.default_length_m)
+    width = g("width") * scale if "width" in col else np.full(n, options.default_width_m)
+    if "length" not in col or "width" not in col:
+        notes.append(f"no vehicle length/width column: defaults {options.default_length_m} x "
+                     f"{options.default_width_m} m used")
+    if "length" in col and options.units == "m" and np.median(length) > 9.0:
+        raise DataError(f"{path}: column {col['length']!r}: median vehicle length {np.median(length):.2f} m "
+                        f"is not plausible (cars are ~4.5 m): the data look like feet; pass units='ft'")
+    location = options.location or default_location(path)
+    recording = np.full(n, options.recording or path.stem, dtype=object)
+    if "direction" in col:
+        d = g("direction").astype(np.int64)
+        if len(np.unique(d)) > 1:
+            recording = (pd.Series(recording) + "/dir" + pd.Series(d).astype(str)).to_numpy(dtype=object)
+    df = pd.DataFrame({
+        "location": pd.array(np.full(n, location, dtype=object), dtype="string"),
+        "recording": pd.array(recording, dtype="string"),
+        "vehicle_id": g("vehicle_id").astype(np.int64),
+        "frame": frame.astype(np.int64),
+        "t": t,
+        "x": g("x") * scale,
+        "y": g("y") * scale,
+        "lane": g("lane").astype(np.int64),
+        "length": length,
+        "width": width,
+        "vclass": g("vclass").astype(np.int64) if "vclass" in col else np.zeros(n, dtype=np.int64),
+        "_line": raw["_line"].to_numpy(),
+    })
+    harmonise.check_time_steps(df, str(path))
+    df["v"] = g("speed") * scale if "speed" in col else np.nan
+    df["a"] = g("accel") * scale if "accel" in col else np.nan
+    if "speed" not in col or "accel" not in col:
+        df = _derive_kinematics(df)
+        notes.append("speed/acceleration derived from positions (no column in the file)")
+    if "speed" in col and "x" in col:
+        _check_speed_units(df, path, col["speed"])
+    derive = not ("leader_id" in col and "follower_id" in col)
+    df["leader_id"] = g("leader_id").astype(np.int64) if not derive else 0
+    df["follower_id"] = g("follower_id").astype(np.int64) if not derive else 0
+    if derive:
+        df["leader_gap"] = 0.0
+        notes.append("leader/follower derived from lane + position (no LeaderID/FollowerID columns)")
+    elif "leader_gap" in col:
+        df["leader_gap"] = np.where(df["leader_id"] != 0, g("leader_gap") * scale, 0.0)
+    else:
+        df["leader_gap"] = _gap_from_positions(df)
+    if "is_merge_lane" in col:
+        df["is_merge_lane"] = g("is_merge_lane").astype(bool)
+    _check_direction_of_travel(df, path)
+    return df, derive
+
+
+def _derive_kinematics(df: pd.DataFrame) -> pd.DataFrame:
+    """Speed and acceleration along x by finite differences inside each track (only when missing)."""
+    df = harmonise.sort_tracks(df, "t")
+    code = df.groupby(["location", "recording", "vehicle_id"], sort=False, observed=True).ngroup().to_numpy()
+    for out, src in (("v", "x"), ("a", "v")):
+        if df[out].notna().all():
+            continue
+        vals = df[src].to_numpy(dtype=float)
+        t = df["t"].to_numpy(dtype=float)
+        grad = np.full(len(df), np.nan)
+        same = code[1:] == code[:-1]
+        d = np.where(same, np.diff(vals) / np.maximum(np.diff(t), 1e-9), np.nan)
+        fwd = np.r_[d, np.nan]
+        bwd = np.r_[np.nan, d]
+        grad = np.where(np.isnan(fwd), bwd, np.where(np.isnan(bwd), fwd, (fwd + bwd) / 2))
+        df[out] = np.nan_to_num(grad, nan=0.0)
+    return df
+
+
+def _check_speed_units(df: pd.DataFrame, path: Path, speed_col: str) -> None:
+    """Feet positions with m/s speeds (or the reverse) show as a ~3.28 ratio of dx/dt to speed."""
+    s = df.sort_values(["recording", "vehicle_id", "t"], kind="stable")
+    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1])
+    dt = np.diff(s["t"].to_numpy())
+    dx = np.abs(np.diff(s["x"].to_numpy()))
+    v = s["v"].to_numpy()[1:]
+    ok = same & (dt > 0) & (v > 2.0)
+    if ok.sum() < 20:
+        return
+    ratio = float(np.median(dx[ok] / dt[ok] / v[ok]))
+    if not 0.6 < ratio < 1.6:
+        raise DataError(f"{path}: column {speed_col!r}: speeds do not match the position changes "
+                        f"(median |dx/dt| / speed = {ratio:.2f}); mixed units (feet vs metres)?")
+
+
+def _check_direction_of_travel(df: pd.DataFrame, path: Path) -> None:
+    """x must increase along travel (DESIGN §3); a recording moving towards -x needs its own transform."""
+    s = df.sort_values(["recording", "vehicle_id", "t"], kind="stable")
+    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1]) & \
+           (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1])
+    dx = np.diff(s["x"].to_numpy())[same]
+    rec = s["recording"].to_numpy()[1:][same]
+    if len(dx) == 0:
+        return
+    med = pd.Series(dx).groupby(rec).median()
+    back = med[med < 0]
+    if len(back):
+        raise DataError(f"{path}: column x: vehicles of recording {back.index[0]!r} move towards -x; x must "
+                        f"increase along travel (transform each direction of a two-way site first)")
+
+
+def _gap_from_positions(df: pd.DataFrame) -> np.ndarray:
+    """Front-to-front gap to the recorded leader at the same frame (0 when the leader is absent)."""
+    key = df[["recording", "frame", "vehicle_id"]]
+    front = df["x"].to_numpy() + df["length"].to_numpy() / 2
+    idx = pd.MultiIndex.from_frame(key)
+    lookup = pd.Series(front, index=idx)
+    lookup = lookup[~lookup.index.duplicated()]
+    q = pd.MultiIndex.from_arrays([df["recording"], df["frame"], df["leader_id"]])
+    lead_front = lookup.reindex(q).to_numpy()
+    gap = lead_front - front
+    return np.where((df["leader_id"].to_numpy() != 0) & np.isfinite(gap), gap, 0.0)
+
+
+__all__ = ["read_trajectories", "detect_format", "ReaderOptions", "LANE_ROLES", "FORMATS",
+           "CANONICAL_COLUMNS"]
