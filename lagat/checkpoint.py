@@ -1,0 +1,124 @@
+"""Checkpoints: weights + model config + R_max + normalisation + data provenance, loadable with
+``torch.load(weights_only=True)`` (plain dicts / lists / tensors / str / numbers only), written atomically.
+
+A checkpoint whose format, version or feature layout differs from this code is refused with a clear error,
+so a model is never silently fed features in another order.
+"""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+
+from lagat.model import LAGAT, ModelConfig
+from lagat.normalisation import EDGE_FEATURES, NODE_FEATURES, Normaliser
+from lagat.schema import DT, HORIZON_STEPS, T_OBS
+
+CHECKPOINT_FORMAT = "lagat-checkpoint"
+CHECKPOINT_VERSION = 1
+FEATURE_LAYOUT = {"node": list(NODE_FEATURES), "edge": list(EDGE_FEATURES), "t_obs": T_OBS,
+                  "horizons": list(HORIZON_STEPS), "dt": DT,
+                  "history_positions": "relative_to_last", "output": "displacement_from_last_pos"}
+
+
+class CheckpointError(ValueError):
+    """A checkpoint cannot be used by this code (missing, corrupt, other format/version/layout)."""
+
+
+def plain(obj: Any) -> Any:
+    """Recursively convert to types ``weights_only`` loading accepts (numpy → python, Path → str)."""
+    if isinstance(obj, dict):
+        return {str(k): plain(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [plain(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return obj.detach().cpu()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, (str, int, float, bool)) or obj is None:
+        return obj
+    return str(obj)
+
+
+def atomic_torch_save(obj: Any, path: str | Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def save_checkpoint(path: str | Path, model: LAGAT, r_max: float, provenance: dict | None = None,
+                    training: dict | None = None, extra_state: dict | None = None) -> Path:
+    """Write a checkpoint atomically; ``extra_state`` (optimizer/scheduler state for resuming) is optional."""
+    if r_max is None or not math.isfinite(float(r_max)):
+        raise CheckpointError(f"r_max must be a finite number, got {r_max!r}")
+    ckpt = {
+        "format": CHECKPOINT_FORMAT,
+        "version": CHECKPOINT_VERSION,
+        "feature_layout": FEATURE_LAYOUT,
+        "model_config": model.config.to_dict(),
+        "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()},
+        "r_max": float(r_max),
+        "normalisation": model.normaliser.to_dict(),
+        "provenance": plain(provenance or {}),
+        "training": plain(training or {}),
+    }
+    if extra_state:
+        ckpt["resume"] = plain(extra_state)
+    return atomic_torch_save(ckpt, path)
+
+
+def read_checkpoint(path: str | Path) -> dict:
+    """Load and validate the raw checkpoint dict (CPU, ``weights_only=True``)."""
+    path = Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: checkpoint file not found")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # corrupt / not a torch file / unsafe pickle
+        raise CheckpointError(f"{path}: cannot be loaded with weights_only=True ({exc})") from exc
+    if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} file")
+    if ckpt.get("version") != CHECKPOINT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint version {ckpt.get('version')!r}, this code reads "
+                              f"version {CHECKPOINT_VERSION}")
+    layout = ckpt.get("feature_layout")
+    if layout != FEATURE_LAYOUT:
+        diff = {k: (layout.get(k) if isinstance(layout, dict) else None, v) for k, v in FEATURE_LAYOUT.items()
+                if not isinstance(layout, dict) or layout.get(k) != v}
+        raise CheckpointError(f"{path}: feature layout mismatch (checkpoint, code): {diff}")
+    return ckpt
+
+
+def model_from_checkpoint(ckpt: dict) -> LAGAT:
+    try:
+        config = ModelConfig.from_dict(ckpt["model_config"])
+    except (TypeError, KeyError, ValueError) as exc:
+        raise CheckpointError(f"bad model_config in checkpoint: {exc}") from exc
+    model = LAGAT(config, Normaliser())
+    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    if missing or unexpected:
+        raise CheckpointError(f"checkpoint weights do not fit model kind {config.kind!r}: "
+                              f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    model.eval()
+    return model
+
+
+def load_checkpoint(path: str | Path) -> tuple[LAGAT, dict]:
+    """``(model in eval mode, checkpoint dict)``; the dict carries r_max, provenance, training log."""
+    ckpt = read_checkpoint(path)
+    return model_from_checkpoint(ckpt), ckpt

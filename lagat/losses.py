@@ -1,0 +1,106 @@
+"""Training objective (paper eq. 18–21, DESIGN §5): bivariate Gaussian NLL + 0.5·ADE, plus an optional
+vectorised TTC penalty over graph edges (λ₂; the paper left it off as "O(n²) on CPU").
+
+Averaging: within one horizon, NLL and ADE are means over the valid (node, step) entries — valid =
+``fut_mask & target_mask`` — then the per-horizon terms are averaged over the horizons (eq. 21).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+from lagat.schema import DT
+
+LOG_2PI = math.log(2.0 * math.pi)
+RHO_MAX = 0.999  # ρ = tanh(ρ_raw) (paper), clamped to ±0.999 so 1 − ρ² never underflows to 0 in float32
+TTC_PENALTY_THRESHOLD = 3.0
+
+
+def gaussian_params(pred: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
+    """(μx, μy, σx, σy, ρ) from the 5 output channels."""
+    return pred[..., 0], pred[..., 1], pred[..., 2].exp(), pred[..., 3].exp(), torch.tanh(pred[..., 4]).clamp(-RHO_MAX, RHO_MAX)
+
+
+def bivariate_nll(pred: Tensor, target: Tensor) -> Tensor:
+    """Per-entry negative log-density of ``target [..., 2]`` under the bivariate Gaussian ``pred [..., 5]``.
+
+    Textbook form (paper eq. 18–19): z/(2(1−ρ²)) + log σx + log σy + ½ log(1−ρ²) + log 2π.
+    """
+    mx, my, sx, sy, rho = gaussian_params(pred)
+    dx = (target[..., 0] - mx) / sx
+    dy = (target[..., 1] - my) / sy
+    one_m = 1.0 - rho * rho
+    z = dx * dx + dy * dy - 2.0 * rho * dx * dy
+    return z / (2.0 * one_m) + pred[..., 2] + pred[..., 3] + 0.5 * torch.log(one_m) + LOG_2PI
+
+
+def displacement_error(pred: Tensor, target: Tensor) -> Tensor:
+    """Per-entry Euclidean error of the mean (eq. 20)."""
+    return torch.linalg.vector_norm(pred[..., 0:2] - target, dim=-1)
+
+
+def masked_mean(x: Tensor, mask: Tensor) -> Tensor:
+    m = mask.to(x.dtype)
+    return (x * m).sum() / m.sum().clamp(min=1.0)
+
+
+def valid_mask(batch, steps: int) -> Tensor:
+    """Valid (node, step) entries of the first ``steps`` future steps: known future and a target node."""
+    return batch.fut_mask[:, :steps] & batch.target_mask[:, None]
+
+
+def ttc_penalty(pred: Tensor, batch, threshold: float = TTC_PENALTY_THRESHOLD, dt: float = DT) -> Tensor:
+    """Mean over graph edges × steps of relu(threshold − TTC) on PREDICTED positions, vectorised.
+
+    For edge j→i (j = source, i = target) at every predicted step: j ahead of i (x_j > x_i), same lane code
+    (r = 0) or lateral overlap (|y_j − y_i| < (w_i + w_j)/2), closing (v_i > v_j, speeds from finite
+    differences of the predicted means, first step from ``last_pos``); gap = bumper-to-bumper.
+    Differentiable in the predicted means; the conditions only select entries.
+    """
+    ei = batch.edge_index
+    if ei.shape[1] == 0:
+        return pred.new_zeros(())
+    j, i = ei[0], ei[1]
+    pos = batch.last_pos[:, None, :] + pred[..., 0:2]                     # [N, T, 2] absolute
+    prev = torch.cat([batch.last_pos[:, None, :], pos[:, :-1]], dim=1)
+    vel = (pos[..., 0] - prev[..., 0]) / dt                               # [N, T] longitudinal speed
+    dx = pos[j, :, 0] - pos[i, :, 0]
+    dy = (pos[j, :, 1] - pos[i, :, 1]).abs()
+    gap = dx - 0.5 * (batch.length[i] + batch.length[j])[:, None]
+    closing = vel[i] - vel[j]
+    overlap = (dy < 0.5 * (batch.width[i] + batch.width[j])[:, None]) | (batch.edge_attr[:, 4:5] == 0)
+    active = (dx > 0) & overlap & (closing > 1e-3) & batch.target_mask[i][:, None]
+    ttc = gap.clamp(min=0.0) / closing.clamp(min=1e-3)
+    pen = F.relu(threshold - ttc) * active
+    return pen.mean()
+
+
+@dataclass(frozen=True)
+class LossConfig:
+    ade_weight: float = 0.5     # λ₁ (paper)
+    ttc_weight: float = 0.0     # λ₂ (paper: 0; ours: optional, vectorised)
+    ttc_threshold: float = TTC_PENALTY_THRESHOLD
+
+
+def lagat_loss(preds: dict[int, Tensor], batch, config: LossConfig = LossConfig()) -> dict[str, Tensor]:
+    """Total loss and its parts; ``total`` = mean over horizons of (NLL + λ₁·ADE) [+ λ₂·TTC penalty]."""
+    nll_terms, ade_terms = [], []
+    for t, p in preds.items():
+        m = valid_mask(batch, t)
+        y = batch.fut[:, :t]
+        nll_terms.append(masked_mean(bivariate_nll(p, y), m))
+        ade_terms.append(masked_mean(displacement_error(p, y), m))
+    nll = torch.stack(nll_terms).mean()
+    ade = torch.stack(ade_terms).mean()
+    total = nll + config.ade_weight * ade
+    out = {"nll": nll, "ade": ade}
+    if config.ttc_weight > 0:
+        pen = ttc_penalty(preds[max(preds)], batch, config.ttc_threshold)
+        total = total + config.ttc_weight * pen
+        out["ttc"] = pen
+    out["total"] = total
+    return out

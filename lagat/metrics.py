@@ -1,0 +1,133 @@
+"""Displacement metrics and SSM rates (DESIGN §6), accumulated over batches.
+
+Samples: target nodes (``target_mask``). For ADE/FDE/NLL/miss rate at horizon H (T_H steps) only samples
+whose known future covers all T_H steps count, using that horizon's own head; ``n`` is reported.
+RMSE at 1..5 s follows the CS-LSTM protocol: from the 5 s head, sqrt of the mean over samples of the
+squared Euclidean error at that step (samples with a known future at that step).
+SSM rates: share of the same samples with ≥ 1 event within H, on predicted futures (horizon H's head) and
+on the true futures, with the true presence mask for both (pairs and steps are identical in the two).
+"""
+from __future__ import annotations
+
+import math
+from collections import defaultdict
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from lagat.losses import bivariate_nll, displacement_error
+from lagat.schema import DT, HORIZON_NAMES, HORIZON_STEPS
+from lagat.ssm import SSM_KINDS, ssm_events
+
+MISS_THRESHOLD_M = 2.0
+RMSE_STEPS = (10, 20, 30, 40, 50)
+
+
+def horizon_samples(batch, steps: int) -> Tensor:
+    """Target nodes whose future is known for all of the first ``steps`` steps."""
+    return batch.target_mask & batch.fut_mask[:, :steps].all(dim=1)
+
+
+class MetricAccumulator:
+    """Sums over batches; ``result()`` gives ``{"1s": {ade, fde, nll?, miss_rate, n}, ..., "rmse": {...}}``."""
+
+    def __init__(self, probabilistic: bool = True, miss_threshold: float = MISS_THRESHOLD_M) -> None:
+        self.probabilistic = probabilistic
+        self.miss_threshold = miss_threshold
+        self.sums: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
+        self.rmse_sq = defaultdict(float)
+        self.rmse_n = defaultdict(int)
+
+    @torch.no_grad()
+    def update(self, preds: dict[int, Tensor], batch) -> None:
+        for t in HORIZON_STEPS:
+            keep = horizon_samples(batch, t)
+            if not keep.any():
+                continue
+            p, y = preds[t][keep], batch.fut[keep, :t]
+            err = displacement_error(p, y)
+            s = self.sums[HORIZON_NAMES[t]]
+            s["n"] += int(keep.sum())
+            s["ade"] += float(err.mean(dim=1).sum())
+            s["fde"] += float(err[:, -1].sum())
+            s["miss"] += float((err[:, -1] > self.miss_threshold).sum())
+            if self.probabilistic:
+                s["nll"] += float(bivariate_nll(p, y).mean(dim=1).sum())
+        p5 = preds[max(HORIZON_STEPS)]
+        for k in RMSE_STEPS:
+            ok = batch.target_mask & batch.fut_mask[:, k - 1]
+            if ok.any():
+                e = p5[ok, k - 1, 0:2] - batch.fut[ok, k - 1]
+                self.rmse_sq[k] += float((e * e).sum())
+                self.rmse_n[k] += int(ok.sum())
+
+    def result(self) -> dict:
+        out: dict = {}
+        for t in HORIZON_STEPS:
+            name = HORIZON_NAMES[t]
+            s = self.sums.get(name)
+            n = int(s["n"]) if s else 0
+            row = {"n": n, "ade": math.nan, "fde": math.nan, "miss_rate": math.nan}
+            if n:
+                row.update(ade=s["ade"] / n, fde=s["fde"] / n, miss_rate=s["miss"] / n)
+            if self.probabilistic:
+                row["nll"] = s["nll"] / n if n else math.nan
+            out[name] = row
+        out["rmse"] = {f"{k // 10}s": (math.sqrt(self.rmse_sq[k] / self.rmse_n[k]) if self.rmse_n[k] else math.nan)
+                       for k in RMSE_STEPS}
+        out["rmse_n"] = {f"{k // 10}s": int(self.rmse_n[k]) for k in RMSE_STEPS}
+        return out
+
+
+def scene_slices(batch) -> list[slice]:
+    """Node ranges of the scenes in a PyG batch (a single Data is one scene)."""
+    ptr = getattr(batch, "ptr", None)
+    if ptr is None:
+        return [slice(0, int(batch.num_nodes))]
+    ptr = ptr.tolist()
+    return [slice(a, b) for a, b in zip(ptr[:-1], ptr[1:])]
+
+
+class SSMRateAccumulator:
+    """SSM event counts over the horizon samples, on predicted futures of one predictor and optionally on
+    the true futures (``truth=True``: predictions are ignored and the true futures are scored)."""
+
+    def __init__(self, truth: bool = False, dt: float = DT) -> None:
+        self.truth = truth
+        self.dt = dt
+        self.counts = {HORIZON_NAMES[t]: dict.fromkeys(SSM_KINDS, 0) | {"n": 0} for t in HORIZON_STEPS}
+
+    def update(self, preds: dict[int, Tensor] | None, batch) -> None:
+        last = batch.last_pos.detach().cpu().numpy().astype(np.float64)
+        fut = batch.fut.detach().cpu().numpy().astype(np.float64)
+        mask = batch.fut_mask.detach().cpu().numpy()
+        tgt = batch.target_mask.detach().cpu().numpy()
+        length = batch.length.detach().cpu().numpy()
+        width = batch.width.detach().cpu().numpy()
+        mu = None if self.truth else {t: p[..., 0:2].detach().cpu().numpy().astype(np.float64)
+                                      for t, p in preds.items()}
+        for sl in scene_slices(batch):
+            samples = {t: tgt[sl] & mask[sl, :t].all(axis=1) for t in HORIZON_STEPS}
+            if not any(s.any() for s in samples.values()):
+                continue
+            start = last[sl]
+            if self.truth:
+                ev = ssm_events(start[:, None] + fut[sl], length[sl], width[sl], mask[sl], self.dt, start=start)
+                per_h = {t: ev.within(t) for t in HORIZON_STEPS}
+            else:
+                per_h = {}
+                for t in HORIZON_STEPS:
+                    ev = ssm_events(start[:, None] + mu[t][sl], length[sl], width[sl], mask[sl, :t], self.dt,
+                                    start=start)
+                    per_h[t] = ev.within(t)
+            for t in HORIZON_STEPS:
+                c = self.counts[HORIZON_NAMES[t]]
+                s = samples[t]
+                c["n"] += int(s.sum())
+                for k in SSM_KINDS:
+                    c[k] += int((per_h[t][k] & s).sum())
+
+    def result(self) -> dict:
+        return {h: {"n": c["n"], **{k: (c[k] / c["n"] if c["n"] else math.nan) for k in SSM_KINDS}}
+                for h, c in self.counts.items()}

@@ -1,0 +1,136 @@
+"""Surrogate safety measures (DESIGN §6): ONE function for predicted and true futures alike.
+
+``ssm_events`` looks at every ordered pair (i, j), i ≠ j, of vehicles of ONE scene (same time t), at every
+step where both are present, vectorised over pairs and steps:
+- collision (centre): centre distance < ``collision_dist`` (2.0 m, paper);
+- collision (bbox): axis-aligned boxes in the road frame overlap (|Δx| < (Lᵢ+Lⱼ)/2 and |Δy| < (Wᵢ+Wⱼ)/2);
+- TTC, for j ahead of i (Δx = xⱼ − xᵢ > 0) with lateral overlap (|Δy| < (Wᵢ+Wⱼ)/2):
+  gap = Δx − (Lᵢ+Lⱼ)/2 (bumper to bumper), closing = vᵢ − vⱼ (longitudinal speeds by finite differences of
+  the trajectories), TTC = gap / closing when gap > 0 and closing > 0; violation if TTC < ``ttc_thr``;
+- DRAC = closing² / (2·gap) under the same conditions; exceedance if > ``drac_thr``.
+Finite differences: vₖ = (xₖ − xₖ₋₁)/dt, and v₀ = v₁ (or pass ``start`` = positions at t to use
+(x₀ − x_t)/dt). Results are per target (booleans and first-event step) and per pair (min TTC, max DRAC,
+first-event steps) so that the closed loop can compare pairs with SUMO's SSM device.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+SSM_KINDS = ("collision_centre", "collision_bbox", "ttc_violation", "drac_exceedance")
+
+
+def _np(a, dtype=None) -> np.ndarray:
+    if hasattr(a, "detach"):
+        a = a.detach().cpu().numpy()
+    return np.asarray(a, dtype=dtype)
+
+
+def _first_step(flags: np.ndarray) -> np.ndarray:
+    """First True index along the last axis, -1 where none."""
+    any_ = flags.any(axis=-1)
+    return np.where(any_, flags.argmax(axis=-1), -1)
+
+
+def _first_over_others(pair_first: np.ndarray) -> np.ndarray:
+    """Per target i: earliest first-event step over all j (``pair_first [N, N]`` with -1 = none)."""
+    big = np.iinfo(np.int64).max
+    m = np.where(pair_first >= 0, pair_first, big).min(axis=1)
+    return np.where(m == big, -1, m)
+
+
+@dataclass
+class SSMEvents:
+    """Per-target (``[N]``) and per-pair (``[N, N]``, row = i the follower/target, column = j) results.
+
+    ``first_*`` are step indices into the given trajectories, -1 = no event; ``min_ttc`` is +inf and
+    ``max_drac`` 0 for pairs that never are in a closing car-following configuration.
+    """
+    collision_centre: np.ndarray
+    collision_bbox: np.ndarray
+    ttc_violation: np.ndarray
+    drac_exceedance: np.ndarray
+    first_step: dict[str, np.ndarray]
+    min_ttc: np.ndarray
+    max_drac: np.ndarray
+    min_centre_dist: np.ndarray
+    pair_first_step: dict[str, np.ndarray]
+
+    def within(self, steps: int) -> dict[str, np.ndarray]:
+        """Per-target booleans for events in the first ``steps`` steps (horizon H = steps · dt)."""
+        return {k: (f >= 0) & (f < steps) for k, f in self.first_step.items()}
+
+    def pairs(self) -> list[dict]:
+        """Pairs with at least one event or a finite TTC: dicts with i, j, min_ttc, max_drac, first steps."""
+        has = np.isfinite(self.min_ttc) | np.stack([f >= 0 for f in self.pair_first_step.values()]).any(0)
+        out = []
+        for i, j in zip(*np.nonzero(has)):
+            row = {"i": int(i), "j": int(j), "min_ttc": float(self.min_ttc[i, j]),
+                   "max_drac": float(self.max_drac[i, j])}
+            row.update({f"first_{k}": int(f[i, j]) for k, f in self.pair_first_step.items()})
+            out.append(row)
+        return out
+
+
+def longitudinal_speed(x: np.ndarray, present: np.ndarray, dt: float, start: np.ndarray | None = None):
+    """Backward finite differences ``[N, T]`` and where they are valid; step 0 uses ``start`` or step 1."""
+    v = np.zeros_like(x)
+    ok = np.zeros_like(present)
+    v[:, 1:] = (x[:, 1:] - x[:, :-1]) / dt
+    ok[:, 1:] = present[:, 1:] & present[:, :-1]
+    if start is not None:
+        v[:, 0] = (x[:, 0] - start) / dt
+        ok[:, 0] = present[:, 0]
+    elif x.shape[1] > 1:
+        v[:, 0] = v[:, 1]
+        ok[:, 0] = ok[:, 1]
+    return v, ok
+
+
+def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: float = 1.5,
+               drac_thr: float = 3.4, collision_dist: float = 2.0, start=None) -> SSMEvents:
+    """SSMs of one scene's trajectories ``traj [N, T, 2]`` (absolute road-frame x, y of vehicle centres).
+
+    ``present [N, T]`` (default all True) masks steps where a vehicle is absent (left the area / unknown
+    future); ``start [N, 2]`` optional positions at time t for the first finite difference.
+    """
+    traj = _np(traj, np.float64)
+    if traj.ndim != 3 or traj.shape[-1] != 2:
+        raise ValueError(f"ssm_events: traj must be [N, T, 2], got {traj.shape}")
+    n, t, _ = traj.shape
+    length = _np(length, np.float64).reshape(n)
+    width = _np(width, np.float64).reshape(n)
+    present = np.ones((n, t), bool) if present is None else _np(present, bool).reshape(n, t)
+    x, y = traj[..., 0], traj[..., 1]
+    vx, vok = longitudinal_speed(x, present, dt, None if start is None else _np(start, np.float64)[:, 0])
+
+    dx = x[None, :, :] - x[:, None, :]                  # [i, j, T] = x_j − x_i
+    dy = y[None, :, :] - y[:, None, :]
+    both = present[:, None, :] & present[None, :, :]
+    both &= ~np.eye(n, dtype=bool)[:, :, None]
+    half_l = 0.5 * (length[:, None] + length[None, :])[:, :, None]
+    half_w = 0.5 * (width[:, None] + width[None, :])[:, :, None]
+    dist = np.hypot(dx, dy)
+    centre = both & (dist < collision_dist)
+    lat = np.abs(dy) < half_w
+    bbox = both & lat & (np.abs(dx) < half_l)
+    gap = dx - half_l
+    closing = vx[:, None, :] - vx[None, :, :]
+    follow = both & lat & (dx > 0) & (gap > 0) & (closing > 0) & vok[:, None, :] & vok[None, :, :]
+    safe_gap = np.where(follow, gap, 1.0)
+    ttc = np.where(follow, safe_gap / np.where(follow, closing, 1.0), np.inf)
+    drac = np.where(follow, closing * closing / (2.0 * safe_gap), 0.0)
+
+    pair_first = {"collision_centre": _first_step(centre), "collision_bbox": _first_step(bbox),
+                  "ttc_violation": _first_step(ttc < ttc_thr), "drac_exceedance": _first_step(drac > drac_thr)}
+    # Collision matrices are symmetric (|Δx|, |Δy|, distance), so row i covers both roles; TTC/DRAC rows
+    # are i as the follower, the vehicle that would have to brake.
+    first = {k: _first_over_others(pf) for k, pf in pair_first.items()}
+    min_dist = np.where(both, dist, np.inf).min(axis=2) if t else np.full((n, n), np.inf)
+    return SSMEvents(
+        collision_centre=first["collision_centre"] >= 0, collision_bbox=first["collision_bbox"] >= 0,
+        ttc_violation=first["ttc_violation"] >= 0, drac_exceedance=first["drac_exceedance"] >= 0,
+        first_step=first, min_ttc=ttc.min(axis=2) if t else np.full((n, n), np.inf),
+        max_drac=drac.max(axis=2) if t else np.zeros((n, n)), min_centre_dist=min_dist,
+        pair_first_step=pair_first)

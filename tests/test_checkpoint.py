@@ -1,0 +1,66 @@
+"""Checkpoint round-trip with weights_only=True, and clear errors on mismatch."""
+import pytest
+import torch
+from torch_geometric.data import Batch
+
+from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from lagat.model import LAGAT, ModelConfig
+from lagat.normalisation import fit_normaliser
+from lagat.predictors import load_predictor
+from lagat.synthetic import synthetic_scenes
+
+
+@pytest.mark.parametrize("kind", ["lagat", "nolane", "lstm"])
+def test_round_trip_same_predictions(tmp_path, kind):
+    scenes = synthetic_scenes(3, accel_std=0.3)
+    torch.manual_seed(1)
+    m = LAGAT(ModelConfig(kind=kind), fit_normaliser(scenes)).eval()
+    path = save_checkpoint(tmp_path / "m.pt", m, r_max=42.5, provenance={"files": [tmp_path / "a.txt"],
+                                                                          "sha256": {"a": "00"}})
+    raw = torch.load(path, weights_only=True)
+    assert raw["r_max"] == 42.5 and raw["provenance"]["files"] == [str(tmp_path / "a.txt")]
+    m2, ckpt = load_checkpoint(path)
+    b = Batch.from_data_list(scenes)
+    assert all(torch.equal(m(b)[t], m2(b)[t]) for t in (10, 30, 50))
+    assert torch.equal(m2.normaliser.target_scale, m.normaliser.target_scale)
+    p = load_predictor(path)
+    assert p.name == kind and p.r_max == 42.5
+
+
+def test_reference_size_about_1_3_mb(tmp_path):
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0)
+    assert 1.2e6 < path.stat().st_size < 1.5e6
+
+
+def test_layout_and_version_mismatch_are_clear_errors(tmp_path):
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0)
+    ck = torch.load(path, weights_only=True)
+    ck["feature_layout"] = dict(ck["feature_layout"], node=["y", "x", "v", "a", "lane/lane_count", "delta"])
+    torch.save(ck, tmp_path / "bad_layout.pt")
+    with pytest.raises(CheckpointError, match="feature layout"):
+        read_checkpoint(tmp_path / "bad_layout.pt")
+    ck = torch.load(path, weights_only=True)
+    ck["version"] = 99
+    torch.save(ck, tmp_path / "bad_version.pt")
+    with pytest.raises(CheckpointError, match="version"):
+        read_checkpoint(tmp_path / "bad_version.pt")
+    with pytest.raises(CheckpointError, match="not found"):
+        read_checkpoint(tmp_path / "missing.pt")
+    (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="weights_only"):
+        read_checkpoint(tmp_path / "junk.pt")
+
+
+def test_wrong_kind_weights_are_refused(tmp_path):
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0)
+    ck = torch.load(path, weights_only=True)
+    ck["model_config"]["kind"] = "lstm"
+    torch.save(ck, tmp_path / "k.pt")
+    with pytest.raises(CheckpointError, match="do not fit"):
+        load_checkpoint(tmp_path / "k.pt")
+
+
+def test_no_partial_file_left_on_failed_save(tmp_path):
+    with pytest.raises(CheckpointError):
+        save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=float("nan"))
+    assert list(tmp_path.iterdir()) == []

@@ -1,0 +1,60 @@
+"""Metrics: hand-computed ADE/FDE/RMSE/miss rate, horizon sample selection, SSM rates pred vs truth."""
+import math
+
+import torch
+
+from lagat.baselines import ConstantVelocity
+from lagat.metrics import MetricAccumulator, SSMRateAccumulator
+from lagat.synthetic import synthetic_scene
+
+
+def _pred_with_offset(sc, dx):
+    return {t: torch.cat([sc.fut[:, :t] + torch.tensor([dx, 0.0]), torch.zeros(sc.num_nodes, t, 3)], -1)
+            for t in (10, 30, 50)}
+
+
+def test_constant_offset_gives_known_errors():
+    sc = synthetic_scene(n=5, seed=0)
+    acc = MetricAccumulator(probabilistic=True)
+    acc.update(_pred_with_offset(sc, 3.0), sc)
+    r = acc.result()
+    for h in ("1s", "3s", "5s"):
+        assert math.isclose(r[h]["ade"], 3.0, rel_tol=1e-5)
+        assert math.isclose(r[h]["fde"], 3.0, rel_tol=1e-5)
+        assert r[h]["miss_rate"] == 1.0
+        assert math.isclose(r[h]["nll"], 0.5 * 9 + math.log(2 * math.pi), rel_tol=1e-5)
+    assert all(math.isclose(v, 3.0, rel_tol=1e-5) for v in r["rmse"].values())
+
+
+def test_rmse_is_sqrt_of_mean_square_not_mean_of_errors():
+    sc = synthetic_scene(n=2, seed=0)
+    pred = _pred_with_offset(sc, 0.0)
+    pred[50][0, :, 0] += 1.0
+    pred[50][1, :, 0] += 3.0
+    acc = MetricAccumulator(False)
+    acc.update(pred, sc)
+    assert math.isclose(acc.result()["rmse"]["5s"], math.sqrt((1 + 9) / 2), rel_tol=1e-5)
+
+
+def test_horizon_samples_need_full_future_and_target():
+    sc = synthetic_scene(n=6, seed=1)
+    sc.fut_mask[0, 35:] = False      # covers 1 s and 3 s, not 5 s
+    sc.fut_mask[1, 5:] = False       # covers nothing
+    sc.target_mask[2] = False
+    acc = MetricAccumulator(False)
+    acc.update(ConstantVelocity().predict(sc), sc)
+    r = acc.result()
+    assert (r["1s"]["n"], r["3s"]["n"], r["5s"]["n"]) == (4, 4, 3)
+    assert r["rmse_n"]["1s"] == 4 and r["rmse_n"]["4s"] == 3
+
+
+def test_ssm_rates_equal_on_truth_when_prediction_is_perfect():
+    sc = synthetic_scene(n=20, seed=3, lanes=2)
+    pred = SSMRateAccumulator()
+    pred.update(_pred_with_offset(sc, 0.0), sc)
+    truth = SSMRateAccumulator(truth=True)
+    truth.update(None, sc)
+    assert pred.result() == truth.result()
+    assert truth.result()["5s"]["n"] == 20
+    # Synthetic lanes hold random, overlapping placements: some events must be found.
+    assert truth.result()["5s"]["collision_bbox"] > 0

@@ -1,0 +1,94 @@
+"""The one SSM function on hand-made pairs with known answers."""
+import math
+
+import numpy as np
+import pytest
+
+from lagat.ssm import ssm_events
+
+DT = 0.1
+L, W = 4.0, 2.0
+
+
+def _pair(x_follow0, v_follow, x_lead0, v_lead, y_follow=0.0, y_lead=0.0, steps=50):
+    t = np.arange(1, steps + 1) * DT
+    follow = np.stack([x_follow0 + v_follow * t, np.full(steps, y_follow)], -1)
+    lead = np.stack([x_lead0 + v_lead * t, np.full(steps, y_lead)], -1)
+    return np.stack([follow, lead]), np.full(2, L), np.full(2, W)
+
+
+def test_known_ttc_and_drac():
+    # bumper gap 20 m at t=0 (centres 24 m apart), closing 10 m/s: at step k the gap is 20 − k·DT·10.
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0)
+    ev = ssm_events(traj, length, width, dt=DT)
+    # Last step (k = 50, 5 s) has gap 20 − 50 = −30 < 0: they pass through each other → collisions too.
+    # First step: gap 19 m, TTC = 1.9 s; TTC < 1.5 s first when gap < 15 m: 20 − 10·0.1·k < 15 → k > 5 → k=6.
+    assert math.isclose(ev.min_ttc[0, 1], 0.1, rel_tol=1e-6)      # gap 1 m at k = 19, closing 10 m/s
+    assert ev.pair_first_step["ttc_violation"][0, 1] == 5           # index 5 = step k = 6
+    assert ev.ttc_violation[0] and not ev.ttc_violation[1]          # only the follower has a TTC
+    # DRAC = 100 / (2·gap) > 3.4 ⇔ gap < 14.7 m: first at k = 6 (gap 14 m)
+    assert ev.pair_first_step["drac_exceedance"][0, 1] == 5
+    assert math.isclose(ev.max_drac[0, 1], 100.0 / 2.0, rel_tol=1e-6)
+
+
+def test_collision_at_known_step():
+    # gap 20 m closing 10 m/s: boxes touch when gap < 0 → first at k = 21 (gap −1 m); centres < 2 m when
+    # centre distance 24 − k → k = 23 (distance 1 m).
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0)
+    ev = ssm_events(traj, length, width, dt=DT)
+    assert ev.pair_first_step["collision_bbox"][0, 1] == 20
+    assert ev.pair_first_step["collision_centre"][0, 1] == 22
+    assert ev.collision_bbox.all() and ev.collision_centre.all()    # both members of the pair
+    assert ev.within(20)["collision_bbox"].sum() == 0 and ev.within(21)["collision_bbox"].all()
+
+
+def test_opening_gap_gives_no_ttc():
+    traj, length, width = _pair(0.0, 20.0, 24.0, 30.0)
+    ev = ssm_events(traj, length, width, dt=DT)
+    assert np.isinf(ev.min_ttc).all()
+    assert not ev.ttc_violation.any() and not ev.drac_exceedance.any()
+    assert not ev.collision_centre.any() and not ev.collision_bbox.any()
+
+
+def test_no_lateral_overlap_no_ttc_but_centre_rule_is_separate():
+    # Adjacent lanes 3.6 m apart: closing fast, no TTC (no lateral overlap), no bbox collision, but the
+    # centre-distance rule (paper: < 2 m) does not fire either at 3.6 m lateral offset.
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0, y_lead=3.6)
+    ev = ssm_events(traj, length, width, dt=DT)
+    assert np.isinf(ev.min_ttc).all() and not ev.collision_bbox.any() and not ev.collision_centre.any()
+    assert math.isclose(ev.min_centre_dist[0, 1], 3.6, rel_tol=1e-6)
+
+
+def test_absent_steps_are_ignored():
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0)
+    present = np.ones((2, 50), bool)
+    present[1, 10:] = False                          # the leader leaves before it gets close
+    ev = ssm_events(traj, length, width, present, dt=DT)
+    assert not ev.collision_bbox.any()
+    assert ev.pair_first_step["ttc_violation"][0, 1] == 5
+    assert math.isclose(ev.min_ttc[0, 1], (20 - 10 * 1.0) / 10.0, rel_tol=1e-6)  # last present step k = 10
+
+
+def test_start_position_sets_first_speed():
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0, steps=3)
+    start = np.array([[0.0, 0.0], [24.0, 0.0]])
+    a = ssm_events(traj, length, width, dt=DT, start=start)
+    b = ssm_events(traj, length, width, dt=DT)
+    assert math.isclose(a.min_ttc[0, 1], b.min_ttc[0, 1])             # constant speeds: same
+    assert math.isclose(a.min_ttc[0, 1], (20 - 3.0) / 10.0, rel_tol=1e-6)
+
+
+def test_many_pairs_vectorised_and_pairs_listing():
+    rng = np.random.default_rng(0)
+    n = 40
+    traj = np.cumsum(rng.normal(0, 1, (n, 50, 2)), axis=1) + rng.uniform(0, 100, (n, 1, 2))
+    ev = ssm_events(traj, np.full(n, 4.5), np.full(n, 1.8))
+    assert ev.min_ttc.shape == (n, n) and ev.collision_bbox.shape == (n,)
+    assert np.isinf(np.diag(ev.min_ttc)).all()
+    for p in ev.pairs()[:20]:
+        assert p["i"] != p["j"]
+
+
+def test_bad_shape_is_clear_error():
+    with pytest.raises(ValueError, match=r"\[N, T, 2\]"):
+        ssm_events(np.zeros((3, 5)), np.ones(3), np.ones(3))
