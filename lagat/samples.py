@@ -1,0 +1,298 @@
+"""Samples: canonical tables -> scene graphs at each prediction time, vehicle-level splits, cache.
+
+At every prediction frame t on the stride grid (``frame % stride == 0``) the nodes are the vehicles whose
+last 30 frames t-29..t are present (one gap-free segment), their targets are frames t+1..t+50 of the same
+track, and ``fut_mask`` marks the future frames actually present (short futures are masked, not dropped).
+
+Stride: the paper samples every ``step_sample = 300`` (undefined unit; ~700-800 batches of 32 per NGSIM
+epoch). We default to 10 frames (one scene per second of each recording): adjacent scenes still share
+two thirds of their history, and the value is a setting that is part of the cache key.
+
+Splits are by vehicle, keyed by (location, recording, vehicle_id), seeded, and stored with the processed
+dataset. Every vehicle stays in every graph as context; the split only decides ``target_mask``.
+"""
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import torch
+from torch_geometric.data import Data
+from tqdm import tqdm
+
+from . import harmonise
+from .readers import ReaderOptions, read_trajectories
+from .report import DataError, DataReport
+from .scene import HIST_FIELDS, T_FUT, SceneWindow, build_scene
+from .schema import T_OBS, TRACK_KEY
+
+CACHE_VERSION = 1
+SPLITS: dict[str, tuple[tuple[str, float], ...]] = {
+    "70/15/15": (("train", 0.70), ("val", 0.15), ("test", 0.15)),
+    "70/30": (("train", 0.70), ("val", 0.30)),
+}
+R_MAX_PERCENTILE = 95.0
+NODE_KEYS = ("hist", "last_pos", "last_vel", "last_acc", "fut", "fut_mask", "length", "width", "vehicle_id")
+
+
+def assign_splits(df: pd.DataFrame, split: str = "70/15/15", seed: int = 0) -> pd.DataFrame:
+    """Seeded vehicle-level split: one row per (location, recording, vehicle_id) with its ``part`` code."""
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, not {split!r}")
+    keys = df[TRACK_KEY].drop_duplicates().sort_values(TRACK_KEY, kind="stable").reset_index(drop=True)
+    n = len(keys)
+    perm = np.random.default_rng(seed).permutation(n)
+    cuts = np.rint(np.cumsum([f for _, f in SPLITS[split]]) * n).astype(int)
+    cuts[-1] = n
+    part = np.zeros(n, dtype=np.int8)
+    part[perm] = np.searchsorted(cuts, np.arange(n), side="right").astype(np.int8)
+    keys["part"] = part
+    return keys
+
+
+def compute_r_max(df: pd.DataFrame, in_train: np.ndarray) -> float:
+    """95th percentile of recorded leader gaps (leader present, gap > 0) of the training vehicles."""
+    gap = df["leader_gap"].to_numpy(dtype=float)
+    ok = in_train & (df["leader_id"].to_numpy() != 0) & (gap > 0) & np.isfinite(gap)
+    if not ok.any():
+        raise DataError("cannot compute R_max: no leader gaps in the training part; pass r_max=")
+    return float(np.percentile(gap[ok], R_MAX_PERCENTILE))
+
+
+def scene_windows(df: pd.DataFrame, stride: int):
+    """Yield (recording_index, frame, SceneWindow, node_rows) per prediction time, vectorised per table.
+
+    ``node_rows`` are the rows of the sorted table (``harmonise.sort_tracks(df)``) at frame t.
+
+    ``df`` is a harmonised table (canonical columns + ``segment``) sorted by track and frame.
+    """
+    df = harmonise.sort_tracks(df)
+    n = len(df)
+    code = df.groupby(TRACK_KEY, sort=False, observed=True).ngroup().to_numpy(np.int64)
+    seg = df["segment"].to_numpy(np.int64)
+    frame = df["frame"].to_numpy(np.int64)
+    new_seg = np.r_[True, (code[1:] != code[:-1]) | (seg[1:] != seg[:-1])]
+    seg_start = np.maximum.accumulate(np.where(new_seg, np.arange(n), 0))
+    pos_in_seg = np.arange(n) - seg_start
+    node = np.flatnonzero((pos_in_seg >= T_OBS - 1) & (frame % stride == 0))
+    rec = df.groupby(["location", "recording"], sort=False, observed=True).ngroup().to_numpy(np.int64)
+    order = np.lexsort((df["vehicle_id"].to_numpy()[node], frame[node], rec[node]))
+    node = node[order]
+    hist_rows = node[:, None] + np.arange(-(T_OBS - 1), 1)[None, :]
+    hist = np.stack([df[f].to_numpy(dtype=np.float64)[hist_rows] for f in HIST_FIELDS], axis=-1)
+    # future rows of the same track (any segment) by a sorted composite key track * span + frame
+    span = int(frame.max() - frame.min()) + T_FUT + 2
+    key = code * span + (frame - frame.min())
+    q = key[node][:, None] + np.arange(1, T_FUT + 1)[None, :]
+    at = np.clip(np.searchsorted(key, q), 0, n - 1)
+    fmask = key[at] == q
+    xy = df[["x", "y"]].to_numpy(dtype=np.float64)
+    future = np.where(fmask[..., None], xy[at], 0.0)
+    cur = {c: df[c].to_numpy()[node] for c in ("vehicle_id", "length", "width", "is_merge_lane", "leader_id",
+                                                 "follower_id", "leader_gap")}
+    scene_key = rec[node] * (int(frame.max()) + 1) + frame[node]
+    bounds = np.r_[0, np.flatnonzero(np.diff(scene_key)) + 1, len(node)]
+    for s in range(len(bounds) - 1):
+        a, b = bounds[s], bounds[s + 1]
+        w = SceneWindow(
+            vehicle_id=cur["vehicle_id"][a:b].astype(np.int64), hist=hist[a:b],
+            length=cur["length"][a:b], width=cur["width"][a:b], is_merge_lane=cur["is_merge_lane"][a:b],
+            leader_id=cur["leader_id"][a:b], follower_id=cur["follower_id"][a:b],
+            leader_gap=cur["leader_gap"][a:b], future=future[a:b], future_mask=fmask[a:b])
+        yield int(rec[node[a]]), int(frame[node[a]]), w, node[a:b]
+
+
+def build_packed(df: pd.DataFrame, part_of_row: np.ndarray, stride: int, r_max: float,
+                 progress: bool = True) -> dict[str, torch.Tensor]:
+    """All scenes of a table, packed as concatenated tensors + offsets (compact, one file, weights_only).
+
+    ``df`` sorted by track and frame (``harmonise.sort_tracks``); ``part_of_row`` aligned with it."""
+    datas, split_codes, recs, frames = [], [], [], []
+    it = scene_windows(df, stride)
+    for rec, frame, w, rows in tqdm(it, desc="scenes", unit="scene", disable=None if progress else True):
+        split_codes.append(torch.from_numpy(part_of_row[rows].astype(np.int8)))
+        datas.append(build_scene(w, r_max))
+        recs.append(rec)
+        frames.append(frame)
+    n_nodes = torch.tensor([d.num_nodes for d in datas], dtype=torch.long)
+    n_edges = torch.tensor([d.edge_index.shape[1] for d in datas], dtype=torch.long)
+    zero = torch.zeros(1, dtype=torch.long)
+    packed = {k: torch.cat([getattr(d, k) for d in datas]) if datas else torch.zeros(0) for k in NODE_KEYS}
+    packed["edge_index"] = torch.cat([d.edge_index for d in datas], 1) if datas else torch.zeros(2, 0).long()
+    packed["edge_attr"] = torch.cat([d.edge_attr for d in datas]) if datas else torch.zeros(0, 5)
+    packed["split_code"] = torch.cat(split_codes) if datas else torch.zeros(0, dtype=torch.int8)
+    packed["node_ptr"] = torch.cat([zero, n_nodes.cumsum(0)])
+    packed["edge_ptr"] = torch.cat([zero, n_edges.cumsum(0)])
+    packed["scene_recording"] = torch.tensor(recs, dtype=torch.long)
+    packed["scene_frame"] = torch.tensor(frames, dtype=torch.long)
+    return packed
+
+
+class SceneDataset:
+    """Scenes of a processed dataset; ``scenes(part)`` gives the Data list whose targets are that part."""
+
+    def __init__(self, packed: dict, parts: tuple[str, ...], r_max: float, report: DataReport,
+                 provenance: dict, split_table: pd.DataFrame, recordings: list[str]):
+        self.packed = packed
+        self.parts = parts
+        self.r_max = float(r_max)
+        self.report = report
+        self.provenance = provenance
+        self.split_table = split_table
+        self.recordings = recordings
+
+    def __len__(self) -> int:
+        return len(self.packed["scene_frame"])
+
+    def scene_indices(self, name: str) -> np.ndarray:
+        """Scenes with at least one target of part ``name`` that has a future frame."""
+        code = self._code(name)
+        p = self.packed
+        has = ((p["split_code"] == code) & p["fut_mask"].any(1)).numpy().astype(np.int64)
+        ptr = p["node_ptr"].numpy()
+        counts = np.add.reduceat(has, ptr[:-1]) if len(has) else np.zeros(len(self), np.int64)
+        counts[ptr[1:] == ptr[:-1]] = 0
+        return np.flatnonzero(counts > 0)
+
+    def scene(self, s: int, name: str | None = None) -> Data:
+        """One scene as a Data object; ``target_mask`` = nodes of part ``name`` (all nodes when None)."""
+        p = self.packed
+        a, b = int(p["node_ptr"][s]), int(p["node_ptr"][s + 1])
+        ea, eb = int(p["edge_ptr"][s]), int(p["edge_ptr"][s + 1])
+        fields = {k: p[k][a:b] for k in NODE_KEYS}
+        target = torch.ones(b - a, dtype=torch.bool) if name is None else p["split_code"][a:b] == self._code(name)
+        return Data(edge_index=p["edge_index"][:, ea:eb], edge_attr=p["edge_attr"][ea:eb], target_mask=target,
+                    num_nodes=b - a, **fields)
+
+    def scenes(self, name: str) -> list[Data]:
+        return [self.scene(int(s), name) for s in self.scene_indices(name)]
+
+    def summary(self) -> dict:
+        """Counts per part: scenes, target nodes, target future frames."""
+        out = {"scenes": len(self), "nodes": int(len(self.packed["split_code"])), "r_max_m": self.r_max}
+        for name in self.parts:
+            tgt = self.packed["split_code"] == self._code(name)
+            out[name] = {"vehicles": int((self.split_table["part"] == name).sum()),
+                         "scenes": int(len(self.scene_indices(name))),
+                         "target_nodes": int(tgt.sum()),
+                         "target_future_frames": int(self.packed["fut_mask"][tgt].sum())}
+        return out
+
+    def _code(self, name: str) -> int:
+        if name not in self.parts:
+            raise KeyError(f"part {name!r} not in this split {self.parts}")
+        return self.parts.index(name)
+
+
+# ------------------------------------------------------------------------------------------- loading
+def file_sha256(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def _jsonable(obj):
+    if dataclasses.is_dataclass(obj):
+        return dataclasses.asdict(obj)
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    return obj
+
+
+def read_tables(paths: list[Path], format: str | None, reader_options: dict) -> tuple[pd.DataFrame, DataReport]:
+    """Read and harmonise several files into one table; the x offset is applied per location over all."""
+    tables, report = [], None
+    opts = {**reader_options, "x_offset": False}
+    for path in paths:
+        df, rep = read_trajectories(path, format, **opts)
+        tables.append(df)
+        report = rep if report is None else report.merge(rep)
+    df = pd.concat(tables, ignore_index=True)
+    df = harmonise.drop_duplicates(df, report)
+    if reader_options.get("x_offset", True):
+        df = harmonise.apply_x_offset(df, report)
+    df = harmonise.sort_tracks(df)
+    report.summarise(df)
+    return df, report
+
+
+def load_dataset(paths, format: str | None = None, stride: int = 10, split: str = "70/15/15",
+                 split_seed: int = 0, r_max: float | None = None, cache_dir: str | Path | None = ".cache/lagat",
+                 reader_options: dict | None = None, progress: bool = True) -> SceneDataset:
+    """Read, harmonise, split and build scenes (docs/ARCHITECTURE.md), cached by source sha256 + settings."""
+    paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
+    if not paths:
+        raise ValueError("load_dataset needs at least one path")
+    if stride < 1:
+        raise ValueError(f"stride must be >= 1, not {stride}")
+    if split not in SPLITS:
+        raise ValueError(f"split must be one of {list(SPLITS)}, not {split!r}")
+    reader_options = dict(reader_options or {})
+    ReaderOptions(**{k: v for k, v in reader_options.items()})  # validate option names early
+    for p in paths:
+        if not p.is_file():
+            raise DataError(f"{p}: no such file")
+    settings = {"format": format, "stride": int(stride), "split": split, "split_seed": int(split_seed),
+                "r_max": None if r_max is None else float(r_max), "reader_options": _jsonable(reader_options),
+                "cache_version": CACHE_VERSION}
+    files = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
+    key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], **settings},
+                                    sort_keys=True, default=str).encode()).hexdigest()
+    cache_file = Path(cache_dir) / f"scenes-{key[:20]}.pt" if cache_dir is not None else None
+    parts = tuple(n for n, _ in SPLITS[split])
+    if cache_file is not None and cache_file.is_file():
+        blob = torch.load(cache_file, weights_only=True)
+        if blob.get("key") == key:
+            return _from_blob(blob, parts)
+    df, report = read_tables(paths, format, reader_options)
+    table = assign_splits(df, split, split_seed)
+    part_of_row = df[TRACK_KEY].merge(table, on=TRACK_KEY, how="left")["part"].to_numpy(np.int8)
+    rmax = float(r_max) if r_max is not None else compute_r_max(df, part_of_row == 0)
+    packed = build_packed(df, part_of_row, stride, rmax, progress)
+    recordings = (df["location"].astype(str) + "/" + df["recording"].astype(str)).drop_duplicates().tolist()
+    provenance = {"files": files, "settings": settings, "cache_key": key,
+                  "r_max_source": "given" if r_max is not None else f"p{R_MAX_PERCENTILE:g} train leader gaps"}
+    blob = {"key": key, "packed": packed, "r_max": rmax, "report": report.to_dict(), "provenance": provenance,
+            "recordings": recordings,
+            "split_table": {"location": table["location"].astype(str).tolist(),
+                            "recording": table["recording"].astype(str).tolist(),
+                            "vehicle_id": torch.from_numpy(table["vehicle_id"].to_numpy(np.int64).copy()),
+                            "part": torch.from_numpy(table["part"].to_numpy(np.int8).copy())}}
+    if cache_file is not None:
+        atomic_torch_save(blob, cache_file)
+    return _from_blob(blob, parts)
+
+
+def _from_blob(blob: dict, parts: tuple[str, ...]) -> SceneDataset:
+    st = blob["split_table"]
+    table = pd.DataFrame({"location": pd.array(st["location"], dtype="string"),
+                          "recording": pd.array(st["recording"], dtype="string"),
+                          "vehicle_id": st["vehicle_id"].numpy(),
+                          "part": np.asarray(parts, dtype=object)[st["part"].numpy()]})
+    return SceneDataset(blob["packed"], parts, blob["r_max"], DataReport.from_dict(blob["report"]),
+                        blob["provenance"], table, blob["recordings"])
+
+
+def atomic_torch_save(obj, path: Path) -> None:
+    """torch.save to a temp file in the target folder, then os.replace (never a half-written cache)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
+    os.close(fd)
+    try:
+        torch.save(obj, tmp)
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
