@@ -78,7 +78,8 @@ def save_checkpoint(path: str | Path, model: LAGAT, r_max: float, provenance: di
         "training": plain(training or {}),
     }
     if extra_state:
-        ckpt["resume"] = plain(extra_state)
+        # Kept as is: optimizer state is keyed by int parameter ids, which plain() would turn into str.
+        ckpt["resume"] = extra_state
     return atomic_torch_save(ckpt, path)
 
 

@@ -1,0 +1,310 @@
+"""Training CLI: ``python -m lagat.train pretrain|finetune --data PATH... [options]`` (DESIGN §5).
+
+Paper defaults: pretrain AdamW lr 1e-3 / wd 1e-4, clip 5, ReduceLROnPlateau(patience 3, factor 0.5),
+10 epochs, batch 32 scenes, 70/15/15 split by vehicle; finetune: ``--init`` required, the encoder (BiLSTM +
+its projection) frozen — only the GATv2 layers and heads train — lr 3e-4, 8 epochs, 70/30 split.
+Outputs in ``--out``: ``best.pt`` (lowest validation loss), ``last.pt`` (every epoch, atomic, with
+optimizer/scheduler state so ``--resume`` continues), ``metrics.jsonl`` + ``metrics.csv`` (one row per
+epoch), ``status.json`` (``partial`` true until the run finishes; an interrupted run says so).
+Deterministic: same seed, data and thread count → same numbers (seeded init, epoch-seeded scene order).
+"""
+from __future__ import annotations
+
+import argparse
+import csv
+import io
+import json
+import math
+import os
+import sys
+import tempfile
+import time
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+
+import torch
+from torch_geometric.data import Batch
+from tqdm import tqdm
+
+from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
+from lagat.losses import LossConfig, lagat_loss
+from lagat.metrics import MetricAccumulator
+from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
+from lagat.normalisation import fit_normaliser
+
+STAGES = {
+    "pretrain": dict(lr=1e-3, epochs=10, split="70/15/15"),
+    "finetune": dict(lr=3e-4, epochs=8, split="70/30"),
+}
+
+
+@dataclass
+class TrainConfig:
+    stage: str = "pretrain"
+    model: str = "lagat"
+    epochs: int = 10
+    batch_size: int = 32
+    lr: float = 1e-3
+    weight_decay: float = 1e-4
+    clip: float = 5.0
+    patience: int = 3
+    factor: float = 0.5
+    seed: int = 0
+    lambda_ttc: float = 0.0
+    cv_residual: bool = False
+    init: str | None = None
+    threads: int | None = None
+    progress: bool = True
+    extra: dict = field(default_factory=dict)
+
+    def __post_init__(self) -> None:
+        if self.stage not in STAGES:
+            raise ValueError(f"stage {self.stage!r} not in {list(STAGES)}")
+        if self.model not in MODEL_KINDS:
+            raise ValueError(f"--model {self.model!r} not in {MODEL_KINDS}")
+        if self.stage == "finetune" and not self.init:
+            raise ValueError("finetune needs --init CHECKPOINT (a pretrained model)")
+        if self.epochs < 1 or self.batch_size < 1 or not self.lr > 0:
+            raise ValueError("epochs, batch size and lr must be positive")
+
+
+def set_threads(threads: int | None) -> int:
+    """Torch intra-op threads: ``threads`` or $LAGAT_THREADS or all cores."""
+    n = threads or int(os.environ.get("LAGAT_THREADS", 0)) or os.cpu_count() or 1
+    torch.set_num_threads(n)
+    return n
+
+
+def batches(scenes: list, batch_size: int, generator: torch.Generator | None = None):
+    """Mini-batches of whole scenes; shuffled by ``generator`` (deterministic) or in order."""
+    order = torch.randperm(len(scenes), generator=generator).tolist() if generator is not None else range(len(scenes))
+    order = list(order)
+    for k in range(0, len(order), batch_size):
+        yield Batch.from_data_list([scenes[i] for i in order[k:k + batch_size]])
+
+
+@torch.no_grad()
+def evaluate_loss(model: LAGAT, scenes: list, batch_size: int, loss_cfg: LossConfig) -> dict[str, float]:
+    """Mean loss parts over scenes (weighted by batch) plus ADE/FDE per horizon of the validation set."""
+    model.eval()
+    sums: dict[str, float] = {}
+    count = 0
+    acc = MetricAccumulator(probabilistic=True)
+    for b in batches(scenes, batch_size):
+        preds = model(b)
+        parts = lagat_loss(preds, b, loss_cfg)
+        w = b.num_graphs
+        for k, v in parts.items():
+            sums[k] = sums.get(k, 0.0) + float(v) * w
+        count += w
+        acc.update(preds, b)
+    out = {k: v / max(count, 1) for k, v in sums.items()}
+    m = acc.result()
+    for h in ("1s", "3s", "5s"):
+        out[f"ade_{h}"] = m[h]["ade"]
+        out[f"fde_{h}"] = m[h]["fde"]
+    return out
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    with os.fdopen(fd, "w") as f:
+        f.write(text)
+    os.replace(tmp, path)
+
+
+def write_log(out: Path, history: list[dict]) -> None:
+    atomic_write_text(out / "metrics.jsonl", "".join(json.dumps(r) + "\n" for r in history))
+    if history:
+        buf = io.StringIO()
+        keys = list(dict.fromkeys(k for r in history for k in r))
+        w = csv.DictWriter(buf, fieldnames=keys)
+        w.writeheader()
+        w.writerows(history)
+        atomic_write_text(out / "metrics.csv", buf.getvalue())
+
+
+def build_model(cfg: TrainConfig, train_scenes: list) -> tuple[LAGAT, float | None]:
+    """Fresh model (pretrain; normalisation fitted on the training scenes) or the --init model (finetune;
+    its normalisation is kept because the frozen encoder was trained on it). Returns (model, init r_max)."""
+    if cfg.init:
+        model, ck = load_checkpoint(cfg.init)
+        if model.config.kind != cfg.model:
+            raise CheckpointError(f"--init {cfg.init} is a {model.config.kind!r} model, --model is {cfg.model!r}")
+        return model, ck["r_max"]
+    model = LAGAT(ModelConfig(kind=cfg.model, cv_residual=cfg.cv_residual),
+                  fit_normaliser(train_scenes, cv_residual=cfg.cv_residual))
+    return model, None
+
+
+@dataclass
+class TrainResult:
+    out_dir: Path
+    best_path: Path
+    last_path: Path
+    history: list[dict]
+    best_val: float
+    partial: bool
+    wall_s: float
+
+
+def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, out_dir: str | Path,
+          provenance: dict | None = None, resume: bool = False) -> TrainResult:
+    """Train on in-memory scenes; the CLI and ``lagat.reproduce`` both call this."""
+    if not train_scenes:
+        raise ValueError("no training scenes (is the data too short for a 30-frame history + future?)")
+    if not val_scenes:
+        raise ValueError("no validation scenes: the split gave the validation part no samples")
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    set_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    model, _ = build_model(cfg, train_scenes)
+    if cfg.stage == "finetune":
+        for p in model.encoder.parameters():
+            p.requires_grad_(False)
+    params = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
+    sched = torch.optim.lr_scheduler.ReduceLROnPlateau(opt, mode="min", patience=cfg.patience, factor=cfg.factor)
+    loss_cfg = LossConfig(ttc_weight=cfg.lambda_ttc)
+    history: list[dict] = []
+    best_val = math.inf
+    start_epoch = 1
+    last_path, best_path = out / "last.pt", out / "best.pt"
+    if resume:
+        if not last_path.is_file():
+            raise CheckpointError(f"--resume: {last_path} does not exist")
+        ck = read_checkpoint(last_path)
+        model.load_state_dict(ck["state_dict"])
+        st = ck.get("resume") or {}
+        if not st:
+            raise CheckpointError(f"{last_path} has no resume state")
+        opt.load_state_dict(st["optimizer"])
+        sched.load_state_dict(st["scheduler"])
+        history = list(ck["training"].get("history", []))
+        best_val = float(st["best_val"])
+        start_epoch = int(st["epoch"]) + 1
+    meta = {"stage": cfg.stage, "config": asdict(cfg), "n_train_scenes": len(train_scenes),
+            "n_val_scenes": len(val_scenes),
+            "n_train_targets": int(sum(int(s.target_mask.sum()) for s in train_scenes))}
+    status = {"partial": True, "epochs_done": start_epoch - 1, "epochs": cfg.epochs, **meta}
+    atomic_write_text(out / "status.json", json.dumps(status, indent=1))
+    t0 = time.perf_counter()
+    try:
+        for epoch in range(start_epoch, cfg.epochs + 1):
+            model.train()
+            g = torch.Generator().manual_seed(cfg.seed * 1_000_003 + epoch)
+            n_b = math.ceil(len(train_scenes) / cfg.batch_size)
+            sums = {"total": 0.0, "nll": 0.0, "ade": 0.0, "ttc": 0.0}
+            te = time.perf_counter()
+            n_sc = n_veh = 0
+            bar = tqdm(batches(train_scenes, cfg.batch_size, g), total=n_b, disable=not cfg.progress,
+                       desc=f"{cfg.stage} {cfg.model} epoch {epoch}/{cfg.epochs}", file=sys.stderr, leave=False)
+            for b in bar:
+                parts = lagat_loss(model(b), b, loss_cfg)
+                opt.zero_grad(set_to_none=True)
+                parts["total"].backward()
+                torch.nn.utils.clip_grad_norm_(params, cfg.clip)
+                opt.step()
+                for k in sums:
+                    if k in parts:
+                        sums[k] += float(parts[k].detach()) * b.num_graphs
+                n_sc += b.num_graphs
+                n_veh += b.num_nodes
+                bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}")
+            train_s = time.perf_counter() - te
+            val = evaluate_loss(model, val_scenes, cfg.batch_size, loss_cfg)
+            sched.step(val["total"])
+            row = {"epoch": epoch, "lr": opt.param_groups[0]["lr"],
+                   **{f"train_{k}": v / max(n_sc, 1) for k, v in sums.items() if k != "ttc" or cfg.lambda_ttc},
+                   **{f"val_{k}": v for k, v in val.items()},
+                   "train_s": train_s, "scenes_per_s": n_sc / train_s, "vehicles_per_s": n_veh / train_s}
+            history.append(row)
+            improved = val["total"] < best_val
+            if improved:
+                best_val = val["total"]
+            training = {**meta, "epoch": epoch, "best_val": best_val, "history": history}
+            if improved:
+                save_checkpoint(best_path, model, r_max, provenance, training)
+            save_checkpoint(last_path, model, r_max, provenance, training,
+                            extra_state={"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+                                         "epoch": epoch, "best_val": best_val})
+            write_log(out, history)
+            status.update(epochs_done=epoch, best_val=best_val)
+            atomic_write_text(out / "status.json", json.dumps(status, indent=1))
+            if cfg.progress:
+                tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
+                           f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
+                           f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
+    except KeyboardInterrupt:
+        status.update(partial=True, interrupted=True)
+        atomic_write_text(out / "status.json", json.dumps(status, indent=1))
+        print(f"interrupted: {status['epochs_done']} epoch(s) saved in {out} (resume with --resume)",
+              file=sys.stderr)
+        return TrainResult(out, best_path, last_path, history, best_val, True, time.perf_counter() - t0)
+    status.update(partial=False, wall_s=time.perf_counter() - t0)
+    atomic_write_text(out / "status.json", json.dumps(status, indent=1))
+    return TrainResult(out, best_path, last_path, history, best_val, False, time.perf_counter() - t0)
+
+
+def load_splits(paths: list[str], fmt: str | None, stride: int, split: str, split_seed: int,
+                r_max: float | None, cache_dir: str):
+    """Scenes per split from recorded files through the data layer (``lagat.samples.load_dataset``)."""
+    try:
+        from lagat.samples import load_dataset
+    except ImportError as exc:  # the data layer is built in parallel; make the dependency explicit
+        raise SystemExit(f"lagat.samples.load_dataset is not available ({exc})") from exc
+    ds = load_dataset(paths, format=fmt, stride=stride, split=split, split_seed=split_seed, r_max=r_max,
+                      cache_dir=cache_dir)
+    return ds
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m lagat.train", description=__doc__.split("\n")[0])
+    p.add_argument("stage", choices=list(STAGES))
+    p.add_argument("--data", nargs="+", required=True, help="recording files (NGSIM .txt/.csv, UTE .csv)")
+    p.add_argument("--format", default=None, help="reader format (default: detect)")
+    p.add_argument("--out", default=None, help="output folder (default results/train/<stage>-<model>-s<seed>)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=10, help="frames between prediction times")
+    p.add_argument("--init", help="checkpoint to start from (required for finetune)")
+    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
+    p.add_argument("--lambda-ttc", type=float, default=0.0, help="λ₂ weight of the TTC penalty (paper: 0)")
+    p.add_argument("--cv-residual", action="store_true",
+                   help="mean = constant-velocity displacement + learned correction (not the paper's model)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
+    p.add_argument("--cache-dir", default=".cache/lagat")
+    p.add_argument("--no-progress", action="store_true")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    a = parser().parse_args(argv)
+    d = STAGES[a.stage]
+    try:
+        cfg = TrainConfig(stage=a.stage, model=a.model, epochs=a.epochs or d["epochs"], batch_size=a.batch_size,
+                          lr=a.lr or d["lr"], seed=a.seed, lambda_ttc=a.lambda_ttc, cv_residual=a.cv_residual,
+                          init=a.init, threads=a.threads, progress=not a.no_progress)
+        init_r_max = read_checkpoint(a.init)["r_max"] if a.init else None
+        if a.init and a.cv_residual != bool(read_checkpoint(a.init)["model_config"].get("cv_residual")):
+            cfg = replace(cfg, cv_residual=bool(read_checkpoint(a.init)["model_config"].get("cv_residual")))
+    except (ValueError, CheckpointError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
+    ds = load_splits(a.data, a.format, a.stride, d["split"], a.split_seed, init_r_max, a.cache_dir)
+    res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out,
+                provenance=ds.provenance, resume=a.resume)
+    print(json.dumps({"out": str(res.out_dir), "best": str(res.best_path), "best_val": res.best_val,
+                      "partial": res.partial, "wall_s": round(res.wall_s, 1)}))
+    return 130 if res.partial else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
