@@ -1,0 +1,111 @@
+"""Training benchmark (``python -m lagat.bench train``; also ``python -m lagat.train_bench``).
+
+Prints training throughput (scenes/s, vehicles/s) and the step time with the λ₂ TTC penalty on vs off, as
+a ratio (target: ≤ 25 % extra). Steps of the two variants are interleaved over several rounds on the same
+batches and the median per-step time is reported, so machine noise affects both alike. Scenes come from
+``--data`` recordings through the data layer, or synthetic multi-lane scenes (``--synthetic``, default
+when no data is given).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import sys
+import time
+
+import torch
+from torch_geometric.data import Batch
+
+from lagat.losses import LossConfig, lagat_loss
+from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
+from lagat.normalisation import fit_normaliser
+from lagat.synthetic import synthetic_scenes
+from lagat.train import set_threads
+
+
+def _scenes(a) -> tuple[list, str]:
+    if a.data:
+        from lagat.samples import load_dataset
+        ds = load_dataset(a.data, format=a.format, stride=a.stride, cache_dir=a.cache_dir)
+        sc = ds.scenes("train")[: a.batches * a.batch_size]
+        return sc, f"{len(sc)} training scenes of {', '.join(a.data)}"
+    sc = synthetic_scenes(a.batches * a.batch_size, seed=a.seed, n=a.vehicles, lanes=4, accel_std=0.5,
+                          drift=0.3)
+    return sc, f"{len(sc)} synthetic scenes of {a.vehicles} vehicles"
+
+
+def time_steps(model: LAGAT, opt, batches: list, loss_cfg: LossConfig) -> list[float]:
+    """Wall time of one full training step (forward, loss, backward, clip, optimizer) per batch."""
+    out = []
+    params = [p for p in model.parameters() if p.requires_grad]
+    for b in batches:
+        t0 = time.perf_counter()
+        loss = lagat_loss(model(b), b, loss_cfg)["total"]
+        opt.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(params, 5.0)
+        opt.step()
+        out.append(time.perf_counter() - t0)
+    return out
+
+
+def run(a) -> dict:
+    threads = set_threads(a.threads)
+    torch.manual_seed(a.seed)
+    scenes, what = _scenes(a)
+    if not scenes:
+        raise SystemExit("no scenes to benchmark")
+    batches = [Batch.from_data_list(scenes[k:k + a.batch_size]) for k in range(0, len(scenes), a.batch_size)]
+    model = LAGAT(ModelConfig(kind=a.model), fit_normaliser(scenes))
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3, weight_decay=1e-4)
+    off, on = LossConfig(ttc_weight=0.0), LossConfig(ttc_weight=1.0)
+    time_steps(model, opt, batches[:2], off)      # warm-up (allocator, first-call overheads)
+    time_steps(model, opt, batches[:2], on)
+    t_off, t_on = [], []
+    for _ in range(a.rounds):
+        t_off += time_steps(model, opt, batches, off)
+        t_on += time_steps(model, opt, batches, on)
+    med_off, med_on = statistics.median(t_off), statistics.median(t_on)
+    n_sc = sum(b.num_graphs for b in batches) / len(batches)
+    n_veh = sum(b.num_nodes for b in batches) / len(batches)
+    n_edge = sum(b.edge_index.shape[1] for b in batches) / len(batches)
+    return {"data": what, "model": a.model, "threads": threads, "batch_scenes": n_sc,
+            "batch_vehicles": n_veh, "batch_edges": n_edge, "steps_each": len(t_off),
+            "step_s_lambda_off": med_off, "step_s_lambda_on": med_on,
+            "lambda_overhead": med_on / med_off - 1.0,
+            "scenes_per_s": n_sc / med_off, "vehicles_per_s": n_veh / med_off,
+            "scenes_per_s_lambda_on": n_sc / med_on}
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(prog="python -m lagat.bench train", description=__doc__.split("\n")[0])
+    p.add_argument("--data", nargs="*", default=None)
+    p.add_argument("--format", default=None)
+    p.add_argument("--stride", type=int, default=10)
+    p.add_argument("--cache-dir", default=".cache/lagat")
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batches", type=int, default=6)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--vehicles", type=int, default=40, help="vehicles per synthetic scene")
+    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
+    p.add_argument("--threads", type=int, default=None)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    a = p.parse_args(argv)
+    r = run(a)
+    if a.json:
+        print(json.dumps(r, indent=1))
+        return 0
+    print(f"training benchmark: {r['data']}, model {r['model']}, {r['threads']} thread(s)")
+    print(f"  batch: {r['batch_scenes']:.0f} scenes, {r['batch_vehicles']:.0f} vehicles, {r['batch_edges']:.0f} edges;"
+          f" median of {r['steps_each']} steps each")
+    print(f"  step time  λ₂ off: {r['step_s_lambda_off'] * 1e3:8.1f} ms   λ₂ on: {r['step_s_lambda_on'] * 1e3:8.1f} ms"
+          f"   overhead: {100 * r['lambda_overhead']:+.1f} % (target ≤ +25 %)")
+    print(f"  throughput λ₂ off: {r['scenes_per_s']:.1f} scenes/s, {r['vehicles_per_s']:.0f} vehicles/s;"
+          f" λ₂ on: {r['scenes_per_s_lambda_on']:.1f} scenes/s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
