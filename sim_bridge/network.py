@@ -1,0 +1,295 @@
+"""Lane metadata and the canonical frame of a built SUMO network (``LaneMap``).
+
+Everything the rest of the code needs to know about a site comes from the ``.net.xml``, never from per-site
+Python: carriageways, the canonical (x, y) transform, lane numbers 1 = leftmost, lane roles.
+
+Annotations read from the plain-XML sources (``<param>`` on edges / lanes, carried into the net by netconvert):
+- edge ``lagat.carriageway`` (name), ``lagat.direction`` (1/2, the UTE Direction code), ``lagat.record``
+  ("0" = outside the study area: simulated but not streamed or recorded);
+- lane ``lagat.role`` in ``ROLES`` and ``lagat.ngsim_lane_id`` (the NGSIM Lane_ID, e.g. US-101 7 = on-ramp).
+
+Unannotated networks (a user's own ``--net``) are inferred:
+- carriageways = connected components of normal edges (via lane connections), numbered by size;
+- a lane is a ``merge`` lane when it ends without a successor while its edge continues (a lane drop), or
+  when all its successors are merge lanes; a lane netconvert flags ``acceleration`` is ``acceleration``;
+  where two edges of one carriageway join, the lanes of the narrower one are ``onramp``; where one splits,
+  the narrower outgoing edge's lanes are ``offramp``.
+- lane numbers are geometric: the lane's mid-point lateral offset from the carriageway's left edge divided
+  by the median lane width.
+
+The canonical transform projects onto each carriageway's main travel direction (length-weighted mean of
+lane directions): x from the carriageway's upstream end, y from its left road edge increasing to the right.
+This is exact for straight (or straightened) sites; on a curved user network it is a projection, and x/y
+drift from the true along/across-road coordinates with the curvature (documented limitation).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MERGE_ROLES = frozenset({"merge", "acceleration", "onramp", "offramp", "auxiliary", "diverge"})
+ROLES = MERGE_ROLES | {"main"}
+
+
+class NetworkError(ValueError):
+    """The network cannot be read or its lagat annotations are invalid (message names file, edge/lane, key)."""
+
+
+@dataclass(frozen=True)
+class Carriageway:
+    """One travel direction of a site, with its canonical frame."""
+    index: int
+    name: str
+    direction: int              # UTE Direction code (1, 2, ...)
+    origin: np.ndarray          # SUMO (x, y) of the upstream end's projection origin
+    along: np.ndarray           # unit travel direction
+    left: np.ndarray            # unit normal pointing to the left of travel
+    left_edge: float            # max lateral (· left) of the left road edge
+    lane_count: int             # max canonical lane number
+    speed_limit: float          # max lane speed (m/s) of recorded lanes
+    length: float               # extent along travel (m) of recorded lanes
+
+
+@dataclass(frozen=True)
+class LaneInfo:
+    lane_id: str
+    carriageway: int
+    lane: int                   # canonical lane number, 1 = leftmost
+    role: str                   # "main" or one of MERGE_ROLES
+    record: bool                # inside the study area
+
+    @property
+    def is_merge(self) -> bool:
+        return self.role in MERGE_ROLES
+
+
+@dataclass
+class LaneMap:
+    """Lookup from SUMO lane ids (internal ones included) to canonical lane metadata."""
+    net_file: Path
+    carriageways: list[Carriageway]
+    lanes: dict[str, LaneInfo]
+    annotated: bool
+    _index: dict[str, int] = field(default_factory=dict, repr=False)
+
+    def __post_init__(self) -> None:
+        ids = list(self.lanes)
+        self._index = {lid: i for i, lid in enumerate(ids)}
+        infos = [self.lanes[i] for i in ids]
+        self.lane_carriageway = np.array([i.carriageway for i in infos], dtype=np.int64)
+        self.lane_number = np.array([i.lane for i in infos], dtype=np.int64)
+        self.lane_is_merge = np.array([i.is_merge for i in infos], dtype=bool)
+        self.lane_record = np.array([i.record for i in infos], dtype=bool)
+        cw = self.carriageways
+        self.cw_origin = np.array([c.origin for c in cw], dtype=float).reshape(-1, 2)
+        self.cw_along = np.array([c.along for c in cw], dtype=float).reshape(-1, 2)
+        self.cw_left = np.array([c.left for c in cw], dtype=float).reshape(-1, 2)
+        self.cw_left_edge = np.array([c.left_edge for c in cw], dtype=float)
+        self.cw_lane_count = np.array([c.lane_count for c in cw], dtype=np.int64)
+
+    def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
+        """Row index per SUMO lane id (-1 for a lane the map does not know)."""
+        get = self._index.get
+        return np.fromiter((get(lid, -1) for lid in lane_ids), dtype=np.int64, count=len(lane_ids))
+
+    def to_canonical(self, xy: np.ndarray, cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """SUMO (x, y) [N,2] on carriageways ``cw`` [N] → canonical (x along travel, y from the left edge)."""
+        rel = xy - self.cw_origin[cw]
+        x = np.einsum("ij,ij->i", rel, self.cw_along[cw])
+        y = self.cw_left_edge[cw] - np.einsum("ij,ij->i", xy, self.cw_left[cw])
+        return x, y
+
+    @property
+    def speed_limit(self) -> float:
+        return max(c.speed_limit for c in self.carriageways)
+
+    @property
+    def two_way(self) -> bool:
+        return len(self.carriageways) > 1
+
+    def recording_suffix(self, cw_index: int) -> str:
+        """'' on a one-way site, '_<carriageway name>' on a two-way one (scenes never mix directions)."""
+        return f"_{self.carriageways[cw_index].name}" if self.two_way else ""
+
+
+def _lane_direction(shape: np.ndarray) -> tuple[np.ndarray, float]:
+    seg = np.diff(shape, axis=0)
+    length = float(np.linalg.norm(seg, axis=1).sum())
+    total = seg.sum(axis=0)
+    norm = np.linalg.norm(total)
+    return (total / norm if norm > 0 else np.array([1.0, 0.0])), length
+
+
+def _components(edges: list, edge_index: dict[str, int]) -> list[int]:
+    """Connected components of normal edges linked by outgoing connections (union-find)."""
+    parent = list(range(len(edges)))
+
+    def find(i: int) -> int:
+        while parent[i] != i:
+            parent[i] = parent[parent[i]]
+            i = parent[i]
+        return i
+
+    for i, e in enumerate(edges):
+        for to_edge in e.getOutgoing():
+            j = edge_index.get(to_edge.getID())
+            if j is not None:
+                parent[find(i)] = find(j)
+    return [find(i) for i in range(len(edges))]
+
+
+def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
+    """Roles of lanes in an unannotated network (rules in the module docstring)."""
+    roles: dict[str, str] = {}
+    for e in edges:
+        for lane in e.getLanes():
+            if lane.isAccelerationLane():
+                roles[lane.getID()] = "acceleration"
+    for e in edges:   # lane drops: lane ends while its edge continues
+        if not e.getOutgoing():
+            continue
+        for lane in e.getLanes():
+            if not lane.getOutgoing():
+                roles[lane.getID()] = "merge"
+    for _ in range(8):  # lanes that only lead into merge lanes are merge lanes too
+        changed = False
+        for e in edges:
+            for lane in e.getLanes():
+                outs = [c.getToLane().getID() for c in lane.getOutgoing()]
+                if outs and lane.getID() not in roles and all(roles.get(o) == "merge" for o in outs):
+                    roles[lane.getID()] = "merge"
+                    changed = True
+        if not changed:
+            break
+    nodes = {e.getToNode() for e in edges} | {e.getFromNode() for e in edges}
+    for node in nodes:
+        inc = [e for e in node.getIncoming() if e.getID() in cw_of_edge]
+        out = [e for e in node.getOutgoing() if e.getID() in cw_of_edge]
+        for group, role in ((inc, "onramp"), (out, "offramp")):
+            if len(group) < 2:
+                continue
+            widest = max(group, key=lambda e: (e.getLaneNumber(), e.getLength()))
+            for e in group:
+                if e is not widest:
+                    for lane in e.getLanes():
+                        roles.setdefault(lane.getID(), role)
+    return roles
+
+
+def load_lane_map(net_file: str | Path) -> LaneMap:
+    """Read a built ``.net.xml`` into a ``LaneMap`` (annotations if present, else inference)."""
+    import sumolib  # local import: only sim_bridge touches SUMO tooling
+
+    net_file = Path(net_file)
+    if not net_file.is_file():
+        raise NetworkError(f"{net_file}: network file not found")
+    try:
+        net = sumolib.net.readNet(str(net_file), withInternal=True)
+    except Exception as exc:  # sumolib raises plain exceptions on malformed XML
+        raise NetworkError(f"{net_file}: cannot read network: {exc}") from exc
+    edges = [e for e in net.getEdges(withInternal=False) if e.getFunction() == ""]
+    if not edges:
+        raise NetworkError(f"{net_file}: network has no normal edges")
+    annotated = any("lagat.carriageway" in e.getParams() for e in edges)
+
+    # carriageway grouping
+    cw_key: dict[str, str] = {}
+    if annotated:
+        for e in edges:
+            name = e.getParams().get("lagat.carriageway")
+            if name is None:
+                raise NetworkError(f"{net_file}: edge {e.getID()!r} lacks param 'lagat.carriageway' "
+                                   "(annotate every edge or none)")
+            cw_key[e.getID()] = name
+    else:
+        comp = _components(edges, {e.getID(): i for i, e in enumerate(edges)})
+        sizes: dict[int, float] = {}
+        for e, c in zip(edges, comp):
+            sizes[c] = sizes.get(c, 0.0) + e.getLength() * e.getLaneNumber()
+        order = sorted(sizes, key=lambda c: -sizes[c])
+        for e, c in zip(edges, comp):
+            cw_key[e.getID()] = f"cw{order.index(c) + 1}"
+    names = list(dict.fromkeys(cw_key[e.getID()] for e in edges))
+    if annotated:
+        def direction_of(name: str) -> int:
+            vals = {e.getParams().get("lagat.direction") for e in edges if cw_key[e.getID()] == name}
+            vals.discard(None)
+            if len(vals) > 1:
+                raise NetworkError(f"{net_file}: carriageway {name!r} has conflicting lagat.direction {sorted(vals)}")
+            if not vals:
+                return names.index(name) + 1
+            val = vals.pop()
+            if not val.isdigit() or int(val) < 1:
+                raise NetworkError(f"{net_file}: carriageway {name!r}: lagat.direction={val!r} is not an int >= 1")
+            return int(val)
+        names.sort(key=direction_of)
+    cw_index = {n: i for i, n in enumerate(names)}
+    cw_of_edge = {eid: cw_index[n] for eid, n in cw_key.items()}
+
+    roles = {} if annotated else _infer_roles(edges, cw_of_edge)
+    carriageways: list[Carriageway] = []
+    lanes: dict[str, LaneInfo] = {}
+    for ci, name in enumerate(names):
+        cw_edges = [e for e in edges if cw_of_edge[e.getID()] == ci]
+        rec = {e.getID(): e.getParams().get("lagat.record", "1") != "0" for e in cw_edges}
+        cw_lanes = [ln for e in cw_edges for ln in e.getLanes()]
+        shapes = {ln.getID(): np.asarray(ln.getShape(), dtype=float)[:, :2] for ln in cw_lanes}
+        dirs = [_lane_direction(shapes[ln.getID()]) for ln in cw_lanes]
+        mean_dir = sum(d * length for d, length in dirs)
+        along = mean_dir / np.linalg.norm(mean_dir)
+        left = np.array([-along[1], along[0]])
+        ref_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
+        pts = np.vstack([shapes[ln.getID()] for ln in ref_lanes])
+        proj = pts @ along
+        origin = along * proj.min()
+        left_edge = max(float((shapes[ln.getID()] @ left).max()) + ln.getWidth() / 2 for ln in ref_lanes)
+        width = float(np.median([ln.getWidth() for ln in cw_lanes]))
+        numbers: dict[str, int] = {}
+        for ln in cw_lanes:
+            params = ln.getParams()
+            if "lagat.ngsim_lane_id" in params:
+                raw = params["lagat.ngsim_lane_id"]
+                if not raw.isdigit() or int(raw) < 1:
+                    raise NetworkError(f"{net_file}: lane {ln.getID()!r}: lagat.ngsim_lane_id={raw!r} is not an int >= 1")
+                numbers[ln.getID()] = int(raw)
+            else:
+                shp = shapes[ln.getID()]
+                mid = shp.mean(axis=0) if len(shp) == 2 else shp[len(shp) // 2]
+                offset = left_edge - float(mid @ left) - ln.getWidth() / 2
+                numbers[ln.getID()] = max(1, int(round(offset / width)) + 1)
+            role = params.get("lagat.role", roles.get(ln.getID(), "main"))
+            if role not in ROLES:
+                raise NetworkError(f"{net_file}: lane {ln.getID()!r}: lagat.role={role!r} is not one of {sorted(ROLES)}")
+            lanes[ln.getID()] = LaneInfo(ln.getID(), ci, numbers[ln.getID()], role, rec[ln.getEdge().getID()])
+        rec_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
+        direction = int(cw_edges[0].getParams().get("lagat.direction", ci + 1)) if annotated else ci + 1
+        carriageways.append(Carriageway(
+            index=ci, name=name, direction=direction, origin=origin, along=along, left=left,
+            left_edge=left_edge, lane_count=max(numbers.values()),
+            speed_limit=max(ln.getSpeed() for ln in rec_lanes), length=float(proj.max() - proj.min())))
+
+    # internal (junction) lanes inherit the metadata of the lane they come from
+    for e in edges:
+        for ln in e.getLanes():
+            for conn in ln.getOutgoing():
+                via = conn.getViaLaneID()
+                if via and via not in lanes:
+                    lanes[via] = LaneInfo(via, *_fields_after_id(lanes[ln.getID()]))
+    for e in net.getEdges(withInternal=True):
+        if e.getFunction() != "internal":
+            continue
+        for ln in e.getLanes():
+            if ln.getID() in lanes:
+                continue
+            for conn in ln.getOutgoing():
+                target = lanes.get(conn.getToLane().getID())
+                if target is not None:
+                    lanes[ln.getID()] = LaneInfo(ln.getID(), *_fields_after_id(target))
+                    break
+    return LaneMap(net_file=net_file, carriageways=carriageways, lanes=lanes, annotated=annotated)
+
+
+def _fields_after_id(info: LaneInfo) -> tuple[int, int, str, bool]:
+    return info.carriageway, info.lane, info.role, info.record

@@ -1,0 +1,258 @@
+"""``python -m sim_bridge.run``: one scenario run — THE loop every later feature plugs into as observers.
+
+Per measured 0.1 s step: SUMO step → canonical frame (one vectorised pass over subscriptions) → trajectory
+writer → each ``StepObserver``. At the end (also after Ctrl-C or a SUMO error, then marked
+``"partial": true``): the SSM device XML and collision output are parsed and the run folder of DESIGN §8 is
+written (metrics.json, summary.md, trajectories.parquet, conflicts.parquet/.csv, ssm.xml, collisions.xml,
+vehicle_ids.csv, config.json, routes.rou.xml, sumo.log).
+"""
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import sys
+import time
+from pathlib import Path
+from typing import Iterator, Sequence
+
+import numpy as np
+import pandas as pd
+from tqdm import tqdm
+
+from sim_bridge import run_folder as rf
+from sim_bridge.observers import RunMeta, StepObserver
+from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
+from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
+from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, parse_ssm, ssm_summary
+
+
+@contextlib.contextmanager
+def quiet_console(enabled: bool = True) -> Iterator[object]:
+    """Silence SUMO's C-level console output (its messages also go to sumo.log); yields a stream for tqdm.
+
+    SUMO prints every warning to the process's stdout/stderr; at thousands of emergency-braking warnings per
+    run that would drown the progress bar. fds 1/2 are pointed at /dev/null while SUMO runs and restored on
+    every exit path; progress and the summary are written to a duplicate of the original stderr.
+    """
+    if not enabled:
+        yield sys.stderr
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    saved_out, saved_err = os.dup(1), os.dup(2)
+    terminal = os.fdopen(os.dup(saved_err), "w", buffering=1)
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    try:
+        os.dup2(devnull, 1)
+        os.dup2(devnull, 2)
+        yield terminal
+    finally:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(saved_out, 1)
+        os.dup2(saved_err, 2)
+        for fd in (saved_out, saved_err, devnull):
+            os.close(fd)
+        terminal.close()
+
+
+class _SpeedStats:
+    """Running mean speed overall and by thirds of the measured window, and distinct tracks."""
+
+    def __init__(self, n_steps: int) -> None:
+        self.n_steps = max(n_steps, 1)
+        self.sum = np.zeros(3)
+        self.count = np.zeros(3)
+        self.seen = np.zeros(1024, dtype=bool)
+
+    def add(self, frame: dict[str, np.ndarray], step: int) -> None:
+        v = frame["v"]
+        third = min(3 * step // self.n_steps, 2)
+        self.sum[third] += float(v.sum())
+        self.count[third] += len(v)
+        ids = frame["vehicle_id"]
+        if len(ids):
+            top = int(ids.max())
+            if top >= len(self.seen):
+                self.seen = np.concatenate([self.seen, np.zeros(max(top + 1, 2 * len(self.seen)) - len(self.seen), bool)])
+            self.seen[ids] = True
+
+    def mean(self) -> float | None:
+        c = self.count.sum()
+        return float(self.sum.sum() / c) if c else None
+
+    def by_third(self) -> list[float | None]:
+        return [float(s / c) if c else None for s, c in zip(self.sum, self.count)]
+
+
+def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObserver] = (),
+        progress: bool = True, quiet: bool = True) -> dict:
+    """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error)."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
+    sim = Simulation(config, out)
+    meta = RunMeta(scenario=config.name, seed=config.seed, out_dir=out, config=config, lane_map=sim.lane_map,
+                   dt=config.step_s, warmup_s=config.warmup_s, n_steps=sim.n_steps, location=sim.location)
+    writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
+    stats = _SpeedStats(sim.n_steps)
+    partial_reason: str | None = None
+    error: BaseException | None = None
+    steps_done = 0
+    t0 = time.perf_counter()
+    with quiet_console(quiet) as term:
+        bar = None
+        try:
+            sim.start(config.seed)
+            meta.id_map = sim.stream.ids
+            bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
+                       unit="step", file=term, disable=not progress, mininterval=0.5)
+            for _ in range(sim.n_warmup_steps):
+                sim.advance()
+                bar.update()
+            for obs in observers:
+                obs.on_start(meta)
+            for step in range(sim.n_steps):
+                frame = sim.step()
+                writer.append(frame)
+                stats.add(frame, step)
+                for obs in observers:
+                    obs.on_step(frame, step)
+                steps_done = step + 1
+                bar.update()
+        except KeyboardInterrupt:
+            partial_reason = f"interrupted (Ctrl-C) at measured step {steps_done}"
+        except SimulationError as exc:
+            partial_reason = f"SUMO error at measured step {steps_done}: {exc}"
+        except BaseException as exc:  # an observer bug: still leave a readable partial folder, then re-raise
+            partial_reason = f"{type(exc).__name__} at measured step {steps_done}: {exc}"
+            error = exc
+        finally:
+            if bar is not None:
+                bar.close()
+            sim.close()
+            writer.close()
+    wall = time.perf_counter() - t0
+    meta.partial = partial_reason is not None
+    metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, observers)
+    if progress:
+        print(rf.summary_markdown(metrics))
+    if error is not None:
+        raise error
+    return metrics
+
+
+def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
+            wall: float, partial_reason: str | None, observers: Sequence[StepObserver]) -> dict:
+    out = meta.out_dir
+    ids = sim.stream.ids if sim.stream is not None else {}
+    conflicts = parse_ssm(out / SSM_XML, ids, window_start=config.warmup_s)
+    rf.atomic_write_df(out / rf.CONFLICTS, conflicts)
+    rf.atomic_write_df(out / rf.CONFLICTS_CSV, conflicts)
+    collisions = parse_collisions(out / COLLISIONS_XML)
+    rf.atomic_write_df(out / "collisions.csv", collisions)
+    vtypes = sim.stream.vtype_of if sim.stream is not None else {}
+    rf.atomic_write_df(out / rf.VEHICLE_IDS, pd.DataFrame(
+        {"sumo_id": list(ids), "vehicle_id": list(ids.values()), "vtype": [vtypes.get(k, "") for k in ids]}))
+    ttc_thr = dict(zip(config.ssm.measures, config.ssm.thresholds)).get("TTC", 1.5)
+    drac_thr = dict(zip(config.ssm.measures, config.ssm.thresholds)).get("DRAC", 3.4)
+    simulated = (min(sim.step_index, sim.n_warmup_steps) + steps_done) * config.step_s
+    metrics: dict = {
+        "scenario": config.name,
+        "seed": config.seed,
+        "partial": partial_reason is not None,
+        "sim": {
+            "duration_s": steps_done * config.step_s,
+            "steps": steps_done,
+            "vehicles_inserted": sim.inserted,
+            "vehicles_arrived": sim.arrived,
+            "collisions": int(len(collisions)),
+            "teleports": sim.teleports,
+            "emergency_brakes": count_emergency_brakes(out / SUMO_LOG),
+            "mean_speed_mps": stats.mean(),
+            "speed_limit_mps": sim.lane_map.speed_limit,
+            "wall_s": wall,
+            "real_time_factor": simulated / wall if wall > 0 else None,
+            "warmup_s": config.warmup_s,
+            "vehicles_inserted_measured": sim.inserted_measured,
+            "tracks": int(stats.seen.sum()),
+            "mean_speed_by_third_mps": stats.by_third(),
+        },
+        "sumo_ssm": ssm_summary(conflicts, ttc_thr, drac_thr),
+    }
+    if partial_reason is not None:
+        metrics["partial_reason"] = partial_reason
+    for obs in observers:
+        try:
+            metrics = rf.merge_sections(metrics, obs.on_end() or {})
+        except Exception as exc:  # one broken observer must not lose the rest of the run folder
+            metrics.setdefault("observer_errors", []).append(f"{type(obs).__name__}: {exc}")
+            metrics["partial"] = True
+    rf.write_json(out / rf.METRICS_JSON, metrics)
+    rf.atomic_write_text(out / rf.SUMMARY_MD, rf.summary_markdown(metrics))
+    return metrics
+
+
+# ------------------------------------------------------------------------------------------------------ CLI
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """The common flags of DESIGN §8 (shared with sim_bridge.record)."""
+    src = parser.add_argument_group("scenario (give --scenario, or --net and --routes)")
+    src.add_argument("--scenario", help="scenario name in scenarios/ (or a path to a .toml)")
+    src.add_argument("--net", help="a SUMO .net.xml of your own")
+    src.add_argument("--routes", help="its .rou.xml (with --net)")
+    parser.add_argument("--duration", type=float, help="measured seconds after the warm-up (default: scenario's)")
+    parser.add_argument("--warmup", type=float, help="warm-up seconds, not measured (default: scenario's)")
+    parser.add_argument("--seed", type=int, help="random seed, passed to SUMO --seed (default: scenario's)")
+    parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
+
+
+def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
+    if args.scenario and (args.net or args.routes):
+        raise ScenarioError("give either --scenario or --net/--routes, not both")
+    if args.scenario:
+        cfg = load_scenario(args.scenario)
+    elif args.net and args.routes:
+        cfg = user_scenario(args.net, args.routes)
+    else:
+        raise ScenarioError("give --scenario NAME, or --net FILE --routes FILE")
+    cfg = cfg.with_overrides(duration_s=args.duration, warmup_s=args.warmup, seed=args.seed,
+                             checkpoint=getattr(args, "checkpoint", None))
+    if cfg.duration_s <= 0:
+        raise ScenarioError(f"--duration {cfg.duration_s}: must be > 0")
+    if cfg.warmup_s < 0:
+        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be >= 0")
+    return cfg
+
+
+def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:
+    """Observers of a CLI run. No predictor exists yet (issue 2); closed-loop prediction is added here."""
+    return []
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.run", description=__doc__.splitlines()[0])
+    add_run_arguments(parser)
+    parser.add_argument("--no-predict", action="store_true", help="run SUMO and the SSM device only")
+    parser.add_argument("--checkpoint", help="predictor checkpoint (stored in the config; used by later issues)")
+    args = parser.parse_args(argv)
+    try:
+        cfg = config_from_args(args)
+    except ScenarioError as exc:
+        parser.exit(2, f"error: {exc}\n")
+    out = args.out or rf.default_run_dir(cfg.name, cfg.seed)
+    try:
+        metrics = run(cfg, out, build_observers(args, cfg), progress=not args.no_progress)
+    except SimulationError as exc:   # SUMO did not even start
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    print(f"run folder: {out}")
+    if metrics["partial"]:
+        print(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)
+        return 130 if "interrupted" in str(metrics.get("partial_reason")) else 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

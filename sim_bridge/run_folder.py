@@ -1,0 +1,186 @@
+"""The run folder (DESIGN §8): atomic writes, metrics.json, summary.md, partial marking, trajectory parquet.
+
+Every file is written to a temp file in the same folder and moved into place with ``os.replace``, so a
+reader never sees half a file. Trajectories are appended in row groups while the run goes, so an interrupted
+run still leaves a readable parquet of everything up to that point.
+"""
+from __future__ import annotations
+
+import datetime as _dt
+import json
+import os
+import tempfile
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES
+
+METRICS_JSON = "metrics.json"
+SUMMARY_MD = "summary.md"
+TRAJECTORIES = "trajectories.parquet"
+CONFLICTS = "conflicts.parquet"
+CONFLICTS_CSV = "conflicts.csv"
+VEHICLE_IDS = "vehicle_ids.csv"
+CONFIG_JSON = "config.json"
+
+# metrics.json keys of DESIGN §8 (added over time, never renamed)
+SIM_KEYS = ("duration_s", "steps", "vehicles_inserted", "vehicles_arrived", "collisions", "teleports",
+            "emergency_brakes", "mean_speed_mps", "speed_limit_mps", "wall_s", "real_time_factor")
+SSM_KEYS = ("conflicts", "ttc_below_threshold", "drac_above_threshold", "min_ttc_s")
+
+
+def default_run_dir(scenario: str, seed: int, root: Path = Path("results")) -> Path:
+    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S")
+    return root / scenario / f"{stamp}-seed{seed}"
+
+
+def _tmp_path(path: Path) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o644)   # mkstemp's 0600 would make results unreadable to the group
+    return Path(tmp)
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    tmp = _tmp_path(Path(path))
+    try:
+        tmp.write_text(text, encoding="utf-8")
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def atomic_write_df(path: Path, df: pd.DataFrame) -> None:
+    """Parquet or CSV by suffix, atomically."""
+    path = Path(path)
+    tmp = _tmp_path(path)
+    try:
+        if path.suffix == ".parquet":
+            df.to_parquet(tmp, index=False)
+        else:
+            df.to_csv(tmp, index=False)
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
+
+
+def _jsonable(obj: Any) -> Any:
+    if isinstance(obj, dict):
+        return {str(k): _jsonable(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_jsonable(v) for v in obj]
+    if isinstance(obj, (np.integer,)):
+        return int(obj)
+    if isinstance(obj, (np.floating, float)):
+        f = float(obj)
+        return f if np.isfinite(f) else None
+    if isinstance(obj, np.bool_):
+        return bool(obj)
+    return obj
+
+
+def write_json(path: Path, data: dict) -> None:
+    atomic_write_text(path, json.dumps(_jsonable(data), indent=2, sort_keys=False) + "\n")
+
+
+def merge_sections(base: dict, extra: dict) -> dict:
+    """Deep-merge observer metric sections into metrics (observers add keys, never overwrite core ones)."""
+    out = dict(base)
+    for k, v in extra.items():
+        if isinstance(v, dict) and isinstance(out.get(k), dict):
+            out[k] = merge_sections(out[k], v)
+        elif k not in out:
+            out[k] = v
+        else:
+            raise ValueError(f"observer metric key {k!r} would overwrite an existing metrics.json entry")
+    return out
+
+
+_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
+TRAJ_SCHEMA = pa.schema([(c, _ARROW_TYPES[CANONICAL_DTYPES[c]]) for c in CANONICAL_COLUMNS])
+
+
+class TrajectoryWriter:
+    """Buffers canonical frames and appends them to the parquet file in row groups (readable if interrupted).
+
+    The file is written under a temp name and moved into place on ``close()``; ``close()`` runs on every
+    exit path of the run loop, so a Ctrl-C leaves a complete parquet of the steps done so far.
+    """
+
+    def __init__(self, path: Path, flush_rows: int = 200_000) -> None:
+        self.path = Path(path)
+        self.flush_rows = flush_rows
+        self._tmp = _tmp_path(self.path)
+        self._writer = pq.ParquetWriter(self._tmp, TRAJ_SCHEMA)
+        self._buf: list[dict[str, np.ndarray]] = []
+        self._buf_rows = 0
+        self.rows = 0
+
+    def append(self, frame: dict[str, np.ndarray]) -> None:
+        n = len(frame["vehicle_id"])
+        if n == 0:
+            return
+        self._buf.append(frame)
+        self._buf_rows += n
+        if self._buf_rows >= self.flush_rows:
+            self.flush()
+
+    def flush(self) -> None:
+        if not self._buf:
+            return
+        cols = {c: np.concatenate([f[c] for f in self._buf]) for c in CANONICAL_COLUMNS}
+        table = pa.table({c: pa.array(cols[c], type=TRAJ_SCHEMA.field(c).type) for c in CANONICAL_COLUMNS},
+                         schema=TRAJ_SCHEMA)
+        self._writer.write_table(table)
+        self.rows += table.num_rows
+        self._buf, self._buf_rows = [], 0
+
+    def close(self) -> None:
+        if self._writer is None:
+            return
+        try:
+            self.flush()
+        finally:
+            self._writer.close()
+            self._writer = None
+            os.replace(self._tmp, self.path)
+
+
+def summary_markdown(metrics: dict, extra_lines: list[str] | None = None) -> str:
+    """Human summary of a run (printed at the end and saved as summary.md)."""
+    sim, ssm = metrics.get("sim", {}), metrics.get("sumo_ssm", {})
+
+    def f(v: Any, fmt: str = "{:.2f}") -> str:
+        return "n/a" if v is None else (fmt.format(v) if isinstance(v, float) else str(v))
+
+    lines = [f"# Run {metrics.get('scenario')} (seed {metrics.get('seed')})", ""]
+    if metrics.get("partial"):
+        lines += [f"**PARTIAL RUN** — stopped early: {metrics.get('partial_reason', 'unknown')}. "
+                  "Everything up to that point is in this folder.", ""]
+    lim = sim.get("speed_limit_mps")
+    ms = sim.get("mean_speed_mps")
+    share = f" ({100 * ms / lim:.0f} % of the limit)" if ms is not None and lim else ""
+    lines += [
+        "| quantity | value |", "|---|---|",
+        f"| simulated (measured) | {f(sim.get('duration_s'), '{:.1f}')} s, {sim.get('steps')} steps after warm-up |",
+        f"| vehicles inserted / arrived | {sim.get('vehicles_inserted')} / {sim.get('vehicles_arrived')} |",
+        f"| tracks in the study area | {sim.get('tracks', 'n/a')} |",
+        f"| collisions / teleports / emergency brakes | {sim.get('collisions')} / {sim.get('teleports')} / "
+        f"{sim.get('emergency_brakes')} |",
+        f"| mean speed | {f(ms)} m/s{share}, limit {f(lim)} m/s |",
+        f"| mean speed by thirds | {', '.join(f(v) for v in sim.get('mean_speed_by_third_mps', [])) or 'n/a'} m/s |",
+        f"| SSM conflicts (TTC < thr / DRAC > thr) | {ssm.get('conflicts')} ({ssm.get('ttc_below_threshold')} / "
+        f"{ssm.get('drac_above_threshold')}) |",
+        f"| min TTC | {f(ssm.get('min_ttc_s'))} s |",
+        f"| wall time | {f(sim.get('wall_s'), '{:.1f}')} s, real-time factor {f(sim.get('real_time_factor'), '{:.1f}')} |",
+        "",
+        "Counts of collisions, teleports, emergency brakes and insertions cover the whole simulation "
+        "(warm-up included); speeds, tracks and SSM conflicts cover the measured window after the warm-up.",
+    ]
+    return "\n".join(lines + (extra_lines or [])) + "\n"

@@ -1,0 +1,366 @@
+"""Scenario files (``scenarios/<name>.toml``): dataclasses, TOML load with strict validation, route writing.
+
+A scenario is declarative: network, demand (flows per origin, vehicle mix), vehicle types with their driver
+parameters, duration + warm-up, step, seed, SSM device settings, lateral-motion model. Validation is strict
+so that a typo never silently falls back to a SUMO default: an unknown key or a bad value raises
+``ScenarioError`` naming the file and the dotted key (e.g. ``vtypes[2].params.tua``).
+"""
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields, replace
+from pathlib import Path
+from typing import Any
+from xml.sax.saxutils import quoteattr
+
+SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
+
+# SUMO vType attributes a scenario may set (car-following, lane-change, junction and geometry attributes).
+VTYPE_ATTRIBUTES = frozenset({
+    "accel", "decel", "emergencyDecel", "apparentDecel", "sigma", "tau", "length", "width", "height",
+    "minGap", "maxSpeed", "desiredMaxSpeed", "speedFactor", "speedDev", "actionStepLength", "color",
+    "carFollowModel", "delta", "stepping", "adaptFactor", "adaptTime", "tauLast", "startupDelay",
+    "collisionMinGapFactor", "speedTable", "minGapLat", "maxSpeedLat", "latAlignment", "laneChangeModel",
+    "lcStrategic", "lcCooperative", "lcSpeedGain", "lcKeepRight", "lcOvertakeRight", "lcOpposite",
+    "lcLookaheadLeft", "lcSpeedGainRight", "lcSpeedGainLookahead", "lcCooperativeRoundabout",
+    "lcCooperativeSpeed", "lcAssertive", "lcImpatience", "lcTimeToImpatience", "lcAccelLat", "lcSigma",
+    "lcMaxSpeedLatStanding", "lcMaxSpeedLatFactor", "lcMaxDistLatStanding", "lcTurnAlignmentDistance",
+    "lcLaneDiscipline", "lcSublane", "lcPushy", "lcPushyGap", "lcStrategicLookahead", "lcOvertakeDeltaSpeedFactor",
+    "lcKeepRightAcceptanceTime", "lcCooperativeHelpSpeed", "lcSpeedGainUrgency",
+    "jmCrossingGap", "jmIgnoreKeepClearTime", "jmDriveAfterYellowTime", "jmDriveAfterRedTime",
+    "jmIgnoreFoeProb", "jmIgnoreFoeSpeed", "jmSigmaMinor", "jmTimegapMinor", "jmIgnoreJunctionFoeProb",
+    "jmAdvance", "jmExtraGap", "jmStopLineGap", "jmStoplineGapMinor",
+})
+CAR_FOLLOW_MODELS = frozenset({"Krauss", "KraussOrig1", "KraussPS", "IDM", "IDMM", "EIDM", "ACC", "CACC",
+                               "W99", "Wiedemann", "BKerner", "SmartSK", "Daniel1", "PWagner2009", "CC", "Rail"})
+VCLASS_TO_NGSIM = {"motorcycle": 1, "moped": 1, "passenger": 2, "taxi": 2, "private": 2, "evehicle": 2,
+                   "delivery": 3, "truck": 3, "trailer": 3, "bus": 3, "coach": 3}
+DEPART_LANE_WORDS = frozenset({"random", "free", "allowed", "best", "first"})
+DEPART_SPEED_WORDS = frozenset({"random", "max", "desired", "speedLimit", "last", "avg"})
+
+
+class ScenarioError(ValueError):
+    """A scenario file is missing, malformed or has an unknown key / bad value (message: file + key)."""
+
+
+@dataclass(frozen=True)
+class VType:
+    id: str
+    vclass: str = "passenger"
+    probability: float = 1.0
+    car_follow_model: str = "Krauss"
+    params: dict[str, float | str] = field(default_factory=dict)
+
+    @property
+    def ngsim_class(self) -> int:
+        return VCLASS_TO_NGSIM[self.vclass]
+
+
+@dataclass(frozen=True)
+class Flow:
+    """Demand from one origin along one route; ``profile`` is piecewise-constant [(begin_s, veh/h), ...]."""
+    id: str
+    route: tuple[str, ...]
+    profile: tuple[tuple[float, float], ...]
+    arrival: str = "poisson"            # "poisson" (exponential headways, seeded) or "uniform"
+    depart_lane: str | int = "best"     # SUMO departLane (word or SUMO lane index)
+    depart_speed: str | float = "desired"
+    vtype: str = "mix"                  # a vType id, or "mix" for the scenario's type distribution
+
+
+@dataclass(frozen=True)
+class SSMSettings:
+    measures: tuple[str, ...] = ("TTC", "DRAC", "PET")
+    thresholds: tuple[float, ...] = (1.5, 3.4, 2.0)
+    range_m: float = 50.0
+    extratime_s: float = 5.0
+
+
+@dataclass(frozen=True)
+class LateralSettings:
+    """Continuous lateral motion: SUMO's sub-lane model or a finite lane-change duration."""
+    model: str = "lanechange_duration"  # or "sublane"
+    lanechange_duration_s: float = 3.0
+    lateral_resolution_m: float = 0.8
+
+
+@dataclass(frozen=True)
+class SumoSettings:
+    collision_action: str = "warn"
+    time_to_teleport_s: float = 300.0
+    extra_args: tuple[str, ...] = ()
+
+
+@dataclass(frozen=True)
+class ScenarioConfig:
+    name: str
+    net: str                              # site name in sumo_nets/ or a path to a .net.xml
+    duration_s: float
+    warmup_s: float = 60.0
+    step_s: float = 0.1
+    seed: int = 1
+    description: str = ""
+    vtypes: tuple[VType, ...] = ()
+    flows: tuple[Flow, ...] = ()
+    routes_file: str | None = None        # a user's own .rou.xml (then vtypes/flows are not used)
+    ssm: SSMSettings = SSMSettings()
+    lateral: LateralSettings = LateralSettings()
+    sumo: SumoSettings = SumoSettings()
+    checkpoint: str | None = None         # predictor checkpoint (later issues); stored, unused here
+    source: str = ""                      # file the config came from
+
+    @property
+    def end_s(self) -> float:
+        return self.warmup_s + self.duration_s
+
+    def with_overrides(self, **kw: Any) -> "ScenarioConfig":
+        """A copy with the non-None keyword values replaced (CLI flags)."""
+        return replace(self, **{k: v for k, v in kw.items() if v is not None})
+
+
+# ----------------------------------------------------------------------------------------------- validation
+class _Ctx:
+    def __init__(self, source: str) -> None:
+        self.source = source
+
+    def fail(self, key: str, msg: str) -> ScenarioError:
+        return ScenarioError(f"{self.source}: key {key!r}: {msg}")
+
+    def table(self, data: Any, key: str, allowed: set[str] | frozenset[str]) -> dict:
+        if not isinstance(data, dict):
+            raise self.fail(key, f"expected a table, got {type(data).__name__}")
+        for k in data:
+            if k not in allowed:
+                full = f"{key}.{k}" if key else k
+                raise self.fail(full, f"unknown key (valid: {', '.join(sorted(allowed))})")
+        return data
+
+    def number(self, data: dict, key: str, prefix: str, default: float | None = None, *, minimum: float | None = None,
+               positive: bool = False, integer: bool = False) -> Any:
+        full = f"{prefix}.{key}" if prefix else key
+        if key not in data:
+            if default is None:
+                raise self.fail(full, "required key missing")
+            return default
+        val = data[key]
+        if isinstance(val, bool) or not isinstance(val, (int, float)) or (integer and not isinstance(val, int)):
+            raise self.fail(full, f"expected {'an integer' if integer else 'a number'}, got {val!r}")
+        if not math.isfinite(val) or (positive and val <= 0) or (minimum is not None and val < minimum):
+            raise self.fail(full, f"bad value {val!r} (must be {'> 0' if positive else f'>= {minimum}'})")
+        return val
+
+    def string(self, data: dict, key: str, prefix: str, default: str | None = None,
+               choices: frozenset[str] | set[str] | None = None) -> Any:
+        full = f"{prefix}.{key}" if prefix else key
+        if key not in data:
+            if default is None and choices is None:
+                raise self.fail(full, "required key missing")
+            return default
+        val = data[key]
+        if not isinstance(val, str) or not val:
+            raise self.fail(full, f"expected a non-empty string, got {val!r}")
+        if choices is not None and val not in choices:
+            raise self.fail(full, f"bad value {val!r} (valid: {', '.join(sorted(choices))})")
+        return val
+
+
+_TOP = {"name", "description", "net", "routes_file", "duration_s", "warmup_s", "step_s", "seed", "vtypes",
+        "flows", "ssm", "lateral", "sumo", "predictor"}
+
+
+def _vtype(ctx: _Ctx, raw: Any, key: str) -> VType:
+    d = ctx.table(raw, key, {"id", "vclass", "probability", "car_follow_model", "params"})
+    params = ctx.table(d.get("params", {}), f"{key}.params", VTYPE_ATTRIBUTES)
+    for pk, pv in params.items():
+        if isinstance(pv, bool) or not isinstance(pv, (int, float, str)):
+            raise ctx.fail(f"{key}.params.{pk}", f"expected a number or string, got {pv!r}")
+        if isinstance(pv, (int, float)) and not math.isfinite(pv):
+            raise ctx.fail(f"{key}.params.{pk}", f"bad value {pv!r}")
+    for pk in ("tau", "accel", "decel", "length", "width", "actionStepLength"):
+        if pk in params and isinstance(params[pk], (int, float)) and params[pk] <= 0:
+            raise ctx.fail(f"{key}.params.{pk}", f"bad value {params[pk]!r} (must be > 0)")
+    return VType(id=ctx.string(d, "id", key),
+                 vclass=ctx.string(d, "vclass", key, "passenger", frozenset(VCLASS_TO_NGSIM)),
+                 probability=ctx.number(d, "probability", key, 1.0, positive=True),
+                 car_follow_model=ctx.string(d, "car_follow_model", key, "Krauss", CAR_FOLLOW_MODELS),
+                 params=dict(params))
+
+
+def _flow(ctx: _Ctx, raw: Any, key: str, vtype_ids: set[str]) -> Flow:
+    d = ctx.table(raw, key, {"id", "route", "vehs_per_hour", "profile", "arrival", "depart_lane",
+                             "depart_speed", "vtype"})
+    route = d.get("route")
+    if not isinstance(route, list) or not route or not all(isinstance(e, str) and e for e in route):
+        raise ctx.fail(f"{key}.route", f"expected a non-empty list of edge ids, got {route!r}")
+    if ("vehs_per_hour" in d) == ("profile" in d):
+        raise ctx.fail(f"{key}.vehs_per_hour", "give exactly one of 'vehs_per_hour' or 'profile'")
+    if "vehs_per_hour" in d:
+        profile = ((0.0, float(ctx.number(d, "vehs_per_hour", key, minimum=0))),)
+    else:
+        raw_p = d["profile"]
+        if not isinstance(raw_p, list) or not raw_p:
+            raise ctx.fail(f"{key}.profile", "expected a non-empty list of [begin_s, veh_per_hour] pairs")
+        pts = []
+        for i, p in enumerate(raw_p):
+            ok = (isinstance(p, list) and len(p) == 2 and all(isinstance(v, (int, float)) and not isinstance(v, bool)
+                                                               and math.isfinite(v) and v >= 0 for v in p))
+            if not ok:
+                raise ctx.fail(f"{key}.profile[{i}]", f"expected [begin_s >= 0, veh_per_hour >= 0], got {p!r}")
+            pts.append((float(p[0]), float(p[1])))
+        if pts[0][0] != 0 or any(b[0] <= a[0] for a, b in zip(pts, pts[1:])):
+            raise ctx.fail(f"{key}.profile", "begin times must start at 0 and increase")
+        profile = tuple(pts)
+    lane = d.get("depart_lane", "best")
+    if not ((isinstance(lane, int) and not isinstance(lane, bool) and lane >= 0) or lane in DEPART_LANE_WORDS):
+        raise ctx.fail(f"{key}.depart_lane", f"bad value {lane!r} (SUMO lane index >= 0 or one of "
+                                             f"{', '.join(sorted(DEPART_LANE_WORDS))})")
+    speed = d.get("depart_speed", "desired")
+    if not ((isinstance(speed, (int, float)) and not isinstance(speed, bool) and speed >= 0)
+            or speed in DEPART_SPEED_WORDS):
+        raise ctx.fail(f"{key}.depart_speed", f"bad value {speed!r}")
+    vtype = ctx.string(d, "vtype", key, "mix")
+    if vtype != "mix" and vtype not in vtype_ids:
+        raise ctx.fail(f"{key}.vtype", f"unknown vtype {vtype!r} (defined: {', '.join(sorted(vtype_ids))}, or 'mix')")
+    return Flow(id=ctx.string(d, "id", key), route=tuple(route), profile=profile,
+                arrival=ctx.string(d, "arrival", key, "poisson", frozenset({"poisson", "uniform"})),
+                depart_lane=lane, depart_speed=speed, vtype=vtype)
+
+
+def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig:
+    """Validate a parsed TOML document into a ``ScenarioConfig``."""
+    ctx = _Ctx(source)
+    ctx.table(data, "", _TOP)
+    vt_raw = data.get("vtypes", [])
+    if not isinstance(vt_raw, list):
+        raise ctx.fail("vtypes", "expected an array of tables [[vtypes]]")
+    vtypes = tuple(_vtype(ctx, v, f"vtypes[{i}]") for i, v in enumerate(vt_raw))
+    ids = [v.id for v in vtypes]
+    if len(set(ids)) != len(ids):
+        raise ctx.fail("vtypes", f"duplicate vtype ids in {ids}")
+    fl_raw = data.get("flows", [])
+    if not isinstance(fl_raw, list):
+        raise ctx.fail("flows", "expected an array of tables [[flows]]")
+    flows = tuple(_flow(ctx, f, f"flows[{i}]", set(ids)) for i, f in enumerate(fl_raw))
+    if len({f.id for f in flows}) != len(flows):
+        raise ctx.fail("flows", "duplicate flow ids")
+    routes_file = ctx.string(data, "routes_file", "", None, None) if "routes_file" in data else None
+    if routes_file is None and not flows:
+        raise ctx.fail("flows", "a scenario needs [[flows]] (or routes_file)")
+    if flows and not vtypes:
+        raise ctx.fail("vtypes", "flows need at least one [[vtypes]] entry")
+
+    s = ctx.table(data.get("ssm", {}), "ssm", {"measures", "thresholds", "range_m", "extratime_s"})
+    measures = s.get("measures", ["TTC", "DRAC", "PET"])
+    thresholds = s.get("thresholds", [1.5, 3.4, 2.0])
+    if not isinstance(measures, list) or not all(m in {"TTC", "DRAC", "PET", "PPET", "MDRAC", "BR", "SGAP", "TGAP"}
+                                                  for m in measures):
+        raise ctx.fail("ssm.measures", f"bad value {measures!r}")
+    if (not isinstance(thresholds, list) or len(thresholds) != len(measures)
+            or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in thresholds)):
+        raise ctx.fail("ssm.thresholds", f"expected {len(measures)} positive numbers, got {thresholds!r}")
+    ssm = SSMSettings(tuple(measures), tuple(float(t) for t in thresholds),
+                      ctx.number(s, "range_m", "ssm", 50.0, positive=True),
+                      ctx.number(s, "extratime_s", "ssm", 5.0, minimum=0))
+    lat = ctx.table(data.get("lateral", {}), "lateral", {"model", "lanechange_duration_s", "lateral_resolution_m"})
+    lateral = LateralSettings(ctx.string(lat, "model", "lateral", "lanechange_duration",
+                                         frozenset({"lanechange_duration", "sublane"})),
+                              ctx.number(lat, "lanechange_duration_s", "lateral", 3.0, positive=True),
+                              ctx.number(lat, "lateral_resolution_m", "lateral", 0.8, positive=True))
+    sm = ctx.table(data.get("sumo", {}), "sumo", {"collision_action", "time_to_teleport_s", "extra_args"})
+    extra = sm.get("extra_args", [])
+    if not isinstance(extra, list) or not all(isinstance(a, str) for a in extra):
+        raise ctx.fail("sumo.extra_args", f"expected a list of strings, got {extra!r}")
+    sumo = SumoSettings(ctx.string(sm, "collision_action", "sumo", "warn",
+                                   frozenset({"warn", "none", "teleport", "remove"})),
+                        ctx.number(sm, "time_to_teleport_s", "sumo", 300.0), tuple(extra))
+    pred = ctx.table(data.get("predictor", {}), "predictor", {"checkpoint"})
+    step = ctx.number(data, "step_s", "", 0.1, positive=True)
+    return ScenarioConfig(
+        name=ctx.string(data, "name", "", default_name), net=ctx.string(data, "net", ""),
+        duration_s=float(ctx.number(data, "duration_s", "", positive=True)),
+        warmup_s=float(ctx.number(data, "warmup_s", "", 60.0, minimum=0)), step_s=float(step),
+        seed=int(ctx.number(data, "seed", "", 1, minimum=0, integer=True)),
+        description=data.get("description", "") if isinstance(data.get("description", ""), str) else "",
+        vtypes=vtypes, flows=flows, routes_file=routes_file, ssm=ssm, lateral=lateral, sumo=sumo,
+        checkpoint=pred.get("checkpoint"), source=source)
+
+
+def list_scenarios(scenario_dir: Path = SCENARIO_DIR) -> list[str]:
+    return sorted(p.stem for p in scenario_dir.glob("*.toml"))
+
+
+def scenario_path(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> Path:
+    """Resolve a scenario name (``sqm_w2``) or a path to a .toml; unknown names list the valid ones."""
+    p = Path(name_or_path)
+    if p.suffix == ".toml" and p.is_file():
+        return p
+    cand = scenario_dir / f"{name_or_path}.toml"
+    if cand.is_file():
+        return cand
+    raise ScenarioError(f"unknown scenario {name_or_path!r}; valid scenarios: {', '.join(list_scenarios(scenario_dir))}")
+
+
+def load_scenario(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> ScenarioConfig:
+    path = scenario_path(name_or_path, scenario_dir)
+    try:
+        data = tomllib.loads(path.read_text(encoding="utf-8"))
+    except tomllib.TOMLDecodeError as exc:
+        raise ScenarioError(f"{path}: malformed TOML: {exc}") from exc
+    return parse_scenario(data, str(path), path.stem)
+
+
+def user_scenario(net: str, routes: str, duration_s: float = 400.0, warmup_s: float = 0.0,
+                  seed: int = 1) -> ScenarioConfig:
+    """A scenario for a user's own ``--net FILE --routes FILE`` with the standard device/lateral settings."""
+    for label, p in (("--net", net), ("--routes", routes)):
+        if not Path(p).is_file():
+            raise ScenarioError(f"{label} {p}: file not found")
+    return ScenarioConfig(name=Path(net).name.split(".")[0], net=str(net), routes_file=str(routes),
+                          duration_s=duration_s, warmup_s=warmup_s, seed=seed, source=f"--net {net} --routes {routes}")
+
+
+# ------------------------------------------------------------------------------------------------- routes
+def _fmt(v: float | str) -> str:
+    return f"{v:g}" if isinstance(v, float) else str(v)
+
+
+def routes_xml(cfg: ScenarioConfig) -> str:
+    """The .rou.xml of a scenario: vTypes, the 'mix' distribution and flows covering [0, end_s]."""
+    out = ['<?xml version="1.0" encoding="UTF-8"?>', f"<!-- generated from {cfg.source}; do not edit -->", "<routes>"]
+    out.append('    <vTypeDistribution id="mix">')
+    for vt in cfg.vtypes:
+        attrs = {"id": vt.id, "vClass": vt.vclass, "probability": _fmt(float(vt.probability)),
+                 "carFollowModel": vt.car_follow_model, **{k: _fmt(v) for k, v in vt.params.items()}}
+        out.append("        <vType " + " ".join(f"{k}={quoteattr(str(v))}" for k, v in attrs.items()) + "/>")
+    out.append("    </vTypeDistribution>")
+    for fl in cfg.flows:
+        out.append(f'    <route id="r_{fl.id}" edges="{" ".join(fl.route)}"/>')
+    flows = []
+    for fl in cfg.flows:
+        for k, (begin, rate) in enumerate(fl.profile):
+            end = fl.profile[k + 1][0] if k + 1 < len(fl.profile) else cfg.end_s
+            end = min(end, cfg.end_s)
+            if rate <= 0 or begin >= end:
+                continue
+            freq = (f'period="exp({rate / 3600.0:.6g})"' if fl.arrival == "poisson"
+                    else f'vehsPerHour="{rate:g}"')
+            flows.append((begin, f'    <flow id="{fl.id}_{k}" type="{fl.vtype}" route="r_{fl.id}" begin="{begin:g}" '
+                                 f'end="{end:g}" {freq} departLane="{fl.depart_lane}" '
+                                 f'departSpeed="{fl.depart_speed}" departPos="base"/>'))
+    out += [line for _, line in sorted(flows, key=lambda t: t[0])]
+    out.append("</routes>")
+    return "\n".join(out) + "\n"
+
+
+def config_dict(cfg: ScenarioConfig) -> dict:
+    """JSON-friendly snapshot of a config (stored in the run folder)."""
+    def conv(obj: Any) -> Any:
+        if hasattr(obj, "__dataclass_fields__"):
+            return {f.name: conv(getattr(obj, f.name)) for f in fields(obj)}
+        if isinstance(obj, (list, tuple)):
+            return [conv(v) for v in obj]
+        if isinstance(obj, dict):
+            return {k: conv(v) for k, v in obj.items()}
+        return obj
+    return conv(cfg)

@@ -1,0 +1,302 @@
+"""libsumo start/step/close and ``FrameStream``: subscriptions → one canonical frame per step.
+
+libsumo runs ONE simulation per process and is not thread-safe: create one ``Simulation`` per process and
+drive it from one thread. ``Simulation`` is steppable so that a gym env can call libsumo vehicle commands
+between ``step()`` calls; ``sim_bridge.run.run`` is the one loop built on it.
+
+Per step the frame is built in one vectorised pass: every vehicle is subscribed on departure to the
+variables below, ``vehicle.getAllSubscriptionResults()`` returns them all at once, and the canonical
+transform / lane lookup run on numpy arrays. Static attributes (length, width, class, minGap) are read once
+per vehicle type, not per step.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from pathlib import Path
+
+import libsumo
+import numpy as np
+from libsumo import constants as tc
+
+from lagat.schema import CANONICAL_COLUMNS
+from sim_bridge.network import LaneMap, load_lane_map
+from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
+
+LEADER_LOOKAHEAD_M = 150.0
+
+# Output files a run writes into its folder (names used by run.py / record.py / tests).
+SSM_XML = "ssm.xml"
+COLLISIONS_XML = "collisions.xml"
+SUMO_LOG = "sumo.log"
+ROUTES_XML = "routes.rou.xml"
+
+
+class SimulationError(RuntimeError):
+    """SUMO could not start or failed mid-run (message carries SUMO's error)."""
+
+
+def resolve_net(net: str) -> Path:
+    """A site name of sumo_nets (built on demand, cached) or a path to a ``.net.xml``."""
+    p = Path(net)
+    if p.suffix == ".xml" or p.is_file():
+        if not p.is_file():
+            raise SimulationError(f"network file not found: {p}")
+        return p
+    from sumo_nets.build import build_net
+    return build_net(net)
+
+
+def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: Path, seed: int,
+              ssm: bool = True) -> list[str]:
+    """Command line of one run (without the binary)."""
+    args = ["-n", str(net_file), "-r", str(routes_file), "--begin", "0", "--end", f"{cfg.end_s:g}",
+            "--step-length", f"{cfg.step_s:g}", "--seed", str(seed),
+            "--collision.action", cfg.sumo.collision_action, "--collision-output", str(out_dir / COLLISIONS_XML),
+            "--collision.check-junctions", "true",
+            "--time-to-teleport", f"{cfg.sumo.time_to_teleport_s:g}",
+            "--log", str(out_dir / SUMO_LOG), "--no-step-log", "true", "--duration-log.disable", "true",
+            "--max-depart-delay", "-1", "--step-method.ballistic", "true"]
+    if cfg.lateral.model == "sublane":
+        args += ["--lateral-resolution", f"{cfg.lateral.lateral_resolution_m:g}"]
+    else:
+        args += ["--lanechange.duration", f"{cfg.lateral.lanechange_duration_s:g}"]
+    if ssm:
+        args += ["--device.ssm.probability", "1", "--device.ssm.deterministic", "true",
+                 "--device.ssm.measures", " ".join(cfg.ssm.measures),
+                 "--device.ssm.thresholds", " ".join(f"{t:g}" for t in cfg.ssm.thresholds),
+                 "--device.ssm.range", f"{cfg.ssm.range_m:g}", "--device.ssm.extratime", f"{cfg.ssm.extratime_s:g}",
+                 "--device.ssm.file", str(out_dir / SSM_XML), "--device.ssm.trajectories", "false",
+                 "--device.ssm.geo", "false", "--device.ssm.write-positions", "false",
+                 "--device.ssm.write-lane-positions", "false", "--device.ssm.mdrac.prt", "1"]
+    args += list(cfg.sumo.extra_args)
+    return args
+
+
+@dataclass
+class _TypeInfo:
+    length: float
+    width: float
+    min_gap: float
+    vclass: int
+
+
+class FrameStream:
+    """Turns libsumo subscription results into canonical frames; keeps the SUMO-id → int-id mapping."""
+
+    def __init__(self, lane_map: LaneMap, location: str, recording: str) -> None:
+        self._vehicle = libsumo.vehicle
+        self._vtype = libsumo.vehicletype
+        self._tc = tc
+        self.lane_map = lane_map
+        self.location = location
+        self.recordings = np.array([recording + lane_map.recording_suffix(i)
+                                    for i in range(len(lane_map.carriageways))], dtype=object)
+        self.ids: dict[str, int] = {}          # SUMO id -> int id (>= 1, insertion order)
+        self.vtype_of: dict[str, str] = {}
+        self._types: dict[str, _TypeInfo] = {}
+        self._static: dict[str, tuple[float, float, float, int]] = {}
+        self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_LANE_ID,
+                      tc.VAR_LEADER)
+
+    def _type_info(self, type_id: str) -> _TypeInfo:
+        info = self._types.get(type_id)
+        if info is None:
+            vt = self._vtype
+            vclass = VCLASS_TO_NGSIM.get(vt.getVehicleClass(type_id), 2)
+            info = _TypeInfo(vt.getLength(type_id), vt.getWidth(type_id), vt.getMinGap(type_id), vclass)
+            self._types[type_id] = info
+        return info
+
+    def on_departed(self, departed: list[str]) -> None:
+        """Subscribe newly inserted vehicles and give them int ids (called every step, also during warm-up)."""
+        params = {self._tc.VAR_LEADER: LEADER_LOOKAHEAD_M}
+        for vid in departed:
+            if vid not in self.ids:
+                self.ids[vid] = len(self.ids) + 1
+            self._vehicle.subscribe(vid, self._vars, parameters=params)
+            tid = self._vehicle.getTypeID(vid)
+            self.vtype_of[vid] = tid
+            t = self._type_info(tid)
+            self._static[vid] = (t.length, t.width, t.min_gap, t.vclass)
+
+    def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
+        """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
+        tc = self._tc
+        res = self._vehicle.getAllSubscriptionResults()
+        sumo_ids = list(res)
+        vals = list(res.values())
+        n = len(vals)
+        if n == 0:
+            return empty_frame()
+        pos = np.array([r[tc.VAR_POSITION] for r in vals], dtype=float).reshape(n, 2)
+        ang = np.radians(np.array([r[tc.VAR_ANGLE] for r in vals], dtype=float))
+        speed = np.array([r[tc.VAR_SPEED] for r in vals], dtype=float)
+        acc = np.array([r[tc.VAR_ACCELERATION] for r in vals], dtype=float)
+        lane_ids = [r[tc.VAR_LANE_ID] for r in vals]
+        leaders = [r[tc.VAR_LEADER] for r in vals]
+        static = np.array([self._static[v] for v in sumo_ids], dtype=float).reshape(n, 4)
+        length, width, min_gap, vclass = static.T
+        ids = self.ids
+        int_id = np.fromiter((ids[v] for v in sumo_ids), dtype=np.int64, count=n)
+        lead_id = np.fromiter((ids.get(lv[0], 0) if lv and lv[0] else 0 for lv in leaders), dtype=np.int64, count=n)
+        lead_gap = np.fromiter((lv[1] if lv and lv[0] else np.nan for lv in leaders), dtype=float, count=n)
+
+        rows = self.lane_map.lane_rows(lane_ids)
+        known = rows >= 0
+        keep = known & self.lane_map.lane_record[np.where(known, rows, 0)]
+        if not keep.all():
+            idx = np.flatnonzero(keep)
+            pos, ang, speed, acc, rows = pos[idx], ang[idx], speed[idx], acc[idx], rows[idx]
+            length, width, min_gap, vclass = length[idx], width[idx], min_gap[idx], vclass[idx]
+            int_id, lead_id, lead_gap = int_id[idx], lead_id[idx], lead_gap[idx]
+            n = len(idx)
+        # SUMO position = front bumper centre; heading is navigational (0 = north, clockwise)
+        heading = np.stack([np.sin(ang), np.cos(ang)], axis=1)
+        centre = pos - heading * (length / 2.0)[:, None]
+        lm = self.lane_map
+        cw = lm.lane_carriageway[rows]
+        x, y = lm.to_canonical(centre, cw)
+        # leaders outside the frame (outside the study area) are dropped so ids always resolve in-frame
+        in_frame = np.isin(lead_id, int_id)
+        lead_id = np.where(in_frame, lead_id, 0)
+        # SUMO's leader gap excludes the ego's minGap; canonical leader_gap is bumper-to-bumper
+        lead_gap = np.where(in_frame, lead_gap + min_gap, np.nan)
+        follower = _followers(int_id, lead_id, lead_gap)
+        return {
+            "location": np.full(n, self.location, dtype=object),
+            "recording": self.recordings[cw],
+            "vehicle_id": int_id,
+            "frame": np.full(n, step_index, dtype=np.int64),
+            "t": np.full(n, t, dtype=float),
+            "x": x, "y": y, "v": speed, "a": acc,
+            "lane": lm.lane_number[rows],
+            "lane_count": lm.cw_lane_count[cw],
+            "length": length, "width": width,
+            "leader_id": lead_id, "follower_id": follower, "leader_gap": lead_gap,
+            "vclass": vclass.astype(np.int64),
+            "is_merge_lane": lm.lane_is_merge[rows],
+        }
+
+
+def _followers(int_id: np.ndarray, lead_id: np.ndarray, gap: np.ndarray) -> np.ndarray:
+    """Follower of each vehicle = the closest vehicle whose leader it is (inverse of the leader relation)."""
+    out = np.zeros(len(int_id), dtype=np.int64)
+    has = np.flatnonzero(lead_id > 0)
+    if len(has) == 0:
+        return out
+    order = has[np.lexsort((-gap[has], lead_id[has]))]   # per leader, the smallest gap last
+    leaders = lead_id[order]
+    last = np.r_[leaders[1:] != leaders[:-1], True]
+    chosen = order[last]
+    pos_of = {v: i for i, v in enumerate(int_id)}
+    rows = np.fromiter((pos_of[v] for v in lead_id[chosen]), dtype=np.int64, count=len(chosen))
+    out[rows] = int_id[chosen]
+    return out
+
+
+def empty_frame() -> dict[str, np.ndarray]:
+    from lagat.schema import CANONICAL_DTYPES
+    conv = {"string": object, "bool": bool}
+    return {c: np.empty(0, dtype=conv.get(CANONICAL_DTYPES[c], CANONICAL_DTYPES[c])) for c in CANONICAL_COLUMNS}
+
+
+class Simulation:
+    """A steppable libsumo simulation of one scenario (one per process)."""
+
+    def __init__(self, cfg: ScenarioConfig, out_dir: Path, stream: bool = True, ssm: bool = True) -> None:
+        self.cfg = cfg
+        self.out_dir = Path(out_dir)
+        self.stream_enabled = stream
+        self.ssm = ssm
+        self.net_file = resolve_net(cfg.net)
+        self.lane_map = load_lane_map(self.net_file)
+        self.routes_file: Path | None = None
+        self.stream: FrameStream | None = None
+        self.step_index = 0
+        self.seed = cfg.seed
+        self.teleports = 0
+        self.inserted = 0
+        self.arrived = 0
+        self.inserted_measured = 0
+        self._running = False
+
+    @property
+    def location(self) -> str:
+        return self.cfg.name
+
+    @property
+    def n_warmup_steps(self) -> int:
+        return int(round(self.cfg.warmup_s / self.cfg.step_s))
+
+    @property
+    def n_steps(self) -> int:
+        """Measured steps after the warm-up."""
+        return int(round(self.cfg.duration_s / self.cfg.step_s))
+
+    def _write_routes(self) -> Path:
+        from sim_bridge.scenario import routes_xml
+        from sim_bridge.run_folder import atomic_write_text
+        if self.cfg.routes_file:
+            return Path(self.cfg.routes_file)
+        path = self.out_dir / ROUTES_XML
+        atomic_write_text(path, routes_xml(self.cfg))
+        return path
+
+    def start(self, seed: int | None = None) -> None:
+        self.seed = self.cfg.seed if seed is None else int(seed)
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        self.routes_file = self._write_routes()
+        args = ["sumo", *sumo_args(self.cfg, self.net_file, self.routes_file, self.out_dir, self.seed, self.ssm)]
+        try:
+            libsumo.start(args)
+        except libsumo.TraCIException as exc:
+            raise SimulationError(f"SUMO failed to start ({' '.join(args)}): {exc}; see {self.out_dir / SUMO_LOG}") from exc
+        self._running = True
+        self.stream = FrameStream(self.lane_map, self.location, f"seed{self.seed}")
+        self.step_index = 0
+
+    def advance(self) -> None:
+        """One SUMO step without building a frame (warm-up, or SUMO-alone benchmarking)."""
+        try:
+            libsumo.simulationStep()
+        except libsumo.TraCIException as exc:
+            raise SimulationError(f"SUMO error at t={self.time:.1f}s: {exc}") from exc
+        sim = libsumo.simulation
+        departed = sim.getDepartedIDList()
+        self.inserted += len(departed)
+        if self.step_index >= self.n_warmup_steps:
+            self.inserted_measured += len(departed)
+        self.arrived += sim.getArrivedNumber()
+        self.teleports += sim.getStartingTeleportNumber()
+        if self.stream_enabled and departed:
+            self.stream.on_departed(departed)
+        self.step_index += 1
+
+    @property
+    def time(self) -> float:
+        return libsumo.simulation.getTime() if self._running else 0.0
+
+    def step(self) -> dict[str, np.ndarray]:
+        """Advance one step and return the canonical frame of that step."""
+        self.advance()
+        if not self.stream_enabled:
+            return empty_frame()
+        return self.stream.frame(self.step_index, self.time)
+
+    def close(self) -> None:
+        if self._running:
+            try:
+                libsumo.close()
+            finally:
+                self._running = False
+
+    def __enter__(self) -> "Simulation":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def speed_limit(lane_map: LaneMap) -> float:
+    return float(lane_map.speed_limit) if math.isfinite(lane_map.speed_limit) else float("nan")

@@ -1,0 +1,129 @@
+"""Parse SUMO's SSM-device XML (and the collision output) into tables.
+
+The SSM device logs one ``<conflict>`` per (ego, foe) encounter with the extreme values of each measure
+(``minTTC``, ``maxDRAC``, ``PET``); "NA" means the measure was not defined in that encounter. The device
+logs each encounter from both sides (ego/foe swapped), so ``conflicts`` counts logged rows and
+``pairs`` the unordered vehicle pairs.
+"""
+from __future__ import annotations
+
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+CONFLICT_COLUMNS = ["ego", "foe", "begin", "end", "min_ttc", "min_ttc_time", "min_ttc_x", "min_ttc_y",
+                    "min_ttc_type", "max_drac", "max_drac_time", "min_pet", "min_pet_time",
+                    "ego_id", "foe_id", "in_window"]
+COLLISION_COLUMNS = ["time", "collider", "victim", "type", "lane", "pos", "collider_speed", "victim_speed"]
+
+
+class SSMParseError(ValueError):
+    """The SSM / collision XML is malformed (message names the file and the element)."""
+
+
+def _num(val: str | None) -> float:
+    if val is None or val in ("NA", ""):
+        return np.nan
+    return float(val)
+
+
+def _xy(val: str | None) -> tuple[float, float]:
+    if val is None or val in ("NA", ""):
+        return np.nan, np.nan
+    parts = val.split(",")
+    return float(parts[0]), float(parts[1])
+
+
+def _iter_elements(path: Path, tag: str):
+    """Yield elements of ``tag`` from a possibly unterminated XML file (an interrupted SUMO run)."""
+    parser = ET.XMLPullParser(events=("end",))
+    with open(path, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 16), b""):
+            try:
+                parser.feed(chunk)
+                for _, elem in parser.read_events():
+                    if elem.tag == tag:
+                        yield elem
+            except ET.ParseError as exc:
+                raise SSMParseError(f"{path}: malformed XML near <{tag}>: {exc}") from exc
+    # an unterminated root (run killed before SUMO closed the file) is fine: complete elements were yielded
+
+
+def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0) -> pd.DataFrame:
+    """Conflicts table of one SSM XML file; ``in_window`` marks conflicts that begin after the warm-up."""
+    path = Path(path)
+    if not path.is_file():
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS})
+    id_map = id_map or {}
+    rows = []
+    for el in _iter_elements(path, "conflict"):
+        try:
+            ttc = el.find("minTTC")
+            drac = el.find("maxDRAC")
+            pet = el.find("PET")
+            x, y = _xy(ttc.get("position") if ttc is not None else None)
+            begin = float(el.get("begin"))
+            rows.append({
+                "ego": el.get("ego"), "foe": el.get("foe"), "begin": begin, "end": float(el.get("end")),
+                "min_ttc": _num(ttc.get("value")) if ttc is not None else np.nan,
+                "min_ttc_time": _num(ttc.get("time")) if ttc is not None else np.nan,
+                "min_ttc_x": x, "min_ttc_y": y,
+                "min_ttc_type": _num(ttc.get("type")) if ttc is not None else np.nan,
+                "max_drac": _num(drac.get("value")) if drac is not None else np.nan,
+                "max_drac_time": _num(drac.get("time")) if drac is not None else np.nan,
+                "min_pet": _num(pet.get("value")) if pet is not None else np.nan,
+                "min_pet_time": _num(pet.get("time")) if pet is not None else np.nan,
+                "ego_id": id_map.get(el.get("ego"), 0), "foe_id": id_map.get(el.get("foe"), 0),
+                "in_window": begin >= window_start - 1e-9,
+            })
+        except (TypeError, ValueError) as exc:
+            raise SSMParseError(f"{path}: bad <conflict ego={el.get('ego')!r} foe={el.get('foe')!r} "
+                                f"begin={el.get('begin')!r}>: {exc}") from exc
+    if not rows:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS})
+    return pd.DataFrame(rows, columns=CONFLICT_COLUMNS)
+
+
+def ssm_summary(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> dict:
+    """The ``sumo_ssm`` section of metrics.json (conflicts that begin in the measured window)."""
+    c = conflicts[conflicts["in_window"].astype(bool)] if len(conflicts) else conflicts
+    ttc = c["min_ttc"].to_numpy(dtype=float) if len(c) else np.empty(0)
+    drac = c["max_drac"].to_numpy(dtype=float) if len(c) else np.empty(0)
+    below = np.isfinite(ttc) & (ttc < ttc_thr)
+    pairs = {tuple(sorted(p)) for p in zip(c["ego"], c["foe"])} if len(c) else set()
+    pairs_below = {tuple(sorted(p)) for p, b in zip(zip(c["ego"], c["foe"]), below) if b} if len(c) else set()
+    return {
+        "conflicts": int(len(c)),
+        "ttc_below_threshold": int(below.sum()),
+        "drac_above_threshold": int((np.isfinite(drac) & (drac > drac_thr)).sum()),
+        "min_ttc_s": float(np.nanmin(ttc)) if np.isfinite(ttc).any() else None,
+        "pairs": len(pairs),
+        "pairs_ttc_below_threshold": len(pairs_below),
+    }
+
+
+def parse_collisions(path: Path) -> pd.DataFrame:
+    """Collision-output XML → table (one row per collision SUMO detected)."""
+    path = Path(path)
+    if not path.is_file():
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in COLLISION_COLUMNS})
+    rows = []
+    for el in _iter_elements(path, "collision"):
+        try:
+            rows.append({"time": float(el.get("time")), "collider": el.get("collider"), "victim": el.get("victim"),
+                         "type": el.get("type"), "lane": el.get("lane"), "pos": _num(el.get("pos")),
+                         "collider_speed": _num(el.get("colliderSpeed")), "victim_speed": _num(el.get("victimSpeed"))})
+        except (TypeError, ValueError) as exc:
+            raise SSMParseError(f"{path}: bad <collision time={el.get('time')!r}>: {exc}") from exc
+    return pd.DataFrame(rows, columns=COLLISION_COLUMNS)
+
+
+def count_emergency_brakes(log_path: Path) -> int:
+    """Emergency-braking warnings in SUMO's message log (SUMO's own definition of the event)."""
+    path = Path(log_path)
+    if not path.is_file():
+        return 0
+    with open(path, encoding="utf-8", errors="replace") as fh:
+        return sum(1 for line in fh if "performs emergency braking" in line)

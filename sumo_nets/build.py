@@ -1,0 +1,109 @@
+"""Build ``.net.xml`` from a site's plain-XML sources with netconvert, cached by a hash of the inputs.
+
+Built nets are never edited by hand: the cache key covers the sources, the netconvert options and the
+netconvert version, so a changed source (or tool) rebuilds. Writes are atomic (temp file + os.replace), so
+two processes building the same site at once both end with a complete file.
+
+CLI: ``python -m sumo_nets.build [SITE ...]`` builds the named sites (all by default) and prints the paths.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+SOURCE_DIR = Path(__file__).resolve().parent
+BUILD_DIR = SOURCE_DIR / "_build"
+SITES: tuple[str, ...] = ("sqm_w1", "sqm_w2", "us101", "i80")
+# Keep the sources' frame (x along the mainline from 0); no automatic junction joins or ramp guessing, so
+# the built net is exactly what the sources say.
+NETCONVERT_OPTIONS: tuple[str, ...] = (
+    "--offset.disable-normalization", "true",
+    "--no-turnarounds", "true",
+    "--junctions.join", "false",
+    "--ramps.guess", "false",
+    "--geometry.remove", "false",
+)
+
+
+class NetBuildError(RuntimeError):
+    """netconvert failed or a site is unknown; the message carries netconvert's own output."""
+
+
+def site_sources(site: str, source_dir: Path = SOURCE_DIR) -> dict[str, Path]:
+    """The nodes/edges/connections files of a site (connections optional)."""
+    folder = source_dir / site
+    if not folder.is_dir():
+        valid = sorted(p.name for p in source_dir.iterdir() if p.is_dir() and not p.name.startswith("_"))
+        raise NetBuildError(f"unknown site {site!r}; valid sites: {', '.join(valid)}")
+    files = {"nodes": folder / f"{site}.nod.xml", "edges": folder / f"{site}.edg.xml",
+             "connections": folder / f"{site}.con.xml"}
+    for kind in ("nodes", "edges"):
+        if not files[kind].is_file():
+            raise NetBuildError(f"site {site!r}: missing {kind} file {files[kind]}")
+    return {k: p for k, p in files.items() if p.is_file()}
+
+
+def _netconvert() -> str:
+    exe = shutil.which("netconvert")
+    if exe is None:
+        raise NetBuildError("netconvert not found on PATH (install eclipse-sumo)")
+    return exe
+
+
+def _netconvert_version(exe: str) -> str:
+    out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=False).stdout
+    return out.splitlines()[0] if out else "unknown"
+
+
+def _cache_key(sources: dict[str, Path], exe: str) -> str:
+    h = hashlib.sha256()
+    for kind in sorted(sources):
+        h.update(kind.encode())
+        h.update(sources[kind].read_bytes())
+    h.update(" ".join(NETCONVERT_OPTIONS).encode())
+    h.update(_netconvert_version(exe).encode())
+    return h.hexdigest()[:16]
+
+
+def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path = BUILD_DIR, force: bool = False) -> Path:
+    """Return the built net of ``site``, running netconvert only when the cached build is missing or stale."""
+    sources = site_sources(site, source_dir)
+    exe = _netconvert()
+    target = build_dir / f"{site}-{_cache_key(sources, exe)}.net.xml"
+    if target.is_file() and not force:
+        return target
+    build_dir.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{site}-", suffix=".net.xml", dir=build_dir)
+    os.close(fd)
+    cmd = [exe, "--node-files", str(sources["nodes"]), "--edge-files", str(sources["edges"])]
+    if "connections" in sources:
+        cmd += ["--connection-files", str(sources["connections"])]
+    cmd += [*NETCONVERT_OPTIONS, "--output-file", tmp]
+    proc = subprocess.run(cmd, capture_output=True, text=True, check=False)
+    if proc.returncode != 0:
+        Path(tmp).unlink(missing_ok=True)
+        raise NetBuildError(f"netconvert failed for site {site!r} (exit {proc.returncode}):\n{proc.stderr}{proc.stdout}")
+    os.replace(tmp, target)
+    for stale in build_dir.glob(f"{site}-*.net.xml"):
+        if stale != target:
+            stale.unlink(missing_ok=True)
+    return target
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description="Build the SUMO networks of the sites (cached).")
+    parser.add_argument("sites", nargs="*", default=list(SITES))
+    parser.add_argument("--force", action="store_true", help="rebuild even when the cache is fresh")
+    args = parser.parse_args(argv)
+    for site in args.sites:
+        print(build_net(site, force=args.force))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
