@@ -1,0 +1,207 @@
+"""Evaluation CLI: ``python -m lagat.evaluate --checkpoint CKPT [CKPT ...] --data PATH... [--split test|all]
+[--out DIR]``.
+
+Every predictor — each given checkpoint (LA-GAT, no-lane-bias, LSTM-only; named by its kind or NAME=PATH)
+plus constant velocity and constant acceleration — is scored on the SAME samples: ADE/FDE/NLL/miss rate per
+horizon, RMSE at 1..5 s, and SSM rates on its predictions, with the ground-truth SSM rates beside them
+(lagat.metrics). Writes ``results.json``, ``results.md`` and plots (loss curves from the checkpoints' logs,
+ADE/FDE by horizon, SSM rates). ``--split test`` uses the checkpoint's own split seed on the 70/15/15 split
+(the test part of its training recordings); ``all`` makes every vehicle a target (a held-out recording).
+An interrupted evaluation writes what it has, marked ``"partial": true``.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from pathlib import Path
+
+import torch
+from torch_geometric.data import Batch
+from tqdm import tqdm
+
+from lagat import plots
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.checkpoint import CheckpointError
+from lagat.metrics import MetricAccumulator, SSMRateAccumulator
+from lagat.predictors import ModelPredictor, Predictor, load_predictor
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
+from lagat.ssm import SSM_KINDS
+from lagat.train import atomic_write_text, set_threads
+
+PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
+          "ca": "Constant acceleration"}
+
+
+def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: int = 32, ssm: bool = True,
+                        progress: bool = True, desc: str = "evaluate") -> dict:
+    """Score predictors on the same scenes; returns the per-setting result dict (see module docstring)."""
+    acc = {p.name: MetricAccumulator(probabilistic=p.probabilistic) for p in predictors}
+    rates = {p.name: SSMRateAccumulator() for p in predictors} if ssm else {}
+    truth = SSMRateAccumulator(truth=True) if ssm else None
+    partial = False
+    t0 = time.perf_counter()
+    done = 0
+    try:
+        for k in tqdm(range(0, len(scenes), batch_size), disable=not progress, desc=desc, file=sys.stderr):
+            b = Batch.from_data_list(scenes[k:k + batch_size])
+            for p in predictors:
+                with torch.no_grad():
+                    out = p.predict(b)
+                acc[p.name].update(out, b)
+                if ssm:
+                    rates[p.name].update(out, b)
+            if ssm:
+                truth.update(None, b)
+            done += b.num_graphs
+    except KeyboardInterrupt:
+        partial = True
+    res = {"partial": partial, "n_scenes": done, "wall_s": time.perf_counter() - t0,
+           "n_target_nodes": int(sum(int(s.target_mask.sum()) for s in scenes[:done])), "predictors": {}}
+    for p in predictors:
+        res["predictors"][p.name] = {"probabilistic": p.probabilistic, "metrics": acc[p.name].result(),
+                                     "ssm": rates[p.name].result() if ssm else None}
+    res["ground_truth_ssm"] = truth.result() if ssm else None
+    return res
+
+
+def _f(v, pct: bool = False) -> str:
+    if v is None or (isinstance(v, float) and math.isnan(v)):
+        return "—"
+    return f"{100 * v:.1f}" if pct else f"{v:.3f}"
+
+
+def markdown_table(results: dict[str, dict]) -> str:
+    """One table per setting: predictor × horizon × metric, the ground-truth SSM row beside."""
+    lines = []
+    for setting, res in results.items():
+        lines.append(f"### {setting}\n")
+        n = {h: next(iter(res["predictors"].values()))["metrics"][h]["n"] for h in plots.HORIZONS} \
+            if res["predictors"] else {}
+        lines.append(f"{res['n_scenes']} scenes; samples with a full future: "
+                     + ", ".join(f"{h}: n = {n[h]}" for h in n) + (" — **PARTIAL**" if res.get("partial") else ""))
+        lines.append("")
+        ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS]
+        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | Miss >2 m (%) | "
+                     + " | ".join(ssm_cols) + " |")
+        lines.append("|" + "---|" * (7 + len(ssm_cols)))
+        for t in HORIZON_STEPS:
+            h = HORIZON_NAMES[t]
+            for name, pr in res["predictors"].items():
+                m = pr["metrics"][h]
+                s = pr["ssm"][h] if pr["ssm"] else {}
+                lines.append(f"| {h} | {PRETTY.get(name, name)} | {_f(m['ade'])} | {_f(m['fde'])} | "
+                             f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_f(m['miss_rate'], True)} | "
+                             + " | ".join(_f(s.get(k), True) for k in SSM_KINDS) + " |")
+            if res.get("ground_truth_ssm"):
+                g = res["ground_truth_ssm"][h]
+                lines.append(f"| {h} | *ground truth* | | | | | | " + " | ".join(_f(g[k], True) for k in SSM_KINDS)
+                             + " |")
+        any_pred = next(iter(res["predictors"].values()), None)
+        if any_pred:
+            r = any_pred["metrics"]["rmse"]
+            lines.append("")
+            lines.append("RMSE (m) at 1..5 s from the 5 s head (CS-LSTM protocol): ")
+            lines.append("")
+            lines.append("| Predictor | " + " | ".join(r) + " |")
+            lines.append("|---|" + "---|" * len(r))
+            for name, pr in res["predictors"].items():
+                lines.append(f"| {PRETTY.get(name, name)} | "
+                             + " | ".join(_f(v) for v in pr["metrics"]["rmse"].values()) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list] | None = None,
+                  extra: dict | None = None) -> dict[str, str]:
+    """results.json, results.md and the figures; returns the written paths."""
+    out.mkdir(parents=True, exist_ok=True)
+    payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results, **(extra or {})}
+    atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
+    atomic_write_text(out / "results.md", markdown_table(results))
+    files = {"json": str(out / "results.json"), "markdown": str(out / "results.md")}
+    files["ade_fde"] = str(plots.ade_fde_by_horizon(results, out / "ade_fde_by_horizon.png"))
+    for setting, res in results.items():
+        if res.get("ground_truth_ssm"):
+            slug = "".join(c if c.isalnum() else "_" for c in setting).strip("_")
+            files[f"ssm_{slug}"] = str(plots.ssm_rates(res, out / f"ssm_rates_{slug}.png", setting))
+    if histories and any(histories.values()):
+        files["loss_curves"] = str(plots.loss_curves(histories, out / "loss_curves.png"))
+    return files
+
+
+def _checkpoint_predictors(specs: list[str]) -> list[ModelPredictor]:
+    out, names = [], set()
+    for spec in specs:
+        name, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        p = load_predictor(path, name=name or None)
+        base = p.name
+        k = 2
+        while p.name in names:
+            p.name = f"{base}_{k}"
+            k += 1
+        names.add(p.name)
+        out.append(p)
+    return out
+
+
+def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int, cache_dir: str):
+    from lagat.samples import load_dataset
+    ds = load_dataset(paths, format=fmt, stride=stride, split="70/15/15", split_seed=split_seed, r_max=r_max,
+                      cache_dir=cache_dir)
+    if split == "test":
+        return ds.scenes("test"), ds
+    keep = [s for s in range(len(ds)) if bool(ds.packed["fut_mask"][int(ds.packed["node_ptr"][s]):
+                                                                    int(ds.packed["node_ptr"][s + 1])].any())]
+    return [ds.scene(s) for s in keep], ds
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lagat.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", nargs="+", required=True, help="checkpoint(s), optionally NAME=PATH")
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--format", default=None)
+    ap.add_argument("--split", choices=["test", "all"], default="test")
+    ap.add_argument("--split-seed", type=int, default=None, help="default: the checkpoint's own")
+    ap.add_argument("--stride", type=int, default=10)
+    ap.add_argument("--setting", default=None, help="name of this evaluation in the table")
+    ap.add_argument("--out", default="results/evaluate")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--no-ssm", action="store_true")
+    ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--cache-dir", default=".cache/lagat")
+    a = ap.parse_args(argv)
+    set_threads(a.threads)
+    try:
+        models = _checkpoint_predictors(a.checkpoint)
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    r_maxes = {round(float(m.r_max), 6) for m in models}
+    if len(r_maxes) > 1:
+        print(f"error: checkpoints were trained with different R_max {sorted(r_maxes)}; graphs would differ",
+              file=sys.stderr)
+        return 2
+    first = models[0].checkpoint
+    split_seed = a.split_seed if a.split_seed is not None else int(
+        first.get("provenance", {}).get("settings", {}).get("split_seed", 0))
+    scenes, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed, a.cache_dir)
+    if not scenes:
+        print("error: no evaluation scenes with target vehicles", file=sys.stderr)
+        return 2
+    predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
+    setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"
+    res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting)
+    res["data_provenance"] = ds.provenance
+    histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
+    files = write_outputs({setting: res}, Path(a.out), histories)
+    print(markdown_table({setting: res}))
+    print(json.dumps(files, indent=1))
+    return 130 if res["partial"] else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,87 @@
+"""Figures mirroring the paper's (matplotlib Agg, PNG): loss curves (Fig. 2), ADE/FDE by horizon and
+setting (Fig. 3), SSM rates on predictions beside ground truth (Fig. 4). Every figure is drawn from
+measured results passed in; nothing is invented."""
+from __future__ import annotations
+
+import math
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+
+HORIZONS = ("1s", "3s", "5s")
+SSM_LABELS = {"collision_centre": "collision (<2 m)", "collision_bbox": "collision (bbox)",
+              "ttc_violation": "TTC < 1.5 s", "drac_exceedance": "DRAC > 3.4"}
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".png", dir=path.parent)
+    os.close(fd)
+    fig.savefig(tmp, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    os.replace(tmp, path)
+    return path
+
+
+def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
+    """One panel per run (e.g. pretrain, finetune): train and validation loss per epoch."""
+    runs = {k: h for k, h in histories.items() if h}
+    fig, axes = plt.subplots(1, max(len(runs), 1), figsize=(5 * max(len(runs), 1), 3.6), squeeze=False)
+    for ax, (name, h) in zip(axes[0], runs.items()):
+        ep = [r["epoch"] for r in h]
+        ax.plot(ep, [r["train_total"] for r in h], "o-", label="train")
+        ax.plot(ep, [r["val_total"] for r in h], "s-", label="validation")
+        ax.set_title(name)
+        ax.set_xlabel("epoch")
+        ax.set_ylabel("loss (NLL + 0.5·ADE)")
+        ax.grid(alpha=0.3)
+        ax.legend()
+    return _save(fig, path)
+
+
+def _bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: str) -> None:
+    k = max(len(series), 1)
+    width = 0.8 / k
+    for s, (name, vals) in enumerate(series.items()):
+        xs = [g + (s - (k - 1) / 2) * width for g in range(len(groups))]
+        ax.bar(xs, [0 if (v is None or math.isnan(v)) else v for v in vals], width, label=name)
+    ax.set_xticks(range(len(groups)), groups)
+    ax.set_ylabel(ylabel)
+    ax.grid(axis="y", alpha=0.3)
+
+
+def ade_fde_by_horizon(results: dict[str, dict], path: str | Path) -> Path:
+    """``results[setting]["predictors"][name]["metrics"][h]`` → ADE and FDE bars per horizon;
+    one bar per (setting, predictor)."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    for ax, metric in zip(axes, ("ade", "fde")):
+        series = {}
+        for setting, res in results.items():
+            for name, pr in res["predictors"].items():
+                series[f"{setting}: {name}"] = [pr["metrics"][h][metric] for h in HORIZONS]
+        _bars(ax, list(HORIZONS), series, f"{metric.upper()} (m)")
+        ax.set_title(metric.upper())
+    axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    return _save(fig, path)
+
+
+def ssm_rates(result: dict, path: str | Path, title: str = "") -> Path:
+    """Per SSM kind: rate per horizon for every predictor and the ground truth (one setting)."""
+    kinds = list(SSM_LABELS)
+    fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 3.6))
+    for ax, kind in zip(axes, kinds):
+        series = {"ground truth": [100 * result["ground_truth_ssm"][h][kind] for h in HORIZONS]}
+        for name, pr in result["predictors"].items():
+            series[name] = [100 * pr["ssm"][h][kind] for h in HORIZONS]
+        _bars(ax, list(HORIZONS), series, "% of target samples")
+        ax.set_title(SSM_LABELS[kind])
+    axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    if title:
+        fig.suptitle(title)
+    return _save(fig, path)

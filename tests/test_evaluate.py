@@ -1,0 +1,29 @@
+"""Evaluation: all predictors on the same samples, JSON/Markdown/plots written, ground truth SSM beside."""
+import json
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
+from lagat.model import LAGAT
+from lagat.normalisation import fit_normaliser
+from lagat.predictors import ModelPredictor
+from lagat.synthetic import synthetic_scenes
+
+
+def test_evaluate_writes_table_and_plots(tmp_path):
+    scenes = synthetic_scenes(5, seed=3, accel_std=0.4, n=10)
+    preds = [ModelPredictor(LAGAT(normaliser=fit_normaliser(scenes))), ConstantVelocity(), ConstantAcceleration()]
+    res = evaluate_predictors(preds, scenes, batch_size=2, progress=False)
+    assert set(res["predictors"]) == {"lagat", "cv", "ca"}
+    ns = {name: pr["metrics"]["5s"]["n"] for name, pr in res["predictors"].items()}
+    assert len(set(ns.values())) == 1 and ns["cv"] == 50          # same samples for every predictor
+    assert "nll" in res["predictors"]["lagat"]["metrics"]["1s"]
+    assert "nll" not in res["predictors"]["cv"]["metrics"]["1s"]
+    assert res["ground_truth_ssm"]["5s"]["n"] == 50
+    hist = [{"epoch": 1, "train_total": 3.0, "val_total": 3.5}, {"epoch": 2, "train_total": 2.0, "val_total": 2.5}]
+    files = write_outputs({"synthetic": res}, tmp_path, {"lagat": hist})
+    data = json.loads((tmp_path / "results.json").read_text())
+    assert data["settings"]["synthetic"]["n_scenes"] == 5 and data["partial"] is False
+    md = (tmp_path / "results.md").read_text()
+    assert "*ground truth*" in md and "Constant velocity" in md and md == markdown_table({"synthetic": res})
+    for key in ("ade_fde", "loss_curves", "ssm_synthetic"):
+        assert (tmp_path / files[key].split("/")[-1]).stat().st_size > 1000
