@@ -76,7 +76,7 @@ def resample_to_grid(df: pd.DataFrame, report: DataReport, method: str = "linear
         out["frame"] = k[np.sort(keep)]
     else:
         out = _resample_linear(df, t, code)
-    out["t"] = out["frame"].to_numpy() * DT
+    out["t"] = out["frame"].to_numpy() / FRAME_RATE_HZ
     out = out.reset_index(drop=True)
     report.rows_merged_by_resampling += n_in - len(out)
     return out
@@ -93,7 +93,7 @@ def _resample_linear(df: pd.DataFrame, t: np.ndarray, code: np.ndarray) -> pd.Da
     n_k = np.maximum(k1 - k0 + 1, 0)
     g_track = np.repeat(np.arange(len(starts)), n_k)
     g_k = np.repeat(k0, n_k) + (np.arange(n_k.sum()) - np.repeat(np.cumsum(n_k) - n_k, n_k))
-    tq = g_k * DT
+    tq = g_k / FRAME_RATE_HZ
     # composite key: track code * span + time keeps tracks apart in one sorted array
     t_origin = t.min()
     span = float(t.max() - t_origin) + 10.0
@@ -179,6 +179,7 @@ def fill_gaps(df: pd.DataFrame, report: DataReport, max_gap: int = 3) -> pd.Data
     same_leader = lid[rep] == lid[rep + 1]
     new["leader_gap"] = np.where(same_leader, gap[rep] + frac * (gap[rep + 1] - gap[rep]), gap[rep])
     new["frame"] = frame[rep] + step
+    new["t"] = new["frame"].to_numpy() / FRAME_RATE_HZ
     report.gaps_filled += int(len(idx))
     report.rows_interpolated += int(len(rep))
     return sort_tracks(pd.concat([df, new], ignore_index=True))
@@ -191,7 +192,8 @@ def apply_x_offset(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
     mins = df.groupby("location", observed=True)["x"].min()
     offsets = (-mins).clip(lower=0.0)
     df = df.copy()
-    df["x"] = df["x"].to_numpy(dtype=float) + df["location"].map(offsets).to_numpy(dtype=float)
+    codes, uniques = pd.factorize(df["location"])
+    df["x"] = df["x"].to_numpy(dtype=float) + offsets.reindex(uniques).to_numpy(dtype=float)[codes]
     for loc, off in offsets.items():
         report.x_offset_m[str(loc)] = round(float(off), 6)
     return df

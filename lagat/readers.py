@@ -177,16 +177,17 @@ def _measured_rate(df: pd.DataFrame) -> float:
            (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1])
     dt = np.diff(s["t"].to_numpy(dtype=float))[same]
     dt = dt[dt > 0]
-    return float(1.0 / np.median(dt)) if len(dt) else float("nan")
+    return round(float(1.0 / np.median(dt)), 6) if len(dt) else float("nan")
 
 
 def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> pd.DataFrame:
     """lane_count (the paper's l_max) and is_merge_lane from the options, the site table, or the data."""
     df = df.copy()
     obs_max = df.groupby(["location", "recording"], observed=True)["lane"].transform("max").to_numpy()
-    site = df["location"].astype(str).map(site_key).to_numpy()
+    codes, uniques = pd.factorize(df["location"])
+    site = np.array([site_key(u) for u in uniques], dtype=object)[codes]
     counts = {key: role.lane_count for key, role in LANE_ROLES.items()}
-    table_count = pd.Series(site).map(counts).fillna(0).to_numpy(dtype=np.int64)
+    table_count = np.array([counts.get(site_key(u), 0) for u in uniques], dtype=np.int64)[codes]
     if ((table_count > 0) & (obs_max > table_count)).any():
         report.notes.append("lanes above the site table's lane count found; lane_count raised to them")
     df["lane_count"] = np.maximum(table_count, obs_max).astype(np.int64)
@@ -267,7 +268,7 @@ def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> t
     if "," in first:
         hint = " (it has a comma header: looks like a UTE or NGSIM CSV file)" if first.strip() else ""
         raise DataError(f"{path}: not an NGSIM .txt file: line 1 has commas{hint}")
-    raw = _read_table(path, sep=r"\s+", header=None, dtype=str, engine="c")
+    raw = _read_table(path, sep=r"\s+", header=None, engine="c", low_memory=False)
     if raw.shape[1] != len(NGSIM_TXT_COLUMNS):
         raise DataError(f"{path}: NGSIM .txt needs {len(NGSIM_TXT_COLUMNS)} whitespace columns, "
                         f"found {raw.shape[1]} (line 1)")

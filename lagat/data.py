@@ -1,0 +1,54 @@
+"""CLI: ``python -m lagat.data inspect PATH... [--format F] [--json]`` prints the data report.
+
+The report counts what reading and harmonisation did (rows read, duplicates dropped, gaps filled, tracks
+split, rows rejected and why) and the SI ranges of the harmonised table. Bad input exits with status 2 and
+a message naming the file, column and first bad row.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .quality import QualityConfig
+from .readers import FORMATS
+from .report import DataError
+from .samples import read_tables
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m lagat.data", description=__doc__.splitlines()[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    ins = sub.add_parser("inspect", help="read, harmonise and report on trajectory files")
+    ins.add_argument("paths", nargs="+", type=Path, metavar="PATH")
+    ins.add_argument("--format", choices=FORMATS, default=None, help="default: detected from the content")
+    ins.add_argument("--json", action="store_true", help="print the report as JSON")
+    ins.add_argument("--location", default=None, help="location tag (default: from the data or file name)")
+    ins.add_argument("--recording", default=None, help="recording tag (default: from the data or file stem)")
+    ins.add_argument("--merge-lanes", type=int, nargs="*", default=None, help="merge/ramp lane numbers")
+    ins.add_argument("--units", choices=("m", "ft"), default="m", help="UTE position units (default m)")
+    ins.add_argument("--on-bad", choices=("error", "drop"), default="error",
+                     help="stop at the first bad value (default) or drop bad rows with counts")
+    ins.add_argument("--resample", choices=("linear", "nearest"), default="linear",
+                     help="24 fps -> 10 Hz: interpolate to exact grid times (default) or paper eq. 5")
+    ins.add_argument("--quality", action="store_true", help="run the optional quality filter")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    opts = {"location": args.location, "recording": args.recording, "merge_lanes": args.merge_lanes,
+            "units": args.units, "on_bad": args.on_bad, "resample": args.resample}
+    if args.quality:
+        opts["quality"] = QualityConfig()
+    try:
+        _, report = read_tables(args.paths, args.format, opts)
+    except DataError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    print(report.to_json() if args.json else report.format_text())
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,186 @@
+"""Readers on the real NGSIM Peachtree sample and on synthetic NGSIM .txt / UTE files."""
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lagat import data as data_cli
+from lagat.bench import synthetic_traffic, write_ngsim_txt
+from lagat.formats import FEET
+from lagat.readers import detect_format, read_trajectories
+from lagat.schema import CANONICAL_COLUMNS, to_canonical
+
+from fixtures_data import NGSIM_SAMPLE, ute_frame, write_csv
+
+
+@pytest.fixture(scope="module")
+def sample():
+    return read_trajectories(NGSIM_SAMPLE)
+
+
+@pytest.fixture(scope="module")
+def raw_sample():
+    return pd.read_csv(NGSIM_SAMPLE)
+
+
+def test_sample_validates_and_keeps_recordings_apart(sample, raw_sample):
+    df, rep = sample
+    assert list(df.columns[: len(CANONICAL_COLUMNS)]) == CANONICAL_COLUMNS
+    to_canonical(df, "sample")  # validates
+    offsets = raw_sample["Global_Time"] - 100 * raw_sample["Frame_ID"]
+    assert rep.recordings == offsets.nunique() == 2
+    # tracks keyed by (recording, vehicle id): ids re-used across the two periods stay separate tracks
+    assert rep.tracks == raw_sample.assign(o=offsets)[["o", "Vehicle_ID"]].drop_duplicates().shape[0]
+    reused = set(raw_sample.loc[offsets == offsets.min(), "Vehicle_ID"]) & \
+        set(raw_sample.loc[offsets == offsets.max(), "Vehicle_ID"])
+    assert reused, "the sample re-uses vehicle ids across recordings (PROVENANCE)"
+    vid = sorted(reused)[0]
+    assert df.loc[df.vehicle_id == vid, "recording"].nunique() == 2
+    assert rep.rows_read == len(raw_sample)
+    # every row accounted for: read - dropped - rejected + interpolated = out
+    assert rep.rows == rep.rows_read - rep.duplicates_dropped - sum(rep.rows_rejected.values()) \
+        + rep.rows_interpolated
+    assert rep.duplicates_dropped == 0  # the sample has no true duplicates
+
+
+def test_sample_si_units_and_centre(sample, raw_sample):
+    df, rep = sample
+    off = rep.x_offset_m["peachtree"]
+    r = raw_sample.iloc[0]
+    rec_rows = df[(df.vehicle_id == r.Vehicle_ID) & (df.frame == r.Frame_ID)]
+    offsets = (raw_sample["Global_Time"] - 100 * raw_sample["Frame_ID"])
+    rec_rows = rec_rows[rec_rows.recording.str.contains(str(offsets.iloc[0]))]
+    assert len(rec_rows) == 1
+    row = rec_rows.iloc[0]
+    assert row.x == pytest.approx(r.Local_Y * FEET - r.v_length * FEET / 2 + off)
+    assert row.y == pytest.approx(r.Local_X * FEET)
+    assert row.v == pytest.approx(r.v_Vel * FEET)
+    assert row.length == pytest.approx(r.v_length * FEET)
+    assert df.x.min() == pytest.approx(0.0)
+    assert rep.speed_range_mps[1] == pytest.approx(raw_sample.v_Vel.max() * FEET, abs=1e-3)
+    assert (df.t == df.frame / 10).all()
+
+
+def test_leader_gap_only_with_leader(sample):
+    df, _ = sample
+    assert (df.loc[df.leader_id == 0, "leader_gap"] == 0).all()
+
+
+def test_header_case_does_not_matter(tmp_path, sample, raw_sample):
+    low = raw_sample.rename(columns=str.lower)
+    p = write_csv(low, tmp_path / "lower.csv")
+    df, rep = read_trajectories(p)
+    pd.testing.assert_frame_equal(df.reset_index(drop=True), sample[0].reset_index(drop=True))
+
+
+def test_true_duplicates_dropped_and_counted(tmp_path, raw_sample, sample):
+    dup = pd.concat([raw_sample, raw_sample.iloc[[5, 17, 300]]], ignore_index=True)
+    df, rep = read_trajectories(write_csv(dup, tmp_path / "dup.csv"))
+    assert rep.duplicates_dropped == 3
+    assert len(df) == len(sample[0])
+    # same track and frame but different values: rejected (first kept) with a reason, not "duplicate"
+    conflict = raw_sample.iloc[[5]].copy()
+    conflict["Local_X"] += 3.0
+    df2, rep2 = read_trajectories(write_csv(pd.concat([raw_sample, conflict]), tmp_path / "c.csv"))
+    assert rep2.duplicates_dropped == 0
+    assert sum(rep2.rows_rejected.values()) == 1
+    assert len(df2) == len(sample[0])
+
+
+def test_detect_format(tmp_path):
+    assert detect_format(NGSIM_SAMPLE) == "ngsim_csv"
+    txt = tmp_path / "trajectories-0750am-0805am.txt"
+    write_ngsim_txt(synthetic_traffic(5, frames=300, seed=1), txt)
+    assert detect_format(txt) == "ngsim_txt"
+    ute = write_csv(ute_frame([{"id": 1, "x0": 0, "v": 10, "lane": 1, "n": 30}]), tmp_path / "sqm_w2_seed1.csv")
+    assert detect_format(ute) == "ute"
+
+
+def test_ngsim_txt_roundtrip(tmp_path):
+    table = synthetic_traffic(40, frames=600, seed=3)
+    path = tmp_path / "us-101" / "trajectories-0750am-0805am.txt"
+    path.parent.mkdir()
+    write_ngsim_txt(table, path)
+    df, rep = read_trajectories(path)
+    assert set(df.location) == {"us-101"} and set(df.recording) == {"trajectories-0750am-0805am"}
+    assert rep.frame_rate_hz == pytest.approx(10.0)
+    merged = df.merge(table, on=["vehicle_id", "frame"], suffixes=("", "_true"))
+    assert len(merged) == len(table) == len(df)
+    off = rep.x_offset_m["us-101"]
+    # written with 3 decimals in feet: error <= 0.0005 ft per value
+    assert np.abs(merged.x - off - merged.x_true).max() < 0.01
+    assert np.abs(merged.y - merged.y_true).max() < 0.001
+    assert np.abs(merged.v - merged.v_true).max() < 0.01
+    assert (merged.lane == merged.lane_true).all()
+    # US-101 lane roles: merge lanes 6 and 7, lane_count = 8 (the paper's l_max)
+    assert (df.lane_count == 8).all()
+    assert (df.is_merge_lane == df.lane.isin([6, 7])).all()
+
+
+def test_ngsim_txt_location_option(tmp_path):
+    path = tmp_path / "run_seed4.txt"
+    write_ngsim_txt(synthetic_traffic(10, frames=300, seed=4, n_lanes=7), path)
+    df, _ = read_trajectories(path)
+    assert set(df.location) == {"run"}
+    assert not df.is_merge_lane.any()
+    df, _ = read_trajectories(path, location="i-80", recording="r1")
+    assert set(df.location) == {"i-80"} and set(df.recording) == {"r1"}
+    assert (df.is_merge_lane == (df.lane == 7)).all()
+    df, _ = read_trajectories(path, merge_lanes=[3])
+    assert (df.is_merge_lane == (df.lane == 3)).all()
+
+
+def test_ute_reader_and_derived_neighbours(tmp_path):
+    tracks = [{"id": 1, "x0": 0.0, "v": 20.0, "lane": 2, "n": 96},
+              {"id": 2, "x0": 30.0, "v": 20.0, "lane": 2, "n": 96},
+              {"id": 3, "x0": 10.0, "v": 20.0, "lane": 1, "n": 96}]
+    p = write_csv(ute_frame(tracks).drop(columns=[]), tmp_path / "sqm_w2_seed7.csv")
+    df, rep = read_trajectories(p)
+    assert set(df.location) == {"sqm_w2"} and set(df.recording) == {"sqm_w2_seed7"}
+    assert rep.frame_rate_hz == pytest.approx(24.0)
+    one = df[df.frame == df.frame.min() + 5].set_index("vehicle_id")
+    assert one.loc[1, "leader_id"] == 2 and one.loc[2, "follower_id"] == 1
+    assert one.loc[2, "leader_id"] == 0 and one.loc[3, "leader_id"] == 0
+    assert one.loc[1, "leader_gap"] == pytest.approx(30.0)  # front-to-front, equal lengths
+    assert any("derived" in n for n in rep.notes)
+    assert (df.lane_count == 2).all()
+
+
+def test_ute_two_way_split_by_direction(tmp_path):
+    tracks = [{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48, "direction": 1},
+              {"id": 2, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48, "direction": 2}]
+    df, rep = read_trajectories(write_csv(ute_frame(tracks), tmp_path / "sqm_w1.csv"))
+    assert set(df.recording) == {"sqm_w1/dir1", "sqm_w1/dir2"}
+    assert rep.recordings == 2
+    # same position, different carriageways: never each other's leader
+    assert (df.leader_id == 0).all()
+
+
+def test_ute_alias_map(tmp_path):
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 10.0, "lane": 1, "n": 48}])
+    f = f.rename(columns={"x-axis position(m)": "PosLong", "VehicleID": "Track"})
+    p = write_csv(f, tmp_path / "rel2.csv")
+    df, _ = read_trajectories(p, format="ute", aliases={"x": ["PosLong"], "vehicle_id": ["Track"]})
+    assert set(df.vehicle_id) == {1}
+
+
+def test_inspect_cli_json(capsys):
+    assert data_cli.main(["inspect", str(NGSIM_SAMPLE), "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    for k in ("recordings", "tracks", "segments", "rows", "frame_rate_hz", "duplicates_dropped", "x_range_m",
+              "y_range_m", "speed_range_mps", "accel_range_mps2"):
+        assert k in out
+    assert out["recordings"] == 2 and out["segments"] >= out["tracks"]
+    assert out["x_range_m"][0] == 0.0
+    assert data_cli.main(["inspect", str(NGSIM_SAMPLE)]) == 0
+    assert "duplicates dropped" in capsys.readouterr().out
+
+
+def test_inspect_cli_bad_file(tmp_path, capsys):
+    p = tmp_path / "empty.txt"
+    p.write_text("")
+    assert data_cli.main(["inspect", str(p)]) == 2
+    assert "empty file" in capsys.readouterr().err
