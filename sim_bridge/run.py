@@ -87,12 +87,16 @@ class _SpeedStats:
 
 
 def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObserver] = (),
-        progress: bool = True, quiet: bool = True) -> dict:
-    """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error)."""
+        progress: bool = True, quiet: bool = True, ssm: bool = True) -> dict:
+    """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error).
+
+    ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
+    null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log).
+    """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
-    sim = Simulation(config, out)
+    sim = Simulation(config, out, ssm=ssm)
     meta = RunMeta(scenario=config.name, seed=config.seed, out_dir=out, config=config, lane_map=sim.lane_map,
                    dt=config.step_s, warmup_s=config.warmup_s, n_steps=sim.n_steps, location=sim.location)
     writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
@@ -135,7 +139,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
             writer.close()
     wall = time.perf_counter() - t0
     meta.partial = partial_reason is not None
-    metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, observers)
+    metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, observers, ssm)
     if progress:
         print(rf.summary_markdown(metrics))
     if error is not None:
@@ -144,7 +148,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
 
 
 def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
-            wall: float, partial_reason: str | None, observers: Sequence[StepObserver]) -> dict:
+            wall: float, partial_reason: str | None, observers: Sequence[StepObserver], ssm: bool = True) -> dict:
     out = meta.out_dir
     ids = sim.stream.ids if sim.stream is not None else {}
     conflicts = parse_ssm(out / SSM_XML, ids, window_start=config.warmup_s)
@@ -179,7 +183,9 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             "tracks": int(stats.seen.sum()),
             "mean_speed_by_third_mps": stats.by_third(),
         },
-        "sumo_ssm": ssm_summary(conflicts, ttc_thr, drac_thr),
+        "sumo_ssm": (ssm_summary(conflicts, ttc_thr, drac_thr) if ssm
+                     else {"conflicts": None, "ttc_below_threshold": None, "drac_above_threshold": None,
+                           "min_ttc_s": None, "device": "off"}),
     }
     if partial_reason is not None:
         metrics["partial_reason"] = partial_reason

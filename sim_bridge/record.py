@@ -1,0 +1,221 @@
+"""``python -m sim_bridge.record``: a run's trajectories as NGSIM .txt or UTE-style CSV (training data).
+
+Layouts come from ``lagat.formats`` so that the readers of real data read these files unchanged:
+- NGSIM (``--format ngsim``): the 18-column whitespace .txt of the original recordings, no header, feet,
+  10 Hz; Local_X = lateral / Local_Y = longitudinal of the FRONT centre; Frame_ID from 1; Global_Time in
+  ms = a recording base + 100·Frame_ID (so Global_Time − 100·Frame_ID identifies the recording);
+  Total_Frames per vehicle; Space_Headway front-to-front in ft (0 = no leader); Time_Headway s
+  (9999.99 when stopped or without leader); Lane_ID from the lane metadata (NGSIM ids on us101/i80).
+  A two-way site writes one file per direction (``<scenario>_seed<seed>_<carriageway>.txt``).
+- UTE (``--format ute``): one CSV, metres, 24 fps by linear interpolation of positions/speeds (discrete
+  fields — lane, leader/follower, leader distance, merge flag — from the nearest 10 Hz sample), vehicle
+  centre, x along travel, y from the left edge; a Direction column splits a two-way site.
+
+By default it simulates the scenario (SSM device off: recording runs at SUMO-alone speed; ``--ssm`` keeps
+it); ``--from-run DIR`` converts the trajectories of an existing run folder instead.
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
+from sim_bridge import run_folder as rf
+from sim_bridge.network import LaneMap
+
+NGSIM_BASE_TIME_MS = 1_600_000_000_000   # 2020-09-13T12:26:40Z; recordings are offset from it by seed
+STOPPED_SPEED = 0.1                       # m/s below which a vehicle counts as stopped for Time_Headway
+_NGSIM_FMT = ["%d", "%d", "%d", "%d", "%.3f", "%.3f", "%.3f", "%.3f", "%.1f", "%.1f", "%d", "%.2f", "%.2f",
+              "%d", "%d", "%d", "%.2f", "%.2f"]
+
+
+class RecordError(ValueError):
+    """Bad recording input (message names the file / column)."""
+
+
+def _front_global(df: pd.DataFrame, lane_map: LaneMap | None, cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """SUMO network coordinates (m) of the front centre, by inverting the canonical transform."""
+    front_x = df["x"].to_numpy() + df["length"].to_numpy() / 2
+    y = df["y"].to_numpy()
+    if lane_map is None:
+        return front_x, y
+    along, left = lane_map.cw_along[cw], lane_map.cw_left[cw]
+    o_along = np.einsum("ij,ij->i", lane_map.cw_origin[cw], along)
+    p = (front_x + o_along)[:, None] * along + (lane_map.cw_left_edge[cw] - y)[:, None] * left
+    return p[:, 0], p[:, 1]
+
+
+def ngsim_table(df: pd.DataFrame, lane_map: LaneMap | None = None, base_ms: int = NGSIM_BASE_TIME_MS,
+                cw: np.ndarray | None = None) -> pd.DataFrame:
+    """Canonical rows of ONE recording (10 Hz) → the 18 NGSIM columns in NGSIM units."""
+    df = df.sort_values(["vehicle_id", "frame"], kind="stable").reset_index(drop=True)
+    if len(df) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in NGSIM_TXT_COLUMNS})
+    frame_id = (df["frame"] - df["frame"].min() + 1).to_numpy()
+    total = df.groupby("vehicle_id")["frame"].transform("size").to_numpy()
+    # leader length per row (front-to-front headway), looked up in the same frame
+    key = pd.MultiIndex.from_arrays([df["frame"], df["vehicle_id"]])
+    length_of = pd.Series(df["length"].to_numpy(), index=key)
+    lead = df["leader_id"].to_numpy()
+    has_lead = lead > 0
+    lead_len = np.zeros(len(df))
+    if has_lead.any():
+        idx = pd.MultiIndex.from_arrays([df["frame"].to_numpy()[has_lead], lead[has_lead]])
+        lead_len[has_lead] = length_of.reindex(idx).to_numpy()
+    has_lead &= np.isfinite(lead_len) & np.isfinite(df["leader_gap"].to_numpy())
+    space = np.where(has_lead, df["leader_gap"].to_numpy() + lead_len, 0.0)
+    v = df["v"].to_numpy()
+    moving = v > STOPPED_SPEED
+    time_hw = np.full(len(df), NGSIM_TIME_HEADWAY_STOPPED)
+    ok = has_lead & moving
+    time_hw[ok] = space[ok] / v[ok]
+    cw_rows = cw if cw is not None else np.zeros(len(df), dtype=np.int64)
+    gx, gy = _front_global(df, lane_map, cw_rows[: len(df)] if cw is not None else cw_rows)
+    follower = df["follower_id"].to_numpy()
+    return pd.DataFrame({
+        "Vehicle_ID": df["vehicle_id"].to_numpy(), "Frame_ID": frame_id, "Total_Frames": total,
+        "Global_Time": base_ms + 100 * frame_id,
+        "Local_X": df["y"].to_numpy() / FEET,
+        "Local_Y": (df["x"].to_numpy() + df["length"].to_numpy() / 2) / FEET,
+        "Global_X": gx / FEET, "Global_Y": gy / FEET,
+        "v_Length": df["length"].to_numpy() / FEET, "v_Width": df["width"].to_numpy() / FEET,
+        "v_Class": df["vclass"].to_numpy(), "v_Vel": v / FEET, "v_Acc": df["a"].to_numpy() / FEET,
+        "Lane_ID": df["lane"].to_numpy(), "Preceding": np.where(has_lead, lead, 0), "Following": follower,
+        "Space_Headway": space / FEET, "Time_Headway": time_hw,
+    }, columns=NGSIM_TXT_COLUMNS)
+
+
+def write_ngsim_txt(path: Path, table: pd.DataFrame) -> None:
+    """Whitespace-separated, no header, like the original NGSIM .txt files (atomic)."""
+    tmp = rf._tmp_path(Path(path))
+    try:
+        np.savetxt(tmp, table.to_numpy(dtype=float), fmt=_NGSIM_FMT, delimiter="  ")
+        import os
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)
+
+
+def ute_table(df: pd.DataFrame, direction_of: dict[str, int], fps: float = UTE_FPS) -> pd.DataFrame:
+    """Canonical rows (10 Hz, several recordings) → UTE columns at ``fps`` by per-track interpolation."""
+    if len(df) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in UTE_WRITE_COLUMNS})
+    df = df.sort_values(["recording", "vehicle_id", "t"], kind="stable").reset_index(drop=True)
+    t0 = float(df["t"].min())
+    rel_t = df["t"].to_numpy() - t0
+    key = df["recording"].astype(str).to_numpy() + "#" + df["vehicle_id"].astype(str).to_numpy()
+    starts = np.flatnonzero(np.r_[True, key[1:] != key[:-1]])
+    ends = np.r_[starts[1:], len(df)]
+    cont = ["x", "y", "v", "a"]
+    disc = ["lane", "length", "width", "vclass", "leader_id", "follower_id", "leader_gap", "is_merge_lane"]
+    cvals = {c: df[c].to_numpy(dtype=float) for c in cont}
+    dvals = {c: df[c].to_numpy() for c in disc}
+    rec = df["recording"].astype(str).to_numpy()
+    vid = df["vehicle_id"].to_numpy()
+    parts: list[dict[str, np.ndarray]] = []
+    for s, e in zip(starts, ends):
+        tt = rel_t[s:e]
+        k0, k1 = int(np.ceil(tt[0] * fps - 1e-6)), int(np.floor(tt[-1] * fps + 1e-6))
+        if k1 < k0:
+            continue
+        frames = np.arange(k0, k1 + 1)
+        grid = frames / fps
+        near = s + np.clip(np.searchsorted(tt, grid - 0.05 + 1e-9), 0, e - s - 1)  # nearest 10 Hz sample
+        part = {"vehicle_id": np.full(len(grid), vid[s]), "frame": frames, "time": grid,
+                "direction": np.full(len(grid), direction_of.get(rec[s], 1))}
+        for c in cont:
+            part[c] = np.interp(grid, tt, cvals[c][s:e])
+        for c in disc:
+            part[c] = dvals[c][near]
+        parts.append(part)
+    cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
+    gap = np.asarray(cols["leader_gap"], dtype=float)
+    out = pd.DataFrame({
+        "VehicleID": cols["vehicle_id"], "Frame": cols["frame"], "Time(s)": np.round(cols["time"], 6),
+        "x-axis position(m)": cols["x"], "y-axis position(m)": cols["y"], "Speed(m/s)": cols["v"],
+        "Acceleration(m/s2)": cols["a"], "LaneID": cols["lane"], "VehicleLength(meter)": cols["length"],
+        "VehicleWidth(meter)": cols["width"], "VehicleType": cols["vclass"], "LeaderID": cols["leader_id"],
+        "FollowerID": cols["follower_id"], "LeaderDistance(m)": np.where(np.isfinite(gap), gap, 0.0),
+        "Direction": cols["direction"], "IsMergeLane": cols["is_merge_lane"].astype(int),
+    })
+    assert list(out.columns) == UTE_WRITE_COLUMNS, "UTE column order drifted from lagat.formats"
+    return out.sort_values(["Frame", "VehicleID"], kind="stable").reset_index(drop=True)
+
+
+def recording_files(traj: pd.DataFrame, lane_map: LaneMap | None, scenario: str, seed: int, fmt: str,
+                    out_dir: Path) -> list[Path]:
+    """Write the recording(s) of one run's canonical trajectories; return the paths written."""
+    out_dir.mkdir(parents=True, exist_ok=True)
+    stem = f"{scenario}_seed{seed}"
+    cws = lane_map.carriageways if lane_map is not None else []
+    suffix_of = {f"seed{seed}{lane_map.recording_suffix(c.index)}": c for c in cws} if lane_map else {}
+    written: list[Path] = []
+    if fmt == "ngsim":
+        for k, (rec, part) in enumerate(sorted(traj.groupby("recording", sort=True), key=lambda t: t[0])):
+            c = suffix_of.get(str(rec))
+            cw = np.full(len(part), c.index if c is not None else 0, dtype=np.int64)
+            base = NGSIM_BASE_TIME_MS + seed * 10_000_000 + (c.direction if c is not None else 1) * 1_000_000
+            name = f"{stem}_{c.name}.txt" if (lane_map is not None and lane_map.two_way and c is not None) else f"{stem}.txt"
+            path = out_dir / name
+            write_ngsim_txt(path, ngsim_table(part, lane_map, base, cw))
+            written.append(path)
+    elif fmt == "ute":
+        direction_of = {rec: c.direction for rec, c in suffix_of.items()}
+        path = out_dir / f"{stem}.csv"
+        rf.atomic_write_df(path, ute_table(traj, direction_of))
+        written.append(path)
+    else:
+        raise RecordError(f"unknown format {fmt!r} (valid: ngsim, ute)")
+    return written
+
+
+def main(argv: list[str] | None = None) -> int:
+    from sim_bridge.run import add_run_arguments, config_from_args, run
+    from sim_bridge.scenario import ScenarioError
+    from sim_bridge.simulation import resolve_net
+    from sim_bridge.network import load_lane_map
+    import json
+
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
+    add_run_arguments(parser)
+    parser.add_argument("--format", choices=["ngsim", "ute"], required=True)
+    parser.add_argument("--ssm", action="store_true", help="keep the SSM device on (slower)")
+    parser.add_argument("--from-run", type=Path, help="convert an existing run folder instead of simulating")
+    args = parser.parse_args(argv)
+    if args.out is None:
+        parser.error("--out DIR is required")
+    out_dir: Path = args.out
+    if args.from_run:
+        cfg_path = args.from_run / rf.CONFIG_JSON
+        if not (args.from_run / rf.TRAJECTORIES).is_file() or not cfg_path.is_file():
+            parser.exit(2, f"error: {args.from_run}: not a run folder (needs {rf.TRAJECTORIES} and {rf.CONFIG_JSON})\n")
+        cfg_d = json.loads(cfg_path.read_text())
+        scenario, seed, net = cfg_d["name"], int(cfg_d["seed"]), cfg_d["net"]
+        run_dir, metrics = args.from_run, json.loads((args.from_run / rf.METRICS_JSON).read_text())
+    else:
+        try:
+            cfg = config_from_args(args)
+        except ScenarioError as exc:
+            parser.exit(2, f"error: {exc}\n")
+        scenario, seed, net = cfg.name, cfg.seed, cfg.net
+        run_dir = out_dir / f"{scenario}_seed{seed}_run"
+        metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
+    traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)
+    lane_map = load_lane_map(resolve_net(net))
+    paths = recording_files(traj, lane_map, scenario, seed, args.format, out_dir)
+    for p in paths:
+        print(f"wrote {p}")
+    if metrics.get("partial"):
+        print(f"PARTIAL recording ({metrics.get('partial_reason')}): files hold the steps done", file=sys.stderr)
+        for p in paths:
+            rf.atomic_write_text(p.with_suffix(p.suffix + ".PARTIAL"), f"{metrics.get('partial_reason')}\n")
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
