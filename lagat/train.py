@@ -200,7 +200,8 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             te = time.perf_counter()
             n_sc = n_veh = 0
             bar = tqdm(batches(train_scenes, cfg.batch_size, g), total=n_b, disable=not cfg.progress,
-                       desc=f"{cfg.stage} {cfg.model} epoch {epoch}/{cfg.epochs}", file=sys.stderr, leave=False)
+                       desc=f"{cfg.stage} {cfg.model} epoch {epoch}/{cfg.epochs}", file=sys.stderr, leave=False,
+                       mininterval=1.0)
             for b in bar:
                 parts = lagat_loss(model(b), b, loss_cfg)
                 opt.zero_grad(set_to_none=True)
@@ -212,7 +213,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                         sums[k] += float(parts[k].detach()) * b.num_graphs
                 n_sc += b.num_graphs
                 n_veh += b.num_nodes
-                bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}")
+                bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}", refresh=False)
             train_s = time.perf_counter() - te
             val = evaluate_loss(model, val_scenes, cfg.batch_size, loss_cfg)
             sched.step(val["total"])

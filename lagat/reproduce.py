@@ -1,0 +1,230 @@
+"""The paper's protocol on our simulated recordings, in one command: ``python -m lagat.reproduce``.
+
+Settings (paper Table 2, with baselines and ablations on the same samples):
+1. pre-train on the us101 + i80 recordings (NGSIM layout, 70/15/15 by vehicle) → their test split;
+2. zero-shot on the sqm_w2 recording (UTE layout, every vehicle a target);
+3. fine-tune on the sqm_w1 recording (70/30, encoder frozen, init = the pre-trained model) → sqm_w2.
+LA-GAT, LA-GAT without lane bias and LSTM-only are trained the same way; constant velocity and constant
+acceleration are scored beside them. sqm_w2 is never used for training or model selection.
+
+Missing recordings are generated with ``python -m sim_bridge.record`` into ``--data-dir``. Outputs in
+``--out`` (default ``results/reference/``): ``results.json`` / ``results.md`` (tables, sample counts,
+training times), figures, and ``lagat_finetuned.pt`` (the checkpoint ``sim_bridge.run`` uses by default).
+Training runs live in ``--work-dir`` (resumable: an existing finished run is reused). ``--quick`` is a
+small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke tests.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, replace
+from pathlib import Path
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.checkpoint import load_checkpoint
+from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
+from lagat.model import count_trainable
+from lagat.predictors import ModelPredictor
+from lagat.train import TrainConfig, atomic_write_text, set_threads, train
+
+KINDS = ("lagat", "nolane", "lstm")
+
+
+@dataclass(frozen=True)
+class Recording:
+    scenario: str
+    format: str          # ngsim | ute
+    duration_s: float
+    seed: int
+
+
+@dataclass(frozen=True)
+class Plan:
+    recordings: tuple[Recording, ...]
+    stride: int = 10
+    pretrain_epochs: int = 10
+    finetune_epochs: int = 8
+    batch_size: int = 32
+
+
+# Durations are simulated seconds after the scenario's warm-up; chosen so the full run fits ~60 min on
+# 2 cores (measured; see results/reference/results.md) while the test sets hold thousands of samples.
+FULL = Plan(recordings=(Recording("us101", "ngsim", 600, 1), Recording("i80", "ngsim", 600, 2),
+                        Recording("sqm_w1", "ute", 333, 3), Recording("sqm_w2", "ute", 400, 4)))
+QUICK = Plan(recordings=tuple(replace(r, duration_s=60) for r in FULL.recordings), stride=20,
+             pretrain_epochs=1, finetune_epochs=1, batch_size=16)
+
+
+def recording_files(data_dir: Path, rec: Recording) -> list[Path]:
+    """Recording files (.txt / .csv) in ``data_dir/<scenario>/``; the readers detect the layout."""
+    folder = data_dir / rec.scenario
+    if not folder.is_dir():
+        return []
+    return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".txt", ".csv"))
+
+
+def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
+    """Existing recording files of the scenario, or record them with sim_bridge.record (subprocess)."""
+    files = recording_files(data_dir, rec)
+    if files:
+        return files
+    out = data_dir / rec.scenario
+    cmd = [sys.executable, "-m", "sim_bridge.record", "--scenario", rec.scenario, "--format", rec.format,
+           "--out", str(out), "--seed", str(rec.seed), "--duration", str(rec.duration_s)]
+    print("recording:", " ".join(cmd), file=sys.stderr, flush=True)
+    subprocess.run(cmd, check=True)
+    files = recording_files(data_dir, rec)
+    if not files:
+        raise SystemExit(f"sim_bridge.record wrote no {rec.format} files into {out}")
+    return files
+
+
+def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance) -> dict:
+    status = out / "status.json"
+    if status.is_file() and not json.loads(status.read_text()).get("partial", True) and (out / "best.pt").is_file():
+        print(f"reusing finished run {out}", file=sys.stderr)
+        ck = load_checkpoint(out / "best.pt")[1]
+        return {"best": out / "best.pt", "history": ck["training"]["history"],
+                "wall_s": json.loads(status.read_text()).get("wall_s"), "reused": True}
+    resume = (out / "last.pt").is_file()
+    res = train(cfg, train_sc, val_sc, r_max, out, provenance, resume=resume)
+    if res.partial:
+        raise KeyboardInterrupt
+    return {"best": res.best_path, "history": res.history, "wall_s": res.wall_s, "reused": False}
+
+
+def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
+        lambda_ttc: float, threads: int | None, cache_dir: str) -> dict:
+    from lagat.samples import load_dataset
+
+    t_start = time.perf_counter()
+    threads = set_threads(threads)
+    files = {r.scenario: ensure_recording(data_dir, r) for r in plan.recordings}
+    t_data = time.perf_counter()
+    pre = load_dataset(files["us101"] + files["i80"], stride=plan.stride, split="70/15/15", split_seed=seed,
+                       cache_dir=cache_dir)
+    r_max = pre.r_max
+    w1 = load_dataset(files["sqm_w1"], stride=plan.stride, split="70/30", split_seed=seed, r_max=r_max,
+                      cache_dir=cache_dir)
+    w2 = load_dataset(files["sqm_w2"], stride=plan.stride, split="70/15/15", split_seed=seed, r_max=r_max,
+                      cache_dir=cache_dir)
+    w2_all = [w2.scene(s) for s in range(len(w2))]
+    w2_all = [s for s in w2_all if bool(s.fut_mask.any())]
+    data_s = time.perf_counter() - t_data
+    common = dict(seed=seed, batch_size=plan.batch_size, cv_residual=cv_residual, lambda_ttc=lambda_ttc,
+                  threads=threads)
+    tag = ("-cvres" if cv_residual else "") + (f"-ttc{lambda_ttc:g}" if lambda_ttc else "")
+    runs: dict[str, dict] = {}
+    for kind in KINDS:
+        cfg = TrainConfig(stage="pretrain", model=kind, epochs=plan.pretrain_epochs, lr=1e-3, **common)
+        runs[f"pretrain/{kind}"] = _train_or_reuse(cfg, pre.scenes("train"), pre.scenes("val"), r_max,
+                                                   work_dir / f"pretrain-{kind}{tag}", pre.provenance)
+    for kind in KINDS:
+        cfg = TrainConfig(stage="finetune", model=kind, epochs=plan.finetune_epochs, lr=3e-4,
+                          init=str(runs[f"pretrain/{kind}"]["best"]), **common)
+        runs[f"finetune/{kind}"] = _train_or_reuse(cfg, w1.scenes("train"), w1.scenes("val"), r_max,
+                                                   work_dir / f"finetune-{kind}{tag}", w1.provenance)
+
+    def predictors(stage: str):
+        out = []
+        for kind in KINDS:
+            model, ck = load_checkpoint(runs[f"{stage}/{kind}"]["best"])
+            out.append(ModelPredictor(model, name=kind, r_max=ck["r_max"], checkpoint=ck))
+        return out + [ConstantVelocity(), ConstantAcceleration()]
+
+    t_eval = time.perf_counter()
+    settings = {
+        "1 NGSIM-layout us101+i80 (pre-train test split)": evaluate_predictors(
+            predictors("pretrain"), pre.scenes("test"), plan.batch_size, desc="setting 1"),
+        "2 sqm_w2 zero-shot": evaluate_predictors(predictors("pretrain"), w2_all, plan.batch_size,
+                                                  desc="setting 2"),
+        "3 sqm_w2 fine-tuned on sqm_w1": evaluate_predictors(predictors("finetune"), w2_all, plan.batch_size,
+                                                             desc="setting 3"),
+    }
+    eval_s = time.perf_counter() - t_eval
+    out_dir.mkdir(parents=True, exist_ok=True)
+    shutil.copyfile(runs["finetune/lagat"]["best"], out_dir / "lagat_finetuned.pt.tmp")
+    (out_dir / "lagat_finetuned.pt.tmp").replace(out_dir / "lagat_finetuned.pt")
+    lagat_model = load_checkpoint(out_dir / "lagat_finetuned.pt")[0]
+    summary = {
+        "plan": {"stride": plan.stride, "pretrain_epochs": plan.pretrain_epochs,
+                 "finetune_epochs": plan.finetune_epochs, "batch_size": plan.batch_size,
+                 "recordings": [r.__dict__ for r in plan.recordings]},
+        "seed": seed, "cv_residual": cv_residual, "lambda_ttc": lambda_ttc, "threads": threads,
+        "r_max_m": r_max, "trainable_parameters": count_trainable(lagat_model),
+        "datasets": {"pretrain us101+i80": pre.summary(), "sqm_w1": w1.summary(), "sqm_w2": w2.summary()},
+        "training": {k: {"wall_s": v["wall_s"], "reused": v["reused"], "epochs": len(v["history"]),
+                         "best_val": min(r["val_total"] for r in v["history"]),
+                         "scenes_per_s": sum(r["scenes_per_s"] for r in v["history"]) / len(v["history"])}
+                     for k, v in runs.items()},
+        "timing_s": {"data": data_s, "evaluation": eval_s, "total": time.perf_counter() - t_start},
+    }
+    histories = {"pre-train (LA-GAT)": runs["pretrain/lagat"]["history"],
+                 "fine-tune (LA-GAT)": runs["finetune/lagat"]["history"]}
+    write_outputs(settings, out_dir, histories, extra={"summary": summary})
+    atomic_write_text(out_dir / "results.md", header(summary) + markdown_table(settings))
+    return {"settings": settings, "summary": summary}
+
+
+def header(s: dict) -> str:
+    lines = ["# LA-GAT reproduction on simulated recordings (paper Table 2 protocol)", "",
+             "Generated by `python -m lagat.reproduce` — every number below was measured by that run.", "",
+             f"- seed {s['seed']}, stride {s['plan']['stride']} frames, epochs {s['plan']['pretrain_epochs']} "
+             f"pre-train / {s['plan']['finetune_epochs']} fine-tune, batch {s['plan']['batch_size']} scenes, "
+             f"{s['threads']} thread(s); cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
+             f"- R_max = {s['r_max_m']:.1f} m; LA-GAT trainable parameters: {s['trainable_parameters']:,}",
+             f"- wall time: total {s['timing_s']['total'] / 60:.1f} min (data {s['timing_s']['data']:.0f} s, "
+             f"evaluation {s['timing_s']['evaluation']:.0f} s)", "", "| Training run | epochs | wall (s) | "
+             "scenes/s | best val loss |", "|---|---|---|---|---|"]
+    for k, v in s["training"].items():
+        w = "—" if v["wall_s"] is None else f"{v['wall_s']:.0f}"
+        lines.append(f"| {k} | {v['epochs']} | {w}{' (reused)' if v['reused'] else ''} | "
+                     f"{v['scenes_per_s']:.1f} | {v['best_val']:.3f} |")
+    lines += ["", "| Dataset | part | vehicles | scenes | target nodes |", "|---|---|---|---|---|"]
+    for name, d in s["datasets"].items():
+        for part, v in d.items():
+            if isinstance(v, dict):
+                lines.append(f"| {name} | {part} | {v['vehicles']} | {v['scenes']} | {v['target_nodes']} |")
+    lines += ["", "(sqm_w2 is evaluated with every vehicle as a target; its split table above is unused.)", ""]
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lagat.reproduce", description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short recordings, 1 epoch: a smoke test of the pipeline")
+    ap.add_argument("--data-dir", default=None, help="recordings (default results/reproduce[-quick]/data)")
+    ap.add_argument("--work-dir", default=None, help="training runs (default results/reproduce[-quick]/runs)")
+    ap.add_argument("--out", default=None, help="table + checkpoint (default results/reference, quick: "
+                                                "results/reproduce-quick/reference)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=None)
+    ap.add_argument("--pretrain-epochs", type=int, default=None)
+    ap.add_argument("--finetune-epochs", type=int, default=None)
+    ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
+    ap.add_argument("--lambda-ttc", type=float, default=0.0)
+    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--cache-dir", default=".cache/lagat")
+    a = ap.parse_args(argv)
+    plan = QUICK if a.quick else FULL
+    plan = replace(plan, stride=a.stride or plan.stride,
+                   pretrain_epochs=a.pretrain_epochs or plan.pretrain_epochs,
+                   finetune_epochs=a.finetune_epochs or plan.finetune_epochs)
+    base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
+    out = Path(a.out) if a.out else (base / "reference" if a.quick else Path("results/reference"))
+    try:
+        res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
+                  a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir)
+    except KeyboardInterrupt:
+        print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
+        return 130
+    print(f"wrote {out}/results.md, results.json, lagat_finetuned.pt "
+          f"({res['summary']['timing_s']['total'] / 60:.1f} min)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,36 @@
+"""The reproduce pipeline end to end on real NGSIM rows (shared Peachtree sample standing in for every
+recording, so no SUMO is needed): three settings, all predictors, table + checkpoint written."""
+import json
+from pathlib import Path
+
+import pytest
+
+from lagat.checkpoint import load_checkpoint
+from lagat.reproduce import main
+
+SAMPLE = Path("/work/shared/data/ngsim_peachtree_sample/NGSIM.csv")
+
+
+@pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
+def test_reproduce_quick_pipeline(tmp_path):
+    data = tmp_path / "data"
+    for s in ("us101", "i80", "sqm_w1", "sqm_w2"):
+        (data / s).mkdir(parents=True)
+        (data / s / "NGSIM.csv").symlink_to(SAMPLE)
+    out = tmp_path / "ref"
+    rc = main(["--quick", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"), "--out", str(out),
+               "--stride", "10", "--cache-dir", str(tmp_path / "cache"), "--threads", "2"])
+    assert rc == 0
+    res = json.loads((out / "results.json").read_text())
+    assert len(res["settings"]) == 3 and res["partial"] is False
+    for setting in res["settings"].values():
+        assert set(setting["predictors"]) == {"lagat", "nolane", "lstm", "cv", "ca"}
+        ns = {p["metrics"]["1s"]["n"] for p in setting["predictors"].values()}
+        assert len(ns) == 1 and ns.pop() > 0
+    model, ck = load_checkpoint(out / "lagat_finetuned.pt")
+    assert model.config.kind == "lagat" and ck["training"]["stage"] == "finetune"
+    assert "LA-GAT trainable parameters: 336,458" in (out / "results.md").read_text()
+    # a second call reuses the finished training runs
+    assert main(["--quick", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"), "--out", str(out),
+                 "--stride", "10", "--cache-dir", str(tmp_path / "cache"), "--threads", "2"]) == 0
+    assert "(reused)" in (out / "results.md").read_text()
