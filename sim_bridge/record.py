@@ -9,7 +9,8 @@ Layouts come from ``lagat.formats`` so that the readers of real data read these 
   A two-way site writes one file per direction (``<scenario>_seed<seed>_<carriageway>.txt``).
 - UTE (``--format ute``): one CSV, metres, 24 fps by linear interpolation of positions/speeds (discrete
   fields — lane, leader/follower, leader distance, merge flag — from the nearest 10 Hz sample), vehicle
-  centre, x along travel, y from the left edge; a Direction column splits a two-way site.
+  centre, x along travel, y from the left edge; a Direction column splits a two-way site;
+  LeaderDistance(m) is the front-to-front spacing like Space_Headway (0 = no leader).
 
 By default it simulates the scenario (SSM device off: recording runs at SUMO-alone speed; ``--ssm`` keeps
 it); ``--from-run DIR`` converts the trajectories of an existing run folder instead.
@@ -57,17 +58,10 @@ def ngsim_table(df: pd.DataFrame, lane_map: LaneMap | None = None, base_ms: int 
         return pd.DataFrame({c: pd.Series(dtype=float) for c in NGSIM_TXT_COLUMNS})
     frame_id = (df["frame"] - df["frame"].min() + 1).to_numpy()
     total = df.groupby("vehicle_id")["frame"].transform("size").to_numpy()
-    # leader length per row (front-to-front headway), looked up in the same frame
-    key = pd.MultiIndex.from_arrays([df["frame"], df["vehicle_id"]])
-    length_of = pd.Series(df["length"].to_numpy(), index=key)
     lead = df["leader_id"].to_numpy()
-    has_lead = lead > 0
-    lead_len = np.zeros(len(df))
-    if has_lead.any():
-        idx = pd.MultiIndex.from_arrays([df["frame"].to_numpy()[has_lead], lead[has_lead]])
-        lead_len[has_lead] = length_of.reindex(idx).to_numpy()
-    has_lead &= np.isfinite(lead_len) & np.isfinite(df["leader_gap"].to_numpy())
-    space = np.where(has_lead, df["leader_gap"].to_numpy() + lead_len, 0.0)
+    gap = df["leader_gap"].to_numpy(dtype=float)
+    has_lead = (lead > 0) & np.isfinite(gap)
+    space = np.where(has_lead, gap, 0.0)          # canonical leader_gap is already front-to-front
     v = df["v"].to_numpy()
     moving = v > STOPPED_SPEED
     time_hw = np.full(len(df), NGSIM_TIME_HEADWAY_STOPPED)
@@ -139,7 +133,7 @@ def ute_table(df: pd.DataFrame, direction_of: dict[str, int], fps: float = UTE_F
         "x-axis position(m)": cols["x"], "y-axis position(m)": cols["y"], "Speed(m/s)": cols["v"],
         "Acceleration(m/s2)": cols["a"], "LaneID": cols["lane"], "VehicleLength(meter)": cols["length"],
         "VehicleWidth(meter)": cols["width"], "VehicleType": cols["vclass"], "LeaderID": cols["leader_id"],
-        "FollowerID": cols["follower_id"], "LeaderDistance(m)": np.where(np.isfinite(gap), gap, 0.0),
+        "FollowerID": cols["follower_id"], "LeaderDistance(m)": np.where(np.isfinite(gap), gap, 0.0),  # front-to-front
         "Direction": cols["direction"], "IsMergeLane": cols["is_merge_lane"].astype(int),
     })
     assert list(out.columns) == UTE_WRITE_COLUMNS, "UTE column order drifted from lagat.formats"

@@ -158,10 +158,14 @@ class FrameStream:
         cw = lm.lane_carriageway[rows]
         x, y = lm.to_canonical(centre, cw)
         # leaders outside the frame (outside the study area) are dropped so ids always resolve in-frame
-        in_frame = np.isin(lead_id, int_id)
+        order = np.argsort(int_id)
+        slot = np.clip(np.searchsorted(int_id[order], lead_id), 0, max(n - 1, 0))
+        lead_row = order[slot]
+        in_frame = (lead_id > 0) & (int_id[lead_row] == lead_id)
         lead_id = np.where(in_frame, lead_id, 0)
-        # SUMO's leader gap excludes the ego's minGap; canonical leader_gap is bumper-to-bumper
-        lead_gap = np.where(in_frame, lead_gap + min_gap, np.nan)
+        # canonical leader_gap = front-to-front spacing (NGSIM Space_Headway), 0 = no leader; SUMO's gap is
+        # leader's back to ego's front minus the ego's minGap
+        lead_gap = np.where(in_frame, lead_gap + min_gap + length[lead_row], 0.0)
         follower = _followers(int_id, lead_id, lead_gap)
         return {
             "location": np.full(n, self.location, dtype=object),
@@ -180,7 +184,11 @@ class FrameStream:
 
 
 def _followers(int_id: np.ndarray, lead_id: np.ndarray, gap: np.ndarray) -> np.ndarray:
-    """Follower of each vehicle = the closest vehicle whose leader it is (inverse of the leader relation)."""
+    """Follower of each vehicle = the closest vehicle whose leader it is (inverse of the leader relation).
+
+    SUMO's follower query looks back along one lane only; inverting the leader relation keeps leader and
+    follower consistent within a frame (if B's follower is A then A's leader is B).
+    """
     out = np.zeros(len(int_id), dtype=np.int64)
     has = np.flatnonzero(lead_id > 0)
     if len(has) == 0:

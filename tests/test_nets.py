@@ -1,0 +1,112 @@
+"""Every site net builds with netconvert (cached, rebuilt on change); lane metadata comes from the net."""
+from __future__ import annotations
+
+import re
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from sim_bridge.network import NetworkError, load_lane_map
+from sumo_nets.build import SITES, SOURCE_DIR, NetBuildError, build_net
+
+
+@pytest.mark.parametrize("site", SITES)
+def test_every_site_builds(site: str) -> None:
+    net = build_net(site)
+    assert net.is_file() and net.stat().st_size > 1000
+    lm = load_lane_map(net)
+    assert lm.annotated
+    for cw in lm.carriageways:
+        nums = sorted({i.lane for i in lm.lanes.values() if i.carriageway == cw.index})
+        assert nums[0] == 1 and cw.lane_count == nums[-1]
+
+
+def test_build_is_cached_and_rebuilt_on_source_change(tmp_path: Path) -> None:
+    src = tmp_path / "src"
+    shutil.copytree(SOURCE_DIR / "sqm_w2", src / "sqm_w2")
+    out = tmp_path / "build"
+    first = build_net("sqm_w2", source_dir=src, build_dir=out)
+    mtime = first.stat().st_mtime_ns
+    assert build_net("sqm_w2", source_dir=src, build_dir=out) == first
+    assert first.stat().st_mtime_ns == mtime  # cache hit: not rebuilt
+    edg = src / "sqm_w2" / "sqm_w2.edg.xml"
+    edg.write_text(edg.read_text().replace('speed="22.22"', 'speed="20.00"', 1))
+    second = build_net("sqm_w2", source_dir=src, build_dir=out)
+    assert second != first and second.is_file() and not first.exists()
+    assert 'speed="20.00"' in second.read_text()
+
+
+def test_unknown_site_lists_valid_ones() -> None:
+    with pytest.raises(NetBuildError, match="valid sites: .*sqm_w2"):
+        build_net("no_such_site")
+
+
+def test_sqm_w2_lane_metadata_and_frame() -> None:
+    lm = load_lane_map(build_net("sqm_w2"))
+    assert len(lm.carriageways) == 1 and lm.carriageways[0].lane_count == 5
+    assert abs(lm.carriageways[0].length - 386.0) < 1.0
+    # SUMO index 0 is the rightmost lane: canonical lane 5 on the 5-lane edge, and it is a merge lane
+    assert lm.lanes["w2_a_0"].lane == 5 and lm.lanes["w2_a_0"].is_merge
+    assert lm.lanes["w2_a_4"].lane == 1 and not lm.lanes["w2_a_4"].is_merge
+    assert lm.lanes["w2_b_0"].lane == 4 and lm.lanes["w2_b_0"].is_merge
+    assert not any(lm.lanes[f"w2_c_{i}"].is_merge for i in range(3))
+    # canonical transform: SUMO (x, y=-1.75) is the centre of the leftmost lane -> y = 1.75 from the left edge
+    x, y = lm.to_canonical(np.array([[100.0, -1.75], [100.0, -15.75]]), np.array([0, 0]))
+    assert np.allclose(x, 100.0) and np.allclose(y, [1.75, 15.75])
+
+
+def test_sqm_w1_two_carriageways_with_own_frames() -> None:
+    lm = load_lane_map(build_net("sqm_w1"))
+    names = [c.name for c in lm.carriageways]
+    assert names == ["eb", "wb"] and [c.direction for c in lm.carriageways] == [1, 2]
+    assert all(c.lane_count == 5 for c in lm.carriageways)
+    wb = lm.carriageways[1]
+    # westbound travels -x: a point near the east end (x=420) is near its upstream end
+    x, y = lm.to_canonical(np.array([[420.0, 2.75]]), np.array([1]))
+    assert abs(x[0] - 7.0) < 1e-6 and abs(y[0] - 1.75) < 1e-6
+    assert lm.lanes["wb_a_0"].is_merge and lm.lanes["eb_c_0"].role == "diverge"
+    assert not lm.lanes["wb_exit_0"].record  # the bottleneck outside the study area is not recorded
+    assert lm.recording_suffix(1) == "_wb"
+
+
+def test_ngsim_lane_ids_from_metadata() -> None:
+    us = load_lane_map(build_net("us101"))
+    assert us.lanes["u_m2_0"].lane == 6 and us.lanes["u_m2_0"].role == "auxiliary"
+    assert us.lanes["u_on_0"].lane == 7 and us.lanes["u_off_0"].lane == 8
+    assert [us.lanes[f"u_m1_{i}"].lane for i in range(5)] == [5, 4, 3, 2, 1]
+    i80 = load_lane_map(build_net("i80"))
+    assert i80.lanes["i_m2_0"].lane == 7 and i80.lanes["i_m2_0"].is_merge
+    assert i80.lanes["i_m2_6"].lane == 1 and i80.carriageways[0].lane_count == 7
+
+
+def _strip_annotations(src: Path, dst: Path, site: str) -> Path:
+    dst.mkdir(parents=True)
+    for f in (src / site).iterdir():
+        text = f.read_text()
+        text = re.sub(r'\s*<param key="lagat\.[^"]+" value="[^"]*"/>', "", text)
+        text = re.sub(r'\s*<lane index="\d+">\s*</lane>', "", text)
+        (dst / f.name).write_text(text)
+    return dst
+
+
+def test_unannotated_net_is_inferred(tmp_path: Path) -> None:
+    for site in ("sqm_w2", "us101"):
+        _strip_annotations(SOURCE_DIR, tmp_path / "src" / site, site)
+    w2 = load_lane_map(build_net("sqm_w2", source_dir=tmp_path / "src", build_dir=tmp_path / "b"))
+    assert not w2.annotated and len(w2.carriageways) == 1
+    assert w2.lanes["w2_a_0"].role == "merge" and w2.lanes["w2_a_1"].role == "merge"  # ends / leads into an end
+    assert w2.lanes["w2_b_0"].role == "merge" and not w2.lanes["w2_a_2"].is_merge
+    assert w2.lanes["w2_a_0"].lane == 5 and w2.lanes["w2_c_2"].lane == 1
+    us = load_lane_map(build_net("us101", source_dir=tmp_path / "src", build_dir=tmp_path / "b"))
+    assert us.lanes["u_on_0"].role == "onramp" and us.lanes["u_off_0"].role == "offramp"
+
+
+def test_bad_annotation_names_lane(tmp_path: Path) -> None:
+    src = tmp_path / "src"
+    shutil.copytree(SOURCE_DIR / "sqm_w2", src / "sqm_w2")
+    edg = src / "sqm_w2" / "sqm_w2.edg.xml"
+    edg.write_text(edg.read_text().replace('value="merge"', 'value="mrege"', 1))
+    with pytest.raises(NetworkError, match=r"w2_a_0.*lagat.role='mrege'"):
+        load_lane_map(build_net("sqm_w2", source_dir=src, build_dir=tmp_path / "b"))

@@ -1,0 +1,177 @@
+"""Real SUMO runs on the sites: run folder contract, continuous lateral motion, partial runs, user nets."""
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lagat.schema import CANONICAL_COLUMNS, to_canonical
+from sim_bridge import run_folder as rf
+from sim_bridge.run import main, run
+from sim_bridge.scenario import load_scenario
+
+REPO = Path(__file__).resolve().parent.parent
+
+
+def _short(name: str, duration: float = 60.0, warmup: float = 20.0, seed: int = 3):
+    return load_scenario(name).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    out = {}
+    for name in ("sqm_w2", "sqm_w1", "us101", "i80"):
+        folder = tmp_path_factory.mktemp(name)
+        run(_short(name), folder, progress=False)
+        out[name] = folder
+    return out
+
+
+@pytest.mark.parametrize("name", ["sqm_w2", "sqm_w1", "us101", "i80"])
+def test_60s_run_writes_every_metrics_key(runs: dict[str, Path], name: str) -> None:
+    folder = runs[name]
+    m = json.loads((folder / rf.METRICS_JSON).read_text())
+    assert {"scenario", "seed", "partial", "sim", "sumo_ssm"} <= set(m)
+    assert m["scenario"] == name and m["seed"] == 3 and m["partial"] is False
+    assert set(rf.SIM_KEYS) <= set(m["sim"]) and set(rf.SSM_KEYS) <= set(m["sumo_ssm"])
+    assert m["sim"]["steps"] == 600 and m["sim"]["duration_s"] == pytest.approx(60.0)
+    assert m["sim"]["vehicles_inserted"] > 50 and m["sim"]["mean_speed_mps"] > 0
+    traj = pd.read_parquet(folder / rf.TRAJECTORIES)
+    assert len(traj) > 1000 and list(traj.columns) == CANONICAL_COLUMNS
+    to_canonical(traj, str(folder))  # dtypes and finite positions
+    assert traj["frame"].nunique() == 600
+    for f in ("summary.md", "ssm.xml", "conflicts.parquet", "conflicts.csv", "collisions.xml", "vehicle_ids.csv"):
+        assert (folder / f).is_file(), f
+    conflicts = pd.read_parquet(folder / rf.CONFLICTS)
+    assert m["sumo_ssm"]["conflicts"] == int(conflicts["in_window"].sum())
+    # canonical frame sanity: lanes within lane_count, y within the carriageway, x within the site
+    assert (traj["lane"] >= 1).all() and (traj["lane"] <= traj["lane_count"]).all()
+    assert traj["y"].between(0, traj["lane_count"].max() * 3.7 + 1).all()
+    assert traj["x"].between(-6, 650).all()
+    # leader/follower consistency: ids resolve in the same frame, gap front-to-front > leader length
+    has = traj[traj["leader_id"] > 0]
+    keys = set(zip(traj["frame"], traj["vehicle_id"]))
+    assert all(k in keys for k in zip(has["frame"], has["leader_id"]))
+    assert (has["leader_gap"] > 0).all() and (traj.loc[traj["leader_id"] == 0, "leader_gap"] == 0).all()
+
+
+def test_two_way_site_has_one_recording_per_direction(runs: dict[str, Path]) -> None:
+    traj = pd.read_parquet(runs["sqm_w1"] / rf.TRAJECTORIES)
+    assert set(traj["recording"]) == {"seed3_eb", "seed3_wb"}
+    assert traj.groupby("vehicle_id")["recording"].nunique().max() == 1
+
+
+def test_ngsim_site_lane_ids(runs: dict[str, Path]) -> None:
+    traj = pd.read_parquet(runs["us101"] / rf.TRAJECTORIES)
+    assert traj["lane_count"].unique().tolist() == [8]
+    assert {6, 7}.issubset(set(traj["lane"]))            # auxiliary lane and on-ramp are used
+    assert traj.loc[traj["lane"] >= 6, "is_merge_lane"].all() and not traj.loc[traj["lane"] <= 5, "is_merge_lane"].any()
+
+
+def test_largest_lateral_step_is_well_under_a_lane_width(runs: dict[str, Path]) -> None:
+    traj = pd.read_parquet(runs["sqm_w2"] / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
+    same = (traj["vehicle_id"].diff() == 0) & (traj["frame"].diff() == 1)
+    dy = traj["y"].diff().abs()[same]
+    lane_changes = int((traj["lane"].diff().abs()[same] > 0).sum())
+    assert lane_changes > 20                   # the check is meaningful: vehicles do change lanes
+    # a lane jump would be 3.5 m; lane changes take 3 s (~0.12 m per step); up to ~0.5 m occurs where a
+    # vehicle mid-change crosses a junction at a lane drop (SUMO re-places it on the internal lane)
+    assert dy.max() < 0.3 * 3.5, f"largest lateral step {dy.max():.2f} m in 0.1 s (lane width 3.5 m)"
+    assert dy.quantile(0.999) < 0.2
+
+
+def test_same_seed_same_numbers_other_seed_differs(tmp_path: Path) -> None:
+    a = run(_short("sqm_w2", 20.0, 10.0, seed=7), tmp_path / "a", progress=False)
+    b = run(_short("sqm_w2", 20.0, 10.0, seed=7), tmp_path / "b", progress=False)
+    c = run(_short("sqm_w2", 20.0, 10.0, seed=8), tmp_path / "c", progress=False)
+    ta, tb, tc = (pd.read_parquet(tmp_path / k / rf.TRAJECTORIES) for k in "abc")
+    pd.testing.assert_frame_equal(ta, tb)
+    assert a["sim"]["vehicles_inserted"] == b["sim"]["vehicles_inserted"] and a["sumo_ssm"] == b["sumo_ssm"]
+    assert len(ta) != len(tc) or not np.allclose(ta["x"], tc["x"])
+
+
+class _StopAt:
+    """Observer that interrupts the run at a given step, like Ctrl-C."""
+
+    def __init__(self, k: int, exc: type[BaseException] = KeyboardInterrupt) -> None:
+        self.k, self.exc, self.steps, self.ended = k, exc, 0, False
+
+    def on_start(self, meta) -> None:
+        self.meta = meta
+
+    def on_step(self, frame, step: int) -> None:
+        self.steps = step + 1
+        if step == self.k:
+            raise self.exc("stop")
+
+    def on_end(self) -> dict:
+        self.ended = True
+        return {"observer": {"steps_seen": self.steps, "partial": self.meta.partial}}
+
+
+def test_interrupted_run_leaves_partial_folder(tmp_path: Path) -> None:
+    obs = _StopAt(150)
+    m = run(_short("sqm_w2", 60.0, 10.0), tmp_path, observers=[obs], progress=False)
+    assert m["partial"] is True and "interrupted" in m["partial_reason"]
+    saved = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert saved["partial"] is True and saved["observer"] == {"steps_seen": 151, "partial": True}
+    assert saved["sim"]["steps"] == 150 and set(rf.SIM_KEYS) <= set(saved["sim"])
+    traj = pd.read_parquet(tmp_path / rf.TRAJECTORIES)
+    assert traj["frame"].nunique() == 151    # the interrupted step's frame was recorded before the observer ran
+    assert "PARTIAL RUN" in (tmp_path / rf.SUMMARY_MD).read_text()
+
+
+def test_observer_error_leaves_partial_folder_and_reraises(tmp_path: Path) -> None:
+    with pytest.raises(RuntimeError, match="stop"):
+        run(_short("sqm_w2", 30.0, 5.0), tmp_path, observers=[_StopAt(40, RuntimeError)], progress=False)
+    saved = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert saved["partial"] is True and "RuntimeError" in saved["partial_reason"]
+
+
+def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
+    class _BadCommand(_StopAt):
+        def on_step(self, frame, step: int) -> None:
+            import libsumo
+            if step == 30:
+                libsumo.vehicle.remove("no-such-vehicle")  # SUMO raises TraCIException
+    with pytest.raises(Exception, match="no-such-vehicle"):
+        run(_short("sqm_w2", 30.0, 5.0), tmp_path, observers=[_BadCommand(10**9)], progress=False)
+    saved = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert saved["partial"] is True and saved["sim"]["steps"] == 30
+
+
+NODES = """<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>"""
+EDGES = """<edges><edge id="A" from="a" to="b" numLanes="3" speed="25"/><edge id="B" from="b" to="c" numLanes="2" speed="25"/></edges>"""
+CONS = """<connections><connection from="A" to="B" fromLane="1" toLane="0"/><connection from="A" to="B" fromLane="2" toLane="1"/></connections>"""
+ROUTES = """<routes><vType id="car" sigma="0.5"/><flow id="f" type="car" begin="0" end="3600" vehsPerHour="3000"
+ from="A" to="B" departLane="random" departSpeed="max"/></routes>"""
+
+
+def test_user_net_and_routes_via_cli(tmp_path: Path) -> None:
+    for name, text in (("u.nod.xml", NODES), ("u.edg.xml", EDGES), ("u.con.xml", CONS), ("u.rou.xml", ROUTES)):
+        (tmp_path / name).write_text(text)
+    subprocess.run(["netconvert", "-n", "u.nod.xml", "-e", "u.edg.xml", "-x", "u.con.xml",
+                    "--offset.disable-normalization", "-o", "u.net.xml"], cwd=tmp_path, check=True,
+                   capture_output=True)
+    out = tmp_path / "run"
+    rc = main(["--net", str(tmp_path / "u.net.xml"), "--routes", str(tmp_path / "u.rou.xml"),
+               "--duration", "40", "--seed", "2", "--out", str(out), "--no-progress", "--no-predict"])
+    assert rc == 0
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["scenario"] == "u" and m["sim"]["steps"] == 400
+    traj = pd.read_parquet(out / rf.TRAJECTORIES)
+    assert set(traj["lane"]) == {1, 2, 3} and traj["lane_count"].unique().tolist() == [3]
+    # the inferred merge lane (SUMO A_0, ends at the lane drop) is canonical lane 3
+    assert traj.loc[traj["is_merge_lane"], "lane"].unique().tolist() == [3]
+    assert traj["location"].unique().tolist() == ["u"] and traj["recording"].unique().tolist() == ["seed2"]
+
+
+def test_cli_unknown_scenario_lists_valid_names() -> None:
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "nope"], cwd=REPO,
+                          capture_output=True, text=True)
+    assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr

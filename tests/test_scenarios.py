@@ -1,0 +1,63 @@
+"""Scenario files load and validate: an unknown key or bad value names the file and the key."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+
+from sim_bridge.scenario import SCENARIO_DIR, ScenarioError, list_scenarios, load_scenario, routes_xml
+
+GOOD = (SCENARIO_DIR / "sqm_w2.toml").read_text()
+
+
+def test_all_scenarios_load() -> None:
+    names = list_scenarios()
+    assert {"sqm_w1", "sqm_w2", "us101", "i80"} <= set(names)
+    for name in names:
+        cfg = load_scenario(name)
+        assert cfg.step_s == 0.1 and cfg.ssm.thresholds == (1.5, 3.4, 2.0)
+        assert cfg.ssm.measures == ("TTC", "DRAC", "PET") and cfg.sumo.collision_action == "warn"
+        assert sum(v.probability for v in cfg.vtypes) == pytest.approx(1.0)
+    assert load_scenario("sqm_w2").duration_s == 400 and load_scenario("sqm_w1").duration_s == 333
+
+
+def test_unknown_scenario_lists_valid_names() -> None:
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'nope'; valid scenarios: .*sqm_w1.*sqm_w2"):
+        load_scenario("nope")
+
+
+def _load(tmp_path: Path, text: str):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    return load_scenario(str(p)), p
+
+
+@pytest.mark.parametrize("edit, key", [
+    (("duration_s = 400.0", "duraton_s = 400.0"), "duraton_s"),
+    (("duration_s = 400.0", "duration_s = -5.0"), "duration_s"),
+    (("tau = 0.9", "tua = 0.9"), "vtypes[0].params.tua"),
+    (("tau = 0.9", "tau = 0.0"), "vtypes[0].params.tau"),
+    (('vclass = "truck"', 'vclass = "lorry"'), "vtypes[2].vclass"),
+    (("vehs_per_hour = 11000.0", 'vehs_per_hour = "lots"'), "flows[0].vehs_per_hour"),
+    (('depart_lane = "random"', 'depart_lane = "left"'), "flows[0].depart_lane"),
+    (("range_m = 50.0", "range_m = 50.0\nradius = 3"), "ssm.radius"),
+    (("seed = 1", "seed = 1.5"), "seed"),
+])
+def test_bad_key_or_value_names_file_and_key(tmp_path: Path, edit: tuple[str, str], key: str) -> None:
+    assert edit[0] in GOOD
+    with pytest.raises(ScenarioError) as err:
+        _load(tmp_path, GOOD.replace(edit[0], edit[1], 1))
+    msg = str(err.value)
+    assert "bad.toml" in msg and repr(key) in msg
+
+
+def test_malformed_toml_names_file(tmp_path: Path) -> None:
+    with pytest.raises(ScenarioError, match=r"bad\.toml: malformed TOML"):
+        _load(tmp_path, GOOD + "\n[[flows]\n")
+
+
+def test_routes_cover_whole_run_and_demand_ramp() -> None:
+    cfg = load_scenario("sqm_w1").with_overrides(duration_s=1800.0)
+    xml = routes_xml(cfg)
+    assert f'end="{cfg.end_s:g}"' in xml   # demand lasts as long as the run (no stall on long runs)
+    assert xml.count("<flow ") == 1 + 4   # eb constant + 4 wb profile levels
