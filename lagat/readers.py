@@ -103,9 +103,12 @@ def detect_format(path: str | Path) -> str:
         raise DataError(f"{path}: empty file")
     if "," in first:
         cols = {c.strip().strip('"').lower() for c in first.split(",")}
-        if {"local_x", "local_y", "frame_id"} <= cols:
+        # by majority, so that a file missing a column still reaches the reader that names the column
+        ngsim = {c.lower() for c in NGSIM_CSV_COLUMNS}
+        if len(cols & ngsim) >= 0.6 * len(ngsim):
             return "ngsim_csv"
-        if _ute_field_of(cols, "vehicle_id") and _ute_field_of(cols, "x"):
+        ute_hits = sum(_ute_field_of(cols, name) for name in UTE_ALIASES)
+        if _ute_field_of(cols, "vehicle_id") and ute_hits >= 4:
             return "ute"
         raise DataError(f"{path}: cannot detect the format from the header {sorted(cols)[:8]}...; "
                         f"pass format= one of {FORMATS}")

@@ -1,0 +1,126 @@
+"""Bad input: a clear error naming file, column and first bad row — or, with on_bad="drop", counted rows."""
+from __future__ import annotations
+
+import re
+
+import numpy as np
+import pandas as pd
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lagat.readers import NGSIM_NUMERIC, read_trajectories
+from lagat.report import DataError
+
+from fixtures_data import NGSIM_SAMPLE, ute_frame, write_csv
+
+BASE = pd.read_csv(NGSIM_SAMPLE, nrows=60)
+
+
+def ngsim(edit):
+    def make(path):
+        df = BASE.copy()
+        df = edit(df) if edit is not None else df
+        return write_csv(df, path)
+    return make
+
+
+def ute(edit=None, **track):
+    def make(path):
+        t = {"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48, **track}
+        df = ute_frame([t, {**t, "id": 2, "x0": t["x0"] + 30.0}])
+        df = edit(df) if edit is not None else df
+        return write_csv(df, path)
+    return make
+
+
+def text(s):
+    def make(path):
+        path.write_text(s)
+        return path
+    return make
+
+
+def setval(col, row, value):
+    def edit(df):
+        df = df.astype({col: object})
+        df.loc[row, col] = value
+        return df
+    return edit
+
+
+CASES = [
+    # id, file maker, format, options, regex the message must match
+    ("missing column", ngsim(lambda d: d.drop(columns=["Local_Y"])), None, {}, r"'Local_Y'.*missing"),
+    ("renamed column", ngsim(lambda d: d.rename(columns={"v_Vel": "speed"})), None, {}, r"v_Vel"),
+    ("non-numeric", ngsim(setval("Local_X", 6, "12,5ft")), None, {},
+     r"column 'Local_X', row 7 \(line 8\): non-numeric value '12,5ft'"),
+    ("NaN position", ngsim(setval("Local_Y", 11, np.nan)), None, {},
+     r"column 'Local_Y', row 12 \(line 13\): missing/NaN"),
+    ("negative frame", ngsim(setval("Frame_ID", 2, -5)), None, {}, r"'Frame_ID', line 4: frame must be"),
+    ("zero vehicle id", ngsim(setval("Vehicle_ID", 9, 0)), None, {}, r"'Vehicle_ID', line 11"),
+    ("lane 0", ngsim(setval("Lane_ID", 4, 0)), None, {}, r"'Lane_ID', line 6: lane id must be >= 1"),
+    ("metres in NGSIM", ngsim(lambda d: d.assign(v_length=d.v_length * 0.3048)), None, {},
+     r"'v_length'.*looks like metres"),
+    ("empty file", text(""), None, {}, r"empty file"),
+    ("empty file, explicit format", text(""), "ngsim_txt", {}, r"empty file"),
+    ("header only", text(",".join(BASE.columns) + "\n"), None, {}, r"no data rows"),
+    ("UTE read as NGSIM CSV", ute(), "ngsim_csv", {}, r"looks like a UTE file: use format='ute'"),
+    ("UTE read as NGSIM txt", ute(), "ngsim_txt", {}, r"not an NGSIM \.txt file"),
+    ("NGSIM read as UTE", ngsim(None), "ute", {}, r"use format='ngsim_csv'"),
+    ("txt with 17 columns", text("1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17\n"), "ngsim_txt", {},
+     r"needs 18 whitespace columns, found 17"),
+    ("undetectable", text("hello world\n"), None, {}, r"cannot detect the format"),
+    ("UTE renamed x", ute(lambda d: d.rename(columns={"x-axis position(m)": "xpos"})), None, {},
+     r"missing for \['x'\].*aliases"),
+    ("UTE NaN y", ute(setval("y-axis position(m)", 20, np.nan)), None, {},
+     r"'y-axis position\(m\)', row 21 \(line 22\): missing/NaN"),
+    ("UTE negative time", ute(setval("Time(s)", 3, -1.0)), None, {}, r"'Time\(s\)', line 5: negative time"),
+    ("UTE negative time step", ute(setval("Time(s)", 10, 0.1)), None, {},
+     r"line 12: non-positive time step within vehicle 1"),
+    ("UTE feet declared as metres", ute(lambda d: d.assign(**{
+        "VehicleLength(meter)": 15.0, "VehicleWidth(meter)": 6.0})), None, {}, r"look like feet; pass units='ft'"),
+    ("UTE feet positions, m/s speeds", ute(lambda d: d.assign(**{
+        "x-axis position(m)": d["x-axis position(m)"] / 0.3048})), None, {}, r"mixed units"),
+]
+
+
+@pytest.mark.parametrize("make, fmt, opts, pattern", [c[1:] for c in CASES], ids=[c[0] for c in CASES])
+def test_bad_input_names_file_column_row(tmp_path, make, fmt, opts, pattern):
+    path = make(tmp_path / "bad_input.csv")
+    with pytest.raises(DataError) as exc:
+        read_trajectories(path, format=fmt, **opts)
+    msg = str(exc.value)
+    assert str(path) in msg
+    assert re.search(pattern, msg), msg
+
+
+def test_drop_mode_counts_every_rejected_row(tmp_path):
+    df = BASE.astype({"Local_X": object, "Local_Y": float})
+    df.loc[[3, 8], "Local_X"] = "abc"
+    df.loc[[8, 20], "Local_Y"] = np.nan
+    df.loc[30, "Lane_ID"] = 0
+    path = write_csv(df, tmp_path / "drop.csv")
+    out, rep = read_trajectories(path, on_bad="drop")
+    assert rep.rows_rejected == {"non-numeric Local_X": 2, "missing/NaN Local_Y": 1,
+                                 "Lane_ID: lane id must be >= 1": 1}
+    assert rep.rows == rep.rows_read - 4 + rep.rows_interpolated
+    _, clean = read_trajectories(write_csv(BASE.drop(index=[3, 8, 20, 30]), tmp_path / "c.csv"))
+    assert rep.rows == clean.rows and rep.gaps_filled == clean.gaps_filled
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(row=st.integers(0, len(BASE) - 1), col=st.sampled_from(NGSIM_NUMERIC),
+       bad=st.sampled_from(["abc", "", "1.2.3", "nan"]))
+def test_any_corrupted_cell_is_reported_exactly(tmp_path, row, col, bad):
+    lines = NGSIM_SAMPLE.read_text().splitlines()[: len(BASE) + 1]
+    header = lines[0].split(",")
+    cells = lines[row + 1].split(",")
+    cells[header.index(col)] = bad
+    lines[row + 1] = ",".join(cells)
+    path = tmp_path / "corrupt.csv"
+    path.write_text("\n".join(lines) + "\n")
+    with pytest.raises(DataError) as exc:
+        read_trajectories(path)
+    msg = str(exc.value)
+    assert f"column {col!r}, row {row + 1} (line {row + 2})" in msg, msg

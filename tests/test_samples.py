@@ -1,0 +1,143 @@
+"""Samples: windows, futures and masks, seeded vehicle splits, R_max, cache, scenes == build_scene."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+import torch
+
+from lagat.bench import synthetic_traffic, write_ngsim_txt
+from lagat.readers import read_trajectories
+from lagat.samples import R_MAX_PERCENTILE, assign_splits, load_dataset, scene_windows
+from lagat.scene import build_scene
+
+from fixtures_data import NGSIM_SAMPLE
+
+
+@pytest.fixture(scope="module")
+def ngsim_txt(tmp_path_factory):
+    p = tmp_path_factory.mktemp("d") / "us-101_trajectories-a.txt"
+    write_ngsim_txt(synthetic_traffic(80, frames=700, seed=5, road_m=300.0), p)
+    return p
+
+
+@pytest.fixture(scope="module")
+def ds(ngsim_txt, tmp_path_factory):
+    return load_dataset(ngsim_txt, cache_dir=tmp_path_factory.mktemp("cache"), progress=False)
+
+
+def test_splits_disjoint_seeded_and_proportional(ds, ngsim_txt):
+    table = ds.split_table
+    assert not table.duplicated(["location", "recording", "vehicle_id"]).any()
+    counts = table.part.value_counts()
+    n = len(table)
+    assert counts["train"] == round(0.70 * n) and counts["train"] + counts["val"] == round(0.85 * n)
+    df, _ = read_trajectories(ngsim_txt)
+    again = assign_splits(df, "70/15/15", 0)
+    assert (again.part.map({0: "train", 1: "val", 2: "test"}).to_numpy() == table.part.to_numpy()).all()
+    other = assign_splits(df, "70/15/15", 1)
+    assert (other.part.to_numpy() != again.part.to_numpy()).any()
+    two = assign_splits(df, "70/30", 0)
+    assert set(two.part) == {0, 1}
+
+
+def test_targets_follow_split_and_context_stays(ds):
+    val_ids = set(ds.split_table.loc[ds.split_table.part == "val", "vehicle_id"])
+    seen_context = False
+    for d in ds.scenes("val"):
+        ids = d.vehicle_id.numpy()
+        assert (d.target_mask.numpy() == np.isin(ids, list(val_ids))).all()
+        assert d.target_mask.any()
+        seen_context |= bool((~d.target_mask).any())
+    assert seen_context, "non-target vehicles stay in the graphs as context"
+    total = sum(int(d.target_mask.sum()) for p in ds.parts for d in ds.scenes(p))
+    assert total <= len(ds.packed["split_code"])
+
+
+def test_windows_futures_and_masks_match_the_table(ngsim_txt, ds):
+    df, _ = read_trajectories(ngsim_txt)
+    key = df.set_index(["vehicle_id", "frame"])[["x", "y"]]
+    frames = ds.packed["scene_frame"].numpy()
+    assert (frames % 10 == 0).all()
+    short = 0
+    for s in range(0, len(ds), 7):
+        d = ds.scene(s)
+        t = int(frames[s])
+        for n in range(d.num_nodes):
+            vid = int(d.vehicle_id[n])
+            hist_frames = [(vid, f) for f in range(t - 29, t + 1)]
+            assert all(k in key.index for k in hist_frames), "nodes have the full 30-frame history"
+            assert np.allclose(d.hist[n, :, 0].numpy(), key.loc[hist_frames, "x"].to_numpy(), atol=1e-3)
+            mask = d.fut_mask[n].numpy()
+            present = np.array([(vid, t + k) in key.index for k in range(1, 51)])
+            assert (mask == present).all()
+            if mask.any():
+                fut = key.loc[[(vid, t + k) for k in np.flatnonzero(mask) + 1]].to_numpy()
+                assert np.allclose(d.fut[n][mask].numpy(), fut - d.last_pos[n].numpy(), atol=1e-3)
+            short += int(0 < mask.sum() < 50)
+    assert short > 0, "vehicles leaving the road have shorter, masked futures"
+
+
+def test_short_tracks_are_never_nodes(ngsim_txt, ds):
+    df, _ = read_trajectories(ngsim_txt)
+    first = df.groupby("vehicle_id").frame.min()
+    all_ids = np.concatenate([ds.scene(s).vehicle_id.numpy() for s in range(len(ds))])
+    node_frames = np.repeat(ds.packed["scene_frame"].numpy(), np.diff(ds.packed["node_ptr"].numpy()))
+    assert (node_frames - first.loc[all_ids].to_numpy() >= 29).all()
+
+
+def test_r_max_is_p95_of_training_leader_gaps(ngsim_txt, ds):
+    df, _ = read_trajectories(ngsim_txt)
+    train = ds.split_table.loc[ds.split_table.part == "train", "vehicle_id"]
+    g = df[df.vehicle_id.isin(train) & (df.leader_id != 0) & (df.leader_gap > 0)].leader_gap
+    assert ds.r_max == pytest.approx(np.percentile(g, R_MAX_PERCENTILE))
+
+
+def test_given_r_max_is_used(ngsim_txt, tmp_path):
+    d = load_dataset(ngsim_txt, r_max=7.5, cache_dir=tmp_path, progress=False)
+    assert d.r_max == 7.5 and d.provenance["r_max_source"] == "given"
+
+
+def test_dataset_scenes_equal_build_scene(ngsim_txt, ds):
+    df, _ = read_trajectories(ngsim_txt)
+    for k, (_, frame, w, _) in enumerate(scene_windows(df, 10)):
+        if k % 9:
+            continue
+        ref = build_scene(w, ds.r_max)
+        got = ds.scene(k)
+        assert int(ds.packed["scene_frame"][k]) == frame
+        for name in ("hist", "edge_index", "edge_attr", "last_pos", "fut", "fut_mask", "vehicle_id"):
+            assert torch.equal(getattr(ref, name), getattr(got, name)), name
+
+
+def test_cache_roundtrip_and_key(ngsim_txt, tmp_path):
+    a = load_dataset(ngsim_txt, cache_dir=tmp_path, progress=False)
+    files = list(tmp_path.glob("*.pt"))
+    assert len(files) == 1
+    blob = torch.load(files[0], weights_only=True)
+    assert blob["provenance"]["files"][0]["sha256"] == a.provenance["files"][0]["sha256"]
+    b = load_dataset(ngsim_txt, cache_dir=tmp_path, progress=False)
+    for k, v in a.packed.items():
+        assert torch.equal(v, b.packed[k]), k
+    pd.testing.assert_frame_equal(a.split_table, b.split_table)
+    assert b.report.rows == a.report.rows
+    load_dataset(ngsim_txt, cache_dir=tmp_path, stride=5, progress=False)
+    assert len(list(tmp_path.glob("*.pt"))) == 2          # settings are part of the key
+    assert not list(tmp_path.glob("*.tmp"))              # atomic write leaves no temp file
+
+
+def test_70_30_split_parts(ngsim_txt, tmp_path):
+    d = load_dataset(ngsim_txt, split="70/30", cache_dir=None, progress=False)
+    assert d.parts == ("train", "val")
+    with pytest.raises(KeyError):
+        d.scenes("test")
+    assert len(d.scenes("train")) and len(d.scenes("val"))
+
+
+def test_real_sample_loads(tmp_path):
+    d = load_dataset(NGSIM_SAMPLE, cache_dir=tmp_path, progress=False)
+    assert d.report.recordings == 2
+    s = d.summary()
+    assert s["train"]["target_nodes"] > 0 and s["scenes"] == len(d)
+    # vehicles of both recordings that share an id stay different split keys
+    assert d.split_table.groupby("vehicle_id").recording.nunique().max() == 2
