@@ -23,7 +23,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
-from sim_bridge.run_folder import write_atomic
+from sim_bridge.run_folder import atomic_write_df, atomic_write_text
 
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
@@ -191,7 +191,7 @@ def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: 
 def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
     """Sweep table as CSV and parquet, sorted by run id for a stable layout."""
     table = pd.DataFrame(rows).sort_values("run_id").reset_index(drop=True)
-    write_atomic(out_root / "sweep.csv", table.to_csv(index=False))
+    atomic_write_text(out_root / "sweep.csv", table.to_csv(index=False))
     tmp = out_root / ".sweep.parquet.tmp"
     table.to_parquet(tmp, index=False)
     os.replace(tmp, out_root / "sweep.parquet")
