@@ -129,7 +129,7 @@ def ute_table(df: pd.DataFrame, direction_of: dict[str, int], fps: float = UTE_F
     cols = {c: np.concatenate([p[c] for p in parts]) for c in parts[0]}
     gap = np.asarray(cols["leader_gap"], dtype=float)
     out = pd.DataFrame({
-        "VehicleID": cols["vehicle_id"], "Frame": cols["frame"], "Time(s)": np.round(cols["time"], 6),
+        "VehicleID": cols["vehicle_id"], "Frame": cols["frame"], "Time(s)": np.round(cols["time"], 9),
         "x-axis position(m)": cols["x"], "y-axis position(m)": cols["y"], "Speed(m/s)": cols["v"],
         "Acceleration(m/s2)": cols["a"], "LaneID": cols["lane"], "VehicleLength(meter)": cols["length"],
         "VehicleWidth(meter)": cols["width"], "VehicleType": cols["vclass"], "LeaderID": cols["leader_id"],

@@ -1,0 +1,126 @@
+"""Recording round-trip: NGSIM .txt and UTE CSV written from a real SUMO run parse back with the right
+units, rates and values (with pandas, and through lagat.readers)."""
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
+from sim_bridge import run_folder as rf
+from sim_bridge.network import load_lane_map
+from sim_bridge.record import main as record_main
+from sim_bridge.record import recording_files
+from sim_bridge.run import run
+from sim_bridge.scenario import load_scenario
+from sim_bridge.simulation import resolve_net
+
+
+@pytest.fixture(scope="module")
+def recorded(tmp_path_factory: pytest.TempPathFactory) -> dict[str, tuple[pd.DataFrame, list[Path], list[Path]]]:
+    out = {}
+    for name in ("sqm_w2", "sqm_w1"):
+        folder = tmp_path_factory.mktemp(name)
+        cfg = load_scenario(name).with_overrides(duration_s=30.0, warmup_s=20.0, seed=5)
+        run(cfg, folder / "run", progress=False, ssm=False)
+        traj = pd.read_parquet(folder / "run" / rf.TRAJECTORIES)
+        lm = load_lane_map(resolve_net(cfg.net))
+        ngsim = recording_files(traj, lm, name, 5, "ngsim", folder / "rec")
+        ute = recording_files(traj, lm, name, 5, "ute", folder / "rec")
+        out[name] = (traj, ngsim, ute)
+    return out
+
+
+def _read_ngsim(path: Path) -> pd.DataFrame:
+    return pd.read_csv(path, sep=r"\s+", header=None, names=NGSIM_TXT_COLUMNS)
+
+
+def test_ngsim_txt_layout_units_and_rate(recorded) -> None:
+    traj, files, _ = recorded["sqm_w2"]
+    assert [f.name for f in files] == ["sqm_w2_seed5.txt"]
+    first = files[0].read_text().splitlines()[0]
+    assert len(first.split()) == 18 and "," not in first   # whitespace layout, no header
+    ng = _read_ngsim(files[0])
+    assert ng["Frame_ID"].min() == 1
+    steps = ng.groupby("Vehicle_ID")["Frame_ID"].diff().dropna()
+    assert (steps == 1).all()                                            # 10 Hz, no gaps
+    assert (ng["Global_Time"] - 100 * ng["Frame_ID"]).nunique() == 1     # ms, one recording
+    assert (ng.groupby("Vehicle_ID")["Frame_ID"].transform("size") == ng["Total_Frames"]).all()
+    # values back in SI match the canonical trajectories (front centre -> centre, feet -> m)
+    t = traj.assign(Frame_ID=traj["frame"] - traj["frame"].min() + 1)
+    m = ng.merge(t, left_on=["Vehicle_ID", "Frame_ID"], right_on=["vehicle_id", "Frame_ID"])
+    assert len(m) == len(traj) == len(ng)
+    np.testing.assert_allclose(m["Local_Y"] * FEET - m["v_Length"] * FEET / 2, m["x"], atol=0.05)
+    np.testing.assert_allclose(m["Local_X"] * FEET, m["y"], atol=0.002)
+    np.testing.assert_allclose(m["v_Vel"] * FEET, m["v"], atol=0.005)
+    np.testing.assert_allclose(m["v_Length"] * FEET, m["length"], atol=0.03)
+    np.testing.assert_allclose(m["Space_Headway"] * FEET, m["leader_gap"], atol=0.005)
+    assert (m["Lane_ID"] == m["lane"]).all() and (m["Preceding"] == m["leader_id"]).all()
+    assert (m["Following"] == m["follower_id"]).all() and (m["v_Class"] == m["vclass"]).all()
+    none = m["Preceding"] == 0
+    assert (m.loc[none, "Space_Headway"] == 0).all()
+    assert (m.loc[none, "Time_Headway"] == NGSIM_TIME_HEADWAY_STOPPED).all()
+    lead = m[~none & (m["v"] > 1)]
+    np.testing.assert_allclose(lead["Time_Headway"], lead["leader_gap"] / lead["v"], atol=0.01)
+
+
+def test_ute_csv_layout_units_and_rate(recorded) -> None:
+    traj, _, files = recorded["sqm_w2"]
+    ute = pd.read_csv(files[0])
+    assert list(ute.columns) == UTE_WRITE_COLUMNS
+    dt = ute.sort_values(["VehicleID", "Frame"]).groupby("VehicleID")["Time(s)"].diff().dropna()
+    np.testing.assert_allclose(dt, 1 / UTE_FPS, atol=1e-6)                   # 24 fps
+    np.testing.assert_allclose(ute["Time(s)"] * UTE_FPS, ute["Frame"], atol=1e-6)
+    # every 0.5 s the 24 fps and 10 Hz grids coincide: values there are the simulated ones (metres)
+    t0 = traj["t"].min()
+    trj = traj.assign(Frame=np.round((traj["t"] - t0) * UTE_FPS).astype(int))
+    on_grid = trj[np.isclose(((trj["t"] - t0) * UTE_FPS) % 1.0, 0, atol=1e-6)]
+    m = ute.merge(on_grid, left_on=["VehicleID", "Frame"], right_on=["vehicle_id", "Frame"])
+    assert len(m) > 100
+    np.testing.assert_allclose(m["x-axis position(m)"], m["x"], atol=1e-6)
+    np.testing.assert_allclose(m["y-axis position(m)"], m["y"], atol=1e-6)
+    np.testing.assert_allclose(m["Speed(m/s)"], m["v"], atol=1e-6)
+    assert (m["LaneID"] == m["lane"]).all() and (m["LeaderID"] == m["leader_id"]).all()
+    # in between, positions are interpolated: no track moves more than v_max/24 per frame along x
+    dx = ute.sort_values(["VehicleID", "Frame"]).groupby("VehicleID")["x-axis position(m)"].diff().dropna()
+    assert dx.max() < traj["v"].max() / UTE_FPS + 0.05
+
+
+def test_two_way_recording_splits_directions(recorded) -> None:
+    traj, ngsim, ute_files = recorded["sqm_w1"]
+    assert sorted(f.name for f in ngsim) == ["sqm_w1_seed5_eb.txt", "sqm_w1_seed5_wb.txt"]
+    ids = [set(_read_ngsim(f)["Vehicle_ID"]) for f in ngsim]
+    assert not ids[0] & ids[1]
+    ute = pd.read_csv(ute_files[0])
+    assert set(ute["Direction"]) == {1, 2}
+    for f in ngsim:   # each direction starts at x ~ 0 at its own upstream end
+        assert (_read_ngsim(f)["Local_Y"] * FEET).min() < 10.0
+
+
+def test_recordings_read_back_through_lagat_readers(recorded) -> None:
+    readers = pytest.importorskip("lagat.readers")
+    traj, ngsim, ute_files = recorded["sqm_w2"]
+    df, _ = readers.read_trajectories(ngsim[0], format="ngsim_txt", x_offset=False)
+    assert len(df) == len(traj)
+    t = traj.assign(frame=traj["frame"] - traj["frame"].min() + 1)
+    m = df.merge(t, on=["vehicle_id", "frame"], suffixes=("", "_sim"))
+    assert len(m) == len(traj)
+    for col, tol in (("x", 0.05), ("y", 0.002), ("v", 0.005), ("leader_gap", 0.005)):
+        np.testing.assert_allclose(m[col], m[f"{col}_sim"], atol=tol, err_msg=col)
+    assert (m["lane"] == m["lane_sim"]).all() and (m["leader_id"] == m["leader_id_sim"]).all()
+    du, _ = readers.read_trajectories(ute_files[0], format="ute", x_offset=False)
+    assert du["vehicle_id"].nunique() == traj["vehicle_id"].nunique()
+    assert abs(du["x"].mean() - traj["x"].mean()) < 2.0
+
+
+def test_record_cli_end_to_end(tmp_path: Path) -> None:
+    rc = record_main(["--scenario", "i80", "--format", "ngsim", "--duration", "15", "--warmup", "10",
+                      "--seed", "4", "--out", str(tmp_path), "--no-progress"])
+    assert rc == 0
+    ng = _read_ngsim(tmp_path / "i80_seed4.txt")
+    assert set(ng["Lane_ID"]) <= set(range(1, 8)) and 7 in set(ng["Lane_ID"])   # on-ramp is NGSIM lane 7
+    assert ng["Frame_ID"].max() == 150
+    rc = record_main(["--from-run", str(tmp_path / "i80_seed4_run"), "--format", "ute", "--out", str(tmp_path)])
+    assert rc == 0 and (tmp_path / "i80_seed4.csv").is_file()
