@@ -89,7 +89,7 @@ def default_location(path: Path) -> str:
         for site in ("us101", "i80"):
             if site in key:
                 return {"us101": "us-101", "i80": "i-80"}[site]
-    return re.sub(r"_seed\d+$", "", path.stem)
+    return re.sub(r"_seed\d+(_.*)?$", "", path.stem)
 
 
 def detect_format(path: str | Path) -> str:

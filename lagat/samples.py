@@ -199,6 +199,18 @@ def file_sha256(path: Path) -> str:
     return h.hexdigest()
 
 
+CODE_MODULES = ("readers", "harmonise", "quality", "features", "graph", "scene", "samples", "schema", "formats")
+
+
+def code_fingerprint() -> str:
+    """sha256 of the data-layer sources: a code change invalidates cached scenes instead of serving stale ones."""
+    h = hashlib.sha256()
+    here = Path(__file__).parent
+    for name in CODE_MODULES:
+        h.update((here / f"{name}.py").read_bytes())
+    return h.hexdigest()[:16]
+
+
 def _jsonable(obj):
     if dataclasses.is_dataclass(obj):
         return dataclasses.asdict(obj)
@@ -244,7 +256,7 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
             raise DataError(f"{p}: no such file")
     settings = {"format": format, "stride": int(stride), "split": split, "split_seed": int(split_seed),
                 "r_max": None if r_max is None else float(r_max), "reader_options": _jsonable(reader_options),
-                "cache_version": CACHE_VERSION}
+                "cache_version": CACHE_VERSION, "code": code_fingerprint()}
     files = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
     key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], **settings},
                                     sort_keys=True, default=str).encode()).hexdigest()
