@@ -190,7 +190,7 @@ def apply_x_offset(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
     if df.empty:
         return df
     mins = df.groupby("location", observed=True)["x"].min()
-    offsets = (-mins).clip(lower=0.0)
+    offsets = (-mins).clip(lower=0.0) + 0.0  # + 0.0: no "-0.0" in reports
     df = df.copy()
     codes, uniques = pd.factorize(df["location"])
     df["x"] = df["x"].to_numpy(dtype=float) + offsets.reindex(uniques).to_numpy(dtype=float)[codes]

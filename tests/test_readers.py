@@ -184,3 +184,33 @@ def test_inspect_cli_bad_file(tmp_path, capsys):
     p.write_text("")
     assert data_cli.main(["inspect", str(p)]) == 2
     assert "empty file" in capsys.readouterr().err
+
+
+def test_recorder_layouts_read_through_the_same_readers(tmp_path):
+    """SUMO recordings (sim_bridge.record's NGSIM .txt and UTE CSV writers) need no special path."""
+    record = pytest.importorskip("sim_bridge.record")
+    from lagat.harmonise import derive_neighbours
+    from sim_bridge import run_folder
+
+    t = synthetic_traffic(30, frames=400, seed=2)
+    t = derive_neighbours(t.assign(location="sqm_w2", recording="seed1", t=t.frame / 10))
+    t = t.assign(lane_count=5, is_merge_lane=t.lane == 5)
+    txt = tmp_path / "sqm_w2_seed1.txt"
+    record.write_ngsim_txt(txt, record.ngsim_table(t))
+    df, rep = read_trajectories(txt, x_offset=False)
+    assert set(df.location) == {"sqm_w2"} and rep.rows == len(t)
+    shift = int(t.frame.min()) - 1            # the recorder numbers Frame_ID from 1
+    m = df.assign(frame=df.frame + shift).merge(t, on=["vehicle_id", "frame"], suffixes=("", "_t"))
+    assert len(m) == len(t)
+    assert np.abs(m.x - m.x_t).max() < 0.01 and (m.leader_id == m.leader_id_t).all()
+    csv = tmp_path / "sqm_w2_seed1.csv"
+    run_folder.atomic_write_df(csv, record.ute_table(t, {"seed1": 1}))
+    df2, rep2 = read_trajectories(csv, x_offset=False)
+    assert rep2.frame_rate_hz == pytest.approx(24.0)
+    m2 = df2.assign(frame=df2.frame + int(t.frame.min())).merge(t, on=["vehicle_id", "frame"],
+                                                               suffixes=("", "_t"))
+    # 10 Hz -> 24 fps (recorder, linear) -> 10 Hz (reader, linear) is exact on straight constant-speed
+    # tracks; only each track's end frames can fall outside the 24 fps span
+    assert len(m2) == len(df2) >= len(t) - 2 * t.vehicle_id.nunique()
+    assert np.abs(m2.x - m2.x_t).max() < 1e-6
+    assert (m2.lane == m2.lane_t).all() and (m2.is_merge_lane == m2.is_merge_lane_t).all()
