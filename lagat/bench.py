@@ -146,6 +146,11 @@ def bench_dataset(n_rows: int = 1_000_000, seed: int = 0) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:
+        from . import train_bench  # lazily: the model part owns it
+
+        return int(train_bench.main(argv[1:]) or 0)
     parser = argparse.ArgumentParser(prog="python -m lagat.bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("graphs", help="scene-graph build time and dataset build throughput")
@@ -153,13 +158,8 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--repeats", type=int, default=300)
     g.add_argument("--rows", type=int, default=1_000_000, help="rows of the synthetic NGSIM file")
     g.add_argument("--json", action="store_true")
-    tr = sub.add_parser("train", help="training benchmark (lagat.train_bench)", add_help=False)
-    tr.add_argument("rest", nargs=argparse.REMAINDER)
+    sub.add_parser("train", help="training benchmark: python -m lagat.bench train --help (lagat.train_bench)")
     args = parser.parse_args(argv)
-    if args.command == "train":
-        from . import train_bench  # lazily: the model part owns it
-
-        return int(train_bench.main(args.rest) or 0)
     graph = bench_scene_graph(args.vehicles, args.repeats)
     if not args.json:
         print(f"scene graph, {graph['vehicles']} vehicles, {graph['edges']} edges, 1 thread: "

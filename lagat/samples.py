@@ -65,14 +65,13 @@ def compute_r_max(df: pd.DataFrame, in_train: np.ndarray) -> float:
     return float(np.percentile(gap[ok], R_MAX_PERCENTILE))
 
 
-def scene_windows(df: pd.DataFrame, stride: int):
-    """Yield (recording_index, frame, SceneWindow, node_rows) per prediction time, vectorised per table.
+def scene_count(df: pd.DataFrame, stride: int) -> int:
+    """Number of prediction times (scenes) `scene_windows` yields for this table."""
+    return len(_scene_index(harmonise.sort_tracks(df), stride)[2]) - 1
 
-    ``node_rows`` are the rows of the sorted table (``harmonise.sort_tracks(df)``) at frame t.
 
-    ``df`` is a harmonised table (canonical columns + ``segment``) sorted by track and frame.
-    """
-    df = harmonise.sort_tracks(df)
+def _scene_index(df: pd.DataFrame, stride: int):
+    """Node rows (sorted by recording, frame, vehicle), their track codes, and scene bounds."""
     n = len(df)
     code = df.groupby(TRACK_KEY, sort=False, observed=True).ngroup().to_numpy(np.int64)
     seg = df["segment"].to_numpy(np.int64)
@@ -82,30 +81,49 @@ def scene_windows(df: pd.DataFrame, stride: int):
     pos_in_seg = np.arange(n) - seg_start
     node = np.flatnonzero((pos_in_seg >= T_OBS - 1) & (frame % stride == 0))
     rec = df.groupby(["location", "recording"], sort=False, observed=True).ngroup().to_numpy(np.int64)
-    order = np.lexsort((df["vehicle_id"].to_numpy()[node], frame[node], rec[node]))
-    node = node[order]
-    hist_rows = node[:, None] + np.arange(-(T_OBS - 1), 1)[None, :]
-    hist = np.stack([df[f].to_numpy(dtype=np.float64)[hist_rows] for f in HIST_FIELDS], axis=-1)
-    # future rows of the same track (any segment) by a sorted composite key track * span + frame
+    node = node[np.lexsort((df["vehicle_id"].to_numpy()[node], frame[node], rec[node]))]
+    scene_key = rec[node] * (int(frame.max()) + 1) + frame[node] if n else node
+    bounds = np.r_[0, np.flatnonzero(np.diff(scene_key)) + 1, len(node)] if len(node) else np.zeros(1, int)
+    return code, node, bounds, rec, frame
+
+
+def scene_windows(df: pd.DataFrame, stride: int, chunk_scenes: int = 2000):
+    """Yield (recording_index, frame, SceneWindow, node_rows) per prediction time, vectorised per chunk.
+
+    ``df`` is a harmonised table (canonical columns + ``segment``); ``node_rows`` index the table sorted by
+    track and frame (``harmonise.sort_tracks(df)``). Histories and futures are gathered ``chunk_scenes``
+    scenes at a time, which bounds memory on large datasets.
+    """
+    df = harmonise.sort_tracks(df)
+    n = len(df)
+    if n == 0:
+        return
+    code, node, bounds, rec, frame = _scene_index(df, stride)
+    cols = {f: df[f].to_numpy(dtype=np.float64) for f in HIST_FIELDS}
+    xy = df[["x", "y"]].to_numpy(dtype=np.float64)
+    cur_all = {c: df[c].to_numpy() for c in ("vehicle_id", "length", "width", "is_merge_lane", "leader_id",
+                                             "follower_id", "leader_gap")}
+    # future rows of the same track (any segment) via a sorted composite key track * span + frame
     span = int(frame.max() - frame.min()) + T_FUT + 2
     key = code * span + (frame - frame.min())
-    q = key[node][:, None] + np.arange(1, T_FUT + 1)[None, :]
-    at = np.clip(np.searchsorted(key, q), 0, n - 1)
-    fmask = key[at] == q
-    xy = df[["x", "y"]].to_numpy(dtype=np.float64)
-    future = np.where(fmask[..., None], xy[at], 0.0)
-    cur = {c: df[c].to_numpy()[node] for c in ("vehicle_id", "length", "width", "is_merge_lane", "leader_id",
-                                                 "follower_id", "leader_gap")}
-    scene_key = rec[node] * (int(frame.max()) + 1) + frame[node]
-    bounds = np.r_[0, np.flatnonzero(np.diff(scene_key)) + 1, len(node)]
-    for s in range(len(bounds) - 1):
-        a, b = bounds[s], bounds[s + 1]
-        w = SceneWindow(
-            vehicle_id=cur["vehicle_id"][a:b].astype(np.int64), hist=hist[a:b],
-            length=cur["length"][a:b], width=cur["width"][a:b], is_merge_lane=cur["is_merge_lane"][a:b],
-            leader_id=cur["leader_id"][a:b], follower_id=cur["follower_id"][a:b],
-            leader_gap=cur["leader_gap"][a:b], future=future[a:b], future_mask=fmask[a:b])
-        yield int(rec[node[a]]), int(frame[node[a]]), w, node[a:b]
+    for c0 in range(0, len(bounds) - 1, chunk_scenes):
+        c1 = min(c0 + chunk_scenes, len(bounds) - 1)
+        nodes = node[bounds[c0]:bounds[c1]]
+        hist_rows = nodes[:, None] + np.arange(-(T_OBS - 1), 1)[None, :]
+        hist = np.stack([cols[f][hist_rows] for f in HIST_FIELDS], axis=-1)
+        q = key[nodes][:, None] + np.arange(1, T_FUT + 1)[None, :]
+        at = np.clip(np.searchsorted(key, q), 0, n - 1)
+        fmask = key[at] == q
+        future = np.where(fmask[..., None], xy[at], 0.0)
+        cur = {c: v[nodes] for c, v in cur_all.items()}
+        for s in range(c0, c1):
+            a, b = bounds[s] - bounds[c0], bounds[s + 1] - bounds[c0]
+            w = SceneWindow(
+                vehicle_id=cur["vehicle_id"][a:b].astype(np.int64), hist=hist[a:b],
+                length=cur["length"][a:b], width=cur["width"][a:b], is_merge_lane=cur["is_merge_lane"][a:b],
+                leader_id=cur["leader_id"][a:b], follower_id=cur["follower_id"][a:b],
+                leader_gap=cur["leader_gap"][a:b], future=future[a:b], future_mask=fmask[a:b])
+            yield int(rec[nodes[a]]), int(frame[nodes[a]]), w, nodes[a:b]
 
 
 def build_packed(df: pd.DataFrame, part_of_row: np.ndarray, stride: int, r_max: float,
@@ -115,7 +133,9 @@ def build_packed(df: pd.DataFrame, part_of_row: np.ndarray, stride: int, r_max: 
     ``df`` sorted by track and frame (``harmonise.sort_tracks``); ``part_of_row`` aligned with it."""
     datas, split_codes, recs, frames = [], [], [], []
     it = scene_windows(df, stride)
-    for rec, frame, w, rows in tqdm(it, desc="scenes", unit="scene", disable=None if progress else True):
+    total = scene_count(df, stride)
+    for rec, frame, w, rows in tqdm(it, total=total, desc="scenes", unit="scene",
+                                    disable=None if progress else True):
         split_codes.append(torch.from_numpy(part_of_row[rows].astype(np.int8)))
         datas.append(build_scene(w, r_max))
         recs.append(rec)

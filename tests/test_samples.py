@@ -141,3 +141,21 @@ def test_real_sample_loads(tmp_path):
     assert s["train"]["target_nodes"] > 0 and s["scenes"] == len(d)
     # vehicles of both recordings that share an id stay different split keys
     assert d.split_table.groupby("vehicle_id").recording.nunique().max() == 2
+
+
+def test_chunked_gathering_equals_one_chunk(ngsim_txt):
+    df, _ = read_trajectories(ngsim_txt)
+    big = list(scene_windows(df, 10, chunk_scenes=10**6))
+    small = list(scene_windows(df, 10, chunk_scenes=3))
+    assert len(big) == len(small) > 3
+    for (r1, f1, w1, n1), (r2, f2, w2, n2) in zip(big, small):
+        assert (r1, f1) == (r2, f2) and (n1 == n2).all()
+        assert np.array_equal(w1.hist, w2.hist) and np.array_equal(w1.future_mask, w2.future_mask)
+
+
+def test_bench_functions_measure_something():
+    from lagat.bench import bench_dataset, bench_scene_graph
+    g = bench_scene_graph(n_vehicles=30, repeats=3)
+    assert g["vehicles"] == 30 and g["edges"] > 0 and g["build_scene_median_ms"] > 0
+    d = bench_dataset(n_rows=20_000)
+    assert d["rows"] > 10_000 and d["scenes"] > 0 and d["read_harmonise_rows_per_s"] > 0
