@@ -11,9 +11,8 @@ import sys
 from pathlib import Path
 
 from .quality import QualityConfig
-from .readers import FORMATS
+from .readers import FORMATS, read_tables
 from .report import DataError
-from .samples import read_tables
 
 
 def build_parser() -> argparse.ArgumentParser:

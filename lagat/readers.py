@@ -546,5 +546,27 @@ def _gap_from_positions(df: pd.DataFrame) -> np.ndarray:
     return np.where((df["leader_id"].to_numpy() != 0) & np.isfinite(gap), gap, 0.0)
 
 
-__all__ = ["read_trajectories", "detect_format", "ReaderOptions", "LANE_ROLES", "FORMATS",
+def read_tables(paths: list[Path], format: str | None, reader_options: dict) -> tuple[pd.DataFrame, DataReport]:
+    """Read and harmonise several files into one table; the x offset is applied per location over all."""
+    tables, report, seen = [], None, {}
+    opts = {**reader_options, "x_offset": False}
+    for path in paths:
+        df, rep = read_trajectories(path, format, **opts)
+        for loc, rec in df[["location", "recording"]].drop_duplicates().itertuples(index=False):
+            if (loc, rec) in seen:
+                raise DataError(f"{path}: recording {loc}/{rec} also comes from {seen[loc, rec]}; tracks of two "
+                                f"files would merge — give the files distinct names or recording tags")
+            seen[loc, rec] = path
+        tables.append(df)
+        report = rep if report is None else report.merge(rep)
+    df = pd.concat(tables, ignore_index=True)
+    df = harmonise.drop_duplicates(df, report)
+    if reader_options.get("x_offset", True):
+        df = harmonise.apply_x_offset(df, report)
+    df = harmonise.sort_tracks(df)
+    report.summarise(df)
+    return df, report
+
+
+__all__ = ["read_tables", "read_trajectories", "detect_format", "ReaderOptions", "LANE_ROLES", "FORMATS",
            "CANONICAL_COLUMNS"]

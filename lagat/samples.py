@@ -27,7 +27,7 @@ from torch_geometric.data import Data
 from tqdm import tqdm
 
 from . import harmonise
-from .readers import ReaderOptions, read_trajectories
+from .readers import ReaderOptions, read_tables
 from .report import DataError, DataReport
 from .scene import HIST_FIELDS, T_FUT, SceneWindow, build_scene
 from .schema import T_OBS, TRACK_KEY
@@ -239,23 +239,6 @@ def _jsonable(obj):
     if isinstance(obj, (list, tuple)):
         return [_jsonable(v) for v in obj]
     return obj
-
-
-def read_tables(paths: list[Path], format: str | None, reader_options: dict) -> tuple[pd.DataFrame, DataReport]:
-    """Read and harmonise several files into one table; the x offset is applied per location over all."""
-    tables, report = [], None
-    opts = {**reader_options, "x_offset": False}
-    for path in paths:
-        df, rep = read_trajectories(path, format, **opts)
-        tables.append(df)
-        report = rep if report is None else report.merge(rep)
-    df = pd.concat(tables, ignore_index=True)
-    df = harmonise.drop_duplicates(df, report)
-    if reader_options.get("x_offset", True):
-        df = harmonise.apply_x_offset(df, report)
-    df = harmonise.sort_tracks(df)
-    report.summarise(df)
-    return df, report
 
 
 def load_dataset(paths, format: str | None = None, stride: int = 10, split: str = "70/15/15",

@@ -124,3 +124,10 @@ def test_any_corrupted_cell_is_reported_exactly(tmp_path, row, col, bad):
         read_trajectories(path)
     msg = str(exc.value)
     assert f"column {col!r}, row {row + 1} (line {row + 2})" in msg, msg
+
+
+def test_two_files_with_the_same_recording_tag_are_refused(tmp_path):
+    from lagat.readers import read_tables
+    a = write_csv(BASE, tmp_path / "a.csv")
+    with pytest.raises(DataError, match="also comes from"):
+        read_tables([a, a], None, {})
