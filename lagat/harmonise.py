@@ -53,11 +53,14 @@ def drop_duplicates(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
     return df.loc[~same_key].reset_index(drop=True)
 
 
-def resample_to_grid(df: pd.DataFrame, report: DataReport, method: str = "linear") -> pd.DataFrame:
-    """Resample each track from its source rate (``t`` in s, ``frame`` = source frame) to the 10 Hz grid.
+def resample_to_grid(df: pd.DataFrame, report: DataReport, method: str = "linear",
+                     source_rate_hz: float | None = None) -> pd.DataFrame:
+    """Resample each track from its source rate (``t`` in s) to the 10 Hz grid.
 
     Output ``frame`` = round(t * 10) and ``t`` = frame / 10 exactly. Discrete columns (lane, ids, flags)
-    come from the nearer source frame.
+    come from the nearer source frame; the leader gap is interpolated only when both frames share the
+    leader. Linear mode bridges two source frames only when they are at most 1.5 source steps apart
+    (``source_rate_hz``, default: measured), so a source gap stays a gap.
     """
     if method not in ("linear", "nearest"):
         raise ValueError(f"resample method must be 'linear' or 'nearest', not {method!r}")
@@ -75,16 +78,20 @@ def resample_to_grid(df: pd.DataFrame, report: DataReport, method: str = "linear
         out = df.iloc[np.sort(keep)].copy()
         out["frame"] = k[np.sort(keep)]
     else:
-        out = _resample_linear(df, t, code)
+        rate = source_rate_hz
+        if rate is None or not np.isfinite(rate):
+            same = code[1:] == code[:-1]
+            steps = np.diff(t)[same]
+            rate = 1.0 / float(np.median(steps[steps > 0])) if (steps > 0).any() else FRAME_RATE_HZ
+        out = _resample_linear(df, t, code, max_step=1.5 / rate)
     out["t"] = out["frame"].to_numpy() / FRAME_RATE_HZ
     out = out.reset_index(drop=True)
     report.rows_merged_by_resampling += n_in - len(out)
     return out
 
 
-def _resample_linear(df: pd.DataFrame, t: np.ndarray, code: np.ndarray) -> pd.DataFrame:
+def _resample_linear(df: pd.DataFrame, t: np.ndarray, code: np.ndarray, max_step: float) -> pd.DataFrame:
     """Linear interpolation to exact grid times, vectorised over all tracks via a composite sort key."""
-    src_frame = df["frame"].to_numpy(dtype=np.int64)
     starts = np.r_[0, np.flatnonzero(np.diff(code)) + 1]
     ends = np.r_[starts[1:], len(df)] - 1
     eps = 1e-9
@@ -107,13 +114,17 @@ def _resample_linear(df: pd.DataFrame, t: np.ndarray, code: np.ndarray) -> pd.Da
     frac = np.clip(frac, 0.0, 1.0)
     exact = np.abs(tq - t[lo]) < 1e-6
     # only interpolate across consecutive source frames; grid points inside a source gap are left out
-    ok = exact | (src_frame[hi] - src_frame[lo] <= 1)
+    ok = exact | (dt_src <= max_step)
     lo, hi, frac, g_k = lo[ok], hi[ok], np.where(exact[ok], 0.0, frac[ok]), g_k[ok]
     nearer = np.where(frac < 0.5, lo, hi)
     out = df.iloc[nearer].copy()
-    for col in CONTINUOUS + (["leader_gap"] if "leader_gap" in df else []):
+    for col in CONTINUOUS:
         vals = df[col].to_numpy(dtype=float)
         out[col] = vals[lo] + frac * (vals[hi] - vals[lo])
+    if "leader_gap" in df and "leader_id" in df:
+        gap = df["leader_gap"].to_numpy(dtype=float)
+        lid = df["leader_id"].to_numpy()
+        out["leader_gap"] = np.where(lid[lo] == lid[hi], gap[lo] + frac * (gap[hi] - gap[lo]), gap[nearer])
     out["frame"] = g_k
     return out
 

@@ -154,7 +154,7 @@ def harmonise_table(raw: pd.DataFrame, options: ReaderOptions, report: DataRepor
     df = harmonise.drop_duplicates(raw, report)
     if abs(report.frame_rate_hz - FRAME_RATE_HZ) > 0.05 and np.isfinite(report.frame_rate_hz):
         harmonise.check_time_steps(df, source)
-        df = harmonise.resample_to_grid(df, report, options.resample)
+        df = harmonise.resample_to_grid(df, report, options.resample, report.frame_rate_hz)
         df = harmonise.drop_duplicates(df, report)
     if derive_neighbours:
         df = harmonise.derive_neighbours(df)

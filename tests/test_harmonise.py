@@ -136,3 +136,24 @@ def test_mixed_real_sample_segments_match_independent_count():
     _, rep = read_trajectories(NGSIM_SAMPLE)
     assert rep.tracks_split == splits and rep.gaps_filled == filled
     assert rep.rows_interpolated == int((d[same & d.between(2, 4)] - 1).sum())
+
+
+def test_nan_lateral_records_dropped_then_interpolated(tmp_path):
+    # the paper fills missing lateral records (<= 3 frames) by interpolation: with on_bad="drop" the NaN rows
+    # are rejected (counted), and the 10 Hz gap they leave is interpolated (counted)
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 240, "y": 1.8}])
+    f.loc[[100, 101, 102], "y-axis position(m)"] = np.nan
+    df, rep = read_trajectories(write_csv(f, tmp_path / "nan_y.csv"), on_bad="drop")
+    assert rep.rows_rejected == {"missing/NaN y-axis position(m)": 3}
+    assert rep.tracks_split == 0 and rep.gaps_filled == 1 and rep.rows_interpolated >= 1
+    assert np.allclose(np.diff(df.t), 0.1) and np.allclose(df.y, 1.8)
+    assert np.abs(df.x - 20.0 * df.t).max() < 1e-9
+
+
+def test_leader_gap_not_interpolated_across_a_leader_change(tmp_path):
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48}])
+    f["LeaderID"] = np.where(f.Frame < 24, 5, 6)
+    f["FollowerID"] = 0
+    f["LeaderDistance(m)"] = np.where(f.Frame < 24, 10.0, 50.0)
+    df, _ = read_trajectories(write_csv(f, tmp_path / "lc.csv"))
+    assert set(np.round(df.leader_gap, 9)) == {10.0, 50.0}
