@@ -144,15 +144,20 @@ def read_trajectories(path: str | Path, format: str | None = None, **opts) -> tu
     report = DataReport(files=[str(path)], formats=[fmt])
     reader = {"ngsim_txt": _read_ngsim_txt, "ngsim_csv": _read_ngsim_csv, "ute": _read_ute}[fmt]
     raw, derive = reader(path, options, report)
-    return harmonise_table(raw, options, report, str(path), derive_neighbours=derive)
+    return harmonise_table(raw, options, report, str(path), derive_neighbours=derive,
+                           resample=fmt == "ute")
 
 
 def harmonise_table(raw: pd.DataFrame, options: ReaderOptions, report: DataReport, source: str,
-                    derive_neighbours: bool = False) -> tuple[pd.DataFrame, DataReport]:
-    """Shared steps after a format reader: dedupe, resample, neighbours, quality, gaps, lanes, x offset."""
+                    derive_neighbours: bool = False, resample: bool = False) -> tuple[pd.DataFrame, DataReport]:
+    """Shared steps after a format reader: dedupe, resample, neighbours, quality, gaps, lanes, x offset.
+
+    NGSIM layouts are 10 Hz by definition (frame = Frame_ID); UTE-style files are always resampled from
+    their timestamps to the 10 Hz grid (exact, i.e. a no-op, for a 10 Hz file on the grid).
+    """
     report.frame_rate_hz = _measured_rate(raw)
     df = harmonise.drop_duplicates(raw, report)
-    if abs(report.frame_rate_hz - FRAME_RATE_HZ) > 0.05 and np.isfinite(report.frame_rate_hz):
+    if resample:
         harmonise.check_time_steps(df, source)
         df = harmonise.resample_to_grid(df, report, options.resample, report.frame_rate_hz)
         df = harmonise.drop_duplicates(df, report)
