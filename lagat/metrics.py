@@ -113,20 +113,24 @@ class SSMRateAccumulator:
                 continue
             start = last[sl]
             if self.truth:
-                ev = ssm_events(start[:, None] + fut[sl], length[sl], width[sl], mask[sl], self.dt, start=start)
+                ev = ssm_events(start[:, None] + fut[sl], length[sl], width[sl], mask[sl], self.dt, start=start,
+                                rows=samples[min(HORIZON_STEPS)])
                 per_h = {t: ev.within(t) for t in HORIZON_STEPS}
             else:
                 per_h = {}
                 for t in HORIZON_STEPS:
+                    if not samples[t].any():
+                        continue
                     ev = ssm_events(start[:, None] + mu[t][sl], length[sl], width[sl], mask[sl, :t], self.dt,
-                                    start=start)
+                                    start=start, rows=samples[t])
                     per_h[t] = ev.within(t)
             for t in HORIZON_STEPS:
                 c = self.counts[HORIZON_NAMES[t]]
                 s = samples[t]
                 c["n"] += int(s.sum())
-                for k in SSM_KINDS:
-                    c[k] += int((per_h[t][k] & s).sum())
+                if t in per_h:
+                    for k in SSM_KINDS:
+                        c[k] += int((per_h[t][k] & s).sum())
 
     def result(self) -> dict:
         return {h: {"n": c["n"], **{k: (c[k] / c["n"] if c["n"] else math.nan) for k in SSM_KINDS}}

@@ -41,6 +41,10 @@ class Recording:
     duration_s: float
     seed: int
 
+    @property
+    def folder(self) -> str:
+        return f"{self.scenario}-s{self.seed}-d{self.duration_s:g}"
+
 
 @dataclass(frozen=True)
 class Plan:
@@ -53,15 +57,18 @@ class Plan:
 
 # Durations are simulated seconds after the scenario's warm-up; chosen so the full run fits ~60 min on
 # 2 cores (measured; see results/reference/results.md) while the test sets hold thousands of samples.
-FULL = Plan(recordings=(Recording("us101", "ngsim", 600, 1), Recording("i80", "ngsim", 600, 2),
+FULL = Plan(recordings=(Recording("us101", "ngsim", 900, 1), Recording("i80", "ngsim", 900, 2),
                         Recording("sqm_w1", "ute", 333, 3), Recording("sqm_w2", "ute", 400, 4)))
 QUICK = Plan(recordings=tuple(replace(r, duration_s=60) for r in FULL.recordings), stride=20,
              pretrain_epochs=1, finetune_epochs=1, batch_size=16)
 
 
 def recording_files(data_dir: Path, rec: Recording) -> list[Path]:
-    """Recording files (.txt / .csv) in ``data_dir/<scenario>/``; the readers detect the layout."""
+    """Recording files (.txt / .csv) in ``data_dir/<scenario>/`` or ``data_dir/<scenario>-s<seed>-d<duration>/``
+    (what this command records); the readers detect the layout."""
     folder = data_dir / rec.scenario
+    if not folder.is_dir():
+        folder = data_dir / rec.folder
     if not folder.is_dir():
         return []
     return sorted(p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in (".txt", ".csv"))
@@ -72,7 +79,7 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
     files = recording_files(data_dir, rec)
     if files:
         return files
-    out = data_dir / rec.scenario
+    out = data_dir / rec.folder
     cmd = [sys.executable, "-m", "sim_bridge.record", "--scenario", rec.scenario, "--format", rec.format,
            "--out", str(out), "--seed", str(rec.seed), "--duration", str(rec.duration_s)]
     print("recording:", " ".join(cmd), file=sys.stderr, flush=True)

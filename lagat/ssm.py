@@ -45,7 +45,8 @@ class SSMEvents:
     """Per-target (``[N]``) and per-pair (``[N, N]``, row = i the follower/target, column = j) results.
 
     ``first_*`` are step indices into the given trajectories, -1 = no event; ``min_ttc`` is +inf and
-    ``max_drac`` 0 for pairs that never are in a closing car-following configuration.
+    ``max_drac`` 0 for pairs that never are in a closing car-following configuration. Rows not asked for
+    (``rows``) carry no events.
     """
     collision_centre: np.ndarray
     collision_bbox: np.ndarray
@@ -54,7 +55,6 @@ class SSMEvents:
     first_step: dict[str, np.ndarray]
     min_ttc: np.ndarray
     max_drac: np.ndarray
-    min_centre_dist: np.ndarray
     pair_first_step: dict[str, np.ndarray]
 
     def within(self, steps: int) -> dict[str, np.ndarray]:
@@ -88,12 +88,32 @@ def longitudinal_speed(x: np.ndarray, present: np.ndarray, dt: float, start: np.
     return v, ok
 
 
+def candidate_pairs(y: np.ndarray, present: np.ndarray, half_w: np.ndarray, margin: float,
+                    rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Ordered pairs (i, j), i ≠ j, i in ``rows``, whose lateral ranges come within reach of each other.
+
+    Every SSM here needs |Δy| < (Wᵢ+Wⱼ)/2 or < the collision distance at some step, impossible when the
+    y-intervals (over present steps) stay farther apart; pruning them is exact and saves most of the work
+    on multi-lane roads.
+    """
+    big = np.inf
+    lo = np.where(present, y, big).min(axis=1)
+    hi = np.where(present, y, -big).max(axis=1)
+    reach = np.maximum(half_w, margin)
+    ok = (lo[None, :] - hi[:, None] < reach) & (lo[:, None] - hi[None, :] < reach)
+    ok &= rows[:, None] & present.any(1)[:, None] & present.any(1)[None, :]
+    np.fill_diagonal(ok, False)
+    return np.nonzero(ok)
+
+
 def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: float = 1.5,
-               drac_thr: float = 3.4, collision_dist: float = 2.0, start=None) -> SSMEvents:
+               drac_thr: float = 3.4, collision_dist: float = 2.0, start=None, rows=None) -> SSMEvents:
     """SSMs of one scene's trajectories ``traj [N, T, 2]`` (absolute road-frame x, y of vehicle centres).
 
     ``present [N, T]`` (default all True) masks steps where a vehicle is absent (left the area / unknown
-    future); ``start [N, 2]`` optional positions at time t for the first finite difference.
+    future); ``start [N, 2]`` optional positions at time t for the first finite difference; ``rows [N]``
+    optional bool: evaluate only these vehicles as targets i (against every j) — a speed-up when only some
+    vehicles are scored.
     """
     traj = _np(traj, np.float64)
     if traj.ndim != 3 or traj.shape[-1] != 2:
@@ -102,35 +122,40 @@ def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: floa
     length = _np(length, np.float64).reshape(n)
     width = _np(width, np.float64).reshape(n)
     present = np.ones((n, t), bool) if present is None else _np(present, bool).reshape(n, t)
+    rows = np.ones(n, bool) if rows is None else _np(rows, bool).reshape(n)
     x, y = traj[..., 0], traj[..., 1]
     vx, vok = longitudinal_speed(x, present, dt, None if start is None else _np(start, np.float64)[:, 0])
 
-    dx = x[None, :, :] - x[:, None, :]                  # [i, j, T] = x_j − x_i
-    dy = y[None, :, :] - y[:, None, :]
-    both = present[:, None, :] & present[None, :, :]
-    both &= ~np.eye(n, dtype=bool)[:, :, None]
-    half_l = 0.5 * (length[:, None] + length[None, :])[:, :, None]
-    half_w = 0.5 * (width[:, None] + width[None, :])[:, :, None]
-    dist = np.hypot(dx, dy)
-    centre = both & (dist < collision_dist)
+    half_w_all = 0.5 * (width[:, None] + width[None, :])
+    i, j = candidate_pairs(y, present, half_w_all, collision_dist, rows) if t else (np.zeros(0, int),) * 2
+    dx = x[j] - x[i]                                    # [P, T] = x_j − x_i
+    dy = y[j] - y[i]
+    both = present[i] & present[j]
+    half_l = 0.5 * (length[i] + length[j])[:, None]
+    half_w = half_w_all[i, j][:, None]
+    centre = both & (dx * dx + dy * dy < collision_dist ** 2)
     lat = np.abs(dy) < half_w
     bbox = both & lat & (np.abs(dx) < half_l)
     gap = dx - half_l
-    closing = vx[:, None, :] - vx[None, :, :]
-    follow = both & lat & (dx > 0) & (gap > 0) & (closing > 0) & vok[:, None, :] & vok[None, :, :]
+    closing = vx[i] - vx[j]
+    follow = both & lat & (dx > 0) & (gap > 0) & (closing > 0) & vok[i] & vok[j]
     safe_gap = np.where(follow, gap, 1.0)
     ttc = np.where(follow, safe_gap / np.where(follow, closing, 1.0), np.inf)
     drac = np.where(follow, closing * closing / (2.0 * safe_gap), 0.0)
 
-    pair_first = {"collision_centre": _first_step(centre), "collision_bbox": _first_step(bbox),
-                  "ttc_violation": _first_step(ttc < ttc_thr), "drac_exceedance": _first_step(drac > drac_thr)}
+    def dense(vals: np.ndarray, fill) -> np.ndarray:
+        out = np.full((n, n), fill, dtype=vals.dtype)
+        out[i, j] = vals
+        return out
+
+    flags = {"collision_centre": centre, "collision_bbox": bbox, "ttc_violation": ttc < ttc_thr,
+             "drac_exceedance": drac > drac_thr}
+    pair_first = {k: dense(_first_step(f), -1) for k, f in flags.items()}
     # Collision matrices are symmetric (|Δx|, |Δy|, distance), so row i covers both roles; TTC/DRAC rows
     # are i as the follower, the vehicle that would have to brake.
     first = {k: _first_over_others(pf) for k, pf in pair_first.items()}
-    min_dist = np.where(both, dist, np.inf).min(axis=2) if t else np.full((n, n), np.inf)
     return SSMEvents(
         collision_centre=first["collision_centre"] >= 0, collision_bbox=first["collision_bbox"] >= 0,
         ttc_violation=first["ttc_violation"] >= 0, drac_exceedance=first["drac_exceedance"] >= 0,
-        first_step=first, min_ttc=ttc.min(axis=2) if t else np.full((n, n), np.inf),
-        max_drac=drac.max(axis=2) if t else np.zeros((n, n)), min_centre_dist=min_dist,
-        pair_first_step=pair_first)
+        first_step=first, min_ttc=dense(ttc.min(axis=1) if t else np.zeros(0), np.inf),
+        max_drac=dense(drac.max(axis=1) if t else np.zeros(0), 0.0), pair_first_step=pair_first)

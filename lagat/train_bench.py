@@ -92,6 +92,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["--"]:      # `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)
+        argv = argv[1:]
     a = p.parse_args(argv)
     r = run(a)
     if a.json:

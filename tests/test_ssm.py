@@ -56,7 +56,6 @@ def test_no_lateral_overlap_no_ttc_but_centre_rule_is_separate():
     traj, length, width = _pair(0.0, 30.0, 24.0, 20.0, y_lead=3.6)
     ev = ssm_events(traj, length, width, dt=DT)
     assert np.isinf(ev.min_ttc).all() and not ev.collision_bbox.any() and not ev.collision_centre.any()
-    assert math.isclose(ev.min_centre_dist[0, 1], 3.6, rel_tol=1e-6)
 
 
 def test_absent_steps_are_ignored():
@@ -76,6 +75,56 @@ def test_start_position_sets_first_speed():
     b = ssm_events(traj, length, width, dt=DT)
     assert math.isclose(a.min_ttc[0, 1], b.min_ttc[0, 1])             # constant speeds: same
     assert math.isclose(a.min_ttc[0, 1], (20 - 3.0) / 10.0, rel_tol=1e-6)
+
+
+def _dense_reference(traj, length, width, dt=DT, ttc_thr=1.5, drac_thr=3.4, cd=2.0):
+    """Unpruned all-pairs loop over steps: the definition written out, to check the vectorised pruning."""
+    n, t, _ = traj.shape
+    v = np.zeros((n, t))
+    v[:, 1:] = (traj[:, 1:, 0] - traj[:, :-1, 0]) / dt
+    v[:, 0] = v[:, 1]
+    res = {k: np.zeros(n, bool) for k in ("collision_centre", "collision_bbox", "ttc_violation", "drac_exceedance")}
+    min_ttc = np.full((n, n), np.inf)
+    for i in range(n):
+        for j in range(n):
+            if i == j:
+                continue
+            for k in range(t):
+                dx, dy = traj[j, k, 0] - traj[i, k, 0], traj[j, k, 1] - traj[i, k, 1]
+                hl, hw = (length[i] + length[j]) / 2, (width[i] + width[j]) / 2
+                res["collision_centre"][i] |= np.hypot(dx, dy) < cd
+                res["collision_bbox"][i] |= abs(dx) < hl and abs(dy) < hw
+                gap, closing = dx - hl, v[i, k] - v[j, k]
+                if abs(dy) < hw and dx > 0 and gap > 0 and closing > 0:
+                    min_ttc[i, j] = min(min_ttc[i, j], gap / closing)
+                    res["ttc_violation"][i] |= gap / closing < ttc_thr
+                    res["drac_exceedance"][i] |= closing ** 2 / (2 * gap) > drac_thr
+    return res, min_ttc
+
+
+def test_pruned_vectorised_equals_unpruned_definition():
+    rng = np.random.default_rng(5)
+    n = 14
+    lane = rng.integers(0, 3, n)
+    v = rng.uniform(15, 30, n)[:, None] + np.cumsum(rng.normal(0, 0.3, (n, 20)), 1)
+    x = rng.uniform(0, 80, n)[:, None] + np.cumsum(v, 1) * DT
+    y = lane[:, None] * 3.6 + np.cumsum(rng.normal(0, 0.15, (n, 20)), 1)
+    traj = np.stack([x, y], -1)
+    length, width = rng.uniform(4, 12, n), rng.uniform(1.6, 2.5, n)
+    ev = ssm_events(traj, length, width, dt=DT)
+    ref, ref_ttc = _dense_reference(traj, length, width)
+    for k, r in ref.items():
+        assert np.array_equal(getattr(ev, k), r), k
+    assert np.allclose(ev.min_ttc, ref_ttc)
+    assert ref["ttc_violation"].any() or np.isfinite(ref_ttc).any()      # the case is not empty
+
+
+def test_rows_restricts_targets_without_changing_their_results():
+    traj, length, width = _pair(0.0, 30.0, 24.0, 20.0)
+    full = ssm_events(traj, length, width, dt=DT)
+    only_lead = ssm_events(traj, length, width, dt=DT, rows=np.array([False, True]))
+    assert only_lead.collision_bbox.tolist() == [False, True]
+    assert only_lead.first_step["collision_bbox"][1] == full.first_step["collision_bbox"][1]
 
 
 def test_many_pairs_vectorised_and_pairs_listing():
