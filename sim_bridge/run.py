@@ -141,7 +141,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     meta.partial = partial_reason is not None
     metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, observers, ssm)
     if progress:
-        print(rf.summary_markdown(metrics))
+        print((out / rf.SUMMARY_MD).read_text(encoding="utf-8"))
     if error is not None:
         raise error
     return metrics
@@ -196,7 +196,15 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             metrics.setdefault("observer_errors", []).append(f"{type(obs).__name__}: {exc}")
             metrics["partial"] = True
     rf.write_json(out / rf.METRICS_JSON, metrics)
-    rf.atomic_write_text(out / rf.SUMMARY_MD, rf.summary_markdown(metrics))
+    extra: list[str] = []
+    for obs in observers:   # observers may add tables to summary.md (closed loop, rollout)
+        lines = getattr(obs, "summary_lines", None)
+        if lines is not None:
+            try:
+                extra += lines(metrics)
+            except Exception as exc:
+                extra += ["", f"(summary of {type(obs).__name__} failed: {exc})"]
+    rf.atomic_write_text(out / rf.SUMMARY_MD, rf.summary_markdown(metrics, extra))
     return metrics
 
 
@@ -233,23 +241,71 @@ def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
 
 
 def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:
-    """Observers of a CLI run. No predictor exists yet (issue 2); closed-loop prediction is added here."""
-    return []
+    """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
+    predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
+    SUMO starts; a bad one raises ``CheckpointError`` / ``FileNotFoundError`` / ``ValueError``."""
+    if getattr(args, "no_predict", False):
+        if getattr(args, "drive_share", 0.0):
+            raise ValueError("--drive-share needs a predictor (drop --no-predict)")
+        return []
+    from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+    from sim_bridge.online import load_predictors, resolve_predictors
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    explicit = getattr(args, "checkpoint", None) or config.checkpoint
+    ckpt = Path(explicit) if explicit else REFERENCE_CHECKPOINT
+    if explicit and not ckpt.is_file():
+        raise FileNotFoundError(f"--checkpoint {ckpt}: file not found")
+    names = [n for n in args.predictors.split(",") if n.strip()] if getattr(args, "predictors", None) else None
+    spec = resolve_predictors(names, ckpt)
+    if names is None and not any(path is not None for _, path in spec):
+        print(f"warning: no checkpoint at {ckpt}; predicting with the baselines only (cv, ca)", file=sys.stderr)
+    predictors = load_predictors(spec)
+    cl = ClosedLoopConfig(predict_every=args.predict_every, conflict_every=args.conflict_every,
+                          threads=args.threads, plots=not args.no_plots)
+    observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
+    if getattr(args, "drive_share", 0.0):
+        from sim_bridge.rollout import RolloutConfig, RolloutObserver
+        driver = next((p for p in predictors if p.name == args.drive_predictor), None)
+        if driver is None:
+            raise ValueError(f"--drive-predictor {args.drive_predictor!r} is not among the predictors "
+                             f"{[p.name for p in predictors]}")
+        observers.append(RolloutObserver(driver, RolloutConfig(share=args.drive_share, seed=config.seed)))
+    return observers
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.run", description=__doc__.splitlines()[0])
     add_run_arguments(parser)
     parser.add_argument("--no-predict", action="store_true", help="run SUMO and the SSM device only")
-    parser.add_argument("--checkpoint", help="predictor checkpoint (stored in the config; used by later issues)")
+    parser.add_argument("--checkpoint", help="LA-GAT checkpoint (default results/reference/lagat_finetuned.pt; "
+                                             "ablation checkpoints are looked up beside it)")
+    loop = parser.add_argument_group("closed loop (sim_bridge.closed_loop)")
+    loop.add_argument("--predictors", help="comma list of lagat,nolane,lstm,cv,ca (default: every model with a "
+                                           "checkpoint, plus cv and ca)")
+    loop.add_argument("--predict-every", type=int, default=1, help="steps between prediction ticks (1 = 0.1 s)")
+    loop.add_argument("--conflict-every", type=int, default=10,
+                      help="score predicted conflicts on ticks whose frame is a multiple of this (default 10 = 1 s)")
+    loop.add_argument("--threads", type=int, help="torch threads for the online forward passes (default 1)")
+    loop.add_argument("--no-plots", action="store_true", help="no closed-loop figures")
+    loop.add_argument("--drive-share", type=float, default=0.0,
+                      help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
+    loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")
     args = parser.parse_args(argv)
     try:
         cfg = config_from_args(args)
     except ScenarioError as exc:
         parser.exit(2, f"error: {exc}\n")
+    if args.predict_every < 1 or args.conflict_every < 1:
+        parser.exit(2, "error: --predict-every and --conflict-every must be >= 1\n")
+    if not 0.0 <= args.drive_share <= 1.0:
+        parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
+    try:
+        observers = build_observers(args, cfg)
+    except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
+        parser.exit(2, f"error: {exc}\n")
     out = args.out or rf.default_run_dir(cfg.name, cfg.seed)
     try:
-        metrics = run(cfg, out, build_observers(args, cfg), progress=not args.no_progress)
+        metrics = run(cfg, out, observers, progress=not args.no_progress)
     except SimulationError as exc:   # SUMO did not even start
         print(f"error: {exc}", file=sys.stderr)
         return 1

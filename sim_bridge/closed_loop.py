@@ -1,0 +1,285 @@
+"""The closed-loop observer: LA-GAT and baselines inside the run loop, scored as the simulation goes.
+
+Per measured step (``on_step``): the frame is first the future of earlier ticks (``FutureScorer.observe``;
+completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
+into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
+batched forward pass per predictor over all vehicles with a full history. A tick where any predictor fails
+(exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
+scored on the same (tick, vehicle) samples.
+
+At the end (``on_end``, also after Ctrl-C): pending ticks are scored with what their futures hold, the SSM
+device conflicts (already parsed by the run loop) are compared with ``lagat.ssm.ssm_events`` on the
+simulated trajectories (``ssm_agreement``) and with the predicted conflicts (``conflict_prediction``), and
+the plots are written. Sections: ``prediction``, ``ssm_agreement``, ``conflict_prediction``,
+``closed_loop`` (cadence, ticks, failures, per-stage timings).
+"""
+from __future__ import annotations
+
+import logging
+import time
+import warnings
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Sequence
+
+import numpy as np
+import pandas as pd
+
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
+
+from sim_bridge import run_folder as rf
+from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
+from sim_bridge.observers import RunMeta
+from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
+from sim_bridge.scoring import FutureScorer, PendingTick
+from sim_bridge.ssm_agreement import ssm_agreement
+
+log = logging.getLogger(__name__)
+PLOT_PREDICTORS = ("lagat", "cv")
+
+
+@dataclass(frozen=True)
+class ClosedLoopConfig:
+    predict_every: int = 1          # steps between prediction ticks (1 = every 0.1 s)
+    conflict_every: int = 10        # ticks whose conflicts are scored: frame % conflict_every == 0
+    threads: int | None = None      # torch intra-op threads (default 1, see online.set_torch_threads)
+    plots: bool = True
+    plot_every: int = 50            # frames between time-space samples
+    max_plot_samples: int = 40
+    ssm_agreement: bool = True
+
+    def __post_init__(self) -> None:
+        if self.predict_every < 1:
+            raise ValueError(f"predict_every must be >= 1, got {self.predict_every}")
+        if self.conflict_every < 1:
+            raise ValueError(f"conflict_every must be >= 1, got {self.conflict_every}")
+
+
+def _libsumo_teleports(id_map: dict[str, int]) -> Callable[[], set[int]]:
+    def get() -> set[int]:
+        import libsumo
+        return {id_map[v] for v in libsumo.simulation.getStartingTeleportIDList() if v in id_map}
+    return get
+
+
+def _pct(a: list[float], q: float) -> float | None:
+    return float(np.percentile(a, q)) if a else None
+
+
+class ClosedLoopObserver:
+    """A ``StepObserver`` running predictors online and scoring them against the simulation."""
+
+    def __init__(self, predictors: Sequence, config: ClosedLoopConfig = ClosedLoopConfig(),
+                 teleports: Callable[[], set[int]] | None = None) -> None:
+        self.config = config
+        self.online = OnlinePredictor(predictors)
+        self.probabilistic = {p.name: bool(getattr(p, "probabilistic", False)) for p in predictors}
+        self._teleports = teleports
+        self.meta: RunMeta | None = None
+
+    # ------------------------------------------------------------------------------------ StepObserver
+    def on_start(self, meta: RunMeta) -> None:
+        self.meta = meta
+        self.threads = set_torch_threads(self.config.threads)
+        thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
+        self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
+        self.buffer = HistoryBuffer()
+        self.scorer = FutureScorer(self.online.names, self.probabilistic)
+        self.conflicts = ConflictPredictionScorer(self.online.names, self.ttc_thr, self.drac_thr, meta.dt,
+                                                  self.config.conflict_every)
+        if self._teleports is None:
+            self._teleports = _libsumo_teleports(meta.id_map)
+        self.ticks = 0
+        self.failed_ticks = 0
+        self.failures: dict[str, int] = {}
+        self.incomplete_conflict_ticks = 0
+        self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0}
+        self.nodes = 0
+        self.plot_samples: list[dict] = []
+
+    def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
+        t0 = time.perf_counter()
+        done = self.scorer.observe(frame, self._teleports())
+        for p in done:
+            self._complete(p)
+        t1 = time.perf_counter()
+        self.buffer.push(frame)
+        if step % self.config.predict_every == 0:
+            fidx = int(frame["frame"][0]) if len(frame["frame"]) else -1
+            tick = self.online.predict(self.buffer.windows(), fidx)
+            if tick is not None:
+                if tick.failed:
+                    self.failed_ticks += 1
+                    for name, why in tick.failed.items():
+                        self.failures[name] = self.failures.get(name, 0) + 1
+                    msg = f"prediction tick at frame {fidx} skipped: " + "; ".join(
+                        f"{k}: {v}" for k, v in tick.failed.items())
+                    log.warning(msg)
+                    warnings.warn(msg, RuntimeWarning, stacklevel=2)
+                else:
+                    self.scorer.add(tick, float(frame["t"][0]))
+                    self.ticks += 1
+                    self.nodes += tick.n
+            self.timing["predict"].append(time.perf_counter() - t1)
+        self.timing["observe"].append(t1 - t0)
+        self.timing["step"].append(time.perf_counter() - t0)
+
+    def _complete(self, p: PendingTick, at_end: bool = False) -> None:
+        self.scorer.score(p, at_end=at_end)
+        if at_end:
+            return
+        if self.conflicts.wants(p.pred.frame):
+            t = time.perf_counter()
+            self.conflicts.add(p)
+            self.timing["conflicts"] += time.perf_counter() - t
+        if (self.config.plots and p.pred.frame % self.config.plot_every == 0
+                and len(self.plot_samples) < self.config.max_plot_samples):
+            rec_names = np.array(p.pred.recordings, dtype=object)[p.scene]
+            means = {n: p.pred.means(n)[50][..., 0].astype(np.float64) + p.last_pos[:, :1]
+                     for n in PLOT_PREDICTORS if n in p.pred.raw}
+            self.plot_samples.append({"t": p.t, "ids": p.ids, "lane": p.lane, "recording": rec_names,
+                                      "x0": p.last_pos[:, 0], "true_x": p.future[..., 0].copy(),
+                                      "present": p.present.copy(), "pred_x": means})
+
+    def on_end(self) -> dict:
+        meta = self.meta
+        for p in self.scorer.flush():
+            self._complete(p, at_end=True)
+        out = meta.out_dir
+        conflicts_path = out / rf.CONFLICTS
+        conflicts = pd.read_parquet(conflicts_path) if conflicts_path.is_file() else None
+        traj_path = out / rf.TRAJECTORIES
+        traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
+        device_on = conflicts is not None and (out / "ssm.xml").is_file()
+        metrics: dict = {"prediction": self.scorer.result()}
+        if device_on:
+            cp = self.conflicts.result(conflicts, partial=meta.partial)
+            metrics["conflict_prediction"] = cp
+            if self.config.ssm_agreement and len(traj):
+                t = time.perf_counter()
+                sec, ours, dev = ssm_agreement(traj, conflicts, meta.dt, self.ttc_thr, self.drac_thr)
+                sec["wall_s"] = time.perf_counter() - t
+                sec["partial"] = meta.partial
+                metrics["ssm_agreement"] = sec
+                rf.atomic_write_df(out / "ssm_pairs_ours.csv", ours)
+                rf.atomic_write_df(out / "ssm_pairs_device.csv", dev)
+        steps = self.timing["step"]
+        pred = self.timing["predict"]
+        metrics["closed_loop"] = {
+            "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
+            "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
+            "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
+            "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,
+            "mean_nodes_per_tick": self.nodes / self.ticks if self.ticks else None,
+            "tick_latency_ms": {"p50": _ms(_pct(pred, 50)), "p99": _ms(_pct(pred, 99)), "max": _ms(max(pred, default=None))},
+            "observer_step_ms": {"p50": _ms(_pct(steps, 50)), "p99": _ms(_pct(steps, 99))},
+            "observer_wall_s": float(sum(steps)), "conflict_scoring_wall_s": self.timing["conflicts"],
+            "partial": meta.partial,
+        }
+        if self.config.plots:
+            metrics["closed_loop"]["plots"] = self._plots(metrics, traj)
+        return metrics
+
+    def _plots(self, metrics: dict, traj: pd.DataFrame) -> list[str]:
+        from sim_bridge import loop_plots
+        out = self.meta.out_dir
+        written = []
+        try:
+            if self.scorer.ticks_scored:
+                written.append(loop_plots.prediction_by_horizon(metrics["prediction"], out / "prediction_by_horizon.png"))
+            if "conflict_prediction" in metrics:
+                written.append(loop_plots.conflict_pr_by_horizon(metrics["conflict_prediction"],
+                                                                 out / "conflict_pr_by_horizon.png"))
+            ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space")
+            if ts is not None:
+                written.append(ts)
+        except Exception as exc:   # a plot must never cost the metrics
+            log.warning("closed-loop plots failed: %s", exc)
+        return [Path(p).name for p in written]
+
+    # ---------------------------------------------------------------------------------- summary.md
+    def summary_lines(self, metrics: dict) -> list[str]:
+        return summary_lines(metrics)
+
+
+def _ms(v: float | None) -> float | None:
+    return None if v is None else 1e3 * v
+
+
+def _f(v, fmt="{:.2f}") -> str:
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
+
+
+def summary_lines(metrics: dict) -> list[str]:
+    """Markdown tables of the closed-loop sections (appended to summary.md)."""
+    lines: list[str] = []
+    pred = metrics.get("prediction")
+    cl = metrics.get("closed_loop", {})
+    if pred:
+        lines += ["", "## Prediction vs simulated futures", "",
+                  f"Ticks every {cl.get('predict_every_steps')} step(s): {cl.get('ticks')} predicted, "
+                  f"{cl.get('ticks_failed')} skipped (failed prediction), "
+                  f"{_f(cl.get('mean_nodes_per_tick'), '{:.1f}')} vehicles per tick. Same (tick, vehicle) samples "
+                  "for every predictor; a sample counts for H only when its simulated future covers all of H.", "",
+                  "| predictor | ADE 1s | FDE 1s | ADE 3s | FDE 3s | ADE 5s | FDE 5s | RMSE 1/2/3/4/5 s | NLL 5s | n 1s / 3s / 5s |",
+                  "|---|---|---|---|---|---|---|---|---|---|"]
+        for name, s in pred.items():
+            rm = "/".join(_f(s["rmse_by_second"].get(f"{k}s")) for k in range(1, 6))
+            lines.append(f"| {name} | {_f(s['1s']['ade'])} | {_f(s['1s']['fde'])} | {_f(s['3s']['ade'])} | "
+                         f"{_f(s['3s']['fde'])} | {_f(s['5s']['ade'])} | {_f(s['5s']['fde'])} | {rm} | "
+                         f"{_f(s['5s'].get('nll'))} | {s['1s']['n']} / {s['3s']['n']} / {s['5s']['n']} |")
+        any_p = next(iter(pred.values()))
+        lines += ["", "Masked (not scored) samples per horizon — departed (arrived / left the study area), "
+                  "teleported, still open at the end of the run:", "",
+                  "| horizon | departed | teleported | open at end |", "|---|---|---|---|"]
+        for h in ("1s", "3s", "5s"):
+            s = any_p[h]
+            lines.append(f"| {h} | {s['masked_departed']} | {s['masked_teleported']} | {s['unresolved_at_end']} |")
+    ag = metrics.get("ssm_agreement")
+    if ag:
+        cf = ag["car_following"]
+        lat = ag["lateral_merge"]
+        lines += ["", "## Our SSM on the simulated ground truth vs SUMO's SSM device", "",
+                  f"Method: {ag.get('method')}; pairs with TTC < {ag['ttc_threshold_s']} s or DRAC > "
+                  f"{ag['drac_threshold_mps2']} m/s².", "",
+                  "| class | pairs (ours) | pairs (device) | both | Jaccard |", "|---|---|---|---|---|",
+                  f"| all | {ag['pairs_ours']} | {ag['pairs_device']} | {ag['pairs_both']} | {_f(ag['jaccard_all'])} |",
+                  f"| car-following (same lane) | {cf['pairs_ours']} | {cf['pairs_device']} | {cf['pairs_both']} | "
+                  f"{_f(cf['jaccard'])} |",
+                  f"| lateral / merge | {lat['pairs_ours']} | {lat['pairs_device']} | "
+                  f"{lat['pairs_ours_also_logged_by_device']} | — |", "",
+                  f"Car-following pairs found by both: min TTC ours − device, |median| "
+                  f"{_f(cf.get('min_ttc_diff_median_abs_s'))} s, |p90| {_f(cf.get('min_ttc_diff_p90_abs_s'))} s, "
+                  f"signed median {_f(cf.get('min_ttc_diff_median_signed_s'))} s "
+                  f"({cf.get('min_ttc_pairs_compared', 0)} pairs). Device collision pairs: "
+                  f"{ag.get('device_collision_pairs', 0)}.", "",
+                  "Why they differ: our TTC needs only lateral overlap of the two boxes, so a vehicle changing "
+                  "lane into another's path is a (lateral / merge) conflict for us while the device, which "
+                  "follows vehicles along lanes, logs it late or not at all (its documentation: lateral "
+                  "conflicts are not detected); our gap comes from centre positions and lengths and our speed "
+                  "from finite differences of x, the device uses SUMO's own gap and speed; the device only "
+                  "sees foes within its range."]
+    cp = metrics.get("conflict_prediction")
+    if cp:
+        lines += ["", "## Predicted conflicts vs the SSM device", "",
+                  f"Ticks scored: {cp['ticks']} (every {cp['every_steps']} steps); device conflicts: "
+                  f"{cp['device_conflicts']}; a device conflict is dated at {cp['time_of_device_conflict']}.", "",
+                  "| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
+                  "|---|---|---|---|---|---|---|---|---|---|---|"]
+        for name, s in cp.items():
+            if not isinstance(s, dict) or "1s" not in s:
+                continue
+            cells = []
+            for h in ("1s", "3s", "5s"):
+                cells += [_f(s[h]["precision"]), _f(s[h]["recall"]), _f(s[h]["f1"])]
+            lead = "/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s"))
+            label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
+            lines.append(f"| {label} | {' | '.join(cells)} | {lead} |")
+    ro = metrics.get("rollout")
+    if ro:
+        from sim_bridge.rollout import summary_lines as rollout_lines
+        lines += rollout_lines(ro)
+    return lines
+
+
+__all__ = ["ClosedLoopConfig", "ClosedLoopObserver", "summary_lines", "HORIZON_NAMES", "HORIZON_STEPS"]

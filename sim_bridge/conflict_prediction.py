@@ -1,0 +1,177 @@
+"""Predicted conflicts vs the conflicts SUMO's SSM device logs (DESIGN §6 (ii), issue 5 item 4).
+
+At each scored tick t and horizon H, a pair (i, j) of the same scene is *predicted in conflict* when
+``lagat.ssm.ssm_events`` on the predicted futures (absolute = last_pos + displacement, that horizon's own
+head, ``start = last_pos``) finds a TTC below ``ttc_thr`` or a DRAC above ``drac_thr`` within the H steps.
+As in ``lagat.metrics.SSMRateAccumulator``, predicted and true futures use the same true presence mask, so
+pairs and steps are identical in the two. The ground-truth row applies the same function to the simulated
+futures — the reference a predictor can at best reach with our SSM definition.
+
+The device's side: one *device conflict* per logged encounter (ego/foe rows of one encounter merged) whose
+min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``, at the instant of its extreme value (``min_ttc_time``, or
+``max_drac_time`` when only DRAC breached). The device does not log the instant a threshold was first
+crossed (that needs its per-step trajectory output), so the extreme's instant stands for "when". A pair is
+*in conflict in [t, t+H]* when a device conflict's instant lies in that window and both vehicles are nodes
+of the same scene at t (pairs with a vehicle we cannot predict are out of scope, counted separately).
+
+Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
+detected at some tick, the conflict instant minus the earliest tick that flagged the pair for it (how far
+ahead it was anticipated; at most H); the median over detected conflicts.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pandas as pd
+
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
+from lagat.ssm import ssm_events
+
+from sim_bridge.scoring import PendingTick
+
+GROUND_TRUTH = "ground_truth"
+_EPS = 1e-6
+
+
+def flagged_pairs(traj: np.ndarray, length: np.ndarray, width: np.ndarray, present: np.ndarray,
+                  start: np.ndarray, horizons: tuple[int, ...], ttc_thr: float, drac_thr: float,
+                  dt: float) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Row pairs ``(i, j)``, i < j, in TTC/DRAC breach within each horizon, from ONE ssm_events call."""
+    ev = ssm_events(traj, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr, start=start)
+    ttc, drac = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
+    out = {}
+    for h in horizons:
+        f = ((ttc >= 0) & (ttc < h)) | ((drac >= 0) & (drac < h))
+        f = np.triu(f | f.T, 1)
+        out[h] = np.nonzero(f)
+    return out
+
+
+def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> pd.DataFrame:
+    """Device conflicts as ``(a, b, time, measure)`` with a < b int ids, one row per encounter."""
+    cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin"]
+    if conflicts is None or len(conflicts) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    c = conflicts
+    ttc = c["min_ttc"].to_numpy(float)
+    drac = c["max_drac"].to_numpy(float)
+    by_ttc = np.isfinite(ttc) & (ttc < ttc_thr)
+    by_drac = np.isfinite(drac) & (drac > drac_thr)
+    keep = (by_ttc | by_drac) & (c["ego_id"].to_numpy() > 0) & (c["foe_id"].to_numpy() > 0)
+    ego, foe = c["ego_id"].to_numpy(np.int64)[keep], c["foe_id"].to_numpy(np.int64)[keep]
+    t = np.where(by_ttc, c["min_ttc_time"].to_numpy(float), c["max_drac_time"].to_numpy(float))[keep]
+    ev = pd.DataFrame({"a": np.minimum(ego, foe), "b": np.maximum(ego, foe), "time": t,
+                       "measure": np.where(by_ttc[keep], "ttc", "drac"), "min_ttc": ttc[keep],
+                       "max_drac": drac[keep], "begin": c["begin"].to_numpy(float)[keep]})
+    # the device logs an encounter from both sides: merge rows of one pair and encounter begin
+    ev["begin_r"] = ev["begin"].round(1)
+    ev = (ev.sort_values("time").groupby(["a", "b", "begin_r"], as_index=False)
+          .agg(time=("time", "min"), measure=("measure", "first"), min_ttc=("min_ttc", "min"),
+               max_drac=("max_drac", "max"), begin=("begin", "min")))
+    return ev[cols].reset_index(drop=True)
+
+
+@dataclass
+class _TickNodes:
+    t: float
+    ids: np.ndarray       # sorted ids of all nodes
+    scene: np.ndarray     # scene index aligned with ids
+
+
+class ConflictPredictionScorer:
+    """Collects predicted conflict pairs per scored tick; matches them with the device at the end."""
+
+    def __init__(self, names: list[str], ttc_thr: float = 1.5, drac_thr: float = 3.4, dt: float = 0.1,
+                 every_steps: int = 10) -> None:
+        self.names = [*names, GROUND_TRUTH]
+        self.ttc_thr, self.drac_thr, self.dt = ttc_thr, drac_thr, dt
+        self.every_steps = max(1, int(every_steps))
+        self._rows: list[np.ndarray] = []     # [k, 5]: tick index, horizon index, predictor index, a, b
+        self.ticks: list[_TickNodes] = []
+
+    def wants(self, frame: int) -> bool:
+        return frame % self.every_steps == 0
+
+    def add(self, p: PendingTick) -> None:
+        """Predicted (and true) conflict pairs of one completed tick, all horizons, all predictors."""
+        tick = len(self.ticks)
+        order = np.argsort(p.ids)
+        self.ticks.append(_TickNodes(t=p.t, ids=p.ids[order], scene=p.scene[order]))
+        b = p.pred.batch
+        length, width = b.length.numpy().astype(np.float64), b.width.numpy().astype(np.float64)
+        means = {n: p.pred.means(n) for n in self.names if n != GROUND_TRUTH}
+        for s in np.unique(p.scene):
+            rows = np.flatnonzero(p.scene == s)
+            if len(rows) < 2:
+                continue
+            ids, L, W = p.ids[rows], length[rows], width[rows]
+            start, pres = p.last_pos[rows], p.present[rows]
+            for k, name in enumerate(self.names):
+                if name == GROUND_TRUTH:
+                    found = flagged_pairs(p.future[rows], L, W, pres, start, HORIZON_STEPS, self.ttc_thr,
+                                          self.drac_thr, self.dt)
+                else:
+                    found = {}
+                    for h in HORIZON_STEPS:
+                        traj = start[:, None] + means[name][h][rows].astype(np.float64)
+                        found[h] = flagged_pairs(traj, L, W, pres[:, :h], start, (h,), self.ttc_thr,
+                                                 self.drac_thr, self.dt)[h]
+                for hi, h in enumerate(HORIZON_STEPS):
+                    i, j = found[h]
+                    if len(i):
+                        a, bb = np.minimum(ids[i], ids[j]), np.maximum(ids[i], ids[j])
+                        self._rows.append(np.stack([np.full(len(i), tick), np.full(len(i), hi),
+                                                    np.full(len(i), k), a, bb], axis=1).astype(np.int64))
+
+    def _in_scope(self, tick: _TickNodes, a: int, b: int) -> bool:
+        pos = np.searchsorted(tick.ids, [a, b])
+        ok = (pos < len(tick.ids))
+        if not ok.all():
+            return False
+        if tick.ids[pos[0]] != a or tick.ids[pos[1]] != b:
+            return False
+        return tick.scene[pos[0]] == tick.scene[pos[1]]
+
+    def result(self, conflicts: pd.DataFrame, partial: bool = False) -> dict:
+        """The ``conflict_prediction`` section, from the parsed device conflicts of the same run."""
+        events = device_events(conflicts, self.ttc_thr, self.drac_thr)
+        tick_t = np.array([k.t for k in self.ticks])
+        pred = (np.concatenate(self._rows) if self._rows else np.zeros((0, 5), np.int64))
+        out: dict = {"ttc_threshold_s": self.ttc_thr, "drac_threshold_mps2": self.drac_thr,
+                     "ticks": len(self.ticks), "every_steps": self.every_steps,
+                     "device_conflicts": int(len(events)), "partial": partial,
+                     "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
+        for hi, h in enumerate(HORIZON_STEPS):
+            hs = h * self.dt
+            # truth instances (tick, a, b) and the events behind them
+            truth: dict[tuple[int, int, int], list[int]] = {}
+            for e, (a, b, tc) in enumerate(zip(events["a"], events["b"], events["time"])):
+                lo, hi_ = np.searchsorted(tick_t, tc - hs - _EPS), np.searchsorted(tick_t, tc + _EPS, "right")
+                for k in range(lo, hi_):
+                    if self._in_scope(self.ticks[k], int(a), int(b)):
+                        truth.setdefault((k, int(a), int(b)), []).append(e)
+            scoped = {e for es in truth.values() for e in es}
+            hname = HORIZON_NAMES[h]
+            for pi, name in enumerate(self.names):
+                sel = pred[(pred[:, 1] == hi) & (pred[:, 2] == pi)]
+                keys = {(int(k), int(a), int(b)) for k, _, _, a, b in sel}
+                tp_keys = keys & truth.keys()
+                tp, fp, fn = len(tp_keys), len(keys) - len(tp_keys), len(truth) - len(tp_keys)
+                first: dict[int, float] = {}
+                for key in tp_keys:
+                    for e in truth[key]:
+                        t = tick_t[key[0]]
+                        first[e] = min(first.get(e, math.inf), t)
+                leads = [float(events["time"].iloc[e] - t) for e, t in first.items()]
+                prec = tp / (tp + fp) if tp + fp else None
+                rec = tp / (tp + fn) if tp + fn else None
+                f1 = 2 * prec * rec / (prec + rec) if prec and rec else (0.0 if prec is not None and rec is not None else None)
+                out.setdefault(name, {})[hname] = {
+                    "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
+                    "predicted_pairs": len(keys), "device_pairs": len(truth),
+                    "device_conflicts_in_scope": len(scoped), "device_conflicts_detected": len(first),
+                    "median_lead_s": float(np.median(leads)) if leads else None,
+                }
+        return out

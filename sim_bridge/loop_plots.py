@@ -1,0 +1,122 @@
+"""Figures of a closed-loop run (matplotlib Agg, written atomically into the run folder).
+
+- ``prediction_by_horizon.png``: ADE and FDE at 1/3/5 s per predictor (from metrics ``prediction``);
+- ``conflict_pr_by_horizon.png``: precision and recall of predicted conflicts vs the SSM device by horizon;
+- ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
+  made at sampled ticks (coloured, one colour per predictor) and the simulated futures of the same ticks.
+Every plotted value comes from this run's measurements.
+"""
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+import pandas as pd  # noqa: E402
+
+HORIZONS = ("1s", "3s", "5s")
+COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
+           "ca": "tab:green", "ground_truth": "black"}
+
+
+def _save(fig, path: Path) -> Path:
+    path = Path(path)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110, bbox_inches="tight")
+        os.chmod(tmp, 0o644)
+        os.replace(tmp, path)
+    finally:
+        plt.close(fig)
+        Path(tmp).unlink(missing_ok=True)
+    return path
+
+
+def _num(v) -> float:
+    return float(v) if v is not None else np.nan
+
+
+def prediction_by_horizon(prediction: dict, path: Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    x = np.arange(len(HORIZONS))
+    for name, sec in prediction.items():
+        for ax, key in zip(axes, ("ade", "fde")):
+            ax.plot(x, [_num(sec[h][key]) for h in HORIZONS], marker="o", label=name, color=COLOURS.get(name))
+    for ax, key in zip(axes, ("ADE (m)", "FDE (m)")):
+        ax.set_xticks(x, HORIZONS)
+        ax.set_xlabel("horizon")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    n = next(iter(prediction.values()))["5s"]["n"] if prediction else 0
+    fig.suptitle(f"Closed-loop displacement error vs simulated futures (n at 5 s = {n})", fontsize=10)
+    return _save(fig, path)
+
+
+def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
+    x = np.arange(len(HORIZONS))
+    names = [k for k, v in conflicts.items() if isinstance(v, dict) and "1s" in v]
+    for name in names:
+        for ax, key in zip(axes, ("precision", "recall")):
+            ax.plot(x, [_num(conflicts[name][h][key]) for h in HORIZONS], marker="o", label=name,
+                    color=COLOURS.get(name), linestyle="--" if name == "ground_truth" else "-")
+    for ax, key in zip(axes, ("precision", "recall")):
+        ax.set_xticks(x, HORIZONS)
+        ax.set_ylim(-0.02, 1.02)
+        ax.set_xlabel("horizon")
+        ax.set_ylabel(key)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=8)
+    fig.suptitle(f"Predicted TTC/DRAC conflicts vs SUMO's SSM device "
+                 f"({conflicts.get('device_conflicts', 0)} device conflicts)", fontsize=10)
+    return _save(fig, path)
+
+
+def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 12) -> Path | None:
+    """One lane's time–space diagram; ``samples`` from ``ClosedLoopObserver`` (t, ids, lane, recording,
+    x0, true future x + presence, predicted x per predictor). Picks the recording/lane with most samples."""
+    if not samples or len(traj) == 0:
+        return None
+    count: dict[tuple[str, int], int] = {}
+    for s in samples:
+        for rec, ln in zip(s["recording"], s["lane"]):
+            count[(rec, int(ln))] = count.get((rec, int(ln)), 0) + 1
+    rec, lane = max(count, key=count.get)
+    fig, ax = plt.subplots(figsize=(10, 5))
+    sub = traj[(traj["recording"] == rec) & (traj["lane"] == lane)]
+    t_lo = min(s["t"] for s in samples[:max_ticks])
+    t_hi = max(s["t"] for s in samples[:max_ticks]) + 5.0
+    sub = sub[(sub["t"] >= t_lo - 3) & (sub["t"] <= t_hi)]
+    for _, g in sub.groupby("vehicle_id"):
+        tt, xx = g["t"].to_numpy(), g["x"].to_numpy()
+        brk = np.flatnonzero(np.diff(g["frame"].to_numpy()) > 1) + 1
+        for a, b in zip(np.r_[0, brk], np.r_[brk, len(tt)]):
+            ax.plot(tt[a:b], xx[a:b], color="0.75", lw=0.8, zorder=1)
+    seen = set()
+    for s in samples[:max_ticks]:
+        pick = np.flatnonzero((s["recording"] == rec) & (s["lane"] == lane))
+        steps = s["t"] + 0.1 * np.arange(1, s["true_x"].shape[1] + 1)
+        for r in pick:
+            m = s["present"][r]
+            lab = "simulated future" if "sim" not in seen else None
+            seen.add("sim")
+            ax.plot(steps[m], s["true_x"][r][m], color="black", lw=1.2, zorder=3, label=lab)
+            for name, px in s["pred_x"].items():
+                lab = name if name not in seen else None
+                seen.add(name)
+                ax.plot(np.r_[s["t"], steps], np.r_[s["x0"][r], px[r]], color=COLOURS.get(name), lw=1.0,
+                        ls="--", zorder=4, label=lab)
+    ax.set_xlabel("simulation time (s)")
+    ax.set_ylabel("x along travel (m)")
+    ax.set_title(f"Time–space, {rec} lane {lane}: simulated (grey/black) vs 5 s predictions (dashed) "
+                 f"from {min(max_ticks, len(samples))} ticks", fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8, loc="upper left")
+    return _save(fig, Path(f"{path_stem}_lane{lane}.png"))

@@ -1,0 +1,260 @@
+"""The online half of the closed loop: a per-vehicle ring buffer of streamed frames and batched prediction.
+
+``HistoryBuffer`` is fed one canonical frame per 0.1 s step (``push``) and yields, per recording (one per
+carriageway), a ``lagat.scene.SceneWindow`` of the vehicles whose last 30 frames are all present — the
+same node set, row order (vehicle id ascending) and fields as the offline ``lagat.samples.scene_windows``,
+so ``lagat.scene.build_scene`` turns both into identical graphs. A vehicle that misses a frame (left the
+study area, teleported) starts a new history, as a gap splits a track offline.
+
+``OnlinePredictor`` builds one scene per recording with ``build_scene``, batches them, and runs ONE forward
+pass per predictor per tick (``torch.inference_mode``); predictors that share an R_max share the graphs.
+Both classes hold no SUMO state: the gym env and offline replays feed them frames the same way.
+"""
+from __future__ import annotations
+
+import logging
+import math
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+import torch
+from torch_geometric.data import Batch, Data
+
+from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
+from lagat.schema import HORIZON_STEPS, T_OBS
+
+log = logging.getLogger(__name__)
+
+CURRENT_FIELDS = ("length", "width", "is_merge_lane", "leader_id", "follower_id", "leader_gap")
+DEFAULT_R_MAX_M = 50.0   # graph radius when only baselines run (they ignore edges)
+
+
+class HistoryBuffer:
+    """Ring buffer of the last ``t_obs`` frames of every vehicle, updated with vectorised numpy per step.
+
+    Storage is dense by slot: ``hist[slot, k]`` is frame ``k mod t_obs`` of the vehicle in ``slot``; all
+    vehicles present in a step are written in one fancy-indexed assignment. Slots are recycled when a vehicle
+    disappears, so memory is bounded by the peak number of simultaneous vehicles, not by the run length.
+    """
+
+    def __init__(self, t_obs: int = T_OBS, capacity: int = 256) -> None:
+        self.t_obs = t_obs
+        self.capacity = capacity
+        k = len(HIST_FIELDS)
+        self.hist = np.zeros((capacity, t_obs, k))
+        self.run = np.zeros(capacity, dtype=np.int64)          # consecutive frames stored, 0 = free slot
+        self.slot_of: dict[int, int] = {}
+        self.free: list[int] = list(range(capacity - 1, -1, -1))
+        self.count = 0                                          # frames pushed
+        self.frame_index: int | None = None
+        self._current: dict[str, np.ndarray] = {}
+        self._slots = np.zeros(0, dtype=np.int64)
+
+    def _grow(self) -> None:
+        old = self.capacity
+        self.capacity *= 2
+        self.hist = np.concatenate([self.hist, np.zeros_like(self.hist)])
+        self.run = np.concatenate([self.run, np.zeros(old, dtype=np.int64)])
+        self.free.extend(range(self.capacity - 1, old - 1, -1))
+
+    def push(self, frame: dict[str, np.ndarray]) -> None:
+        """Append one frame (canonical columns, one row per vehicle)."""
+        ids = np.asarray(frame["vehicle_id"], dtype=np.int64)
+        if len(np.unique(ids)) != len(ids):
+            raise ValueError("HistoryBuffer.push: a frame lists a vehicle id twice")
+        present = set(ids.tolist())
+        for vid in [v for v in self.slot_of if v not in present]:      # gone: free its slot
+            slot = self.slot_of.pop(vid)
+            self.run[slot] = 0
+            self.free.append(slot)
+        slots = np.empty(len(ids), dtype=np.int64)
+        for r, vid in enumerate(ids.tolist()):
+            slot = self.slot_of.get(vid)
+            if slot is None:
+                if not self.free:
+                    self._grow()
+                slot = self.free.pop()
+                self.slot_of[vid] = slot
+            slots[r] = slot
+        col = self.count % self.t_obs
+        self.hist[slots, col] = np.stack([np.asarray(frame[f], dtype=np.float64) for f in HIST_FIELDS], axis=1)
+        self.run[slots] += 1
+        self.count += 1
+        self._slots = slots
+        self._current = {c: np.asarray(frame[c]) for c in (*CURRENT_FIELDS, "vehicle_id", "recording")}
+        f = frame.get("frame")
+        self.frame_index = int(f[0]) if f is not None and len(f) else self.frame_index
+
+    def ready(self) -> np.ndarray:
+        """Rows of the last frame whose vehicles have a full history."""
+        return np.flatnonzero(self.run[self._slots] >= self.t_obs)
+
+    def windows(self) -> list[tuple[str, SceneWindow]]:
+        """``(recording, SceneWindow)`` per recording of the last frame, nodes sorted by vehicle id."""
+        rows = self.ready()
+        if len(rows) == 0:
+            return []
+        cur = self._current
+        order = (np.arange(self.count - self.t_obs, self.count)) % self.t_obs   # oldest first
+        rec = cur["recording"][rows]
+        out = []
+        for name in sorted(set(rec.tolist())):
+            r = rows[rec == name]
+            r = r[np.argsort(cur["vehicle_id"][r], kind="stable")]
+            hist = self.hist[self._slots[r]][:, order]
+            out.append((str(name), SceneWindow(
+                vehicle_id=cur["vehicle_id"][r].astype(np.int64), hist=hist,
+                length=cur["length"][r].astype(np.float64), width=cur["width"][r].astype(np.float64),
+                is_merge_lane=cur["is_merge_lane"][r].astype(bool),
+                leader_id=cur["leader_id"][r].astype(np.int64), follower_id=cur["follower_id"][r].astype(np.int64),
+                leader_gap=cur["leader_gap"][r].astype(np.float64))))
+        return out
+
+
+@dataclass
+class TickPrediction:
+    """One prediction tick: the scene batch (one scene per recording) and each predictor's output.
+
+    ``means[name][T_H]`` are ``[N, T_H, 2]`` displacement means from ``batch.last_pos``; ``raw`` keeps the full
+    ``[N, T_H, 5]`` outputs (for NLL); ``recordings[k]`` names scene k; ``failed`` maps predictors whose output
+    was non-finite or raised to the reason (their entries are absent from ``means``).
+    """
+    frame: int
+    batch: Data
+    recordings: list[str]
+    raw: dict[str, dict[int, torch.Tensor]]
+    failed: dict[str, str]
+    lane: np.ndarray | None = None       # [N] canonical lane at t (node order)
+
+    @property
+    def n(self) -> int:
+        return int(self.batch.num_nodes)
+
+    def means(self, name: str) -> dict[int, np.ndarray]:
+        return {t: p[..., 0:2].numpy() for t, p in self.raw[name].items()}
+
+
+def predictor_r_max(predictor) -> float | None:
+    r = getattr(predictor, "r_max", None)
+    return None if r is None else float(r)
+
+
+class OnlinePredictor:
+    """Runs a set of predictors on the current scenes: one graph build per R_max, one forward pass each."""
+
+    def __init__(self, predictors: Sequence, r_max: float | None = None) -> None:
+        if not predictors:
+            raise ValueError("OnlinePredictor needs at least one predictor")
+        names = [p.name for p in predictors]
+        if len(set(names)) != len(names):
+            raise ValueError(f"predictor names must be unique, got {names}")
+        self.predictors = list(predictors)
+        model_r = {predictor_r_max(p) for p in predictors} - {None}
+        self.default_r_max = r_max or (min(model_r) if model_r else DEFAULT_R_MAX_M)
+
+    @property
+    def names(self) -> list[str]:
+        return [p.name for p in self.predictors]
+
+    def scene_batch(self, windows: list[tuple[str, SceneWindow]], r_max: float) -> Data:
+        """THE offline scene code (``build_scene``) per recording, batched (a single scene stays a Data)."""
+        scenes = [build_scene(w, r_max) for _, w in windows]
+        return scenes[0] if len(scenes) == 1 else Batch.from_data_list(scenes)
+
+    @torch.inference_mode()
+    def predict(self, windows: list[tuple[str, SceneWindow]], frame: int = -1) -> TickPrediction | None:
+        """Predictions of every predictor for the given windows; None when no vehicle has a full history."""
+        if not windows:
+            return None
+        batches: dict[float, Data] = {}
+        raw: dict[str, dict[int, torch.Tensor]] = {}
+        failed: dict[str, str] = {}
+        for p in self.predictors:
+            r = predictor_r_max(p) or self.default_r_max
+            if r not in batches:
+                batches[r] = self.scene_batch(windows, r)
+            try:
+                out = p.predict(batches[r])
+                bad = [t for t in HORIZON_STEPS if t not in out or not bool(torch.isfinite(out[t]).all())]
+                if bad:
+                    failed[p.name] = f"non-finite or missing output for horizon(s) {bad}"
+                    continue
+                raw[p.name] = {t: out[t].detach().float().cpu() for t in HORIZON_STEPS}
+            except Exception as exc:   # one failed forward pass must not stop the run: logged and skipped
+                failed[p.name] = f"{type(exc).__name__}: {exc}"
+        batch = batches.get(self.default_r_max) or next(iter(batches.values()))
+        lane = np.concatenate([w.hist[:, -1, HIST_FIELDS.index("lane")] for _, w in windows]).astype(np.int64)
+        return TickPrediction(frame=frame, batch=batch, recordings=[n for n, _ in windows], raw=raw,
+                              failed=failed, lane=lane)
+
+
+# ------------------------------------------------------------------------------------- predictor loading
+BASELINES = ("cv", "ca")
+MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
+
+
+def sibling_checkpoint(reference: Path, kind: str) -> Path | None:
+    """The ablation checkpoint stored beside the reference one (several names are tried, first wins)."""
+    if kind == "lagat":
+        return reference
+    stem = reference.name.replace("lagat", kind)
+    for name in dict.fromkeys([stem, MODEL_FILES[kind], f"{kind}.pt", f"{kind}_finetuned.pt"]):
+        p = reference.parent / name
+        if p.is_file():
+            return p
+    return None
+
+
+def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tuple[str, Path | None]]:
+    """``[(name, checkpoint or None for a baseline)]``.
+
+    ``names=None`` (the CLI default) = every model whose checkpoint exists (LA-GAT from ``checkpoint``,
+    the ablations beside it) plus cv and ca. Naming a model whose checkpoint is missing is an error.
+    """
+    if names is None:
+        out: list[tuple[str, Path | None]] = []
+        for kind in MODEL_FILES:
+            p = sibling_checkpoint(checkpoint, kind)
+            if p is not None and p.is_file():
+                out.append((kind, p))
+        return out + [(b, None) for b in BASELINES]
+    out = []
+    for raw in names:
+        name = raw.strip().lower()
+        if name in BASELINES:
+            out.append((name, None))
+        elif name in MODEL_FILES:
+            p = sibling_checkpoint(checkpoint, name)
+            if p is None or not p.is_file():
+                raise FileNotFoundError(f"predictor {name!r}: no checkpoint found (looked for "
+                                        f"{checkpoint if name == 'lagat' else checkpoint.parent / MODEL_FILES[name]})")
+            out.append((name, p))
+        else:
+            raise ValueError(f"unknown predictor {raw!r}; choose from {', '.join((*MODEL_FILES, *BASELINES))}")
+    return out
+
+
+def load_predictors(spec: list[tuple[str, Path | None]]) -> list:
+    """Load each predictor (checkpoints are validated by lagat.checkpoint: a feature-layout mismatch raises
+    ``CheckpointError`` here, before any simulation starts)."""
+    from lagat.predictors import load_predictor
+    out = []
+    for name, path in spec:
+        p = load_predictor(name if path is None else path, name=name)
+        p.name = name
+        out.append(p)
+    return out
+
+
+def set_torch_threads(threads: int | None) -> int:
+    """Intra-op threads for the online forward passes; 1 by default because SUMO shares the process and
+    a second thread only pays off for scenes much larger than a merge zone's (measured in the bench)."""
+    n = 1 if threads is None else max(1, int(threads))
+    torch.set_num_threads(n)
+    return n
+
+
+def finite(x: float) -> float | None:
+    return x if x is not None and math.isfinite(x) else None

@@ -1,0 +1,199 @@
+"""Our SSM function on the simulated ground truth vs SUMO's SSM device on the same run (DESIGN §6 (i)).
+
+How the ONE SSM function (``lagat.ssm.ssm_events``) is applied to a whole run: the streamed trajectories
+(``trajectories.parquet``, canonical frame) are cut per recording (carriageway) into chunks of
+``chunk_steps`` frames (default 100 = 10 s) that overlap by one frame, so that every step's finite-difference
+speed is defined inside a chunk; each chunk is one ``ssm_events`` call over all vehicles present in it (with
+their presence mask). Per unordered pair we keep the minimum TTC, maximum DRAC and the time and lanes of the
+first TTC/DRAC breach. Cost is O(N² · steps) per chunk, about a second for a 400 s sqm_w2 run.
+
+Classes. A pair breaching TTC < thr or DRAC > thr is *car-following* when both vehicles are on the same
+lane at the first breach, else *lateral / merge* (one is changing lane into the other's path: our TTC needs
+only lateral overlap of the boxes, the device only looks along lanes). Device conflicts are classed by their
+encounter type at min TTC (SUMO codes 1-3 following; 4 adjacent lanes; 5-8 merging; 9+ crossing /
+conflict area; 111 collision) and by the lanes our trajectories show at the device's min-TTC instant.
+
+Agreement figures: Jaccard of the unordered pair sets (all pairs, and car-following only), and for
+car-following pairs found by both, the per-pair minTTC difference ours − device (median, p90 of the
+absolute value, signed median). The two definitions differ on purpose (gap from centre positions and
+lengths vs SUMO's own gap, speeds by finite differences vs SUMO's speed, our lateral-overlap TTC vs the
+device's lane-based encounters, the device's 50 m range), so disagreement is reported, never forced.
+"""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+from lagat.ssm import ssm_events
+
+FOLLOWING_TYPES = {1, 2, 3}
+MERGING_TYPES = {5, 6, 7, 8}
+COLLISION_TYPE = 111
+
+
+def device_type_class(code: float) -> str:
+    if not np.isfinite(code):
+        return "unknown"
+    c = int(code)
+    if c in FOLLOWING_TYPES:
+        return "following"
+    if c in MERGING_TYPES:
+        return "merging"
+    if c == 4:
+        return "adjacent_lanes"
+    if c == COLLISION_TYPE:
+        return "collision"
+    return "crossing_or_other"
+
+
+def ground_truth_pairs(traj: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5, drac_thr: float = 3.4,
+                       chunk_steps: int = 100) -> pd.DataFrame:
+    """Pairs in TTC/DRAC breach on the simulated trajectories: a, b (ids, a < b), min_ttc, max_drac,
+    time of the first breach, lanes of both at it, class (``car_following`` / ``lateral_merge``)."""
+    cols = ["a", "b", "min_ttc", "max_drac", "time", "lane_a", "lane_b", "cls"]
+    rows: list[dict] = []
+    if len(traj) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    best: dict[tuple[int, int], dict] = {}
+    for rec, g in traj.groupby("recording", sort=True, observed=True):
+        frames = np.sort(g["frame"].unique())
+        f0, f1 = int(frames[0]), int(frames[-1])
+        fr = g["frame"].to_numpy(np.int64)
+        for start in range(f0, f1, chunk_steps):
+            m = (fr >= start) & (fr <= start + chunk_steps)
+            c = g[m]
+            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
+            if len(ids) < 2:
+                continue
+            col = c["frame"].to_numpy(np.int64) - start
+            n, t = len(ids), chunk_steps + 1
+            xy = np.zeros((n, t, 2))
+            lane = np.zeros((n, t), dtype=np.int64)
+            present = np.zeros((n, t), dtype=bool)
+            xy[inv, col, 0] = c["x"].to_numpy(float)
+            xy[inv, col, 1] = c["y"].to_numpy(float)
+            lane[inv, col] = c["lane"].to_numpy(np.int64)
+            present[inv, col] = True
+            length = np.zeros(n)
+            width = np.zeros(n)
+            length[inv] = c["length"].to_numpy(float)
+            width[inv] = c["width"].to_numpy(float)
+            ev = ssm_events(xy, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr)
+            ft, fd = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
+            breach = (ft >= 0) | (fd >= 0)
+            for i, j in zip(*np.nonzero(breach)):
+                k = min(s for s in (ft[i, j], fd[i, j]) if s >= 0)
+                a, b = int(ids[i]), int(ids[j])
+                key = (min(a, b), max(a, b))
+                tk = (start + k) * dt
+                la, lb = (lane[i, k], lane[j, k]) if a < b else (lane[j, k], lane[i, k])
+                cur = best.get(key)
+                if cur is None:
+                    best[key] = {"a": key[0], "b": key[1], "min_ttc": float(ev.min_ttc[i, j]),
+                                 "max_drac": float(ev.max_drac[i, j]), "time": tk, "lane_a": int(la),
+                                 "lane_b": int(lb)}
+                else:
+                    cur["min_ttc"] = min(cur["min_ttc"], float(ev.min_ttc[i, j]))
+                    cur["max_drac"] = max(cur["max_drac"], float(ev.max_drac[i, j]))
+                    if tk < cur["time"]:
+                        cur.update(time=tk, lane_a=int(la), lane_b=int(lb))
+    rows = list(best.values())
+    if not rows:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    out = pd.DataFrame(rows)
+    out["cls"] = np.where(out["lane_a"] == out["lane_b"], "car_following", "lateral_merge")
+    # a real time reference for the frame numbers: frame index * dt is the simulation time (t = frame·dt)
+    return out[cols]
+
+
+def device_pairs(conflicts: pd.DataFrame, traj: pd.DataFrame, ttc_thr: float = 1.5, drac_thr: float = 3.4,
+                 t_from: float = -np.inf) -> pd.DataFrame:
+    """Unordered device pairs in TTC/DRAC breach with min TTC, type class and lanes at the min-TTC instant."""
+    cols = ["a", "b", "min_ttc", "max_drac", "time", "type_cls", "lane_a", "lane_b", "cls"]
+    if conflicts is None or len(conflicts) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    c = conflicts
+    ttc, drac = c["min_ttc"].to_numpy(float), c["max_drac"].to_numpy(float)
+    t = np.where(np.isfinite(ttc) & (ttc < ttc_thr), c["min_ttc_time"].to_numpy(float),
+                 c["max_drac_time"].to_numpy(float))
+    keep = (((np.isfinite(ttc) & (ttc < ttc_thr)) | (np.isfinite(drac) & (drac > drac_thr)))
+            & (c["ego_id"].to_numpy() > 0) & (c["foe_id"].to_numpy() > 0) & (t >= t_from - 1e-9))
+    d = pd.DataFrame({"a": np.minimum(c["ego_id"], c["foe_id"])[keep].to_numpy(np.int64),
+                      "b": np.maximum(c["ego_id"], c["foe_id"])[keep].to_numpy(np.int64),
+                      "min_ttc": np.where(np.isfinite(ttc), ttc, np.inf)[keep],
+                      "max_drac": np.where(np.isfinite(drac), drac, 0.0)[keep], "time": t[keep],
+                      "type_cls": [device_type_class(x) for x in c["min_ttc_type"].to_numpy(float)[keep]]})
+    if len(d) == 0:
+        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+    d = d.sort_values("min_ttc").groupby(["a", "b"], as_index=False).agg(
+        min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), time=("time", "min"), type_cls=("type_cls", "first"))
+    # lanes at the device's instant, from our trajectories (nearest frame)
+    lanes = traj.set_index(["vehicle_id", "frame"])["lane"] if len(traj) else None
+    dt = 0.1
+    if lanes is not None and len(traj):
+        t0, f0 = float(traj["t"].iloc[0]), int(traj["frame"].iloc[0])
+        frame = np.rint((d["time"].to_numpy() - t0) / dt).astype(np.int64) + f0
+        la = lanes.reindex(list(zip(d["a"], frame))).to_numpy()
+        lb = lanes.reindex(list(zip(d["b"], frame))).to_numpy()
+    else:
+        la = lb = np.full(len(d), np.nan)
+    d["lane_a"], d["lane_b"] = la, lb
+    d["cls"] = np.where(d["type_cls"] == "following",
+                        np.where((la == lb) | ~np.isfinite(la.astype(float)) | ~np.isfinite(lb.astype(float)),
+                                 "car_following", "lateral_merge"),
+                        np.where(d["type_cls"] == "collision", "collision", "lateral_merge"))
+    return d[cols]
+
+
+def _jaccard(a: set, b: set) -> float | None:
+    u = a | b
+    return len(a & b) / len(u) if u else None
+
+
+def agreement(ours: pd.DataFrame, device: pd.DataFrame) -> dict:
+    """The ``ssm_agreement`` section from the two pair tables."""
+    po = set(zip(ours["a"], ours["b"])) if len(ours) else set()
+    pd_ = set(zip(device["a"], device["b"])) if len(device) else set()
+    ocf = set(zip(*[ours.loc[ours["cls"] == "car_following", k] for k in ("a", "b")])) if len(ours) else set()
+    dcf = set(zip(*[device.loc[device["cls"] == "car_following", k] for k in ("a", "b")])) if len(device) else set()
+    olat = po - ocf
+    out: dict = {
+        "pairs_ours": len(po), "pairs_device": len(pd_), "pairs_both": len(po & pd_),
+        "jaccard_all": _jaccard(po, pd_),
+        "car_following": {"pairs_ours": len(ocf), "pairs_device": len(dcf), "pairs_both": len(ocf & dcf),
+                          "jaccard": _jaccard(ocf, dcf)},
+        "lateral_merge": {"pairs_ours": len(olat),
+                          "pairs_device": int((device["cls"] == "lateral_merge").sum()) if len(device) else 0,
+                          "pairs_ours_also_logged_by_device": len(olat & pd_),
+                          "share_ours_not_logged": (len(olat - pd_) / len(olat)) if olat else None},
+        "device_collision_pairs": int((device["cls"] == "collision").sum()) if len(device) else 0,
+        "device_type_counts": (device["type_cls"].value_counts().to_dict() if len(device) else {}),
+    }
+    both = sorted(ocf & dcf)
+    if both:
+        o = ours.set_index(["a", "b"])["min_ttc"]
+        d = device.set_index(["a", "b"])["min_ttc"]
+        diff = np.array([o[k] - d[k] for k in both], dtype=float)
+        diff = diff[np.isfinite(diff)]
+        if len(diff):
+            out["car_following"].update(
+                min_ttc_diff_median_abs_s=float(np.median(np.abs(diff))),
+                min_ttc_diff_p90_abs_s=float(np.percentile(np.abs(diff), 90)),
+                min_ttc_diff_median_signed_s=float(np.median(diff)), min_ttc_pairs_compared=int(len(diff)))
+    return out
+
+
+def ssm_agreement(traj: pd.DataFrame, conflicts: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5,
+                  drac_thr: float = 3.4, chunk_steps: int = 100) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
+    """(section, our pairs, device pairs) for one run; device conflicts before the first frame are left out."""
+    t_from = float(traj["t"].min()) if len(traj) else -np.inf
+    ours = ground_truth_pairs(traj, dt, ttc_thr, drac_thr, chunk_steps)
+    if len(traj) and len(ours):
+        # frames → simulation time: t = t0 + (frame − f0)·dt
+        t0, f0 = float(traj["t"].iloc[0]), int(traj["frame"].iloc[0])
+        ours["time"] = t0 + (ours["time"] / dt - f0) * dt
+    dev = device_pairs(conflicts, traj, ttc_thr, drac_thr, t_from=t_from)
+    sec = agreement(ours, dev)
+    sec.update(method=f"ssm_events per recording on {chunk_steps}-frame chunks of the streamed trajectories",
+               ttc_threshold_s=ttc_thr, drac_threshold_mps2=drac_thr)
+    return sec, ours, dev
