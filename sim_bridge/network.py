@@ -33,6 +33,11 @@ MERGE_ROLES = frozenset({"merge", "acceleration", "onramp", "offramp", "auxiliar
 ROLES = MERGE_ROLES | {"main"}
 
 
+# columns of LaneMap.lane_table (one row per lane + a sentinel row for unknown lanes)
+(LT_CW, LT_LANE, LT_LANE_COUNT, LT_MERGE, LT_RECORD, LT_AX, LT_AY, LT_LX, LT_LY, LT_O_ALONG,
+ LT_LEFT_EDGE) = range(11)
+
+
 class NetworkError(ValueError):
     """The network cannot be read or its lagat annotations are invalid (message names file, edge/lane, key)."""
 
@@ -77,6 +82,7 @@ class LaneMap:
     def __post_init__(self) -> None:
         ids = list(self.lanes)
         self._index = {lid: i for i, lid in enumerate(ids)}
+        self.lane_index_get = self._index.get      # lane id -> row (hot path: one dict lookup per vehicle)
         infos = [self.lanes[i] for i in ids]
         self.lane_carriageway = np.array([i.carriageway for i in infos], dtype=np.int64)
         self.lane_number = np.array([i.lane for i in infos], dtype=np.int64)
@@ -88,6 +94,14 @@ class LaneMap:
         self.cw_left = np.array([c.left for c in cw], dtype=float).reshape(-1, 2)
         self.cw_left_edge = np.array([c.left_edge for c in cw], dtype=float)
         self.cw_lane_count = np.array([c.lane_count for c in cw], dtype=np.int64)
+        # per-lane float table with everything the hot path needs, so a frame is one gather + arithmetic
+        c = self.lane_carriageway
+        table = np.column_stack([
+            c, self.lane_number, self.cw_lane_count[c], self.lane_is_merge, self.lane_record,
+            self.cw_along[c, 0], self.cw_along[c, 1], self.cw_left[c, 0], self.cw_left[c, 1],
+            np.einsum("ij,ij->i", self.cw_origin[c], self.cw_along[c]), self.cw_left_edge[c],
+        ]).astype(float)
+        self.lane_table = np.vstack([table, np.zeros((1, table.shape[1]))])   # last row: unknown lane
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Row index per SUMO lane id (-1 for a lane the map does not know)."""

@@ -20,7 +20,8 @@ import numpy as np
 from libsumo import constants as tc
 
 from lagat.schema import CANONICAL_COLUMNS
-from sim_bridge.network import LaneMap, load_lane_map
+from sim_bridge.network import (LT_AX, LT_AY, LT_CW, LT_LANE, LT_LANE_COUNT, LT_LEFT_EDGE, LT_LX, LT_LY,
+                                LT_MERGE, LT_O_ALONG, LT_RECORD, LaneMap, load_lane_map)
 from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
 
 LEADER_LOOKAHEAD_M = 150.0
@@ -96,6 +97,7 @@ class FrameStream:
         self.vtype_of: dict[str, str] = {}
         self._types: dict[str, _TypeInfo] = {}
         self._static: dict[str, tuple[float, float, float, int]] = {}
+        self._location = np.full(256, location, dtype=object)
         self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_LANE_ID,
                       tc.VAR_LEADER)
 
@@ -118,87 +120,85 @@ class FrameStream:
             tid = self._vehicle.getTypeID(vid)
             self.vtype_of[vid] = tid
             t = self._type_info(tid)
-            self._static[vid] = (t.length, t.width, t.min_gap, t.vclass)
+            self._static[vid] = (float(self.ids[vid]), t.length, t.width, t.min_gap, float(t.vclass))
 
     def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
         """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
-        tc = self._tc
+        P, A, S, ACC, L, LEAD = self._vars
         res = self._vehicle.getAllSubscriptionResults()
-        sumo_ids = list(res)
-        vals = list(res.values())
-        n = len(vals)
+        n = len(res)
         if n == 0:
             return empty_frame()
-        pos = np.array([r[tc.VAR_POSITION] for r in vals], dtype=float).reshape(n, 2)
-        ang = np.radians(np.array([r[tc.VAR_ANGLE] for r in vals], dtype=float))
-        speed = np.array([r[tc.VAR_SPEED] for r in vals], dtype=float)
-        acc = np.array([r[tc.VAR_ACCELERATION] for r in vals], dtype=float)
-        lane_ids = [r[tc.VAR_LANE_ID] for r in vals]
-        leaders = [r[tc.VAR_LEADER] for r in vals]
-        static = np.array([self._static[v] for v in sumo_ids], dtype=float).reshape(n, 4)
-        length, width, min_gap, vclass = static.T
-        ids = self.ids
-        int_id = np.fromiter((ids[v] for v in sumo_ids), dtype=np.int64, count=n)
-        lead_id = np.fromiter((ids.get(lv[0], 0) if lv and lv[0] else 0 for lv in leaders), dtype=np.int64, count=n)
-        lead_gap = np.fromiter((lv[1] if lv and lv[0] else np.nan for lv in leaders), dtype=float, count=n)
-
-        rows = self.lane_map.lane_rows(lane_ids)
-        known = rows >= 0
-        keep = known & self.lane_map.lane_record[np.where(known, rows, 0)]
+        static_of, lane_get, ids_get = self._static, self.lane_map.lane_index_get, self.ids.get
+        # ONE pass over the subscription dict into one float array (libsumo gives ("", -1) for no leader)
+        num = np.array([(*r[P], r[A], r[S], r[ACC], *static_of[v], lane_get(r[L], -1),
+                         ids_get(r[LEAD][0], 0), r[LEAD][1]) for v, r in res.items()], dtype=float)
+        rows = num[:, 10].astype(np.int64)
+        # per-lane table gather (row -1 = unknown lane hits the sentinel row: not recorded)
+        lt = self.lane_map.lane_table[rows]
+        keep = lt[:, LT_RECORD] > 0
         if not keep.all():
-            idx = np.flatnonzero(keep)
-            pos, ang, speed, acc, rows = pos[idx], ang[idx], speed[idx], acc[idx], rows[idx]
-            length, width, min_gap, vclass = length[idx], width[idx], min_gap[idx], vclass[idx]
-            int_id, lead_id, lead_gap = int_id[idx], lead_id[idx], lead_gap[idx]
-            n = len(idx)
+            num, rows, lt = num[keep], rows[keep], lt[keep]
+            n = len(rows)
+            if n == 0:
+                return empty_frame()
+        ang = np.radians(num[:, 2])
+        length = num[:, 6]
         # SUMO position = front bumper centre; heading is navigational (0 = north, clockwise)
-        heading = np.stack([np.sin(ang), np.cos(ang)], axis=1)
-        centre = pos - heading * (length / 2.0)[:, None]
-        lm = self.lane_map
-        cw = lm.lane_carriageway[rows]
-        x, y = lm.to_canonical(centre, cw)
+        half = length / 2.0
+        cx = num[:, 0] - np.sin(ang) * half
+        cy = num[:, 1] - np.cos(ang) * half
+        x = cx * lt[:, LT_AX] + cy * lt[:, LT_AY] - lt[:, LT_O_ALONG]
+        y = lt[:, LT_LEFT_EDGE] - (cx * lt[:, LT_LX] + cy * lt[:, LT_LY])
+        int_id = num[:, 5].astype(np.int64)
+        lead_id = num[:, 11].astype(np.int64)
         # leaders outside the frame (outside the study area) are dropped so ids always resolve in-frame
         order = np.argsort(int_id)
-        slot = np.clip(np.searchsorted(int_id[order], lead_id), 0, max(n - 1, 0))
-        lead_row = order[slot]
+        lead_row = order[np.minimum(np.searchsorted(int_id[order], lead_id), n - 1)]
         in_frame = (lead_id > 0) & (int_id[lead_row] == lead_id)
         lead_id = np.where(in_frame, lead_id, 0)
         # canonical leader_gap = front-to-front spacing (NGSIM Space_Headway), 0 = no leader; SUMO's gap is
         # leader's back to ego's front minus the ego's minGap
-        lead_gap = np.where(in_frame, lead_gap + min_gap + length[lead_row], 0.0)
-        follower = _followers(int_id, lead_id, lead_gap)
+        lead_gap = np.where(in_frame, num[:, 12] + num[:, 8] + length[lead_row], 0.0)
+        cw = lt[:, LT_CW].astype(np.int64)
         return {
-            "location": np.full(n, self.location, dtype=object),
+            "location": self._location_col(n),
             "recording": self.recordings[cw],
             "vehicle_id": int_id,
             "frame": np.full(n, step_index, dtype=np.int64),
             "t": np.full(n, t, dtype=float),
-            "x": x, "y": y, "v": speed, "a": acc,
-            "lane": lm.lane_number[rows],
-            "lane_count": lm.cw_lane_count[cw],
-            "length": length, "width": width,
-            "leader_id": lead_id, "follower_id": follower, "leader_gap": lead_gap,
-            "vclass": vclass.astype(np.int64),
-            "is_merge_lane": lm.lane_is_merge[rows],
+            "x": x, "y": y, "v": num[:, 3], "a": num[:, 4],
+            "lane": lt[:, LT_LANE].astype(np.int64),
+            "lane_count": lt[:, LT_LANE_COUNT].astype(np.int64),
+            "length": length, "width": num[:, 7],
+            "leader_id": lead_id, "follower_id": _followers(int_id, lead_id, lead_gap, order),
+            "leader_gap": lead_gap,
+            "vclass": num[:, 9].astype(np.int64),
+            "is_merge_lane": lt[:, LT_MERGE] > 0,
         }
 
+    def _location_col(self, n: int) -> np.ndarray:
+        if len(self._location) < n:
+            self._location = np.full(2 * n, self.location, dtype=object)
+        return self._location[:n].copy()
 
-def _followers(int_id: np.ndarray, lead_id: np.ndarray, gap: np.ndarray) -> np.ndarray:
+
+def _followers(int_id: np.ndarray, lead_id: np.ndarray, gap: np.ndarray, order: np.ndarray) -> np.ndarray:
     """Follower of each vehicle = the closest vehicle whose leader it is (inverse of the leader relation).
 
     SUMO's follower query looks back along one lane only; inverting the leader relation keeps leader and
-    follower consistent within a frame (if B's follower is A then A's leader is B).
+    follower consistent within a frame (if B's follower is A then A's leader is B). ``order`` sorts int_id.
     """
     out = np.zeros(len(int_id), dtype=np.int64)
     has = np.flatnonzero(lead_id > 0)
     if len(has) == 0:
         return out
-    order = has[np.lexsort((-gap[has], lead_id[has]))]   # per leader, the smallest gap last
-    leaders = lead_id[order]
-    last = np.r_[leaders[1:] != leaders[:-1], True]
-    chosen = order[last]
-    pos_of = {v: i for i, v in enumerate(int_id)}
-    rows = np.fromiter((pos_of[v] for v in lead_id[chosen]), dtype=np.int64, count=len(chosen))
+    by = has[np.lexsort((-gap[has], lead_id[has]))]   # grouped by leader, the smallest gap last
+    leaders = lead_id[by]
+    last = np.ones(len(by), dtype=bool)
+    last[:-1] = leaders[1:] != leaders[:-1]
+    chosen = by[last]
+    rows = order[np.searchsorted(int_id[order], lead_id[chosen])]
     out[rows] = int_id[chosen]
     return out
 

@@ -9,6 +9,7 @@ CLI: ``python -m sumo_nets.build [SITE ...]`` builds the named sites (all by def
 from __future__ import annotations
 
 import argparse
+import functools
 import hashlib
 import os
 import shutil
@@ -55,6 +56,7 @@ def _netconvert() -> str:
     return exe
 
 
+@functools.lru_cache(maxsize=4)
 def _netconvert_version(exe: str) -> str:
     out = subprocess.run([exe, "--version"], capture_output=True, text=True, check=False).stdout
     return out.splitlines()[0] if out else "unknown"
