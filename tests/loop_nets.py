@@ -1,0 +1,71 @@
+"""Tiny SUMO networks built inside the closed-loop tests with netconvert (not one of the project's sites)."""
+from __future__ import annotations
+
+import subprocess
+from pathlib import Path
+
+import sumolib
+
+
+def build_lane_drop_net(folder: Path, length_2lane: float = 300.0, length_1lane: float = 200.0) -> Path:
+    """A straight road: 2 lanes for ``length_2lane`` m, then the left lane ends (a lane drop), 1 lane after."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "drop.nod.xml").write_text(
+        '<nodes>\n'
+        '  <node id="a" x="0" y="0"/>\n'
+        f'  <node id="b" x="{length_2lane}" y="0"/>\n'
+        f'  <node id="c" x="{length_2lane + length_1lane}" y="0"/>\n'
+        '</nodes>\n')
+    (folder / "drop.edg.xml").write_text(
+        '<edges>\n'
+        '  <edge id="e1" from="a" to="b" numLanes="2" speed="25"/>\n'
+        '  <edge id="e2" from="b" to="c" numLanes="1" speed="25"/>\n'
+        '</edges>\n')
+    (folder / "drop.con.xml").write_text(
+        '<connections>\n  <connection from="e1" to="e2" fromLane="0" toLane="0"/>\n</connections>\n')
+    net = folder / "drop.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "drop.nod.xml"),
+                    "-e", str(folder / "drop.edg.xml"), "-x", str(folder / "drop.con.xml"),
+                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
+                   check=True, capture_output=True)
+    return net
+
+
+def write_flow_routes(path: Path, vehs_per_hour: float = 2400.0, end: float = 200.0) -> Path:
+    path.write_text(
+        '<routes>\n'
+        '  <vType id="car" length="4.5" width="1.8" minGap="1.5" accel="2.6" decel="4.5" sigma="0.5" tau="0.8"'
+        ' speedFactor="normc(1,0.1,0.7,1.3)" lcAssertive="2"/>\n'
+        '  <route id="r" edges="e1 e2"/>\n'
+        f'  <flow id="f" type="car" route="r" begin="0" end="{end:g}" vehsPerHour="{vehs_per_hour:g}"'
+        ' departLane="random" departSpeed="desired"/>\n'
+        '</routes>\n')
+    return path
+
+
+def build_single_lane_net(folder: Path, length: float = 1500.0) -> Path:
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "one.nod.xml").write_text(
+        f'<nodes>\n  <node id="a" x="0" y="0"/>\n  <node id="b" x="{length}" y="0"/>\n</nodes>\n')
+    (folder / "one.edg.xml").write_text(
+        '<edges>\n  <edge id="e" from="a" to="b" numLanes="1" speed="30"/>\n</edges>\n')
+    net = folder / "one.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "one.nod.xml"),
+                    "-e", str(folder / "one.edg.xml"), "-o", str(net), "--no-turnarounds", "true",
+                    "--offset.disable-normalization", "true"], check=True, capture_output=True)
+    return net
+
+
+def write_rear_end_routes(path: Path, follower_depart: float = 20.0) -> Path:
+    """A slow leader (10 m/s) and a fast follower (25 m/s) that reacts only once a second and brakes late and
+    hard: SUMO's SSM device logs a rear-end conflict (min TTC about 1.1 s at t = 33 s)."""
+    path.write_text(
+        '<routes>\n'
+        '  <vType id="slow" length="4.5" width="1.8" minGap="2" maxSpeed="10" sigma="0" accel="2" decel="4.5"/>\n'
+        '  <vType id="fast" length="4.5" width="1.8" minGap="0.5" maxSpeed="25" sigma="0" accel="3" decel="9"'
+        ' tau="0.3" actionStepLength="1.0"/>\n'
+        '  <route id="r" edges="e"/>\n'
+        '  <vehicle id="leader" type="slow" route="r" depart="0" departSpeed="max"/>\n'
+        f'  <vehicle id="follower" type="fast" route="r" depart="{follower_depart:g}" departSpeed="max"/>\n'
+        '</routes>\n')
+    return path

@@ -1,0 +1,103 @@
+"""Incremental scoring against simulated futures: exact errors, masking and counting of departures."""
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from sim_bridge.conflict_prediction import device_events
+from sim_bridge.online import HistoryBuffer, OnlinePredictor
+from sim_bridge.scoring import FutureScorer
+
+
+def _frame(ids, frame, speed):
+    ids = np.asarray(ids, np.int64)
+    n = len(ids)
+    x = ids * 40.0 + speed[ids - 1] * frame * 0.1     # constant speed per vehicle, 40 m apart
+    return {"recording": np.full(n, "r", dtype=object), "vehicle_id": ids, "frame": np.full(n, frame, np.int64),
+            "t": np.full(n, frame * 0.1), "x": x, "y": 1.75 + 3.5 * (ids % 2), "v": speed[ids - 1],
+            "a": np.zeros(n), "lane": 1 + ids % 2, "lane_count": np.full(n, 2), "length": np.full(n, 4.5),
+            "width": np.full(n, 1.8), "is_merge_lane": np.zeros(n, bool), "leader_id": np.zeros(n, np.int64),
+            "follower_id": np.zeros(n, np.int64), "leader_gap": np.zeros(n)}
+
+
+def _drive(depart_at: dict[int, int], teleport_at: dict[int, int], steps: int, tick_frames: set[int]):
+    """Four vehicles at constant speeds; some leave (arrive) or teleport at given frames. Returns the scorer."""
+    speed = np.array([10.0, 15.0, 20.0, 25.0])
+    online = OnlinePredictor([ConstantVelocity(), ConstantAcceleration()])
+    scorer = FutureScorer(online.names, {"cv": False, "ca": False})
+    buf = HistoryBuffer()
+    gone: set[int] = set()
+    for f in range(steps):
+        tele = {v for v, at in teleport_at.items() if at == f}
+        gone |= {v for v, at in depart_at.items() if at == f} | tele
+        frame = _frame([v for v in (1, 2, 3, 4) if v not in gone], f, speed)
+        for p in scorer.observe(frame, tele):
+            scorer.score(p)
+        buf.push(frame)
+        if f in tick_frames:
+            tick = online.predict(buf.windows(), f)
+            assert tick is not None and not tick.failed
+            scorer.add(tick, f * 0.1)
+    for p in scorer.flush():
+        scorer.score(p, at_end=True)
+    return scorer
+
+
+def test_constant_velocity_is_exact_on_constant_speed_motion() -> None:
+    scorer = _drive({}, {}, steps=29 + 51, tick_frames={29})
+    res = scorer.result()
+    for h in ("1s", "3s", "5s"):
+        assert res["cv"][h]["n"] == 4
+        assert res["cv"][h]["ade"] == pytest.approx(0.0, abs=1e-4)
+        assert res["ca"][h]["fde"] == pytest.approx(0.0, abs=1e-4)
+        assert res["cv"][h]["masked_departed"] == 0
+    assert res["cv"]["rmse_by_second"]["5s"] == pytest.approx(0.0, abs=1e-4)
+
+
+def test_departed_and_teleported_vehicles_are_masked_and_counted_per_horizon() -> None:
+    # tick at frame 29 (t); vehicle 2 arrives after 2 s of future, vehicle 3 teleports after 4 s
+    scorer = _drive({2: 29 + 21}, {3: 29 + 41}, steps=29 + 51, tick_frames={29})
+    res = scorer.result()["cv"]
+    assert [res[h]["n"] for h in ("1s", "3s", "5s")] == [4, 3, 2]
+    assert [res[h]["masked_departed"] for h in ("1s", "3s", "5s")] == [0, 1, 1]
+    assert [res[h]["masked_teleported"] for h in ("1s", "3s", "5s")] == [0, 0, 1]
+    assert res["5s"]["unresolved_at_end"] == 0
+    # RMSE at each second counts the vehicles still present at that step
+    assert scorer.result()["cv"]["rmse_n_by_second"] == {"1s": 4, "2s": 4, "3s": 3, "4s": 3, "5s": 2}
+
+
+def test_end_of_run_futures_are_counted_as_unresolved_not_dropped() -> None:
+    scorer = _drive({}, {}, steps=29 + 31, tick_frames={29, 39})   # second tick sees only 2 s of future
+    res = scorer.result()["cv"]
+    assert res["1s"]["n"] == 8 and res["3s"]["n"] == 4 and res["5s"]["n"] == 0
+    assert [res[h]["unresolved_at_end"] for h in ("1s", "3s", "5s")] == [0, 4, 8]
+
+
+def test_pending_ticks_are_bounded_by_the_horizon() -> None:
+    speed = np.array([10.0, 15.0, 20.0, 25.0])
+    online = OnlinePredictor([ConstantVelocity()])
+    scorer = FutureScorer(online.names, {})
+    buf = HistoryBuffer()
+    peak = 0
+    for f in range(200):
+        frame = _frame([1, 2, 3, 4], f, speed)
+        for p in scorer.observe(frame):
+            scorer.score(p)
+        buf.push(frame)
+        tick = online.predict(buf.windows(), f)
+        if tick is not None:
+            scorer.add(tick, f * 0.1)
+        peak = max(peak, len(scorer.pending))
+    assert peak == 50          # ticks t-49..t: a tick is popped by the frame that completes its 5 s
+    assert scorer.ticks_scored == 200 - 29 - 50
+
+
+def test_device_rows_of_one_encounter_are_merged() -> None:
+    c = pd.DataFrame({"ego_id": [1, 2, 3], "foe_id": [2, 1, 4], "begin": [10.0, 10.0, 20.0],
+                      "min_ttc": [1.2, 1.2, 3.0], "min_ttc_time": [12.0, 12.1, 21.0],
+                      "max_drac": [2.0, 2.1, 1.0], "max_drac_time": [12.0, 12.0, 21.0]})
+    ev = device_events(c, 1.5, 3.4)
+    assert ev[["a", "b"]].values.tolist() == [[1, 2]]      # 3-4 breaches neither threshold
+    assert ev["time"].iloc[0] == 12.0
