@@ -64,13 +64,19 @@ def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> p
     t = np.where(by_ttc, c["min_ttc_time"].to_numpy(float), c["max_drac_time"].to_numpy(float))[keep]
     ev = pd.DataFrame({"a": np.minimum(ego, foe), "b": np.maximum(ego, foe), "time": t,
                        "measure": np.where(by_ttc[keep], "ttc", "drac"), "min_ttc": ttc[keep],
-                       "max_drac": drac[keep], "begin": c["begin"].to_numpy(float)[keep]})
-    # the device logs an encounter from both sides: merge rows of one pair and encounter begin
-    ev["begin_r"] = ev["begin"].round(1)
-    ev = (ev.sort_values("time").groupby(["a", "b", "begin_r"], as_index=False)
-          .agg(time=("time", "min"), measure=("measure", "first"), min_ttc=("min_ttc", "min"),
-               max_drac=("max_drac", "max"), begin=("begin", "min")))
-    return ev[cols].reset_index(drop=True)
+                       "max_drac": drac[keep], "begin": c["begin"].to_numpy(float)[keep],
+                       "end": c["end"].to_numpy(float)[keep] if "end" in c else c["begin"].to_numpy(float)[keep]})
+    # the device logs an encounter from both sides (begin may differ by a step): rows of one pair whose
+    # [begin, end] intervals overlap are one encounter
+    ev = ev.sort_values(["a", "b", "begin"]).reset_index(drop=True)
+    same_pair = (ev["a"].to_numpy()[1:] == ev["a"].to_numpy()[:-1]) & (ev["b"].to_numpy()[1:] == ev["b"].to_numpy()[:-1])
+    prev_end = ev.groupby(["a", "b"])["end"].cummax().to_numpy()[:-1]
+    new = np.r_[True, ~(same_pair & (ev["begin"].to_numpy()[1:] <= prev_end + 0.1 + _EPS))]
+    ev["enc"] = np.cumsum(new)
+    ev = (ev.sort_values("time").groupby("enc", as_index=False)
+          .agg(a=("a", "first"), b=("b", "first"), time=("time", "min"), measure=("measure", "first"),
+               min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), begin=("begin", "min")))
+    return ev[cols].sort_values(["time", "a", "b"]).reset_index(drop=True)
 
 
 @dataclass

@@ -95,9 +95,12 @@ def test_pending_ticks_are_bounded_by_the_horizon() -> None:
 
 
 def test_device_rows_of_one_encounter_are_merged() -> None:
-    c = pd.DataFrame({"ego_id": [1, 2, 3], "foe_id": [2, 1, 4], "begin": [10.0, 10.0, 20.0],
-                      "min_ttc": [1.2, 1.2, 3.0], "min_ttc_time": [12.0, 12.1, 21.0],
-                      "max_drac": [2.0, 2.1, 1.0], "max_drac_time": [12.0, 12.0, 21.0]})
+    c = pd.DataFrame({"ego_id": [1, 2, 3, 1], "foe_id": [2, 1, 4, 2], "begin": [10.0, 10.1, 20.0, 40.0],
+                      "end": [15.0, 14.0, 25.0, 45.0],
+                      "min_ttc": [1.2, 1.2, 3.0, 2.0], "min_ttc_time": [12.0, 12.1, 21.0, 41.0],
+                      "max_drac": [2.0, 2.1, 1.0, 4.0], "max_drac_time": [12.0, 12.0, 21.0, 42.0]})
     ev = device_events(c, 1.5, 3.4)
-    assert ev[["a", "b"]].values.tolist() == [[1, 2]]      # 3-4 breaches neither threshold
-    assert ev["time"].iloc[0] == 12.0
+    # both sides of the first encounter merge (begins differ by a step); 3-4 breaches neither threshold;
+    # the later 1-2 encounter is a second conflict, dated by its DRAC (its TTC stayed above 1.5 s)
+    assert ev[["a", "b"]].values.tolist() == [[1, 2], [1, 2]]
+    assert ev["time"].tolist() == [12.0, 42.0] and ev["measure"].tolist() == ["ttc", "drac"]

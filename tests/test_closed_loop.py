@@ -1,0 +1,175 @@
+"""The closed loop end to end on real SUMO runs: keys, determinism, a known conflict, user networks, faults."""
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+import torch
+
+from lagat.checkpoint import read_checkpoint, save_checkpoint
+from lagat.model import LAGAT, ModelConfig
+from sim_bridge import run_folder as rf
+from sim_bridge.run import main
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from loop_nets import (build_lane_drop_net, build_single_lane_net, write_flow_routes,  # noqa: E402
+                       write_rear_end_routes)
+
+REPO = Path(__file__).resolve().parent.parent
+ALL = ("lagat", "nolane", "lstm", "cv", "ca")
+
+
+@pytest.fixture(scope="module")
+def ckpt_dir(tmp_path_factory) -> Path:
+    """Untrained, real LA-GAT and ablation checkpoints (a trained one is not needed for keys / identity)."""
+    torch.manual_seed(1)
+    folder = tmp_path_factory.mktemp("ckpt")
+    for kind in ("lagat", "nolane", "lstm"):
+        save_checkpoint(folder / f"{kind}_finetuned.pt", LAGAT(ModelConfig(kind=kind)), r_max=30.0)
+    return folder
+
+
+@pytest.fixture(scope="module")
+def w2_run(tmp_path_factory, ckpt_dir) -> Path:
+    out = tmp_path_factory.mktemp("w2")
+    rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(out),
+               "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5"])
+    assert rc == 0
+    return out
+
+
+def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
+    m = json.loads((w2_run / rf.METRICS_JSON).read_text())
+    assert m["partial"] is False and "observer_errors" not in m
+    assert set(m["prediction"]) == set(ALL)      # default: every checkpoint beside the reference + cv, ca
+    n = None
+    for name in ALL:
+        sec = m["prediction"][name]
+        for h in ("1s", "3s", "5s"):
+            assert {"ade", "fde", "rmse", "n", "masked_departed", "masked_teleported"} <= set(sec[h])
+        assert set(sec["rmse_by_second"]) == {"1s", "2s", "3s", "4s", "5s"}
+        counts = [sec[h]["n"] for h in ("1s", "3s", "5s")]
+        assert n is None or counts == n          # the same samples for every predictor
+        n = counts
+    assert n[0] > n[1] > n[2] > 0
+    assert m["prediction"]["cv"]["1s"]["ade"] < m["prediction"]["cv"]["5s"]["ade"]
+    cl = m["closed_loop"]
+    assert cl["predict_every_steps"] == 1 and cl["ticks"] > 100 and cl["ticks_failed"] == 0
+    ag = m["ssm_agreement"]
+    assert {"jaccard_all", "car_following", "lateral_merge", "pairs_ours", "pairs_device"} <= set(ag)
+    cp = m["conflict_prediction"]
+    for name in (*ALL, "ground_truth"):
+        assert {"precision", "recall", "f1", "median_lead_s", "tp", "fp", "fn"} <= set(cp[name]["3s"])
+    for f in ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "ssm_pairs_ours.csv",
+              "ssm_pairs_device.csv"):
+        assert (w2_run / f).is_file(), f
+    assert list(w2_run.glob("time_space_lane*.png"))
+    md = (w2_run / rf.SUMMARY_MD).read_text()
+    for title in ("## Prediction vs simulated futures", "## Our SSM on the simulated ground truth",
+                  "## Predicted conflicts vs the SSM device"):
+        assert title in md
+
+
+def test_same_seed_gives_the_same_numbers(w2_run: Path, ckpt_dir: Path, tmp_path: Path) -> None:
+    rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
+               "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5",
+               "--no-plots"])
+    assert rc == 0
+    a = json.loads((w2_run / rf.METRICS_JSON).read_text())
+    b = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert a["prediction"] == b["prediction"]
+    assert a["conflict_prediction"] == b["conflict_prediction"]
+    assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
+
+
+def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp_path: Path) -> None:
+    net = build_single_lane_net(tmp_path / "net")
+    routes = write_rear_end_routes(tmp_path / "r.rou.xml")
+    out = tmp_path / "run"
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "45", "--out", str(out),
+               "--predictors", "cv,ca", "--conflict-every", "1", "--no-progress", "--no-plots"])
+    assert rc == 0
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["sumo_ssm"]["ttc_below_threshold"] >= 1          # the device saw it
+    cp = m["conflict_prediction"]
+    assert cp["device_conflicts"] == 1
+    for name in ("cv", "ground_truth"):
+        assert cp[name]["3s"]["device_conflicts_detected"] == 1, name
+        assert cp[name]["3s"]["recall"] == 1.0, name
+    assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds ahead
+    ag = m["ssm_agreement"]
+    assert ag["car_following"]["pairs_both"] == 1 and ag["jaccard_all"] == 1.0
+    assert ag["car_following"]["min_ttc_diff_median_abs_s"] < 0.3
+
+
+def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_path: Path, ckpt_dir) -> None:
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=60)
+    out = tmp_path / "run"
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "40", "--warmup", "5", "--out", str(out),
+               "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--predictors", "lagat,cv",
+               "--no-progress", "--predict-every", "2"])
+    assert rc == 0
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert set(m["prediction"]) == {"lagat", "cv"} and m["closed_loop"]["predict_every_steps"] == 2
+    assert m["prediction"]["cv"]["1s"]["n"] > 100
+    # vehicles reach the end of the 500 m road during the horizon: masked and counted, not dropped
+    assert m["prediction"]["cv"]["5s"]["masked_departed"] > 0
+    assert m["prediction"]["lagat"]["5s"]["masked_departed"] == m["prediction"]["cv"]["5s"]["masked_departed"]
+
+
+def test_nan_prediction_is_logged_and_skipped(tmp_path: Path) -> None:
+    model = LAGAT(ModelConfig(kind="lagat"))
+    with torch.no_grad():                      # a real forward pass that yields NaN on every tick
+        model.heads.heads["50"].mlp[2].bias.fill_(float("nan"))
+    ck = save_checkpoint(tmp_path / "nan.pt", model, r_max=30.0)
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=30)
+    out = tmp_path / "run"
+    with pytest.warns(RuntimeWarning, match="skipped"):
+        rc = main(["--net", str(net), "--routes", str(routes), "--duration", "8", "--warmup", "5", "--out", str(out),
+                   "--checkpoint", str(ck), "--predictors", "lagat,cv", "--no-progress", "--no-plots"])
+    assert rc == 0
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    cl = m["closed_loop"]
+    assert cl["ticks_failed"] > 0 and cl["failures"] == {"lagat": cl["ticks_failed"]} and cl["ticks"] == 0
+    assert m["partial"] is False and m["prediction"]["cv"]["1s"]["n"] == 0
+
+
+def test_mismatching_checkpoint_is_refused_before_sumo_starts(tmp_path: Path, ckpt_dir: Path) -> None:
+    ck = read_checkpoint(ckpt_dir / "lagat_finetuned.pt")
+    ck["feature_layout"] = dict(ck["feature_layout"], node=["x", "y", "v", "a", "lane", "delta"])
+    bad = tmp_path / "bad.pt"
+    torch.save(ck, bad)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--scenario", "sqm_w2", "--duration", "5", "--out", str(out), "--checkpoint", str(bad), "--no-progress"])
+    assert exc.value.code == 2
+    assert not out.exists()                                       # nothing ran
+
+
+def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path) -> None:
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=2000)
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--net", str(net), "--routes", str(routes),
+                             "--duration", "1500", "--out", str(out), "--predictors", "cv,ca", "--no-progress",
+                             "--no-plots"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while time.time() < deadline and not list(out.glob(".trajectories.parquet.*")):
+        time.sleep(0.2)
+    time.sleep(6.0)                                               # well into the measured run (ticks scored)
+    proc.send_signal(signal.SIGINT)
+    proc.communicate(timeout=120)
+    assert proc.returncode == 130
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["partial"] is True and "interrupted" in m["partial_reason"]
+    assert m["closed_loop"]["partial"] is True and m["conflict_prediction"]["partial"] is True
+    assert m["prediction"]["cv"]["1s"]["n"] > 0
+    assert "PARTIAL RUN" in (out / rf.SUMMARY_MD).read_text()
