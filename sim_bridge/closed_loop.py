@@ -278,7 +278,7 @@ def summary_lines(metrics: dict) -> list[str]:
     ro = metrics.get("rollout")
     if ro:
         from sim_bridge.rollout import summary_lines as rollout_lines
-        lines += rollout_lines(ro)
+        lines += rollout_lines(ro, metrics)
     return lines
 
 

@@ -1,0 +1,262 @@
+"""Predictor-driven rollout (``--drive-share F``): a seeded share of vehicles is moved by the predictor.
+
+Choice of vehicles: at insertion, by a hash of (seed, SUMO id) — the same vehicles for the same seed and
+share, independent of the predictor. A chosen vehicle is driven by SUMO until it has a full 30-frame history
+in the study area; from then on, every step, the predictor's mean position 0.1 s ahead (first step of the
+1 s head, absolute = last_pos + displacement) is applied with ``vehicle.moveToXY(..., keepRoute=1)``: SUMO
+maps the position onto its route, keeps the lane bookkeeping (leaders, followers, the SSM device and
+collision checks all see the moved vehicle) and, without the sub-lane model, puts it on the nearest lane
+(a lane change happens when the predicted centre crosses a lane boundary). Its speed is set to the predicted
+longitudinal speed with speed checks off (``speedMode 0``) and SUMO's own lane changes are off
+(``laneChangeMode 0``), so the predictor's errors feed back into the traffic around it.
+
+Events (per driven vehicle-step, from the network's lane shapes in the canonical frame):
+- ``off_road``: the commanded centre lies on no lane of its carriageway at that x (outside the paved lanes,
+  or on a dropped lane past its end);
+- ``lane_invalid``: it lies on a lane, but SUMO placed the vehicle on another lane or more than
+  ``PLACE_TOL_M`` away (the commanded lane is not usable on its route, e.g. a dropped lane past its end:
+  the vehicle is held at the lane end);
+- ``move_failed``: ``moveToXY`` raised (position cannot be mapped onto the route).
+Collisions come from SUMO's collision output. ``on_end`` re-runs the same scenario and seed without
+prediction (a subprocess: libsumo runs one simulation per process) and reports both side by side.
+"""
+from __future__ import annotations
+
+import json
+import logging
+import subprocess
+import sys
+import zlib
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from sim_bridge import run_folder as rf
+from sim_bridge.network import LaneMap
+from sim_bridge.observers import RunMeta
+from sim_bridge.online import HistoryBuffer, OnlinePredictor
+
+log = logging.getLogger(__name__)
+BASELINE_DIR = "sumo_driven"
+PLACE_TOL_M = 1.0
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    share: float = 0.1
+    seed: int = 1
+    compare: bool = True        # run the SUMO-driven reference of the same seed at the end
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.share <= 1.0:
+            raise ValueError(f"drive share must be within [0, 1], got {self.share}")
+
+
+def chosen(sumo_id: str, seed: int, share: float) -> bool:
+    """Seeded, order-independent choice of a driven vehicle."""
+    return zlib.crc32(f"{seed}/{sumo_id}".encode()) / 2**32 < share
+
+
+class LaneGeometry:
+    """Recorded lanes of each carriageway as canonical boxes: x range, centre y, width, lane number."""
+
+    def __init__(self, lane_map: LaneMap) -> None:
+        import sumolib
+        net = sumolib.net.readNet(str(lane_map.net_file))
+        rows = []
+        for lid, info in lane_map.lanes.items():
+            if lid.startswith(":") or not info.record:
+                continue
+            lane = net.getLane(lid)
+            shp = np.asarray(lane.getShape(), float)[:, :2]
+            cw = np.full(len(shp), info.carriageway)
+            x, y = lane_map.to_canonical(shp, cw)
+            rows.append((info.carriageway, x.min(), x.max(), float(np.median(y)), lane.getWidth(), info.lane))
+        a = np.array(rows, dtype=float).reshape(-1, 6)
+        self.cw, self.x0, self.x1, self.yc, self.w, self.lane = a.T
+
+    def lane_at(self, cw: int, x: float, y: float) -> tuple[int, bool]:
+        """(canonical lane number or 0 when on no lane, whether x is within the carriageway's lanes)."""
+        on_cw = self.cw == cw
+        cover = on_cw & (self.x0 <= x) & (x <= self.x1)
+        hit = cover & (np.abs(self.yc - y) <= self.w / 2)
+        inside = bool(cover.any())
+        if not hit.any():
+            return 0, inside
+        return int(self.lane[np.flatnonzero(hit)[0]]), inside
+
+
+def to_sumo_xy(lane_map: LaneMap, x: np.ndarray, y: np.ndarray, cw: np.ndarray) -> np.ndarray:
+    """Inverse of ``LaneMap.to_canonical`` (centre positions): canonical (x, y) → SUMO (x, y)."""
+    return (lane_map.cw_origin[cw] + x[:, None] * lane_map.cw_along[cw]
+            + (lane_map.cw_left_edge[cw] - y)[:, None] * lane_map.cw_left[cw])
+
+
+class RolloutObserver:
+    """Drives the chosen vehicles with ``predictor`` (its own history buffer, one forward pass per step)."""
+
+    def __init__(self, predictor, config: RolloutConfig = RolloutConfig()) -> None:
+        self.predictor = predictor
+        self.config = config
+        self.online = OnlinePredictor([predictor])
+
+    def on_start(self, meta: RunMeta) -> None:
+        import libsumo
+        self.sumo = libsumo
+        self.meta = meta
+        self.lane_map = meta.lane_map
+        self.geom = LaneGeometry(meta.lane_map)
+        self.buffer = HistoryBuffer()
+        self.sumo_of: list[str] = []           # int id - 1 -> SUMO id
+        self.driven: set[int] = set()          # chosen int ids
+        self.active: set[int] = set()          # chosen and already under predictor control
+        self.seen: set[int] = set()
+        self.commands: dict[int, tuple[int, float, float]] = {}   # id -> (cw, x, y) commanded for next frame
+        self.counts = {"vehicle_steps_driven": 0, "off_road": 0, "lane_invalid": 0, "move_failed": 0,
+                       "ticks_failed": 0}
+        self.snap: list[float] = []
+
+    def _refresh_ids(self) -> None:
+        ids = self.meta.id_map
+        if len(ids) > len(self.sumo_of):
+            new = list(ids)[len(self.sumo_of):]
+            self.sumo_of.extend(new)
+            for sid in new:
+                if chosen(sid, self.config.seed, self.config.share):
+                    self.driven.add(ids[sid])
+
+    def _check_commands(self, frame: dict[str, np.ndarray]) -> None:
+        """Compare last step's commanded positions with where SUMO put the vehicles."""
+        if not self.commands:
+            return
+        rows = {int(v): r for r, v in enumerate(frame["vehicle_id"])}
+        for vid, (cw, x, y) in self.commands.items():
+            r = rows.get(vid)
+            if r is None:
+                continue
+            lane_cmd, inside = self.geom.lane_at(cw, x, y)
+            if not inside:
+                continue
+            err = float(np.hypot(float(frame["x"][r]) - x, float(frame["y"][r]) - y))
+            self.snap.append(err)
+            if lane_cmd == 0:
+                self.counts["off_road"] += 1
+            elif lane_cmd != int(frame["lane"][r]) or err > PLACE_TOL_M:
+                self.counts["lane_invalid"] += 1
+        self.commands = {}
+
+    def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
+        self._refresh_ids()
+        self._check_commands(frame)
+        self.buffer.push(frame)
+        if not self.driven:
+            return
+        wins = self.buffer.windows()
+        if not wins:
+            return
+        ids_all = np.concatenate([w.vehicle_id for _, w in wins])
+        want = np.isin(ids_all, np.fromiter(self.driven, np.int64, len(self.driven)))
+        if not want.any():
+            return
+        tick = self.online.predict(wins, int(frame["frame"][0]))
+        if tick.failed:
+            self.counts["ticks_failed"] += 1
+            log.warning("rollout: prediction failed at frame %s (%s); driven vehicles keep their last command",
+                        frame["frame"][0], tick.failed)
+            return
+        step1 = tick.raw[self.predictor.name][10][:, 0, 0:2].numpy().astype(np.float64)
+        last = tick.batch.last_pos.numpy().astype(np.float64)
+        rec_of = {name: k for k, name in enumerate(self.lane_map_recordings())}
+        cw = np.concatenate([np.full(len(w.vehicle_id), rec_of.get(n, 0)) for n, w in wins]).astype(np.int64)
+        target = last + step1
+        rows = np.flatnonzero(want)
+        centre = to_sumo_xy(self.lane_map, target[rows, 0], target[rows, 1], cw[rows])
+        length = tick.batch.length.numpy().astype(np.float64)[rows]
+        front = centre + self.lane_map.cw_along[cw[rows]] * (length / 2)[:, None]
+        v = self.sumo.vehicle
+        invalid = self.sumo.constants.INVALID_DOUBLE_VALUE
+        for k, r in enumerate(rows):
+            vid = int(ids_all[r])
+            sid = self.sumo_of[vid - 1]
+            try:
+                if vid not in self.active:
+                    v.setSpeedMode(sid, 0)
+                    v.setLaneChangeMode(sid, 0)
+                    self.active.add(vid)
+                v.setSpeed(sid, max(0.0, float(step1[r, 0]) / self.meta.dt))
+                v.moveToXY(sid, "", -1, float(front[k, 0]), float(front[k, 1]), invalid, keepRoute=1)
+                self.commands[vid] = (int(cw[r]), float(target[r, 0]), float(target[r, 1]))
+                self.counts["vehicle_steps_driven"] += 1
+            except self.sumo.TraCIException as exc:
+                self.counts["move_failed"] += 1
+                log.debug("moveToXY failed for %s: %s", sid, exc)
+
+    def lane_map_recordings(self) -> list[str]:
+        """Recording names per carriageway index, as the frame stream writes them."""
+        rec = f"seed{self.meta.seed}"
+        return [rec + self.lane_map.recording_suffix(i) for i in range(len(self.lane_map.carriageways))]
+
+    def on_end(self) -> dict:
+        out = self.meta.out_dir
+        coll = pd.read_csv(out / "collisions.csv") if (out / "collisions.csv").is_file() else pd.DataFrame()
+        driven_sumo = {self.sumo_of[v - 1] for v in self.active if v - 1 < len(self.sumo_of)}
+        involve, pairs = 0, 0
+        if len(coll):
+            hit = coll["collider"].isin(driven_sumo) | coll["victim"].isin(driven_sumo)
+            involve = int(hit.sum())
+            pairs = len({tuple(sorted(p)) for p in zip(coll.loc[hit, "collider"], coll.loc[hit, "victim"])})
+        steps = max(self.counts["vehicle_steps_driven"], 1)
+        sec = {
+            "drive_share": self.config.share, "predictor": self.predictor.name, "seed": self.config.seed,
+            "vehicles_chosen": len(self.driven), "vehicles_driven": len(self.active), **self.counts,
+            "off_road_per_1000_steps": 1000 * self.counts["off_road"] / steps,
+            "lane_invalid_per_1000_steps": 1000 * self.counts["lane_invalid"] / steps,
+            "placement_error_m": {"mean": float(np.mean(self.snap)) if self.snap else None,
+                               "p95": float(np.percentile(self.snap, 95)) if self.snap else None},
+            "collisions_involving_driven": involve, "collision_pairs_involving_driven": pairs,
+            "partial": self.meta.partial,
+        }
+        if self.config.compare and not self.meta.partial:
+            sec["sumo_driven"] = self._reference_run(out / BASELINE_DIR)
+        return {"rollout": sec}
+
+    def _reference_run(self, folder: Path) -> dict:
+        """The same scenario, seed, duration and warm-up with SUMO's driver models only (subprocess)."""
+        cfg = self.meta.config
+        src = ["--net", cfg.net, "--routes", cfg.routes_file] if cfg.routes_file else ["--scenario", cfg.source or cfg.name]
+        cmd = [sys.executable, "-m", "sim_bridge.run", *src, "--seed", str(cfg.seed), "--duration", f"{cfg.duration_s:g}",
+               "--warmup", f"{cfg.warmup_s:g}", "--out", str(folder), "--no-predict", "--no-progress"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        mpath = folder / rf.METRICS_JSON
+        if res.returncode != 0 or not mpath.is_file():
+            return {"error": f"reference run failed (rc {res.returncode}): {res.stderr[-500:]}", "command": cmd}
+        m = json.loads(mpath.read_text())
+        return {"folder": BASELINE_DIR, "collisions": m["sim"]["collisions"], "teleports": m["sim"]["teleports"],
+                "emergency_brakes": m["sim"]["emergency_brakes"], "mean_speed_mps": m["sim"]["mean_speed_mps"],
+                "sumo_ssm_conflicts": m["sumo_ssm"]["conflicts"],
+                "ttc_below_threshold": m["sumo_ssm"]["ttc_below_threshold"], "command": " ".join(cmd)}
+
+
+def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
+    ref = ro.get("sumo_driven") or {}
+    sim, ssm = (metrics or {}).get("sim", {}), (metrics or {}).get("sumo_ssm", {})
+    lines = ["", "## Predictor-driven rollout", "",
+             f"{ro['vehicles_driven']} of {ro['vehicles_chosen']} chosen vehicles (share {ro['drive_share']:g}, "
+             f"seed {ro['seed']}) were moved by `{ro['predictor']}` for {ro['vehicle_steps_driven']} vehicle-steps; "
+             f"off-road {ro['off_road']}, lane-invalid {ro['lane_invalid']}, moveToXY failures {ro['move_failed']}; "
+             f"collisions involving a driven vehicle: {ro['collisions_involving_driven']} "
+             f"({ro['collision_pairs_involving_driven']} distinct pairs). SUMO's collision output counts a pair again "
+             "on every step it stays overlapped (collision action 'warn').", ""]
+    if "error" in ref:
+        lines.append(f"SUMO-driven reference run failed: {ref['error']}")
+    elif ref:
+        lines += ["| run (same seed) | collisions | teleports | emergency brakes | device conflicts (TTC < thr) | mean speed |",
+                  "|---|---|---|---|---|---|",
+                  f"| {ro['drive_share']:g} driven by {ro['predictor']} | {sim.get('collisions')} | {sim.get('teleports')} | "
+                  f"{sim.get('emergency_brakes')} | {ssm.get('conflicts')} ({ssm.get('ttc_below_threshold')}) | "
+                  f"{sim.get('mean_speed_mps') or float('nan'):.2f} |",
+                  f"| SUMO-driven | {ref['collisions']} | {ref['teleports']} | {ref['emergency_brakes']} | "
+                  f"{ref['sumo_ssm_conflicts']} ({ref['ttc_below_threshold']}) | {ref['mean_speed_mps']:.2f} |"]
+    return lines

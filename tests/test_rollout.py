@@ -1,0 +1,74 @@
+"""Predictor-driven rollout on real SUMO runs: the chosen vehicles follow the predictor, events are counted."""
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+import pytest
+
+from sim_bridge import run_folder as rf
+from sim_bridge.network import load_lane_map
+from sim_bridge.rollout import chosen, to_sumo_xy
+from sim_bridge.run import main
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from loop_nets import build_lane_drop_net, write_flow_routes  # noqa: E402
+
+
+def test_choice_is_seeded_and_close_to_the_share() -> None:
+    ids = [f"f.{k}" for k in range(2000)]
+    a = [chosen(i, 7, 0.25) for i in ids]
+    assert a == [chosen(i, 7, 0.25) for i in ids]
+    assert a != [chosen(i, 8, 0.25) for i in ids]
+    assert 0.22 < np.mean(a) < 0.28
+    assert not any(chosen(i, 7, 0.0) for i in ids) and all(chosen(i, 7, 1.0) for i in ids)
+
+
+def test_canonical_to_sumo_is_the_inverse_of_the_lane_map_transform(tmp_path: Path) -> None:
+    lm = load_lane_map(build_lane_drop_net(tmp_path))
+    rng = np.random.default_rng(0)
+    xy = rng.uniform([0, -8], [500, 0], size=(50, 2))
+    cw = np.zeros(50, dtype=np.int64)
+    x, y = lm.to_canonical(xy, cw)
+    np.testing.assert_allclose(to_sumo_xy(lm, x, y, cw), xy, atol=1e-9)
+
+
+def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path: Path) -> None:
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", vehs_per_hour=3000, end=80)
+    out = tmp_path / "run"
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "40", "--warmup", "5", "--out", str(out),
+               "--predictors", "cv", "--drive-predictor", "cv", "--drive-share", "0.5", "--no-progress",
+               "--no-plots"])
+    assert rc == 0
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    ro = m["rollout"]
+    assert ro["vehicles_driven"] > 5 and ro["vehicle_steps_driven"] > 500
+    ref = ro["sumo_driven"]
+    assert "error" not in ref and (out / "sumo_driven" / rf.METRICS_JSON).is_file()
+    # constant velocity neither brakes nor changes lane: on a lane drop it produces collisions or vehicles
+    # held at the end of the dropped lane, which SUMO's own drivers avoid
+    assert ro["collisions_involving_driven"] + ro["lane_invalid"] + ro["off_road"] > 0
+    assert m["sim"]["collisions"] >= ref["collisions"]
+    # the driven vehicles really moved as predicted: (nearly) constant speed, unlike SUMO's dawdling drivers
+    traj = pd.read_parquet(out / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
+    ids = pd.read_csv(out / rf.VEHICLE_IDS)
+    driven = set(ids.loc[[chosen(s, 1, 0.5) for s in ids["sumo_id"]], "vehicle_id"])
+    assert driven and "## Predictor-driven rollout" in (out / rf.SUMMARY_MD).read_text()
+    acc = traj.groupby("vehicle_id")["x"].diff().diff().abs() / 0.01          # |second difference| / dt²
+    is_driven = traj["vehicle_id"].isin(driven)
+    assert acc[is_driven].median() < 0.5 * acc[~is_driven].median()
+
+
+def test_drive_share_needs_a_predictor(tmp_path: Path) -> None:
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml")
+    with pytest.raises(SystemExit) as exc:
+        main(["--net", str(net), "--routes", str(routes), "--no-predict", "--drive-share", "0.2",
+              "--out", str(tmp_path / "run")])
+    assert exc.value.code == 2
+    with pytest.raises(SystemExit):
+        main(["--net", str(net), "--routes", str(routes), "--drive-share", "1.5", "--out", str(tmp_path / "r2")])
