@@ -220,6 +220,9 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="random seed, passed to SUMO --seed (default: scenario's)")
     parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
+    parser.add_argument("--demand-scale", type=float, help="multiply every flow's rate (sweeps over demand)")
+    parser.add_argument("--set", action="append", default=[], metavar="VTYPE.PARAM=VALUE",
+                        help="set a driver parameter of a vehicle type, e.g. car_assertive.tau=0.6 (repeatable)")
 
 
 def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
@@ -233,11 +236,26 @@ def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
         raise ScenarioError("give --scenario NAME, or --net FILE --routes FILE")
     cfg = cfg.with_overrides(duration_s=args.duration, warmup_s=args.warmup, seed=args.seed,
                              checkpoint=getattr(args, "checkpoint", None))
+    if getattr(args, "demand_scale", None) is not None:
+        cfg = cfg.with_demand_scale(args.demand_scale)
+    if getattr(args, "set", None):
+        cfg = cfg.with_vtype_params(dict(_parse_assignment(a) for a in args.set))
     if cfg.duration_s <= 0:
         raise ScenarioError(f"--duration {cfg.duration_s}: must be > 0")
     if cfg.warmup_s < 0:
         raise ScenarioError(f"--warmup {cfg.warmup_s}: must be >= 0")
     return cfg
+
+
+def _parse_assignment(text: str) -> tuple[str, float | str]:
+    """``key=value`` of ``--set``; numbers become floats, anything else stays a string (e.g. normc(...))."""
+    key, sep, value = text.partition("=")
+    if not sep or not key:
+        raise ScenarioError(f"--set {text!r}: expected VTYPE.PARAM=VALUE")
+    try:
+        return key.strip(), float(value)
+    except ValueError:
+        return key.strip(), value.strip()
 
 
 def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:

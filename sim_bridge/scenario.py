@@ -118,6 +118,25 @@ class ScenarioConfig:
         """A copy with the non-None keyword values replaced (CLI flags)."""
         return replace(self, **{k: v for k, v in kw.items() if v is not None})
 
+    def with_demand_scale(self, factor: float) -> "ScenarioConfig":
+        """A copy with every flow's rate multiplied by ``factor`` (sweeps over demand)."""
+        if not factor >= 0:
+            raise ScenarioError(f"{self.source or self.name}: demand scale {factor!r} must be >= 0")
+        flows = tuple(replace(f, profile=tuple((b, r * factor) for b, r in f.profile)) for f in self.flows)
+        return replace(self, flows=flows)
+
+    def with_vtype_params(self, assignments: dict[str, float | str]) -> "ScenarioConfig":
+        """A copy with driver parameters set, keys ``<vtype id>.<SUMO vType attribute>`` (sweeps)."""
+        vtypes = {vt.id: vt for vt in self.vtypes}
+        for key, value in assignments.items():
+            vt_id, _, param = key.partition(".")
+            if vt_id not in vtypes or not param:
+                raise ScenarioError(f"{self.source or self.name}: --set {key!r}: expected <vtype>.<param> with "
+                                    f"vtype one of {sorted(vtypes)}")
+            vt = vtypes[vt_id]
+            vtypes[vt_id] = replace(vt, params={**vt.params, param: value})
+        return replace(self, vtypes=tuple(vtypes[vt.id] for vt in self.vtypes))
+
 
 # ----------------------------------------------------------------------------------------------- validation
 class _Ctx:

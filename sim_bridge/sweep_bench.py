@@ -1,0 +1,57 @@
+"""Sweep parallel efficiency: the same runs with 1 worker and with N workers, in one invocation.
+
+efficiency = T(1 worker) / (N · T(N workers)); 100 % means N workers finish N times faster. Each run is a
+real ``sim_bridge.run`` subprocess; the runs of both passes are identical (same scenario, seeds, duration).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import tempfile
+import time
+from pathlib import Path
+
+from sim_bridge.sweep import RunSpec, run_local
+
+
+def timed_pass(specs: list[RunSpec], workers: int) -> float:
+    """Wall time of one fresh sweep (new output folder, so nothing is skipped)."""
+    with tempfile.TemporaryDirectory(prefix="sweep_bench_") as tmp:
+        start = time.perf_counter()
+        rows = run_local(specs, Path(tmp), workers)
+        wall = time.perf_counter() - start
+    failed = [r for r in rows if r["status"] != "ok"]
+    if failed:
+        raise SystemExit(f"benchmark run failed: {failed[0].get('error')}")
+    return wall
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.sweep_bench", description=__doc__.splitlines()[0])
+    parser.add_argument("--scenario", default="sqm_w2")
+    parser.add_argument("--runs", type=int, default=4)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run after warm-up")
+    parser.add_argument("--predictor", default="none", help="none, cv, lagat, ... (as in a sweep spec)")
+    parser.add_argument("--json", action="store_true")
+    args = parser.parse_args(argv)
+    specs = [RunSpec(scenario=args.scenario, seed=seed, duration=args.duration, predictor=args.predictor,
+                     extra_args=("--no-progress",)) for seed in range(1, args.runs + 1)]
+    serial = timed_pass(specs, 1)
+    parallel = timed_pass(specs, args.workers)
+    result = {"scenario": args.scenario, "runs": args.runs, "workers": args.workers, "predictor": args.predictor,
+              "serial_wall_s": round(serial, 2), "parallel_wall_s": round(parallel, 2),
+              "speedup": round(serial / parallel, 3),
+              "parallel_efficiency": round(serial / (args.workers * parallel), 3)}
+    if args.json:
+        print(json.dumps(result))
+    else:
+        print(f"{args.runs} runs of {args.scenario} ({args.duration:g} s, predictor {args.predictor}): "
+              f"1 worker {serial:.1f} s, {args.workers} workers {parallel:.1f} s → speed-up "
+              f"{result['speedup']:.2f}×, parallel efficiency {100 * result['parallel_efficiency']:.0f} % "
+              f"(target ≥ 85 %)")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

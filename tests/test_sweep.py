@@ -1,0 +1,94 @@
+"""Sweeps: real SUMO runs in subprocesses, one made to fail, resume, and the Ray backend on a local Ray."""
+from __future__ import annotations
+
+import importlib.util
+import json
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main
+
+SPEC = """
+[sweep]
+name = "t"
+duration = 4
+extra_args = ["--warmup", "4", "--no-progress"]
+[grid]
+scenario = ["sqm_w2", "no_such_site"]
+seed = [1, 2]
+predictor = ["none"]
+"""
+
+
+def _write(tmp_path: Path, text: str) -> Path:
+    path = tmp_path / "spec.toml"
+    path.write_text(text)
+    return path
+
+
+def test_grid_expansion_and_names(tmp_path: Path) -> None:
+    spec = load_spec(_write(tmp_path, SPEC.replace('predictor = ["none"]', 'predictor = ["none", "cv"]\n'
+                                                   '[grid.driver]\n"car_assertive.tau" = [0.5, 0.8]')))
+    assert len(spec.runs) == 2 * 2 * 2 * 2
+    assert len({r.run_id for r in spec.runs}) == len(spec.runs)
+    cv = next(r for r in spec.runs if r.predictor == "cv")
+    cmd = cv.command(tmp_path)
+    assert "--predictors" in cmd and "--set" in cmd and "--no-predict" not in cmd
+
+
+@pytest.mark.parametrize("text, key", [
+    ('[grid]\nscenario = ["sqm_w2"]\nseeds = [1]', "seeds"),
+    ('[grid]\nscenario = ["sqm_w2"]\nseed = ["one"]', "grid.seed"),
+    ('[sweep]\nname = "x"', "grid.scenario"),
+    ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = ["fast"]', "grid.driver.car_normal.tau"),
+])
+def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
+    with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
+        load_spec(_write(tmp_path, text))
+
+
+def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
+    spec, out = _write(tmp_path, SPEC), tmp_path / "out"
+    assert main([str(spec), "--workers", "2", "--out", str(out)]) == 1   # failures make the exit code 1
+    table = pd.read_csv(out / "sweep.csv")
+    assert len(table) == 4
+    failed = table[table.status == "failed"]
+    assert set(failed.scenario) == {"no_such_site"} and failed.error.str.contains("unknown scenario").all()
+    ok = table[table.status == "ok"]
+    assert len(ok) == 2 and (ok["sim.vehicles_inserted"] > 0).all()
+    for run_id in ok.run_id:
+        assert json.loads((out / run_id / "metrics.json").read_text())["partial"] is False
+    # The same seed gives the same numbers; different seeds may differ.
+    before = ok.set_index("run_id")["sim.vehicles_inserted"].to_dict()
+    main([str(spec), "--workers", "2", "--out", str(out)])
+    again = pd.read_csv(out / "sweep.csv").set_index("run_id")
+    assert (again.loc[list(before), "status"] == "skipped").all()
+    assert (again.loc[failed.run_id, "status"] == "failed").all()      # failures are retried, not skipped
+    assert again.loc[list(before), "sim.vehicles_inserted"].to_dict() == before
+    assert pd.read_parquet(out / "sweep.parquet").shape[0] == 4
+
+
+def test_unfinished_run_is_not_skipped(tmp_path: Path) -> None:
+    run = RunSpec(scenario="sqm_w2", seed=3, duration=3, extra_args=("--warmup", "2", "--no-progress"))
+    folder = tmp_path / run.run_id
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps({"partial": True}))
+    from sim_bridge.sweep import execute
+    row = execute(run, str(tmp_path))
+    assert row["status"] == "ok"
+    assert json.loads((folder / "metrics.json").read_text())["partial"] is False
+
+
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
+def test_ray_backend_local(tmp_path: Path) -> None:
+    spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"'))
+    out = tmp_path / "ray"
+    try:
+        assert main([str(spec), "--backend", "ray", "--workers", "2", "--out", str(out)]) == 0
+    finally:
+        import ray
+        ray.shutdown()
+    table = pd.read_csv(out / "sweep.csv")
+    assert list(table.status) == ["ok", "ok"]
