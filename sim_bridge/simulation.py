@@ -57,7 +57,10 @@ def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: P
             "--collision.check-junctions", "true",
             "--time-to-teleport", f"{cfg.sumo.time_to_teleport_s:g}",
             "--log", str(out_dir / SUMO_LOG), "--no-step-log", "true", "--duration-log.disable", "true",
-            "--max-depart-delay", "-1", "--step-method.ballistic", "true"]
+            "--max-depart-delay", "-1", "--step-method.ballistic", "true",
+            # each pending vehicle is tried on its own: one blocked lane must not hold back the whole flow
+            # (without it, insertion stalls at ~2,000 veh/h per entry edge whatever the demand)
+            "--eager-insert", "true"]
     if cfg.lateral.model == "sublane":
         args += ["--lateral-resolution", f"{cfg.lateral.lateral_resolution_m:g}"]
     else:
