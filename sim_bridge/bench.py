@@ -8,10 +8,20 @@ Variants, run back to back and alternated ``--repeats`` times on the same seed (
 Prints real-time factors and the ratio stream / sumo (target <= 1.5). Figures, not assertions.
 Both CPU time of this process (libsumo runs in-process, so this is SUMO + Python; robust when other jobs share
 the cores) and wall time are reported; the ratio is taken on CPU time.
+
+Closed-loop benchmark (issue 5; ``--no-closed-loop`` skips it): ``loop`` = the whole ``sim_bridge.run.run``
+with ``ClosedLoopObserver`` — LA-GAT (``--loop-predictors``, default ``lagat``) predicting every vehicle with
+a full history every ``--predict-every`` step(s) (default 1 = 0.1 s), scoring, conflict scoring on its cadence,
+run folder writing — alternated with the variants above. Prints its real-time factor (target >= 20x), the
+ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one tick: history windows, scene
+graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
+process before and after the loop runs). Without a checkpoint an untrained LA-GAT of the same architecture is
+used (same compute; said in the output).
 """
 from __future__ import annotations
 
 import argparse
+import resource
 import statistics
 import tempfile
 import time
@@ -45,6 +55,42 @@ def time_variant(scenario: str, duration: float, warmup: float, seed: int, strea
     return cpu, wall, cfg.end_s, rows
 
 
+def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tuple[list, str]:
+    """Predictors of the closed-loop variant and where the LA-GAT weights came from."""
+    from lagat.checkpoint import save_checkpoint
+    from lagat.model import LAGAT, ModelConfig
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    from sim_bridge.online import load_predictors, resolve_predictors
+    ckpt = Path(checkpoint) if checkpoint else REFERENCE_CHECKPOINT
+    source = str(ckpt)
+    if not ckpt.is_file():
+        import torch
+        torch.manual_seed(0)
+        ckpt = tmp / "lagat_finetuned.pt"
+        for kind in ("lagat", "nolane", "lstm"):
+            save_checkpoint(tmp / f"{kind}_finetuned.pt", LAGAT(ModelConfig(kind=kind)), r_max=30.0)
+        source = "untrained LA-GAT (no checkpoint found; same architecture and compute)"
+    return load_predictors(resolve_predictors(names, ckpt)), source
+
+
+def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
+                     predict_every: int, conflict_every: int, out_dir: Path,
+                     pipeline: bool = True) -> tuple[float, float, dict]:
+    """(cpu s, wall s, metrics) of one full closed-loop ``run`` (run folder written into ``out_dir``)."""
+    from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+    from sim_bridge.run import run
+    cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
+    obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
+                                                          plots=False, pipeline=pipeline))
+    t0, c0 = time.perf_counter(), time.process_time()
+    metrics = run(cfg, out_dir, [obs], progress=False)
+    return time.process_time() - c0, time.perf_counter() - t0, metrics
+
+
+def _max_rss_mib() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.bench", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="sqm_w2")
@@ -53,6 +99,13 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--seed", type=int, default=1)
     p.add_argument("--repeats", type=int, default=3)
     p.add_argument("--no-ssm-variant", action="store_true", help="skip the reference run without the device")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop variant")
+    p.add_argument("--checkpoint", type=Path, help="LA-GAT checkpoint (default results/reference/lagat_finetuned.pt)")
+    p.add_argument("--loop-predictors", default="lagat", help="comma list for the closed-loop variant (default lagat)")
+    p.add_argument("--predict-every", type=int, default=1)
+    p.add_argument("--conflict-every", type=int, default=10)
+    p.add_argument("--serial-variant", action="store_true",
+                   help="also time the closed loop without the prediction worker thread (loop_serial)")
     args = p.parse_args(argv)
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
@@ -63,14 +116,35 @@ def main(argv: list[str] | None = None) -> int:
     walls: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     cpus: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     rows = 0
+    loop = not args.no_closed_loop
+    if loop:
+        variants.append(("loop", None, True))
+        walls["loop"], cpus["loop"] = [], []
+        if args.serial_variant:
+            variants.append(("loop_serial", None, True))
+            walls["loop_serial"], cpus["loop_serial"] = [], []
+    loop_metrics: list[dict] = []
+    rss_before = None
     with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
+        if loop:
+            with quiet_console():
+                preds, source = loop_predictors([n for n in args.loop_predictors.split(",") if n], args.checkpoint,
+                                                Path(tmp))
         for r in range(args.repeats):
             for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
-                cpu, wall, simulated, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
-                                                       Path(tmp) / f"{name}{r}")
+                if name.startswith("loop"):
+                    rss_before = rss_before or _max_rss_mib()
+                    cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed, preds,
+                                                    args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
+                                                    pipeline=name == "loop")
+                    if name == "loop":
+                        loop_metrics.append(m)
+                else:
+                    cpu, wall, simulated, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
+                                                           Path(tmp) / f"{name}{r}")
+                    rows = max(rows, n)
                 walls[name].append(wall)
                 cpus[name].append(cpu)
-                rows = max(rows, n)
                 print(f"  repeat {r + 1}/{args.repeats} {name:12s} cpu {cpu:6.2f} s  wall {wall:6.2f} s", flush=True)
     simulated = warmup + duration
     med = {k: statistics.median(v) for k, v in cpus.items()}
@@ -84,7 +158,34 @@ def main(argv: list[str] | None = None) -> int:
           f"{medw['stream'] / medw['sumo']:.2f}x wall  (target <= 1.5x)")
     if "sumo_no_ssm" in med:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
+    if loop:
+        print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib())
     return 0
+
+
+def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
+                      rss_before: float | None, rss_after: float) -> None:
+    """The closed-loop figures (medians over repeats; latencies and stage costs of the median-wall repeat)."""
+    walls = [m["sim"]["wall_s"] for m in metrics]
+    m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
+    cl = m["closed_loop"]
+    print(f"\nclosed loop: predictors {','.join(cl['predictors'])} ({source}), every {cl['predict_every_steps']} "
+          f"step(s), conflicts every {cl['conflict_every_steps']}, {cl['torch_threads']} torch thread(s); "
+          f"{cl['ticks']} ticks, {cl['mean_nodes_per_tick']:.1f} vehicles per tick")
+    print(f"  loop         cpu {med['loop']:6.2f} s (real-time factor {simulated / med['loop']:7.1f})   "
+          f"wall {medw['loop']:6.2f} s (real-time factor {simulated / medw['loop']:7.1f})  (target >= 20x)")
+    print(f"  closed loop / SUMO alone (both with SSM device): {med['loop'] / med['sumo']:.2f}x cpu, "
+          f"{medw['loop'] / medw['sumo']:.2f}x wall  (target <= 5x)")
+    if "loop_serial" in med:
+        print(f"  without the prediction worker thread: wall {medw['loop_serial']:6.2f} s (real-time factor "
+              f"{simulated / medw['loop_serial']:7.1f}), {medw['loop_serial'] / medw['sumo']:.2f}x SUMO alone; "
+              f"pipelining saves {100 * (1 - medw['loop'] / medw['loop_serial']):.0f} % wall")
+    lat = cl["tick_latency_ms"]
+    print(f"  per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms; "
+          f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")
+    print("  stage cost (ms per measured step): " + ", ".join(f"{k} {v:.3f}" for k, v in cl["stage_ms_per_step"].items()))
+    print(f"  peak memory (max RSS of this process): {rss_after:.0f} MiB (before the first closed-loop run "
+          f"{rss_before:.0f} MiB)")
 
 
 if __name__ == "__main__":

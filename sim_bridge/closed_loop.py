@@ -3,7 +3,10 @@
 Per measured step (``on_step``): the frame is first the future of earlier ticks (``FutureScorer.observe``;
 completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
-batched forward pass per predictor over all vehicles with a full history. A tick where any predictor fails
+batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (default) that
+forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo stays
+on the main thread; torch releases the GIL in its kernels); its result is collected at the start of the next
+step, before anything reads it, so the numbers are the same as without the pipeline. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
@@ -17,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import time
+from concurrent.futures import ThreadPoolExecutor
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
@@ -47,6 +51,7 @@ class ClosedLoopConfig:
     plot_every: int = 50            # frames between time-space samples
     max_plot_samples: int = 40
     ssm_agreement: bool = True
+    pipeline: bool = True           # predict tick t in a worker thread while SUMO computes step t+1
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:
@@ -93,39 +98,69 @@ class ClosedLoopObserver:
         self.failed_ticks = 0
         self.failures: dict[str, int] = {}
         self.incomplete_conflict_ticks = 0
-        self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0}
+        self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
+                       "wait": 0.0}
+        self._job = None
+        self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict") if self.config.pipeline else None
         self.nodes = 0
         self.plot_samples: list[dict] = []
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
+        self._collect()
+        tw = time.perf_counter()
+        self.timing["wait"] += tw - t0
         done = self.scorer.observe(frame, self._teleports())
         for p in done:
             self._complete(p)
         t1 = time.perf_counter()
         self.buffer.push(frame)
-        if step % self.config.predict_every == 0:
-            fidx = int(frame["frame"][0]) if len(frame["frame"]) else -1
-            tick = self.online.predict(self.buffer.windows(), fidx)
-            if tick is not None:
-                if tick.failed:
-                    self.failed_ticks += 1
-                    for name, why in tick.failed.items():
-                        self.failures[name] = self.failures.get(name, 0) + 1
-                    msg = f"prediction tick at frame {fidx} skipped: " + "; ".join(
-                        f"{k}: {v}" for k, v in tick.failed.items())
-                    log.warning(msg)
-                    warnings.warn(msg, RuntimeWarning, stacklevel=2)
-                else:
-                    self.scorer.add(tick, float(frame["t"][0]))
-                    self.ticks += 1
-                    self.nodes += tick.n
-            self.timing["predict"].append(time.perf_counter() - t1)
-        self.timing["observe"].append(t1 - t0)
+        if step % self.config.predict_every == 0 and len(frame["frame"]):
+            fidx = int(frame["frame"][0])
+            windows = self.buffer.windows()
+            t2 = time.perf_counter()
+            self.timing["buffer"] += t2 - t1
+            job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
+            if self.pool is not None:      # predicted while SUMO computes the next step
+                self._job = (job, self.pool.submit(self._predict, windows, fidx))
+            else:
+                self._register(job, self._predict(windows, fidx))
+        self.timing["observe"].append(t1 - tw)
         self.timing["step"].append(time.perf_counter() - t0)
 
+    def _predict(self, windows, fidx: int):
+        t = time.perf_counter()
+        return self.online.predict(windows, fidx), time.perf_counter() - t
+
+    def _collect(self) -> None:
+        """Register the prediction submitted on the previous step (waits for it if still running)."""
+        if self._job is not None:
+            job, fut = self._job
+            self._job = None
+            self._register(job, fut.result())
+
+    def _register(self, job: tuple, result: tuple) -> None:
+        fidx, t, first, t_windows = job
+        tick, t_pred = result
+        self.timing["predict"].append(t_windows + t_pred)
+        if tick is None:
+            return
+        if tick.failed:
+            self.failed_ticks += 1
+            for name in tick.failed:
+                self.failures[name] = self.failures.get(name, 0) + 1
+            msg = f"prediction tick at frame {fidx} skipped: " + "; ".join(f"{k}: {v}" for k, v in tick.failed.items())
+            log.warning(msg)
+            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+            return
+        self.scorer.add(tick, t, first=first)
+        self.ticks += 1
+        self.nodes += tick.n
+
     def _complete(self, p: PendingTick, at_end: bool = False) -> None:
+        t = time.perf_counter()
         self.scorer.score(p, at_end=at_end)
+        self.timing["score"] += time.perf_counter() - t
         if at_end:
             return
         if self.conflicts.wants(p.pred.frame):
@@ -143,6 +178,11 @@ class ClosedLoopObserver:
 
     def on_end(self) -> dict:
         meta = self.meta
+        try:
+            self._collect()
+        finally:
+            if self.pool is not None:
+                self.pool.shutdown(wait=True)
         for p in self.scorer.flush():
             self._complete(p, at_end=True)
         out = meta.out_dir
@@ -167,6 +207,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
+            "pipelined": self.pool is not None,
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,
@@ -174,11 +215,24 @@ class ClosedLoopObserver:
             "tick_latency_ms": {"p50": _ms(_pct(pred, 50)), "p99": _ms(_pct(pred, 99)), "max": _ms(max(pred, default=None))},
             "observer_step_ms": {"p50": _ms(_pct(steps, 50)), "p99": _ms(_pct(steps, 99))},
             "observer_wall_s": float(sum(steps)), "conflict_scoring_wall_s": self.timing["conflicts"],
+            "stage_ms_per_step": self._stage_ms(len(steps)),
             "partial": meta.partial,
         }
         if self.config.plots:
             metrics["closed_loop"]["plots"] = self._plots(metrics, traj)
         return metrics
+
+    def _stage_ms(self, n_steps: int) -> dict[str, float]:
+        """Wall time of each stage of the observer, in ms per measured step (all ticks, all predictors)."""
+        n = max(n_steps, 1)
+        obs = float(sum(self.timing["observe"]))
+        out = {"wait_for_prediction": 1e3 * self.timing["wait"] / n,
+               "future_ring_and_resolve": 1e3 * (obs - self.timing["score"] - self.timing["conflicts"]) / n,
+               "scoring": 1e3 * self.timing["score"] / n, "conflict_ssm": 1e3 * self.timing["conflicts"] / n,
+               "history_buffer": 1e3 * self.timing["buffer"] / n,
+               "scene_graphs": 1e3 * self.online.timing["scenes"] / n}
+        out.update({f"forward_{k}": 1e3 * v / n for k, v in self.online.timing.items() if k != "scenes"})
+        return out
 
     def _plots(self, metrics: dict, traj: pd.DataFrame) -> list[str]:
         from sim_bridge import loop_plots

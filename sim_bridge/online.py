@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import logging
 import math
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Sequence
@@ -153,6 +154,7 @@ class OnlinePredictor:
         self.predictors = list(predictors)
         model_r = {predictor_r_max(p) for p in predictors} - {None}
         self.default_r_max = r_max or (min(model_r) if model_r else DEFAULT_R_MAX_M)
+        self.timing: dict[str, float] = {"scenes": 0.0, **{p.name: 0.0 for p in predictors}}   # seconds
 
     @property
     def names(self) -> list[str]:
@@ -174,7 +176,10 @@ class OnlinePredictor:
         for p in self.predictors:
             r = predictor_r_max(p) or self.default_r_max
             if r not in batches:
+                t0 = time.perf_counter()
                 batches[r] = self.scene_batch(windows, r)
+                self.timing["scenes"] += time.perf_counter() - t0
+            t0 = time.perf_counter()
             try:
                 out = p.predict(batches[r])
                 bad = [t for t in HORIZON_STEPS if t not in out or not bool(torch.isfinite(out[t]).all())]
@@ -184,6 +189,8 @@ class OnlinePredictor:
                 raw[p.name] = {t: out[t].detach().float().cpu() for t in HORIZON_STEPS}
             except Exception as exc:   # one failed forward pass must not stop the run: logged and skipped
                 failed[p.name] = f"{type(exc).__name__}: {exc}"
+            finally:
+                self.timing[p.name] += time.perf_counter() - t0
         batch = batches.get(self.default_r_max) or next(iter(batches.values()))
         lane = np.concatenate([w.hist[:, -1, HIST_FIELDS.index("lane")] for _, w in windows]).astype(np.int64)
         return TickPrediction(frame=frame, batch=batch, recordings=[n for n, _ in windows], raw=raw,

@@ -1,8 +1,8 @@
 """Scoring predictions against the futures the simulation then produces, incrementally.
 
-Each prediction tick becomes a ``PendingTick``; every following frame fills one step of its true future
-(absolute x, y of the tick's vehicles). A tick is complete after 50 steps (5 s), or earlier when all its
-vehicles are gone; only the ≤ 50 pending ticks are held, never a run's predictions.
+Each prediction tick becomes a ``PendingTick``; every following frame is written once into a ring of the
+last 5 s of frames (``FrameRing``), and a tick's true future (absolute x, y of its vehicles) is gathered from
+it when the tick is 50 steps (5 s) old. Only the ≤ 50 pending ticks are held, never a run's predictions.
 
 A vehicle that disappears from the stream ends its future at that step: ``teleported`` when SUMO reported a
 teleport start for it, else ``departed`` (arrived at its destination or left the study area). A sample
@@ -15,7 +15,7 @@ definitions as offline evaluation (ADE/FDE per horizon from that horizon's head,
 from __future__ import annotations
 
 from collections import deque
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
@@ -32,27 +32,18 @@ ALIVE, DEPARTED, TELEPORTED = 0, 1, 2
 
 @dataclass
 class PendingTick:
-    """A tick waiting for its future: ids and kinematics at t, predictions, and the future filled so far."""
+    """A tick waiting for its future: ids and kinematics at t, predictions; the future once resolved."""
     pred: TickPrediction
     t: float
     ids: np.ndarray                 # [N] vehicle ids (node order)
     scene: np.ndarray               # [N] scene index (recording) of each node
     last_pos: np.ndarray            # [N, 2]
     lane: np.ndarray                # [N] lane at t
-    future: np.ndarray = field(init=False)     # [N, 50, 2] absolute
-    present: np.ndarray = field(init=False)    # [N, 50]
-    end_reason: np.ndarray = field(init=False)  # [N] ALIVE / DEPARTED / TELEPORTED
-    steps: int = 0
-
-    def __post_init__(self) -> None:
-        n = len(self.ids)
-        self.future = np.zeros((n, T_FUT, 2))
-        self.present = np.zeros((n, T_FUT), dtype=bool)
-        self.end_reason = np.zeros(n, dtype=np.int8)
-
-    @property
-    def complete(self) -> bool:
-        return self.steps >= T_FUT or not (self.end_reason == ALIVE).any()
+    first: int = 0                  # global index (in FrameRing) of the first future frame
+    future: np.ndarray | None = None       # [N, 50, 2] absolute (after resolve)
+    present: np.ndarray | None = None      # [N, 50]
+    end_reason: np.ndarray | None = None   # [N] ALIVE / DEPARTED / TELEPORTED
+    steps: int = 0                  # future frames resolved (50, or fewer at the end of a run)
 
     def displacement_batch(self) -> SimpleNamespace:
         """What ``MetricAccumulator.update`` reads: targets, displacement futures and their mask."""
@@ -62,33 +53,74 @@ class PendingTick:
                                fut_mask=torch.from_numpy(self.present.copy()))
 
 
-def dense_rows(ids: np.ndarray) -> np.ndarray:
-    """Map vehicle id → row of this frame (-1 absent) as a dense array (ids are small positive ints)."""
-    top = int(ids.max()) if len(ids) else 0
-    rows = np.full(top + 2, -1, dtype=np.int64)
-    rows[ids] = np.arange(len(ids))
-    return rows
+class FrameRing:
+    """The last ``depth`` frames' positions, presence and teleport starts, dense by vehicle id.
 
+    Writing a frame is one fancy-indexed assignment; a tick's 5 s future is gathered once, when complete.
+    Memory is ``depth × (largest id) × 18`` bytes — ids are the run's insertion counter, so about 0.9 kB per
+    vehicle inserted (≈ 90 MB for 100,000 vehicles).
+    """
 
-def lookup(rows: np.ndarray, ids: np.ndarray) -> np.ndarray:
-    inside = ids < len(rows)
-    return np.where(inside, rows[np.where(inside, ids, 0)], -1)
+    def __init__(self, depth: int = T_FUT + 1, capacity: int = 1024) -> None:
+        self.depth = depth
+        self.xy = np.zeros((depth, capacity, 2))
+        self.present = np.zeros((depth, capacity), dtype=bool)
+        self.teleported = np.zeros((depth, capacity), dtype=bool)
+        self.count = 0
+
+    def _fit(self, top: int) -> None:
+        cap = self.xy.shape[1]
+        if top < cap:
+            return
+        new = max(2 * cap, top + 1)
+        grow = lambda a: np.concatenate([a, np.zeros((self.depth, new - cap, *a.shape[2:]), a.dtype)], axis=1)  # noqa: E731
+        self.xy, self.present, self.teleported = grow(self.xy), grow(self.present), grow(self.teleported)
+
+    def write(self, frame: dict[str, np.ndarray], teleported: set[int] | frozenset = frozenset()) -> None:
+        ids = np.asarray(frame["vehicle_id"], dtype=np.int64)
+        tele = np.fromiter(teleported, dtype=np.int64, count=len(teleported))
+        self._fit(max(int(ids.max()) if len(ids) else 0, int(tele.max()) if len(tele) else 0))
+        slot = self.count % self.depth
+        self.present[slot] = False
+        self.teleported[slot] = False
+        self.xy[slot, ids, 0] = frame["x"]
+        self.xy[slot, ids, 1] = frame["y"]
+        self.present[slot, ids] = True
+        self.teleported[slot, tele] = True
+        self.count += 1
+
+    def gather(self, ids: np.ndarray, first: int, steps: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(xy [N, steps, 2], present [N, steps], teleported [N, steps]) of frames first .. first+steps-1."""
+        if first + steps > self.count or first < self.count - self.depth:
+            raise ValueError(f"frames {first}..{first + steps - 1} are not in the ring (count {self.count})")
+        slots = np.arange(first, first + steps) % self.depth
+        ids = np.minimum(ids, self.xy.shape[1] - 1)
+        return (self.xy[slots][:, ids].transpose(1, 0, 2), self.present[slots][:, ids].T,
+                self.teleported[slots][:, ids].T)
 
 
 class FutureScorer:
-    """Holds pending ticks, fills their futures frame by frame, scores completed ones per predictor."""
+    """Holds pending ticks, resolves their futures from a 5 s frame ring, scores completed ones per predictor.
 
-    def __init__(self, names: list[str], probabilistic: dict[str, bool]) -> None:
+    Completed ticks are scored in blocks (``block`` ticks concatenated into one ``MetricAccumulator.update``
+    per predictor): the metrics are sums over samples, so this is exact and saves per-call overhead.
+    """
+
+    def __init__(self, names: list[str], probabilistic: dict[str, bool], block: int = 16) -> None:
         self.names = list(names)
         self.acc = {n: MetricAccumulator(probabilistic=probabilistic.get(n, False)) for n in self.names}
         self.pending: deque[PendingTick] = deque()
+        self.ring = FrameRing()
+        self.block = max(1, int(block))
+        self._queue: list[PendingTick] = []
         zero = {HORIZON_NAMES[t]: 0 for t in HORIZON_STEPS}
         self.masked = {"departed": dict(zero), "teleported": dict(zero), "unresolved_at_end": dict(zero)}
         self.ticks_scored = 0
         self.samples = 0
 
-    def add(self, pred: TickPrediction, t: float) -> None:
-        """Register a tick whose every predictor succeeded (failed ticks are never added)."""
+    def add(self, pred: TickPrediction, t: float, first: int | None = None) -> None:
+        """Register a tick whose every predictor succeeded; ``first`` = ring index of its first future frame
+        (default: the next frame, i.e. the tick was made on the frame last observed)."""
         b = pred.batch
         n = pred.n
         ptr = getattr(b, "ptr", None)
@@ -96,38 +128,36 @@ class FutureScorer:
                  else np.repeat(np.arange(len(ptr) - 1), np.diff(ptr.numpy())))
         lane = pred.lane if pred.lane is not None else np.zeros(n, dtype=np.int64)
         self.pending.append(PendingTick(pred=pred, t=t, ids=b.vehicle_id.numpy().copy(), scene=scene,
-                                        last_pos=b.last_pos.numpy().astype(np.float64), lane=lane))
+                                        last_pos=b.last_pos.numpy().astype(np.float64), lane=lane,
+                                        first=self.ring.count if first is None else first))
 
     def observe(self, frame: dict[str, np.ndarray], teleported: set[int] | frozenset = frozenset()) -> list[PendingTick]:
-        """Fill one future step of every pending tick from ``frame``; return the ticks completed now."""
-        if not self.pending:
-            return []
-        ids = np.asarray(frame["vehicle_id"], dtype=np.int64)
-        xy = np.stack([np.asarray(frame["x"], float), np.asarray(frame["y"], float)], axis=1)
-        rows = dense_rows(ids)
-        tele = np.array(sorted(teleported), dtype=np.int64)
-        done: list[PendingTick] = []
-        for p in self.pending:
-            k = p.steps
-            r = lookup(rows, p.ids)
-            alive = p.end_reason == ALIVE
-            here = alive & (r >= 0)
-            p.future[here, k] = xy[r[here]]
-            p.present[here, k] = True
-            gone = alive & (r < 0)
-            if gone.any():
-                p.end_reason[gone] = np.where(np.isin(p.ids[gone], tele), TELEPORTED, DEPARTED)
-            p.steps += 1
-        while self.pending and self.pending[0].complete:
-            done.append(self.pending.popleft())
-        # ticks later in the queue can complete early (all vehicles gone) only if earlier ones did too
+        """Store ``frame`` as the next future step; return the ticks whose 5 s future is now complete."""
+        self.ring.write(frame, teleported)
+        done = []
+        while self.pending and self.ring.count - self.pending[0].first >= T_FUT:
+            done.append(self._resolve(self.pending.popleft(), T_FUT))
         return done
 
+    def _resolve(self, p: PendingTick, steps: int) -> PendingTick:
+        xy, here, tele = self.ring.gather(p.ids, p.first, steps)
+        alive = np.cumprod(here, axis=1).astype(bool)        # the first absence ends a future
+        n = len(p.ids)
+        p.future = np.zeros((n, T_FUT, 2))
+        p.present = np.zeros((n, T_FUT), dtype=bool)
+        p.future[:, :steps] = np.where(alive[..., None], xy, 0.0)
+        p.present[:, :steps] = alive
+        p.end_reason = np.full(n, ALIVE, dtype=np.int8)
+        ended = ~alive[:, -1] if steps else np.zeros(n, dtype=bool)
+        if ended.any():
+            k = alive.sum(axis=1)                            # index of the first absent frame
+            rows = np.flatnonzero(ended)
+            p.end_reason[rows] = np.where(tele[rows, k[rows]], TELEPORTED, DEPARTED)
+        p.steps = steps
+        return p
+
     def score(self, p: PendingTick, at_end: bool = False) -> None:
-        """Add one completed (or, at the end of the run, incomplete) tick to every predictor's metrics."""
-        batch = p.displacement_batch()
-        for name in self.names:
-            self.acc[name].update(p.pred.raw[name], batch)
+        """Count one resolved tick's masks and queue it for the block-wise metric update."""
         self.ticks_scored += 1
         self.samples += len(p.ids)
         for t in HORIZON_STEPS:
@@ -137,15 +167,30 @@ class FutureScorer:
             self.masked["teleported"][h] += int((short & (p.end_reason == TELEPORTED)).sum())
             if at_end:
                 self.masked["unresolved_at_end"][h] += int((short & (p.end_reason == ALIVE)).sum())
+        self._queue.append(p)
+        if len(self._queue) >= self.block:
+            self._drain()
+
+    def _drain(self) -> None:
+        if not self._queue:
+            return
+        parts = [p.displacement_batch() for p in self._queue]
+        batch = SimpleNamespace(**{k: torch.cat([getattr(b, k) for b in parts]) for k in ("target_mask", "fut", "fut_mask")})
+        for name in self.names:
+            preds = {t: torch.cat([p.pred.raw[name][t] for p in self._queue]) for t in HORIZON_STEPS}
+            self.acc[name].update(preds, batch)
+        self._queue = []
 
     def flush(self) -> list[PendingTick]:
-        """End of the run: the still-pending ticks, in order (score them with ``at_end=True``)."""
-        out = list(self.pending)
+        """End of the run: the still-pending ticks resolved with the future frames there are (score them with
+        ``at_end=True``)."""
+        out = [self._resolve(p, self.ring.count - p.first) for p in self.pending]
         self.pending.clear()
         return out
 
     def result(self) -> dict:
         """The ``prediction`` section: ``{predictor: {"1s"|"3s"|"5s": {...}, "rmse_by_second": {...}}}``."""
+        self._drain()
         out: dict = {}
         for name in self.names:
             r = self.acc[name].result()
