@@ -1,0 +1,559 @@
+"""``lagat/MergeZone-v0``: drive one vehicle from a merge lane through the merge, with prediction in the loop.
+
+Episode: SUMO runs the scenario (``sim_bridge.simulation.Simulation``, the same steppable simulation the
+run loop uses) for ``warmup_s``; the ego is then inserted at the upstream end of a merge / acceleration /
+on-ramp lane (roles from ``sim_bridge.network.LaneMap``; lanes at the start of a route of the scenario) and
+the agent controls its longitudinal acceleration. SUMO's speed safety checks are off for the ego
+(``speedMode 0``), so the command is applied as given and the agent can cause conflicts and collisions.
+Lane changes are SUMO's (its lane-change model merges the ego once a gap is acceptable), or the agent's
+when ``lane_change_action`` is on.
+
+Observation (flat float32 Box, layout in ``EGO_FEATURES`` / ``NEIGHBOUR_FEATURES``): ego kinematics, then
+the K nearest vehicles of the ego's carriageway relative to the ego, each with the predictor's forecast of
+its centre at 1/3/5 s relative to the ego's CURRENT position. Forecasts come from the closed loop's
+``HistoryBuffer`` + ``OnlinePredictor`` (one batched forward pass over the whole scene per agent step, the
+scene graphs of ``lagat.scene.build_scene``); a neighbour without a full 3 s history has no forecast
+(``forecast_valid`` 0, zeros). ``predictor="none"`` keeps the same shape with zero forecasts.
+
+Reward = Σ config weight × term (HighwayEnv style, weights signed), terms in ``info["reward_terms"]``:
+``progress`` (metres along the road this step / 100), ``ttc`` and ``drac`` (seconds of this step in
+violation), ``collision``, ``lane_end`` (the ego reached the end of its lane without merging: SUMO holds it
+there, an infeasible stop) and ``merge`` (1 on the step the ego reaches a main lane).
+TTC / DRAC come from ``lagat.ssm.ssm_events`` on the SIMULATED positions of this step's frames (ego and the
+vehicles within ``ssm_radius_m``; the ego as follower and as leader), not on the forecasts, so the reward is
+the same whichever predictor feeds the observation: ablations change only what the agent sees.
+Collisions are SUMO's (``simulation.getCollidingVehiclesIDList``).
+
+Terminated: merged, collision, lane end, or the ego left the study area; truncated after ``duration_s``.
+``reset(seed=s)`` restarts SUMO with ``--seed s`` (``reset()`` draws the next SUMO seed from the env's
+seeded generator): the same seed and actions give the same episode. libsumo runs one simulation per
+process, so one env instance at a time may be open per process (use ``AsyncVectorEnv`` for several).
+"""
+from __future__ import annotations
+
+import dataclasses
+import shutil
+import tempfile
+import weakref
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from lagat.schema import HORIZON_STEPS
+from lagat.ssm import ssm_events
+from sim_bridge.scenario import ScenarioConfig, load_scenario
+
+EGO_ID = "lagat_ego"
+EGO_ROLES = frozenset({"merge", "acceleration", "onramp"})   # lanes an ego can start on and merge from
+EGO_FEATURES = ("v", "a", "x", "y", "lane", "lane_count", "on_merge_lane", "dist_to_lane_end")
+FORECAST_FEATURES = tuple(f"{c}_{h // 10}s" for h in HORIZON_STEPS for c in ("dx", "dy"))
+NEIGHBOUR_FEATURES = ("present", "dx", "dy", "dv", "dlane", "on_merge_lane", "length", "forecast_valid",
+                      *FORECAST_FEATURES)
+PREDICTOR_NAMES = ("lagat", "nolane", "lstm", "cv", "ca", "none")
+REWARD_KEYS = {"progress": "progress_reward", "ttc": "ttc_reward", "drac": "drac_reward",
+               "collision": "collision_reward", "lane_end": "lane_end_reward", "merge": "merge_reward"}
+
+_OWNER: "weakref.ref[MergeZoneEnv] | None" = None   # the env that holds this process's libsumo
+
+
+class EnvConfigError(ValueError):
+    """A bad MergeZone config value; the message names the key."""
+
+
+class MergeZoneEnv(gym.Env):
+    """Merge-zone driving with LA-GAT (or a baseline) forecasts of the neighbours in the observation."""
+
+    metadata = {"render_modes": ["rgb_array"], "render_fps": 10}
+
+    @classmethod
+    def default_config(cls) -> dict[str, Any]:
+        """Every config key with its default (HighwayEnv style: user options are merged into this)."""
+        return {
+            "scenario": "sqm_w2",          # scenario name in scenarios/ or a .toml path
+            "predictor": "lagat",          # lagat | nolane | lstm | cv | ca | none
+            "checkpoint": None,            # LA-GAT checkpoint (default results/reference/lagat_finetuned.pt)
+            "warmup_s": 30.0,              # SUMO time before the ego is inserted
+            "duration_s": 40.0,            # episode length (truncation) after the ego's insertion
+            "frames_per_action": 1,        # 0.1 s SUMO steps per agent step
+            "neighbours": 6,               # K nearest vehicles in the observation
+            "neighbour_radius_m": 100.0,   # farther vehicles are not observed (padding)
+            "ssm_radius_m": 100.0,         # vehicles around the ego that enter the TTC / DRAC check
+            "ttc_threshold_s": 1.5,
+            "drac_threshold_mps2": 3.4,
+            "max_accel": 3.0,              # action +1 → +max_accel m/s²
+            "max_decel": 6.0,              # action -1 → -max_decel m/s²
+            "lane_change_action": False,   # add a lane-change request (2nd action component)
+            "ego_lane": None,              # SUMO lane id; None = one of the merge lanes, drawn per episode
+            "ego_vtype": None,             # vType id for the ego; None = the scenario's first passenger type
+            "ego_depart_speed": "max",     # SUMO departSpeed (word or m/s)
+            "insert_timeout_s": 30.0,      # give up when SUMO cannot insert the ego for this long
+            "lane_end_margin_m": 1.0,      # this close to the end of its lane without merging = lane end
+            "lane_end_cap_m": 300.0,       # dist_to_lane_end on a main lane (and its cap)
+            "progress_reward": 1.0,        # per 100 m along the road
+            "ttc_reward": -1.0,            # per second with TTC < threshold (ego as follower or leader)
+            "drac_reward": -1.0,           # per second with DRAC > threshold
+            "collision_reward": -5.0,
+            "lane_end_reward": -5.0,
+            "merge_reward": 2.0,
+            "torch_threads": 1,
+            "sumo_warnings": False,        # SUMO's console warnings (emergency braking etc.)
+            "render_size": (960, 240),     # rgb_array width, height in pixels
+            "render_view_m": 120.0,        # length of road shown around the ego
+        }
+
+    def __init__(self, config: dict[str, Any] | None = None, render_mode: str | None = None, **options: Any) -> None:
+        super().__init__()
+        self.config = merge_config(self.default_config(), {**(config or {}), **options})
+        if render_mode not in (None, *self.metadata["render_modes"]):
+            raise EnvConfigError(f"render_mode {render_mode!r}: valid values are None, 'rgb_array'")
+        self.render_mode = render_mode
+        cfg = self.config
+        self.scenario = episode_scenario(cfg)
+        self.dt = self.scenario.step_s * cfg["frames_per_action"]
+        self.predictors = load_env_predictors(cfg["predictor"], cfg["checkpoint"])
+        k = cfg["neighbours"]
+        n_obs = len(EGO_FEATURES) + k * len(NEIGHBOUR_FEATURES)
+        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
+        n_act = 2 if cfg["lane_change_action"] else 1
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
+        self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_"))
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
+        self._sim = None
+        self._preempted = False
+        self._renderer = None
+        self._ego_lanes: list[str] | None = None
+        self._routes: dict[str, str] = {}
+
+    # ---------------------------------------------------------------------------------------------- episode
+    def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
+        super().reset(seed=seed)
+        if options:
+            raise EnvConfigError(f"reset(options=...) is not used (got keys {sorted(options)}); "
+                                 "give config keys when making the env")
+        sumo_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
+        if not 0 <= sumo_seed < 2**31:
+            raise EnvConfigError(f"seed {seed}: SUMO needs 0 <= seed < 2**31")
+        self._start_sumo(sumo_seed)
+        self._choose_ego_lane()
+        self._warm_up()
+        self._insert_ego()
+        self._t0 = self._sim.time
+        self._steps = 0
+        ego = self._ego_row(self._frame)
+        self._start_x = float(self._frame["x"][ego])
+        self._predict()
+        info = self._info(ego, {k: 0.0 for k in REWARD_KEYS}, ssm={}, flags={})
+        return self._observation(ego), info
+
+    def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
+        if self._sim is None:
+            why = ("another MergeZoneEnv of this process started a simulation (libsumo: one per process)"
+                   if self._preempted else "reset() was not called")
+            raise RuntimeError(f"MergeZoneEnv.step: no simulation ({why}); call reset()")
+        if self._done:
+            raise RuntimeError("MergeZoneEnv.step called after the episode ended; call reset()")
+        action = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
+        if not np.all(np.isfinite(action)):
+            raise ValueError(f"MergeZoneEnv.step: non-finite action {action}")
+        accel = self._accel(float(np.clip(action[0], -1.0, 1.0)))
+        if self.config["lane_change_action"]:
+            self._request_lane_change(float(action[1]))
+        prev_x = float(self._frame["x"][self._ego_row(self._frame)])
+        frames, collision = self._advance(accel)
+        ego = self._ego_row(self._frame)
+        left = ego is None
+        ssm = {} if left else self._ssm(frames)
+        flags = {"collision": collision, "left": left,
+                 "merged": (not left) and not bool(self._frame["is_merge_lane"][ego]),
+                 "lane_end": (not left) and self._at_lane_end(ego)}
+        if left:
+            ego_x = prev_x
+        else:
+            ego_x = float(self._frame["x"][ego])
+            self._predict()
+        terms = {"progress": (ego_x - prev_x) / 100.0,
+                 "ttc": self.dt * float(ssm.get("ttc_violation", False)),
+                 "drac": self.dt * float(ssm.get("drac_exceedance", False)),
+                 "collision": float(collision), "lane_end": float(flags["lane_end"] and not flags["merged"]),
+                 "merge": float(flags["merged"])}
+        weighted = {k: self.config[REWARD_KEYS[k]] * v for k, v in terms.items()}
+        self._steps += 1
+        terminated = bool(collision or left or flags["merged"] or terms["lane_end"])
+        truncated = (not terminated) and self._sim.time - self._t0 >= self.config["duration_s"] - 1e-9
+        self._done = terminated or truncated
+        obs = self._last_obs if left else self._observation(ego)
+        return obs, float(sum(weighted.values())), terminated, bool(truncated), self._info(ego, weighted, ssm, flags)
+
+    def render(self) -> np.ndarray | None:
+        if self.render_mode != "rgb_array":
+            return None
+        if self._sim is None:
+            raise RuntimeError("MergeZoneEnv.render called before reset()")
+        if self._renderer is None:
+            from sim_bridge.envs.render import TopDownRenderer
+            self._renderer = TopDownRenderer(self._sim.lane_map, self.config["render_size"],
+                                             self.config["render_view_m"])
+        cw = self._sim.lane_map.lanes[self._lane].carriageway
+        return self._renderer.draw(self._frame, self._ego_id, self._forecast_xy(), cw)
+
+    def close(self) -> None:
+        self._stop_sumo()
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+        self._cleanup()
+
+    # ---------------------------------------------------------------------------------------------- SUMO
+    def _start_sumo(self, sumo_seed: int) -> None:
+        """Close this env's previous simulation and start a fresh one.
+
+        libsumo runs one simulation per process: when another MergeZoneEnv of this process holds it, that env
+        is closed first (its next ``step`` raises until it is reset), as ``check_env`` and notebooks that
+        make a second env expect.
+        """
+        global _OWNER
+        import libsumo
+        from sim_bridge.simulation import Simulation
+        self._stop_sumo()
+        owner = _OWNER() if _OWNER is not None else None
+        if owner is not None and owner is not self:
+            owner._stop_sumo()
+            owner._preempted = True
+        if libsumo.simulation.isLoaded():
+            raise RuntimeError("libsumo already runs a simulation in this process (not a MergeZoneEnv's); "
+                               "a MergeZoneEnv needs the process's libsumo to itself")
+        self._sim = Simulation(self.scenario, self._tmp, ssm=False)
+        self._sim.start(sumo_seed)
+        _OWNER = weakref.ref(self)
+        self._preempted = False
+        self._sumo = libsumo
+        self.sumo_seed = sumo_seed
+        self._done = False
+        self._ego_id = 0
+        self._buffer = None
+        self._tick = None
+        self._frame = None
+        self._ssm_prev = None
+        if self.predictors:
+            from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
+            set_torch_threads(self.config["torch_threads"])
+            self._buffer = HistoryBuffer()
+            self._online = OnlinePredictor(self.predictors)
+
+    def _stop_sumo(self) -> None:
+        global _OWNER
+        if self._sim is not None:
+            self._sim.close()
+            self._sim = None
+            if _OWNER is not None and _OWNER() is self:
+                _OWNER = None
+
+    def _choose_ego_lane(self) -> None:
+        """Merge lanes at the start of a scenario route (found once), then this episode's lane."""
+        if self._ego_lanes is None:
+            self._ego_lanes, self._routes = ego_lane_candidates(self._sim.lane_map, self._sumo)
+            if not self._ego_lanes:
+                raise EnvConfigError(f"scenario {self.scenario.name!r} (key 'scenario') has no merge, acceleration "
+                                     "or on-ramp lane at the start of one of its routes")
+        want = self.config["ego_lane"]
+        if want is None:
+            self._lane = self._ego_lanes[int(self.np_random.integers(len(self._ego_lanes)))]
+        elif want in self._ego_lanes:
+            self._lane = want
+        else:
+            raise EnvConfigError(f"ego_lane {want!r} is not a merge lane at the start of a route of "
+                                 f"{self.scenario.name!r}; valid: {self._ego_lanes}")
+
+    def _warm_up(self) -> None:
+        """Warm-up steps; the last 30 build frames so the neighbours have a history when the ego appears."""
+        n = self._sim.n_warmup_steps
+        n_frames = 30 if self._buffer is not None else 1
+        for _ in range(max(0, n - n_frames)):
+            self._sim.advance()
+        for _ in range(min(n, n_frames)):
+            self._push(self._sim.step())
+
+    def _insert_ego(self) -> None:
+        v = self._sumo.vehicle
+        cfg = self.config
+        vtype = cfg["ego_vtype"] or default_ego_vtype(self.scenario)
+        lane_index = self._lane.rsplit("_", 1)[1]
+        try:
+            v.add(EGO_ID, self._routes[self._lane], typeID=vtype, depart="now", departLane=lane_index,
+                  departPos="base", departSpeed=str(cfg["ego_depart_speed"]))
+        except self._sumo.TraCIException as exc:
+            raise EnvConfigError(f"ego could not be added (keys 'ego_vtype'={vtype!r}, "
+                                 f"'ego_depart_speed'={cfg['ego_depart_speed']!r}): {exc}") from exc
+        for _ in range(int(round(cfg["insert_timeout_s"] / self.scenario.step_s))):
+            self._push(self._sim.step())
+            if EGO_ID in self._sim.stream.ids:
+                break
+        else:
+            raise RuntimeError(f"SUMO could not insert the ego on {self._lane} within insert_timeout_s="
+                               f"{cfg['insert_timeout_s']} s (lane blocked)")
+        self._ego_id = self._sim.stream.ids[EGO_ID]
+        v.setSpeedMode(EGO_ID, 0)
+        if cfg["lane_change_action"]:
+            v.setLaneChangeMode(EGO_ID, 0b0100000000)   # no own changes; requests avoid immediate collisions
+        if self._ego_row(self._frame) is None:          # inserted this step: the frame was built before
+            raise RuntimeError("ego inserted outside the study area (lane not recorded)")
+
+    def _push(self, frame: dict[str, np.ndarray]) -> None:
+        self._frame = frame
+        if self._buffer is not None:
+            self._buffer.push(frame)
+
+    def _accel(self, a: float) -> float:
+        return a * (self.config["max_accel"] if a >= 0 else self.config["max_decel"])
+
+    def _request_lane_change(self, a: float) -> None:
+        offset = 1 if a > 0.5 else -1 if a < -0.5 else 0     # SUMO lane index +1 = one lane to the left
+        if offset:
+            try:
+                self._sumo.vehicle.changeLaneRelative(EGO_ID, offset, self.dt)
+            except self._sumo.TraCIException:
+                pass   # no lane on that side: the request is ignored, as SUMO ignores an unsafe one
+
+    def _advance(self, accel: float) -> tuple[list[dict], bool]:
+        """``frames_per_action`` SUMO steps with the ego's speed set to v + a·dt each step."""
+        frames, collision = [], False
+        for _ in range(self.config["frames_per_action"]):
+            ego = self._ego_row(self._frame)
+            if ego is None:
+                break
+            v_cmd = max(0.0, float(self._frame["v"][ego]) + accel * self.scenario.step_s)
+            self._sumo.vehicle.setSpeed(EGO_ID, v_cmd)
+            self._push(self._sim.step())
+            frames.append(self._frame)
+            collision |= EGO_ID in self._sumo.simulation.getCollidingVehiclesIDList()
+        return frames, collision
+
+    def _ego_row(self, frame: dict[str, np.ndarray] | None) -> int | None:
+        if frame is None:
+            return None
+        hit = np.flatnonzero(frame["vehicle_id"] == self._ego_id)
+        return int(hit[0]) if len(hit) else None
+
+    def _dist_to_lane_end(self) -> float:
+        """Metres the ego can still drive on its lane along its route (SUMO's best-lanes continuation)."""
+        v = self._sumo.vehicle
+        lane = v.getLaneID(EGO_ID)
+        for entry in v.getBestLanes(EGO_ID):
+            if entry[0] == lane:
+                return max(0.0, float(entry[1]) - v.getLanePosition(EGO_ID))
+        return float("inf")   # on a junction's internal lane: no end here
+
+    def _at_lane_end(self, ego: int) -> bool:
+        return bool(self._frame["is_merge_lane"][ego]) and self._dist_to_lane_end() <= self.config["lane_end_margin_m"]
+
+    # ---------------------------------------------------------------------------------------- prediction
+    def _predict(self) -> None:
+        """One tick of the online predictor on the current scene (None when the predictor is 'none')."""
+        self._tick = None
+        if self._buffer is not None:
+            self._tick = self._online.predict(self._buffer.windows(), int(self._frame["frame"][0]))
+
+    def _forecast_xy(self) -> dict[int, np.ndarray]:
+        """Vehicle id → forecast centre positions ``[3, 2]`` at 1/3/5 s (absolute canonical x, y)."""
+        tick = self._tick
+        name = self.predictors[0].name if self.predictors else None
+        if tick is None or name not in tick.raw:
+            return {}
+        last = tick.batch.last_pos.numpy().astype(np.float64)
+        ends = np.stack([tick.raw[name][h][:, -1, 0:2].numpy() for h in HORIZON_STEPS], axis=1)
+        pos = last[:, None, :] + ends
+        return dict(zip(tick.batch.vehicle_id.numpy().tolist(), pos))
+
+    # --------------------------------------------------------------------------------------- observation
+    def _neighbours(self, ego: int) -> np.ndarray:
+        """Rows of the K nearest vehicles on the ego's carriageway within ``neighbour_radius_m``."""
+        f = self._frame
+        d = np.hypot(f["x"] - f["x"][ego], f["y"] - f["y"][ego])
+        ok = (f["recording"] == f["recording"][ego]) & (d <= self.config["neighbour_radius_m"])
+        ok[ego] = False
+        rows = np.flatnonzero(ok)
+        return rows[np.argsort(d[rows], kind="stable")][: self.config["neighbours"]]
+
+    def _observation(self, ego: int) -> np.ndarray:
+        f = self._frame
+        cap = self.config["lane_end_cap_m"]
+        on_merge = bool(f["is_merge_lane"][ego])
+        dist = min(self._dist_to_lane_end(), cap) if on_merge else cap
+        ego_vec = [f["v"][ego], f["a"][ego], f["x"][ego], f["y"][ego], f["lane"][ego], f["lane_count"][ego],
+                   float(on_merge), dist]
+        table = np.zeros((self.config["neighbours"], len(NEIGHBOUR_FEATURES)))
+        forecasts = self._forecast_xy()
+        ex, ey = float(f["x"][ego]), float(f["y"][ego])
+        for k, r in enumerate(self._neighbours(ego)):
+            row = [1.0, f["x"][r] - ex, f["y"][r] - ey, f["v"][r] - f["v"][ego], f["lane"][r] - f["lane"][ego],
+                   float(f["is_merge_lane"][r]), f["length"][r]]
+            fc = forecasts.get(int(f["vehicle_id"][r]))
+            if fc is None:
+                row += [0.0] * (1 + len(FORECAST_FEATURES))
+            else:
+                row += [1.0, *(fc - [ex, ey]).ravel()]
+            table[k] = row
+        obs = np.concatenate([np.asarray(ego_vec, dtype=np.float64), table.ravel()]).astype(np.float32)
+        self._last_obs = obs
+        return obs
+
+    def _ssm(self, frames: list[dict]) -> dict[str, Any]:
+        """TTC / DRAC of this step's simulated frames for the ego, as follower and as leader."""
+        f = self._frame
+        ego = self._ego_row(f)
+        near = np.hypot(f["x"] - f["x"][ego], f["y"] - f["y"][ego]) <= self.config["ssm_radius_m"]
+        near &= f["recording"] == f["recording"][ego]
+        ids = f["vehicle_id"][near]
+        traj, present = track_positions(frames, ids)
+        start = traj[:, 0] - np.stack([f["v"][near] * self.scenario.step_s, np.zeros(len(ids))], axis=1)
+        prev = self._prev_positions(ids)
+        start = np.where(np.isnan(prev), start, prev)
+        e = int(np.flatnonzero(ids == self._ego_id)[0])
+        ev = ssm_events(traj, f["length"][near], f["width"][near], present, dt=self.scenario.step_s,
+                        ttc_thr=self.config["ttc_threshold_s"], drac_thr=self.config["drac_threshold_mps2"],
+                        start=start)
+        min_ttc = float(min(ev.min_ttc[e].min(initial=np.inf), ev.min_ttc[:, e].min(initial=np.inf)))
+        max_drac = float(max(ev.max_drac[e].max(initial=0.0), ev.max_drac[:, e].max(initial=0.0)))
+        return {"min_ttc_s": min_ttc, "max_drac_mps2": max_drac,
+                "ttc_violation": min_ttc < self.config["ttc_threshold_s"],
+                "drac_exceedance": max_drac > self.config["drac_threshold_mps2"]}
+
+    def _prev_positions(self, ids: np.ndarray) -> np.ndarray:
+        """Positions of ``ids`` in the frame before this step (NaN where absent)."""
+        prev = self._ssm_prev
+        out = np.full((len(ids), 2), np.nan)
+        if prev is not None:
+            rows = {int(v): r for r, v in enumerate(prev["vehicle_id"])}
+            for k, vid in enumerate(ids.tolist()):
+                r = rows.get(vid)
+                if r is not None:
+                    out[k] = prev["x"][r], prev["y"][r]
+        return out
+
+    def _info(self, ego: int | None, terms: dict[str, float], ssm: dict, flags: dict) -> dict[str, Any]:
+        f = self._frame
+        self._ssm_prev = f
+        ego_ok = ego is not None
+        return {
+            "t": self._sim.time, "episode_time_s": self._sim.time - self._t0, "sumo_seed": self.sumo_seed,
+            "ego_lane_start": self._lane, "ego_x": float(f["x"][ego]) if ego_ok else None,
+            "ego_v": float(f["v"][ego]) if ego_ok else None, "ego_lane": int(f["lane"][ego]) if ego_ok else None,
+            "reward_terms": terms, "min_ttc_s": ssm.get("min_ttc_s", float("inf")),
+            "max_drac_mps2": ssm.get("max_drac_mps2", 0.0), "ttc_violation": bool(ssm.get("ttc_violation", False)),
+            "drac_exceedance": bool(ssm.get("drac_exceedance", False)),
+            "collision": bool(flags.get("collision", False)), "merged": bool(flags.get("merged", False)),
+            "lane_end": bool(flags.get("lane_end", False)), "left": bool(flags.get("left", False)),
+            "predictor": self.config["predictor"],
+            "prediction_failed": (self._tick.failed or None) if self._tick is not None else None,
+        }
+
+
+# ---------------------------------------------------------------------------------------------- helpers
+def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
+    """``base`` updated with ``user``; an unknown key or a bad value raises ``EnvConfigError`` naming it."""
+    unknown = sorted(set(user) - set(base))
+    if unknown:
+        raise EnvConfigError(f"unknown MergeZone config key(s) {unknown}; valid keys: {', '.join(sorted(base))}")
+    cfg = {**base, **user}
+    positive = ("duration_s", "neighbour_radius_m", "ssm_radius_m", "ttc_threshold_s", "drac_threshold_mps2",
+                "max_accel", "max_decel", "insert_timeout_s", "lane_end_cap_m", "render_view_m")
+    for key in positive:
+        _number(cfg, key, lambda x: x > 0, "> 0")
+    for key in ("warmup_s", "lane_end_margin_m"):
+        _number(cfg, key, lambda x: x >= 0, ">= 0")
+    for key in REWARD_KEYS.values():
+        _number(cfg, key, lambda x: True, "finite")
+    for key in ("frames_per_action", "neighbours", "torch_threads"):
+        if not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] < 1:
+            raise EnvConfigError(f"config key {key!r}: expected an integer >= 1, got {cfg[key]!r}")
+    for key in ("lane_change_action", "sumo_warnings"):
+        if not isinstance(cfg[key], bool):
+            raise EnvConfigError(f"config key {key!r}: expected True or False, got {cfg[key]!r}")
+    pred = cfg["predictor"]
+    if not isinstance(pred, str) or pred.lower() not in PREDICTOR_NAMES:
+        raise EnvConfigError(f"config key 'predictor': {pred!r} is not one of {', '.join(PREDICTOR_NAMES)}")
+    cfg["predictor"] = pred.lower()
+    size = cfg["render_size"]
+    if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(isinstance(s, int) and s >= 16 for s in size)):
+        raise EnvConfigError(f"config key 'render_size': expected (width, height) in pixels >= 16, got {size!r}")
+    cfg["render_size"] = tuple(size)
+    speed = cfg["ego_depart_speed"]
+    if not (speed in ("max", "desired", "speedLimit", "random") or
+            (isinstance(speed, (int, float)) and not isinstance(speed, bool) and speed >= 0)):
+        raise EnvConfigError(f"config key 'ego_depart_speed': {speed!r} (a speed >= 0 in m/s, or max, desired, "
+                             "speedLimit, random)")
+    return cfg
+
+
+def _number(cfg: dict, key: str, ok, what: str) -> None:
+    val = cfg[key]
+    if isinstance(val, bool) or not isinstance(val, (int, float)) or not np.isfinite(val) or not ok(val):
+        raise EnvConfigError(f"config key {key!r}: expected a number {what}, got {val!r}")
+
+
+def episode_scenario(cfg: dict[str, Any]) -> ScenarioConfig:
+    """The scenario with the env's warm-up and a duration that outlasts insertion + episode."""
+    try:
+        sc = load_scenario(cfg["scenario"])
+    except ValueError as exc:
+        raise EnvConfigError(f"config key 'scenario': {exc}") from exc
+    extra = tuple(sc.sumo.extra_args) + (() if cfg["sumo_warnings"] else ("--no-warnings", "true"))
+    return dataclasses.replace(sc, warmup_s=float(cfg["warmup_s"]),
+                               duration_s=float(cfg["insert_timeout_s"] + cfg["duration_s"] + 10.0),
+                               sumo=dataclasses.replace(sc.sumo, extra_args=extra))
+
+
+def load_env_predictors(name: str, checkpoint: str | Path | None) -> list:
+    """``[]`` for ``"none"``, else the one predictor via the closed loop's resolve/load functions."""
+    if name == "none":
+        return []
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    from sim_bridge.online import load_predictors, resolve_predictors
+    path = Path(checkpoint) if checkpoint is not None else REFERENCE_CHECKPOINT
+    if checkpoint is not None and not path.is_file():
+        raise EnvConfigError(f"config key 'checkpoint': {path} not found")
+    try:
+        return load_predictors(resolve_predictors([name], path))
+    except FileNotFoundError as exc:
+        raise EnvConfigError(f"config key 'predictor'={name!r}: {exc}; pass checkpoint=PATH, or "
+                             "predictor='cv' / 'none'") from exc
+
+
+def ego_lane_candidates(lane_map, sumo) -> tuple[list[str], dict[str, str]]:
+    """Merge / acceleration / on-ramp lanes (recorded) on the first edge of a loaded route, and a route id
+    for each (the first route, in SUMO's id order, starting on that edge)."""
+    routes: dict[str, str] = {}
+    for rid in sorted(sumo.route.getIDList()):
+        edges = sumo.route.getEdges(rid)
+        if not edges:
+            continue
+        for lane_id, info in lane_map.lanes.items():
+            if (lane_id.rsplit("_", 1)[0] == edges[0] and not lane_id.startswith(":") and info.record
+                    and info.role in EGO_ROLES):
+                routes.setdefault(lane_id, rid)
+    return sorted(routes), routes
+
+
+def default_ego_vtype(sc: ScenarioConfig) -> str:
+    for vt in sc.vtypes:
+        if vt.vclass == "passenger":
+            return vt.id
+    return sc.vtypes[0].id if sc.vtypes else "DEFAULT_VEHTYPE"
+
+
+def track_positions(frames: list[dict], ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``[N, T, 2]`` canonical positions of ``ids`` over ``frames`` and ``[N, T]`` presence."""
+    traj = np.zeros((len(ids), len(frames), 2))
+    present = np.zeros((len(ids), len(frames)), dtype=bool)
+    for t, fr in enumerate(frames):
+        order = np.argsort(fr["vehicle_id"])
+        sorted_ids = fr["vehicle_id"][order]
+        pos = np.clip(np.searchsorted(sorted_ids, ids), 0, max(len(sorted_ids) - 1, 0))
+        hit = (sorted_ids[pos] == ids) if len(sorted_ids) else np.zeros(len(ids), bool)
+        rows = order[pos[hit]]
+        traj[hit, t, 0], traj[hit, t, 1] = fr["x"][rows], fr["y"][rows]
+        present[hit, t] = True
+    return traj, present

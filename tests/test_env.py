@@ -1,0 +1,212 @@
+"""lagat/MergeZone-v0: registration through the entry point, check_env, episodes, determinism (real SUMO,
+real LA-GAT: the reference checkpoint when present, else an untrained model of the same architecture)."""
+from __future__ import annotations
+
+import warnings
+from importlib.metadata import entry_points
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.envs.registration import namespace, registry
+from gymnasium.utils.env_checker import check_env
+
+import sim_bridge.envs  # noqa: F401  (registers the envs: gymnasium 1.x does not load entry points)
+from lagat.checkpoint import save_checkpoint
+from lagat.model import LAGAT, ModelConfig
+from lagat.predictors import REFERENCE_CHECKPOINT
+from sim_bridge.envs.merge_zone import (EGO_FEATURES, FORECAST_FEATURES, NEIGHBOUR_FEATURES, REWARD_KEYS,
+                                        EnvConfigError, MergeZoneEnv)
+
+ENV_ID = "lagat/MergeZone-v0"
+FAST = {"warmup_s": 10.0, "duration_s": 8.0}
+N_EGO, N_NB = len(EGO_FEATURES), len(NEIGHBOUR_FEATURES)
+
+
+@pytest.fixture(scope="module")
+def checkpoint(tmp_path_factory) -> Path:
+    if REFERENCE_CHECKPOINT.is_file():
+        return REFERENCE_CHECKPOINT
+    path = tmp_path_factory.mktemp("ckpt") / "lagat_finetuned.pt"
+    return save_checkpoint(path, LAGAT(ModelConfig(kind="lagat")), r_max=30.0)
+
+
+def lagat_env(checkpoint: Path, **kw) -> gym.Env:
+    return gym.make(ENV_ID, checkpoint=str(checkpoint), **{**FAST, **kw})
+
+
+def neighbours(obs: np.ndarray) -> np.ndarray:
+    return obs[N_EGO:].reshape(-1, N_NB)
+
+
+def run_episode(env: gym.Env, seed: int, actions: np.ndarray | None = None, max_steps: int = 10_000):
+    """(observations, rewards, infos, terminated, truncated) of one episode; seeded random actions if None."""
+    obs, info = env.reset(seed=seed)
+    env.action_space.seed(seed)
+    observations, rewards, infos = [obs], [], [info]
+    for k in range(max_steps):
+        a = env.action_space.sample() if actions is None else actions[k % len(actions)]
+        obs, r, term, trunc, info = env.step(a)
+        observations.append(obs)
+        rewards.append(r)
+        infos.append(info)
+        if term or trunc:
+            return np.stack(observations), np.array(rewards), infos, term, trunc
+    raise AssertionError(f"episode did not end within {max_steps} steps")
+
+
+def test_entry_point_registers_the_lagat_namespace() -> None:
+    """The pyproject entry point, loaded as gymnasium 0.26-0.29 loaded plugins, registers the env."""
+    eps = [ep for ep in entry_points(group="gymnasium.envs") if ep.name == "lagat"]
+    assert len(eps) == 1, "package not installed (pip install -e .): no 'gymnasium.envs' entry point 'lagat'"
+    saved = registry.pop(ENV_ID)
+    try:
+        with namespace(eps[0].name):
+            eps[0].load()()
+        assert registry[ENV_ID].entry_point == "sim_bridge.envs.merge_zone:MergeZoneEnv"
+    finally:
+        registry[ENV_ID] = saved
+
+
+def test_check_env_on_every_lagat_env(checkpoint: Path) -> None:
+    ids = sorted(spec.id for spec in registry.values() if spec.namespace == "lagat")
+    assert ENV_ID in ids
+    for env_id in ids:
+        env = gym.make(env_id, checkpoint=str(checkpoint), render_mode="rgb_array", warmup_s=5.0, duration_s=3.0)
+        try:
+            with warnings.catch_warnings():
+                warnings.filterwarnings("ignore", message=".*Box observation space .*infinity")
+                check_env(env.unwrapped)
+        finally:
+            env.close()
+
+
+def test_random_policy_episode_with_lagat_forecasts(checkpoint: Path) -> None:
+    env = lagat_env(checkpoint, render_mode="rgb_array")
+    try:
+        obs, rewards, infos, term, trunc = run_episode(env, seed=11)
+        assert obs.shape[1] == N_EGO + 6 * N_NB and obs.dtype == np.float32
+        assert all(env.observation_space.contains(o) for o in obs)
+        for r, info in zip(rewards, infos[1:]):
+            assert set(info["reward_terms"]) == set(REWARD_KEYS)
+            assert r == pytest.approx(sum(info["reward_terms"].values()))
+            assert (info["reward_terms"]["ttc"] < 0) == info["ttc_violation"]
+            assert info["ttc_violation"] == (info["min_ttc_s"] < 1.5)
+        last = infos[-1]
+        reasons = [k for k in ("merged", "collision", "lane_end", "left") if last[k]]
+        assert term == bool(reasons) and trunc == (not reasons)
+        if trunc:
+            assert last["episode_time_s"] >= FAST["duration_s"] - 1e-6
+        nb = np.concatenate([neighbours(o) for o in obs])
+        present, valid = nb[:, 0] > 0, nb[:, NEIGHBOUR_FEATURES.index("forecast_valid")] > 0
+        assert present.any() and valid.any() and not (valid & ~present).any()
+        fc = nb[:, [NEIGHBOUR_FEATURES.index(c) for c in FORECAST_FEATURES]]
+        assert np.all(fc[~valid] == 0) and np.any(fc[valid] != 0)
+        img = env.render()
+        assert img.shape == (240, 960, 3) and img.dtype == np.uint8 and img.std() > 0
+    finally:
+        env.close()
+
+
+def test_same_seed_and_actions_give_the_same_episode(checkpoint: Path) -> None:
+    actions = np.random.default_rng(5).uniform(-1, 1, size=(400, 1)).astype(np.float32)
+    env = lagat_env(checkpoint)
+    try:
+        a = run_episode(env, seed=21, actions=actions)
+        b = run_episode(env, seed=21, actions=actions)     # reset on the same env restarts SUMO
+        c = run_episode(env, seed=22, actions=actions)
+    finally:
+        env.close()
+    fresh = lagat_env(checkpoint)
+    try:
+        d = run_episode(fresh, seed=21, actions=actions)
+    finally:
+        fresh.close()
+    for other in (b, d):
+        np.testing.assert_array_equal(a[0], other[0])
+        np.testing.assert_array_equal(a[1], other[1])
+        assert [i["reward_terms"] for i in a[2]] == [i["reward_terms"] for i in other[2]]
+    assert len(a[0]) != len(c[0]) or not np.array_equal(a[0], c[0])
+
+
+def test_predictor_choice_changes_only_the_forecasts(checkpoint: Path) -> None:
+    """Same seed and actions: SUMO's episode and the reward are the same; 'none' gives zero forecasts."""
+    actions = np.zeros((1, 1), np.float32)
+    runs = {}
+    for pred in ("lagat", "cv", "none"):
+        env = lagat_env(checkpoint, predictor=pred)
+        try:
+            runs[pred] = run_episode(env, seed=3, actions=actions)
+        finally:
+            env.close()
+    fc_cols = [NEIGHBOUR_FEATURES.index(c) for c in ("forecast_valid", *FORECAST_FEATURES)]
+    base = [k for k in range(N_NB) if k not in fc_cols]
+    for pred in ("cv", "none"):
+        assert runs[pred][0].shape == runs["lagat"][0].shape
+        np.testing.assert_array_equal(runs[pred][1], runs["lagat"][1])
+        np.testing.assert_array_equal(runs[pred][0][:, :N_EGO], runs["lagat"][0][:, :N_EGO])
+        nb = lambda r: np.stack([neighbours(o) for o in r[0]])  # noqa: E731
+        np.testing.assert_array_equal(nb(runs[pred])[..., base], nb(runs["lagat"])[..., base])
+    none_nb = np.stack([neighbours(o) for o in runs["none"][0]])
+    assert np.all(none_nb[..., fc_cols] == 0)
+    lagat_fc, cv_fc = (np.stack([neighbours(o) for o in runs[p][0]])[..., fc_cols[1:]] for p in ("lagat", "cv"))
+    assert not np.array_equal(lagat_fc, cv_fc)
+
+
+def test_lane_end_without_a_lane_change_terminates_with_its_penalty(checkpoint: Path) -> None:
+    """With agent lane changes on and never requested, the ego cannot merge: the episode ends at its lane end."""
+    env = gym.make(ENV_ID, predictor="none", lane_change_action=True, ego_lane="w2_a_0", warmup_s=10.0,
+                   duration_s=60.0)
+    try:
+        _, rewards, infos, term, _ = run_episode(env, seed=1, actions=np.array([[0.5, 0.0]], np.float32))
+    finally:
+        env.close()
+    last = infos[-1]
+    assert term and last["lane_end"] and not last["merged"]
+    assert last["reward_terms"]["lane_end"] == -5.0 and rewards[-1] < -4.0
+    assert 140.0 < last["ego_x"] < 150.0      # w2_a_0 ends at x = 150 m
+
+
+def test_sumo_merges_the_ego_at_a_held_speed(checkpoint: Path) -> None:
+    env = gym.make(ENV_ID, predictor="cv", ego_lane="w2_a_1", warmup_s=10.0, duration_s=60.0)
+    try:
+        _, rewards, infos, term, _ = run_episode(env, seed=2, actions=np.zeros((1, 1), np.float32))
+    finally:
+        env.close()
+    assert term and infos[-1]["merged"] and infos[-1]["reward_terms"]["merge"] == 2.0
+    assert all(not i["merged"] for i in infos[:-1])
+
+
+def test_second_env_takes_over_libsumo_and_the_first_refuses_to_step(checkpoint: Path) -> None:
+    first = gym.make(ENV_ID, predictor="none", **FAST)
+    second = gym.make(ENV_ID, predictor="none", **FAST)
+    try:
+        first.reset(seed=1)
+        second.reset(seed=1)
+        with pytest.raises(RuntimeError, match="another MergeZoneEnv"):
+            first.step(np.zeros(1, np.float32))
+        second.step(np.zeros(1, np.float32))
+    finally:
+        first.close()
+        second.close()
+
+
+@pytest.mark.parametrize("kw, key", [
+    ({"warmup": 5}, "warmup"), ({"predictor": "lstm_x"}, "predictor"), ({"neighbours": 0}, "neighbours"),
+    ({"max_decel": -1.0}, "max_decel"), ({"checkpoint": "/no/such.pt"}, "checkpoint"),
+    ({"scenario": "nowhere"}, "scenario"), ({"render_size": (10, 10)}, "render_size"),
+    ({"lane_change_action": 1}, "lane_change_action"),
+])
+def test_bad_config_names_the_key(kw: dict, key: str) -> None:
+    with pytest.raises(EnvConfigError, match=key):
+        MergeZoneEnv(**kw)
+
+
+def test_bad_ego_lane_is_refused_at_reset_with_the_valid_lanes() -> None:
+    env = MergeZoneEnv(predictor="none", ego_lane="w2_c_0", **FAST)
+    try:
+        with pytest.raises(EnvConfigError, match=r"ego_lane.*w2_a_0"):
+            env.reset(seed=1)
+    finally:
+        env.close()
