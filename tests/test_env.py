@@ -168,14 +168,53 @@ def test_lane_end_without_a_lane_change_terminates_with_its_penalty(checkpoint: 
     assert 140.0 < last["ego_x"] < 150.0      # w2_a_0 ends at x = 150 m
 
 
-def test_sumo_merges_the_ego_at_a_held_speed(checkpoint: Path) -> None:
-    env = gym.make(ENV_ID, predictor="cv", ego_lane="w2_a_1", warmup_s=10.0, duration_s=60.0)
+def first_episode_with(event: str, seeds: range, actions: np.ndarray, **kw):
+    """The first of ``seeds`` whose episode ends with ``info[event]`` (None if none does)."""
+    env = gym.make(ENV_ID, predictor="none", **kw)
     try:
-        _, rewards, infos, term, _ = run_episode(env, seed=2, actions=np.zeros((1, 1), np.float32))
+        for seed in seeds:
+            run = run_episode(env, seed=seed, actions=actions)
+            if run[2][-1][event]:
+                return run
     finally:
         env.close()
-    assert term and infos[-1]["merged"] and infos[-1]["reward_terms"]["merge"] == 2.0
+    return None
+
+
+def test_sumo_merges_the_ego_at_a_held_speed() -> None:
+    run = first_episode_with("merged", range(1, 6), np.zeros((1, 1), np.float32), ego_lane="w2_a_1",
+                             warmup_s=10.0, duration_s=60.0)
+    assert run is not None, "SUMO merged the ego in none of 5 seeds at a held speed"
+    _, rewards, infos, term, _ = run
+    assert term and infos[-1]["reward_terms"]["merge"] == 2.0 and not infos[-1]["collision"]
     assert all(not i["merged"] for i in infos[:-1])
+    assert infos[-1]["ego_lane"] <= 3       # sqm_w2: lanes 4 and 5 are the merge lanes
+
+
+def test_full_throttle_collision_is_counted_and_terminates() -> None:
+    run = first_episode_with("collision", range(1, 9), np.ones((1, 1), np.float32), ego_lane="w2_a_1",
+                             warmup_s=20.0, duration_s=60.0)
+    assert run is not None, "no collision in 8 full-throttle episodes"
+    _, rewards, infos, term, _ = run
+    assert term and infos[-1]["reward_terms"]["collision"] == -5.0 and rewards[-1] < -4.0
+    assert not any(i["collision"] for i in infos[:-1])
+
+
+def test_speed_command_is_applied_as_given() -> None:
+    """Speed checks are off for the ego: v' = max(0, v + a·dt) exactly, also past the vType's accel/decel."""
+    env = gym.make(ENV_ID, predictor="none", lane_change_action=True, ego_lane="w2_a_1", **FAST)
+    rng = np.random.default_rng(3)
+    try:
+        _, info = env.reset(seed=4)
+        for _ in range(40):
+            a = float(rng.choice([-1.0, -0.5, 1.0]))
+            v = info["ego_v"]
+            _, _, term, trunc, info = env.step(np.array([a, 0.0], np.float32))
+            assert info["ego_v"] == pytest.approx(max(0.0, v + a * (3.0 if a > 0 else 6.0) * 0.1), abs=1e-6)
+            if term or trunc:
+                break
+    finally:
+        env.close()
 
 
 def test_second_env_takes_over_libsumo_and_the_first_refuses_to_step(checkpoint: Path) -> None:

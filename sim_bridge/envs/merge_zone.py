@@ -18,7 +18,8 @@ scene graphs of ``lagat.scene.build_scene``); a neighbour without a full 3 s his
 Reward = Σ config weight × term (HighwayEnv style, weights signed), terms in ``info["reward_terms"]``:
 ``progress`` (metres along the road this step / 100), ``ttc`` and ``drac`` (seconds of this step in
 violation), ``collision``, ``lane_end`` (the ego reached the end of its lane without merging: SUMO holds it
-there, an infeasible stop) and ``merge`` (1 on the step the ego reaches a main lane).
+there, an infeasible stop) and ``merge`` (1 on the step the ego has finished its lane change onto a main
+lane: on it, centre within ``merge_lateral_tol_m`` of the lane centre — SUMO switches the lane id half-way).
 TTC / DRAC come from ``lagat.ssm.ssm_events`` on the SIMULATED positions of this step's frames (ego and the
 vehicles within ``ssm_radius_m``; the ego as follower and as leader), not on the forecasts, so the reward is
 the same whichever predictor feeds the observation: ablations change only what the agent sees.
@@ -91,6 +92,7 @@ class MergeZoneEnv(gym.Env):
             "ego_depart_speed": "max",     # SUMO departSpeed (word or m/s)
             "insert_timeout_s": 30.0,      # give up when SUMO cannot insert the ego for this long
             "lane_end_margin_m": 1.0,      # this close to the end of its lane without merging = lane end
+            "merge_lateral_tol_m": 0.3,    # merged = on a main lane, centre this close to the lane centre
             "lane_end_cap_m": 300.0,       # dist_to_lane_end on a main lane (and its cap)
             "progress_reward": 1.0,        # per 100 m along the road
             "ttc_reward": -1.0,            # per second with TTC < threshold (ego as follower or leader)
@@ -146,6 +148,7 @@ class MergeZoneEnv(gym.Env):
         self._start_x = float(self._frame["x"][ego])
         self._predict()
         info = self._info(ego, {k: 0.0 for k in REWARD_KEYS}, ssm={}, flags={})
+        self._ssm_prev = self._frame
         return self._observation(ego), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -167,7 +170,7 @@ class MergeZoneEnv(gym.Env):
         left = ego is None
         ssm = {} if left else self._ssm(frames)
         flags = {"collision": collision, "left": left,
-                 "merged": (not left) and not bool(self._frame["is_merge_lane"][ego]),
+                 "merged": (not left) and self._merged(ego),
                  "lane_end": (not left) and self._at_lane_end(ego)}
         if left:
             ego_x = prev_x
@@ -185,6 +188,7 @@ class MergeZoneEnv(gym.Env):
         truncated = (not terminated) and self._sim.time - self._t0 >= self.config["duration_s"] - 1e-9
         self._done = terminated or truncated
         obs = self._last_obs if left else self._observation(ego)
+        self._ssm_prev = self._frame
         return obs, float(sum(weighted.values())), terminated, bool(truncated), self._info(ego, weighted, ssm, flags)
 
     def render(self) -> np.ndarray | None:
@@ -346,6 +350,11 @@ class MergeZoneEnv(gym.Env):
                 return max(0.0, float(entry[1]) - v.getLanePosition(EGO_ID))
         return float("inf")   # on a junction's internal lane: no end here
 
+    def _merged(self, ego: int) -> bool:
+        """On a main lane with the lane change finished (SUMO switches the lane id half-way through it)."""
+        lateral = abs(self._sumo.vehicle.getLateralLanePosition(EGO_ID))
+        return (not bool(self._frame["is_merge_lane"][ego])) and lateral <= self.config["merge_lateral_tol_m"]
+
     def _at_lane_end(self, ego: int) -> bool:
         return bool(self._frame["is_merge_lane"][ego]) and self._dist_to_lane_end() <= self.config["lane_end_margin_m"]
 
@@ -435,7 +444,6 @@ class MergeZoneEnv(gym.Env):
 
     def _info(self, ego: int | None, terms: dict[str, float], ssm: dict, flags: dict) -> dict[str, Any]:
         f = self._frame
-        self._ssm_prev = f
         ego_ok = ego is not None
         return {
             "t": self._sim.time, "episode_time_s": self._sim.time - self._t0, "sumo_seed": self.sumo_seed,
@@ -462,7 +470,7 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
                 "max_accel", "max_decel", "insert_timeout_s", "lane_end_cap_m", "render_view_m")
     for key in positive:
         _number(cfg, key, lambda x: x > 0, "> 0")
-    for key in ("warmup_s", "lane_end_margin_m"):
+    for key in ("warmup_s", "lane_end_margin_m", "merge_lateral_tol_m"):
         _number(cfg, key, lambda x: x >= 0, ">= 0")
     for key in REWARD_KEYS.values():
         _number(cfg, key, lambda x: True, "finite")
