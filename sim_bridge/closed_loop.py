@@ -307,12 +307,12 @@ def summary_lines(metrics: dict) -> list[str]:
                   f"signed median {_f(cf.get('min_ttc_diff_median_signed_s'))} s "
                   f"({cf.get('min_ttc_pairs_compared', 0)} pairs). Device collision pairs: "
                   f"{ag.get('device_collision_pairs', 0)}.", "",
-                  "Why they differ: our TTC needs only lateral overlap of the two boxes, so a vehicle changing "
-                  "lane into another's path is a (lateral / merge) conflict for us while the device, which "
-                  "follows vehicles along lanes, logs it late or not at all (its documentation: lateral "
-                  "conflicts are not detected); our gap comes from centre positions and lengths and our speed "
-                  "from finite differences of x, the device uses SUMO's own gap and speed; the device only "
-                  "sees foes within its range."]
+                  "Why they differ (not forced to agree): our TTC needs only lateral overlap of the two boxes, so "
+                  "a vehicle changing lane into another's path is a (lateral / merge) conflict for us, while the "
+                  "device classifies encounters by lanes and junction conflict areas (following / merging / "
+                  "crossing) and sees a lane change on an edge only once both share a lane — late or not at all; "
+                  "our gap comes from centre positions and lengths and our speed from finite differences of x, "
+                  "the device uses SUMO's own gap and speed; the device only sees foes within its range."]
     cp = metrics.get("conflict_prediction")
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",

@@ -136,6 +136,11 @@ class TickPrediction:
     def means(self, name: str) -> dict[int, np.ndarray]:
         return {t: p[..., 0:2].numpy() for t, p in self.raw[name].items()}
 
+    def absolute(self, name: str, horizon: int = 50) -> tuple[np.ndarray, np.ndarray]:
+        """``(vehicle_id [N], mean positions [N, horizon, 2])`` in the canonical frame (last_pos + displacement)."""
+        mu = self.raw[name][horizon][..., 0:2].numpy().astype(np.float64)
+        return self.batch.vehicle_id.numpy(), self.batch.last_pos.numpy().astype(np.float64)[:, None] + mu
+
 
 def predictor_r_max(predictor) -> float | None:
     r = getattr(predictor, "r_max", None)
