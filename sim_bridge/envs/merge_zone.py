@@ -128,6 +128,7 @@ class MergeZoneEnv(gym.Env):
         self._renderer = None
         self._ego_lanes: list[str] | None = None
         self._routes: dict[str, str] = {}
+        self._end_x: dict[str, float] = {}
 
     # ---------------------------------------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -143,9 +144,7 @@ class MergeZoneEnv(gym.Env):
         self._warm_up()
         self._insert_ego()
         self._t0 = self._sim.time
-        self._steps = 0
         ego = self._ego_row(self._frame)
-        self._start_x = float(self._frame["x"][ego])
         self._predict()
         info = self._info(ego, {k: 0.0 for k in REWARD_KEYS}, ssm={}, flags={})
         self._ssm_prev = self._frame
@@ -180,10 +179,9 @@ class MergeZoneEnv(gym.Env):
         terms = {"progress": (ego_x - prev_x) / 100.0,
                  "ttc": self.dt * float(ssm.get("ttc_violation", False)),
                  "drac": self.dt * float(ssm.get("drac_exceedance", False)),
-                 "collision": float(collision), "lane_end": float(flags["lane_end"] and not flags["merged"]),
+                 "collision": float(collision), "lane_end": float(flags["lane_end"]),
                  "merge": float(flags["merged"])}
         weighted = {k: self.config[REWARD_KEYS[k]] * v for k, v in terms.items()}
-        self._steps += 1
         terminated = bool(collision or left or flags["merged"] or terms["lane_end"])
         truncated = (not terminated) and self._sim.time - self._t0 >= self.config["duration_s"] - 1e-9
         self._done = terminated or truncated
@@ -341,14 +339,29 @@ class MergeZoneEnv(gym.Env):
         hit = np.flatnonzero(frame["vehicle_id"] == self._ego_id)
         return int(hit[0]) if len(hit) else None
 
-    def _dist_to_lane_end(self) -> float:
-        """Metres the ego can still drive on its lane along its route (SUMO's best-lanes continuation)."""
+    def _dist_to_lane_end(self, ego: int) -> float:
+        """Metres (canonical x) from the ego's front to the end of the lanes it can follow without a lane
+        change on its route (SUMO's best lanes); from a junction's internal lane, those of its successor."""
         v = self._sumo.vehicle
         lane = v.getLaneID(EGO_ID)
-        for entry in v.getBestLanes(EGO_ID):
-            if entry[0] == lane:
-                return max(0.0, float(entry[1]) - v.getLanePosition(EGO_ID))
-        return float("inf")   # on a junction's internal lane: no end here
+        if lane.startswith(":"):
+            links = self._sumo.lane.getLinks(lane)
+            if not links:
+                return 0.0
+            lane = links[0][0]
+        chain = next((e[5] for e in v.getBestLanes(EGO_ID) if e[0] == lane), ()) or (lane,)
+        front = float(self._frame["x"][ego] + self._frame["length"][ego] / 2)
+        return max(0.0, self._lane_end_x(chain[-1]) - front)
+
+    def _lane_end_x(self, lane: str) -> float:
+        """Canonical x of a lane's downstream end (cached per lane)."""
+        x = self._end_x.get(lane)
+        if x is None:
+            lm = self._sim.lane_map
+            end = np.asarray(self._sumo.lane.getShape(lane)[-1], float)[None, :2]
+            x = float(lm.to_canonical(end, np.array([lm.lanes[lane].carriageway]))[0][0])
+            self._end_x[lane] = x
+        return x
 
     def _merged(self, ego: int) -> bool:
         """On a main lane with the lane change finished (SUMO switches the lane id half-way through it)."""
@@ -356,7 +369,7 @@ class MergeZoneEnv(gym.Env):
         return (not bool(self._frame["is_merge_lane"][ego])) and lateral <= self.config["merge_lateral_tol_m"]
 
     def _at_lane_end(self, ego: int) -> bool:
-        return bool(self._frame["is_merge_lane"][ego]) and self._dist_to_lane_end() <= self.config["lane_end_margin_m"]
+        return bool(self._frame["is_merge_lane"][ego]) and self._dist_to_lane_end(ego) <= self.config["lane_end_margin_m"]
 
     # ---------------------------------------------------------------------------------------- prediction
     def _predict(self) -> None:
@@ -390,7 +403,7 @@ class MergeZoneEnv(gym.Env):
         f = self._frame
         cap = self.config["lane_end_cap_m"]
         on_merge = bool(f["is_merge_lane"][ego])
-        dist = min(self._dist_to_lane_end(), cap) if on_merge else cap
+        dist = min(self._dist_to_lane_end(ego), cap) if on_merge else cap
         ego_vec = [f["v"][ego], f["a"][ego], f["x"][ego], f["y"][ego], f["lane"][ego], f["lane_count"][ego],
                    float(on_merge), dist]
         table = np.zeros((self.config["neighbours"], len(NEIGHBOUR_FEATURES)))
