@@ -7,7 +7,32 @@ import pytest
 
 from sim_bridge.scenario import SCENARIO_DIR, ScenarioError, list_scenarios, load_scenario, routes_xml
 
-GOOD = (SCENARIO_DIR / "sqm_w2.toml").read_text()
+# a small valid scenario (independent of the calibrated files, which change with calibration)
+GOOD = """
+name = "tiny"
+net = "sqm_w2"
+duration_s = 400.0
+seed = 1
+
+[ssm]
+range_m = 50.0
+
+[[vtypes]]
+id = "car"
+probability = 0.9
+params = { tau = 0.9, sigma = 0.5 }
+
+[[vtypes]]
+id = "lorry_driver"
+vclass = "truck"
+probability = 0.1
+
+[[flows]]
+id = "main"
+route = ["w2_a", "w2_b", "w2_c"]
+vehs_per_hour = 11000.0
+depart_lane = "random"
+"""
 
 
 def test_all_scenarios_load() -> None:
@@ -37,7 +62,7 @@ def _load(tmp_path: Path, text: str):
     (("duration_s = 400.0", "duration_s = -5.0"), "duration_s"),
     (("tau = 0.9", "tua = 0.9"), "vtypes[0].params.tua"),
     (("tau = 0.9", "tau = 0.0"), "vtypes[0].params.tau"),
-    (('vclass = "truck"', 'vclass = "lorry"'), "vtypes[2].vclass"),
+    (('vclass = "truck"', 'vclass = "lorry"'), "vtypes[1].vclass"),
     (("vehs_per_hour = 11000.0", 'vehs_per_hour = "lots"'), "flows[0].vehs_per_hour"),
     (('depart_lane = "random"', 'depart_lane = "left"'), "flows[0].depart_lane"),
     (("range_m = 50.0", "range_m = 50.0\nradius = 3"), "ssm.radius"),
@@ -56,8 +81,14 @@ def test_malformed_toml_names_file(tmp_path: Path) -> None:
         _load(tmp_path, GOOD + "\n[[flows]\n")
 
 
+def test_good_text_loads(tmp_path: Path) -> None:
+    cfg, _ = _load(tmp_path, GOOD)
+    assert cfg.name == "tiny" and cfg.vtypes[0].params["tau"] == 0.9 and cfg.warmup_s == 60.0
+
+
 def test_routes_cover_whole_run_and_demand_ramp() -> None:
     cfg = load_scenario("sqm_w1").with_overrides(duration_s=1800.0)
     xml = routes_xml(cfg)
     assert f'end="{cfg.end_s:g}"' in xml   # demand lasts as long as the run (no stall on long runs)
-    assert xml.count("<flow ") == 1 + 4   # eb constant + 4 wb profile levels
+    levels = sum(len(f.profile) for f in cfg.flows)
+    assert xml.count("<flow ") == levels and any(len(f.profile) > 1 for f in cfg.flows)

@@ -44,7 +44,7 @@
         <param key="lagat.carriageway" value="wb"/>
         <param key="lagat.direction" value="2"/>
     </edge>
-    <edge id="wb_exit" from="w3" to="w4" numLanes="2" speed="16.67" width="3.5">
+    <edge id="wb_exit" from="w3" to="w4" numLanes="2" speed="8.33" width="3.5">
         <param key="lagat.carriageway" value="wb"/>
         <param key="lagat.direction" value="2"/>
         <param key="lagat.record" value="0"/>
