@@ -6,7 +6,8 @@ and on the same seeds, so every variant drives the same SUMO episodes (the rewar
 depend on the predictor; only the observation's forecasts do). Reported: agent steps/s over ``step()`` calls
 only (wall and CPU time of this process: libsumo and torch run in-process), the same including the resets
 (SUMO restart + warm-up + ego insertion), the median reset time, and the share of observed neighbours that
-carry a forecast. Without the reference checkpoint (and no ``--checkpoint``) an untrained LA-GAT of the same
+carry a forecast; then the returns and outcomes of the complete episodes (identical across predictors
+when the simulation is deterministic: same seeds, same seeded actions). Without the reference checkpoint (and no ``--checkpoint``) an untrained LA-GAT of the same
 architecture is used: the same compute, said in the output. Figures only, no assertions.
 """
 from __future__ import annotations
@@ -33,6 +34,8 @@ def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int
     step_wall = step_cpu = 0.0
     resets: list[float] = []
     done_steps, episodes, present, with_forecast = 0, 0, 0, 0
+    returns: list[float] = []
+    outcomes: dict[str, int] = {}
     t_all, c_all = time.perf_counter(), time.process_time()
     try:
         while done_steps < steps:
@@ -41,17 +44,22 @@ def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int
             resets.append(time.perf_counter() - t0)
             env.action_space.seed(seed + episodes)
             episodes += 1
+            ret = 0.0
             while done_steps < steps:
                 action = env.action_space.sample()
                 t0, c0 = time.perf_counter(), time.process_time()
-                obs, _, term, trunc, _ = env.step(action)
+                obs, reward, term, trunc, info = env.step(action)
                 step_wall += time.perf_counter() - t0
                 step_cpu += time.process_time() - c0
                 done_steps += 1
+                ret += reward
                 nb = obs[len(EGO_FEATURES):].reshape(-1, n_nb)
                 present += int((nb[:, 0] > 0).sum())
                 with_forecast += int((nb[:, fv] > 0).sum())
                 if term or trunc:
+                    returns.append(ret)
+                    why = next((k for k in ("merged", "collision", "lane_end", "left") if info[k]), "truncated")
+                    outcomes[why] = outcomes.get(why, 0) + 1
                     break
     finally:
         env.close()
@@ -59,7 +67,8 @@ def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int
             "steps_per_s_wall": done_steps / step_wall, "steps_per_s_cpu": done_steps / step_cpu,
             "steps_per_s_with_resets": done_steps / (time.perf_counter() - t_all),
             "cpu_with_resets": done_steps / (time.process_time() - c_all),
-            "reset_s": statistics.median(resets), "forecast_share": with_forecast / max(present, 1)}
+            "reset_s": statistics.median(resets), "forecast_share": with_forecast / max(present, 1),
+            "returns": returns, "outcomes": outcomes}
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -103,6 +112,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{name:>9} | {med(rs, 'steps_per_s_wall'):12.1f} | {med(rs, 'steps_per_s_cpu'):11.1f} | "
               f"{med(rs, 'steps_per_s_with_resets'):12.1f} | {med(rs, 'reset_s'):7.2f} | {rs[0]['episodes']:8d} | "
               f"{np.mean([r['forecast_share'] for r in rs]):.2f}")
+    for name, rs in runs.items():
+        r = rs[0]
+        print(f"{name:>9}: {len(r['returns'])} complete random-policy episodes (seeds {args.seed}..), returns "
+              f"{', '.join(f'{x:.2f}' for x in r['returns'])}; outcomes {r['outcomes']}")
     if tmp is not None:
         tmp.cleanup()
     return 0

@@ -130,6 +130,17 @@ def test_same_seed_and_actions_give_the_same_episode(checkpoint: Path) -> None:
     assert len(a[0]) != len(c[0]) or not np.array_equal(a[0], c[0])
 
 
+def test_unseeded_resets_follow_the_first_seed() -> None:
+    seeds = []
+    for _ in range(2):
+        env = gym.make(ENV_ID, predictor="none", **FAST)
+        try:
+            seeds.append([env.reset(seed=5)[1]["sumo_seed"], env.reset()[1]["sumo_seed"], env.reset()[1]["sumo_seed"]])
+        finally:
+            env.close()
+    assert seeds[0] == seeds[1] and seeds[0][0] == 5 and len(set(seeds[0])) == 3
+
+
 def test_predictor_choice_changes_only_the_forecasts(checkpoint: Path) -> None:
     """Same seed and actions: SUMO's episode and the reward are the same; 'none' gives zero forecasts."""
     actions = np.zeros((1, 1), np.float32)
@@ -159,13 +170,16 @@ def test_lane_end_without_a_lane_change_terminates_with_its_penalty(checkpoint: 
     env = gym.make(ENV_ID, predictor="none", lane_change_action=True, ego_lane="w2_a_0", warmup_s=10.0,
                    duration_s=60.0)
     try:
-        _, rewards, infos, term, _ = run_episode(env, seed=1, actions=np.array([[0.5, 0.0]], np.float32))
+        obs, rewards, infos, term, _ = run_episode(env, seed=1, actions=np.array([[0.5, 0.0]], np.float32))
     finally:
         env.close()
     last = infos[-1]
     assert term and last["lane_end"] and not last["merged"]
     assert last["reward_terms"]["lane_end"] == -5.0 and rewards[-1] < -4.0
     assert 140.0 < last["ego_x"] < 150.0      # w2_a_0 ends at x = 150 m
+    x, dist = obs[:, EGO_FEATURES.index("x")], obs[:, EGO_FEATURES.index("dist_to_lane_end")]
+    np.testing.assert_allclose(x[:-1] + dist[:-1], x[0] + dist[0], atol=1e-3)   # one fixed lane end
+    assert dist[-2] < 5.0
 
 
 def first_episode_with(event: str, seeds: range, actions: np.ndarray, **kw):
