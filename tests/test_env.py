@@ -69,11 +69,13 @@ def test_entry_point_registers_the_lagat_namespace() -> None:
         registry[ENV_ID] = saved
 
 
-def test_check_env_on_every_lagat_env(checkpoint: Path) -> None:
+@pytest.mark.parametrize("options", [{}, {"predictor": "cv", "lane_change_action": True, "frames_per_action": 2}])
+def test_check_env_on_every_lagat_env(checkpoint: Path, options: dict) -> None:
     ids = sorted(spec.id for spec in registry.values() if spec.namespace == "lagat")
     assert ENV_ID in ids
     for env_id in ids:
-        env = gym.make(env_id, checkpoint=str(checkpoint), render_mode="rgb_array", warmup_s=5.0, duration_s=3.0)
+        env = gym.make(env_id, checkpoint=str(checkpoint), render_mode="rgb_array", warmup_s=5.0, duration_s=3.0,
+                       **options)
         try:
             with warnings.catch_warnings():
                 warnings.filterwarnings("ignore", message=".*Box observation space .*infinity")

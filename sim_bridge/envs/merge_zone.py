@@ -115,6 +115,7 @@ class MergeZoneEnv(gym.Env):
         cfg = self.config
         self.scenario = episode_scenario(cfg)
         self.dt = self.scenario.step_s * cfg["frames_per_action"]
+        self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt, 6)}   # one frame per agent step
         self.predictors = load_env_predictors(cfg["predictor"], cfg["checkpoint"])
         k = cfg["neighbours"]
         n_obs = len(EGO_FEATURES) + k * len(NEIGHBOUR_FEATURES)
@@ -300,8 +301,8 @@ class MergeZoneEnv(gym.Env):
         v.setSpeedMode(EGO_ID, 0)
         if cfg["lane_change_action"]:
             v.setLaneChangeMode(EGO_ID, 0b0100000000)   # no own changes; requests avoid immediate collisions
-        if self._ego_row(self._frame) is None:          # inserted this step: the frame was built before
-            raise RuntimeError("ego inserted outside the study area (lane not recorded)")
+        if self._ego_row(self._frame) is None:
+            raise RuntimeError(f"ego inserted on {self._lane}, outside the study area (lane not recorded)")
 
     def _push(self, frame: dict[str, np.ndarray]) -> None:
         self._frame = frame
