@@ -3,6 +3,7 @@ recording, so no SUMO is needed): three settings, all predictors, table + checkp
 import json
 from pathlib import Path
 
+import pandas as pd
 import pytest
 
 from lagat.checkpoint import load_checkpoint
@@ -11,12 +12,18 @@ from lagat.reproduce import main
 SAMPLE = Path("/work/shared/data/ngsim_peachtree_sample/NGSIM.csv")
 
 
+@pytest.mark.slow  # ~20 s on an idle 2-core machine (six trainings, three evaluations)
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
 def test_reproduce_quick_pipeline(tmp_path):
     data = tmp_path / "data"
-    for s in ("us101", "i80", "sqm_w1", "sqm_w2"):
+    for s in ("us101", "sqm_w1", "sqm_w2"):
         (data / s).mkdir(parents=True)
         (data / s / "NGSIM.csv").symlink_to(SAMPLE)
+    # the pre-training pair must be two different recordings: shift the clock of a copy by one hour
+    (data / "i80").mkdir()
+    df = pd.read_csv(SAMPLE)
+    df["Global_Time"] += 3_600_000
+    df.to_csv(data / "i80" / "NGSIM.csv", index=False)
     out = tmp_path / "ref"
     rc = main(["--quick", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"), "--out", str(out),
                "--stride", "10", "--cache-dir", str(tmp_path / "cache"), "--threads", "2"])
