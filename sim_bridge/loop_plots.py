@@ -79,7 +79,7 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
     return _save(fig, path)
 
 
-def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 12) -> Path | None:
+def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 6) -> Path | None:
     """One lane's time–space diagram; ``samples`` from ``ClosedLoopObserver`` (t, ids, lane, recording,
     x0, true future x + presence, predicted x per predictor). Picks the recording/lane with most samples."""
     if not samples or len(traj) == 0:

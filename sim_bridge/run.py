@@ -278,14 +278,15 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     if names is None and not any(path is not None for _, path in spec):
         print(f"warning: no checkpoint at {ckpt}; predicting with the baselines only (cv, ca)", file=sys.stderr)
     predictors = load_predictors(spec)
-    cl = ClosedLoopConfig(predict_every=args.predict_every, conflict_every=args.conflict_every,
-                          threads=args.threads, plots=not args.no_plots)
+    cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1), conflict_every=getattr(args, "conflict_every", 10),
+                          threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
-        driver = next((p for p in predictors if p.name == args.drive_predictor), None)
+        drive_name = getattr(args, "drive_predictor", "lagat")
+        driver = next((p for p in predictors if p.name == drive_name), None)
         if driver is None:
-            raise ValueError(f"--drive-predictor {args.drive_predictor!r} is not among the predictors "
+            raise ValueError(f"--drive-predictor {drive_name!r} is not among the predictors "
                              f"{[p.name for p in predictors]}")
         observers.append(RolloutObserver(driver, RolloutConfig(share=args.drive_share, seed=config.seed)))
     return observers
