@@ -106,7 +106,8 @@ def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, proven
 
 
 def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
-        lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None) -> dict:
+        lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
+        kinds: tuple[str, ...] = KINDS) -> dict:
     from lagat.samples import load_dataset
 
     t_start = time.perf_counter()
@@ -127,11 +128,11 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
                   threads=threads)
     tag = ("-cvres" if cv_residual else "") + (f"-ttc{lambda_ttc:g}" if lambda_ttc else "")
     runs: dict[str, dict] = {}
-    for kind in KINDS:
+    for kind in kinds:
         cfg = TrainConfig(stage="pretrain", model=kind, epochs=plan.pretrain_epochs, lr=1e-3, **common)
         runs[f"pretrain/{kind}"] = _train_or_reuse(cfg, pre.scenes("train"), pre.scenes("val"), r_max,
                                                    work_dir / f"pretrain-{kind}{tag}", pre.provenance)
-    for kind in KINDS:
+    for kind in kinds:
         cfg = TrainConfig(stage="finetune", model=kind, epochs=plan.finetune_epochs, lr=3e-4,
                           init=str(runs[f"pretrain/{kind}"]["best"]), **common)
         runs[f"finetune/{kind}"] = _train_or_reuse(cfg, w1.scenes("train"), w1.scenes("val"), r_max,
@@ -139,7 +140,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
 
     def predictors(stage: str):
         out = []
-        for kind in KINDS:
+        for kind in kinds:
             model, ck = load_checkpoint(runs[f"{stage}/{kind}"]["best"])
             out.append(ModelPredictor(model, name=kind, r_max=ck["r_max"], checkpoint=ck))
         return out + [ConstantVelocity(), ConstantAcceleration()]
@@ -216,12 +217,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrain-stride", type=int, default=None, help="same for us101 + i80")
     ap.add_argument("--pretrain-epochs", type=int, default=None)
     ap.add_argument("--finetune-epochs", type=int, default=None)
+    ap.add_argument("--models", nargs="+", choices=KINDS, default=list(KINDS),
+                    help="trainable predictors to run (default all three)")
     ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
     ap.add_argument("--lambda-ttc", type=float, default=0.0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--cache-dir", default=".cache/lagat")
     argv = list(sys.argv[1:] if argv is None else argv)
     a = ap.parse_args(argv)
+    if "lagat" not in a.models:
+        ap.error("--models must include lagat (its fine-tuned checkpoint is the reference)")
     plan = QUICK if a.quick else FULL
     plan = replace(plan, stride=a.stride or plan.stride, pretrain_stride=a.pretrain_stride or plan.pretrain_stride,
                    pretrain_epochs=a.pretrain_epochs or plan.pretrain_epochs,
@@ -230,7 +235,8 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(a.out) if a.out else (base / "reference" if a.quick else Path("results/reference"))
     try:
         res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
-                  a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv)
+                  a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
+                  kinds=tuple(a.models))
     except KeyboardInterrupt:
         print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
         return 130
