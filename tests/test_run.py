@@ -175,3 +175,37 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
     proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "nope"], cwd=REPO,
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr
+
+
+# ------------------------------------------------------------------ calibration targets (full runs, slow)
+@pytest.mark.slow
+def test_sqm_w2_calibration_targets(tmp_path: Path) -> None:
+    """Issue 2: free flow (mean speed >= 70 % of the limit), >= 10 device conflicts with TTC < 1.5 s,
+    collisions + teleports <= 1 % of vehicles."""
+    m = run(load_scenario("sqm_w2"), tmp_path, progress=False)
+    s, q = m["sim"], m["sumo_ssm"]
+    assert s["mean_speed_mps"] >= 0.7 * s["speed_limit_mps"]
+    assert q["ttc_below_threshold"] >= 10
+    assert s["collisions"] + s["teleports"] <= 0.01 * s["vehicles_inserted"]
+
+
+@pytest.mark.slow
+def test_sqm_w1_calibration_targets(tmp_path: Path) -> None:
+    """Issue 2: free flow turning to congestion (last third's mean speed < 50 % of the first third's)."""
+    m = run(load_scenario("sqm_w1"), tmp_path, progress=False)
+    s, q = m["sim"], m["sumo_ssm"]
+    first, _, last = s["mean_speed_by_third_mps"]
+    assert last < 0.5 * first
+    assert q["ttc_below_threshold"] >= 10
+    assert s["collisions"] + s["teleports"] <= 0.01 * s["vehicles_inserted"]
+
+
+@pytest.mark.slow
+def test_long_recording_run_does_not_stall(tmp_path: Path) -> None:
+    """--duration beyond the dataset (1800 s of sqm_w2): demand keeps coming until the end."""
+    run(load_scenario("sqm_w2").with_overrides(duration_s=1800.0), tmp_path, progress=False, ssm=False)
+    traj = pd.read_parquet(tmp_path / rf.TRAJECTORIES, columns=["t", "vehicle_id"])
+    first_seen = traj.groupby("vehicle_id")["t"].min()
+    t0 = traj["t"].min()
+    per_third = np.histogram(first_seen, bins=[t0, t0 + 600, t0 + 1200, t0 + 1800.01])[0]
+    assert per_third.min() > 0.8 * per_third.max(), per_third
