@@ -95,7 +95,7 @@ def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, proven
     status = out / "status.json"
     if status.is_file() and not json.loads(status.read_text()).get("partial", True) and (out / "best.pt").is_file():
         print(f"reusing finished run {out}", file=sys.stderr)
-        ck = load_checkpoint(out / "best.pt")[1]
+        ck = load_checkpoint(out / "last.pt")[1]          # last.pt holds the full per-epoch log
         return {"best": out / "best.pt", "history": ck["training"]["history"],
                 "wall_s": json.loads(status.read_text()).get("wall_s"), "reused": True}
     resume = (out / "last.pt").is_file()
