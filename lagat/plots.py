@@ -25,6 +25,7 @@ def _save(fig, path: Path) -> Path:
     os.close(fd)
     fig.savefig(tmp, dpi=110, bbox_inches="tight")
     plt.close(fig)
+    os.chmod(tmp, 0o644)
     os.replace(tmp, path)
     return path
 

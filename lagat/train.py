@@ -111,6 +111,7 @@ def atomic_write_text(path: Path, text: str) -> None:
     fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
     with os.fdopen(fd, "w") as f:
         f.write(text)
+    os.chmod(tmp, 0o644)        # mkstemp makes 0600 files; results are meant to be shared
     os.replace(tmp, path)
 
 
