@@ -101,6 +101,7 @@ class FrameStream:
         self._types: dict[str, _TypeInfo] = {}
         self._static: dict[str, tuple[float, float, float, int]] = {}
         self._location = np.full(256, location, dtype=object)
+        self._row_of = np.zeros(1024, dtype=np.int64)
         self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_LANE_ID,
                       tc.VAR_LEADER)
 
@@ -135,7 +136,7 @@ class FrameStream:
         static_of, lane_get, ids_get = self._static, self.lane_map.lane_index_get, self.ids.get
         # ONE pass over the subscription dict into one float array (libsumo gives ("", -1) for no leader)
         num = np.array([(*r[P], r[A], r[S], r[ACC], *static_of[v], lane_get(r[L], -1),
-                         ids_get(r[LEAD][0], 0), r[LEAD][1]) for v, r in res.items()], dtype=float)
+                         ids_get((lv := r[LEAD])[0], 0), lv[1]) for v, r in res.items()], dtype=float)
         rows = num[:, 10].astype(np.int64)
         # per-lane table gather (row -1 = unknown lane hits the sentinel row: not recorded)
         lt = self.lane_map.lane_table[rows]
@@ -145,24 +146,16 @@ class FrameStream:
             n = len(rows)
             if n == 0:
                 return empty_frame()
-        ang = np.radians(num[:, 2])
+        ang = num[:, 2] * (np.pi / 180.0)
         length = num[:, 6]
         # SUMO position = front bumper centre; heading is navigational (0 = north, clockwise)
-        half = length / 2.0
+        half = length * 0.5
         cx = num[:, 0] - np.sin(ang) * half
         cy = num[:, 1] - np.cos(ang) * half
         x = cx * lt[:, LT_AX] + cy * lt[:, LT_AY] - lt[:, LT_O_ALONG]
         y = lt[:, LT_LEFT_EDGE] - (cx * lt[:, LT_LX] + cy * lt[:, LT_LY])
         int_id = num[:, 5].astype(np.int64)
-        lead_id = num[:, 11].astype(np.int64)
-        # leaders outside the frame (outside the study area) are dropped so ids always resolve in-frame
-        order = np.argsort(int_id)
-        lead_row = order[np.minimum(np.searchsorted(int_id[order], lead_id), n - 1)]
-        in_frame = (lead_id > 0) & (int_id[lead_row] == lead_id)
-        lead_id = np.where(in_frame, lead_id, 0)
-        # canonical leader_gap = front-to-front spacing (NGSIM Space_Headway), 0 = no leader; SUMO's gap is
-        # leader's back to ego's front minus the ego's minGap
-        lead_gap = np.where(in_frame, num[:, 12] + num[:, 8] + length[lead_row], 0.0)
+        lead_id, lead_gap, follower = self._sumo_leaders(int_id, num, length, n)
         cw = lt[:, LT_CW].astype(np.int64)
         return {
             "location": self._location_col(n),
@@ -174,11 +167,29 @@ class FrameStream:
             "lane": lt[:, LT_LANE].astype(np.int64),
             "lane_count": lt[:, LT_LANE_COUNT].astype(np.int64),
             "length": length, "width": num[:, 7],
-            "leader_id": lead_id, "follower_id": _followers(int_id, lead_id, lead_gap, order),
+            "leader_id": lead_id, "follower_id": follower,
             "leader_gap": lead_gap,
             "vclass": num[:, 9].astype(np.int64),
             "is_merge_lane": lt[:, LT_MERGE] > 0,
         }
+
+    def _sumo_leaders(self, int_id: np.ndarray, num: np.ndarray, length: np.ndarray,
+                      n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Leader ids / front-to-front gaps from SUMO's VAR_LEADER, followers by inverting the relation."""
+        lead_id = num[:, 11].astype(np.int64)
+        # leaders outside the frame (outside the study area) are dropped so ids always resolve in-frame;
+        # a dense id -> row table (ids are small ints) resolves them without sorting
+        if len(self._row_of) <= len(self.ids):
+            self._row_of = np.zeros(2 * len(self.ids) + 16, dtype=np.int64)
+        row_of = self._row_of
+        row_of[int_id] = np.arange(n)
+        lead_row = np.minimum(row_of[lead_id], n - 1)   # stale entries are caught by the id check below
+        in_frame = (lead_id > 0) & (int_id[lead_row] == lead_id)
+        lead_id = np.where(in_frame, lead_id, 0)
+        # canonical leader_gap = front-to-front spacing (NGSIM Space_Headway), 0 = no leader; SUMO's gap is
+        # leader's back to ego's front minus the ego's minGap
+        lead_gap = np.where(in_frame, num[:, 12] + num[:, 8] + length[lead_row], 0.0)
+        return lead_id, lead_gap, _followers(int_id, lead_row, in_frame, lead_gap)
 
     def _location_col(self, n: int) -> np.ndarray:
         if len(self._location) < n:
@@ -186,23 +197,21 @@ class FrameStream:
         return self._location[:n].copy()
 
 
-def _followers(int_id: np.ndarray, lead_id: np.ndarray, gap: np.ndarray, order: np.ndarray) -> np.ndarray:
+def _followers(int_id: np.ndarray, lead_row: np.ndarray, has_leader: np.ndarray, gap: np.ndarray) -> np.ndarray:
     """Follower of each vehicle = the closest vehicle whose leader it is (inverse of the leader relation).
 
     SUMO's follower query looks back along one lane only; inverting the leader relation keeps leader and
-    follower consistent within a frame (if B's follower is A then A's leader is B). ``order`` sorts int_id.
+    follower consistent within a frame (if B's follower is A then A's leader is B).
     """
     out = np.zeros(len(int_id), dtype=np.int64)
-    has = np.flatnonzero(lead_id > 0)
+    has = np.flatnonzero(has_leader)
     if len(has) == 0:
         return out
-    by = has[np.lexsort((-gap[has], lead_id[has]))]   # grouped by leader, the smallest gap last
-    leaders = lead_id[by]
+    by = has[np.lexsort((-gap[has], lead_row[has]))]   # grouped by leader row, the smallest gap last
+    rows = lead_row[by]
     last = np.ones(len(by), dtype=bool)
-    last[:-1] = leaders[1:] != leaders[:-1]
-    chosen = by[last]
-    rows = order[np.searchsorted(int_id[order], lead_id[chosen])]
-    out[rows] = int_id[chosen]
+    last[:-1] = rows[1:] != rows[:-1]
+    out[rows[last]] = int_id[by[last]]
     return out
 
 
