@@ -17,7 +17,13 @@ Events (per driven vehicle-step, from the network's lane shapes in the canonical
   ``PLACE_TOL_M`` away (the commanded lane is not usable on its route, e.g. a dropped lane past its end:
   the vehicle is held at the lane end);
 - ``move_failed``: ``moveToXY`` raised (position cannot be mapped onto the route).
-Collisions come from SUMO's collision output. ``on_end`` re-runs the same scenario and seed without
+Collisions come from SUMO's collision output. A driven vehicle that collides is handed back to its driver
+model (``released_after_collision``, a disengagement): with the scenario's collision action ("warn") a
+predictor that keeps driving into the vehicle ahead would leave the two overlapping for the rest of the run —
+a state a real vehicle never reaches, in which the SSM device's never-ending encounters grow SUMO's memory
+without bound (measured: > 10 GB within minutes in a jam of overlapping vehicles). Likewise a driven vehicle
+that SUMO cannot place where the predictor wants it for ``STUCK_STEPS`` consecutive steps (e.g. held at the
+end of a dropped lane it never leaves) is handed back (``released_stuck``). ``on_end`` re-runs the same scenario and seed without
 prediction (a subprocess: libsumo runs one simulation per process) and reports both side by side.
 """
 from __future__ import annotations
@@ -41,6 +47,9 @@ from sim_bridge.online import HistoryBuffer, OnlinePredictor
 log = logging.getLogger(__name__)
 BASELINE_DIR = "sumo_driven"
 PLACE_TOL_M = 1.0
+STUCK_STEPS = 50                   # 5 s of failed placements → back to SUMO's driver model
+SUMO_SPEED_MODE = 31               # SUMO's defaults, restored on release
+SUMO_LANE_CHANGE_MODE = 1621
 
 
 @dataclass(frozen=True)
@@ -110,12 +119,14 @@ class RolloutObserver:
         self.geom = LaneGeometry(meta.lane_map)
         self.buffer = HistoryBuffer()
         self.sumo_of: list[str] = []           # int id - 1 -> SUMO id
-        self.driven: set[int] = set()          # chosen int ids
+        self.chosen: set[int] = set()          # chosen int ids
+        self.driven: set[int] = set()          # chosen and not removed / handed back
         self.active: set[int] = set()          # chosen and already under predictor control
         self.seen: set[int] = set()
         self.commands: dict[int, tuple[int, float, float]] = {}   # id -> (cw, x, y) commanded for next frame
         self.counts = {"vehicle_steps_driven": 0, "off_road": 0, "lane_invalid": 0, "move_failed": 0,
-                       "ticks_failed": 0}
+                       "ticks_failed": 0, "released_after_collision": 0, "released_stuck": 0}
+        self.stuck: dict[int, int] = {}        # id -> consecutive failed placements
         self.snap: list[float] = []
 
     def _refresh_ids(self) -> None:
@@ -125,6 +136,7 @@ class RolloutObserver:
             self.sumo_of.extend(new)
             for sid in new:
                 if chosen(sid, self.config.seed, self.config.share):
+                    self.chosen.add(ids[sid])
                     self.driven.add(ids[sid])
 
     def _check_commands(self, frame: dict[str, np.ndarray]) -> None:
@@ -141,14 +153,41 @@ class RolloutObserver:
                 continue
             err = float(np.hypot(float(frame["x"][r]) - x, float(frame["y"][r]) - y))
             self.snap.append(err)
+            failed = True
             if lane_cmd == 0:
                 self.counts["off_road"] += 1
             elif lane_cmd != int(frame["lane"][r]) or err > PLACE_TOL_M:
                 self.counts["lane_invalid"] += 1
+            else:
+                failed = False
+            self.stuck[vid] = self.stuck.get(vid, 0) + 1 if failed else 0
+            if self.stuck[vid] >= STUCK_STEPS:
+                self._release(vid)
         self.commands = {}
+
+    def _release(self, vid: int, why: str = "released_stuck") -> None:
+        """Hand a driven vehicle back to SUMO's driver model for the rest of its trip."""
+        sid = self.sumo_of[vid - 1]
+        try:
+            self.sumo.vehicle.setSpeed(sid, -1)
+            self.sumo.vehicle.setSpeedMode(sid, SUMO_SPEED_MODE)
+            self.sumo.vehicle.setLaneChangeMode(sid, SUMO_LANE_CHANGE_MODE)
+        except self.sumo.TraCIException:
+            pass
+        self.driven.discard(vid)
+        self.stuck.pop(vid, None)
+        self.commands.pop(vid, None)
+        self.counts[why] += 1
+
+    def _release_collided(self) -> None:
+        """Hand driven vehicles that collided in the last step back to SUMO."""
+        colliding = set(self.sumo.simulation.getCollidingVehiclesIDList())
+        for vid in [v for v in self.active if v in self.driven and self.sumo_of[v - 1] in colliding]:
+            self._release(vid, "released_after_collision")
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         self._refresh_ids()
+        self._release_collided()
         self._check_commands(frame)
         self.buffer.push(frame)
         if not self.driven:
@@ -210,7 +249,7 @@ class RolloutObserver:
         steps = max(self.counts["vehicle_steps_driven"], 1)
         sec = {
             "drive_share": self.config.share, "predictor": self.predictor.name, "seed": self.config.seed,
-            "vehicles_chosen": len(self.driven), "vehicles_driven": len(self.active), **self.counts,
+            "vehicles_chosen": len(self.chosen), "vehicles_driven": len(self.active), **self.counts,
             "off_road_per_1000_steps": 1000 * self.counts["off_road"] / steps,
             "lane_invalid_per_1000_steps": 1000 * self.counts["lane_invalid"] / steps,
             "placement_error_m": {"mean": float(np.mean(self.snap)) if self.snap else None,
@@ -246,6 +285,8 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
              f"{ro['vehicles_driven']} of {ro['vehicles_chosen']} chosen vehicles (share {ro['drive_share']:g}, "
              f"seed {ro['seed']}) were moved by `{ro['predictor']}` for {ro['vehicle_steps_driven']} vehicle-steps; "
              f"off-road {ro['off_road']}, lane-invalid {ro['lane_invalid']}, moveToXY failures {ro['move_failed']}; "
+             f"handed back to SUMO after a collision {ro.get('released_after_collision', 0)} / after "
+             f"{STUCK_STEPS} failed placements {ro.get('released_stuck', 0)}; "
              f"collisions involving a driven vehicle: {ro['collisions_involving_driven']} "
              f"({ro['collision_pairs_involving_driven']} distinct pairs). SUMO's collision output counts a pair again "
              "on every step it stays overlapped (collision action 'warn').", ""]

@@ -53,6 +53,14 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     # held at the end of the dropped lane, which SUMO's own drivers avoid
     assert ro["collisions_involving_driven"] + ro["lane_invalid"] + ro["off_road"] > 0
     assert m["sim"]["collisions"] >= ref["collisions"]
+    # a driven vehicle that collides is handed back to SUMO (never left overlapping under predictor control)
+    coll = pd.read_csv(out / "collisions.csv")
+    ids_all = pd.read_csv(out / rf.VEHICLE_IDS)
+    driven_sumo = {s for s in ids_all["sumo_id"] if chosen(s, 1, 0.5)}
+    collided = set(coll["collider"]) | set(coll["victim"])
+    n_collided = len(driven_sumo & collided)
+    assert ro["released_after_collision"] <= n_collided
+    assert (ro["released_after_collision"] > 0) == (ro["collisions_involving_driven"] > 0)
     # the driven vehicles really moved as predicted: (nearly) constant speed, unlike SUMO's dawdling drivers
     traj = pd.read_parquet(out / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
     ids = pd.read_csv(out / rf.VEHICLE_IDS)
