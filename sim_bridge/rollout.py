@@ -30,6 +30,8 @@ from __future__ import annotations
 
 import json
 import logging
+import os
+import resource
 import subprocess
 import sys
 import zlib
@@ -57,6 +59,7 @@ class RolloutConfig:
     share: float = 0.1
     seed: int = 1
     compare: bool = True        # run the SUMO-driven reference of the same seed at the end
+    max_rss_fraction: float = 0.5   # stop driving (all vehicles back to SUMO) above this share of RAM
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.share <= 1.0:
@@ -125,8 +128,10 @@ class RolloutObserver:
         self.seen: set[int] = set()
         self.commands: dict[int, tuple[int, float, float]] = {}   # id -> (cw, x, y) commanded for next frame
         self.counts = {"vehicle_steps_driven": 0, "off_road": 0, "lane_invalid": 0, "move_failed": 0,
-                       "ticks_failed": 0, "released_after_collision": 0, "released_stuck": 0}
+                       "ticks_failed": 0, "released_after_collision": 0, "released_stuck": 0,
+                       "released_memory_guard": 0}
         self.stuck: dict[int, int] = {}        # id -> consecutive failed placements
+        self.stopped: str | None = None
         self.snap: list[float] = []
 
     def _refresh_ids(self) -> None:
@@ -137,7 +142,8 @@ class RolloutObserver:
             for sid in new:
                 if chosen(sid, self.config.seed, self.config.share):
                     self.chosen.add(ids[sid])
-                    self.driven.add(ids[sid])
+                    if not self.stopped:
+                        self.driven.add(ids[sid])
 
     def _check_commands(self, frame: dict[str, np.ndarray]) -> None:
         """Compare last step's commanded positions with where SUMO put the vehicles."""
@@ -185,7 +191,21 @@ class RolloutObserver:
         for vid in [v for v in self.active if v in self.driven and self.sumo_of[v - 1] in colliding]:
             self._release(vid, "released_after_collision")
 
+    def _memory_guard(self, step: int) -> None:
+        """Safety net: if the process grows past ``max_rss_fraction`` of RAM, stop driving for the rest of the run."""
+        if step % 100 or self.stopped:
+            return
+        rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+        limit = self.config.max_rss_fraction * os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+        if rss > limit:
+            for vid in list(self.driven & self.active):
+                self._release(vid, "released_memory_guard")
+            self.driven.clear()
+            self.stopped = f"memory guard at measured step {step}: max RSS {rss / 2**30:.1f} GiB"
+            log.warning("rollout stopped driving: %s", self.stopped)
+
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
+        self._memory_guard(step)
         self._refresh_ids()
         self._release_collided()
         self._check_commands(frame)
@@ -255,6 +275,7 @@ class RolloutObserver:
             "placement_error_m": {"mean": float(np.mean(self.snap)) if self.snap else None,
                                "p95": float(np.percentile(self.snap, 95)) if self.snap else None},
             "collisions_involving_driven": involve, "collision_pairs_involving_driven": pairs,
+            "stopped_driving": self.stopped,
             "partial": self.meta.partial,
         }
         if self.config.compare and not self.meta.partial:
@@ -290,6 +311,8 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
              f"collisions involving a driven vehicle: {ro['collisions_involving_driven']} "
              f"({ro['collision_pairs_involving_driven']} distinct pairs). SUMO's collision output counts a pair again "
              "on every step it stays overlapped (collision action 'warn').", ""]
+    if ro.get("stopped_driving"):
+        lines += [f"**Driving stopped early** ({ro['stopped_driving']}); every driven vehicle was handed back to SUMO.", ""]
     if "error" in ref:
         lines.append(f"SUMO-driven reference run failed: {ref['error']}")
     elif ref:
