@@ -137,6 +137,10 @@ def ute_table(df: pd.DataFrame, direction_of: dict[str, int], fps: float = UTE_F
         "Direction": cols["direction"], "IsMergeLane": cols["is_merge_lane"].astype(int),
     })
     assert list(out.columns) == UTE_WRITE_COLUMNS, "UTE column order drifted from lagat.formats"
+    # 0.1 mm / 0.1 mm/s is far below the simulation's own resolution and halves the file size
+    metric = ["x-axis position(m)", "y-axis position(m)", "Speed(m/s)", "Acceleration(m/s2)",
+              "VehicleLength(meter)", "VehicleWidth(meter)", "LeaderDistance(m)"]
+    out[metric] = out[metric].round(4)
     return out.sort_values(["Frame", "VehicleID"], kind="stable").reset_index(drop=True)
 
 

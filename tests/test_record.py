@@ -79,9 +79,9 @@ def test_ute_csv_layout_units_and_rate(recorded) -> None:
     on_grid = trj[np.isclose(((trj["t"] - t0) * UTE_FPS) % 1.0, 0, atol=1e-6)]
     m = ute.merge(on_grid, left_on=["VehicleID", "Frame"], right_on=["vehicle_id", "Frame"])
     assert len(m) > 100
-    np.testing.assert_allclose(m["x-axis position(m)"], m["x"], atol=1e-6)
-    np.testing.assert_allclose(m["y-axis position(m)"], m["y"], atol=1e-6)
-    np.testing.assert_allclose(m["Speed(m/s)"], m["v"], atol=1e-6)
+    np.testing.assert_allclose(m["x-axis position(m)"], m["x"], atol=1e-4)   # written to 0.1 mm
+    np.testing.assert_allclose(m["y-axis position(m)"], m["y"], atol=1e-4)
+    np.testing.assert_allclose(m["Speed(m/s)"], m["v"], atol=1e-4)
     assert (m["LaneID"] == m["lane"]).all() and (m["LeaderID"] == m["leader_id"]).all()
     # in between, positions are interpolated: no track moves more than v_max/24 per frame along x
     dx = ute.sort_values(["VehicleID", "Frame"]).groupby("VehicleID")["x-axis position(m)"].diff().dropna()
