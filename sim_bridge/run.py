@@ -104,6 +104,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     partial_reason: str | None = None
     error: BaseException | None = None
     steps_done = 0
+    started: list[StepObserver] = []   # only observers that saw on_start get on_end
     t0 = time.perf_counter()
     with quiet_console(quiet) as term:
         bar = None
@@ -117,6 +118,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
                 bar.update()
             for obs in observers:
                 obs.on_start(meta)
+                started.append(obs)
             for step in range(sim.n_steps):
                 frame = sim.step()
                 writer.append(frame)
@@ -139,7 +141,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
             writer.close()
     wall = time.perf_counter() - t0
     meta.partial = partial_reason is not None
-    metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, observers, ssm)
+    metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, started, ssm)
     if progress:
         print((out / rf.SUMMARY_MD).read_text(encoding="utf-8"))
     if error is not None:

@@ -126,6 +126,24 @@ def test_interrupted_run_leaves_partial_folder(tmp_path: Path) -> None:
     assert "PARTIAL RUN" in (tmp_path / rf.SUMMARY_MD).read_text()
 
 
+def test_interrupt_during_warmup_skips_observer_end(tmp_path: Path) -> None:
+    class _Bomb:
+        def __init__(self) -> None:
+            self.calls = 0
+
+        def on_start(self, meta) -> None:
+            raise KeyboardInterrupt   # like Ctrl-C right when the measured window begins
+
+        def on_step(self, frame, step: int) -> None:
+            self.calls += 1
+
+        def on_end(self) -> dict:
+            raise AssertionError("on_end without on_start")
+    m = run(_short("sqm_w2", 20.0, 5.0), tmp_path, observers=[_Bomb()], progress=False)
+    assert m["partial"] is True and "observer_errors" not in m and m["sim"]["steps"] == 0
+    assert (tmp_path / rf.TRAJECTORIES).is_file()
+
+
 def test_observer_error_leaves_partial_folder_and_reraises(tmp_path: Path) -> None:
     with pytest.raises(RuntimeError, match="stop"):
         run(_short("sqm_w2", 30.0, 5.0), tmp_path, observers=[_StopAt(40, RuntimeError)], progress=False)
