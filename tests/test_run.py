@@ -227,3 +227,25 @@ def test_long_recording_run_does_not_stall(tmp_path: Path) -> None:
     t0 = traj["t"].min()
     per_third = np.histogram(first_seen, bins=[t0, t0 + 600, t0 + 1200, t0 + 1800.01])[0]
     assert per_third.min() > 0.8 * per_third.max(), per_third
+
+
+def test_real_sigint_leaves_partial_folder(tmp_path: Path) -> None:
+    """Ctrl-C on the CLI (SIGINT to the process) mid-run: exit 130, partial folder with readable files."""
+    import signal
+    import time
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
+                             "--warmup", "5", "--duration", "3600", "--seed", "2", "--out", str(out)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not (out / "routes.rou.xml").is_file() and time.time() < deadline:
+        time.sleep(0.2)
+    time.sleep(2.0)                       # well inside the 3600 s measured window (over a minute of wall time)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130, err.decode()[-2000:]
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["partial"] is True and 0 < m["sim"]["steps"] < 36000
+    traj = pd.read_parquet(out / rf.TRAJECTORIES)
+    assert traj["frame"].nunique() == m["sim"]["steps"]
+    assert "PARTIAL RUN" in (out / rf.SUMMARY_MD).read_text()
