@@ -31,9 +31,10 @@ class LaneRoles:
 
 
 # Sites by a normalised key (lower case, letters and digits only). US-101: 1-5 mainline, 6 auxiliary,
-# 7 on-ramp, 8 off-ramp (merge lanes 6, 7); I-80: 1-6 mainline (1 = HOV), 7 on-ramp.
+# 7 on-ramp, 8 off-ramp (merge/acceleration/ramp lanes 6, 7, 8 — DESIGN §4 counts ramp lanes, and the
+# simulator's LaneMap marks the off-ramp as a ramp lane too); I-80: 1-6 mainline (1 = HOV), 7 on-ramp.
 LANE_ROLES: dict[str, LaneRoles] = {
-    "us101": LaneRoles(merge_lanes=(6, 7), lane_count=8),
+    "us101": LaneRoles(merge_lanes=(6, 7, 8), lane_count=8),
     "i80": LaneRoles(merge_lanes=(7,), lane_count=7),
 }
 

@@ -192,9 +192,7 @@ def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
     """Sweep table as CSV and parquet, sorted by run id for a stable layout."""
     table = pd.DataFrame(rows).sort_values("run_id").reset_index(drop=True)
     atomic_write_text(out_root / "sweep.csv", table.to_csv(index=False))
-    tmp = out_root / ".sweep.parquet.tmp"
-    table.to_parquet(tmp, index=False)
-    os.replace(tmp, out_root / "sweep.parquet")
+    atomic_write_df(out_root / "sweep.parquet", table)
     return table
 
 
