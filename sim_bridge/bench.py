@@ -75,7 +75,7 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
-                     pipeline: bool = True) -> tuple[float, float, dict]:
+                     pipeline: bool = False) -> tuple[float, float, dict]:
     """(cpu s, wall s, metrics) of one full closed-loop ``run`` (run folder written into ``out_dir``)."""
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.run import run
@@ -104,8 +104,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-predictors", default="lagat", help="comma list for the closed-loop variant (default lagat)")
     p.add_argument("--predict-every", type=int, default=1)
     p.add_argument("--conflict-every", type=int, default=10)
-    p.add_argument("--serial-variant", action="store_true",
-                   help="also time the closed loop without the prediction worker thread (loop_serial)")
+    p.add_argument("--pipeline-variant", action="store_true",
+                   help="also time the closed loop with the prediction worker thread (loop_pipelined)")
     args = p.parse_args(argv)
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
@@ -120,9 +120,9 @@ def main(argv: list[str] | None = None) -> int:
     if loop:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
-        if args.serial_variant:
-            variants.append(("loop_serial", None, True))
-            walls["loop_serial"], cpus["loop_serial"] = [], []
+        if args.pipeline_variant:
+            variants.append(("loop_pipelined", None, True))
+            walls["loop_pipelined"], cpus["loop_pipelined"] = [], []
     loop_metrics: list[dict] = []
     rss_before = None
     with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
@@ -136,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
                     rss_before = rss_before or _max_rss_mib()
                     cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed, preds,
                                                     args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                                                    pipeline=name == "loop")
+                                                    pipeline=name == "loop_pipelined")
                     if name == "loop":
                         loop_metrics.append(m)
                 else:
@@ -176,10 +176,10 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
           f"wall {medw['loop']:6.2f} s (real-time factor {simulated / medw['loop']:7.1f})  (target >= 20x)")
     print(f"  closed loop / SUMO alone (both with SSM device): {med['loop'] / med['sumo']:.2f}x cpu, "
           f"{medw['loop'] / medw['sumo']:.2f}x wall  (target <= 5x)")
-    if "loop_serial" in med:
-        print(f"  without the prediction worker thread: wall {medw['loop_serial']:6.2f} s (real-time factor "
-              f"{simulated / medw['loop_serial']:7.1f}), {medw['loop_serial'] / medw['sumo']:.2f}x SUMO alone; "
-              f"pipelining saves {100 * (1 - medw['loop'] / medw['loop_serial']):.0f} % wall")
+    if "loop_pipelined" in med:
+        print(f"  with the prediction worker thread (--pipeline): wall {medw['loop_pipelined']:6.2f} s (real-time "
+              f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
+              f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
     lat = cl["tick_latency_ms"]
     print(f"  per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms; "
           f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")

@@ -3,10 +3,12 @@
 Per measured step (``on_step``): the frame is first the future of earlier ticks (``FutureScorer.observe``;
 completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
-batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (default) that
-forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo stays
-on the main thread; torch releases the GIL in its kernels); its result is collected at the start of the next
-step, before anything reads it, so the numbers are the same as without the pipeline. A tick where any predictor fails
+batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``)
+that forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo
+stays on the main thread; torch releases the GIL in its kernels); its result is collected at the start of the
+next step, before anything reads it, so the numbers are the same as without it. It is off by default: on the
+shared 2-core development machine it measured 5-8 % slower (no idle core to overlap with; see the bench's
+``--pipeline-variant``); it can only pay off where a core is free. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
@@ -51,7 +53,7 @@ class ClosedLoopConfig:
     plot_every: int = 50            # frames between time-space samples
     max_plot_samples: int = 40
     ssm_agreement: bool = True
-    pipeline: bool = True           # predict tick t in a worker thread while SUMO computes step t+1
+    pipeline: bool = False          # predict tick t in a worker thread while SUMO computes step t+1 (see docstring)
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:

@@ -281,7 +281,8 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
         print(f"warning: no checkpoint at {ckpt}; predicting with the baselines only (cv, ca)", file=sys.stderr)
     predictors = load_predictors(spec)
     cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1), conflict_every=getattr(args, "conflict_every", 10),
-                          threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False))
+                          threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
+                          pipeline=getattr(args, "pipeline", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -308,6 +309,8 @@ def main(argv: list[str] | None = None) -> int:
                       help="score predicted conflicts on ticks whose frame is a multiple of this (default 10 = 1 s)")
     loop.add_argument("--threads", type=int, help="torch threads for the online forward passes (default 1)")
     loop.add_argument("--no-plots", action="store_true", help="no closed-loop figures")
+    loop.add_argument("--pipeline", action="store_true",
+                      help="predict in a worker thread while SUMO computes the next step (pays off only with a free core)")
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")

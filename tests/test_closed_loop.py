@@ -76,16 +76,18 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
         assert title in md
 
 
-def test_same_seed_gives_the_same_numbers(w2_run: Path, ckpt_dir: Path, tmp_path: Path) -> None:
+def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: Path, ckpt_dir: Path,
+                                                                        tmp_path: Path) -> None:
     rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
                "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5",
-               "--no-plots"])
+               "--no-plots", "--pipeline"])
     assert rc == 0
     a = json.loads((w2_run / rf.METRICS_JSON).read_text())
     b = json.loads((tmp_path / rf.METRICS_JSON).read_text())
     assert a["prediction"] == b["prediction"]
     assert a["conflict_prediction"] == b["conflict_prediction"]
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
+    assert a["closed_loop"]["pipelined"] is False and b["closed_loop"]["pipelined"] is True
 
 
 def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp_path: Path) -> None:
