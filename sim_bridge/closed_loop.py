@@ -22,16 +22,14 @@ from __future__ import annotations
 
 import logging
 import time
-from concurrent.futures import ThreadPoolExecutor
 import warnings
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 import pandas as pd
-
-from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
@@ -99,7 +97,6 @@ class ClosedLoopObserver:
         self.ticks = 0
         self.failed_ticks = 0
         self.failures: dict[str, int] = {}
-        self.incomplete_conflict_ticks = 0
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
         self._job = None
@@ -338,4 +335,4 @@ def summary_lines(metrics: dict) -> list[str]:
     return lines
 
 
-__all__ = ["ClosedLoopConfig", "ClosedLoopObserver", "summary_lines", "HORIZON_NAMES", "HORIZON_STEPS"]
+__all__ = ["ClosedLoopConfig", "ClosedLoopObserver", "summary_lines"]

@@ -12,8 +12,6 @@ Both classes hold no SUMO state: the gym env and offline replays feed them frame
 """
 from __future__ import annotations
 
-import logging
-import math
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -26,7 +24,6 @@ from torch_geometric.data import Batch, Data
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
 from lagat.schema import HORIZON_STEPS, T_OBS
 
-log = logging.getLogger(__name__)
 
 CURRENT_FIELDS = ("length", "width", "is_merge_lane", "leader_id", "follower_id", "leader_gap")
 DEFAULT_R_MAX_M = 50.0   # graph radius when only baselines run (they ignore edges)
@@ -266,7 +263,3 @@ def set_torch_threads(threads: int | None) -> int:
     n = 1 if threads is None else max(1, int(threads))
     torch.set_num_threads(n)
     return n
-
-
-def finite(x: float) -> float | None:
-    return x if x is not None and math.isfinite(x) else None
