@@ -220,7 +220,8 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
     """``[(name, checkpoint or None for a baseline)]``.
 
     ``names=None`` (the CLI default) = every model whose checkpoint exists (LA-GAT from ``checkpoint``,
-    the ablations beside it) plus cv and ca. Naming a model whose checkpoint is missing is an error.
+    the ablations beside it) plus cv and ca. ``"lstm=FILE"`` names a model's checkpoint explicitly. Naming a
+    model whose checkpoint is missing is an error.
     """
     if names is None:
         out: list[tuple[str, Path | None]] = []
@@ -231,8 +232,15 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
         return out + [(b, None) for b in BASELINES]
     out = []
     for raw in names:
-        name = raw.strip().lower()
-        if name in BASELINES:
+        name, _, path = raw.strip().partition("=")
+        name = name.strip().lower()
+        if path:                       # "kind=FILE": an explicit checkpoint for that model
+            if name not in MODEL_FILES:
+                raise ValueError(f"predictor {raw!r}: only {', '.join(MODEL_FILES)} take a checkpoint")
+            if not Path(path).is_file():
+                raise FileNotFoundError(f"predictor {name!r}: checkpoint {path} not found")
+            out.append((name, Path(path)))
+        elif name in BASELINES:
             out.append((name, None))
         elif name in MODEL_FILES:
             p = sibling_checkpoint(checkpoint, name)

@@ -302,8 +302,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--checkpoint", help="LA-GAT checkpoint (default results/reference/lagat_finetuned.pt; "
                                              "ablation checkpoints are looked up beside it)")
     loop = parser.add_argument_group("closed loop (sim_bridge.closed_loop)")
-    loop.add_argument("--predictors", help="comma list of lagat,nolane,lstm,cv,ca (default: every model with a "
-                                           "checkpoint, plus cv and ca)")
+    loop.add_argument("--predictors", help="comma list of lagat,nolane,lstm,cv,ca; a model may name its checkpoint, "
+                                           "e.g. lstm=runs/finetune-lstm/best.pt (default: every model with a "
+                                           "checkpoint beside --checkpoint, plus cv and ca)")
     loop.add_argument("--predict-every", type=int, default=1, help="steps between prediction ticks (1 = 0.1 s)")
     loop.add_argument("--conflict-every", type=int, default=10,
                       help="score predicted conflicts on ticks whose frame is a multiple of this (default 10 = 1 s)")

@@ -134,3 +134,8 @@ def test_unknown_or_missing_predictor_is_a_clear_error(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         resolve_predictors(["lstm"], tmp_path / "lagat_finetuned.pt")
     assert resolve_predictors(None, tmp_path / "lagat_finetuned.pt") == [("cv", None), ("ca", None)]
+    ck = tmp_path / "elsewhere.pt"
+    ck.write_bytes(b"")
+    assert resolve_predictors(["lstm=" + str(ck), "cv"], tmp_path / "x.pt") == [("lstm", ck), ("cv", None)]
+    with pytest.raises(ValueError, match="take a checkpoint"):
+        resolve_predictors(["cv=" + str(ck)], tmp_path / "x.pt")
