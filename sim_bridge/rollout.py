@@ -17,7 +17,9 @@ Events (per driven vehicle-step, from the network's lane shapes in the canonical
   ``PLACE_TOL_M`` away (the commanded lane is not usable on its route, e.g. a dropped lane past its end:
   the vehicle is held at the lane end);
 - ``move_failed``: ``moveToXY`` raised (position cannot be mapped onto the route).
-Collisions come from SUMO's collision output. A driven vehicle that collides is handed back to its driver
+Collisions come from SUMO's collision output, which registers a collision as soon as a follower is closer
+than its minGap (bumpers still apart); physical contacts (``contact_pairs_bbox``: bounding boxes overlap,
+``lagat.ssm.ssm_events`` on the streamed trajectories) are reported beside them, for both runs. A driven vehicle that collides is handed back to its driver
 model (``released_after_collision``, a disengagement): with the scenario's collision action ("warn") a
 predictor that keeps driving into the vehicle ahead would leave the two overlapping for the rest of the run —
 a state a real vehicle never reaches, in which the SSM device's never-ending encounters grow SUMO's memory
@@ -267,6 +269,9 @@ class RolloutObserver:
             involve = int(hit.sum())
             pairs = len({tuple(sorted(p)) for p in zip(coll.loc[hit, "collider"], coll.loc[hit, "victim"])})
         steps = max(self.counts["vehicle_steps_driven"], 1)
+        contacts = self._contacts(out)
+        driven_int = set(self.active)
+        contacts_driven = int(sum((a in driven_int) or (b in driven_int) for a, b in zip(contacts["a"], contacts["b"])))
         sec = {
             "drive_share": self.config.share, "predictor": self.predictor.name, "seed": self.config.seed,
             "vehicles_chosen": len(self.chosen), "vehicles_driven": len(self.active), **self.counts,
@@ -275,12 +280,21 @@ class RolloutObserver:
             "placement_error_m": {"mean": float(np.mean(self.snap)) if self.snap else None,
                                "p95": float(np.percentile(self.snap, 95)) if self.snap else None},
             "collisions_involving_driven": involve, "collision_pairs_involving_driven": pairs,
+            "contact_pairs_bbox": int(len(contacts)), "contact_pairs_bbox_involving_driven": contacts_driven,
             "stopped_driving": self.stopped,
             "partial": self.meta.partial,
         }
         if self.config.compare and not self.meta.partial:
             sec["sumo_driven"] = self._reference_run(out / BASELINE_DIR)
         return {"rollout": sec}
+
+    def _contacts(self, folder: Path) -> pd.DataFrame:
+        """Pairs in physical contact (bounding boxes overlap) on a run's trajectories (``lagat.ssm``)."""
+        from sim_bridge.ssm_agreement import bbox_contacts
+        path = folder / rf.TRAJECTORIES
+        if not path.is_file():
+            return pd.DataFrame({"a": [], "b": [], "time": []})
+        return bbox_contacts(pd.read_parquet(path), self.meta.dt)
 
     def _reference_run(self, folder: Path) -> dict:
         """The same scenario, seed, duration and warm-up with SUMO's driver models only (subprocess)."""
@@ -294,6 +308,7 @@ class RolloutObserver:
             return {"error": f"reference run failed (rc {res.returncode}): {res.stderr[-500:]}", "command": cmd}
         m = json.loads(mpath.read_text())
         return {"folder": BASELINE_DIR, "collisions": m["sim"]["collisions"], "teleports": m["sim"]["teleports"],
+                "contact_pairs_bbox": int(len(self._contacts(folder))),
                 "emergency_brakes": m["sim"]["emergency_brakes"], "mean_speed_mps": m["sim"]["mean_speed_mps"],
                 "sumo_ssm_conflicts": m["sumo_ssm"]["conflicts"],
                 "ttc_below_threshold": m["sumo_ssm"]["ttc_below_threshold"], "command": " ".join(cmd)}
@@ -316,11 +331,14 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
     if "error" in ref:
         lines.append(f"SUMO-driven reference run failed: {ref['error']}")
     elif ref:
-        lines += ["| run (same seed) | collisions | teleports | emergency brakes | device conflicts (TTC < thr) | mean speed |",
-                  "|---|---|---|---|---|---|",
-                  f"| {ro['drive_share']:g} driven by {ro['predictor']} | {sim.get('collisions')} | {sim.get('teleports')} | "
-                  f"{sim.get('emergency_brakes')} | {ssm.get('conflicts')} ({ssm.get('ttc_below_threshold')}) | "
-                  f"{sim.get('mean_speed_mps') or float('nan'):.2f} |",
-                  f"| SUMO-driven | {ref['collisions']} | {ref['teleports']} | {ref['emergency_brakes']} | "
-                  f"{ref['sumo_ssm_conflicts']} ({ref['ttc_below_threshold']}) | {ref['mean_speed_mps']:.2f} |"]
+        lines += ["| run (same seed) | SUMO collisions (gap < minGap) | contacts (boxes overlap) | teleports | "
+                  "emergency brakes | device conflicts (TTC < thr) | mean speed |",
+                  "|---|---|---|---|---|---|---|",
+                  f"| {ro['drive_share']:g} driven by {ro['predictor']} | {sim.get('collisions')} | "
+                  f"{ro.get('contact_pairs_bbox')} ({ro.get('contact_pairs_bbox_involving_driven')} with a driven vehicle) | "
+                  f"{sim.get('teleports')} | {sim.get('emergency_brakes')} | {ssm.get('conflicts')} "
+                  f"({ssm.get('ttc_below_threshold')}) | {sim.get('mean_speed_mps') or float('nan'):.2f} |",
+                  f"| SUMO-driven | {ref['collisions']} | {ref.get('contact_pairs_bbox')} | {ref['teleports']} | "
+                  f"{ref['emergency_brakes']} | {ref['sumo_ssm_conflicts']} ({ref['ttc_below_threshold']}) | "
+                  f"{ref['mean_speed_mps']:.2f} |"]
     return lines

@@ -197,3 +197,33 @@ def ssm_agreement(traj: pd.DataFrame, conflicts: pd.DataFrame, dt: float = 0.1, 
     sec.update(method=f"ssm_events per recording on {chunk_steps}-frame chunks of the streamed trajectories",
                ttc_threshold_s=ttc_thr, drac_threshold_mps2=drac_thr)
     return sec, ours, dev
+
+
+def bbox_contacts(traj: pd.DataFrame, dt: float = 0.1, chunk_steps: int = 100) -> pd.DataFrame:
+    """Pairs whose bounding boxes overlap at some step (``ssm_events`` ``collision_bbox``) on the simulated
+    trajectories, chunked like ``ground_truth_pairs``: a, b (a < b) and the time of the first contact.
+
+    Physical contact, unlike SUMO's collision output, which registers a collision as soon as the follower is
+    closer than its minGap (collisionMinGapFactor 1), bumpers apart.
+    """
+    best: dict[tuple[int, int], float] = {}
+    for _, g in traj.groupby("recording", sort=True, observed=True):
+        fr = g["frame"].to_numpy(np.int64)
+        f0, f1 = int(fr.min()), int(fr.max())
+        for start in range(f0, f1 + 1, chunk_steps):
+            c = g[(fr >= start) & (fr < start + chunk_steps)]
+            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
+            if len(ids) < 2:
+                continue
+            col = c["frame"].to_numpy(np.int64) - start
+            xy = np.zeros((len(ids), chunk_steps, 2))
+            present = np.zeros((len(ids), chunk_steps), dtype=bool)
+            xy[inv, col, 0], xy[inv, col, 1] = c["x"].to_numpy(float), c["y"].to_numpy(float)
+            present[inv, col] = True
+            length, width = np.zeros(len(ids)), np.zeros(len(ids))
+            length[inv], width[inv] = c["length"].to_numpy(float), c["width"].to_numpy(float)
+            first = ssm_events(xy, length, width, present, dt=dt).pair_first_step["collision_bbox"]
+            for i, j in zip(*np.nonzero(np.triu(first >= 0, 1))):
+                key = (int(min(ids[i], ids[j])), int(max(ids[i], ids[j])))
+                best[key] = min(best.get(key, np.inf), (start + int(first[i, j])) * dt)
+    return pd.DataFrame({"a": [k[0] for k in best], "b": [k[1] for k in best], "time": list(best.values())})

@@ -12,6 +12,7 @@ import pytest
 from sim_bridge import run_folder as rf
 from sim_bridge.network import load_lane_map
 from sim_bridge.rollout import chosen, to_sumo_xy
+from sim_bridge.ssm_agreement import bbox_contacts
 from sim_bridge.run import main
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -61,6 +62,8 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     n_collided = len(driven_sumo & collided)
     assert ro["released_after_collision"] <= n_collided
     assert (ro["released_after_collision"] > 0) == (ro["collisions_involving_driven"] > 0)
+    assert ro["contact_pairs_bbox"] >= ro["contact_pairs_bbox_involving_driven"] >= 0
+    assert ref["contact_pairs_bbox"] >= 0
     # the driven vehicles really moved as predicted: (nearly) constant speed, unlike SUMO's dawdling drivers
     traj = pd.read_parquet(out / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
     ids = pd.read_csv(out / rf.VEHICLE_IDS)
@@ -69,6 +72,19 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     acc = traj.groupby("vehicle_id")["x"].diff().diff().abs() / 0.01          # |second difference| / dt²
     is_driven = traj["vehicle_id"].isin(driven)
     assert acc[is_driven].median() < 0.5 * acc[~is_driven].median()
+
+
+def test_bbox_contacts_finds_overlapping_boxes_only() -> None:
+    frames = np.arange(30)
+    rows = []
+    for f in frames:    # vehicle 2 runs into vehicle 1 from behind; vehicle 3 drives beside 1, a lane away
+        rows += [(1, f, 100.0 + f * 0.5, 1.75), (2, f, 80.0 + f * 1.5, 1.75), (3, f, 100.0 + f * 0.5, 5.25)]
+    t = pd.DataFrame(rows, columns=["vehicle_id", "frame", "x", "y"])
+    t["recording"], t["length"], t["width"] = "r", 4.5, 1.8
+    c = bbox_contacts(t)
+    assert c[["a", "b"]].values.tolist() == [[1, 2]]
+    # boxes overlap once 80 + 1.5 f > 100 + 0.5 f - 4.5, i.e. from frame 16
+    assert c["time"].iloc[0] == pytest.approx(1.6)
 
 
 def test_drive_share_needs_a_predictor(tmp_path: Path) -> None:
