@@ -324,8 +324,9 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
              f"handed back to SUMO after a collision {ro.get('released_after_collision', 0)} / after "
              f"{STUCK_STEPS} failed placements {ro.get('released_stuck', 0)}; "
              f"collisions involving a driven vehicle: {ro['collisions_involving_driven']} "
-             f"({ro['collision_pairs_involving_driven']} distinct pairs). SUMO's collision output counts a pair again "
-             "on every step it stays overlapped (collision action 'warn').", ""]
+             f"({ro['collision_pairs_involving_driven']} distinct pairs). SUMO registers a collision as soon as a follower "
+             "is closer than its minGap; physical contacts (boxes overlap, from the trajectories) are the "
+             "separate column below.", ""]
     if ro.get("stopped_driving"):
         lines += [f"**Driving stopped early** ({ro['stopped_driving']}); every driven vehicle was handed back to SUMO.", ""]
     if "error" in ref:
