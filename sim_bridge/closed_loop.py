@@ -45,7 +45,7 @@ PLOT_PREDICTORS = ("lagat", "cv")
 @dataclass(frozen=True)
 class ClosedLoopConfig:
     predict_every: int = 1          # steps between prediction ticks (1 = every 0.1 s)
-    conflict_every: int = 10        # ticks whose conflicts are scored: frame % conflict_every == 0
+    conflict_every: int = 10        # score the conflicts of the first tick of every block of this many steps
     threads: int | None = None      # torch intra-op threads (default 1, see online.set_torch_threads)
     plots: bool = True
     plot_every: int = 50            # frames between time-space samples
@@ -103,6 +103,7 @@ class ClosedLoopObserver:
         self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict") if self.config.pipeline else None
         self.nodes = 0
         self.plot_samples: list[dict] = []
+        self._last_plot = -1
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
@@ -166,8 +167,9 @@ class ClosedLoopObserver:
             t = time.perf_counter()
             self.conflicts.add(p)
             self.timing["conflicts"] += time.perf_counter() - t
-        if (self.config.plots and p.pred.frame % self.config.plot_every == 0
-                and len(self.plot_samples) < self.config.max_plot_samples):
+        if (self.config.plots and len(self.plot_samples) < self.config.max_plot_samples
+                and p.pred.frame // self.config.plot_every != self._last_plot):
+            self._last_plot = p.pred.frame // self.config.plot_every
             rec_names = np.array(p.pred.recordings, dtype=object)[p.scene]
             means = {n: p.pred.means(n)[50][..., 0].astype(np.float64) + p.last_pos[:, :1]
                      for n in PLOT_PREDICTORS if n in p.pred.raw}

@@ -96,9 +96,16 @@ class ConflictPredictionScorer:
         self.every_steps = max(1, int(every_steps))
         self._rows: list[np.ndarray] = []     # [k, 5]: tick index, horizon index, predictor index, a, b
         self.ticks: list[_TickNodes] = []
+        self._last: int | None = None
 
     def wants(self, frame: int) -> bool:
-        return frame % self.every_steps == 0
+        """Whether the (completed, in order) tick of ``frame`` is scored: the first tick of each block of
+        ``every_steps`` frames (frame % every_steps == 0 when every step is predicted)."""
+        block = frame // self.every_steps
+        if block == self._last:
+            return False
+        self._last = block
+        return True
 
     def add(self, p: PendingTick) -> None:
         """Predicted (and true) conflict pairs of one completed tick, all horizons, all predictors."""

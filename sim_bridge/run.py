@@ -307,7 +307,7 @@ def main(argv: list[str] | None = None) -> int:
                                            "checkpoint beside --checkpoint, plus cv and ca)")
     loop.add_argument("--predict-every", type=int, default=1, help="steps between prediction ticks (1 = 0.1 s)")
     loop.add_argument("--conflict-every", type=int, default=10,
-                      help="score predicted conflicts on ticks whose frame is a multiple of this (default 10 = 1 s)")
+                      help="score the predicted conflicts of one tick every N steps (default 10 = 1 s)")
     loop.add_argument("--threads", type=int, help="torch threads for the online forward passes (default 1)")
     loop.add_argument("--no-plots", action="store_true", help="no closed-loop figures")
     loop.add_argument("--pipeline", action="store_true",

@@ -119,6 +119,9 @@ def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_
     assert rc == 0
     m = json.loads((out / rf.METRICS_JSON).read_text())
     assert set(m["prediction"]) == {"lagat", "cv"} and m["closed_loop"]["predict_every_steps"] == 2
+    # conflicts are scored about once a second whatever the frame parity of the ticks
+    assert m["conflict_prediction"]["ticks"] >= 30
+    assert list(out.glob("time_space_lane*.png"))
     assert m["prediction"]["cv"]["1s"]["n"] > 100
     # vehicles reach the end of the 500 m road during the horizon: masked and counted, not dropped
     assert m["prediction"]["cv"]["5s"]["masked_departed"] > 0
