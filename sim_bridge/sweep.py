@@ -133,7 +133,7 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
     row.update({f"driver.{k}": v for k, v in spec.driver})
     if is_finished(run_dir):
-        return {**row, "status": "skipped", **_flatten(json.loads((run_dir / "metrics.json").read_text()))}
+        return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     proc = subprocess.run(spec.command(run_dir), capture_output=True, text=True,
@@ -143,7 +143,15 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     if proc.returncode != 0 or not is_finished(run_dir):
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         return {**row, "status": "failed", "returncode": proc.returncode, "error": tail[0][:500]}
-    return {**row, "status": "ok", **_flatten(json.loads((run_dir / "metrics.json").read_text()))}
+    return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
+
+
+def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:
+    """Flattened metrics.json plus the run's own predictor's ADE/FDE at 5 s under predictor-neutral names."""
+    flat = _flatten(json.loads((run_dir / "metrics.json").read_text()))
+    for metric in ("ade", "fde"):
+        flat[f"{metric}_5s"] = flat.get(f"prediction.{spec.predictor}.5s.{metric}")
+    return flat
 
 
 def _flatten(metrics: dict, prefix: str = "") -> dict:
@@ -206,8 +214,8 @@ def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
     ok = table[table["status"].isin(["ok", "skipped"])]
     axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
                  if c in ok and ok[c].nunique() > 1]
-    metrics = [m for m in ["sumo_ssm.ttc_below_threshold", "sim.mean_speed_mps", "sim.collisions",
-                           "prediction.lagat.5s.ade"] if m in ok]
+    metrics = [m for m in ["sumo_ssm.ttc_below_threshold", "sim.mean_speed_mps", "sim.collisions", "ade_5s"]
+               if m in ok and ok[m].notna().any()]
     if ok.empty or not axes_cols or not metrics:
         return None
     x = axes_cols[0]
@@ -250,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     counts = table["status"].value_counts().to_dict()
     print(f"sweep {spec.name}: {len(table)} runs {counts} in {time.perf_counter() - start:.1f} s → {out_root}")
     cols = [c for c in ["run_id", "status", "sim.vehicles_inserted", "sim.mean_speed_mps",
-                        "sumo_ssm.ttc_below_threshold", "sim.collisions", "error"] if c in table]
+                        "sumo_ssm.ttc_below_threshold", "sim.collisions", "ade_5s", "error"] if c in table]
     print(table[cols].to_string(index=False))
     return 0 if "failed" not in counts else 1
 
