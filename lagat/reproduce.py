@@ -156,8 +156,12 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     }
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
-    shutil.copyfile(runs["finetune/lagat"]["best"], out_dir / "lagat_finetuned.pt.tmp")
-    (out_dir / "lagat_finetuned.pt.tmp").replace(out_dir / "lagat_finetuned.pt")
+    # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).
+    for kind in ("lagat", "nolane", "lstm"):
+        if f"finetune/{kind}" in runs:
+            target = out_dir / f"{kind}_finetuned.pt"
+            shutil.copyfile(runs[f"finetune/{kind}"]["best"], target.with_suffix(".pt.tmp"))
+            target.with_suffix(".pt.tmp").replace(target)
     lagat_model = load_checkpoint(out_dir / "lagat_finetuned.pt")[0]
     summary = {
         "argv": list(argv or []),
