@@ -7,14 +7,13 @@ so a model is never silently fed features in another order.
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import torch
 
+from lagat.atomic import atomic_torch_save
 from lagat.model import LAGAT, ModelConfig
 from lagat.normalisation import EDGE_FEATURES, NODE_FEATURES, Normaliser
 from lagat.schema import DT, HORIZON_STEPS, T_OBS
@@ -45,21 +44,6 @@ def plain(obj: Any) -> Any:
     if isinstance(obj, (str, int, float, bool)) or obj is None:
         return obj
     return str(obj)
-
-
-def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)    # mkstemp makes 0600 files; checkpoints are meant to be shared
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
 
 
 def save_checkpoint(path: str | Path, model: LAGAT, r_max: float, provenance: dict | None = None,

@@ -29,7 +29,8 @@ from lagat.metrics import MetricAccumulator, SSMRateAccumulator
 from lagat.predictors import ModelPredictor, Predictor, load_predictor
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS
-from lagat.train import atomic_write_text, set_threads
+from lagat.atomic import atomic_write_text
+from lagat.train import set_threads
 
 PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
           "ca": "Constant acceleration"}

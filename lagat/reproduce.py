@@ -29,7 +29,8 @@ from lagat.checkpoint import load_checkpoint
 from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
-from lagat.train import TrainConfig, atomic_write_text, set_threads, train
+from lagat.atomic import atomic_write_text
+from lagat.train import TrainConfig, set_threads, train
 
 KINDS = ("lagat", "nolane", "lstm")
 

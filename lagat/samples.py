@@ -16,8 +16,6 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
-import os
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -26,6 +24,7 @@ import torch
 from torch_geometric.data import Data
 from tqdm import tqdm
 
+from .atomic import atomic_torch_save
 from . import harmonise
 from .readers import ReaderOptions, read_tables
 from .report import DataError, DataReport
@@ -296,18 +295,3 @@ def _from_blob(blob: dict, parts: tuple[str, ...]) -> SceneDataset:
                           "part": np.asarray(parts, dtype=object)[st["part"].numpy()]})
     return SceneDataset(blob["packed"], parts, blob["r_max"], DataReport.from_dict(blob["report"]),
                         blob["provenance"], table, blob["recordings"])
-
-
-def atomic_torch_save(obj, path: Path) -> None:
-    """torch.save to a temp file in the target folder, then os.replace (never a half-written cache)."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name, suffix=".tmp")
-    os.close(fd)
-    try:
-        torch.save(obj, tmp)
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise

@@ -17,7 +17,6 @@ import json
 import math
 import os
 import sys
-import tempfile
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -26,6 +25,7 @@ import torch
 from torch_geometric.data import Batch
 from tqdm import tqdm
 
+from lagat.atomic import atomic_write_text
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from lagat.losses import LossConfig, lagat_loss
 from lagat.metrics import MetricAccumulator
@@ -104,15 +104,6 @@ def evaluate_loss(model: LAGAT, scenes: list, batch_size: int, loss_cfg: LossCon
         out[f"ade_{h}"] = m[h]["ade"]
         out[f"fde_{h}"] = m[h]["fde"]
     return out
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    with os.fdopen(fd, "w") as f:
-        f.write(text)
-    os.chmod(tmp, 0o644)        # mkstemp makes 0600 files; results are meant to be shared
-    os.replace(tmp, path)
 
 
 def write_log(out: Path, history: list[dict]) -> None:
