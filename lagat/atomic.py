@@ -10,15 +10,22 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-import torch
+
+def temp_path(path: str | Path) -> Path:
+    """A fresh, readable (0644) temp file beside ``path`` — for writers that stream into it before the
+    final ``os.replace`` (e.g. a parquet writer kept open during a run)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    os.chmod(tmp, 0o644)
+    return Path(tmp)
 
 
 def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
     """Call ``write(tmp_path)`` and move the result onto ``path``; on any failure the temp file is removed."""
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    os.close(fd)
+    tmp = str(temp_path(path))
     try:
         write(tmp)
         os.chmod(tmp, 0o644)
@@ -31,6 +38,7 @@ def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
     """``torch.save`` atomically (checkpoints, dataset caches)."""
+    import torch
     return atomic_write(path, lambda tmp: torch.save(obj, tmp))
 
 

@@ -4,8 +4,6 @@ measured results passed in; nothing is invented."""
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -13,21 +11,19 @@ import matplotlib
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
+from lagat.atomic import atomic_write  # noqa: E402
+
 HORIZONS = ("1s", "3s", "5s")
 SSM_LABELS = {"collision_centre": "collision (<2 m)", "collision_bbox": "collision (bbox)",
               "ttc_violation": "TTC < 1.5 s", "drac_exceedance": "DRAC > 3.4"}
 
 
-def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.stem + ".", suffix=".png", dir=path.parent)
-    os.close(fd)
-    fig.savefig(tmp, dpi=110, bbox_inches="tight")
-    plt.close(fig)
-    os.chmod(tmp, 0o644)
-    os.replace(tmp, path)
-    return path
+def save_figure(fig, path: str | Path, dpi: int = 110) -> Path:
+    """Save a figure as PNG atomically and close it (every figure of the project goes through here)."""
+    try:
+        return atomic_write(path, lambda tmp: fig.savefig(tmp, format="png", dpi=dpi, bbox_inches="tight"))
+    finally:
+        plt.close(fig)
 
 
 def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
@@ -43,7 +39,7 @@ def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
         ax.set_ylabel("loss (NLL + 0.5·ADE)")
         ax.grid(alpha=0.3)
         ax.legend()
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def _bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: str) -> None:
@@ -69,7 +65,7 @@ def ade_fde_by_horizon(results: dict[str, dict], path: str | Path) -> Path:
         _bars(ax, list(HORIZONS), series, f"{metric.upper()} (m)")
         ax.set_title(metric.upper())
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def ssm_rates(result: dict, path: str | Path, title: str = "") -> Path:
@@ -85,4 +81,4 @@ def ssm_rates(result: dict, path: str | Path, title: str = "") -> Path:
     axes[-1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
     if title:
         fig.suptitle(title)
-    return _save(fig, path)
+    return save_figure(fig, path)

@@ -8,8 +8,6 @@ Every plotted value comes from this run's measurements.
 """
 from __future__ import annotations
 
-import os
-import tempfile
 from pathlib import Path
 
 import matplotlib
@@ -19,23 +17,11 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
+from lagat.plots import save_figure  # noqa: E402
+
 HORIZONS = ("1s", "3s", "5s")
 COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
            "ca": "tab:green", "ground_truth": "black"}
-
-
-def _save(fig, path: Path) -> Path:
-    path = Path(path)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".png", dir=path.parent)
-    os.close(fd)
-    try:
-        fig.savefig(tmp, dpi=110, bbox_inches="tight")
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, path)
-    finally:
-        plt.close(fig)
-        Path(tmp).unlink(missing_ok=True)
-    return path
 
 
 def _num(v) -> float:
@@ -56,7 +42,7 @@ def prediction_by_horizon(prediction: dict, path: Path) -> Path:
     axes[0].legend(fontsize=8)
     n = next(iter(prediction.values()))["5s"]["n"] if prediction else 0
     fig.suptitle(f"Closed-loop displacement error vs simulated futures (n at 5 s = {n})", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
@@ -76,7 +62,7 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
     axes[0].legend(fontsize=8)
     fig.suptitle(f"Predicted TTC/DRAC conflicts vs SUMO's SSM device "
                  f"({conflicts.get('device_conflicts', 0)} device conflicts)", fontsize=10)
-    return _save(fig, path)
+    return save_figure(fig, path)
 
 
 def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 6) -> Path | None:
@@ -119,4 +105,4 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
                  f"from {min(max_ticks, len(samples))} ticks", fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
-    return _save(fig, Path(f"{path_stem}_lane{lane}.png"))
+    return save_figure(fig, Path(f"{path_stem}_lane{lane}.png"))

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
+from lagat.atomic import atomic_write
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
@@ -85,13 +86,7 @@ def ngsim_table(df: pd.DataFrame, lane_map: LaneMap | None = None, base_ms: int 
 
 def write_ngsim_txt(path: Path, table: pd.DataFrame) -> None:
     """Whitespace-separated, no header, like the original NGSIM .txt files (atomic)."""
-    tmp = rf._tmp_path(Path(path))
-    try:
-        np.savetxt(tmp, table.to_numpy(dtype=float), fmt=_NGSIM_FMT, delimiter="  ")
-        import os
-        os.replace(tmp, path)
-    finally:
-        Path(tmp).unlink(missing_ok=True)
+    atomic_write(path, lambda tmp: np.savetxt(tmp, table.to_numpy(dtype=float), fmt=_NGSIM_FMT, delimiter="  "))
 
 
 def ute_table(df: pd.DataFrame, direction_of: dict[str, int], fps: float = UTE_FPS) -> pd.DataFrame:

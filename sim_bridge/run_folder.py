@@ -9,7 +9,6 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
-import tempfile
 from pathlib import Path
 from typing import Any
 
@@ -18,6 +17,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
+from lagat.atomic import atomic_write, atomic_write_text, temp_path
 from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES
 
 METRICS_JSON = "metrics.json"
@@ -39,35 +39,12 @@ def default_run_dir(scenario: str, seed: int, root: Path = Path("results")) -> P
     return root / scenario / f"{stamp}-seed{seed}"
 
 
-def _tmp_path(path: Path) -> Path:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    os.close(fd)
-    os.chmod(tmp, 0o644)   # mkstemp's 0600 would make results unreadable to the group
-    return Path(tmp)
-
-
-def atomic_write_text(path: Path, text: str) -> None:
-    tmp = _tmp_path(Path(path))
-    try:
-        tmp.write_text(text, encoding="utf-8")
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
-
-
 def atomic_write_df(path: Path, df: pd.DataFrame) -> None:
     """Parquet or CSV by suffix, atomically."""
-    path = Path(path)
-    tmp = _tmp_path(path)
-    try:
-        if path.suffix == ".parquet":
-            df.to_parquet(tmp, index=False)
-        else:
-            df.to_csv(tmp, index=False)
-        os.replace(tmp, path)
-    finally:
-        tmp.unlink(missing_ok=True)
+    if Path(path).suffix == ".parquet":
+        atomic_write(path, lambda tmp: df.to_parquet(tmp, index=False))
+    else:
+        atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
 
 
 def _jsonable(obj: Any) -> Any:
@@ -116,7 +93,7 @@ class TrajectoryWriter:
     def __init__(self, path: Path, flush_rows: int = 200_000) -> None:
         self.path = Path(path)
         self.flush_rows = flush_rows
-        self._tmp = _tmp_path(self.path)
+        self._tmp = temp_path(self.path)
         self._writer = pq.ParquetWriter(self._tmp, TRAJ_SCHEMA)
         self._buf: list[dict[str, np.ndarray]] = []
         self._buf_rows = 0

@@ -206,10 +206,7 @@ def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
 
 def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
     """Main metrics against the first swept parameter (the one with more than one value)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from lagat.plots import plt, save_figure   # lagat.plots selects the Agg backend first
 
     ok = table[table["status"].isin(["ok", "skipped"])]
     axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
@@ -228,10 +225,7 @@ def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
         ax.set_title(metric, fontsize=9)
     axs[0][0].legend(fontsize=7)
     fig.tight_layout()
-    path = out_root / "sweep.png"
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
-    return path
+    return save_figure(fig, out_root / "sweep.png", dpi=120)
 
 
 def main(argv: list[str] | None = None) -> int:
