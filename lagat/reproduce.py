@@ -50,8 +50,8 @@ class Recording:
 @dataclass(frozen=True)
 class Plan:
     recordings: tuple[Recording, ...]
-    stride: int = 10            # sqm_w1 / sqm_w2 scenes (small sites): one scene per second
-    pretrain_stride: int = 20   # us101 + i80 scenes (~80 vehicles each): one per 2 s keeps the run ~60 min
+    stride: int = 5             # sqm_w1 / sqm_w2 scenes (small sites): one scene per 0.5 s
+    pretrain_stride: int = 10   # us101 + i80 scenes (~80 vehicles each): one per second; the run stays < 60 min
     pretrain_epochs: int = 10
     finetune_epochs: int = 8
     batch_size: int = 32
