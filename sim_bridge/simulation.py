@@ -102,6 +102,8 @@ class FrameStream:
         self._static: dict[str, tuple[float, float, float, int]] = {}
         self._location = np.full(256, location, dtype=object)
         self._row_of = np.zeros(1024, dtype=np.int64)
+        self._unsubscribed: list[str] = []     # departed, not yet subscribed (see on_departed)
+        self._framed = False                   # a frame has been built (subscriptions are live)
         self._vars = (tc.VAR_POSITION, tc.VAR_ANGLE, tc.VAR_SPEED, tc.VAR_ACCELERATION, tc.VAR_LANE_ID,
                       tc.VAR_LEADER)
 
@@ -115,19 +117,35 @@ class FrameStream:
         return info
 
     def on_departed(self, departed: list[str]) -> None:
-        """Subscribe newly inserted vehicles and give them int ids (called every step, also during warm-up)."""
-        params = {self._tc.VAR_LEADER: LEADER_LOOKAHEAD_M}
+        """Give newly inserted vehicles int ids (insertion order; called every step, also during warm-up) and
+        queue their subscriptions: SUMO evaluates a subscription on every step, so vehicles are subscribed
+        only when the first frame is built (warm-up steps build none)."""
         for vid in departed:
             if vid not in self.ids:
                 self.ids[vid] = len(self.ids) + 1
-            self._vehicle.subscribe(vid, self._vars, parameters=params)
             tid = self._vehicle.getTypeID(vid)
             self.vtype_of[vid] = tid
             t = self._type_info(tid)
             self._static[vid] = (float(self.ids[vid]), t.length, t.width, t.min_gap, float(t.vclass))
+            self._unsubscribed.append(vid)
+
+    def _subscribe_queued(self) -> None:
+        queued, self._unsubscribed = self._unsubscribed, []
+        if not self._framed:                 # first frame: most vehicles of the warm-up have left already
+            alive = set(self._vehicle.getIDList())
+            queued = [v for v in queued if v in alive]
+            self._framed = True
+        params = {self._tc.VAR_LEADER: LEADER_LOOKAHEAD_M}
+        for vid in queued:
+            try:
+                self._vehicle.subscribe(vid, self._vars, parameters=params)
+            except libsumo.TraCIException:   # left between its departure and the next frame: never framed
+                pass
 
     def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
         """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
+        if self._unsubscribed or not self._framed:
+            self._subscribe_queued()
         P, A, S, ACC, L, LEAD = self._vars
         res = self._vehicle.getAllSubscriptionResults()
         n = len(res)
