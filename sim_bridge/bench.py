@@ -15,7 +15,8 @@ a full history every ``--predict-every`` step(s) (default 1 = 0.1 s), scoring, c
 run folder writing — alternated with the variants above. Prints its real-time factor (target >= 20x), the
 ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one tick: history windows, scene
 graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
-process before and after the loop runs). Without a checkpoint an untrained LA-GAT of the same architecture is
+process before and after the loop runs). ``--threads-variant N`` and ``--pipeline-variant`` add the same loop with N
+torch threads / with the prediction worker thread, both only useful where the second core is idle. Without a checkpoint an untrained LA-GAT of the same architecture is
 used (same compute; said in the output).
 """
 from __future__ import annotations
@@ -75,13 +76,14 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
-                     pipeline: bool = False) -> tuple[float, float, dict]:
+                     pipeline: bool = False, threads: int | None = None) -> tuple[float, float, dict]:
     """(cpu s, wall s, metrics) of one full closed-loop ``run`` (run folder written into ``out_dir``)."""
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.run import run
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
-                                                          plots=False, pipeline=pipeline))
+                                                          plots=False, pipeline=pipeline,
+                                                          threads=threads))
     t0, c0 = time.perf_counter(), time.process_time()
     metrics = run(cfg, out_dir, [obs], progress=False)
     return time.process_time() - c0, time.perf_counter() - t0, metrics
@@ -106,6 +108,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--conflict-every", type=int, default=10)
     p.add_argument("--pipeline-variant", action="store_true",
                    help="also time the closed loop with the prediction worker thread (loop_pipelined)")
+    p.add_argument("--threads", type=int, default=None, help="torch threads of the closed-loop variant (default 1)")
+    p.add_argument("--threads-variant", type=int, default=None, metavar="N",
+                   help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
@@ -120,9 +125,11 @@ def main(argv: list[str] | None = None) -> int:
     if loop:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
-        if args.pipeline_variant:
-            variants.append(("loop_pipelined", None, True))
-            walls["loop_pipelined"], cpus["loop_pipelined"] = [], []
+        extra = (["loop_pipelined"] if args.pipeline_variant else []) + \
+            ([f"loop_threads{args.threads_variant}"] if args.threads_variant else [])
+        for name in extra:
+            variants.append((name, None, True))
+            walls[name], cpus[name] = [], []
     loop_metrics: list[dict] = []
     rss_before = None
     with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
@@ -136,7 +143,9 @@ def main(argv: list[str] | None = None) -> int:
                     rss_before = rss_before or _max_rss_mib()
                     cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed, preds,
                                                     args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                                                    pipeline=name == "loop_pipelined")
+                                                    pipeline=name == "loop_pipelined",
+                                                    threads=args.threads_variant if name.startswith("loop_threads")
+                                                    else args.threads)
                     if name == "loop":
                         loop_metrics.append(m)
                 else:
@@ -176,6 +185,10 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
           f"wall {medw['loop']:6.2f} s (real-time factor {simulated / medw['loop']:7.1f})  (target >= 20x)")
     print(f"  closed loop / SUMO alone (both with SSM device): {med['loop'] / med['sumo']:.2f}x cpu, "
           f"{medw['loop'] / medw['sumo']:.2f}x wall  (target <= 5x)")
+    for name in [k for k in med if k.startswith("loop_threads")]:
+        print(f"  with {name[len('loop_threads'):]} torch threads (--threads): wall {medw[name]:6.2f} s (real-time factor "
+              f"{simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
+              f"{medw[name] / medw['loop']:.2f}x the 1-thread loop's wall")
     if "loop_pipelined" in med:
         print(f"  with the prediction worker thread (--pipeline): wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
