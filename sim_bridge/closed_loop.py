@@ -107,26 +107,36 @@ class ClosedLoopObserver:
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
-        self._collect()
-        tw = time.perf_counter()
-        self.timing["wait"] += tw - t0
+        if self.pool is None:
+            self._collect_timed()
+        # The frame is the future of earlier ticks. A tick still in the worker is registered below with the
+        # ring index of its first future frame, so scoring it late is exact (its 5 s future completes 50
+        # frames later); the pipelined loop therefore observes, scores and buffers while the worker predicts.
         done = self.scorer.observe(frame, self._teleports())
         for p in done:
             self._complete(p)
         t1 = time.perf_counter()
         self.buffer.push(frame)
-        if step % self.config.predict_every == 0 and len(frame["frame"]):
+        tick = step % self.config.predict_every == 0 and len(frame["frame"])
+        windows = self.buffer.windows() if tick else None
+        t2 = time.perf_counter()
+        self.timing["buffer"] += t2 - t1
+        if self.pool is not None:
+            self._collect_timed()
+        if tick:
             fidx = int(frame["frame"][0])
-            windows = self.buffer.windows()
-            t2 = time.perf_counter()
-            self.timing["buffer"] += t2 - t1
             job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
-            if self.pool is not None:      # predicted while SUMO computes the next step
+            if self.pool is not None:      # predicted while this thread lets SUMO compute the next step
                 self._job = (job, self.pool.submit(self._predict, windows, fidx))
             else:
                 self._register(job, self._predict(windows, fidx))
-        self.timing["observe"].append(t1 - tw)
+        self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
+
+    def _collect_timed(self) -> None:
+        t = time.perf_counter()
+        self._collect()
+        self.timing["wait"] += time.perf_counter() - t
 
     def _predict(self, windows, fidx: int):
         t = time.perf_counter()
