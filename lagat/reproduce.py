@@ -21,11 +21,11 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import dataclass, replace
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.checkpoint import load_checkpoint
+from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
 from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
@@ -92,15 +92,36 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
     return files
 
 
-def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance) -> dict:
+VOLATILE_CONFIG = ("threads", "progress")   # do not change the numbers a run produces
+
+
+def _same_run(out: Path, cfg: TrainConfig, provenance: dict) -> bool:
+    """A stored run may be reused or resumed only if it was trained with this config (threads and progress
+    aside) on this data (the dataset cache key covers source files, settings and data-layer code)."""
+    try:
+        status = json.loads((out / "status.json").read_text())
+        stored = read_checkpoint(out / "last.pt")
+    except (OSError, ValueError, CheckpointError):
+        return False
+    mine = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k not in VOLATILE_CONFIG}
+    theirs = {k: v for k, v in status.get("config", {}).items() if k not in VOLATILE_CONFIG}
+    return mine == theirs and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key")
+
+
+def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance,
+                    may_reuse: bool = True) -> dict:
+    """Reuse a finished run, resume an interrupted one, or train; a stored run of other settings or data
+    (or a fine-tune whose pre-training was redone: ``may_reuse=False``) is trained again from scratch."""
     status = out / "status.json"
-    if status.is_file() and not json.loads(status.read_text()).get("partial", True) and (out / "best.pt").is_file():
+    same = may_reuse and _same_run(out, cfg, provenance)
+    if (out / "last.pt").is_file() and not same:
+        print(f"{out}: stored run has other settings, data or initialisation; training it again", file=sys.stderr)
+    if same and not json.loads(status.read_text()).get("partial", True) and (out / "best.pt").is_file():
         print(f"reusing finished run {out}", file=sys.stderr)
-        ck = load_checkpoint(out / "last.pt")[1]          # last.pt holds the full per-epoch log
+        ck = read_checkpoint(out / "last.pt")          # last.pt holds the full per-epoch log
         return {"best": out / "best.pt", "history": ck["training"]["history"],
                 "wall_s": json.loads(status.read_text()).get("wall_s"), "reused": True}
-    resume = (out / "last.pt").is_file()
-    res = train(cfg, train_sc, val_sc, r_max, out, provenance, resume=resume)
+    res = train(cfg, train_sc, val_sc, r_max, out, provenance, resume=same)
     if res.partial:
         raise KeyboardInterrupt
     return {"best": res.best_path, "history": res.history, "wall_s": res.wall_s, "reused": False}
@@ -137,7 +158,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         cfg = TrainConfig(stage="finetune", model=kind, epochs=plan.finetune_epochs, lr=3e-4,
                           init=str(runs[f"pretrain/{kind}"]["best"]), **common)
         runs[f"finetune/{kind}"] = _train_or_reuse(cfg, w1.scenes("train"), w1.scenes("val"), r_max,
-                                                   work_dir / f"finetune-{kind}{tag}", w1.provenance)
+                                                   work_dir / f"finetune-{kind}{tag}", w1.provenance,
+                                                   may_reuse=runs[f"pretrain/{kind}"]["reused"])
 
     def predictors(stage: str):
         out = []

@@ -41,3 +41,24 @@ def test_reproduce_quick_pipeline(tmp_path):
     assert main(["--quick", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"), "--out", str(out),
                  "--stride", "10", "--cache-dir", str(tmp_path / "cache"), "--threads", "2"]) == 0
     assert "(reused)" in (out / "results.md").read_text()
+
+
+def test_stored_run_is_reused_only_with_the_same_settings_and_data(tmp_path):
+    """A finished run in the work dir is reused only for the same training config (threads aside) on the same
+    data; other settings, other data or a redone pre-training train it again."""
+    from dataclasses import replace
+
+    from lagat.reproduce import _train_or_reuse
+    from lagat.synthetic import synthetic_scenes
+    from lagat.train import TrainConfig
+
+    tr, va = synthetic_scenes(16, seed=1, n=6), synthetic_scenes(4, seed=2, n=6)
+    cfg = TrainConfig(epochs=1, batch_size=8, seed=0, threads=1, progress=False)
+    run, data = tmp_path / "run", {"cache_key": "A"}
+    assert not _train_or_reuse(cfg, tr, va, 60.0, run, data)["reused"]
+    assert _train_or_reuse(replace(cfg, threads=2), tr, va, 60.0, run, data)["reused"]
+    assert not _train_or_reuse(cfg, tr, va, 60.0, run, {"cache_key": "B"})["reused"]        # other data
+    assert not _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"})["reused"]
+    assert _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"})["reused"]
+    assert not _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"},
+                               may_reuse=False)["reused"]
