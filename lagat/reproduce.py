@@ -10,7 +10,9 @@ acceleration are scored beside them. sqm_w2 is never used for training or model 
 Missing recordings are generated with ``python -m sim_bridge.record`` into ``--data-dir``. Outputs in
 ``--out`` (default ``results/reference/``): ``results.json`` / ``results.md`` (tables, sample counts,
 training times), figures, and ``lagat_finetuned.pt`` (the checkpoint ``sim_bridge.run`` uses by default).
-Training runs live in ``--work-dir`` (resumable: an existing finished run is reused). ``--quick`` is a
+Training runs live in ``--work-dir``: a finished run is reused and an interrupted one resumed only when its
+training config (threads aside) and its data (dataset cache key) match; otherwise it is trained again, and
+so is the fine-tune of a pre-training that was redone. ``--quick`` is a
 small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke tests.
 """
 from __future__ import annotations
