@@ -6,9 +6,10 @@ into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps)
 batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``)
 that forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo
 stays on the main thread; torch releases the GIL in its kernels); its result is collected at the start of the
-next step, before anything reads it, so the numbers are the same as without it. It is off by default: on the
-shared 2-core development machine it measured 5-8 % slower (no idle core to overlap with; see the bench's
-``--pipeline-variant``); it can only pay off where a core is free. A tick where any predictor fails
+next step; meanwhile the main thread observes, scores and buffers the next frame, and the numbers are the
+same as without it. It is off by default: on the 2-core development VM it measured between 9 % faster and
+25 % slower than the plain loop (the forward pass's Python parts compete for the GIL with the main thread;
+see the bench's ``--pipeline-variant``); it can only pay off where a core is free. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
