@@ -5,9 +5,9 @@ completed ticks are scored and, on the conflict cadence, their predicted conflic
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
 batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``)
 that forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo
-stays on the main thread; torch releases the GIL in its kernels); its result is collected at the start of the
-next step; meanwhile the main thread observes, scores and buffers the next frame, and the numbers are the
-same as without it. It is off by default: on the 2-core development VM it measured between 9 % faster and
+stays on the main thread; torch releases the GIL in its kernels) and on through the next step's observing,
+scoring and buffering; its result is collected just before the next tick is submitted, and the numbers are
+the same as without it. It is off by default: on the 2-core development VM it measured between 9 % faster and
 25 % slower than the plain loop (the forward pass's Python parts compete for the GIL with the main thread;
 see the bench's ``--pipeline-variant``); it can only pay off where a core is free. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
