@@ -1,15 +1,15 @@
 """The reproduce pipeline end to end on real NGSIM rows (shared Peachtree sample standing in for every
 recording, so no SUMO is needed): three settings, all predictors, table + checkpoint written."""
 import json
-from pathlib import Path
 
 import pandas as pd
 import pytest
 
+from fixtures_data import NGSIM_SAMPLE
 from lagat.checkpoint import load_checkpoint
 from lagat.reproduce import main
 
-SAMPLE = Path("/work/shared/data/ngsim_peachtree_sample/NGSIM.csv")
+SAMPLE = NGSIM_SAMPLE
 
 
 @pytest.mark.slow  # ~20 s on an idle 2-core machine (six trainings, three evaluations)
