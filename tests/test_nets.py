@@ -62,7 +62,6 @@ def test_sqm_w1_two_carriageways_with_own_frames() -> None:
     names = [c.name for c in lm.carriageways]
     assert names == ["eb", "wb"] and [c.direction for c in lm.carriageways] == [1, 2]
     assert all(c.lane_count == 5 for c in lm.carriageways)
-    wb = lm.carriageways[1]
     # westbound travels -x: a point near the east end (x=420) is near its upstream end
     x, y = lm.to_canonical(np.array([[420.0, 2.75]]), np.array([1]))
     assert abs(x[0] - 7.0) < 1e-6 and abs(y[0] - 1.75) < 1e-6

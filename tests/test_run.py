@@ -88,7 +88,7 @@ def test_largest_lateral_step_is_well_under_a_lane_width(runs: dict[str, Path]) 
 def test_same_seed_same_numbers_other_seed_differs(tmp_path: Path) -> None:
     a = run(_short("sqm_w2", 20.0, 10.0, seed=7), tmp_path / "a", progress=False)
     b = run(_short("sqm_w2", 20.0, 10.0, seed=7), tmp_path / "b", progress=False)
-    c = run(_short("sqm_w2", 20.0, 10.0, seed=8), tmp_path / "c", progress=False)
+    run(_short("sqm_w2", 20.0, 10.0, seed=8), tmp_path / "c", progress=False)
     ta, tb, tc = (pd.read_parquet(tmp_path / k / rf.TRAJECTORIES) for k in "abc")
     pd.testing.assert_frame_equal(ta, tb)
     assert a["sim"]["vehicles_inserted"] == b["sim"]["vehicles_inserted"] and a["sumo_ssm"] == b["sumo_ssm"]

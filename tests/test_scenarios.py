@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.scenario import SCENARIO_DIR, ScenarioError, list_scenarios, load_scenario, routes_xml
+from sim_bridge.scenario import ScenarioError, list_scenarios, load_scenario, routes_xml
 
 # a small valid scenario (independent of the calibrated files, which change with calibration)
 GOOD = """
