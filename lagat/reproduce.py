@@ -114,15 +114,15 @@ def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, proven
                     may_reuse: bool = True) -> dict:
     """Reuse a finished run, resume an interrupted one, or train; a stored run of other settings or data
     (or a fine-tune whose pre-training was redone: ``may_reuse=False``) is trained again from scratch."""
-    status = out / "status.json"
     same = may_reuse and _same_run(out, cfg, provenance)
     if (out / "last.pt").is_file() and not same:
         print(f"{out}: stored run has other settings, data or initialisation; training it again", file=sys.stderr)
-    if same and not json.loads(status.read_text()).get("partial", True) and (out / "best.pt").is_file():
+    status = json.loads((out / "status.json").read_text()) if same else {}
+    if same and not status.get("partial", True) and (out / "best.pt").is_file():
         print(f"reusing finished run {out}", file=sys.stderr)
         ck = read_checkpoint(out / "last.pt")          # last.pt holds the full per-epoch log
         return {"best": out / "best.pt", "history": ck["training"]["history"],
-                "wall_s": json.loads(status.read_text()).get("wall_s"), "reused": True}
+                "wall_s": status.get("wall_s"), "reused": True}
     res = train(cfg, train_sc, val_sc, r_max, out, provenance, resume=same)
     if res.partial:
         raise KeyboardInterrupt

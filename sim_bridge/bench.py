@@ -15,9 +15,9 @@ a full history every ``--predict-every`` step(s) (default 1 = 0.1 s), scoring, c
 run folder writing — alternated with the variants above. Prints its real-time factor (target >= 20x), the
 ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one tick: history windows, scene
 graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
-process before and after the loop runs). ``--threads-variant N`` and ``--pipeline-variant`` add the same loop with N
-torch threads / with the prediction worker thread, both only useful where the second core is idle. Without a checkpoint an untrained LA-GAT of the same architecture is
-used (same compute; said in the output).
+process before and after the loop runs). ``--threads-variant N`` and ``--pipeline-variant`` add the same
+loop with N torch threads / with the prediction worker thread (only useful where the second core is idle).
+Without a checkpoint an untrained LA-GAT of the same architecture is used (same compute; said in the output).
 """
 from __future__ import annotations
 
