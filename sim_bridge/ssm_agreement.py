@@ -46,57 +46,59 @@ def device_type_class(code: float) -> str:
     return "crossing_or_other"
 
 
+def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int):
+    """Per recording, consecutive windows of ``chunk_steps + overlap`` frames (starting every ``chunk_steps``)
+    as dense arrays for ``ssm_events``: (start frame, ids, xy [n, T, 2], lane [n, T], present [n, T], length,
+    width); windows with fewer than two vehicles are skipped."""
+    t = chunk_steps + overlap
+    for _, g in traj.groupby("recording", sort=True, observed=True):
+        fr = g["frame"].to_numpy(np.int64)
+        for start in range(int(fr.min()), int(fr.max()) + 1 - overlap, chunk_steps):
+            c = g[(fr >= start) & (fr < start + t)]
+            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
+            if len(ids) < 2:
+                continue
+            n, col = len(ids), c["frame"].to_numpy(np.int64) - start
+            xy = np.zeros((n, t, 2))
+            lane = np.zeros((n, t), dtype=np.int64)
+            present = np.zeros((n, t), dtype=bool)
+            xy[inv, col, 0], xy[inv, col, 1] = c["x"].to_numpy(float), c["y"].to_numpy(float)
+            lane[inv, col] = c["lane"].to_numpy(np.int64)
+            present[inv, col] = True
+            length, width = np.zeros(n), np.zeros(n)
+            length[inv], width[inv] = c["length"].to_numpy(float), c["width"].to_numpy(float)
+            yield start, ids, xy, lane, present, length, width
+
+
 def ground_truth_pairs(traj: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5, drac_thr: float = 3.4,
                        chunk_steps: int = 100) -> pd.DataFrame:
     """Pairs in TTC/DRAC breach on the simulated trajectories: a, b (ids, a < b), min_ttc, max_drac,
     time of the first breach, lanes of both at it, class (``car_following`` / ``lateral_merge``)."""
     cols = ["a", "b", "min_ttc", "max_drac", "time", "lane_a", "lane_b", "cls"]
-    rows: list[dict] = []
     if len(traj) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     best: dict[tuple[int, int], dict] = {}
-    for rec, g in traj.groupby("recording", sort=True, observed=True):
-        frames = np.sort(g["frame"].unique())
-        f0, f1 = int(frames[0]), int(frames[-1])
-        fr = g["frame"].to_numpy(np.int64)
-        for start in range(f0, f1, chunk_steps):
-            m = (fr >= start) & (fr <= start + chunk_steps)
-            c = g[m]
-            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
-            if len(ids) < 2:
-                continue
-            col = c["frame"].to_numpy(np.int64) - start
-            n, t = len(ids), chunk_steps + 1
-            xy = np.zeros((n, t, 2))
-            lane = np.zeros((n, t), dtype=np.int64)
-            present = np.zeros((n, t), dtype=bool)
-            xy[inv, col, 0] = c["x"].to_numpy(float)
-            xy[inv, col, 1] = c["y"].to_numpy(float)
-            lane[inv, col] = c["lane"].to_numpy(np.int64)
-            present[inv, col] = True
-            length = np.zeros(n)
-            width = np.zeros(n)
-            length[inv] = c["length"].to_numpy(float)
-            width[inv] = c["width"].to_numpy(float)
-            ev = ssm_events(xy, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr)
-            ft, fd = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
-            breach = (ft >= 0) | (fd >= 0)
-            for i, j in zip(*np.nonzero(breach)):
-                k = min(s for s in (ft[i, j], fd[i, j]) if s >= 0)
-                a, b = int(ids[i]), int(ids[j])
-                key = (min(a, b), max(a, b))
-                tk = (start + k) * dt
-                la, lb = (lane[i, k], lane[j, k]) if a < b else (lane[j, k], lane[i, k])
-                cur = best.get(key)
-                if cur is None:
-                    best[key] = {"a": key[0], "b": key[1], "min_ttc": float(ev.min_ttc[i, j]),
-                                 "max_drac": float(ev.max_drac[i, j]), "time": tk, "lane_a": int(la),
-                                 "lane_b": int(lb)}
-                else:
-                    cur["min_ttc"] = min(cur["min_ttc"], float(ev.min_ttc[i, j]))
-                    cur["max_drac"] = max(cur["max_drac"], float(ev.max_drac[i, j]))
-                    if tk < cur["time"]:
-                        cur.update(time=tk, lane_a=int(la), lane_b=int(lb))
+    # chunks share their boundary frame, so no pair of consecutive steps falls between two chunks
+    for start, ids, xy, lane, present, length, width in _dense_chunks(traj, chunk_steps, overlap=1):
+        ev = ssm_events(xy, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr)
+        ft, fd = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
+        breach = (ft >= 0) | (fd >= 0)
+        for i, j in zip(*np.nonzero(breach)):
+            k = min(s for s in (ft[i, j], fd[i, j]) if s >= 0)
+            a, b = int(ids[i]), int(ids[j])
+            key = (min(a, b), max(a, b))
+            tk = (start + k) * dt
+            la, lb = (lane[i, k], lane[j, k]) if a < b else (lane[j, k], lane[i, k])
+            cur = best.get(key)
+            if cur is None:
+                best[key] = {"a": key[0], "b": key[1], "min_ttc": float(ev.min_ttc[i, j]),
+                             "max_drac": float(ev.max_drac[i, j]), "time": tk, "lane_a": int(la),
+                             "lane_b": int(lb)}
+            else:
+                cur["min_ttc"] = min(cur["min_ttc"], float(ev.min_ttc[i, j]))
+                cur["max_drac"] = max(cur["max_drac"], float(ev.max_drac[i, j]))
+                if tk < cur["time"]:
+                    cur.update(time=tk, lane_a=int(la), lane_b=int(lb))
     rows = list(best.values())
     if not rows:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
@@ -207,23 +209,9 @@ def bbox_contacts(traj: pd.DataFrame, dt: float = 0.1, chunk_steps: int = 100) -
     closer than its minGap (collisionMinGapFactor 1), bumpers apart.
     """
     best: dict[tuple[int, int], float] = {}
-    for _, g in traj.groupby("recording", sort=True, observed=True):
-        fr = g["frame"].to_numpy(np.int64)
-        f0, f1 = int(fr.min()), int(fr.max())
-        for start in range(f0, f1 + 1, chunk_steps):
-            c = g[(fr >= start) & (fr < start + chunk_steps)]
-            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
-            if len(ids) < 2:
-                continue
-            col = c["frame"].to_numpy(np.int64) - start
-            xy = np.zeros((len(ids), chunk_steps, 2))
-            present = np.zeros((len(ids), chunk_steps), dtype=bool)
-            xy[inv, col, 0], xy[inv, col, 1] = c["x"].to_numpy(float), c["y"].to_numpy(float)
-            present[inv, col] = True
-            length, width = np.zeros(len(ids)), np.zeros(len(ids))
-            length[inv], width[inv] = c["length"].to_numpy(float), c["width"].to_numpy(float)
-            first = ssm_events(xy, length, width, present, dt=dt).pair_first_step["collision_bbox"]
-            for i, j in zip(*np.nonzero(np.triu(first >= 0, 1))):
-                key = (int(min(ids[i], ids[j])), int(max(ids[i], ids[j])))
-                best[key] = min(best.get(key, np.inf), (start + int(first[i, j])) * dt)
+    for start, ids, xy, _, present, length, width in _dense_chunks(traj, chunk_steps, overlap=0):
+        first = ssm_events(xy, length, width, present, dt=dt).pair_first_step["collision_bbox"]
+        for i, j in zip(*np.nonzero(np.triu(first >= 0, 1))):
+            key = (int(min(ids[i], ids[j])), int(max(ids[i], ids[j])))
+            best[key] = min(best.get(key, np.inf), (start + int(first[i, j])) * dt)
     return pd.DataFrame({"a": [k[0] for k in best], "b": [k[1] for k in best], "time": list(best.values())})
