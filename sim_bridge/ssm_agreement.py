@@ -49,7 +49,7 @@ def device_type_class(code: float) -> str:
 def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int):
     """Per recording, consecutive windows of ``chunk_steps + overlap`` frames (starting every ``chunk_steps``)
     as dense arrays for ``ssm_events``: (start frame, ids, xy [n, T, 2], lane [n, T], present [n, T], length,
-    width); windows with fewer than two vehicles are skipped."""
+    width; lanes stay 0 without a ``lane`` column); windows with fewer than two vehicles are skipped."""
     t = chunk_steps + overlap
     for _, g in traj.groupby("recording", sort=True, observed=True):
         fr = g["frame"].to_numpy(np.int64)
@@ -63,7 +63,8 @@ def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int):
             lane = np.zeros((n, t), dtype=np.int64)
             present = np.zeros((n, t), dtype=bool)
             xy[inv, col, 0], xy[inv, col, 1] = c["x"].to_numpy(float), c["y"].to_numpy(float)
-            lane[inv, col] = c["lane"].to_numpy(np.int64)
+            if "lane" in c:                  # only ground_truth_pairs needs lanes
+                lane[inv, col] = c["lane"].to_numpy(np.int64)
             present[inv, col] = True
             length, width = np.zeros(n), np.zeros(n)
             length[inv], width[inv] = c["length"].to_numpy(float), c["width"].to_numpy(float)
