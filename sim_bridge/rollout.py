@@ -19,13 +19,15 @@ Events (per driven vehicle-step, from the network's lane shapes in the canonical
 - ``move_failed``: ``moveToXY`` raised (position cannot be mapped onto the route).
 Collisions come from SUMO's collision output, which registers a collision as soon as a follower is closer
 than its minGap (bumpers still apart); physical contacts (``contact_pairs_bbox``: bounding boxes overlap,
-``lagat.ssm.ssm_events`` on the streamed trajectories) are reported beside them, for both runs. A driven vehicle that collides is handed back to its driver
-model (``released_after_collision``, a disengagement): with the scenario's collision action ("warn") a
-predictor that keeps driving into the vehicle ahead would leave the two overlapping for the rest of the run —
-a state a real vehicle never reaches, in which the SSM device's never-ending encounters grow SUMO's memory
-without bound (measured: > 10 GB within minutes in a jam of overlapping vehicles). Likewise a driven vehicle
-that SUMO cannot place where the predictor wants it for ``STUCK_STEPS`` consecutive steps (e.g. held at the
-end of a dropped lane it never leaves) is handed back (``released_stuck``). ``on_end`` re-runs the same scenario and seed without
+``lagat.ssm.ssm_events`` on the streamed trajectories) are reported beside them, for both runs.
+
+A driven vehicle that collides is handed back to its driver model (``released_after_collision``, a
+disengagement): with the scenario's collision action ("warn") a predictor that keeps driving into the vehicle
+ahead would leave the two overlapping for the rest of the run — a state a real vehicle never reaches, in
+which the SSM device's never-ending encounters grow SUMO's memory without bound (measured: > 10 GB within
+minutes in a jam of overlapping vehicles). Likewise a driven vehicle that SUMO cannot place where the
+predictor wants it for ``STUCK_STEPS`` consecutive steps (e.g. held at the end of a dropped lane it never
+leaves) is handed back (``released_stuck``). ``on_end`` re-runs the same scenario and seed without
 prediction (a subprocess: libsumo runs one simulation per process) and reports both side by side.
 """
 from __future__ import annotations

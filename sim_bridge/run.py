@@ -280,7 +280,8 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     if names is None and not any(path is not None for _, path in spec):
         print(f"warning: no checkpoint at {ckpt}; predicting with the baselines only (cv, ca)", file=sys.stderr)
     predictors = load_predictors(spec)
-    cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1), conflict_every=getattr(args, "conflict_every", 10),
+    cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1),
+                          conflict_every=getattr(args, "conflict_every", 10),
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
                           pipeline=getattr(args, "pipeline", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
