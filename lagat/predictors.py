@@ -5,6 +5,7 @@ in metres, for T_H in (10, 30, 50). Used identically offline (evaluate) and onli
 """
 from __future__ import annotations
 
+import time
 from pathlib import Path
 from typing import Protocol, runtime_checkable
 
@@ -38,10 +39,36 @@ class ModelPredictor:
         self.name = name or model.config.kind
         self.r_max = r_max
         self.checkpoint = checkpoint or {}
+        self._forward = self.model
+        self.compile_s: float | None = None     # seconds spent compiling (None = eager)
+
+    def compile(self, warmup_sizes: tuple[int, ...] = (1, 8)) -> float:
+        """Opt-in ``torch.compile`` (inductor, dynamic shapes: the vehicle count changes every tick); returns
+        the seconds it took. Outputs equal the eager model's to float rounding, not bit for bit (fused kernels
+        round differently). Compiling happens on the first calls, so it is done here on synthetic scenes: one
+        of each size PyTorch specialises (a single vehicle) and one general size, under ``inference_mode``
+        as the online loop calls it — no tick pays for it later. Idempotent."""
+        if self.compile_s is not None:
+            return self.compile_s
+        from lagat.synthetic import synthetic_scene
+        t0 = time.perf_counter()
+        self._forward = torch.compile(self.model, dynamic=True)
+        with torch.inference_mode():
+            for n in warmup_sizes:
+                self.predict(synthetic_scene(n=n, seed=n))   # as the online loop calls it
+        self.compile_s = time.perf_counter() - t0
+        return self.compile_s
+
+    def __getstate__(self) -> dict:
+        """Pickled (for a worker process) without the compiled function, which does not pickle: the copy
+        runs eager until it is compiled itself."""
+        state = dict(self.__dict__)
+        state["_forward"], state["compile_s"] = state["model"], None
+        return state
 
     @torch.no_grad()
     def predict(self, batch) -> dict[int, Tensor]:
-        return self.model(batch)
+        return self._forward(batch)
 
 
 def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> Predictor:

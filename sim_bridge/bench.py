@@ -76,14 +76,15 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
-                     pipeline: bool = False, threads: int | None = None) -> tuple[float, float, dict]:
+                     pipeline: str | None = None, threads: int | None = None,
+                     compile: bool = False) -> tuple[float, float, dict]:
     """(cpu s, wall s, metrics) of one full closed-loop ``run`` (run folder written into ``out_dir``)."""
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.run import run
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
                                                           plots=False, pipeline=pipeline,
-                                                          threads=threads))
+                                                          threads=threads, compile=compile))
     t0, c0 = time.perf_counter(), time.process_time()
     metrics = run(cfg, out_dir, [obs], progress=False)
     return time.process_time() - c0, time.perf_counter() - t0, metrics
@@ -106,9 +107,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-predictors", default="lagat", help="comma list for the closed-loop variant (default lagat)")
     p.add_argument("--predict-every", type=int, default=1)
     p.add_argument("--conflict-every", type=int, default=10)
-    p.add_argument("--pipeline-variant", action="store_true",
-                   help="also time the closed loop with the prediction worker thread (loop_pipelined)")
+    p.add_argument("--pipeline-variant", nargs="?", const="process", choices=("process", "thread"),
+                   help="also time the closed loop with the prediction worker process (default) or thread "
+                        "(loop_pipelined)")
     p.add_argument("--threads", type=int, default=None, help="torch threads of the closed-loop variant (default 1)")
+    p.add_argument("--compile", action="store_true", help="torch.compile the models of every closed-loop variant")
+    p.add_argument("--compile-variant", action="store_true",
+                   help="also time the closed loop with torch.compile'd models (loop_compiled; compiled once, "
+                        "before the first repeat, the compile time printed apart)")
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
@@ -126,6 +132,7 @@ def main(argv: list[str] | None = None) -> int:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
         extra = (["loop_pipelined"] if args.pipeline_variant else []) + \
+            (["loop_compiled"] if args.compile_variant else []) + \
             ([f"loop_threads{args.threads_variant}"] if args.threads_variant else [])
         for name in extra:
             variants.append((name, None, True))
@@ -135,17 +142,27 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
         if loop:
             with quiet_console():
-                preds, source = loop_predictors([n for n in args.loop_predictors.split(",") if n], args.checkpoint,
-                                                Path(tmp))
+                names = [n for n in args.loop_predictors.split(",") if n]
+                preds, source = loop_predictors(names, args.checkpoint, Path(tmp))
+                # compiled copies are separate objects, compiled here so no timed run pays for compiling (after
+                # the thread count is set: inductor's CPU kernels take it when they are generated)
+                from sim_bridge.online import set_torch_threads
+                set_torch_threads(args.threads)
+                compiled = loop_predictors(names, args.checkpoint, Path(tmp))[0] if args.compile_variant else []
+                compile_s = {p.name: p.compile() for p in (preds if args.compile else []) + compiled
+                             if hasattr(p, "compile")}
         for r in range(args.repeats):
             for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
                 if name.startswith("loop"):
                     rss_before = rss_before or _max_rss_mib()
-                    cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed, preds,
+                    cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed,
+                                                    compiled if name == "loop_compiled" else preds,
                                                     args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                                                    pipeline=name == "loop_pipelined",
+                                                    pipeline=args.pipeline_variant if name == "loop_pipelined"
+                                                    else None,
                                                     threads=args.threads_variant if name.startswith("loop_threads")
-                                                    else args.threads)
+                                                    else args.threads,
+                                                    compile=args.compile or name == "loop_compiled")
                     if name == "loop":
                         loop_metrics.append(m)
                 else:
@@ -168,12 +185,16 @@ def main(argv: list[str] | None = None) -> int:
     if "sumo_no_ssm" in med:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:
-        print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib())
+        print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
+                          args.pipeline_variant)
+        if compile_s:
+            print("  torch.compile time (once per process, before the timed runs): "
+                  + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
     return 0
 
 
 def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
-                      rss_before: float | None, rss_after: float) -> None:
+                      rss_before: float | None, rss_after: float, pipeline: str | None = None) -> None:
     """The closed-loop figures (medians over repeats; latencies and stage costs of the median-wall repeat)."""
     walls = [m["sim"]["wall_s"] for m in metrics]
     m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
@@ -189,8 +210,12 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
         print(f"  with {name[len('loop_threads'):]} torch threads (--threads): wall {medw[name]:6.2f} s (real-time factor "
               f"{simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
               f"{medw[name] / medw['loop']:.2f}x the 1-thread loop's wall")
+    if "loop_compiled" in med:
+        print(f"  with torch.compile'd models (--compile): wall {medw['loop_compiled']:6.2f} s (real-time factor "
+              f"{simulated / medw['loop_compiled']:7.1f}), {medw['loop_compiled'] / medw['sumo']:.2f}x SUMO alone; "
+              f"{medw['loop_compiled'] / medw['loop']:.2f}x the eager loop's wall")
     if "loop_pipelined" in med:
-        print(f"  with the prediction worker thread (--pipeline): wall {medw['loop_pipelined']:6.2f} s (real-time "
+        print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
               f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
     lat = cl["tick_latency_ms"]

@@ -3,13 +3,13 @@
 Per measured step (``on_step``): the frame is first the future of earlier ticks (``FutureScorer.observe``;
 completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
-batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``)
-that forward pass runs in one worker thread while the main thread lets SUMO compute the next step (libsumo
-stays on the main thread; torch releases the GIL in its kernels) and on through the next step's observing,
-scoring and buffering; its result is collected just before the next tick is submitted, and the numbers are
-the same as without it. It is off by default: on the 2-core development VM it measured between 9 % faster and
-25 % slower than the plain loop (the forward pass's Python parts compete for the GIL with the main thread;
-see the bench's ``--pipeline-variant``); it can only pay off where a core is free. A tick where any predictor fails
+batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline
+process|thread``, ``sim_bridge.predict_worker``) that forward pass runs in a worker process (or thread) while
+the main thread lets SUMO compute the next step (libsumo stays on the main thread) and on through the next
+step's observing, scoring and buffering; its result is collected just before the next tick is submitted, and
+the numbers are the same as without it. A process needs a free core (the bench's ``--pipeline-variant``
+measures it); a thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower
+than the plain loop on the 2-core development VM. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
@@ -24,7 +24,6 @@ from __future__ import annotations
 import logging
 import time
 import warnings
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -36,6 +35,7 @@ from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
+from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, timed_predict
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import ssm_agreement
 
@@ -52,13 +52,16 @@ class ClosedLoopConfig:
     plot_every: int = 50            # frames between time-space samples
     max_plot_samples: int = 40
     ssm_agreement: bool = True
-    pipeline: bool = False          # predict tick t in a worker thread while SUMO computes step t+1 (see docstring)
+    pipeline: str | None = None     # "process" / "thread": predict tick t in a worker while SUMO computes step t+1
+    compile: bool = False           # torch.compile the models before the first step (lagat.predictors.ModelPredictor.compile)
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:
             raise ValueError(f"predict_every must be >= 1, got {self.predict_every}")
         if self.conflict_every < 1:
             raise ValueError(f"conflict_every must be >= 1, got {self.conflict_every}")
+        if self.pipeline not in (None, *PIPELINE_MODES):
+            raise ValueError(f"pipeline must be one of {PIPELINE_MODES} or None, got {self.pipeline!r}")
 
 
 def _libsumo_teleports(id_map: dict[str, int]) -> Callable[[], set[int]]:
@@ -87,6 +90,14 @@ class ClosedLoopObserver:
     def on_start(self, meta: RunMeta) -> None:
         self.meta = meta
         self.threads = set_torch_threads(self.config.threads)
+        # compiled before the simulation's first step (and after the thread count is set: inductor reads it);
+        # a worker process compiles its own copies
+        mode = self.config.pipeline
+        self.compiled = {p.name: p.compile() for p in self.online.predictors
+                         if self.config.compile and mode != "process" and hasattr(p, "compile")}
+        self.worker = PredictionWorker(self.online, mode, self.threads, self.config.compile) if mode else None
+        if self.worker is not None:
+            self.compiled.update(self.worker.start())
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
         self.buffer = HistoryBuffer()
@@ -101,14 +112,13 @@ class ClosedLoopObserver:
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
         self._job = None
-        self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict") if self.config.pipeline else None
         self.nodes = 0
         self.plot_samples: list[dict] = []
         self._last_plot = -1
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
-        if self.pool is None:
+        if self.worker is None:
             self._collect_timed()
         # The frame is the future of earlier ticks. A tick still in the worker is registered below with the
         # ring index of its first future frame, so scoring it late is exact (its 5 s future completes 50
@@ -122,15 +132,15 @@ class ClosedLoopObserver:
         windows = self.buffer.windows() if tick else None
         t2 = time.perf_counter()
         self.timing["buffer"] += t2 - t1
-        if self.pool is not None:
+        if self.worker is not None:
             self._collect_timed()
         if tick:
             fidx = int(frame["frame"][0])
             job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
-            if self.pool is not None:      # predicted while this thread lets SUMO compute the next step
-                self._job = (job, self.pool.submit(self._predict, windows, fidx))
+            if self.worker is not None:    # predicted while this thread lets SUMO compute the next step
+                self._job = (job, self.worker.submit(windows, fidx))
             else:
-                self._register(job, self._predict(windows, fidx))
+                self._register(job, timed_predict(self.online, windows, fidx)[:2])
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
 
@@ -139,16 +149,17 @@ class ClosedLoopObserver:
         self._collect()
         self.timing["wait"] += time.perf_counter() - t
 
-    def _predict(self, windows, fidx: int):
-        t = time.perf_counter()
-        return self.online.predict(windows, fidx), time.perf_counter() - t
-
     def _collect(self) -> None:
         """Register the prediction submitted on the previous step (waits for it if still running)."""
         if self._job is not None:
             job, fut = self._job
             self._job = None
-            self._register(job, fut.result())
+            try:
+                result = self.worker.result(fut)
+            except Exception as exc:   # the worker itself failed (e.g. a killed process): that tick is lost
+                self._fail(job[0], {"worker": f"{type(exc).__name__}: {exc}"})
+                return
+            self._register(job, result)
 
     def _register(self, job: tuple, result: tuple) -> None:
         fidx, t, first, t_windows = job
@@ -157,16 +168,19 @@ class ClosedLoopObserver:
         if tick is None:
             return
         if tick.failed:
-            self.failed_ticks += 1
-            for name in tick.failed:
-                self.failures[name] = self.failures.get(name, 0) + 1
-            msg = f"prediction tick at frame {fidx} skipped: " + "; ".join(f"{k}: {v}" for k, v in tick.failed.items())
-            log.warning(msg)
-            warnings.warn(msg, RuntimeWarning, stacklevel=3)
+            self._fail(fidx, tick.failed)
             return
         self.scorer.add(tick, t, first=first)
         self.ticks += 1
         self.nodes += tick.n
+
+    def _fail(self, fidx: int, failed: dict[str, str]) -> None:
+        self.failed_ticks += 1
+        for name in failed:
+            self.failures[name] = self.failures.get(name, 0) + 1
+        msg = f"prediction tick at frame {fidx} skipped: " + "; ".join(f"{k}: {v}" for k, v in failed.items())
+        log.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=4)
 
     def _complete(self, p: PendingTick, at_end: bool = False) -> None:
         t = time.perf_counter()
@@ -193,8 +207,8 @@ class ClosedLoopObserver:
         try:
             self._collect()
         finally:
-            if self.pool is not None:
-                self.pool.shutdown(wait=True)
+            if self.worker is not None:
+                self.worker.shutdown()
         for p in self.scorer.flush():
             self._complete(p, at_end=True)
         out = meta.out_dir
@@ -219,7 +233,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
-            "pipelined": self.pool is not None,
+            "pipelined": self.worker is not None, "pipeline": self.config.pipeline, "compile_s": self.compiled,
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,

@@ -283,7 +283,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1),
                           conflict_every=getattr(args, "conflict_every", 10),
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
-                          pipeline=getattr(args, "pipeline", False))
+                          pipeline=getattr(args, "pipeline", None), compile=getattr(args, "compile", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -311,8 +311,12 @@ def main(argv: list[str] | None = None) -> int:
                       help="score the predicted conflicts of one tick every N steps (default 10 = 1 s)")
     loop.add_argument("--threads", type=int, help="torch threads for the online forward passes (default 1)")
     loop.add_argument("--no-plots", action="store_true", help="no closed-loop figures")
-    loop.add_argument("--pipeline", action="store_true",
-                      help="predict in a worker thread while SUMO computes the next step (pays off only with a free core)")
+    loop.add_argument("--pipeline", nargs="?", const="process", choices=("process", "thread"),
+                      help="predict in a worker process (default) or thread while SUMO computes the next step; "
+                           "same numbers, pays off only with a free core (see python -m sim_bridge.bench)")
+    loop.add_argument("--compile", action="store_true",
+                      help="torch.compile the models before the run (~20 s once; faster forward passes, outputs "
+                           "equal to float rounding; pays off for runs longer than a few minutes)")
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import json
+import os
 import signal
 import subprocess
 import sys
@@ -75,18 +76,36 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
         assert title in md
 
 
+@pytest.mark.parametrize("mode", ["process", "thread"])
 def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: Path, ckpt_dir: Path,
-                                                                        tmp_path: Path) -> None:
+                                                                        tmp_path: Path, mode: str) -> None:
     rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
                "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5",
-               "--no-plots", "--pipeline"])
+               "--no-plots", "--pipeline", mode])
     assert rc == 0
     a = json.loads((w2_run / rf.METRICS_JSON).read_text())
     b = json.loads((tmp_path / rf.METRICS_JSON).read_text())
     assert a["prediction"] == b["prediction"]
     assert a["conflict_prediction"] == b["conflict_prediction"]
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
-    assert a["closed_loop"]["pipelined"] is False and b["closed_loop"]["pipelined"] is True
+    assert a["closed_loop"]["pipeline"] is None and b["closed_loop"]["pipeline"] == mode
+
+
+@pytest.mark.slow
+def test_compiled_closed_loop_scores_as_the_eager_one(w2_run: Path, ckpt_dir: Path, tmp_path: Path) -> None:
+    rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
+               "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5",
+               "--no-plots", "--predictors", "lagat,cv", "--compile"])
+    assert rc == 0
+    a = json.loads((w2_run / rf.METRICS_JSON).read_text())
+    b = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert b["closed_loop"]["compile_s"]["lagat"] > 0 and a["closed_loop"]["compile_s"] == {}
+    assert b["closed_loop"]["ticks_failed"] == 0
+    for h in ("1s", "3s", "5s"):
+        ea, eb = a["prediction"]["lagat"][h], b["prediction"]["lagat"][h]
+        assert ea["n"] == eb["n"]
+        assert ea["ade"] == pytest.approx(eb["ade"], abs=1e-4) and ea["fde"] == pytest.approx(eb["fde"], abs=1e-4)
+    assert a["prediction"]["cv"] == b["prediction"]["cv"]
 
 
 def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp_path: Path) -> None:
@@ -158,18 +177,21 @@ def test_mismatching_checkpoint_is_refused_before_sumo_starts(tmp_path: Path, ck
     assert not out.exists()                                       # nothing ran
 
 
-def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path) -> None:
+@pytest.mark.parametrize("pipeline", [[], ["--pipeline", "process"]], ids=["inline", "worker-process"])
+def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path, pipeline: list[str]) -> None:
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", end=2000)
     out = tmp_path / "run"
+    # the signal goes to the whole process group, as Ctrl-C in a terminal does (the worker must ignore it)
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--net", str(net), "--routes", str(routes),
                              "--duration", "1500", "--out", str(out), "--predictors", "cv,ca", "--no-progress",
-                             "--no-plots"], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             "--no-plots", *pipeline], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            start_new_session=True)
     deadline = time.time() + 60
     while time.time() < deadline and not list(out.glob(".trajectories.parquet.*")):
         time.sleep(0.2)
     time.sleep(6.0)                                               # well into the measured run (ticks scored)
-    proc.send_signal(signal.SIGINT)
+    os.killpg(proc.pid, signal.SIGINT)
     proc.communicate(timeout=120)
     assert proc.returncode == 130
     m = json.loads((out / rf.METRICS_JSON).read_text())

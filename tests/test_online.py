@@ -94,6 +94,25 @@ def test_online_scenes_and_predictions_equal_offline(recorded, models, site) -> 
         assert max(len(v) for v in offline.values()) == 2   # both directions were predicted in one batch
 
 
+@pytest.mark.slow
+def test_compiled_model_predicts_what_the_eager_model_predicts(recorded, models) -> None:
+    """``ModelPredictor.compile`` (opt-in ``--compile``): same outputs to float rounding on real scenes of both
+    sites, batched and single, whatever the vehicle count (dynamic shapes, no recompiling per count)."""
+    eager = load_predictors(resolve_predictors(["lagat"], models / "lagat_finetuned.pt"))[0]
+    compiled = load_predictors(resolve_predictors(["lagat"], models / "lagat_finetuned.pt"))[0]
+    assert compiled.compile() > 0 and compiled.compile() == compiled.compile_s   # idempotent
+    counts = set()
+    for site in ("sqm_w2", "sqm_w1"):
+        scenes = [build_scene(w, R_MAX) for _, _, w, _ in scene_windows(_with_segments(recorded[site]), stride=7)]
+        for batch in [*scenes, Batch.from_data_list(scenes[:5])]:
+            counts.add(batch.num_nodes)
+            with torch.inference_mode():
+                want, got = eager.predict(batch), compiled.predict(batch)
+            for t in want:
+                assert torch.allclose(got[t], want[t], atol=1e-4, rtol=1e-4), (site, batch.num_nodes, t)
+    assert len(counts) >= 5
+
+
 def _frame(ids, x, y=None, frame=0, rec="r"):
     n = len(ids)
     y = np.full(n, 1.8) if y is None else np.asarray(y, float)
