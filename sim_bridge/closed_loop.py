@@ -234,6 +234,7 @@ class ClosedLoopObserver:
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
             "pipelined": self.worker is not None, "pipeline": self.config.pipeline, "compile_s": self.compiled,
+            "worker_start_s": self.worker.start_s if self.worker is not None else None,
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,

@@ -12,6 +12,7 @@ Ctrl-C: the main process decides when to stop and collects or abandons what is i
 from __future__ import annotations
 
 import multiprocessing
+import os
 import pickle
 import signal
 import time
@@ -70,7 +71,8 @@ def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile:
     while True:
         job = pickle.loads(conn.recv_bytes())
         if job is None:
-            return
+            conn.close()
+            os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         tick, seconds, timing = timed_predict(online, *job)
         conn.send_bytes(_dumps((to_wire(tick), seconds, timing)))
 
@@ -89,6 +91,7 @@ class PredictionWorker:
         self.mode = mode
         self.pool: ThreadPoolExecutor | None = None
         self.process = None
+        t = time.perf_counter()
         if mode == "thread":
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
         else:
@@ -98,11 +101,16 @@ class PredictionWorker:
                                        name="lagat-predict", daemon=True)
             self.process.start()
             child.close()
+        self.start_s = time.perf_counter() - t
 
     def start(self) -> dict[str, float]:
         """Wait until the worker is ready (a process: spawned, predictors loaded and compiled); returns the
-        compile seconds per model done in the worker (empty for a thread: the observer compiled them)."""
-        return pickle.loads(self._recv()) if self.process is not None else {}
+        compile seconds per model done in the worker (empty for a thread: the observer compiled them).
+        ``start_s`` keeps how long the process took to become ready (about 4 s here: importing torch)."""
+        t = time.perf_counter()
+        out = pickle.loads(self._recv()) if self.process is not None else {}
+        self.start_s = self.start_s + time.perf_counter() - t
+        return out
 
     def _recv(self) -> bytes:
         try:

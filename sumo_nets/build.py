@@ -50,9 +50,17 @@ def site_sources(site: str, source_dir: Path = SOURCE_DIR) -> dict[str, Path]:
 
 
 def _netconvert() -> str:
+    """netconvert on PATH, else the one of the installed eclipse-sumo package (a venv's python run without
+    activating the venv has no venv/bin on PATH)."""
     exe = shutil.which("netconvert")
     if exe is None:
-        raise NetBuildError("netconvert not found on PATH (install eclipse-sumo)")
+        try:
+            import sumo
+            exe = shutil.which("netconvert", path=str(Path(sumo.SUMO_HOME) / "bin"))
+        except ImportError:
+            pass
+    if exe is None:
+        raise NetBuildError("netconvert not found on PATH nor in the eclipse-sumo package (pip install eclipse-sumo)")
     return exe
 
 
