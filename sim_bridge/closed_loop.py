@@ -7,9 +7,9 @@ batched forward pass per predictor over all vehicles with a full history. With `
 process|thread``, ``sim_bridge.predict_worker``) that forward pass runs in a worker process (or thread) while
 the main thread lets SUMO compute the next step (libsumo stays on the main thread) and on through the next
 step's observing, scoring and buffering; its result is collected just before the next tick is submitted, and
-the numbers are the same as without it. A process needs a free core (the bench's ``--pipeline-variant``
-measures it); a thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower
-than the plain loop on the 2-core development VM. A tick where any predictor fails
+the numbers are the same as without it. A process needs a free core: on the 2-core development VM it took
+11 % less wall over a 400 s sqm_w2 run, 20 % without its ~4 s start-up (the bench's ``--pipeline-variant``);
+a thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
