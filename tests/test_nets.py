@@ -109,3 +109,13 @@ def test_bad_annotation_names_lane(tmp_path: Path) -> None:
     edg.write_text(edg.read_text().replace('value="merge"', 'value="mrege"', 1))
     with pytest.raises(NetworkError, match=r"w2_a_0.*lagat.role='mrege'"):
         load_lane_map(build_net("sqm_w2", source_dir=src, build_dir=tmp_path / "b"))
+
+
+def test_builds_without_the_venv_on_path(tmp_path: Path, monkeypatch) -> None:
+    """A venv's python run without activating the venv has no venv/bin on PATH: the eclipse-sumo package's
+    netconvert is used."""
+    src = tmp_path / "src"
+    shutil.copytree(SOURCE_DIR / "sqm_w2", src / "sqm_w2")
+    monkeypatch.setenv("PATH", str(tmp_path / "empty"))
+    net = build_net("sqm_w2", source_dir=src, build_dir=tmp_path / "build")
+    assert net.is_file() and load_lane_map(net).annotated
