@@ -96,8 +96,10 @@ class ClosedLoopObserver:
         self.compiled = {p.name: p.compile() for p in self.online.predictors
                          if self.config.compile and mode != "process" and hasattr(p, "compile")}
         self.worker = PredictionWorker(self.online, mode, self.threads, self.config.compile) if mode else None
+        self.worker_start_s = None
         if self.worker is not None:
             self.compiled.update(self.worker.start())
+            self.worker_start_s = self.worker.start_s
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
         self.buffer = HistoryBuffer()
@@ -112,6 +114,7 @@ class ClosedLoopObserver:
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
         self._job = None
+        self.worker_failed: str | None = None
         self.nodes = 0
         self.plot_samples: list[dict] = []
         self._last_plot = -1
@@ -137,9 +140,13 @@ class ClosedLoopObserver:
         if tick:
             fidx = int(frame["frame"][0])
             job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
+            submitted = False
             if self.worker is not None:    # predicted while this thread lets SUMO compute the next step
-                self._job = (job, self.worker.submit(windows, fidx))
-            else:
+                try:
+                    self._job, submitted = (job, self.worker.submit(windows, fidx)), True
+                except OSError as exc:     # the worker process is gone: this tick and the rest run inline
+                    self._lose_worker(exc)
+            if not submitted:
                 self._register(job, timed_predict(self.online, windows, fidx)[:2])
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
@@ -158,8 +165,18 @@ class ClosedLoopObserver:
                 result = self.worker.result(fut)
             except Exception as exc:   # the worker itself failed (e.g. a killed process): that tick is lost
                 self._fail(job[0], {"worker": f"{type(exc).__name__}: {exc}"})
+                self._lose_worker(exc)
                 return
             self._register(job, result)
+
+    def _lose_worker(self, exc: BaseException) -> None:
+        """A failed worker is not fatal: it is shut down and the run goes on predicting inline."""
+        self.worker_failed = f"{type(exc).__name__}: {exc}"
+        msg = f"prediction worker failed ({self.worker_failed}); predicting inline from here on"
+        log.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=3)
+        self.worker.shutdown()
+        self.worker = None
 
     def _register(self, job: tuple, result: tuple) -> None:
         fidx, t, first, t_windows = job
@@ -234,7 +251,7 @@ class ClosedLoopObserver:
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
             "pipelined": self.worker is not None, "pipeline": self.config.pipeline, "compile_s": self.compiled,
-            "worker_start_s": self.worker.start_s if self.worker is not None else None,
+            "worker_start_s": self.worker_start_s, "worker_failed": self.worker_failed,
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,
@@ -301,7 +318,9 @@ def summary_lines(metrics: dict) -> list[str]:
                   f"Ticks every {cl.get('predict_every_steps')} step(s): {cl.get('ticks')} predicted, "
                   f"{cl.get('ticks_failed')} skipped (failed prediction), "
                   f"{_f(cl.get('mean_nodes_per_tick'), '{:.1f}')} vehicles per tick. Same (tick, vehicle) samples "
-                  "for every predictor; a sample counts for H only when its simulated future covers all of H.", "",
+                  "for every predictor; a sample counts for H only when its simulated future covers all of H."
+                  + (f" The prediction worker failed ({cl['worker_failed']}); the run went on predicting inline."
+                     if cl.get("worker_failed") else ""), "",
                   "| predictor | ADE 1s | FDE 1s | ADE 3s | FDE 3s | ADE 5s | FDE 5s | RMSE 1/2/3/4/5 s | NLL 5s | n 1s / 3s / 5s |",
                   "|---|---|---|---|---|---|---|---|---|---|"]
         for name, s in pred.items():

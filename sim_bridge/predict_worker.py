@@ -140,7 +140,7 @@ class PredictionWorker:
             return
         try:
             self.conn.send_bytes(_dumps(None))
-        except OSError:
+        except OSError:          # already gone
             pass
         self.process.join(timeout=10)
         if self.process.is_alive():

@@ -15,7 +15,10 @@ import torch
 from lagat.checkpoint import read_checkpoint, save_checkpoint
 from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
-from sim_bridge.run import main
+from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+from sim_bridge.online import load_predictors, resolve_predictors
+from sim_bridge.run import main, run
+from sim_bridge.scenario import load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop_nets import (build_lane_drop_net, build_single_lane_net, write_flow_routes,  # noqa: E402
@@ -163,6 +166,40 @@ def test_nan_prediction_is_logged_and_skipped(tmp_path: Path) -> None:
     cl = m["closed_loop"]
     assert cl["ticks_failed"] > 0 and cl["failures"] == {"lagat": cl["ticks_failed"]} and cl["ticks"] == 0
     assert m["partial"] is False and m["prediction"]["cv"]["1s"]["n"] == 0
+
+
+class _KillWorker:
+    """An observer after the closed loop's that kills its worker process at one step (as an OOM kill would)."""
+
+    def __init__(self, loop: ClosedLoopObserver, at_step: int) -> None:
+        self.loop, self.at_step = loop, at_step
+
+    def on_start(self, meta) -> None:
+        pass
+
+    def on_step(self, frame, step: int) -> None:
+        if step == self.at_step:
+            self.loop.worker.process.kill()
+            self.loop.worker.process.join()
+
+    def on_end(self) -> dict:
+        return {}
+
+
+def test_a_killed_worker_process_costs_one_tick_and_the_run_goes_on_inline(tmp_path: Path) -> None:
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=12.0, warmup_s=30.0, seed=2)
+    loop = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], REPO / "none.pt")),
+                              ClosedLoopConfig(pipeline="process", plots=False))
+    with pytest.warns(RuntimeWarning, match="worker"):
+        m = run(cfg, tmp_path, [loop, _KillWorker(loop, at_step=60)], progress=False)
+    cl = m["closed_loop"]
+    assert m["partial"] is False and "observer_errors" not in m
+    assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (exit code -9)"
+    # found when collecting the tick in flight (that tick is lost) or, if the worker had already answered it,
+    # when sending the next one (nothing lost)
+    assert cl["failures"] == ({"worker": 1} if cl["ticks_failed"] else {}) and cl["ticks_failed"] <= 1
+    assert cl["ticks"] + cl["ticks_failed"] == 120 - (30 - 1)    # a tick every step from the 30th frame on
+    assert m["prediction"]["cv"]["1s"]["n"] > 0
 
 
 def test_mismatching_checkpoint_is_refused_before_sumo_starts(tmp_path: Path, ckpt_dir: Path) -> None:
