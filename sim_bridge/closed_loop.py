@@ -147,7 +147,7 @@ class ClosedLoopObserver:
                 except OSError as exc:     # the worker process is gone: this tick and the rest run inline
                     self._lose_worker(exc)
             if not submitted:
-                self._register(job, timed_predict(self.online, windows, fidx)[:2])
+                self._register(job, timed_predict(self.online, windows, fidx))
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
 

@@ -167,23 +167,30 @@ class OnlinePredictor:
         scenes = [build_scene(w, r_max) for _, w in windows]
         return scenes[0] if len(scenes) == 1 else Batch.from_data_list(scenes)
 
-    @torch.inference_mode()
-    def predict(self, windows: list[tuple[str, SceneWindow]], frame: int = -1) -> TickPrediction | None:
-        """Predictions of every predictor for the given windows; None when no vehicle has a full history."""
-        if not windows:
-            return None
+    def r_max_of(self, predictor) -> float:
+        return predictor_r_max(predictor) or self.default_r_max
+
+    def scene_batches(self, windows: list[tuple[str, SceneWindow]]) -> dict[float, Data]:
+        """One scene batch per distinct R_max among the predictors (predictors that share one share graphs)."""
+        t0 = time.perf_counter()
         batches: dict[float, Data] = {}
+        for p in self.predictors:
+            r = self.r_max_of(p)
+            if r not in batches:
+                batches[r] = self.scene_batch(windows, r)
+        self.timing["scenes"] += time.perf_counter() - t0
+        return batches
+
+    @torch.inference_mode()
+    def forward(self, batches: dict[float, Data]) -> tuple[dict[str, dict[int, torch.Tensor]], dict[str, str]]:
+        """``(raw outputs, failures)``: one forward pass per predictor on its batch. A predictor whose output
+        is non-finite or that raises is reported in the failures (with the reason), never raised."""
         raw: dict[str, dict[int, torch.Tensor]] = {}
         failed: dict[str, str] = {}
         for p in self.predictors:
-            r = predictor_r_max(p) or self.default_r_max
-            if r not in batches:
-                t0 = time.perf_counter()
-                batches[r] = self.scene_batch(windows, r)
-                self.timing["scenes"] += time.perf_counter() - t0
             t0 = time.perf_counter()
             try:
-                out = p.predict(batches[r])
+                out = p.predict(batches[self.r_max_of(p)])
                 bad = [t for t in HORIZON_STEPS if t not in out or not bool(torch.isfinite(out[t]).all())]
                 if bad:
                     failed[p.name] = f"non-finite or missing output for horizon(s) {bad}"
@@ -193,10 +200,22 @@ class OnlinePredictor:
                 failed[p.name] = f"{type(exc).__name__}: {exc}"
             finally:
                 self.timing[p.name] += time.perf_counter() - t0
+        return raw, failed
+
+    def tick(self, windows: list[tuple[str, SceneWindow]], batches: dict[float, Data], raw: dict, failed: dict,
+             frame: int = -1) -> TickPrediction:
+        """The ``TickPrediction`` of ``forward``'s outputs on ``scene_batches(windows)``."""
         batch = batches.get(self.default_r_max) or next(iter(batches.values()))
         lane = np.concatenate([w.hist[:, -1, HIST_FIELDS.index("lane")] for _, w in windows]).astype(np.int64)
         return TickPrediction(frame=frame, batch=batch, recordings=[n for n, _ in windows], raw=raw,
                               failed=failed, lane=lane)
+
+    def predict(self, windows: list[tuple[str, SceneWindow]], frame: int = -1) -> TickPrediction | None:
+        """Predictions of every predictor for the given windows; None when no vehicle has a full history."""
+        if not windows:
+            return None
+        batches = self.scene_batches(windows)
+        return self.tick(windows, batches, *self.forward(batches), frame=frame)
 
 
 # ------------------------------------------------------------------------------------- predictor loading

@@ -1,13 +1,15 @@
-"""Where a pipelined tick's forward passes run (``--pipeline thread|process``): a worker thread or a worker process.
+"""Where a pipelined tick's forward passes run (``--pipeline process|thread``): a worker process or thread.
 
-Both take tick t's windows while the main thread lets SUMO compute step t+1 and observes, scores and buffers
-it; the observer collects the result just before it submits the next tick, so the numbers are the same as
-without a pipeline. A *thread* shares the GIL with the main thread (the forward pass's Python parts wait
-for it); a *process* (spawned, never forked: libsumo and OpenMP are already running in the parent) has its
-own interpreter and core — it receives the predictors once (pickled; compiled there with ``--compile``) and
-then one tick's windows per step, and returns the tick's outputs with the scene fields the scorers read
-(``WIRE_FIELDS``, as numpy: pickling tensors and PyG scenes would cost more than it saves). The worker ignores
-Ctrl-C: the main process decides when to stop and collects or abandons what is in flight.
+The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code) and
+hands them to the worker, which runs every predictor's forward pass (``OnlinePredictor.forward``) while the
+main thread lets SUMO compute step t+1 and observes, scores and buffers it; the observer collects the
+outputs just before it submits the next tick, so the numbers are the same as without a pipeline. A *thread*
+shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process* (spawned, never
+forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It receives the
+predictors once (pickled; compiled there with ``--compile``), then one tick's scene tensors per step as numpy
+arrays over a pipe, and returns the outputs the same way: multiprocessing's own pickler would move every
+tensor through a new shared-memory segment, and pickled PyG scenes cost milliseconds per tick. The worker
+ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown.
 """
 from __future__ import annotations
 
@@ -16,7 +18,8 @@ import os
 import pickle
 import signal
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
+from dataclasses import dataclass
 from multiprocessing.connection import Connection
 from typing import Sequence
 
@@ -26,40 +29,32 @@ from torch_geometric.data import Data
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 PIPELINE_MODES = ("thread", "process")
-# the scene fields the scorers read from a tick (the rest of the scene graph stays in the worker)
-WIRE_FIELDS = ("vehicle_id", "last_pos", "length", "width", "ptr")
 
 
-def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple:
-    """(tick, seconds, per-stage timing so far) of one tick."""
+def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple[TickPrediction | None, float]:
+    """(tick, seconds) of one tick predicted inline."""
     t = time.perf_counter()
-    tick = online.predict(windows, fidx)
-    return tick, time.perf_counter() - t, dict(online.timing)
+    return online.predict(windows, fidx), time.perf_counter() - t
+
+
+def _timed_forward(online: OnlinePredictor, batches: dict[float, Data]) -> tuple[dict, dict, float]:
+    t = time.perf_counter()
+    raw, failed = online.forward(batches)
+    return raw, failed, time.perf_counter() - t
 
 
 def _dumps(obj) -> bytes:
-    # plain pickle over a pipe: multiprocessing's own pickler would move every torch tensor through a new
-    # shared-memory segment (milliseconds per tick)
     return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
 
 
-def to_wire(tick: TickPrediction | None) -> tuple | None:
-    """A tick as numpy arrays only: pickling the tensors and the PyG scene itself costs ~2 ms per tick."""
-    if tick is None:
-        return None
-    b = tick.batch
-    fields = {k: b[k].numpy() for k in WIRE_FIELDS if getattr(b, k, None) is not None}
-    raw = {name: {t: v.numpy() for t, v in out.items()} for name, out in tick.raw.items()}
-    return tick.frame, fields, tick.recordings, raw, tick.failed, tick.lane
+def _numpy(batches: dict[float, Data]) -> dict[float, tuple[dict, int]]:
+    return {r: ({k: v.numpy() for k, v in b.to_dict().items() if torch.is_tensor(v)}, int(b.num_nodes))
+            for r, b in batches.items()}
 
 
-def from_wire(wire: tuple | None) -> TickPrediction | None:
-    if wire is None:
-        return None
-    frame, fields, recordings, raw, failed, lane = wire
-    batch = Data(**{k: torch.from_numpy(v) for k, v in fields.items()}, num_nodes=len(fields["vehicle_id"]))
-    return TickPrediction(frame=frame, batch=batch, recordings=recordings, failed=failed, lane=lane,
-                          raw={name: {t: torch.from_numpy(v) for t, v in out.items()} for name, out in raw.items()})
+def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
+    return {r: Data(**{k: torch.from_numpy(v) for k, v in fields.items()}, num_nodes=n)
+            for r, (fields, n) in wire.items()}
 
 
 def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile: bool) -> None:
@@ -69,20 +64,27 @@ def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile:
     online = OnlinePredictor(predictors)
     conn.send_bytes(_dumps({p.name: p.compile() for p in predictors if compile and hasattr(p, "compile")}))
     while True:
-        job = pickle.loads(conn.recv_bytes())
-        if job is None:
+        wire = pickle.loads(conn.recv_bytes())
+        if wire is None:
             conn.close()
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
-        tick, seconds, timing = timed_predict(online, *job)
-        conn.send_bytes(_dumps((to_wire(tick), seconds, timing)))
+        raw, failed, seconds = _timed_forward(online, _scenes(wire))
+        out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
+        conn.send_bytes(_dumps((out, failed, seconds, {p.name: online.timing[p.name] for p in predictors})))
 
 
-class _Pending:
-    """A submitted tick of the process worker (its answer is the next message on the pipe)."""
+@dataclass
+class PendingPrediction:
+    """A submitted tick: its windows and scenes stay here, only the forward passes are in the worker."""
+    windows: list
+    batches: dict[float, Data]
+    frame: int
+    scene_s: float
+    future: Future | None = None     # thread worker; a process answers on the pipe in submission order
 
 
 class PredictionWorker:
-    """One worker (thread or process) running ``OnlinePredictor.predict`` for the observer, one tick at a time."""
+    """One worker (thread or process) running the forward passes of ``OnlinePredictor`` one tick at a time."""
 
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False) -> None:
         if mode not in PIPELINE_MODES:
@@ -109,7 +111,7 @@ class PredictionWorker:
         ``start_s`` keeps how long the process took to become ready (about 4 s here: importing torch)."""
         t = time.perf_counter()
         out = pickle.loads(self._recv()) if self.process is not None else {}
-        self.start_s = self.start_s + time.perf_counter() - t
+        self.start_s += time.perf_counter() - t
         return out
 
     def _recv(self) -> bytes:
@@ -118,21 +120,31 @@ class PredictionWorker:
         except EOFError:
             raise RuntimeError(f"prediction worker process died (exit code {self.process.exitcode})") from None
 
-    def submit(self, windows, fidx: int):
+    def submit(self, windows, fidx: int) -> PendingPrediction:
+        """Build the tick's scenes here and start its forward passes in the worker."""
+        t = time.perf_counter()
+        batches = self.online.scene_batches(windows) if windows else {}
+        pending = PendingPrediction(windows, batches, fidx, time.perf_counter() - t)
+        if not batches:
+            return pending
         if self.pool is not None:
-            return self.pool.submit(timed_predict, self.online, windows, fidx)
-        self.conn.send_bytes(_dumps((windows, fidx)))
-        return _Pending()
-
-    def result(self, pending) -> tuple:
-        """(tick, seconds) of the submitted tick; the worker's stage timings are copied to ``online.timing``."""
-        if self.pool is not None:
-            tick, seconds, timing = pending.result()
+            pending.future = self.pool.submit(_timed_forward, self.online, batches)
         else:
-            wire, seconds, timing = pickle.loads(self._recv())
-            tick = from_wire(wire)
-        self.online.timing.update(timing)
-        return tick, seconds
+            self.conn.send_bytes(_dumps(_numpy(batches)))
+        return pending
+
+    def result(self, pending: PendingPrediction) -> tuple[TickPrediction | None, float]:
+        """(tick, seconds spent on scenes and forward passes) of a submitted tick."""
+        if not pending.batches:
+            return None, pending.scene_s
+        if self.pool is not None:
+            raw, failed, seconds = pending.future.result()
+        else:
+            out, failed, seconds, timing = pickle.loads(self._recv())
+            raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
+            self.online.timing.update(timing)
+        tick = self.online.tick(pending.windows, pending.batches, raw, failed, pending.frame)
+        return tick, pending.scene_s + seconds
 
     def shutdown(self) -> None:
         if self.pool is not None:
