@@ -3,13 +3,13 @@
 Per measured step (``on_step``): the frame is first the future of earlier ticks (``FutureScorer.observe``;
 completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
-batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline
-process|thread``, ``sim_bridge.predict_worker``) that forward pass runs in a worker process (or thread) while
-the main thread lets SUMO compute the next step (libsumo stays on the main thread) and on through the next
-step's observing, scoring and buffering; its result is collected just before the next tick is submitted, and
-the numbers are the same as without it. A process needs a free core: on the 2-core development VM it took
-11 % less wall over a 400 s sqm_w2 run, 20 % without its ~4 s start-up (the bench's ``--pipeline-variant``);
-a thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any predictor fails
+batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``,
+``sim_bridge.predict_worker``) the forward passes run in a worker process (or thread) while the main thread
+lets SUMO compute the next step (libsumo stays on the main thread) and on through the next step's observing,
+scoring and buffering; the result is collected just before the next tick is submitted, and the numbers are
+the same as without it. On the 2-core development VM the process took 2–15 % less wall over a 400 s sqm_w2 run
+with LA-GAT alone (11–25 % without its ~3 s start-up) and 23 % less for the main job's five predictors; a
+thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.
 
@@ -52,7 +52,7 @@ class ClosedLoopConfig:
     plot_every: int = 50            # frames between time-space samples
     max_plot_samples: int = 40
     ssm_agreement: bool = True
-    pipeline: str | None = None     # "process" / "thread": predict tick t in a worker while SUMO computes step t+1
+    pipeline: str | None = None     # "process" / "thread": tick t's forward passes in a worker (None = inline)
     compile: bool = False           # torch.compile the models before the first step (lagat.predictors.ModelPredictor.compile)
 
     def __post_init__(self) -> None:

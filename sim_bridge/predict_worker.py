@@ -29,6 +29,22 @@ from torch_geometric.data import Data
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 PIPELINE_MODES = ("thread", "process")
+PIPELINE_CHOICES = ("auto", "process", "thread", "off")
+
+
+def resolve_pipeline(choice: str | None, predictors: Sequence) -> str | None:
+    """The worker mode a ``--pipeline`` choice means here (None = inline). ``"auto"`` (the CLI default) is a
+    worker process when this process may use two or more cores and a trained model predicts — a baseline's
+    forward pass is too cheap to repay the worker's ~3 s start-up."""
+    if choice not in (None, *PIPELINE_CHOICES):
+        raise ValueError(f"pipeline {choice!r} not in {PIPELINE_CHOICES}")
+    if choice in (None, "off"):
+        return None
+    if choice != "auto":
+        return choice
+    from lagat.predictors import ModelPredictor
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    return "process" if cores >= 2 and any(isinstance(p, ModelPredictor) for p in predictors) else None
 
 
 def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple[TickPrediction | None, float]:

@@ -270,6 +270,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
         return []
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.online import load_predictors, resolve_predictors
+    from sim_bridge.predict_worker import resolve_pipeline
     from lagat.predictors import REFERENCE_CHECKPOINT
     explicit = getattr(args, "checkpoint", None) or config.checkpoint
     ckpt = Path(explicit) if explicit else REFERENCE_CHECKPOINT
@@ -283,7 +284,8 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1),
                           conflict_every=getattr(args, "conflict_every", 10),
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
-                          pipeline=getattr(args, "pipeline", None), compile=getattr(args, "compile", False))
+                          pipeline=resolve_pipeline(getattr(args, "pipeline", "off"), predictors),
+                          compile=getattr(args, "compile", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -311,9 +313,11 @@ def main(argv: list[str] | None = None) -> int:
                       help="score the predicted conflicts of one tick every N steps (default 10 = 1 s)")
     loop.add_argument("--threads", type=int, help="torch threads for the online forward passes (default 1)")
     loop.add_argument("--no-plots", action="store_true", help="no closed-loop figures")
-    loop.add_argument("--pipeline", nargs="?", const="process", choices=("process", "thread"),
-                      help="predict in a worker process (default) or thread while SUMO computes the next step; "
-                           "same numbers, pays off only with a free core (see python -m sim_bridge.bench)")
+    loop.add_argument("--pipeline", nargs="?", const="process", default="auto",
+                      choices=("auto", "process", "thread", "off"),
+                      help="run the forward passes in a worker process (or thread) while SUMO computes the next "
+                           "step; same numbers. auto (default): a process when 2+ cores are free to this process "
+                           "and a model predicts; off: inline")
     loop.add_argument("--compile", action="store_true",
                       help="torch.compile the models before the run (~20 s once; faster forward passes, outputs "
                            "equal to float rounding; pays off for runs longer than a few minutes)")

@@ -63,8 +63,8 @@ class RunSpec:
             cmd += ["--duration", f"{self.duration:g}"]
         if self.predictor == "none":
             cmd += ["--no-predict"]
-        else:
-            cmd += ["--predictors", self.predictor]
+        else:   # runs already fill the cores in parallel: a prediction worker per run would only compete
+            cmd += ["--predictors", self.predictor, "--pipeline", "off"]
         for key, value in self.driver:
             cmd += ["--set", f"{key}={value:g}"]
         return cmd + list(self.extra_args)

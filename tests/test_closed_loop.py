@@ -17,6 +17,7 @@ from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
 from sim_bridge.online import load_predictors, resolve_predictors
+from sim_bridge.predict_worker import resolve_pipeline
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
 
@@ -79,7 +80,7 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
         assert title in md
 
 
-@pytest.mark.parametrize("mode", ["process", "thread"])
+@pytest.mark.parametrize("mode", ["off", "thread", "process"])
 def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: Path, ckpt_dir: Path,
                                                                         tmp_path: Path, mode: str) -> None:
     rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
@@ -91,7 +92,19 @@ def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: P
     assert a["prediction"] == b["prediction"]
     assert a["conflict_prediction"] == b["conflict_prediction"]
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
-    assert a["closed_loop"]["pipeline"] is None and b["closed_loop"]["pipeline"] == mode
+    auto = "process" if len(os.sched_getaffinity(0)) >= 2 else None     # w2_run is the CLI default, auto
+    assert a["closed_loop"]["pipeline"] == auto and b["closed_loop"]["pipeline"] == (None if mode == "off" else mode)
+
+
+def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
+    models = load_predictors(resolve_predictors(["lagat", "cv"], ckpt_dir / "lagat_finetuned.pt"))
+    baselines = load_predictors(resolve_predictors(["cv", "ca"], ckpt_dir / "lagat_finetuned.pt"))
+    two = len(os.sched_getaffinity(0)) >= 2
+    assert resolve_pipeline("auto", models) == ("process" if two else None)
+    assert resolve_pipeline("auto", baselines) is None
+    assert resolve_pipeline("off", models) is None and resolve_pipeline("thread", baselines) == "thread"
+    with pytest.raises(ValueError, match="pipeline"):
+        resolve_pipeline("gpu", models)
 
 
 @pytest.mark.slow
