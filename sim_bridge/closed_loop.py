@@ -8,7 +8,7 @@ batched forward pass per predictor over all vehicles with a full history. With `
 lets SUMO compute the next step (libsumo stays on the main thread) and on through the next step's observing,
 scoring and buffering; the result is collected just before the next tick is submitted, and the numbers are
 the same as without it. On the 2-core development VM the process took 2–15 % less wall over a 400 s sqm_w2 run
-with LA-GAT alone (11–25 % without its ~3 s start-up) and 23 % less for the main job's five predictors; a
+with LA-GAT alone (11–25 % without its ~3 s start-up) and 30 % less for the main job's five predictors; a
 thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any predictor fails
 (exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
 scored on the same (tick, vehicle) samples.

@@ -1,9 +1,11 @@
 """Where a pipelined tick's forward passes run (``--pipeline process|thread``): a worker process or thread.
 
 The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code) and
-hands them to the worker, which runs every predictor's forward pass (``OnlinePredictor.forward``) while the
-main thread lets SUMO compute step t+1 and observes, scores and buffers it; the observer collects the
-outputs just before it submits the next tick, so the numbers are the same as without a pipeline. A *thread*
+hands them to the worker, which runs the forward passes (``OnlinePredictor.forward``) while the main thread
+lets SUMO compute step t+1 and observes, scores and buffers it; the observer collects the outputs just before
+it submits the next tick, so the numbers are the same as without a pipeline. With several trained models the
+process worker takes every other one (the first, third, …) and the main thread runs the rest and the baselines
+right after handing the tick over, so both cores compute. A *thread*
 shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process* (spawned, never
 forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It receives the
 predictors once (pickled; compiled there with ``--compile``), then one tick's scene tensors per step as numpy
@@ -53,9 +55,10 @@ def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple[TickPred
     return online.predict(windows, fidx), time.perf_counter() - t
 
 
-def _timed_forward(online: OnlinePredictor, batches: dict[float, Data]) -> tuple[dict, dict, float]:
+def _timed_forward(online: OnlinePredictor, batches: dict[float, Data],
+                   predictors: Sequence | None = None) -> tuple[dict, dict, float]:
     t = time.perf_counter()
-    raw, failed = online.forward(batches)
+    raw, failed = online.forward(batches, predictors)
     return raw, failed, time.perf_counter() - t
 
 
@@ -97,6 +100,7 @@ class PendingPrediction:
     frame: int
     scene_s: float
     future: Future | None = None     # thread worker; a process answers on the pipe in submission order
+    local: tuple = ({}, {}, 0.0)      # (raw, failed, seconds) of the predictors run in this process
 
 
 class PredictionWorker:
@@ -107,27 +111,35 @@ class PredictionWorker:
             raise ValueError(f"pipeline mode {mode!r} not in {PIPELINE_MODES}")
         self.online = online
         self.mode = mode
+        self.compile = compile and mode == "process"     # a thread's models are compiled by the observer
         self.pool: ThreadPoolExecutor | None = None
         self.process = None
+        self.local: list = []            # predictors the main thread runs itself (process worker only)
         t = time.perf_counter()
         if mode == "thread":
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
         else:
+            from lagat.predictors import ModelPredictor
+            # every other model; everything when no model predicts (then only the hand-over is pipelined)
+            remote = [p for p in online.predictors if isinstance(p, ModelPredictor)][::2] or list(online.predictors)
+            self.local = [p for p in online.predictors if all(p is not q for q in remote)]
             ctx = multiprocessing.get_context("spawn")
             self.conn, child = ctx.Pipe()
-            self.process = ctx.Process(target=_serve, args=(child, online.predictors, threads, compile),
+            self.process = ctx.Process(target=_serve, args=(child, remote, threads, compile),
                                        name="lagat-predict", daemon=True)
             self.process.start()
             child.close()
         self.start_s = time.perf_counter() - t
 
     def start(self) -> dict[str, float]:
-        """Wait until the worker is ready (a process: spawned, predictors loaded and compiled); returns the
-        compile seconds per model done in the worker (empty for a thread: the observer compiled them).
+        """Wait until the worker is ready (a process: spawned, predictors loaded and compiled; the main
+        thread's share compiled here); returns the compile seconds per model (empty for a thread: the
+        observer compiled them).
         ``start_s`` keeps how long the process took to become ready (about 4 s here: importing torch)."""
         t = time.perf_counter()
         out = pickle.loads(self._recv()) if self.process is not None else {}
         self.start_s += time.perf_counter() - t
+        out.update({p.name: p.compile() for p in self.local if self.compile and hasattr(p, "compile")})
         return out
 
     def _recv(self) -> bytes:
@@ -147,6 +159,8 @@ class PredictionWorker:
             pending.future = self.pool.submit(_timed_forward, self.online, batches)
         else:
             self.conn.send_bytes(_dumps(_numpy(batches)))
+            if self.local:          # while the worker computes its share
+                pending.local = _timed_forward(self.online, batches, self.local)
         return pending
 
     def result(self, pending: PendingPrediction) -> tuple[TickPrediction | None, float]:
@@ -157,8 +171,12 @@ class PredictionWorker:
             raw, failed, seconds = pending.future.result()
         else:
             out, failed, seconds, timing = pickle.loads(self._recv())
-            raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
             self.online.timing.update(timing)
+            raw_local, failed_local, local_s = pending.local
+            got = {**raw_local, **{name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}}
+            failed = {**failed_local, **failed}
+            raw = {p.name: got[p.name] for p in self.online.predictors if p.name in got}   # predictor order
+            seconds = max(seconds, local_s)
         tick = self.online.tick(pending.windows, pending.batches, raw, failed, pending.frame)
         return tick, pending.scene_s + seconds
 
