@@ -19,7 +19,8 @@ process before and after the loop runs). ``--threads-variant N``, ``--pipeline-v
 ``--compile-variant`` add the same loop with N torch threads / with the prediction worker (a process's
 start-up is printed apart: it is a fixed cost per run) / with ``torch.compile``'d models (compiled once before
 the timed runs); ``--compile`` compiles the models of every loop variant. Peak memory is this process's only
-(a worker process has its own). Without a checkpoint an untrained LA-GAT of the same architecture is used (same compute; said in the output).
+(a worker process has its own). Without a checkpoint an untrained LA-GAT of the same architecture is used
+(same compute; said in the output).
 """
 from __future__ import annotations
 
@@ -220,14 +221,16 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
               f"{simulated / medw['loop_compiled']:7.1f}), {medw['loop_compiled'] / medw['sumo']:.2f}x SUMO alone; "
               f"{medw['loop_compiled'] / medw['loop']:.2f}x the eager loop's wall")
     if "loop_pipelined" in med:
-        print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): wall {medw['loop_pipelined']:6.2f} s (real-time "
+        print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): "
+              f"wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
               f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
         start = (start_s or {}).get("loop_pipelined", 0.0)
         if start:
             steady = medw["loop_pipelined"] - start
             print(f"    of which worker start-up {start:.1f} s; without it {steady:6.2f} s (real-time factor "
-                  f"{simulated / steady:7.1f}), {100 * (1 - steady / medw['loop']):.0f} % less wall than the plain loop")
+                  f"{simulated / steady:7.1f}), {100 * (1 - steady / medw['loop']):.0f} % less wall than the "
+                  "plain loop")
     lat = cl["tick_latency_ms"]
     print(f"  per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms; "
           f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")

@@ -9,9 +9,9 @@ lets SUMO compute the next step (libsumo stays on the main thread) and on throug
 scoring and buffering; the result is collected just before the next tick is submitted, and the numbers are
 the same as without it. On the 2-core development VM the process took 2–15 % less wall over a 400 s sqm_w2 run
 with LA-GAT alone (11–25 % without its ~3 s start-up) and 30 % less for the main job's five predictors; a
-thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any predictor fails
-(exception or non-finite output) is logged, counted and skipped for all predictors, so every predictor is
-scored on the same (tick, vehicle) samples.
+thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any
+predictor fails (exception or non-finite output) is logged, counted and skipped for all predictors, so every
+predictor is scored on the same (tick, vehicle) samples.
 
 At the end (``on_end``, also after Ctrl-C): pending ticks are scored with what their futures hold, the SSM
 device conflicts (already parsed by the run loop) are compared with ``lagat.ssm.ssm_events`` on the
@@ -53,7 +53,7 @@ class ClosedLoopConfig:
     max_plot_samples: int = 40
     ssm_agreement: bool = True
     pipeline: str | None = None     # "process" / "thread": tick t's forward passes in a worker (None = inline)
-    compile: bool = False           # torch.compile the models before the first step (lagat.predictors.ModelPredictor.compile)
+    compile: bool = False           # torch.compile the models before the first step (ModelPredictor.compile)
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:
@@ -250,7 +250,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
-            "pipelined": self.worker is not None, "pipeline": self.config.pipeline, "compile_s": self.compiled,
+            "pipeline": self.config.pipeline, "compile_s": self.compiled,
             "worker_start_s": self.worker_start_s, "worker_failed": self.worker_failed,
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,

@@ -207,7 +207,7 @@ def test_a_killed_worker_process_costs_one_tick_and_the_run_goes_on_inline(tmp_p
         m = run(cfg, tmp_path, [loop, _KillWorker(loop, at_step=60)], progress=False)
     cl = m["closed_loop"]
     assert m["partial"] is False and "observer_errors" not in m
-    assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (exit code -9)"
+    assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (…)"
     # found when collecting the tick in flight (that tick is lost) or, if the worker had already answered it,
     # when sending the next one (nothing lost)
     assert cl["failures"] == ({"worker": 1} if cl["ticks_failed"] else {}) and cl["ticks_failed"] <= 1
