@@ -15,10 +15,11 @@ a full history every ``--predict-every`` step(s) (default 1 = 0.1 s), scoring, c
 run folder writing — alternated with the variants above. Prints its real-time factor (target >= 20x), the
 ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one tick: history windows, scene
 graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
-process before and after the loop runs). ``--threads-variant N``, ``--pipeline-variant [process|thread]`` and
-``--compile-variant`` add the same loop with N torch threads / with the prediction worker (a process's
-start-up is printed apart: it is a fixed cost per run) / with ``torch.compile``'d models (compiled once before
-the timed runs); ``--compile`` compiles the models of every loop variant. Peak memory is this process's only
+process before and after the loop runs). ``loop`` runs inline; ``--pipeline-variant`` (default ``auto``: the
+worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
+worker (a process's start-up is printed apart: it is a fixed cost per run); ``--compile-variant`` and
+``--threads-variant N`` add the loop with ``torch.compile``'d models (compiled once before the timed runs) / with
+N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's only
 (a worker process has its own). Without a checkpoint an untrained LA-GAT of the same architecture is used
 (same compute; said in the output).
 """
@@ -110,9 +111,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--loop-predictors", default="lagat", help="comma list for the closed-loop variant (default lagat)")
     p.add_argument("--predict-every", type=int, default=1)
     p.add_argument("--conflict-every", type=int, default=10)
-    p.add_argument("--pipeline-variant", nargs="?", const="process", choices=("process", "thread"),
-                   help="also time the closed loop with the prediction worker process (default) or thread "
-                        "(loop_pipelined)")
+    p.add_argument("--pipeline-variant", nargs="?", const="process", default="auto",
+                   choices=("auto", "process", "thread", "off"),
+                   help="also time the closed loop with the prediction worker process or thread (loop_pipelined); "
+                        "auto (default): the process where two cores are free, as sim_bridge.run does; off: not")
     p.add_argument("--threads", type=int, default=None, help="torch threads of the closed-loop variant (default 1)")
     p.add_argument("--compile", action="store_true", help="torch.compile the models of every closed-loop variant")
     p.add_argument("--compile-variant", action="store_true",
@@ -121,6 +123,11 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
+    from sim_bridge.predict_worker import usable_cores
+    if args.pipeline_variant == "auto":
+        args.pipeline_variant = "process" if usable_cores() >= 2 else None
+    elif args.pipeline_variant == "off":
+        args.pipeline_variant = None
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
     warmup = cfg.warmup_s if args.warmup is None else args.warmup

@@ -45,8 +45,12 @@ def resolve_pipeline(choice: str | None, predictors: Sequence) -> str | None:
     if choice != "auto":
         return choice
     from lagat.predictors import ModelPredictor
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return "process" if cores >= 2 and any(isinstance(p, ModelPredictor) for p in predictors) else None
+    return "process" if usable_cores() >= 2 and any(isinstance(p, ModelPredictor) for p in predictors) else None
+
+
+def usable_cores() -> int:
+    """CPUs this process may run on (its affinity mask, e.g. under a batch scheduler), not the machine's."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple[TickPrediction | None, float]:

@@ -17,7 +17,7 @@ from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
 from sim_bridge.online import load_predictors, resolve_predictors
-from sim_bridge.predict_worker import resolve_pipeline
+from sim_bridge.predict_worker import resolve_pipeline, usable_cores
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
 
@@ -92,14 +92,14 @@ def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: P
     assert a["prediction"] == b["prediction"]
     assert a["conflict_prediction"] == b["conflict_prediction"]
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
-    auto = "process" if len(os.sched_getaffinity(0)) >= 2 else None     # w2_run is the CLI default, auto
+    auto = "process" if usable_cores() >= 2 else None     # w2_run is the CLI default, auto
     assert a["closed_loop"]["pipeline"] == auto and b["closed_loop"]["pipeline"] == (None if mode == "off" else mode)
 
 
 def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
     models = load_predictors(resolve_predictors(["lagat", "cv"], ckpt_dir / "lagat_finetuned.pt"))
     baselines = load_predictors(resolve_predictors(["cv", "ca"], ckpt_dir / "lagat_finetuned.pt"))
-    two = len(os.sched_getaffinity(0)) >= 2
+    two = usable_cores() >= 2
     assert resolve_pipeline("auto", models) == ("process" if two else None)
     assert resolve_pipeline("auto", baselines) is None
     assert resolve_pipeline("off", models) is None and resolve_pipeline("thread", baselines) == "thread"
