@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -113,7 +114,7 @@ class ClosedLoopObserver:
         self.failures: dict[str, int] = {}
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
-        self._job = None
+        self._jobs: deque = deque()     # (job, pending) submitted to the worker, oldest first
         self.worker_failed: str | None = None
         self.nodes = 0
         self.plot_samples: list[dict] = []
@@ -121,11 +122,10 @@ class ClosedLoopObserver:
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
-        if self.worker is None:
-            self._collect_timed()
         # The frame is the future of earlier ticks. A tick still in the worker is registered below with the
-        # ring index of its first future frame, so scoring it late is exact (its 5 s future completes 50
-        # frames later); the pipelined loop therefore observes, scores and buffers while the worker predicts.
+        # ring index of its first future frame, so scoring it one step late is exact (its 5 s future
+        # completes 50 frames later); the pipelined loop therefore observes, scores and buffers while the
+        # worker predicts.
         done = self.scorer.observe(frame, self._teleports())
         for p in done:
             self._complete(p)
@@ -135,36 +135,41 @@ class ClosedLoopObserver:
         windows = self.buffer.windows() if tick else None
         t2 = time.perf_counter()
         self.timing["buffer"] += t2 - t1
-        if self.worker is not None:
-            self._collect_timed()
+        submitted = False
         if tick:
             fidx = int(frame["frame"][0])
             job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
-            submitted = False
             if self.worker is not None:    # predicted while this thread lets SUMO compute the next step
                 try:
-                    self._job, submitted = (job, self.worker.submit(windows, fidx)), True
+                    self._jobs.append((job, self.worker.submit(windows, fidx)))
+                    submitted = True
                 except OSError as exc:     # the worker process is gone: this tick and the rest run inline
-                    self._lose_worker(exc)
+                    self._collect_timed()      # older ticks: already answered, or lost with the worker
+                    if self.worker is not None:
+                        self._lose_worker(exc)
             if not submitted:
                 self._register(job, timed_predict(self.online, windows, fidx))
+        # The previous step's tick is collected only now: this step's is already queued behind it, so the
+        # worker goes straight on to it (never waits for this thread to register a tick and build scenes).
+        self._collect_timed(keep=1 if submitted else 0)
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
 
-    def _collect_timed(self) -> None:
+    def _collect_timed(self, keep: int = 0) -> None:
         t = time.perf_counter()
-        self._collect()
+        self._collect(keep)
         self.timing["wait"] += time.perf_counter() - t
 
-    def _collect(self) -> None:
-        """Register the prediction submitted on the previous step (waits for it if still running)."""
-        if self._job is not None:
-            job, fut = self._job
-            self._job = None
+    def _collect(self, keep: int = 0) -> None:
+        """Register submitted ticks, oldest first, until ``keep`` remain (waits for them if still running)."""
+        while len(self._jobs) > keep:
+            job, pending = self._jobs.popleft()
             try:
-                result = self.worker.result(fut)
-            except Exception as exc:   # the worker itself failed (e.g. a killed process): that tick is lost
-                self._fail(job[0], {"worker": f"{type(exc).__name__}: {exc}"})
+                result = self.worker.result(pending)
+            except Exception as exc:   # the worker itself failed (e.g. a killed process): its ticks are lost
+                for lost, _ in [(job, pending), *self._jobs]:
+                    self._fail(lost[0], {"worker": f"{type(exc).__name__}: {exc}"})
+                self._jobs.clear()
                 self._lose_worker(exc)
                 return
             self._register(job, result)

@@ -199,7 +199,7 @@ class _KillWorker:
         return {}
 
 
-def test_a_killed_worker_process_costs_one_tick_and_the_run_goes_on_inline(tmp_path: Path) -> None:
+def test_a_killed_worker_process_costs_the_ticks_in_flight_and_the_run_goes_on_inline(tmp_path: Path) -> None:
     cfg = load_scenario("sqm_w2").with_overrides(duration_s=12.0, warmup_s=30.0, seed=2)
     loop = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], REPO / "none.pt")),
                               ClosedLoopConfig(pipeline="process", plots=False))
@@ -208,9 +208,10 @@ def test_a_killed_worker_process_costs_one_tick_and_the_run_goes_on_inline(tmp_p
     cl = m["closed_loop"]
     assert m["partial"] is False and "observer_errors" not in m
     assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (…)"
-    # found when collecting the tick in flight (that tick is lost) or, if the worker had already answered it,
-    # when sending the next one (nothing lost)
-    assert cl["failures"] == ({"worker": 1} if cl["ticks_failed"] else {}) and cl["ticks_failed"] <= 1
+    # found when sending the next tick or collecting the ones in flight (at most two: those are lost unless the
+    # worker had answered them before it died)
+    n = cl["ticks_failed"]
+    assert cl["failures"] == ({"worker": n} if n else {}) and n <= 2
     assert cl["ticks"] + cl["ticks_failed"] == 120 - (30 - 1)    # a tick every step from the 30th frame on
     assert m["prediction"]["cv"]["1s"]["n"] > 0
 
