@@ -7,8 +7,8 @@ batched forward pass per predictor over all vehicles with a full history. With `
 ``sim_bridge.predict_worker``) the forward passes run in a worker process (or thread) while the main thread
 lets SUMO compute the next step (libsumo stays on the main thread) and on through the next step's observing,
 scoring and buffering; the result is collected just before the next tick is submitted, and the numbers are
-the same as without it. On the 2-core development VM the process took 2–15 % less wall over a 400 s sqm_w2 run
-with LA-GAT alone (11–25 % without its ~3 s start-up) and 30 % less for the main job's five predictors; a
+the same as without it. On the 2-core development VM the process took 19–37 % less wall over a 400 s sqm_w2
+run with LA-GAT alone (its ~3 s start-up included) and 28 % less for the main job's five predictors; a
 thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any
 predictor fails (exception or non-finite output) is logged, counted and skipped for all predictors, so every
 predictor is scored on the same (tick, vehicle) samples.
@@ -24,6 +24,7 @@ from __future__ import annotations
 import logging
 import time
 import warnings
+import weakref
 from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
@@ -86,6 +87,12 @@ class ClosedLoopObserver:
         self.probabilistic = {p.name: bool(getattr(p, "probabilistic", False)) for p in predictors}
         self._teleports = teleports
         self.meta: RunMeta | None = None
+        # A worker process is spawned now so that its start-up (importing torch and PyG, ~3 s) overlaps SUMO's
+        # start and warm-up; it is shut down at the end of the run, or when this observer is collected.
+        self._spawned = (PredictionWorker(self.online, "process", config.threads, config.compile)
+                         if config.pipeline == "process" else None)
+        if self._spawned is not None:
+            weakref.finalize(self, self._spawned.shutdown)
 
     # ------------------------------------------------------------------------------------ StepObserver
     def on_start(self, meta: RunMeta) -> None:
@@ -96,7 +103,9 @@ class ClosedLoopObserver:
         mode = self.config.pipeline
         self.compiled = {p.name: p.compile() for p in self.online.predictors
                          if self.config.compile and mode != "process" and hasattr(p, "compile")}
-        self.worker = PredictionWorker(self.online, mode, self.threads, self.config.compile) if mode else None
+        self.worker, self._spawned = self._spawned, None
+        if self.worker is None and mode is not None:
+            self.worker = PredictionWorker(self.online, mode, self.threads, self.config.compile)
         self.worker_start_s = None
         if self.worker is not None:
             self.compiled.update(self.worker.start())

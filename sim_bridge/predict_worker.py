@@ -119,6 +119,7 @@ class PredictionWorker:
         self.pool: ThreadPoolExecutor | None = None
         self.process = None
         self.local: list = []            # predictors the main thread runs itself (process worker only)
+        self.closed = False
         t = time.perf_counter()
         if mode == "thread":
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
@@ -139,7 +140,8 @@ class PredictionWorker:
         """Wait until the worker is ready (a process: spawned, predictors loaded and compiled; the main
         thread's share compiled here); returns the compile seconds per model (empty for a thread: the
         observer compiled them).
-        ``start_s`` keeps how long the process took to become ready (about 4 s here: importing torch)."""
+        ``start_s`` keeps how long the caller waited for it (spawning, then this wait: importing torch and
+        PyG takes ~3 s here, less what the caller did in between)."""
         t = time.perf_counter()
         out = pickle.loads(self._recv()) if self.process is not None else {}
         self.start_s += time.perf_counter() - t
@@ -185,6 +187,10 @@ class PredictionWorker:
         return tick, pending.scene_s + seconds
 
     def shutdown(self) -> None:
+        """Stop the worker (idempotent)."""
+        if self.closed:
+            return
+        self.closed = True
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             return
