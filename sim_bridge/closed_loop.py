@@ -6,8 +6,8 @@ into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps)
 batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``,
 ``sim_bridge.predict_worker``) the forward passes run in a worker process (or thread) while the main thread
 lets SUMO compute the next step (libsumo stays on the main thread) and on through the next step's observing,
-scoring and buffering; the result is collected just before the next tick is submitted, and the numbers are
-the same as without it. On the 2-core development VM the process took 19–37 % less wall over a 400 s sqm_w2
+scoring and buffering; tick t is collected right after tick t+1 is queued behind it, and the numbers are the
+same as without it. On the 2-core development VM the process took 19–37 % less wall over a 400 s sqm_w2
 run with LA-GAT alone (its ~3 s start-up included) and 28 % less for the main job's five predictors; a
 thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any
 predictor fails (exception or non-finite output) is logged, counted and skipped for all predictors, so every

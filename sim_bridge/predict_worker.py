@@ -2,16 +2,16 @@
 
 The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code) and
 hands them to the worker, which runs the forward passes (``OnlinePredictor.forward``) while the main thread
-lets SUMO compute step t+1 and observes, scores and buffers it; the observer collects the outputs just before
-it submits the next tick, so the numbers are the same as without a pipeline. With several trained models the
-process worker takes every other one (the first, third, …) and the main thread runs the rest and the baselines
-right after handing the tick over, so both cores compute. A *thread*
-shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process* (spawned, never
-forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It receives the
-predictors once (pickled; compiled there with ``--compile``), then one tick's scene tensors per step as numpy
-arrays over a pipe, and returns the outputs the same way: multiprocessing's own pickler would move every
-tensor through a new shared-memory segment, and pickled PyG scenes cost milliseconds per tick. The worker
-ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown.
+lets SUMO compute step t+1 and observes, scores and buffers it; the observer queues tick t+1 before it
+collects tick t, and the numbers are the same as without a pipeline. With several trained models the process
+worker takes every other one (the first, third, …) and the main thread runs the rest and the baselines right
+after handing the tick over, so both cores compute. A *thread* shares the GIL with the main thread (the
+forward pass's Python parts wait for it); a *process* (spawned, never forked: libsumo and OpenMP already run
+in the parent) has its own interpreter and core. It receives its predictors once (pickled; compiled there with
+``--compile``), then one tick's scene tensors per step as numpy arrays over a pipe, and returns the outputs
+the same way: multiprocessing's own pickler would move every tensor through a new shared-memory segment, and
+pickled PyG scenes cost milliseconds per tick. The worker ignores Ctrl-C (the main process decides when to
+stop) and exits without interpreter teardown.
 """
 from __future__ import annotations
 
@@ -139,9 +139,8 @@ class PredictionWorker:
     def start(self) -> dict[str, float]:
         """Wait until the worker is ready (a process: spawned, predictors loaded and compiled; the main
         thread's share compiled here); returns the compile seconds per model (empty for a thread: the
-        observer compiled them).
-        ``start_s`` keeps how long the caller waited for it (spawning, then this wait: importing torch and
-        PyG takes ~3 s here, less what the caller did in between)."""
+        observer compiled them). ``start_s`` is how long the caller waited for it: spawning, then this wait
+        (importing torch and PyG takes ~3 s here, less what the caller did in between)."""
         t = time.perf_counter()
         out = pickle.loads(self._recv()) if self.process is not None else {}
         self.start_s += time.perf_counter() - t
