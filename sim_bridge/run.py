@@ -319,8 +319,8 @@ def main(argv: list[str] | None = None) -> int:
                            "step; same numbers. auto (default): a process when 2+ cores are free to this process "
                            "and a model predicts; off: inline")
     loop.add_argument("--compile", action="store_true",
-                      help="torch.compile the models before the run (~20 s once; faster forward passes, outputs "
-                           "equal to float rounding; pays off for runs longer than a few minutes)")
+                      help="torch.compile the models before the run (~10-15 s once; outputs equal to float "
+                           "rounding; measured no faster inside the loop on the 2-core development VM)")
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")
