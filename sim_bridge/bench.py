@@ -17,7 +17,7 @@ ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one ti
 graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
 process before and after the loop runs). ``loop`` runs inline; ``--pipeline-variant`` (default ``auto``: the
 worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
-worker (a process's start-up is printed apart: it is a fixed cost per run); ``--compile-variant`` and
+worker (and the share of ticks the worker predicted, with how long it took to start); ``--compile-variant`` and
 ``--threads-variant N`` add the loop with ``torch.compile``'d models (compiled once before the timed runs) / with
 N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's only
 (a worker process has its own). Without a checkpoint an untrained LA-GAT of the same architecture is used
@@ -148,7 +148,7 @@ def main(argv: list[str] | None = None) -> int:
             variants.append((name, None, True))
             walls[name], cpus[name] = [], []
     loop_metrics: list[dict] = []
-    fixed: dict[str, list[float]] = {}      # per variant: worker start-up (s) in each repeat
+    shared: dict[str, list[dict]] = {}       # per variant: its closed_loop metrics in each repeat
     rss_before = None
     with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
         if loop:
@@ -176,7 +176,7 @@ def main(argv: list[str] | None = None) -> int:
                                                     compile=args.compile or name == "loop_compiled")
                     if name == "loop":
                         loop_metrics.append(m)
-                    fixed.setdefault(name, []).append(m["closed_loop"].get("worker_start_s") or 0.0)
+                    shared.setdefault(name, []).append(m["closed_loop"])
                 else:
                     cpu, wall, simulated, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
                                                            Path(tmp) / f"{name}{r}")
@@ -198,7 +198,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:
         print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
-                          args.pipeline_variant, {k: statistics.median(v) for k, v in fixed.items()})
+                          args.pipeline_variant, shared.get("loop_pipelined", []))
         if compile_s:
             print("  torch.compile time (once per process, before the timed runs): "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
                       rss_before: float | None, rss_after: float, pipeline: str | None = None,
-                      start_s: dict[str, float] | None = None) -> None:
+                      worker_runs: list[dict] | None = None) -> None:
     """The closed-loop figures (medians over repeats; latencies and stage costs of the median-wall repeat)."""
     walls = [m["sim"]["wall_s"] for m in metrics]
     m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
@@ -232,12 +232,11 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
               f"wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
               f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
-        start = (start_s or {}).get("loop_pipelined", 0.0)
-        if start:
-            steady = medw["loop_pipelined"] - start
-            print(f"    of which worker start-up {start:.1f} s; without it {steady:6.2f} s (real-time factor "
-                  f"{simulated / steady:7.1f}), {100 * (1 - steady / medw['loop']):.0f} % less wall than the "
-                  "plain loop")
+        for cl_w in worker_runs or []:
+            share = cl_w["ticks_in_worker"] / max(cl_w["ticks"] + cl_w["ticks_failed"], 1)
+            start = cl_w["worker_start_s"]
+            print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
+                  f"ready after {start:.1f} s)" if start is not None else "    the worker never started")
     lat = cl["tick_latency_ms"]
     print(f"  per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms; "
           f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")

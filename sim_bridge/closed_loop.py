@@ -4,14 +4,11 @@ Per measured step (``on_step``): the frame is first the future of earlier ticks 
 completed ticks are scored and, on the conflict cadence, their predicted conflicts collected), then pushed
 into the ``HistoryBuffer``; on a prediction tick (every ``predict_every`` steps) ``OnlinePredictor`` runs one
 batched forward pass per predictor over all vehicles with a full history. With ``pipeline`` (``--pipeline``,
-``sim_bridge.predict_worker``) the forward passes run in a worker process (or thread) while the main thread
-lets SUMO compute the next step (libsumo stays on the main thread) and on through the next step's observing,
-scoring and buffering; tick t is collected right after tick t+1 is queued behind it, and the numbers are the
-same as without it. On the 2-core development VM the process took 19–37 % less wall over a 400 s sqm_w2
-run with LA-GAT alone (its ~3 s start-up included) and 28 % less for the main job's five predictors; a
-thread shares the GIL with the main thread and measured between 9 % faster and 25 % slower. A tick where any
-predictor fails (exception or non-finite output) is logged, counted and skipped for all predictors, so every
-predictor is scored on the same (tick, vehicle) samples.
+``sim_bridge.predict_worker``) a worker process (or thread) takes the ticks it has room for while the main
+thread lets SUMO compute the next steps (libsumo stays on the main thread) and observes, scores and buffers
+them, and predicts the other ticks itself; ticks are registered in tick order, and the numbers are the same
+as without it. A tick where any predictor fails (exception or non-finite output) is logged, counted and
+skipped for all predictors, so every predictor is scored on the same (tick, vehicle) samples.
 
 At the end (``on_end``, also after Ctrl-C): pending ticks are scored with what their futures hold, the SSM
 device conflicts (already parsed by the run loop) are compared with ``lagat.ssm.ssm_events`` on the
@@ -25,7 +22,6 @@ import logging
 import time
 import warnings
 import weakref
-from collections import deque
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Sequence
@@ -37,7 +33,7 @@ from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
-from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, timed_predict
+from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import ssm_agreement
 
@@ -99,17 +95,13 @@ class ClosedLoopObserver:
         self.meta = meta
         self.threads = set_torch_threads(self.config.threads)
         # compiled before the simulation's first step (and after the thread count is set: inductor reads it);
-        # a worker process compiles its own copies
-        mode = self.config.pipeline
+        # any tick may be predicted here, so every model is; a worker process compiles its own copies
         self.compiled = {p.name: p.compile() for p in self.online.predictors
-                         if self.config.compile and mode != "process" and hasattr(p, "compile")}
-        self.worker, self._spawned = self._spawned, None
-        if self.worker is None and mode is not None:
-            self.worker = PredictionWorker(self.online, mode, self.threads, self.config.compile)
-        self.worker_start_s = None
-        if self.worker is not None:
-            self.compiled.update(self.worker.start())
-            self.worker_start_s = self.worker.start_s
+                         if self.config.compile and hasattr(p, "compile")}
+        worker, self._spawned = self._spawned, None
+        if worker is None and self.config.pipeline is not None:
+            worker = PredictionWorker(self.online, self.config.pipeline, self.threads, self.config.compile)
+        self.pipeline = TickPipeline(self.online, worker)
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
         self.buffer = HistoryBuffer()
@@ -123,18 +115,13 @@ class ClosedLoopObserver:
         self.failures: dict[str, int] = {}
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
-        self._jobs: deque = deque()     # (job, pending) submitted to the worker, oldest first
-        self.worker_failed: str | None = None
         self.nodes = 0
         self.plot_samples: list[dict] = []
         self._last_plot = -1
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
-        # The frame is the future of earlier ticks. A tick still in the worker is registered below with the
-        # ring index of its first future frame, so scoring it one step late is exact (its 5 s future
-        # completes 50 frames later); the pipelined loop therefore observes, scores and buffers while the
-        # worker predicts.
+        # the frame is the future of earlier ticks
         done = self.scorer.observe(frame, self._teleports())
         for p in done:
             self._complete(p)
@@ -144,53 +131,24 @@ class ClosedLoopObserver:
         windows = self.buffer.windows() if tick else None
         t2 = time.perf_counter()
         self.timing["buffer"] += t2 - t1
-        submitted = False
         if tick:
-            fidx = int(frame["frame"][0])
-            job = (fidx, float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
-            if self.worker is not None:    # predicted while this thread lets SUMO compute the next step
-                try:
-                    self._jobs.append((job, self.worker.submit(windows, fidx)))
-                    submitted = True
-                except OSError as exc:     # the worker process is gone: this tick and the rest run inline
-                    self._collect_timed()      # older ticks: already answered, or lost with the worker
-                    if self.worker is not None:
-                        self._lose_worker(exc)
-            if not submitted:
-                self._register(job, timed_predict(self.online, windows, fidx))
-        # The previous step's tick is collected only now: this step's is already queued behind it, so the
-        # worker goes straight on to it (never waits for this thread to register a tick and build scenes).
-        self._collect_timed(keep=1 if submitted else 0)
+            job = (int(frame["frame"][0]), float(frame["t"][0]), self.scorer.ring.count, t2 - t1)
+            self.pipeline.put(job, windows, job[0])
+        self._collect_timed()
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
 
-    def _collect_timed(self, keep: int = 0) -> None:
+    def _collect_timed(self, final: bool = False) -> None:
+        """Register the ticks that are done, in tick order. A tick in the worker is registered a few steps
+        later with the ring index of its first future frame, so scoring it late is exact (its 5 s future
+        completes 50 frames later); the loop observes, scores and buffers while the worker predicts."""
         t = time.perf_counter()
-        self._collect(keep)
+        for job, tick, seconds, lost in self.pipeline.collect(final):
+            if lost is not None:
+                self._fail(job[0], {"worker": lost})
+            else:
+                self._register(job, (tick, seconds))
         self.timing["wait"] += time.perf_counter() - t
-
-    def _collect(self, keep: int = 0) -> None:
-        """Register submitted ticks, oldest first, until ``keep`` remain (waits for them if still running)."""
-        while len(self._jobs) > keep:
-            job, pending = self._jobs.popleft()
-            try:
-                result = self.worker.result(pending)
-            except Exception as exc:   # the worker itself failed (e.g. a killed process): its ticks are lost
-                for lost, _ in [(job, pending), *self._jobs]:
-                    self._fail(lost[0], {"worker": f"{type(exc).__name__}: {exc}"})
-                self._jobs.clear()
-                self._lose_worker(exc)
-                return
-            self._register(job, result)
-
-    def _lose_worker(self, exc: BaseException) -> None:
-        """A failed worker is not fatal: it is shut down and the run goes on predicting inline."""
-        self.worker_failed = f"{type(exc).__name__}: {exc}"
-        msg = f"prediction worker failed ({self.worker_failed}); predicting inline from here on"
-        log.warning(msg)
-        warnings.warn(msg, RuntimeWarning, stacklevel=3)
-        self.worker.shutdown()
-        self.worker = None
 
     def _register(self, job: tuple, result: tuple) -> None:
         fidx, t, first, t_windows = job
@@ -236,10 +194,9 @@ class ClosedLoopObserver:
     def on_end(self) -> dict:
         meta = self.meta
         try:
-            self._collect()
+            self._collect_timed(final=True)
         finally:
-            if self.worker is not None:
-                self.worker.shutdown()
+            self.pipeline.shutdown()
         for p in self.scorer.flush():
             self._complete(p, at_end=True)
         out = meta.out_dir
@@ -264,8 +221,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
-            "pipeline": self.config.pipeline, "compile_s": self.compiled,
-            "worker_start_s": self.worker_start_s, "worker_failed": self.worker_failed,
+            "pipeline": self.config.pipeline, "compile_s": self.compiled, **self._worker_metrics(),
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,
@@ -280,6 +236,11 @@ class ClosedLoopObserver:
             metrics["closed_loop"]["plots"] = self._plots(metrics, traj)
         return metrics
 
+    def _worker_metrics(self) -> dict:
+        w, pl = self.pipeline.worker, self.pipeline
+        return {"worker_start_s": w.start_s if w is not None else None, "worker_failed": pl.worker_failed,
+                "worker_compile_s": w.compile_s if w is not None else {}, "ticks_in_worker": pl.in_worker}
+
     def _stage_ms(self, n_steps: int) -> dict[str, float]:
         """Wall time of each stage of the observer, in ms per measured step (all ticks, all predictors)."""
         n = max(n_steps, 1)
@@ -289,7 +250,7 @@ class ClosedLoopObserver:
                "scoring": 1e3 * self.timing["score"] / n, "conflict_ssm": 1e3 * self.timing["conflicts"] / n,
                "history_buffer": 1e3 * self.timing["buffer"] / n,
                "scene_graphs": 1e3 * self.online.timing["scenes"] / n}
-        out.update({f"forward_{k}": 1e3 * v / n for k, v in self.online.timing.items() if k != "scenes"})
+        out.update({f"forward_{k}": 1e3 * v / n for k, v in self.pipeline.forward_timing().items() if k != "scenes"})
         return out
 
     def _plots(self, metrics: dict, traj: pd.DataFrame) -> list[str]:

@@ -1,25 +1,31 @@
-"""Where a pipelined tick's forward passes run (``--pipeline process|thread``): a worker process or thread.
+"""Where a tick's forward passes run (``--pipeline process|thread``): shared between the main thread and a worker.
 
-The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code) and
-hands them to the worker, which runs the forward passes (``OnlinePredictor.forward``) while the main thread
-lets SUMO compute step t+1 and observes, scores and buffers it; the observer queues tick t+1 before it
-collects tick t, and the numbers are the same as without a pipeline. With several trained models the process
-worker takes every other one (the first, third, …) and the main thread runs the rest and the baselines right
-after handing the tick over, so both cores compute. A *thread* shares the GIL with the main thread (the
-forward pass's Python parts wait for it); a *process* (spawned, never forked: libsumo and OpenMP already run
-in the parent) has its own interpreter and core. It receives its predictors once (pickled; compiled there with
-``--compile``), then one tick's scene tensors per step as numpy arrays over a pipe, and returns the outputs
-the same way: multiprocessing's own pickler would move every tensor through a new shared-memory segment, and
-pickled PyG scenes cost milliseconds per tick. The worker ignores Ctrl-C (the main process decides when to
-stop) and exits without interpreter teardown.
+The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code). If the
+worker has room (fewer than ``PredictionWorker.capacity`` ticks unanswered), the tick's forward passes
+(``OnlinePredictor.forward``) go to the worker, and the main thread lets SUMO compute step t+1 and observes,
+scores and buffers it meanwhile; otherwise the main thread runs them itself, right away. Ticks are registered strictly in tick order (``TickPipeline``), so
+whichever side predicted a tick, the numbers are the same as without a pipeline; both cores compute, and the
+share follows their speed without any tuning. Until a worker process has started (importing torch and PyG,
+~3 s) every tick is predicted in the main thread, so its start-up costs no wall time.
+
+A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
+(spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It
+receives the predictors once (pickled; compiled there with ``--compile``), then one tick's scene tensors per
+message as numpy arrays over a pipe, and returns the outputs the same way: multiprocessing's own pickler
+would move every tensor through a new shared-memory segment, and pickled PyG scenes cost milliseconds per
+tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
+worker that dies costs the ticks it had not answered (at most ``capacity``); the rest run in the main thread.
 """
 from __future__ import annotations
 
+import logging
 import multiprocessing
 import os
 import pickle
 import signal
 import time
+import warnings
+from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
@@ -30,14 +36,15 @@ from torch_geometric.data import Data
 
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
+log = logging.getLogger(__name__)
 PIPELINE_MODES = ("thread", "process")
 PIPELINE_CHOICES = ("auto", "process", "thread", "off")
 
 
 def resolve_pipeline(choice: str | None, predictors: Sequence) -> str | None:
     """The worker mode a ``--pipeline`` choice means here (None = inline). ``"auto"`` (the CLI default) is a
-    worker process when this process may use two or more cores and a trained model predicts — a baseline's
-    forward pass is too cheap to repay the worker's ~3 s start-up."""
+    worker process when this process may use two or more cores and a trained model predicts — baselines alone
+    are too cheap to be worth a second process."""
     if choice not in (None, *PIPELINE_CHOICES):
         raise ValueError(f"pipeline {choice!r} not in {PIPELINE_CHOICES}")
     if choice in (None, "off"):
@@ -53,16 +60,10 @@ def usable_cores() -> int:
     return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
-def timed_predict(online: OnlinePredictor, windows, fidx: int) -> tuple[TickPrediction | None, float]:
-    """(tick, seconds) of one tick predicted inline."""
+def _timed_forward(online: OnlinePredictor, batches: dict[float, Data]) -> tuple[dict, dict, float]:
+    """(raw outputs, failures, seconds) of every predictor's forward pass on one tick."""
     t = time.perf_counter()
-    return online.predict(windows, fidx), time.perf_counter() - t
-
-
-def _timed_forward(online: OnlinePredictor, batches: dict[float, Data],
-                   predictors: Sequence | None = None) -> tuple[dict, dict, float]:
-    t = time.perf_counter()
-    raw, failed = online.forward(batches, predictors)
+    raw, failed = online.forward(batches)
     return raw, failed, time.perf_counter() - t
 
 
@@ -93,59 +94,82 @@ def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile:
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         raw, failed, seconds = _timed_forward(online, _scenes(wire))
         out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
-        conn.send_bytes(_dumps((out, failed, seconds, {p.name: online.timing[p.name] for p in predictors})))
+        conn.send_bytes(_dumps((out, failed, seconds, dict(online.timing))))
 
 
 @dataclass
 class PendingPrediction:
-    """A submitted tick: its windows and scenes stay here, only the forward passes are in the worker."""
+    """A tick on its way: its windows and scenes stay in the main process whoever runs the forward passes."""
+    job: tuple                       # the caller's, handed back with the result
     windows: list
     batches: dict[float, Data]
     frame: int
     scene_s: float
+    answer: tuple | None = None      # (raw, failed, seconds) once predicted
+    in_worker: bool = False
     future: Future | None = None     # thread worker; a process answers on the pipe in submission order
-    local: tuple = ({}, {}, 0.0)      # (raw, failed, seconds) of the predictors run in this process
+    lost: str | None = None          # why the worker never answered (it died)
 
 
 class PredictionWorker:
-    """One worker (thread or process) running the forward passes of ``OnlinePredictor`` one tick at a time."""
+    """One worker (thread or process) running every predictor's forward passes of the ticks handed to it."""
+    # Unanswered ticks it may hold. When it holds this many the main thread predicts the tick itself; with three
+    # the worker's backlog outlasts the main thread's own step plus an inline tick, so the worker never idles
+    # (with two it did: on LA-GAT-alone sqm_w2 runs it took 69–70 % of the ticks, and the loop 5–14 % longer
+    # than with three, 75 %).
+    capacity = 3
 
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False) -> None:
         if mode not in PIPELINE_MODES:
             raise ValueError(f"pipeline mode {mode!r} not in {PIPELINE_MODES}")
-        self.online = online
         self.mode = mode
-        self.compile = compile and mode == "process"     # a thread's models are compiled by the observer
+        self.t_spawn = time.perf_counter()
+        self.start_s: float | None = None        # spawn → ready (the main thread predicted meanwhile)
+        self.compile_s: dict[str, float] = {}     # the worker's own compile seconds (process)
+        self.timing: dict[str, float] = {}        # the worker's cumulative forward seconds per predictor
+        self.unanswered: deque[PendingPrediction] = deque()
+        self.closed = False
         self.pool: ThreadPoolExecutor | None = None
         self.process = None
-        self.local: list = []            # predictors the main thread runs itself (process worker only)
-        self.closed = False
-        t = time.perf_counter()
-        if mode == "thread":
+        if mode == "thread":   # its own OnlinePredictor (same predictor objects): timings are not shared
+            self.online = OnlinePredictor(online.predictors, online.default_r_max)
+            self.timing = self.online.timing
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
+            self.start_s = 0.0
         else:
-            from lagat.predictors import ModelPredictor
-            # every other model; everything when no model predicts (then only the hand-over is pipelined)
-            remote = [p for p in online.predictors if isinstance(p, ModelPredictor)][::2] or list(online.predictors)
-            self.local = [p for p in online.predictors if all(p is not q for q in remote)]
             ctx = multiprocessing.get_context("spawn")
             self.conn, child = ctx.Pipe()
-            self.process = ctx.Process(target=_serve, args=(child, remote, threads, compile),
+            self.process = ctx.Process(target=_serve, args=(child, online.predictors, threads, compile),
                                        name="lagat-predict", daemon=True)
             self.process.start()
             child.close()
-        self.start_s = time.perf_counter() - t
 
-    def start(self) -> dict[str, float]:
-        """Wait until the worker is ready (a process: spawned, predictors loaded and compiled; the main
-        thread's share compiled here); returns the compile seconds per model (empty for a thread: the
-        observer compiled them). ``start_s`` is how long the caller waited for it: spawning, then this wait
-        (importing torch and PyG takes ~3 s here, less what the caller did in between)."""
-        t = time.perf_counter()
-        out = pickle.loads(self._recv()) if self.process is not None else {}
-        self.start_s += time.perf_counter() - t
-        out.update({p.name: p.compile() for p in self.local if self.compile and hasattr(p, "compile")})
-        return out
+    @property
+    def ready(self) -> bool:
+        return self.start_s is not None
+
+    def has_room(self) -> bool:
+        """Ready and holding fewer than ``capacity`` unanswered ticks (answers that arrived are taken first)."""
+        self.poll()
+        return self.ready and len(self.unanswered) < self.capacity
+
+    def poll(self, block: bool = False) -> None:
+        """Take the ready message and every answer that has arrived, without waiting unless ``block`` (then
+        for the oldest unanswered tick). Raises RuntimeError when the process died."""
+        if self.pool is not None:
+            while self.unanswered and (self.unanswered[0].future.done() or block):
+                p = self.unanswered.popleft()
+                p.answer = p.future.result()
+                block = False
+            return
+        while not self.ready and (block or self.conn.poll()):
+            self.compile_s = pickle.loads(self._recv())
+            self.start_s = time.perf_counter() - self.t_spawn
+        while self.unanswered and (block or self.conn.poll()):
+            out, failed, seconds, self.timing = pickle.loads(self._recv())
+            raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
+            self.unanswered.popleft().answer = (raw, failed, seconds)
+            block = False
 
     def _recv(self) -> bytes:
         try:
@@ -153,37 +177,14 @@ class PredictionWorker:
         except EOFError:
             raise RuntimeError(f"prediction worker process died (exit code {self.process.exitcode})") from None
 
-    def submit(self, windows, fidx: int) -> PendingPrediction:
-        """Build the tick's scenes here and start its forward passes in the worker."""
-        t = time.perf_counter()
-        batches = self.online.scene_batches(windows) if windows else {}
-        pending = PendingPrediction(windows, batches, fidx, time.perf_counter() - t)
-        if not batches:
-            return pending
+    def submit(self, pending: PendingPrediction) -> None:
+        """Hand a tick's forward passes over (OSError when the process is gone)."""
         if self.pool is not None:
-            pending.future = self.pool.submit(_timed_forward, self.online, batches)
+            pending.future = self.pool.submit(_timed_forward, self.online, pending.batches)
         else:
-            self.conn.send_bytes(_dumps(_numpy(batches)))
-            if self.local:          # while the worker computes its share
-                pending.local = _timed_forward(self.online, batches, self.local)
-        return pending
-
-    def result(self, pending: PendingPrediction) -> tuple[TickPrediction | None, float]:
-        """(tick, seconds spent on scenes and forward passes) of a submitted tick."""
-        if not pending.batches:
-            return None, pending.scene_s
-        if self.pool is not None:
-            raw, failed, seconds = pending.future.result()
-        else:
-            out, failed, seconds, timing = pickle.loads(self._recv())
-            self.online.timing.update(timing)
-            raw_local, failed_local, local_s = pending.local
-            got = {**raw_local, **{name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}}
-            failed = {**failed_local, **failed}
-            raw = {p.name: got[p.name] for p in self.online.predictors if p.name in got}   # predictor order
-            seconds = max(seconds, local_s)
-        tick = self.online.tick(pending.windows, pending.batches, raw, failed, pending.frame)
-        return tick, pending.scene_s + seconds
+            self.conn.send_bytes(_dumps(_numpy(pending.batches)))
+        pending.in_worker = True
+        self.unanswered.append(pending)
 
     def shutdown(self) -> None:
         """Stop the worker (idempotent)."""
@@ -201,3 +202,84 @@ class PredictionWorker:
         if self.process.is_alive():
             self.process.kill()
         self.conn.close()
+
+
+class TickPipeline:
+    """Prediction ticks in tick order, each predicted by the worker when it has room and here otherwise.
+
+    ``put`` builds a tick's scenes and predicts it (or hands it over); ``collect`` returns the ticks that are
+    done, oldest first, stopping at the first one still in the worker — it waits for that one only when more
+    than ``max_queued`` ticks are queued, or when ``final``. Without a worker every tick is predicted in ``put``.
+    """
+    max_queued = 8      # far fewer than the 50 frames a tick's future spans: late registration stays exact
+
+    def __init__(self, online: OnlinePredictor, worker: PredictionWorker | None = None) -> None:
+        self.online = online
+        self.worker = worker
+        self.queue: deque[PendingPrediction] = deque()
+        self.in_worker = 0               # ticks the worker predicted
+        self.worker_failed: str | None = None
+        self.worker_timing: dict[str, float] = {}
+
+    def put(self, job: tuple, windows: list, frame: int) -> None:
+        t = time.perf_counter()
+        batches = self.online.scene_batches(windows) if windows else {}
+        p = PendingPrediction(job, windows, batches, frame, time.perf_counter() - t)
+        if not batches:
+            p.answer = ({}, {}, 0.0)
+        else:
+            try:
+                if self.worker is not None and self.worker.has_room():
+                    self.worker.submit(p)
+                    self.in_worker += 1
+            except (OSError, RuntimeError) as exc:   # the worker is gone: its ticks are lost, this one runs here
+                self._lose_worker(exc)
+            if not p.in_worker:
+                p.answer = _timed_forward(self.online, batches)
+        self.queue.append(p)
+
+    def collect(self, final: bool = False) -> list[tuple[tuple, TickPrediction | None, float, str | None]]:
+        """``(job, tick or None, seconds on scenes and forward passes, why it was lost or None)`` of the ticks
+        that are done, in tick order."""
+        done = []
+        while self.queue:
+            p = self.queue[0]
+            if p.answer is None and p.lost is None:
+                wait = final or len(self.queue) > self.max_queued
+                try:
+                    self.worker.poll(block=wait)
+                except RuntimeError as exc:
+                    self._lose_worker(exc)
+                if p.answer is None and p.lost is None:
+                    break
+            self.queue.popleft()
+            if p.lost is not None:
+                done.append((p.job, None, p.scene_s, p.lost))
+                continue
+            raw, failed, seconds = p.answer
+            tick = self.online.tick(p.windows, p.batches, raw, failed, p.frame) if p.batches else None
+            done.append((p.job, tick, p.scene_s + seconds, None))
+        return done
+
+    def forward_timing(self) -> dict[str, float]:
+        """Seconds per stage ("scenes", then each predictor's forward passes), wherever they ran."""
+        if self.worker is not None:
+            self.worker_timing = dict(self.worker.timing)
+        return {k: v + self.worker_timing.get(k, 0.0) for k, v in self.online.timing.items()}
+
+    def _lose_worker(self, exc: BaseException) -> None:
+        """A failed worker is not fatal: the ticks it had not answered are lost, the rest run here."""
+        self.worker_failed = f"{type(exc).__name__}: {exc}"
+        msg = f"prediction worker failed ({self.worker_failed}); predicting inline from here on"
+        log.warning(msg)
+        warnings.warn(msg, RuntimeWarning, stacklevel=4)
+        self.forward_timing()
+        for p in self.worker.unanswered:
+            p.lost = self.worker_failed
+        self.worker.unanswered.clear()
+        self.worker.shutdown()
+        self.worker = None
+
+    def shutdown(self) -> None:
+        if self.worker is not None:
+            self.worker.shutdown()

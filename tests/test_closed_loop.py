@@ -17,7 +17,7 @@ from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
 from sim_bridge.online import load_predictors, resolve_predictors
-from sim_bridge.predict_worker import resolve_pipeline, usable_cores
+from sim_bridge.predict_worker import PredictionWorker, resolve_pipeline, usable_cores
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
 
@@ -80,7 +80,7 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
         assert title in md
 
 
-@pytest.mark.parametrize("mode", ["off", "thread", "process"])
+@pytest.mark.parametrize("mode", ["off", "process"])
 def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: Path, ckpt_dir: Path,
                                                                         tmp_path: Path, mode: str) -> None:
     rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
@@ -94,6 +94,47 @@ def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: P
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
     auto = "process" if usable_cores() >= 2 else None     # w2_run is the CLI default, auto
     assert a["closed_loop"]["pipeline"] == auto and b["closed_loop"]["pipeline"] == (None if mode == "off" else mode)
+
+
+class _WaitForWorker:
+    """An observer after the closed loop's: waits at the first step until the loop's worker has started (a
+    short run would end before), then, with ``kill_after``, kills the worker process (as an OOM kill would)
+    once it has taken that many ticks."""
+
+    def __init__(self, loop: ClosedLoopObserver, kill_after: int | None = None) -> None:
+        self.loop, self.kill_after, self.killed_at = loop, kill_after, None
+
+    def on_start(self, meta) -> None:
+        pass
+
+    def on_step(self, frame, step: int) -> None:
+        worker = self.loop.pipeline.worker
+        while worker is not None and not worker.ready:
+            worker.poll()
+            time.sleep(0.02)
+        if self.kill_after is not None and self.killed_at is None and self.loop.pipeline.in_worker >= self.kill_after:
+            self.killed_at = step
+            worker.process.kill()
+            worker.process.join()
+
+    def on_end(self) -> dict:
+        return {}
+
+
+@pytest.mark.parametrize("mode", ["thread", "process"])
+def test_ticks_shared_between_worker_and_main_process_give_the_same_numbers(w2_run: Path, ckpt_dir: Path,
+                                                                              tmp_path: Path, mode: str) -> None:
+    """The worker takes the ticks it has room for, the main process the others; registered in tick order,
+    the numbers equal the inline run's (w2_run: same scenario, seed and predictors)."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=15.0, warmup_s=30.0, seed=2)
+    loop = ClosedLoopObserver(load_predictors(resolve_predictors(None, ckpt_dir / "lagat_finetuned.pt")),
+                              ClosedLoopConfig(conflict_every=5, plots=False, pipeline=mode))
+    m = run(cfg, tmp_path, [loop, _WaitForWorker(loop)], progress=False)
+    a = json.loads((w2_run / rf.METRICS_JSON).read_text())
+    assert a["prediction"] == m["prediction"] and a["conflict_prediction"] == m["conflict_prediction"]
+    cl = m["closed_loop"]
+    assert 0 < cl["ticks_in_worker"] < cl["ticks"] and cl["ticks_failed"] == 0
+    assert cl["worker_start_s"] is not None and cl["pipeline"] == mode
 
 
 def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
@@ -181,37 +222,21 @@ def test_nan_prediction_is_logged_and_skipped(tmp_path: Path) -> None:
     assert m["partial"] is False and m["prediction"]["cv"]["1s"]["n"] == 0
 
 
-class _KillWorker:
-    """An observer after the closed loop's that kills its worker process at one step (as an OOM kill would)."""
-
-    def __init__(self, loop: ClosedLoopObserver, at_step: int) -> None:
-        self.loop, self.at_step = loop, at_step
-
-    def on_start(self, meta) -> None:
-        pass
-
-    def on_step(self, frame, step: int) -> None:
-        if step == self.at_step:
-            self.loop.worker.process.kill()
-            self.loop.worker.process.join()
-
-    def on_end(self) -> dict:
-        return {}
-
-
 def test_a_killed_worker_process_costs_the_ticks_in_flight_and_the_run_goes_on_inline(tmp_path: Path) -> None:
     cfg = load_scenario("sqm_w2").with_overrides(duration_s=12.0, warmup_s=30.0, seed=2)
     loop = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], REPO / "none.pt")),
                               ClosedLoopConfig(pipeline="process", plots=False))
+    killer = _WaitForWorker(loop, kill_after=5)
     with pytest.warns(RuntimeWarning, match="worker"):
-        m = run(cfg, tmp_path, [loop, _KillWorker(loop, at_step=60)], progress=False)
+        m = run(cfg, tmp_path, [loop, killer], progress=False)
     cl = m["closed_loop"]
+    assert killer.killed_at is not None and cl["ticks_in_worker"] >= 5
     assert m["partial"] is False and "observer_errors" not in m
     assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (…)"
-    # found when sending the next tick or collecting the ones in flight (at most two: those are lost unless the
-    # worker had answered them before it died)
+    # found when polling for answers or handing over the next tick: the ticks it had not answered (at most its
+    # capacity) are lost, the rest are predicted in the main process
     n = cl["ticks_failed"]
-    assert cl["failures"] == ({"worker": n} if n else {}) and n <= 2
+    assert cl["failures"] == ({"worker": n} if n else {}) and n <= PredictionWorker.capacity
     assert cl["ticks"] + cl["ticks_failed"] == 120 - (30 - 1)    # a tick every step from the 30th frame on
     assert m["prediction"]["cv"]["1s"]["n"] > 0
 
