@@ -22,7 +22,9 @@ import logging
 import multiprocessing
 import os
 import pickle
+import queue
 import signal
+import threading
 import time
 import warnings
 from collections import deque
@@ -82,19 +84,38 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
 
 
 def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile: bool) -> None:
-    """The worker process: load, compile, report ready, then answer one tick per message until ``None``."""
+    """The worker process: load, compile, report ready, then answer one tick per message until ``None``.
+
+    A reader thread takes the messages off the pipe as they come: the main process may hand over several
+    ticks before it reads the answers, and with the worker blocked sending an answer into a full pipe while
+    the main process blocks sending the next tick into another, neither would ever read (a deadlock seen on
+    sqm_w1, where a tick's scenes are ~0.2 MB)."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    inbox: queue.SimpleQueue = queue.SimpleQueue()
+    threading.Thread(target=_read, args=(conn, inbox), name="lagat-inbox", daemon=True).start()
     set_torch_threads(threads)
     online = OnlinePredictor(predictors)
     conn.send_bytes(_dumps({p.name: p.compile() for p in predictors if compile and hasattr(p, "compile")}))
     while True:
-        wire = pickle.loads(conn.recv_bytes())
+        wire = inbox.get()
         if wire is None:
             conn.close()
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         raw, failed, seconds = _timed_forward(online, _scenes(wire))
         out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
         conn.send_bytes(_dumps((out, failed, seconds, dict(online.timing))))
+
+
+def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
+    """The worker's reader thread: every message into ``inbox``; ``None`` (stop) also when the pipe closes."""
+    while True:
+        try:
+            wire = pickle.loads(conn.recv_bytes())
+        except (EOFError, OSError):
+            wire = None
+        inbox.put(wire)
+        if wire is None:
+            return
 
 
 @dataclass

@@ -1,0 +1,49 @@
+"""The prediction worker process on its own: large ticks handed over faster than answers are read."""
+from __future__ import annotations
+
+import signal
+
+import pytest
+import torch
+
+from lagat.baselines import ConstantVelocity
+from lagat.synthetic import synthetic_scene
+from sim_bridge.online import OnlinePredictor
+from sim_bridge.predict_worker import PendingPrediction, PredictionWorker
+
+
+def _alarm(signum, frame):
+    raise TimeoutError("prediction worker deadlocked")
+
+
+def test_many_large_ticks_in_flight_do_not_deadlock_the_pipe() -> None:
+    """Several ~0.5 MB ticks sent before any ~0.7 MB answer is read: both directions overflow the pipe's
+    buffer, which deadlocked when the worker read its next tick only after sending the previous answer."""
+    online = OnlinePredictor([ConstantVelocity()])
+    scene = synthetic_scene(n=400, seed=3)
+    worker = PredictionWorker(online, "process")
+    old = signal.signal(signal.SIGALRM, _alarm)
+    signal.alarm(60)
+    try:
+        while not worker.ready:
+            worker.poll(block=True)
+        ticks = [PendingPrediction((i,), [], {online.default_r_max: scene}, i, 0.0) for i in range(6)]
+        for p in ticks:
+            worker.submit(p)
+        while worker.unanswered:
+            worker.poll(block=True)
+    finally:
+        signal.alarm(0)
+        signal.signal(signal.SIGALRM, old)
+        if worker.unanswered:       # deadlocked: a stop message would block too
+            worker.process.kill()
+        worker.shutdown()
+    expected = online.forward({online.default_r_max: scene})[0]["cv"]
+    for p in ticks:
+        raw, failed, _ = p.answer
+        assert not failed and all(torch.equal(raw["cv"][t], expected[t]) for t in expected)
+
+
+def test_a_worker_mode_must_be_known() -> None:
+    with pytest.raises(ValueError, match="pipeline mode"):
+        PredictionWorker(OnlinePredictor([ConstantVelocity()]), "gpu")
