@@ -3,10 +3,11 @@
 The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code). If the
 worker has room (fewer than ``PredictionWorker.capacity`` ticks unanswered), the tick's forward passes
 (``OnlinePredictor.forward``) go to the worker, and the main thread lets SUMO compute step t+1 and observes,
-scores and buffers it meanwhile; otherwise the main thread runs them itself, right away. Ticks are registered strictly in tick order (``TickPipeline``), so
-whichever side predicted a tick, the numbers are the same as without a pipeline; both cores compute, and the
-share follows their speed without any tuning. Until a worker process has started (importing torch and PyG,
-~3 s) every tick is predicted in the main thread, so its start-up costs no wall time.
+scores and buffers it meanwhile; otherwise the main thread runs them itself, right away. Ticks are registered
+strictly in tick order (``TickPipeline``), so whichever side predicted a tick, the numbers are the same as
+without a pipeline; both cores compute, and the split follows their speeds without any tuning. Until a worker
+process has started (importing torch and PyG, ~3 s) every tick is predicted in the main thread, so its
+start-up costs no wall time.
 
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
 (spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It
