@@ -137,6 +137,20 @@ def test_ticks_shared_between_worker_and_main_process_give_the_same_numbers(w2_r
     assert cl["worker_start_s"] is not None and cl["pipeline"] == mode
 
 
+def test_ticks_shared_on_a_two_carriageway_site_give_the_inline_numbers(ckpt_dir: Path, tmp_path: Path) -> None:
+    """sqm_w1: two scenes per tick (one per carriageway) cross the pipe as one batch, ~90 vehicles later on."""
+    cfg = load_scenario("sqm_w1").with_overrides(duration_s=10.0, warmup_s=30.0, seed=3)
+    names = ["lagat", "cv"]
+    out = {}
+    for mode in (None, "process"):
+        loop = ClosedLoopObserver(load_predictors(resolve_predictors(names, ckpt_dir / "lagat_finetuned.pt")),
+                                  ClosedLoopConfig(plots=False, ssm_agreement=False, pipeline=mode))
+        out[mode] = run(cfg, tmp_path / str(mode), [loop, _WaitForWorker(loop)], progress=False)
+    a, b = out[None], out["process"]
+    assert a["prediction"] == b["prediction"] and a["conflict_prediction"] == b["conflict_prediction"]
+    assert a["prediction"]["lagat"]["1s"]["n"] > 0 and b["closed_loop"]["ticks_in_worker"] > 0
+
+
 def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
     models = load_predictors(resolve_predictors(["lagat", "cv"], ckpt_dir / "lagat_finetuned.pt"))
     baselines = load_predictors(resolve_predictors(["cv", "ca"], ckpt_dir / "lagat_finetuned.pt"))
