@@ -32,7 +32,7 @@ import pandas as pd
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
-from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
+from sim_bridge.online import HistoryBuffer, OnlinePredictor, TickPrediction, set_torch_threads
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import ssm_agreement
@@ -147,12 +147,11 @@ class ClosedLoopObserver:
             if lost is not None:
                 self._fail(job[0], {"worker": lost})
             else:
-                self._register(job, (tick, seconds))
+                self._register(job, tick, seconds)
         self.timing["wait"] += time.perf_counter() - t
 
-    def _register(self, job: tuple, result: tuple) -> None:
+    def _register(self, job: tuple, tick: TickPrediction | None, t_pred: float) -> None:
         fidx, t, first, t_windows = job
-        tick, t_pred = result
         self.timing["predict"].append(t_windows + t_pred)
         if tick is None:
             return
