@@ -87,24 +87,25 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
 def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile: bool) -> None:
     """The worker process: load, compile, report ready, then answer one tick per message until ``None``.
 
-    A reader thread takes the messages off the pipe as they come: the main process may hand over several
-    ticks before it reads the answers, and with the worker blocked sending an answer into a full pipe while
-    the main process blocks sending the next tick into another, neither would ever read (a deadlock seen on
-    sqm_w1, where a tick's scenes are ~0.2 MB)."""
+    A reader thread takes ticks off the pipe as they come: the main process hands over several before it
+    reads an answer, and with both sides blocked sending into a full pipe neither would ever read (a deadlock
+    seen on sqm_w1, whose ticks are ~0.2 MB). Answers go out through ``_Outbox``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     threading.Thread(target=_read, args=(conn, inbox), name="lagat-inbox", daemon=True).start()
+    outbox = _Outbox(conn)
     set_torch_threads(threads)
     online = OnlinePredictor(predictors)
-    conn.send_bytes(_dumps({p.name: p.compile() for p in predictors if compile and hasattr(p, "compile")}))
+    outbox.send(_dumps({p.name: p.compile() for p in predictors if compile and hasattr(p, "compile")}))
     while True:
         wire = inbox.get()
         if wire is None:
+            outbox.close()
             conn.close()
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         raw, failed, seconds = _timed_forward(online, _scenes(wire))
         out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
-        conn.send_bytes(_dumps((out, failed, seconds, dict(online.timing))))
+        outbox.send(_dumps((out, failed, seconds, dict(online.timing))))
 
 
 def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
@@ -117,6 +118,44 @@ def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
         inbox.put(wire)
         if wire is None:
             return
+
+
+class _Outbox:
+    """The worker's answers, in order. A small one is sent directly; a large one (the main job's five
+    predictors answer ~0.3 MB per tick, more than the pipe holds) goes through a writer thread, so the
+    forward passes go on instead of waiting until the main process next reads — a writer for every answer
+    measured 8 % slower with LA-GAT alone (~60 kB answers), whose answers fit the pipe anyway."""
+    direct_max = 96 * 1024
+
+    def __init__(self, conn: Connection) -> None:
+        self.conn = conn
+        self.queue: queue.SimpleQueue = queue.SimpleQueue()
+        self.lock = threading.Lock()
+        self.pending = 0                 # answers queued or being sent by the writer
+        self.writer = threading.Thread(target=self._write, name="lagat-outbox", daemon=True)
+        self.writer.start()
+
+    def send(self, data: bytes) -> None:
+        with self.lock:
+            direct = self.pending == 0 and len(data) <= self.direct_max   # never overtakes a queued answer
+            self.pending += not direct
+        if direct:
+            self.conn.send_bytes(data)
+        else:
+            self.queue.put(data)
+
+    def _write(self) -> None:
+        while (data := self.queue.get()) is not None:
+            try:
+                self.conn.send_bytes(data)
+            except OSError:          # the main process is gone
+                return
+            with self.lock:
+                self.pending -= 1
+
+    def close(self) -> None:
+        self.queue.put(None)
+        self.writer.join(timeout=10)
 
 
 @dataclass
