@@ -123,8 +123,8 @@ def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
 class _Outbox:
     """The worker's answers, in order. A small one is sent directly; a large one (the main job's five
     predictors answer ~0.3 MB per tick, more than the pipe holds) goes through a writer thread, so the
-    forward passes go on instead of waiting until the main process next reads — a writer for every answer
-    measured 8 % slower with LA-GAT alone (~60 kB answers), whose answers fit the pipe anyway."""
+    forward passes go on instead of waiting until the main process next reads. A writer for every answer
+    made LA-GAT alone (~60 kB answers, which fit the pipe) 2–24 % slower in three alternated sqm_w2 runs."""
     direct_max = 96 * 1024
 
     def __init__(self, conn: Connection) -> None:
@@ -183,7 +183,6 @@ class PredictionWorker:
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False) -> None:
         if mode not in PIPELINE_MODES:
             raise ValueError(f"pipeline mode {mode!r} not in {PIPELINE_MODES}")
-        self.mode = mode
         self.t_spawn = time.perf_counter()
         self.start_s: float | None = None        # spawn → ready (the main thread predicted meanwhile)
         self.compile_s: dict[str, float] = {}     # the worker's own compile seconds (process)
