@@ -123,11 +123,6 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
-    from sim_bridge.predict_worker import usable_cores
-    if args.pipeline_variant == "auto":
-        args.pipeline_variant = "process" if usable_cores() >= 2 else None
-    elif args.pipeline_variant == "off":
-        args.pipeline_variant = None
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
     warmup = cfg.warmup_s if args.warmup is None else args.warmup
@@ -141,7 +136,7 @@ def main(argv: list[str] | None = None) -> int:
     if loop:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
-        extra = (["loop_pipelined"] if args.pipeline_variant else []) + \
+        extra = (["loop_pipelined"] if args.pipeline_variant != "off" else []) + \
             (["loop_compiled"] if args.compile_variant else []) + \
             ([f"loop_threads{args.threads_variant}"] if args.threads_variant else [])
         for name in extra:
@@ -158,10 +153,16 @@ def main(argv: list[str] | None = None) -> int:
                 # compiled copies are separate objects, compiled here so no timed run pays for compiling (after
                 # the thread count is set: inductor's CPU kernels take it when they are generated)
                 from sim_bridge.online import set_torch_threads
+                from sim_bridge.predict_worker import resolve_pipeline
                 set_torch_threads(args.threads)
                 compiled = loop_predictors(names, args.checkpoint, Path(tmp))[0] if args.compile_variant else []
                 compile_s = {p.name: p.compile() for p in (preds if args.compile else []) + compiled
                              if hasattr(p, "compile")}
+            # what sim_bridge.run would use for these predictors ("auto": a process where two cores are free)
+            pipeline = resolve_pipeline(args.pipeline_variant, preds)
+            if pipeline is None and "loop_pipelined" in walls:
+                variants.remove(("loop_pipelined", None, True))
+                del walls["loop_pipelined"], cpus["loop_pipelined"]
         for r in range(args.repeats):
             for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
                 if name.startswith("loop"):
@@ -169,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
                     cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed,
                                                     compiled if name == "loop_compiled" else preds,
                                                     args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                                                    pipeline=args.pipeline_variant if name == "loop_pipelined"
+                                                    pipeline=pipeline if name == "loop_pipelined"
                                                     else None,
                                                     threads=args.threads_variant if name.startswith("loop_threads")
                                                     else args.threads,
@@ -198,7 +199,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:
         print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
-                          args.pipeline_variant, shared.get("loop_pipelined", []))
+                          pipeline, shared.get("loop_pipelined", []))
         if compile_s:
             print("  torch.compile time (once per process, before the timed runs): "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))

@@ -254,6 +254,8 @@ class PredictionWorker:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             return
+        if not self.ready:       # still starting (a short run): it holds no tick, so no need to wait for it
+            self.process.kill()
         try:
             self.conn.send_bytes(_dumps(None))
         except OSError:          # already gone
