@@ -234,7 +234,7 @@ class PredictionWorker:
     def _recv(self) -> bytes:
         try:
             return self.conn.recv_bytes()
-        except EOFError:
+        except (EOFError, OSError):
             raise RuntimeError(f"prediction worker process died (exit code {self.process.exitcode})") from None
 
     def submit(self, pending: PendingPrediction) -> None:
