@@ -166,6 +166,7 @@ class PendingPrediction:
     batches: dict[float, Data]
     frame: int
     scene_s: float
+    step: int = 0                    # TickPipeline's step count when it was put
     answer: tuple | None = None      # (raw, failed, seconds) once predicted
     in_worker: bool = False
     future: Future | None = None     # thread worker; a process answers on the pipe in submission order
@@ -269,16 +270,20 @@ class PredictionWorker:
 class TickPipeline:
     """Prediction ticks in tick order, each predicted by the worker when it has room and here otherwise.
 
-    ``put`` builds a tick's scenes and predicts it (or hands it over); ``collect`` returns the ticks that are
-    done, oldest first, stopping at the first one still in the worker — it waits for that one only when more
-    than ``max_queued`` ticks are queued, or when ``final``. Without a worker every tick is predicted in ``put``.
+    ``put`` builds a tick's scenes and predicts it (or hands it over); ``collect``, called once per step,
+    returns the ticks that are done, oldest first, stopping at the first one still in the worker — it waits
+    for that one only when it was put ``max_lag_steps`` steps ago, or when ``final``. Without a worker every
+    tick is predicted in ``put``.
     """
-    max_queued = 8      # far fewer than the 50 frames a tick's future spans: late registration stays exact
+    # A tick's 5 s future spans 50 frames and the scorer's ring keeps 51: registered within 40 steps of being
+    # made, a tick is scored exactly however late; a slow worker makes the main process wait, never loses one.
+    max_lag_steps = 40
 
     def __init__(self, online: OnlinePredictor, worker: PredictionWorker | None = None) -> None:
         self.online = online
         self.worker = worker
         self.queue: deque[PendingPrediction] = deque()
+        self.steps = 0                   # collect calls so far (one per simulation step)
         self.in_worker = 0               # ticks the worker predicted
         self.worker_failed: str | None = None
         self.worker_timing: dict[str, float] = {}
@@ -286,7 +291,7 @@ class TickPipeline:
     def put(self, job: tuple, windows: list, frame: int) -> None:
         t = time.perf_counter()
         batches = self.online.scene_batches(windows) if windows else {}
-        p = PendingPrediction(job, windows, batches, frame, time.perf_counter() - t)
+        p = PendingPrediction(job, windows, batches, frame, time.perf_counter() - t, step=self.steps)
         if not batches:
             p.answer = ({}, {}, 0.0)
         else:
@@ -303,11 +308,12 @@ class TickPipeline:
     def collect(self, final: bool = False) -> list[tuple[tuple, TickPrediction | None, float, str | None]]:
         """``(job, tick or None, seconds on scenes and forward passes, why it was lost or None)`` of the ticks
         that are done, in tick order."""
+        self.steps += 1
         done = []
         while self.queue:
             p = self.queue[0]
             if p.answer is None and p.lost is None:
-                wait = final or len(self.queue) > self.max_queued
+                wait = final or self.steps - p.step >= self.max_lag_steps
                 try:
                     self.worker.poll(block=wait)
                 except RuntimeError as exc:

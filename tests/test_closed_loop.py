@@ -6,6 +6,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -13,6 +14,7 @@ import pytest
 import torch
 
 from lagat.checkpoint import read_checkpoint, save_checkpoint
+from lagat.baselines import ConstantVelocity
 from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
@@ -149,6 +151,30 @@ def test_ticks_shared_on_a_two_carriageway_site_give_the_inline_numbers(ckpt_dir
     a, b = out[None], out["process"]
     assert a["prediction"] == b["prediction"] and a["conflict_prediction"] == b["conflict_prediction"]
     assert a["prediction"]["lagat"]["1s"]["n"] > 0 and b["closed_loop"]["ticks_in_worker"] > 0
+
+
+class _SlowInWorkerCV(ConstantVelocity):
+    """Constant velocity that takes 0.3 s in a worker thread and no time on the main thread: a worker far
+    slower than the main process (e.g. on a contended core), with the same numbers."""
+
+    def predict(self, batch):
+        if threading.current_thread() is not threading.main_thread():
+            time.sleep(0.3)
+        return super().predict(batch)
+
+
+def test_a_slow_worker_never_delays_a_tick_past_its_future(tmp_path: Path) -> None:
+    """Ticks every 10 steps: a tick left in a slow worker for 50 steps would have lost the start of its future
+    from the scorer's 51-frame ring. The main process waits for it before that and the numbers are exact."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=25.0, warmup_s=30.0, seed=2)
+    out = {}
+    for mode in (None, "thread"):
+        loop = ClosedLoopObserver([_SlowInWorkerCV()], ClosedLoopConfig(predict_every=10, plots=False,
+                                                                        ssm_agreement=False, pipeline=mode))
+        out[mode] = run(cfg, tmp_path / str(mode), [loop], progress=False)
+    a, b = out[None], out["thread"]
+    assert "observer_errors" not in b and b["closed_loop"]["ticks_in_worker"] > 0
+    assert a["prediction"] == b["prediction"] and a["conflict_prediction"] == b["conflict_prediction"]
 
 
 def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
