@@ -293,7 +293,8 @@ def summary_lines(metrics: dict) -> list[str]:
                   f"{cl.get('ticks_failed')} skipped (failed prediction), "
                   f"{_f(cl.get('mean_nodes_per_tick'), '{:.1f}')} vehicles per tick. Same (tick, vehicle) samples "
                   "for every predictor; a sample counts for H only when its simulated future covers all of H."
-                  + (f" Forward passes in a worker {cl['pipeline']} (`--pipeline`)." if cl.get("pipeline") else "")
+                  + (f" Forward passes of {cl.get('ticks_in_worker')} ticks in a worker {cl['pipeline']} "
+                     "(`--pipeline`), the others in the main process." if cl.get("pipeline") else "")
                   + (f" The prediction worker failed ({cl['worker_failed']}); the run went on predicting inline."
                      if cl.get("worker_failed") else ""), "",
                   "| predictor | ADE 1s | FDE 1s | ADE 3s | FDE 3s | ADE 5s | FDE 5s | RMSE 1/2/3/4/5 s | NLL 5s | n 1s / 3s / 5s |",
