@@ -182,13 +182,12 @@ class OnlinePredictor:
         return batches
 
     @torch.inference_mode()
-    def forward(self, batches: dict[float, Data], predictors: Sequence | None = None
-                ) -> tuple[dict[str, dict[int, torch.Tensor]], dict[str, str]]:
-        """``(raw outputs, failures)``: one forward pass per predictor (default all) on its batch. A predictor
-        whose output is non-finite or that raises is reported in the failures (with the reason), never raised."""
+    def forward(self, batches: dict[float, Data]) -> tuple[dict[str, dict[int, torch.Tensor]], dict[str, str]]:
+        """``(raw outputs, failures)``: one forward pass per predictor on its batch. A predictor whose output
+        is non-finite or that raises is reported in the failures (with the reason), never raised."""
         raw: dict[str, dict[int, torch.Tensor]] = {}
         failed: dict[str, str] = {}
-        for p in self.predictors if predictors is None else predictors:
+        for p in self.predictors:
             t0 = time.perf_counter()
             try:
                 out = p.predict(batches[self.r_max_of(p)])

@@ -341,7 +341,7 @@ class TickPipeline:
         msg = f"prediction worker failed ({self.worker_failed}); predicting inline from here on"
         log.warning(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=4)
-        self.forward_timing()
+        self.worker_timing = dict(self.worker.timing)    # its last cumulative forward seconds
         for p in self.worker.unanswered:
             p.lost = self.worker_failed
         self.worker.unanswered.clear()
