@@ -20,7 +20,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from sim_bridge import run_folder as rf
+from sim_bridge import calibration, run_folder as rf
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
@@ -198,7 +198,7 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             metrics.setdefault("observer_errors", []).append(f"{type(obs).__name__}: {exc}")
             metrics["partial"] = True
     rf.write_json(out / rf.METRICS_JSON, metrics)
-    extra: list[str] = []
+    extra = calibration.summary_lines(metrics, config.targets)
     for obs in observers:   # observers may add tables to summary.md (closed loop, rollout)
         lines = getattr(obs, "summary_lines", None)
         if lines is not None:

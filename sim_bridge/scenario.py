@@ -93,6 +93,19 @@ class SumoSettings:
 
 
 @dataclass(frozen=True)
+class CalibrationTargets:
+    """What a scenario is calibrated for (``[targets]``); each run is checked against them, None = unchecked.
+
+    Conflicts count the device's TTC rows (it logs an encounter from both vehicles); incidents are
+    collisions + teleports over the vehicles inserted.
+    """
+    min_speed_share: float | None = None           # measured mean speed / speed limit
+    max_last_to_first_third: float | None = None   # mean speed of the last third / of the first third
+    min_ttc_conflicts: int | None = None           # device conflicts with TTC below its threshold
+    max_incident_share: float | None = None        # (collisions + teleports) / vehicles inserted
+
+
+@dataclass(frozen=True)
 class ScenarioConfig:
     name: str
     net: str                              # site name in sumo_nets/ or a path to a .net.xml
@@ -108,6 +121,7 @@ class ScenarioConfig:
     lateral: LateralSettings = LateralSettings()
     sumo: SumoSettings = SumoSettings()
     checkpoint: str | None = None         # predictor checkpoint (later issues); stored, unused here
+    targets: CalibrationTargets = CalibrationTargets()
     source: str = ""                      # file the config came from
 
     @property
@@ -185,7 +199,8 @@ class _Ctx:
 
 
 _TOP = {"name", "description", "net", "routes_file", "duration_s", "warmup_s", "step_s", "seed", "vtypes",
-        "flows", "ssm", "lateral", "sumo", "predictor"}
+        "flows", "ssm", "lateral", "sumo", "predictor",
+        "targets"}
 
 
 def _vtype(ctx: _Ctx, raw: Any, key: str) -> VType:
@@ -294,6 +309,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
                                    frozenset({"warn", "none", "teleport", "remove"})),
                         ctx.number(sm, "time_to_teleport_s", "sumo", 300.0), tuple(extra))
     pred = ctx.table(data.get("predictor", {}), "predictor", {"checkpoint"})
+    targets = _targets(ctx, data.get("targets", {}))
     step = ctx.number(data, "step_s", "", 0.1, positive=True)
     return ScenarioConfig(
         name=ctx.string(data, "name", "", default_name), net=ctx.string(data, "net", ""),
@@ -302,7 +318,14 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
         seed=int(ctx.number(data, "seed", "", 1, minimum=0, integer=True)),
         description=data.get("description", "") if isinstance(data.get("description", ""), str) else "",
         vtypes=vtypes, flows=flows, routes_file=routes_file, ssm=ssm, lateral=lateral, sumo=sumo,
-        checkpoint=pred.get("checkpoint"), source=source)
+        checkpoint=pred.get("checkpoint"), targets=targets, source=source)
+
+
+def _targets(ctx: _Ctx, raw: Any) -> CalibrationTargets:
+    names = {f.name for f in fields(CalibrationTargets)}
+    d = ctx.table(raw, "targets", names)
+    vals = {k: ctx.number(d, k, "targets", minimum=0, integer=k == "min_ttc_conflicts") for k in d}
+    return CalibrationTargets(**vals)
 
 
 def list_scenarios(scenario_dir: Path = SCENARIO_DIR) -> list[str]:

@@ -148,10 +148,21 @@ def execute(spec: RunSpec, out_root: str) -> dict:
 
 def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:
     """Flattened metrics.json plus the run's own predictor's ADE/FDE at 5 s under predictor-neutral names."""
-    flat = _flatten(json.loads((run_dir / "metrics.json").read_text()))
+    metrics = json.loads((run_dir / "metrics.json").read_text())
+    flat = _flatten(metrics)
     for metric in ("ade", "fde"):
         flat[f"{metric}_5s"] = flat.get(f"prediction.{spec.predictor}.5s.{metric}")
-    return flat
+    return {**flat, **_targets_row(metrics, spec)}
+
+
+def _targets_row(metrics: dict, spec: RunSpec) -> dict:
+    """Whether the run meets its scenario file's calibration targets, and which it misses."""
+    from sim_bridge.calibration import all_met, check_targets
+    from sim_bridge.scenario import load_scenario
+    checks = check_targets(metrics, load_scenario(spec.scenario).targets)
+    if not checks:
+        return {}
+    return {"targets_met": all_met(checks), "targets_missed": "; ".join(c.text() for c in checks if not c.met)}
 
 
 def _flatten(metrics: dict, prefix: str = "") -> dict:
@@ -252,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
     counts = table["status"].value_counts().to_dict()
     print(f"sweep {spec.name}: {len(table)} runs {counts} in {time.perf_counter() - start:.1f} s → {out_root}")
     cols = [c for c in ["run_id", "status", "sim.vehicles_inserted", "sim.mean_speed_mps",
-                        "sumo_ssm.ttc_below_threshold", "sim.collisions", "ade_5s", "error"] if c in table]
+                        "sumo_ssm.ttc_below_threshold", "sim.collisions", "ade_5s", "targets_met", "error"]
+            if c in table]
     print(table[cols].to_string(index=False))
     return 0 if "failed" not in counts else 1
 

@@ -12,6 +12,7 @@ import pytest
 
 from lagat.schema import CANONICAL_COLUMNS, to_canonical
 from sim_bridge import run_folder as rf
+from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
 
@@ -45,6 +46,7 @@ def test_60s_run_writes_every_metrics_key(runs: dict[str, Path], name: str) -> N
     assert len(traj) > 1000 and list(traj.columns) == CANONICAL_COLUMNS
     to_canonical(traj, str(folder))  # dtypes and finite positions
     assert traj["frame"].nunique() == 600
+    assert ("Calibration targets" in (folder / rf.SUMMARY_MD).read_text()) == (name.startswith("sqm"))
     for f in ("summary.md", "ssm.xml", "conflicts.parquet", "conflicts.csv", "collisions.xml", "vehicle_ids.csv"):
         assert (folder / f).is_file(), f
     conflicts = pd.read_parquet(folder / rf.CONFLICTS)
@@ -200,22 +202,17 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
 def test_sqm_w2_calibration_targets(tmp_path: Path) -> None:
     """Issue 2: free flow (mean speed >= 70 % of the limit), >= 10 device conflicts with TTC < 1.5 s,
     collisions + teleports <= 1 % of vehicles."""
-    m = run(load_scenario("sqm_w2"), tmp_path, progress=False)
-    s, q = m["sim"], m["sumo_ssm"]
-    assert s["mean_speed_mps"] >= 0.7 * s["speed_limit_mps"]
-    assert q["ttc_below_threshold"] >= 10
-    assert s["collisions"] + s["teleports"] <= 0.01 * s["vehicles_inserted"]
+    cfg = load_scenario("sqm_w2")
+    checks = check_targets(run(cfg, tmp_path, progress=False), cfg.targets)
+    assert len(checks) == 3 and all_met(checks), [c.text() for c in checks]
 
 
 @pytest.mark.slow
 def test_sqm_w1_calibration_targets(tmp_path: Path) -> None:
     """Issue 2: free flow turning to congestion (last third's mean speed < 50 % of the first third's)."""
-    m = run(load_scenario("sqm_w1"), tmp_path, progress=False)
-    s, q = m["sim"], m["sumo_ssm"]
-    first, _, last = s["mean_speed_by_third_mps"]
-    assert last < 0.5 * first
-    assert q["ttc_below_threshold"] >= 10
-    assert s["collisions"] + s["teleports"] <= 0.01 * s["vehicles_inserted"]
+    cfg = load_scenario("sqm_w1")
+    checks = check_targets(run(cfg, tmp_path, progress=False), cfg.targets)
+    assert len(checks) == 3 and all_met(checks), [c.text() for c in checks]
 
 
 @pytest.mark.slow

@@ -58,6 +58,8 @@ def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
     assert set(failed.scenario) == {"no_such_site"} and failed.error.str.contains("unknown scenario").all()
     ok = table[table.status == "ok"]
     assert len(ok) == 2 and (ok["sim.vehicles_inserted"] > 0).all()
+    # a 4 s run cannot log the 10 device conflicts sqm_w2's calibration targets ask of a full run
+    assert (~ok["targets_met"]).all() and ok["targets_missed"].str.contains("device TTC conflicts").all()
     for run_id in ok.run_id:
         assert json.loads((out / run_id / "metrics.json").read_text())["partial"] is False
     # The same seed gives the same numbers; different seeds may differ.
