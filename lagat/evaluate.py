@@ -27,6 +27,7 @@ from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator
 from lagat.predictors import ModelPredictor, Predictor, load_predictor
+from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS
 from lagat.atomic import atomic_write_text
@@ -116,13 +117,17 @@ def markdown_table(results: dict[str, dict]) -> str:
 
 
 def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list] | None = None,
-                  extra: dict | None = None) -> dict[str, str]:
-    """results.json, results.md and the figures; returns the written paths."""
+                  extra: dict | None = None, inputs: dict[str, str | Path] | None = None) -> dict[str, str]:
+    """results.json, results.md, the figures and provenance.json (software, git commit, digests of the
+    ``inputs`` files: kept apart from results.json so that a regenerated table compares equal to the old
+    one); returns the written paths."""
     out.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs), indent=1) + "\n")
     payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results, **(extra or {})}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
     atomic_write_text(out / "results.md", markdown_table(results))
-    files = {"json": str(out / "results.json"), "markdown": str(out / "results.md")}
+    files = {"json": str(out / "results.json"), "markdown": str(out / "results.md"),
+             "provenance": str(out / "provenance.json")}
     files["ade_fde"] = str(plots.ade_fde_by_horizon(results, out / "ade_fde_by_horizon.png"))
     for setting, res in results.items():
         if res.get("ground_truth_ssm"):
@@ -198,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting)
     res["data_provenance"] = ds.provenance
     histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
-    files = write_outputs({setting: res}, Path(a.out), histories)
+    inputs = {**{f"checkpoint.{m.name}": m.path for m in models},
+              **{f"data.{Path(d).name}": d for d in a.data if Path(d).is_file()}}
+    files = write_outputs({setting: res}, Path(a.out), histories, inputs=inputs)
     print(markdown_table({setting: res}))
     print(json.dumps(files, indent=1))
     return 130 if res["partial"] else 0

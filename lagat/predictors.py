@@ -34,8 +34,9 @@ class ModelPredictor:
     probabilistic = True
 
     def __init__(self, model: LAGAT, name: str | None = None, r_max: float | None = None,
-                 checkpoint: dict | None = None) -> None:
+                 checkpoint: dict | None = None, path: Path | None = None) -> None:
         self.model = model.eval()
+        self.path = path                        # the checkpoint file it was loaded from (provenance)
         self.name = name or model.config.kind
         self.r_max = r_max
         self.checkpoint = checkpoint or {}
@@ -78,4 +79,4 @@ def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> P
         return BASELINE_NAMES[key.lower()]()
     path = REFERENCE_CHECKPOINT if key.lower() == "lagat" else Path(key)
     model, ckpt = load_checkpoint(path)
-    return ModelPredictor(model, name=name, r_max=ckpt["r_max"], checkpoint=ckpt)
+    return ModelPredictor(model, name=name, r_max=ckpt["r_max"], checkpoint=ckpt, path=path)

@@ -204,7 +204,10 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     }
     histories = {"pre-train (LA-GAT)": runs["pretrain/lagat"]["history"],
                  "fine-tune (LA-GAT)": runs["finetune/lagat"]["history"]}
-    write_outputs(settings, out_dir, histories, extra={"summary": summary})
+    inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in ("lagat", "nolane", "lstm")
+                 if f"finetune/{k}" in runs},
+              **{f"recording.{p.name}": p for paths in files.values() for p in paths}}
+    write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs)
     atomic_write_text(out_dir / "results.md", header(summary) + markdown_table(settings))
     return {"settings": settings, "summary": summary}
 

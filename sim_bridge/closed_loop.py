@@ -90,6 +90,10 @@ class ClosedLoopObserver:
         if self._spawned is not None:
             weakref.finalize(self, self._spawned.shutdown)
 
+    def inputs(self) -> dict[str, Path | None]:
+        """Input files of this observer for provenance.json: each predictor's checkpoint (None: a baseline)."""
+        return {f"checkpoint.{p.name}": getattr(p, "path", None) for p in self.online.predictors}
+
     # ------------------------------------------------------------------------------------ StepObserver
     def on_start(self, meta: RunMeta) -> None:
         self.meta = meta

@@ -20,6 +20,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
@@ -87,16 +88,22 @@ class _SpeedStats:
 
 
 def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObserver] = (),
-        progress: bool = True, quiet: bool = True, ssm: bool = True) -> dict:
+        progress: bool = True, quiet: bool = True, ssm: bool = True, command: list[str] | None = None) -> dict:
     """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error).
 
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
-    null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log).
+    null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
+    recorded in provenance.json (default: this process's command line).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
     sim = Simulation(config, out, ssm=ssm)
+    inputs = {"scenario": config.source if Path(config.source).is_file() else None, "network": sim.net_file,
+              "routes": config.routes_file}
+    for obs in observers:
+        inputs.update(getattr(obs, "inputs", dict)())
+    rf.write_json(out / rf.PROVENANCE_JSON, provenance(inputs, command, seed=config.seed))
     meta = RunMeta(scenario=config.name, seed=config.seed, out_dir=out, config=config, lane_map=sim.lane_map,
                    dt=config.step_s, warmup_s=config.warmup_s, n_steps=sim.n_steps, location=sim.location)
     writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
@@ -339,7 +346,8 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"error: {exc}\n")
     out = args.out or rf.default_run_dir(cfg.name, cfg.seed)
     try:
-        metrics = run(cfg, out, observers, progress=not args.no_progress)
+        command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
+        metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)
     except SimulationError as exc:   # SUMO did not even start
         print(f"error: {exc}", file=sys.stderr)
         return 1

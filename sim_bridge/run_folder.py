@@ -27,6 +27,7 @@ CONFLICTS = "conflicts.parquet"
 CONFLICTS_CSV = "conflicts.csv"
 VEHICLE_IDS = "vehicle_ids.csv"
 CONFIG_JSON = "config.json"
+PROVENANCE_JSON = "provenance.json"   # command, software versions, git commit, input digests
 
 # metrics.json keys of DESIGN §8 (added over time, never renamed)
 SIM_KEYS = ("duration_s", "steps", "vehicles_inserted", "vehicles_arrived", "collisions", "teleports",

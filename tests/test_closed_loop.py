@@ -1,6 +1,7 @@
 """The closed loop end to end on real SUMO runs: keys, determinism, a known conflict, user networks, faults."""
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 import signal
@@ -50,7 +51,7 @@ def w2_run(tmp_path_factory, ckpt_dir) -> Path:
     return out
 
 
-def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
+def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: Path) -> None:
     m = json.loads((w2_run / rf.METRICS_JSON).read_text())
     assert m["partial"] is False and "observer_errors" not in m
     assert set(m["prediction"]) == set(ALL)      # default: every checkpoint beside the reference + cv, ca
@@ -76,6 +77,11 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path) -> None:
               "ssm_pairs_device.csv"):
         assert (w2_run / f).is_file(), f
     assert list(w2_run.glob("time_space_lane*.png"))
+    prov = json.loads((w2_run / rf.PROVENANCE_JSON).read_text())
+    ck = prov["inputs"]["checkpoint.lagat"]
+    assert ck["sha256"] == hashlib.sha256((ckpt_dir / "lagat_finetuned.pt").read_bytes()).hexdigest()
+    assert prov["inputs"]["checkpoint.cv"] is None and prov["inputs"]["checkpoint.lstm"]["bytes"] > 0
+    assert "--checkpoint" in prov["command"] and prov["seed"] == 2
     md = (w2_run / rf.SUMMARY_MD).read_text()
     for title in ("## Prediction vs simulated futures", "## Our SSM on the simulated ground truth",
                   "## Predicted conflicts vs the SSM device"):

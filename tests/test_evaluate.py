@@ -1,4 +1,5 @@
 """Evaluation: all predictors on the same samples, JSON/Markdown/plots written, ground truth SSM beside."""
+import hashlib
 import json
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
@@ -20,7 +21,10 @@ def test_evaluate_writes_table_and_plots(tmp_path):
     assert "nll" not in res["predictors"]["cv"]["metrics"]["1s"]
     assert res["ground_truth_ssm"]["5s"]["n"] == 50
     hist = [{"epoch": 1, "train_total": 3.0, "val_total": 3.5}, {"epoch": 2, "train_total": 2.0, "val_total": 2.5}]
-    files = write_outputs({"synthetic": res}, tmp_path, {"lagat": hist})
+    (tmp_path / "in.bin").write_bytes(b"abc")
+    files = write_outputs({"synthetic": res}, tmp_path, {"lagat": hist}, inputs={"data.in": tmp_path / "in.bin"})
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov["inputs"]["data.in"]["sha256"] == hashlib.sha256(b"abc").hexdigest() and prov["packages"]["torch"]
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["settings"]["synthetic"]["n_scenes"] == 5 and data["partial"] is False
     md = (tmp_path / "results.md").read_text()

@@ -1,6 +1,7 @@
 """Real SUMO runs on the sites: run folder contract, continuous lateral motion, partial runs, user nets."""
 from __future__ import annotations
 
+import hashlib
 import json
 import subprocess
 import sys
@@ -9,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from lagat.schema import CANONICAL_COLUMNS, to_canonical
 from sim_bridge import run_folder as rf
@@ -47,6 +49,12 @@ def test_60s_run_writes_every_metrics_key(runs: dict[str, Path], name: str) -> N
     to_canonical(traj, str(folder))  # dtypes and finite positions
     assert traj["frame"].nunique() == 600
     assert ("Calibration targets" in (folder / rf.SUMMARY_MD).read_text()) == (name.startswith("sqm"))
+    prov = json.loads((folder / rf.PROVENANCE_JSON).read_text())   # what produced these numbers
+    assert prov["packages"]["torch"] == torch.__version__ and prov["packages"]["eclipse-sumo"]
+    net = Path(prov["inputs"]["network"]["path"])
+    assert prov["inputs"]["network"]["sha256"] == hashlib.sha256(net.read_bytes()).hexdigest()
+    assert prov["inputs"]["scenario"]["path"].endswith(f"{name}.toml") and prov["seed"] == 3
+    assert prov["git"] is None or len(prov["git"]["commit"]) == 40
     for f in ("summary.md", "ssm.xml", "conflicts.parquet", "conflicts.csv", "collisions.xml", "vehicle_ids.csv"):
         assert (folder / f).is_file(), f
     conflicts = pd.read_parquet(folder / rf.CONFLICTS)

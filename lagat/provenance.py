@@ -1,0 +1,70 @@
+"""What produced a result: command, software versions, git commit, digests of the input files.
+
+Figures depend on the SUMO and torch versions as much as on the code, so every run folder and evaluation
+output records them (``provenance.json``). Nothing here fails a run: a missing git or package is recorded
+as null.
+"""
+from __future__ import annotations
+
+import hashlib
+import platform
+import subprocess
+import sys
+import time
+from importlib import metadata
+from pathlib import Path
+
+PROJECT = "lagat-merge-testbed"
+PACKAGES = (PROJECT, "torch", "torch_geometric", "numpy", "pandas", "pyarrow", "gymnasium", "eclipse-sumo",
+            "libsumo", "sumolib")
+REPO = Path(__file__).resolve().parent.parent
+
+
+def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str | None]:
+    out: dict[str, str | None] = {}
+    for name in names:
+        try:
+            out[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def git_state(path: Path = REPO) -> dict | None:
+    """``{commit, dirty}`` of the checkout the code runs from; None outside a git checkout."""
+    def git(*args: str) -> str:
+        return subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, timeout=10,
+                              check=True).stdout.strip()
+    try:
+        commit = git("rev-parse", "HEAD")
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return {"commit": commit, "dirty": dirty}
+
+
+def file_digest(path: str | Path) -> dict:
+    """Path, size and sha256 of an input file (a checkpoint, a scenario, a recording)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    with open(p, "rb") as fh:
+        for chunk in iter(lambda: fh.read(1 << 20), b""):
+            h.update(chunk)
+    return {"path": str(p), "bytes": p.stat().st_size, "sha256": h.hexdigest()}
+
+
+def provenance(inputs: dict[str, str | Path | None] | None = None, command: list[str] | None = None,
+               **extra: object) -> dict:
+    """The provenance record: command line (default: this process's), UTC start, Python / platform /
+    packages, git state, and the digest of each named input file (None stays None: e.g. a baseline predictor
+    has no checkpoint)."""
+    return {
+        "command": list(command) if command is not None else list(getattr(sys, "orig_argv", sys.argv)),
+        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "python": platform.python_version(),
+        "platform": platform.platform(),
+        "packages": package_versions(),
+        "git": git_state(),
+        "inputs": {k: (None if v is None else file_digest(v)) for k, v in (inputs or {}).items()},
+        **extra,
+    }
