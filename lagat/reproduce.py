@@ -79,14 +79,16 @@ def recording_files(data_dir: Path, rec: Recording) -> list[Path]:
 
 
 def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
-    """Existing recording files of the scenario, or record them with sim_bridge.record (subprocess)."""
-    files = recording_files(data_dir, rec)
-    if files:
-        return files
+    """The user's recording files of the scenario (``data_dir/<scenario>/``, used as they are), or this
+    command's own recording, made by sim_bridge.record (subprocess) unless it is current: recorded by a complete
+    run of the scenario's present settings (an edited scenario file is recorded again)."""
+    if (data_dir / rec.scenario).is_dir():
+        return recording_files(data_dir, rec)
     out = data_dir / rec.folder
     cmd = [sys.executable, "-m", "sim_bridge.record", "--scenario", rec.scenario, "--format", rec.format,
-           "--out", str(out), "--seed", str(rec.seed), "--duration", str(rec.duration_s)]
-    print("recording:", " ".join(cmd), file=sys.stderr, flush=True)
+           "--out", str(out), "--seed", str(rec.seed), "--duration", str(rec.duration_s), "--skip-if-current",
+           "--no-progress"]
+    print("recording (unless current):", " ".join(cmd), file=sys.stderr, flush=True)
     subprocess.run(cmd, check=True)
     files = recording_files(data_dir, rec)
     if not files:

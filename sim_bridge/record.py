@@ -166,9 +166,32 @@ def recording_files(traj: pd.DataFrame, lane_map: LaneMap | None, scenario: str,
     return written
 
 
+# config keys that do not change what SUMO simulates (a recording made before they changed is still current)
+NON_SIMULATION_KEYS = ("source", "checkpoint", "targets", "description")
+
+
+def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path) -> list[Path]:
+    """The recording files already in ``out_dir`` if a complete run of this very configuration made them
+    (its config.json equals ``config`` up to ``NON_SIMULATION_KEYS``); [] when they must be recorded."""
+    import json
+    try:
+        stored = json.loads((run_dir / rf.CONFIG_JSON).read_text())
+        partial = json.loads((run_dir / rf.METRICS_JSON).read_text()).get("partial", True)
+    except (OSError, ValueError):
+        return []
+    strip = lambda d: {k: v for k, v in d.items() if k not in NON_SIMULATION_KEYS}   # noqa: E731
+    if partial or strip(stored) != strip(config):
+        return []
+    stem, ext = f"{config['name']}_seed{config['seed']}", ".txt" if fmt == "ngsim" else ".csv"
+    files = sorted([*out_dir.glob(f"{stem}{ext}"), *out_dir.glob(f"{stem}_*{ext}")])
+    if not files or any(p.with_suffix(p.suffix + ".PARTIAL").exists() for p in files):
+        return []
+    return files
+
+
 def main(argv: list[str] | None = None) -> int:
     from sim_bridge.run import add_run_arguments, config_from_args, run
-    from sim_bridge.scenario import ScenarioError
+    from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import resolve_net
     from sim_bridge.network import load_lane_map
     import json
@@ -178,6 +201,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--format", choices=["ngsim", "ute"], required=True)
     parser.add_argument("--ssm", action="store_true", help="keep the SSM device on (slower)")
     parser.add_argument("--from-run", type=Path, help="convert an existing run folder instead of simulating")
+    parser.add_argument("--skip-if-current", action="store_true",
+                        help="do nothing if --out already holds this recording, made by a complete run of the same "
+                             "scenario settings (an edited scenario file is recorded again)")
     args = parser.parse_args(argv)
     if args.out is None:
         parser.error("--out DIR is required")
@@ -196,6 +222,12 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(2, f"error: {exc}\n")
         scenario, seed, net = cfg.name, cfg.seed, cfg.net
         run_dir = out_dir / f"{scenario}_seed{seed}_run"
+        if args.skip_if_current:
+            current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir)
+            for p in current:
+                print(f"up to date: {p}")
+            if current:
+                return 0
         metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
     traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)
     lane_map = load_lane_map(resolve_net(net))

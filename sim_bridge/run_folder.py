@@ -48,11 +48,12 @@ def atomic_write_df(path: Path, df: pd.DataFrame) -> None:
         atomic_write(path, lambda tmp: df.to_csv(tmp, index=False))
 
 
-def _jsonable(obj: Any) -> Any:
+def jsonable(obj: Any) -> Any:
+    """A JSON-ready copy as ``write_json`` stores it (numpy scalars → Python, tuples → lists, NaN → null)."""
     if isinstance(obj, dict):
-        return {str(k): _jsonable(v) for k, v in obj.items()}
+        return {str(k): jsonable(v) for k, v in obj.items()}
     if isinstance(obj, (list, tuple)):
-        return [_jsonable(v) for v in obj]
+        return [jsonable(v) for v in obj]
     if isinstance(obj, (np.integer,)):
         return int(obj)
     if isinstance(obj, (np.floating, float)):
@@ -64,7 +65,7 @@ def _jsonable(obj: Any) -> Any:
 
 
 def write_json(path: Path, data: dict) -> None:
-    atomic_write_text(path, json.dumps(_jsonable(data), indent=2, sort_keys=False) + "\n")
+    atomic_write_text(path, json.dumps(jsonable(data), indent=2, sort_keys=False) + "\n")
 
 
 def merge_sections(base: dict, extra: dict) -> dict:

@@ -23,6 +23,7 @@ from pathlib import Path
 import pandas as pd
 from tqdm import tqdm
 
+from lagat.provenance import file_digest
 from sim_bridge.run_folder import atomic_write_df, atomic_write_text
 
 SPEC_KEYS = {"sweep", "grid"}
@@ -118,13 +119,20 @@ def load_spec(path: Path) -> SweepSpec:
     return SweepSpec(name=str(sweep.get("name", path.stem)), runs=runs)
 
 
-def is_finished(run_dir: Path) -> bool:
-    """A run is finished when its metrics.json exists and is not marked partial."""
+def is_finished(run_dir: Path, scenario_file: Path | None = None) -> bool:
+    """A run is finished when its metrics.json exists and is not marked partial, and (where its
+    provenance.json records it) ``scenario_file`` has not been edited since: an edited scenario is run again."""
     try:
         metrics = json.loads((run_dir / "metrics.json").read_text())
     except (OSError, json.JSONDecodeError):
         return False
-    return metrics.get("partial") is False
+    if metrics.get("partial") is not False:
+        return False
+    try:
+        recorded = json.loads((run_dir / "provenance.json").read_text())["inputs"]["scenario"]["sha256"]
+    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        return True                       # a run folder of older code: no record to compare with
+    return scenario_file is None or recorded == file_digest(scenario_file)["sha256"]
 
 
 def execute(spec: RunSpec, out_root: str) -> dict:
@@ -132,7 +140,7 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     run_dir = Path(out_root) / spec.run_id
     row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
     row.update({f"driver.{k}": v for k, v in spec.driver})
-    if is_finished(run_dir):
+    if is_finished(run_dir, _scenario_file(spec.scenario)):
         return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -144,6 +152,14 @@ def execute(spec: RunSpec, out_root: str) -> dict:
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
         return {**row, "status": "failed", "returncode": proc.returncode, "error": tail[0][:500]}
     return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
+
+
+def _scenario_file(name: str) -> Path | None:
+    from sim_bridge.scenario import ScenarioError, scenario_path
+    try:
+        return scenario_path(name)
+    except ScenarioError:
+        return None                       # an unknown scenario: its run fails with the runner's message
 
 
 def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:

@@ -124,3 +124,23 @@ def test_record_cli_end_to_end(tmp_path: Path) -> None:
     assert ng["Frame_ID"].max() == 150
     rc = record_main(["--from-run", str(tmp_path / "i80_seed4_run"), "--format", "ute", "--out", str(tmp_path)])
     assert rc == 0 and (tmp_path / "i80_seed4.csv").is_file()
+
+
+def test_skip_if_current_records_only_what_changed(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """Re-recording is skipped while the run's settings are the scenario's; an edited scenario is recorded again."""
+    scenario = tmp_path / "site.toml"
+    scenario.write_text((Path(rf.__file__).parent.parent / "scenarios" / "sqm_w2.toml").read_text())
+    args = ["--scenario", str(scenario), "--format", "ute", "--duration", "5", "--warmup", "5", "--seed", "2",
+            "--out", str(tmp_path / "rec"), "--no-progress", "--skip-if-current"]
+    csv = tmp_path / "rec" / "sqm_w2_seed2.csv"   # named after the scenario's own name
+    assert record_main(args) == 0 and csv.is_file()
+    first = csv.stat().st_mtime_ns
+    capsys.readouterr()
+    assert record_main(args) == 0 and "up to date" in capsys.readouterr().out
+    assert csv.stat().st_mtime_ns == first
+    # a comment or a calibration target does not change what SUMO simulates; the demand does
+    scenario.write_text(scenario.read_text() + "\n# a comment\n")
+    assert record_main(args) == 0 and "up to date" in capsys.readouterr().out
+    scenario.write_text(scenario.read_text().replace("vehs_per_hour = 6000.0", "vehs_per_hour = 5000.0"))
+    assert record_main(args) == 0 and "up to date" not in capsys.readouterr().out
+    assert csv.stat().st_mtime_ns != first

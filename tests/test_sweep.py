@@ -83,6 +83,20 @@ def test_unfinished_run_is_not_skipped(tmp_path: Path) -> None:
     assert json.loads((folder / "metrics.json").read_text())["partial"] is False
 
 
+def test_a_run_of_an_edited_scenario_file_is_not_finished(tmp_path: Path) -> None:
+    from lagat.provenance import file_digest
+    from sim_bridge.sweep import is_finished
+    scenario, folder = tmp_path / "site.toml", tmp_path / "run"
+    scenario.write_text("duration_s = 60.0\n")
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps({"partial": False}))
+    assert is_finished(folder, scenario)                   # older run folder: nothing recorded to compare with
+    (folder / "provenance.json").write_text(json.dumps({"inputs": {"scenario": file_digest(scenario)}}))
+    assert is_finished(folder, scenario)
+    scenario.write_text("duration_s = 90.0\n")
+    assert not is_finished(folder, scenario)
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
 def test_ray_backend_local(tmp_path: Path) -> None:
     spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"'))
