@@ -24,7 +24,9 @@ import pandas as pd
 from tqdm import tqdm
 
 from lagat.provenance import file_digest
+from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import atomic_write_df, atomic_write_text
+from sim_bridge.scenario import ScenarioError, load_scenario, scenario_path
 
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
@@ -155,7 +157,6 @@ def execute(spec: RunSpec, out_root: str) -> dict:
 
 
 def _scenario_file(name: str) -> Path | None:
-    from sim_bridge.scenario import ScenarioError, scenario_path
     try:
         return scenario_path(name)
     except ScenarioError:
@@ -173,8 +174,6 @@ def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:
 
 def _targets_row(metrics: dict, spec: RunSpec) -> dict:
     """Whether the run meets its scenario file's calibration targets, and which it misses."""
-    from sim_bridge.calibration import all_met, check_targets
-    from sim_bridge.scenario import load_scenario
     checks = check_targets(metrics, load_scenario(spec.scenario).targets)
     if not checks:
         return {}
