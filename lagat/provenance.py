@@ -31,13 +31,14 @@ def package_versions(names: tuple[str, ...] = PACKAGES) -> dict[str, str | None]
 
 
 def git_state(path: Path = REPO) -> dict | None:
-    """``{commit, dirty}`` of the checkout the code runs from; None outside a git checkout."""
+    """``{commit, dirty}`` of the checkout the code runs from; None outside a git checkout. ``dirty`` means
+    edited tracked files outside ``results/`` (a command that rewrites results/reference/ does not count)."""
     def git(*args: str) -> str:
         return subprocess.run(["git", "-C", str(path), *args], capture_output=True, text=True, timeout=10,
                               check=True).stdout.strip()
     try:
         commit = git("rev-parse", "HEAD")
-        dirty = bool(git("status", "--porcelain", "--untracked-files=no"))
+        dirty = bool(git("status", "--porcelain", "--untracked-files=no", "--", ".", ":(exclude)results"))
     except (OSError, subprocess.SubprocessError):
         return None
     return {"commit": commit, "dirty": dirty}
