@@ -11,7 +11,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import signal
 import sys
+import threading
 import time
 from pathlib import Path
 from typing import Iterator, Sequence
@@ -26,6 +28,28 @@ from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, parse_ssm, ssm_summary
+
+
+@contextlib.contextmanager
+def ctrl_c_between_steps() -> Iterator[list[bool]]:
+    """Ctrl-C takes effect between two steps: it sets the yielded flag, which the loop turns into
+    KeyboardInterrupt before the next step, so a partial folder's trajectories, counters and observers agree
+    (a second Ctrl-C interrupts at once). Handlers can only be set in the main thread; elsewhere this is inert."""
+    flag = [False]
+    if threading.current_thread() is not threading.main_thread():
+        yield flag
+        return
+
+    def handler(signum: int, frame: object) -> None:
+        if flag[0]:
+            raise KeyboardInterrupt
+        flag[0] = True
+
+    previous = signal.signal(signal.SIGINT, handler)
+    try:
+        yield flag
+    finally:
+        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
 
 
 @contextlib.contextmanager
@@ -113,7 +137,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     steps_done = 0
     started: list[StepObserver] = []   # only observers that saw on_start get on_end
     t0 = time.perf_counter()
-    with quiet_console(quiet) as term:
+    with quiet_console(quiet) as term, ctrl_c_between_steps() as interrupted:
         bar = None
         try:
             sim.start(config.seed)
@@ -121,12 +145,16 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
             bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
                        unit="step", file=term, disable=not progress, mininterval=0.5)
             for _ in range(sim.n_warmup_steps):
+                if interrupted[0]:
+                    raise KeyboardInterrupt
                 sim.advance()
                 bar.update()
             for obs in observers:
                 obs.on_start(meta)
                 started.append(obs)
             for step in range(sim.n_steps):
+                if interrupted[0]:
+                    raise KeyboardInterrupt
                 frame = sim.step()
                 writer.append(frame)
                 stats.add(frame, step)

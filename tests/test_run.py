@@ -3,6 +3,8 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -234,9 +236,33 @@ def test_long_recording_run_does_not_stall(tmp_path: Path) -> None:
     assert per_third.min() > 0.8 * per_third.max(), per_third
 
 
+class _CtrlCAt:
+    """An observer that presses Ctrl-C (SIGINT to this process) in the middle of one step."""
+
+    def __init__(self, step: int) -> None:
+        self.step = step
+
+    def on_start(self, meta) -> None:
+        pass
+
+    def on_step(self, frame, step: int) -> None:
+        if step == self.step:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def on_end(self) -> dict:
+        return {}
+
+
+def test_ctrl_c_mid_step_takes_effect_between_steps(tmp_path: Path) -> None:
+    """The step in progress completes: trajectories, step count and observers agree in the partial folder."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=20.0, warmup_s=5.0, seed=2)
+    m = run(cfg, tmp_path, [_CtrlCAt(49)], progress=False)
+    assert m["partial"] is True and "interrupted" in m["partial_reason"] and m["sim"]["steps"] == 50
+    assert pd.read_parquet(tmp_path / rf.TRAJECTORIES)["frame"].nunique() == 50
+
+
 def test_real_sigint_leaves_partial_folder(tmp_path: Path) -> None:
     """Ctrl-C on the CLI (SIGINT to the process) mid-run: exit 130, partial folder with readable files."""
-    import signal
     import time
     out = tmp_path / "run"
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
