@@ -16,7 +16,7 @@ class TargetCheck:
     name: str
     value: float | None     # None: the run has no such figure (e.g. the SSM device was off)
     target: float
-    at_least: bool          # True: value >= target is met; False: value < target (or <= for shares) is met
+    at_least: bool          # True: value >= target is met; False: value <= target is met
 
     @property
     def met(self) -> bool | None:
@@ -67,4 +67,5 @@ def summary_lines(metrics: dict, targets: CalibrationTargets) -> list[str]:
         return []
     head = "all met" if all_met(checks) else "NOT all met"
     note = " (partial run: figures cover only the steps done)" if metrics.get("partial") else ""
-    return ["", f"Calibration targets of the scenario file (set for its full duration): {head}{note}", ""] + [f"- {c.text()}" for c in checks]
+    return (["", f"Calibration targets of the scenario file (set for its full duration): {head}{note}", ""]
+            + [f"- {c.text()}" for c in checks])

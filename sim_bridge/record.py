@@ -18,6 +18,7 @@ it); ``--from-run DIR`` converts the trajectories of an existing run folder inst
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 from pathlib import Path
 
@@ -170,17 +171,19 @@ def recording_files(traj: pd.DataFrame, lane_map: LaneMap | None, scenario: str,
 NON_SIMULATION_KEYS = ("source", "checkpoint", "targets", "description")
 
 
+def _simulation_settings(config: dict) -> dict:
+    return {k: v for k, v in config.items() if k not in NON_SIMULATION_KEYS}
+
+
 def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path) -> list[Path]:
     """The recording files already in ``out_dir`` if a complete run of this very configuration made them
     (its config.json equals ``config`` up to ``NON_SIMULATION_KEYS``); [] when they must be recorded."""
-    import json
     try:
         stored = json.loads((run_dir / rf.CONFIG_JSON).read_text())
         partial = json.loads((run_dir / rf.METRICS_JSON).read_text()).get("partial", True)
     except (OSError, ValueError):
         return []
-    strip = lambda d: {k: v for k, v in d.items() if k not in NON_SIMULATION_KEYS}   # noqa: E731
-    if partial or strip(stored) != strip(config):
+    if partial or _simulation_settings(stored) != _simulation_settings(config):
         return []
     stem, ext = f"{config['name']}_seed{config['seed']}", ".txt" if fmt == "ngsim" else ".csv"
     files = sorted([*out_dir.glob(f"{stem}{ext}"), *out_dir.glob(f"{stem}_*{ext}")])
@@ -194,7 +197,6 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import resolve_net
     from sim_bridge.network import load_lane_map
-    import json
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
     add_run_arguments(parser)
