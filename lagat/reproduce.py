@@ -18,7 +18,10 @@ small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke 
 from __future__ import annotations
 
 import argparse
+import functools
 import json
+import multiprocessing
+import os
 import shutil
 import subprocess
 import sys
@@ -59,9 +62,11 @@ class Plan:
     batch_size: int = 32
 
 
-# Durations are simulated seconds after the scenario's warm-up; chosen so the full run fits ~60 min on
-# 2 cores (measured; see results/reference/results.md) while the test sets hold thousands of samples.
-FULL = Plan(recordings=(Recording("us101", "ngsim", 900, 1), Recording("i80", "ngsim", 900, 2),
+# Durations are simulated seconds after the scenario's warm-up. The sqm recordings have the UTE datasets'
+# lengths; the pre-training pair is as long as the ~60 min budget on 2 cores allows (two training processes,
+# measured: see results/reference/results.md): at the paper's 10 epochs the loss still falls, so more data
+# (= more optimiser steps) is what improves the models, and the test split holds tens of thousands of samples.
+FULL = Plan(recordings=(Recording("us101", "ngsim", 1800, 1), Recording("i80", "ngsim", 1800, 2),
                         Recording("sqm_w1", "ute", 333, 3), Recording("sqm_w2", "ute", 400, 4)))
 QUICK = Plan(recordings=tuple(replace(r, duration_s=60) for r in FULL.recordings), stride=20, pretrain_stride=20,
              pretrain_epochs=1, finetune_epochs=1, batch_size=16)
@@ -131,39 +136,104 @@ def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, proven
     return {"best": res.best_path, "history": res.history, "wall_s": res.wall_s, "reused": False}
 
 
-def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
-        lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
-        kinds: tuple[str, ...] = KINDS) -> dict:
+@dataclass(frozen=True)
+class DataSpec:
+    """How a training process gets a dataset: it loads it itself (from the dataset cache the parent process
+    filled, seconds) rather than receiving thousands of scene tensors through a pipe."""
+    paths: tuple[str, ...]
+    stride: int
+    split: str
+    split_seed: int
+    r_max: float | None
+    cache_dir: str | None
+
+    def load(self):
+        return _load_dataset(self)
+
+
+@functools.lru_cache(maxsize=None)
+def _load_dataset(spec: DataSpec):
+    """Each dataset once per process (a process that trains two chains loads it once)."""
     from lagat.samples import load_dataset
 
+    return load_dataset(list(spec.paths), stride=spec.stride, split=spec.split, split_seed=spec.split_seed,
+                        r_max=spec.r_max, cache_dir=spec.cache_dir, progress=False)
+
+
+def train_chain(kind: str, pre: DataSpec, fine: DataSpec, plan: Plan, common: dict, work_dir: Path,
+                tag: str, progress: bool = True) -> dict[str, dict]:
+    """One predictor kind's pre-training, then its fine-tuning from the best pre-trained checkpoint. Chains of
+    different kinds are independent, so ``--jobs`` runs them in parallel processes; a chain's numbers do not
+    depend on where it runs (same seed, same thread count)."""
+    pre_ds, fine_ds = pre.load(), fine.load()
+    common = {**common, "progress": progress}
+    cfg = TrainConfig(stage="pretrain", model=kind, epochs=plan.pretrain_epochs, lr=1e-3, **common)
+    first = _train_or_reuse(cfg, pre_ds.scenes("train"), pre_ds.scenes("val"), pre_ds.r_max,
+                            work_dir / f"pretrain-{kind}{tag}", pre_ds.provenance)
+    cfg = TrainConfig(stage="finetune", model=kind, epochs=plan.finetune_epochs, lr=3e-4, init=str(first["best"]),
+                      **common)
+    second = _train_or_reuse(cfg, fine_ds.scenes("train"), fine_ds.scenes("val"), pre_ds.r_max,
+                             work_dir / f"finetune-{kind}{tag}", fine_ds.provenance, may_reuse=first["reused"])
+    return {f"pretrain/{kind}": first, f"finetune/{kind}": second}
+
+
+def _chain_in_worker(*args) -> dict[str, dict] | None:
+    """``train_chain`` in a worker process, without progress bars (parallel bars garble a terminal; every
+    epoch still prints a line); None when it was interrupted (its runs are saved for resuming)."""
+    try:
+        return train_chain(*args, progress=False)
+    except KeyboardInterrupt:
+        return None
+
+
+def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
+    """Every kind's chain: in this process (``jobs`` 1) or in ``jobs`` spawned processes, longest chain first
+    (``kinds`` order). Any failure or Ctrl-C stops all workers; finished epochs stay saved for resuming."""
+    if jobs <= 1 or len(kinds) == 1:
+        return {k: v for kind in kinds for k, v in train_chain(kind, *args).items()}
+    pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(kinds)))
+    try:
+        pending = [pool.apply_async(_chain_in_worker, (kind, *args)) for kind in kinds]
+        runs: dict[str, dict] = {}
+        for res in pending:
+            got = res.get()
+            if got is None:
+                raise KeyboardInterrupt
+            runs.update(got)
+        pool.close()
+        return runs
+    finally:
+        pool.terminate()
+        pool.join()
+
+
+def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
+        lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
+        kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
-    threads = set_threads(threads)
+    job_threads = threads or (max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None)
+    threads = set_threads(threads)        # this process: data, chains run in-process, evaluation
+    job_threads = job_threads or threads  # each training process
     files = {r.scenario: ensure_recording(data_dir, r) for r in plan.recordings}
     t_data = time.perf_counter()
-    pre = load_dataset(files["us101"] + files["i80"], stride=plan.pretrain_stride, split="70/15/15", split_seed=seed,
-                       cache_dir=cache_dir)
+
+    def spec(scenario: str, split: str, stride: int, r_max: float | None = None) -> DataSpec:
+        return DataSpec(tuple(str(p) for p in files[scenario]), stride, split, seed, r_max, cache_dir)
+
+    pre_spec = spec("us101", "70/15/15", plan.pretrain_stride)
+    pre_spec = replace(pre_spec, paths=pre_spec.paths + spec("i80", "70/15/15", plan.pretrain_stride).paths)
+    pre = pre_spec.load()
     r_max = pre.r_max
-    w1 = load_dataset(files["sqm_w1"], stride=plan.stride, split="70/30", split_seed=seed, r_max=r_max,
-                      cache_dir=cache_dir)
-    w2 = load_dataset(files["sqm_w2"], stride=plan.stride, split="70/15/15", split_seed=seed, r_max=r_max,
-                      cache_dir=cache_dir)
+    w1_spec = spec("sqm_w1", "70/30", plan.stride, r_max)
+    w1 = w1_spec.load()
+    w2 = spec("sqm_w2", "70/15/15", plan.stride, r_max).load()
     w2_all = [w2.scene(s) for s in range(len(w2))]
     w2_all = [s for s in w2_all if bool(s.fut_mask.any())]
     data_s = time.perf_counter() - t_data
     common = dict(seed=seed, batch_size=plan.batch_size, cv_residual=cv_residual, lambda_ttc=lambda_ttc,
-                  threads=threads)
+                  threads=job_threads)
     tag = ("-cvres" if cv_residual else "") + (f"-ttc{lambda_ttc:g}" if lambda_ttc else "")
-    runs: dict[str, dict] = {}
-    for kind in kinds:
-        cfg = TrainConfig(stage="pretrain", model=kind, epochs=plan.pretrain_epochs, lr=1e-3, **common)
-        runs[f"pretrain/{kind}"] = _train_or_reuse(cfg, pre.scenes("train"), pre.scenes("val"), r_max,
-                                                   work_dir / f"pretrain-{kind}{tag}", pre.provenance)
-    for kind in kinds:
-        cfg = TrainConfig(stage="finetune", model=kind, epochs=plan.finetune_epochs, lr=3e-4,
-                          init=str(runs[f"pretrain/{kind}"]["best"]), **common)
-        runs[f"finetune/{kind}"] = _train_or_reuse(cfg, w1.scenes("train"), w1.scenes("val"), r_max,
-                                                   work_dir / f"finetune-{kind}{tag}", w1.provenance,
-                                                   may_reuse=runs[f"pretrain/{kind}"]["reused"])
+    runs = train_chains(kinds, jobs, pre_spec, w1_spec, plan, common, work_dir, tag)
 
     def predictors(stage: str):
         out = []
@@ -195,7 +265,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         "plan": {"stride": plan.stride, "pretrain_stride": plan.pretrain_stride, "pretrain_epochs": plan.pretrain_epochs,
                  "finetune_epochs": plan.finetune_epochs, "batch_size": plan.batch_size,
                  "recordings": [r.__dict__ for r in plan.recordings]},
-        "seed": seed, "cv_residual": cv_residual, "lambda_ttc": lambda_ttc, "threads": threads,
+        "seed": seed, "cv_residual": cv_residual, "lambda_ttc": lambda_ttc, "threads": job_threads,
+        "jobs": max(1, min(jobs, len(kinds))),
         "r_max_m": r_max, "trainable_parameters": count_trainable(lagat_model),
         "datasets": {"pretrain us101+i80": pre.summary(), "sqm_w1": w1.summary(), "sqm_w2": w2.summary()},
         "training": {k: {"wall_s": v["wall_s"], "reused": v["reused"], "epochs": len(v["history"]),
@@ -221,7 +292,8 @@ def header(s: dict) -> str:
              f"- seed {s['seed']}, stride {s['plan']['pretrain_stride']} frames (us101+i80) / {s['plan']['stride']} "
              f"(sqm), epochs {s['plan']['pretrain_epochs']} "
              f"pre-train / {s['plan']['finetune_epochs']} fine-tune, batch {s['plan']['batch_size']} scenes, "
-             f"{s['threads']} thread(s); cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
+             f"{s.get('jobs', 1)} training process(es) × {s['threads']} thread(s); "
+             f"cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
              f"- R_max = {s['r_max_m']:.1f} m; LA-GAT trainable parameters: {s['trainable_parameters']:,}",
              f"- wall time: total {s['timing_s']['total'] / 60:.1f} min (data {s['timing_s']['data']:.0f} s, "
              f"evaluation {s['timing_s']['evaluation']:.0f} s)", "", "| Training run | epochs | wall (s) | "
@@ -255,7 +327,11 @@ def main(argv: list[str] | None = None) -> int:
                     help="trainable predictors to run (default all three)")
     ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
     ap.add_argument("--lambda-ttc", type=float, default=0.0)
-    ap.add_argument("--threads", type=int, default=None)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads per training process (default: the cores divided among the jobs)")
+    ap.add_argument("--jobs", type=int, default=min(len(KINDS), os.cpu_count() or 1),
+                    help="training processes: each trains one model kind's pre-train + fine-tune chain "
+                         "(default: one per core, at most 3)")
     ap.add_argument("--cache-dir", default=".cache/lagat")
     argv = list(sys.argv[1:] if argv is None else argv)
     a = ap.parse_args(argv)
@@ -270,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
                   a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
-                  kinds=tuple(a.models))
+                  kinds=tuple(a.models), jobs=a.jobs)
     except KeyboardInterrupt:
         print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
         return 130

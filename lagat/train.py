@@ -226,10 +226,10 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             write_log(out, history)
             status.update(epochs_done=epoch, best_val=best_val)
             atomic_write_text(out / "status.json", json.dumps(status, indent=1))
-            if cfg.progress:
-                tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
-                           f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
-                           f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
+            # one line per epoch, with or without bars (the log of a parallel job has no bars)
+            tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
+                       f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
+                       f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
     except KeyboardInterrupt:
         status.update(partial=True, interrupted=True)
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
@@ -273,7 +273,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
     p.add_argument("--cache-dir", default=".cache/lagat")
-    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (a line per epoch remains)")
     return p
 
 

@@ -62,3 +62,25 @@ def test_stored_run_is_reused_only_with_the_same_settings_and_data(tmp_path):
     assert _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"})["reused"]
     assert not _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"},
                                may_reuse=False)["reused"]
+
+
+@pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
+def test_parallel_chains_train_the_same_models_as_one_process(tmp_path):
+    """``--jobs 2`` trains each kind's pre-train + fine-tune chain in its own process, loading the data
+    there; the checkpoints equal those of the same chains trained one after another in this process."""
+    import torch
+
+    from lagat.reproduce import QUICK, DataSpec, train_chains
+
+    sample = str(SAMPLE)
+    pre = DataSpec((sample,), 20, "70/15/15", 0, None, str(tmp_path / "cache"))
+    r_max = pre.load().r_max
+    fine = DataSpec((sample,), 20, "70/30", 0, r_max, str(tmp_path / "cache"))
+    common = dict(seed=0, batch_size=16, cv_residual=False, lambda_ttc=0.0, threads=1)
+    runs = {jobs: train_chains(("nolane", "lstm"), jobs, pre, fine, QUICK, common, tmp_path / f"j{jobs}", "")
+            for jobs in (1, 2)}
+    assert set(runs[1]) == set(runs[2]) == {"pretrain/nolane", "finetune/nolane", "pretrain/lstm", "finetune/lstm"}
+    for name in runs[1]:
+        a, b = (torch.load(runs[j][name]["best"], weights_only=True)["state_dict"] for j in (1, 2))
+        assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
+        assert runs[1][name]["history"][-1]["val_total"] == runs[2][name]["history"][-1]["val_total"]
