@@ -25,6 +25,7 @@ from torch_geometric.data import Data
 from tqdm import tqdm
 
 from .atomic import atomic_torch_save
+from .provenance import file_digest
 from . import harmonise
 from .readers import ReaderOptions, read_tables
 from .report import DataError, DataReport
@@ -210,14 +211,6 @@ class SceneDataset:
 
 
 # ------------------------------------------------------------------------------------------- loading
-def file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for chunk in iter(lambda: fh.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 CODE_MODULES = ("readers", "harmonise", "quality", "features", "graph", "scene", "samples", "schema", "formats")
 
 
@@ -259,7 +252,7 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
     settings = {"format": format, "stride": int(stride), "split": split, "split_seed": int(split_seed),
                 "r_max": None if r_max is None else float(r_max), "reader_options": _jsonable(reader_options),
                 "cache_version": CACHE_VERSION, "code": code_fingerprint()}
-    files = [{"path": str(p), "sha256": file_sha256(p)} for p in paths]
+    files = [{"path": str(p), "sha256": file_digest(p)["sha256"]} for p in paths]
     key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], **settings},
                                     sort_keys=True, default=str).encode()).hexdigest()
     cache_file = Path(cache_dir) / f"scenes-{key[:20]}.pt" if cache_dir is not None else None
