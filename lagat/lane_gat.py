@@ -32,8 +32,13 @@ class LaneAwareGATv2(nn.Module):
             # The no-lane-bias ablation: λ fixed at 0, a buffer so it is saved but never trained.
             self.register_buffer("lam", lam)
 
-    def forward(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor) -> Tensor:
+    def forward(self, x: Tensor, edge_index: Tensor, edge_attr: Tensor,
+                return_attention: bool = False) -> Tensor | tuple[Tensor, Tensor]:
+        """Node embeddings; with ``return_attention`` also the attention weights [E, heads] in edge order."""
         r = edge_attr[:, 4]
         idx = r.round().long().clamp(0, 3)
         e = torch.cat([edge_attr[:, :4], (r + self.lam[idx]).unsqueeze(1)], dim=1)
-        return F.elu(self.norm(self.conv(x, edge_index, e)))
+        if not return_attention:
+            return F.elu(self.norm(self.conv(x, edge_index, e)))
+        out, (_, alpha) = self.conv(x, edge_index, e, return_attention_weights=True)
+        return F.elu(self.norm(out)), alpha

@@ -79,12 +79,16 @@ class LAGAT(nn.Module):
         h = self.encoder(self.normaliser.node_input(batch.hist))
         if not len(self.gat):
             return h
-        ei, ea = remove_self_loops(batch.edge_index, batch.edge_attr)
-        ea = self.normaliser.edge_input(ea)
-        ei, ea = add_self_loops(ei, ea, fill_value=self.self_loop_attr.to(ea.dtype), num_nodes=h.shape[0])
+        ei, ea = self.graph_edges(batch, h.shape[0])
         for layer in self.gat:
             h = layer(h, ei, ea)
         return h
+
+    def graph_edges(self, batch, num_nodes: int) -> tuple[Tensor, Tensor]:
+        """The edges as the GAT layers see them: normalised features and the model's explicit self-loops."""
+        ei, ea = remove_self_loops(batch.edge_index, batch.edge_attr)
+        ea = self.normaliser.edge_input(ea)
+        return add_self_loops(ei, ea, fill_value=self.self_loop_attr.to(ea.dtype), num_nodes=num_nodes)
 
     def forward(self, batch) -> dict[int, Tensor]:
         raw = self.heads(self.embed(batch))

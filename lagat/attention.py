@@ -1,0 +1,100 @@
+"""How much of a graph model's attention stays on the vehicle itself:
+``python -m lagat.attention --checkpoint CKPT --data PATH... [--split all|test] [--every K] [--json OUT]``.
+
+The paper's GAT layers have no skip connection: a vehicle's own history embedding reaches the heads only
+through the attention weight of its self-loop (per layer), the rest is its neighbours'. This measures that
+weight on real scenes — per layer, averaged over heads — beside 1/in-degree (what uniform attention would
+give), to test the reading in docs/model.md of why the graph models lose to LSTM-only at short horizons.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch_geometric.data import Batch
+from torch_geometric.utils import scatter
+
+from lagat.atomic import atomic_write_text
+from lagat.checkpoint import CheckpointError, load_checkpoint
+from lagat.model import LAGAT
+from lagat.train import set_threads
+
+
+@torch.no_grad()
+def self_loop_attention(model: LAGAT, batch) -> list[dict]:
+    """Per GAT layer: the self-loop's attention weight per node (mean over heads) and statistics of it."""
+    if not len(model.gat):
+        raise ValueError(f"a {model.config.kind!r} model has no graph layers")
+    model.eval()
+    h = model.encoder(model.normaliser.node_input(batch.hist))
+    ei, ea = model.graph_edges(batch, h.shape[0])
+    is_self = ei[0] == ei[1]
+    n = h.shape[0]
+    degree = torch.bincount(ei[1], minlength=n).double()
+    layers = []
+    for layer in model.gat:
+        h, alpha = layer(h, ei, ea, return_attention=True)
+        a = alpha.mean(1).double()
+        own = torch.zeros(n, dtype=torch.float64).index_put_((ei[1][is_self],), a[is_self])
+        largest = scatter(a, ei[1], dim=0, dim_size=n, reduce="max")
+        q = np.percentile(own.numpy(), [10, 50, 90])
+        layers.append({"nodes": n, "in_degree_median": float(degree.median()),
+                       "self_weight_p10": float(q[0]), "self_weight_median": float(q[1]),
+                       "self_weight_p90": float(q[2]), "uniform_weight_median": float((1 / degree).median()),
+                       "self_is_largest_share": float((own >= largest - 1e-12).double().mean()),
+                       "self_weight": own})
+    return layers
+
+
+def summary_table(layers: list[dict]) -> str:
+    lines = ["| layer | nodes | in-degree (median, incl. self) | self-loop weight p10 / median / p90 | "
+             "uniform 1/in-degree (median) | self-loop is the largest weight |", "|---|---|---|---|---|---|"]
+    for k, d in enumerate(layers, 1):
+        lines.append(f"| {k} | {d['nodes']} | {d['in_degree_median']:.0f} | {d['self_weight_p10']:.3f} / "
+                     f"{d['self_weight_median']:.3f} / {d['self_weight_p90']:.3f} | "
+                     f"{d['uniform_weight_median']:.3f} | {100 * d['self_is_largest_share']:.0f} % |")
+    return "\n".join(lines) + "\n"
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lagat.evaluate import load_eval_scenes
+
+    ap = argparse.ArgumentParser(prog="python -m lagat.attention", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="an lagat or nolane checkpoint")
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--split", choices=["test", "all"], default="all")
+    ap.add_argument("--stride", type=int, default=5, help="frames between scenes")
+    ap.add_argument("--every", type=int, default=25, help="use every K-th scene (they overlap in time)")
+    ap.add_argument("--json", default=None, help="also write the statistics here")
+    ap.add_argument("--cache-dir", default=".cache/lagat")
+    a = ap.parse_args(argv)
+    set_threads(1)
+    try:
+        model, ck = load_checkpoint(a.checkpoint)
+    except CheckpointError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if not len(model.gat):
+        print(f"error: {a.checkpoint} is a {model.config.kind!r} model without graph layers", file=sys.stderr)
+        return 2
+    seed = int(ck.get("provenance", {}).get("settings", {}).get("split_seed", 0))
+    scenes, _ = load_eval_scenes(a.data, None, a.split, a.stride, ck["r_max"], seed, a.cache_dir)
+    scenes = scenes[::max(1, a.every)]
+    if not scenes:
+        print("error: no scenes", file=sys.stderr)
+        return 2
+    layers = self_loop_attention(model, Batch.from_data_list(scenes))
+    print(f"{a.checkpoint}: {len(scenes)} scenes\n" + summary_table(layers), end="")
+    if a.json:
+        rows = [{k: v for k, v in d.items() if k != "self_weight"} for d in layers]
+        atomic_write_text(Path(a.json), json.dumps({"checkpoint": a.checkpoint, "data": a.data,
+                                                     "scenes": len(scenes), "layers": rows}, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
