@@ -211,6 +211,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
         kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
+    jobs = max(1, min(jobs, len(kinds)))
     job_threads = threads or (max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None)
     threads = set_threads(threads)        # this process: data, chains run in-process, evaluation
     job_threads = job_threads or threads  # each training process
@@ -266,7 +267,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
                  "finetune_epochs": plan.finetune_epochs, "batch_size": plan.batch_size,
                  "recordings": [r.__dict__ for r in plan.recordings]},
         "seed": seed, "cv_residual": cv_residual, "lambda_ttc": lambda_ttc, "threads": job_threads,
-        "jobs": max(1, min(jobs, len(kinds))),
+        "jobs": jobs,
         "r_max_m": r_max, "trainable_parameters": count_trainable(lagat_model),
         "datasets": {"pretrain us101+i80": pre.summary(), "sqm_w1": w1.summary(), "sqm_w2": w2.summary()},
         "training": {k: {"wall_s": v["wall_s"], "reused": v["reused"], "epochs": len(v["history"]),
