@@ -218,16 +218,15 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     files = {r.scenario: ensure_recording(data_dir, r) for r in plan.recordings}
     t_data = time.perf_counter()
 
-    def spec(scenario: str, split: str, stride: int, r_max: float | None = None) -> DataSpec:
-        return DataSpec(tuple(str(p) for p in files[scenario]), stride, split, seed, r_max, cache_dir)
+    def spec(scenarios: tuple[str, ...], split: str, stride: int, r_max: float | None = None) -> DataSpec:
+        return DataSpec(tuple(str(p) for s in scenarios for p in files[s]), stride, split, seed, r_max, cache_dir)
 
-    pre_spec = spec("us101", "70/15/15", plan.pretrain_stride)
-    pre_spec = replace(pre_spec, paths=pre_spec.paths + spec("i80", "70/15/15", plan.pretrain_stride).paths)
+    pre_spec = spec(("us101", "i80"), "70/15/15", plan.pretrain_stride)
     pre = pre_spec.load()
     r_max = pre.r_max
-    w1_spec = spec("sqm_w1", "70/30", plan.stride, r_max)
+    w1_spec = spec(("sqm_w1",), "70/30", plan.stride, r_max)
     w1 = w1_spec.load()
-    w2 = spec("sqm_w2", "70/15/15", plan.stride, r_max).load()
+    w2 = spec(("sqm_w2",), "70/15/15", plan.stride, r_max).load()
     w2_all = [w2.scene(s) for s in range(len(w2))]
     w2_all = [s for s in w2_all if bool(s.fut_mask.any())]
     data_s = time.perf_counter() - t_data
