@@ -35,6 +35,8 @@ def self_loop_attention(model: LAGAT, batch) -> list[dict]:
     is_self = ei[0] == ei[1]
     n = h.shape[0]
     degree = torch.bincount(ei[1], minlength=n).double()
+    graph = {"nodes": n, "in_degree_median": float(degree.median()),
+             "uniform_weight_median": float((1 / degree).median())}     # the same for every layer
     layers = []
     for layer in model.gat:
         h, alpha = layer(h, ei, ea, return_attention=True)
@@ -42,9 +44,8 @@ def self_loop_attention(model: LAGAT, batch) -> list[dict]:
         own = torch.zeros(n, dtype=torch.float64).index_put_((ei[1][is_self],), a[is_self])
         largest = scatter(a, ei[1], dim=0, dim_size=n, reduce="max")
         q = np.percentile(own.numpy(), [10, 50, 90])
-        layers.append({"nodes": n, "in_degree_median": float(degree.median()),
-                       "self_weight_p10": float(q[0]), "self_weight_median": float(q[1]),
-                       "self_weight_p90": float(q[2]), "uniform_weight_median": float((1 / degree).median()),
+        layers.append({**graph, "self_weight_p10": float(q[0]), "self_weight_median": float(q[1]),
+                       "self_weight_p90": float(q[2]),
                        "self_is_largest_share": float((own >= largest - 1e-12).double().mean()),
                        "self_weight": own})
     return layers

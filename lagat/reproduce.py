@@ -147,17 +147,13 @@ class DataSpec:
     r_max: float | None
     cache_dir: str | None
 
+    @functools.lru_cache(maxsize=None)
     def load(self):
-        return _load_dataset(self)
+        """Each dataset once per process (a process that trains two chains loads it once)."""
+        from lagat.samples import load_dataset
 
-
-@functools.lru_cache(maxsize=None)
-def _load_dataset(spec: DataSpec):
-    """Each dataset once per process (a process that trains two chains loads it once)."""
-    from lagat.samples import load_dataset
-
-    return load_dataset(list(spec.paths), stride=spec.stride, split=spec.split, split_seed=spec.split_seed,
-                        r_max=spec.r_max, cache_dir=spec.cache_dir, progress=False)
+        return load_dataset(list(self.paths), stride=self.stride, split=self.split, split_seed=self.split_seed,
+                            r_max=self.r_max, cache_dir=self.cache_dir, progress=False)
 
 
 def train_chain(kind: str, pre: DataSpec, fine: DataSpec, plan: Plan, common: dict, work_dir: Path,
@@ -212,9 +208,10 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
     jobs = max(1, min(jobs, len(kinds)))
-    job_threads = threads or (max(1, (os.cpu_count() or 1) // jobs) if jobs > 1 else None)
+    given = threads
     threads = set_threads(threads)        # this process: data, chains run in-process, evaluation
-    job_threads = job_threads or threads  # each training process
+    # each training process: --threads, else one job takes this process's threads and N jobs share the cores
+    job_threads = given or (threads if jobs == 1 else max(1, (os.cpu_count() or 1) // jobs))
     files = {r.scenario: ensure_recording(data_dir, r) for r in plan.recordings}
     t_data = time.perf_counter()
 

@@ -25,7 +25,7 @@ from tqdm import tqdm
 
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
-from sim_bridge.run_folder import atomic_write_df, atomic_write_text
+from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text
 from sim_bridge.scenario import ScenarioError, load_scenario, scenario_path
 
 SPEC_KEYS = {"sweep", "grid"}
@@ -125,13 +125,13 @@ def is_finished(run_dir: Path, scenario_file: Path | None = None) -> bool:
     """A run is finished when its metrics.json exists and is not marked partial, and (where its
     provenance.json records it) ``scenario_file`` has not been edited since: an edited scenario is run again."""
     try:
-        metrics = json.loads((run_dir / "metrics.json").read_text())
+        metrics = json.loads((run_dir / METRICS_JSON).read_text())
     except (OSError, json.JSONDecodeError):
         return False
     if metrics.get("partial") is not False:
         return False
     try:
-        recorded = json.loads((run_dir / "provenance.json").read_text())["inputs"]["scenario"]["sha256"]
+        recorded = json.loads((run_dir / PROVENANCE_JSON).read_text())["inputs"]["scenario"]["sha256"]
     except (OSError, json.JSONDecodeError, KeyError, TypeError):
         return True                       # a run folder of older code: no record to compare with
     return scenario_file is None or recorded == file_digest(scenario_file)["sha256"]
@@ -165,7 +165,7 @@ def _scenario_file(name: str) -> Path | None:
 
 def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:
     """Flattened metrics.json plus the run's own predictor's ADE/FDE at 5 s under predictor-neutral names."""
-    metrics = json.loads((run_dir / "metrics.json").read_text())
+    metrics = json.loads((run_dir / METRICS_JSON).read_text())
     flat = _flatten(metrics)
     for metric in ("ade", "fde"):
         flat[f"{metric}_5s"] = flat.get(f"prediction.{spec.predictor}.5s.{metric}")
