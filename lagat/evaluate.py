@@ -16,16 +16,19 @@ import json
 import math
 import sys
 import time
+from collections.abc import Sequence
 from pathlib import Path
 
+import numpy as np
 import torch
 from torch_geometric.data import Batch
 from tqdm import tqdm
 
 from lagat import plots
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.bootstrap import cluster_keys, paired_markdown
 from lagat.checkpoint import CheckpointError
-from lagat.metrics import MetricAccumulator, SSMRateAccumulator
+from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
 from lagat.predictors import ModelPredictor, Predictor, load_predictor
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -38,9 +41,16 @@ PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-on
 
 
 def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: int = 32, ssm: bool = True,
-                        progress: bool = True, desc: str = "evaluate") -> dict:
-    """Score predictors on the same scenes; returns the per-setting result dict (see module docstring)."""
+                        progress: bool = True, desc: str = "evaluate", groups: Sequence[int] | None = None) -> dict:
+    """Score predictors on the same scenes; returns the per-setting result dict (see module docstring).
+
+    ``groups``: the recording of each scene (vehicle ids repeat across recordings; default one recording),
+    so that the paired bootstrap (``paired``: the first predictor against each other one) resamples vehicles.
+    """
     acc = {p.name: MetricAccumulator(probabilistic=p.probabilistic) for p in predictors}
+    group = np.zeros(len(scenes), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
+    if len(group) != len(scenes):
+        raise ValueError(f"{len(group)} scene groups for {len(scenes)} scenes")
     rates = {p.name: SSMRateAccumulator() for p in predictors} if ssm else {}
     truth = SSMRateAccumulator(truth=True) if ssm else None
     partial = False
@@ -49,10 +59,11 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     try:
         for k in tqdm(range(0, len(scenes), batch_size), disable=not progress, desc=desc, file=sys.stderr):
             b = Batch.from_data_list(scenes[k:k + batch_size])
+            keys = cluster_keys(group[k + b.batch.numpy()], b.vehicle_id.numpy())
             for p in predictors:
                 with torch.no_grad():
                     out = p.predict(b)
-                acc[p.name].update(out, b)
+                acc[p.name].update(out, b, keys)
                 if ssm:
                     rates[p.name].update(out, b)
             if ssm:
@@ -66,6 +77,12 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
         res["predictors"][p.name] = {"probabilistic": p.probabilistic, "metrics": acc[p.name].result(),
                                      "ssm": rates[p.name].result() if ssm else None}
     res["ground_truth_ssm"] = truth.result() if ssm else None
+    try:
+        res["paired"] = paired_horizons(acc, predictors[0].name) if predictors else {}
+    except ValueError:
+        if not partial:
+            raise
+        res["paired"] = {}          # interrupted between two predictors' updates of one batch
     return res
 
 
@@ -112,6 +129,7 @@ def markdown_table(results: dict[str, dict]) -> str:
             for name, pr in res["predictors"].items():
                 lines.append(f"| {PRETTY.get(name, name)} | "
                              + " | ".join(_f(v) for v in pr["metrics"]["rmse"].values()) + " |")
+        lines += paired_markdown(res.get("paired") or {}, PRETTY)
         lines.append("")
     return "\n".join(lines)
 
@@ -153,15 +171,30 @@ def _checkpoint_predictors(specs: list[str]) -> list[ModelPredictor]:
     return out
 
 
+def eval_scene_indices(ds, split: str) -> np.ndarray:
+    """Scenes evaluated: those with a test-part target (``test``) or with any known future (``all``)."""
+    if split == "test":
+        return ds.scene_indices("test")
+    p = ds.packed
+    has = p["fut_mask"].any(1).numpy().astype(np.int64)
+    counts = np.add.reduceat(has, p["node_ptr"].numpy()[:-1]) if len(has) else np.zeros(len(ds), np.int64)
+    counts[(p["node_ptr"][1:] == p["node_ptr"][:-1]).numpy()] = 0
+    return np.flatnonzero(counts > 0)
+
+
+def scene_groups(ds, indices: np.ndarray) -> np.ndarray:
+    """The recording of each scene (for ``evaluate_predictors(groups=...)``)."""
+    return ds.packed["scene_recording"].numpy()[indices]
+
+
 def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int, cache_dir: str):
+    """(scenes, their recording groups, dataset) of ``split`` (``test`` or ``all`` vehicles as targets)."""
     from lagat.samples import load_dataset
     ds = load_dataset(paths, format=fmt, stride=stride, split="70/15/15", split_seed=split_seed, r_max=r_max,
                       cache_dir=cache_dir)
-    if split == "test":
-        return ds.scenes("test"), ds
-    keep = [s for s in range(len(ds)) if bool(ds.packed["fut_mask"][int(ds.packed["node_ptr"][s]):
-                                                                    int(ds.packed["node_ptr"][s + 1])].any())]
-    return [ds.scene(s) for s in keep], ds
+    idx = eval_scene_indices(ds, split)
+    part = "test" if split == "test" else None
+    return [ds.scene(int(s), part) for s in idx], scene_groups(ds, idx), ds
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -194,13 +227,14 @@ def main(argv: list[str] | None = None) -> int:
     first = models[0].checkpoint
     split_seed = a.split_seed if a.split_seed is not None else int(
         first.get("provenance", {}).get("settings", {}).get("split_seed", 0))
-    scenes, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed, a.cache_dir)
+    scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
+                                          a.cache_dir)
     if not scenes:
         print("error: no evaluation scenes with target vehicles", file=sys.stderr)
         return 2
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
     setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"
-    res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting)
+    res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups)
     res["data_provenance"] = ds.provenance
     histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
     inputs = {**{f"checkpoint.{m.name}": m.path for m in models},

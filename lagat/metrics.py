@@ -16,6 +16,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from lagat.bootstrap import ClusterTotals, paired_bootstrap
 from lagat.losses import bivariate_nll, displacement_error
 from lagat.schema import DT, HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS, ssm_events
@@ -35,12 +36,16 @@ class MetricAccumulator:
     def __init__(self, probabilistic: bool = True, miss_threshold: float = MISS_THRESHOLD_M) -> None:
         self.probabilistic = probabilistic
         self.miss_threshold = miss_threshold
+        # per-vehicle ADE / FDE sums per horizon when ``update`` gets cluster keys (paired bootstrap intervals)
+        self.clusters: dict[str, dict[str, ClusterTotals]] = defaultdict(lambda: defaultdict(ClusterTotals))
         self.sums: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
         self.rmse_sq = defaultdict(float)
         self.rmse_n = defaultdict(int)
 
     @torch.no_grad()
-    def update(self, preds: dict[int, Tensor], batch) -> None:
+    def update(self, preds: dict[int, Tensor], batch, clusters: np.ndarray | None = None) -> None:
+        """Add a batch; ``clusters`` (one key per node, e.g. ``lagat.bootstrap.cluster_keys``) also keeps
+        per-vehicle sums for ``paired_bootstrap``."""
         for t in HORIZON_STEPS:
             keep = horizon_samples(batch, t)
             if not keep.any():
@@ -54,6 +59,10 @@ class MetricAccumulator:
             s["miss"] += float((err[:, -1] > self.miss_threshold).sum())
             if self.probabilistic:
                 s["nll"] += float(bivariate_nll(p, y).mean(dim=1).sum())
+            if clusters is not None:
+                key = clusters[keep.numpy()]
+                self.clusters[HORIZON_NAMES[t]]["ade"].add(key, err.mean(dim=1).numpy())
+                self.clusters[HORIZON_NAMES[t]]["fde"].add(key, err[:, -1].numpy())
         p5 = preds[max(HORIZON_STEPS)]
         for k in RMSE_STEPS:
             ok = batch.target_mask & batch.fut_mask[:, k - 1]
@@ -78,6 +87,13 @@ class MetricAccumulator:
                        for k in RMSE_STEPS}
         out["rmse_n"] = {f"{k // 10}s": int(self.rmse_n[k]) for k in RMSE_STEPS}
         return out
+
+
+def paired_horizons(acc: dict[str, MetricAccumulator], reference: str) -> dict:
+    """``{horizon: {ade|fde: paired_bootstrap(...)}}``: the reference predictor against each other one, from
+    the per-vehicle sums the accumulators kept (``update(..., clusters)``)."""
+    return {h: {m: paired_bootstrap({name: a.clusters[h][m] for name, a in acc.items()}, reference)
+                for m in ("ade", "fde")} for h in (HORIZON_NAMES[t] for t in HORIZON_STEPS)}
 
 
 def scene_slices(batch) -> list[slice]:

@@ -31,7 +31,8 @@ from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
-from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
+from lagat.evaluate import (eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,
+                            write_outputs)
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
 from lagat.atomic import atomic_write_text
@@ -224,8 +225,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     w1_spec = spec(("sqm_w1",), "70/30", plan.stride, r_max)
     w1 = w1_spec.load()
     w2 = spec(("sqm_w2",), "70/15/15", plan.stride, r_max).load()
-    w2_all = [w2.scene(s) for s in range(len(w2))]
-    w2_all = [s for s in w2_all if bool(s.fut_mask.any())]
+    w2_idx, pre_idx = eval_scene_indices(w2, "all"), eval_scene_indices(pre, "test")
+    w2_all = [w2.scene(int(s)) for s in w2_idx]
     data_s = time.perf_counter() - t_data
     common = dict(seed=seed, batch_size=plan.batch_size, cv_residual=cv_residual, lambda_ttc=lambda_ttc,
                   threads=job_threads)
@@ -242,11 +243,12 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     t_eval = time.perf_counter()
     settings = {
         "1 NGSIM-layout us101+i80 (pre-train test split)": evaluate_predictors(
-            predictors("pretrain"), pre.scenes("test"), plan.batch_size, desc="setting 1"),
+            predictors("pretrain"), [pre.scene(int(s), "test") for s in pre_idx], plan.batch_size,
+            desc="setting 1", groups=scene_groups(pre, pre_idx)),
         "2 sqm_w2 zero-shot": evaluate_predictors(predictors("pretrain"), w2_all, plan.batch_size,
-                                                  desc="setting 2"),
+                                                  desc="setting 2", groups=scene_groups(w2, w2_idx)),
         "3 sqm_w2 fine-tuned on sqm_w1": evaluate_predictors(predictors("finetune"), w2_all, plan.batch_size,
-                                                             desc="setting 3"),
+                                                             desc="setting 3", groups=scene_groups(w2, w2_idx)),
     }
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -293,7 +295,8 @@ def header(s: dict) -> str:
              f"cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
              f"- R_max = {s['r_max_m']:.1f} m; LA-GAT trainable parameters: {s['trainable_parameters']:,}",
              f"- wall time: total {s['timing_s']['total'] / 60:.1f} min (data {s['timing_s']['data']:.0f} s, "
-             f"evaluation {s['timing_s']['evaluation']:.0f} s)", "", "| Training run | epochs | wall (s) | "
+             f"evaluation {s['timing_s']['evaluation']:.0f} s)" + _reuse_note(s["training"]), "",
+             "| Training run | epochs | wall (s) | "
              "scenes/s | best val loss |", "|---|---|---|---|---|"]
     for k, v in s["training"].items():
         w = "—" if v["wall_s"] is None else f"{v['wall_s']:.0f}"
@@ -306,6 +309,14 @@ def header(s: dict) -> str:
                 lines.append(f"| {name} | {part} | {v['vehicles']} | {v['scenes']} | {v['target_nodes']} |")
     lines += ["", "(sqm_w2 is evaluated with every vehicle as a target; its split table above is unused.)", ""]
     return "\n".join(lines) + "\n"
+
+
+def _reuse_note(training: dict) -> str:
+    reused = sum(1 for v in training.values() if v["reused"])
+    if not reused:
+        return ""
+    return (f"; {reused} of {len(training)} training runs re-used from the work directory (this call only checked "
+            f"and evaluated them; the table gives the wall time of their original training)")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,6 +29,7 @@ from typing import Callable, Sequence
 import numpy as np
 import pandas as pd
 
+from lagat.bootstrap import paired_markdown
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
@@ -208,7 +209,7 @@ class ClosedLoopObserver:
         traj_path = out / rf.TRAJECTORIES
         traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
         device_on = conflicts is not None and (out / "ssm.xml").is_file()
-        metrics: dict = {"prediction": self.scorer.result()}
+        metrics: dict = {"prediction": self.scorer.result(), "prediction_paired": self.scorer.paired()}
         if device_on:
             cp = self.conflicts.result(conflicts, partial=meta.partial)
             metrics["conflict_prediction"] = cp
@@ -315,6 +316,7 @@ def summary_lines(metrics: dict) -> list[str]:
         for h in ("1s", "3s", "5s"):
             s = any_p[h]
             lines.append(f"| {h} | {s['masked_departed']} | {s['masked_teleported']} | {s['unresolved_at_end']} |")
+        lines += paired_markdown(metrics.get("prediction_paired") or {})
     ag = metrics.get("ssm_agreement")
     if ag:
         cf = ag["car_following"]

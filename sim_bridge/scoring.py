@@ -21,7 +21,7 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from lagat.metrics import MetricAccumulator
+from lagat.metrics import MetricAccumulator, paired_horizons
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 
 from sim_bridge.online import TickPrediction
@@ -176,9 +176,10 @@ class FutureScorer:
             return
         parts = [p.displacement_batch() for p in self._queue]
         batch = SimpleNamespace(**{k: torch.cat([getattr(b, k) for b in parts]) for k in ("target_mask", "fut", "fut_mask")})
+        vehicles = np.concatenate([p.ids for p in self._queue])     # ids are unique within a run
         for name in self.names:
             preds = {t: torch.cat([p.pred.raw[name][t] for p in self._queue]) for t in HORIZON_STEPS}
-            self.acc[name].update(preds, batch)
+            self.acc[name].update(preds, batch, vehicles)
         self._queue = []
 
     def flush(self) -> list[PendingTick]:
@@ -187,6 +188,11 @@ class FutureScorer:
         out = [self._resolve(p, self.ring.count - p.first) for p in self.pending]
         self.pending.clear()
         return out
+
+    def paired(self) -> dict:
+        """The first predictor against each other one: paired differences with vehicle-bootstrap intervals."""
+        self._drain()
+        return paired_horizons(self.acc, self.names[0]) if len(self.names) > 1 else {}
 
     def result(self) -> dict:
         """The ``prediction`` section: ``{predictor: {"1s"|"3s"|"5s": {...}, "rmse_by_second": {...}}}``."""

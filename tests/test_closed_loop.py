@@ -66,6 +66,14 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
         n = counts
     assert n[0] > n[1] > n[2] > 0
     assert m["prediction"]["cv"]["1s"]["ade"] < m["prediction"]["cv"]["5s"]["ade"]
+    paired = m["prediction_paired"]["5s"]["ade"]             # the first predictor against each other one
+    ref = paired["reference"]
+    assert paired["n"] == n[2] and set(paired["versus"]) == set(ALL) - {ref}
+    for name, v in paired["versus"].items():
+        assert v["diff"] == pytest.approx(m["prediction"][ref]["5s"]["ade"] - m["prediction"][name]["5s"]["ade"],
+                                          abs=1e-5)           # float32 batch sums vs float64 vehicle sums
+        assert v["diff_ci"][0] <= v["diff"] <= v["diff_ci"][1]
+    assert 1 < paired["clusters"] < n[2]                      # resampled by vehicle, not by sample
     cl = m["closed_loop"]
     assert cl["predict_every_steps"] == 1 and cl["ticks"] > 100 and cl["ticks_failed"] == 0
     ag = m["ssm_agreement"]
@@ -84,7 +92,7 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     assert "--checkpoint" in prov["command"] and prov["seed"] == 2
     md = (w2_run / rf.SUMMARY_MD).read_text()
     for title in ("## Prediction vs simulated futures", "## Our SSM on the simulated ground truth",
-                  "## Predicted conflicts vs the SSM device"):
+                  "## Predicted conflicts vs the SSM device", "Paired differences on the same samples"):
         assert title in md
 
 

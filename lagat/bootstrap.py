@@ -1,0 +1,121 @@
+"""Paired cluster-bootstrap intervals: how much one predictor beats another on the same samples.
+
+Why clusters: a vehicle appears in every scene (one per second offline, every tick in the closed loop) of its
+passage, so its samples are strongly correlated, and an i.i.d. bootstrap over samples would give intervals
+several times too narrow. Resampling whole vehicles keeps that dependence (vehicles interacting at the same
+time are not resampled jointly, so the intervals may still be a little narrow). Why paired: every predictor
+is scored on the same samples, so each resample takes the same vehicles for all of them and the interval is
+the difference's own, much tighter than two separate intervals would suggest.
+
+Only per-vehicle error sums and sample counts are kept (``ClusterTotals``): memory grows with vehicles, not
+with samples, so an hour-long closed-loop run costs the same as a short one per vehicle.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+N_BOOT = 2000
+LEVEL = 0.95
+_CHUNK = 250        # resamples per multinomial draw (bounds memory at 250 × clusters weights)
+
+
+def cluster_keys(group: np.ndarray, vehicle_id: np.ndarray) -> np.ndarray:
+    """One int64 key per sample for (recording group, vehicle id): ids repeat across recordings."""
+    return np.asarray(group, dtype=np.int64) * (1 << 32) + np.asarray(vehicle_id, dtype=np.int64)
+
+
+class ClusterTotals:
+    """Running error sum and sample count per cluster key."""
+
+    def __init__(self) -> None:
+        self._index: dict[int, int] = {}
+        self._sum = np.zeros(256)
+        self._n = np.zeros(256)
+
+    def add(self, clusters: np.ndarray, errors: np.ndarray) -> None:
+        if len(clusters) != len(errors):
+            raise ValueError(f"{len(errors)} errors for {len(clusters)} cluster keys")
+        keys, inv = np.unique(np.asarray(clusters, dtype=np.int64), return_inverse=True)
+        idx = np.fromiter((self._index.setdefault(int(k), len(self._index)) for k in keys), np.int64, len(keys))
+        if len(self._index) > len(self._sum):
+            grow = 2 * len(self._index) - len(self._sum)
+            self._sum, self._n = np.r_[self._sum, np.zeros(grow)], np.r_[self._n, np.zeros(grow)]
+        self._sum[idx] += np.bincount(inv, weights=np.asarray(errors, dtype=float), minlength=len(keys))
+        self._n[idx] += np.bincount(inv, minlength=len(keys))
+
+    def table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keys, sums, counts), sorted by key."""
+        k = len(self._index)
+        keys = np.fromiter(self._index, np.int64, k)
+        order = np.argsort(keys)
+        return keys[order], self._sum[:k][order], self._n[:k][order]
+
+
+def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
+    """``[n_boot, P]`` mean errors over resamples of whole clusters (``sums`` ``[C, P]``, ``counts`` ``[C]``)."""
+    c = len(counts)
+    rng = np.random.default_rng(seed)
+    p = np.full(c, 1.0 / c)
+    out = []
+    for k in range(0, n_boot, _CHUNK):
+        w = rng.multinomial(c, p, size=min(_CHUNK, n_boot - k)).astype(float)
+        out.append((w @ sums) / (w @ counts)[:, None])
+    return np.concatenate(out)
+
+
+def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: int = N_BOOT, seed: int = 0,
+                     level: float = LEVEL) -> dict:
+    """Reference vs every other predictor on the same samples: mean difference (reference − other) and ratio
+    (reference / other) with percentile intervals, and ``p_lower``, the share of resamples in which the
+    reference has the lower mean error."""
+    names = list(totals)
+    if reference not in totals:
+        raise ValueError(f"reference predictor {reference!r} not among {names}")
+    keys, _, counts = totals[reference].table()
+    cols = []
+    for name in names:
+        k, s, n = totals[name].table()
+        if not (np.array_equal(k, keys) and np.array_equal(n, counts)):
+            raise ValueError(f"{name!r} was not scored on the same samples as {reference!r}")
+        cols.append(s)
+    out = {"reference": reference, "n": int(counts.sum()), "clusters": int(len(keys)), "resamples": n_boot,
+           "level": level, "versus": {}}
+    if not len(keys):
+        return out
+    sums = np.stack(cols, axis=1)
+    full = sums.sum(axis=0) / counts.sum()
+    boot = resampled_means(sums, counts, n_boot, seed)
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    r = names.index(reference)
+    for j, name in enumerate(names):
+        if j == r:
+            continue
+        diff, ratio = boot[:, r] - boot[:, j], boot[:, r] / boot[:, j]
+        out["versus"][name] = {
+            "diff": float(full[r] - full[j]), "diff_ci": [float(v) for v in np.percentile(diff, [lo, hi])],
+            "ratio": float(full[r] / full[j]), "ratio_ci": [float(v) for v in np.percentile(ratio, [lo, hi])],
+            "p_lower": float((diff < 0).mean()),
+        }
+    return out
+
+
+def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[str]:
+    """Markdown lines of ``{horizon: {ade|fde: paired_bootstrap(...)}}``: differences with intervals, ratio."""
+    first = next((v["ade"] for v in paired.values() if v["ade"]["versus"]), None)
+    if first is None:
+        return []
+    label = (pretty or {}).get
+    ref = label(first["reference"], first["reference"])
+    ci = lambda v, lo_hi: f"{v:+.3f} [{lo_hi[0]:+.3f}, {lo_hi[1]:+.3f}]"  # noqa: E731
+    lines = ["", f"Paired differences on the same samples, {ref} − other (m; negative = {ref} better), "
+             f"{100 * first['level']:.0f} % cluster-bootstrap intervals ({first['resamples']} resamples of "
+             f"whole vehicles; P = share of resamples in which {ref} has the lower ADE):", "",
+             "| Horizon | versus | vehicles | ADE difference | ADE ratio | FDE difference | P |",
+             "|---|---|---|---|---|---|---|"]
+    for h, pm in paired.items():
+        for name, a in pm["ade"]["versus"].items():
+            f = pm["fde"]["versus"][name]
+            lines.append(f"| {h} | {label(name, name)} | {pm['ade']['clusters']} | {ci(a['diff'], a['diff_ci'])} | "
+                         f"{a['ratio']:.3f} [{a['ratio_ci'][0]:.3f}, {a['ratio_ci'][1]:.3f}] | "
+                         f"{ci(f['diff'], f['diff_ci'])} | {a['p_lower']:.3f} |")
+    return lines

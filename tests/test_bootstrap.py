@@ -1,0 +1,88 @@
+"""Paired cluster bootstrap: exact on known shifts, invariant to duplicating a vehicle's samples, seeded."""
+import numpy as np
+import pytest
+import torch
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.bootstrap import ClusterTotals, cluster_keys
+from lagat.bootstrap import paired_bootstrap as paired_totals
+from lagat.evaluate import evaluate_predictors, markdown_table
+from lagat.synthetic import synthetic_scenes
+
+
+def paired_bootstrap(errors: dict, clusters, reference: str, **kw) -> dict:
+    """Per-sample errors → per-cluster totals (added in two parts, as batches arrive) → the bootstrap."""
+    return paired_totals({name: _totals(clusters, e) for name, e in errors.items()}, reference, **kw)
+
+
+def _totals(clusters, errors) -> ClusterTotals:
+    t, half = ClusterTotals(), len(errors) // 2
+    t.add(clusters[:half], errors[:half])
+    t.add(clusters[half:], errors[half:])
+    return t
+
+
+def test_known_shift_gives_exact_difference_and_ratio():
+    rng = np.random.default_rng(0)
+    a = rng.gamma(2.0, 1.0, 500)
+    res = paired_bootstrap({"a": a, "b": a + 0.25, "c": 2 * a}, np.arange(500), "a", n_boot=300)
+    b, c = res["versus"]["b"], res["versus"]["c"]
+    assert b["diff"] == pytest.approx(-0.25) and b["diff_ci"] == pytest.approx([-0.25, -0.25])
+    assert b["p_lower"] == 1.0
+    assert c["ratio"] == pytest.approx(0.5) and c["ratio_ci"] == pytest.approx([0.5, 0.5])
+    assert res["n"] == 500 and res["clusters"] == 500
+
+
+def test_interval_matches_normal_theory_for_independent_samples():
+    rng = np.random.default_rng(1)
+    n = 4000
+    a, b = rng.normal(1.0, 1.0, n), rng.normal(1.1, 1.0, n)
+    res = paired_bootstrap({"a": a, "b": b}, np.arange(n), "a", n_boot=2000, seed=3)["versus"]["b"]
+    half = 1.96 * np.std(a - b, ddof=1) / np.sqrt(n)
+    lo, hi = res["diff_ci"]
+    assert (hi - lo) / 2 == pytest.approx(half, rel=0.1)
+    assert lo < res["diff"] < hi
+
+
+def test_duplicated_samples_within_a_vehicle_do_not_narrow_the_interval():
+    rng = np.random.default_rng(2)
+    a, b = rng.normal(1.0, 1.0, 300), rng.normal(1.2, 1.0, 300)
+    once = paired_bootstrap({"a": a, "b": b}, np.arange(300), "a", seed=5)["versus"]["b"]
+    rep = lambda x: np.repeat(x, 8)  # noqa: E731  (each vehicle seen in 8 scenes)
+    clustered = paired_bootstrap({"a": rep(a), "b": rep(b)}, rep(np.arange(300)), "a", seed=5)["versus"]["b"]
+    iid = paired_bootstrap({"a": rep(a), "b": rep(b)}, np.arange(2400), "a", seed=5)["versus"]["b"]
+    assert clustered["diff_ci"] == pytest.approx(once["diff_ci"])
+    width = lambda r: r["diff_ci"][1] - r["diff_ci"][0]  # noqa: E731
+    assert width(iid) < 0.5 * width(clustered)                 # what ignoring the clusters would claim
+
+
+def test_seeded_and_checked():
+    x = np.random.default_rng(4).random(50)
+    keys = cluster_keys(np.zeros(50), np.arange(50) % 7)
+    one = paired_bootstrap({"a": x, "b": x[::-1]}, keys, "a", seed=9)
+    assert one == paired_bootstrap({"a": x, "b": x[::-1]}, keys, "a", seed=9) and one["clusters"] == 7
+    assert cluster_keys([1], [5])[0] != cluster_keys([0], [5])[0]
+    with pytest.raises(ValueError, match="reference"):
+        paired_bootstrap({"a": x}, keys, "z")
+    short = ClusterTotals()
+    short.add(keys[:-1], x[:-1])
+    with pytest.raises(ValueError, match="same samples"):
+        paired_totals({"a": _totals(keys, x), "b": short}, "a")
+    with pytest.raises(ValueError, match="49 errors for 50"):
+        short.add(keys, x[:-1])
+
+
+def test_evaluation_reports_paired_intervals_on_its_samples():
+    scenes = synthetic_scenes(4, seed=3, accel_std=0.4, n=10)
+    for s in scenes:                      # the same ten vehicles in every scene of a recording
+        s.vehicle_id = torch.arange(1, 11)
+    res = evaluate_predictors([ConstantAcceleration(), ConstantVelocity()], scenes, batch_size=3, progress=False,
+                              groups=[0, 0, 1, 1])
+    p = res["paired"]["5s"]["ade"]
+    assert p["reference"] == "ca" and p["n"] == res["predictors"]["cv"]["metrics"]["5s"]["n"]
+    assert p["clusters"] == 20            # 10 vehicle ids in each of two recordings
+    assert p["versus"]["cv"]["diff"] == pytest.approx(res["predictors"]["ca"]["metrics"]["5s"]["ade"]
+                                                     - res["predictors"]["cv"]["metrics"]["5s"]["ade"])
+    assert "Paired differences" in markdown_table({"s": res})
+    with pytest.raises(ValueError, match="scene groups"):
+        evaluate_predictors([ConstantVelocity()], scenes, progress=False, groups=[0])
