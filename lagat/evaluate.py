@@ -30,7 +30,7 @@ from lagat.bootstrap import cluster_keys, paired_markdown
 from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
 from lagat.predictors import ModelPredictor, Predictor, load_predictor
-from lagat.provenance import provenance
+from lagat.provenance import provenance, start_record
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS
 from lagat.atomic import atomic_write_text
@@ -135,12 +135,13 @@ def markdown_table(results: dict[str, dict]) -> str:
 
 
 def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list] | None = None,
-                  extra: dict | None = None, inputs: dict[str, str | Path] | None = None) -> dict[str, str]:
+                  extra: dict | None = None, inputs: dict[str, str | Path] | None = None,
+                  start: dict | None = None) -> dict[str, str]:
     """results.json, results.md, the figures and provenance.json (software, git commit, digests of the
     ``inputs`` files: kept apart from results.json so that a regenerated table compares equal to the old
     one); returns the written paths."""
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs), indent=1) + "\n")
+    atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs, start=start), indent=1) + "\n")
     payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results, **(extra or {})}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
     atomic_write_text(out / "results.md", markdown_table(results))
@@ -213,6 +214,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--cache-dir", default=".cache/lagat")
     a = ap.parse_args(argv)
+    start = start_record()
     set_threads(a.threads)
     try:
         models = _checkpoint_predictors(a.checkpoint)
@@ -239,7 +241,7 @@ def main(argv: list[str] | None = None) -> int:
     histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
     inputs = {**{f"checkpoint.{m.name}": m.path for m in models},
               **{f"data.{Path(d).name}": d for d in a.data if Path(d).is_file()}}
-    files = write_outputs({setting: res}, Path(a.out), histories, inputs=inputs)
+    files = write_outputs({setting: res}, Path(a.out), histories, inputs=inputs, start=start)
     print(markdown_table({setting: res}))
     print(json.dumps(files, indent=1))
     return 130 if res["partial"] else 0

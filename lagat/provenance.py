@@ -54,18 +54,25 @@ def file_digest(path: str | Path) -> dict:
     return {"path": str(p), "bytes": p.stat().st_size, "sha256": h.hexdigest()}
 
 
+def start_record() -> dict:
+    """UTC time and git state now: taken when a long job starts, so that provenance written at its end names
+    the code that ran, not a checkout edited meanwhile."""
+    return {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "git": git_state()}
+
+
 def provenance(inputs: dict[str, str | Path | None] | None = None, command: list[str] | None = None,
-               **extra: object) -> dict:
-    """The provenance record: command line (default: this process's), UTC start, Python / platform /
-    packages, git state, and the digest of each named input file (None stays None: e.g. a baseline predictor
-    has no checkpoint)."""
+               start: dict | None = None, **extra: object) -> dict:
+    """The provenance record: command line (default: this process's), UTC start and git state (``start``,
+    default: now), Python / platform / packages, and the digest of each named input file (None stays None:
+    e.g. a baseline predictor has no checkpoint)."""
+    start = start or start_record()
     return {
         "command": list(command) if command is not None else list(getattr(sys, "orig_argv", sys.argv)),
-        "started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "started_utc": start["started_utc"],
         "python": platform.python_version(),
         "platform": platform.platform(),
         "packages": package_versions(),
-        "git": git_state(),
+        "git": start["git"],
         "inputs": {k: (None if v is None else file_digest(v)) for k, v in (inputs or {}).items()},
         **extra,
     }

@@ -35,6 +35,7 @@ from lagat.evaluate import (eval_scene_indices, evaluate_predictors, markdown_ta
                             write_outputs)
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
+from lagat.provenance import start_record
 from lagat.atomic import atomic_write_text
 from lagat.train import TrainConfig, set_threads, train
 
@@ -208,6 +209,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
         kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
+    start = start_record()
     jobs = max(1, min(jobs, len(kinds)))
     given = threads
     threads = set_threads(threads)        # this process: data, chains run in-process, evaluation
@@ -279,7 +281,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in ("lagat", "nolane", "lstm")
                  if f"finetune/{k}" in runs},
               **{f"recording.{p.name}": p for paths in files.values() for p in paths}}
-    write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs)
+    write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs, start=start)
     atomic_write_text(out_dir / "results.md", header(summary) + markdown_table(settings))
     return {"settings": settings, "summary": summary}
 

@@ -31,3 +31,17 @@ def test_evaluate_writes_table_and_plots(tmp_path):
     assert "*ground truth*" in md and "Constant velocity" in md and md == markdown_table({"synthetic": res})
     for key in ("ade_fde", "loss_curves", "ssm_synthetic"):
         assert (tmp_path / files[key].split("/")[-1]).stat().st_size > 1000
+
+
+def test_provenance_names_the_code_at_the_start_of_a_long_job(tmp_path):
+    """A job's provenance carries the git state taken when it started, not the checkout at write time."""
+    from lagat.provenance import start_record
+    scenes = synthetic_scenes(2, seed=1, n=6)
+    res = evaluate_predictors([ConstantVelocity()], scenes, progress=False)
+    start = {**start_record(), "started_utc": "2000-01-01T00:00:00Z"}
+    start["git"] = {"commit": "0" * 40, "dirty": False}
+    write_outputs({"s": res}, tmp_path, start=start)
+    prov = json.loads((tmp_path / "provenance.json").read_text())
+    assert prov["started_utc"] == "2000-01-01T00:00:00Z" and prov["git"] == start["git"]
+    write_outputs({"s": res}, tmp_path / "now")
+    assert json.loads((tmp_path / "now" / "provenance.json").read_text())["started_utc"] != "2000-01-01T00:00:00Z"
