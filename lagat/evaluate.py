@@ -176,11 +176,7 @@ def eval_scene_indices(ds, split: str) -> np.ndarray:
     """Scenes evaluated: those with a test-part target (``test``) or with any known future (``all``)."""
     if split == "test":
         return ds.scene_indices("test")
-    p = ds.packed
-    has = p["fut_mask"].any(1).numpy().astype(np.int64)
-    counts = np.add.reduceat(has, p["node_ptr"].numpy()[:-1]) if len(has) else np.zeros(len(ds), np.int64)
-    counts[(p["node_ptr"][1:] == p["node_ptr"][:-1]).numpy()] = 0
-    return np.flatnonzero(counts > 0)
+    return np.unique(np.concatenate([ds.scene_indices(part) for part in ds.parts]))   # every vehicle has a part
 
 
 def scene_groups(ds, indices: np.ndarray) -> np.ndarray:

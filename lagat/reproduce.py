@@ -228,7 +228,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     w1 = w1_spec.load()
     w2 = spec(("sqm_w2",), "70/15/15", plan.stride, r_max).load()
     w2_idx, pre_idx = eval_scene_indices(w2, "all"), eval_scene_indices(pre, "test")
-    w2_all = [w2.scene(int(s)) for s in w2_idx]
+    w2_all, w2_groups = [w2.scene(int(s)) for s in w2_idx], scene_groups(w2, w2_idx)
     data_s = time.perf_counter() - t_data
     common = dict(seed=seed, batch_size=plan.batch_size, cv_residual=cv_residual, lambda_ttc=lambda_ttc,
                   threads=job_threads)
@@ -248,9 +248,9 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
             predictors("pretrain"), [pre.scene(int(s), "test") for s in pre_idx], plan.batch_size,
             desc="setting 1", groups=scene_groups(pre, pre_idx)),
         "2 sqm_w2 zero-shot": evaluate_predictors(predictors("pretrain"), w2_all, plan.batch_size,
-                                                  desc="setting 2", groups=scene_groups(w2, w2_idx)),
+                                                  desc="setting 2", groups=w2_groups),
         "3 sqm_w2 fine-tuned on sqm_w1": evaluate_predictors(predictors("finetune"), w2_all, plan.batch_size,
-                                                             desc="setting 3", groups=scene_groups(w2, w2_idx)),
+                                                             desc="setting 3", groups=w2_groups),
     }
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
