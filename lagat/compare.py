@@ -1,0 +1,94 @@
+"""``python -m lagat.compare DIR [DIR ...] [--out FILE]``: one table over several evaluation outputs.
+
+Why: the paired intervals of one ``results.json`` cover the test samples, not training randomness; runs that
+differ only in the training seed (``lagat.reproduce --seed N``) show how far a ranking of models survives it.
+Per setting and horizon: each predictor's ADE in every run with the mean and range, and LA-GAT's (the first
+predictor's) paired ADE difference to each other predictor per run, with its interval.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+from lagat.atomic import atomic_write_text
+from lagat.evaluate import PRETTY
+
+
+def load_results(dirs: list[Path]) -> dict[str, dict]:
+    """``{run label: results.json payload}``; a missing or partial result is a clear error."""
+    out = {}
+    for d in dirs:
+        path = d / "results.json"
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: no results.json (an output of lagat.evaluate / lagat.reproduce)")
+        data = json.loads(path.read_text())
+        if data.get("partial"):
+            raise ValueError(f"{path}: partial results (interrupted run) cannot be compared")
+        seed = data.get("summary", {}).get("seed")
+        label = f"{d.name} (seed {seed})" if seed is not None else d.name
+        out[str(d) if label in out else label] = data       # two folders of one name keep apart
+    return out
+
+
+def comparison_markdown(runs: dict[str, dict]) -> str:
+    """ADE per predictor per run (mean, range) and the first predictor's paired differences per run."""
+    labels = list(runs)
+    first = runs[labels[0]]["settings"]
+    lines = ["# Comparison over runs", "", "Runs: " + ", ".join(f"`{k}`" for k in labels), ""]
+    for setting in first:
+        missing = [k for k in labels if setting not in runs[k]["settings"]]
+        if missing:
+            raise ValueError(f"setting {setting!r} is missing from {missing}")
+        names = list(first[setting]["predictors"])
+        other = [k for k in labels if list(runs[k]["settings"][setting]["predictors"]) != names]
+        if other:
+            raise ValueError(f"{setting!r}: runs {other} have other predictors than {names}")
+        n = [runs[k]["settings"][setting]["predictors"][names[0]]["metrics"]["5s"]["n"] for k in labels]
+        same = "equal in every run" if len(set(n)) == 1 else (
+            "**they differ between runs** (e.g. another split seed): differences between runs then mix data and "
+            "training")
+        lines += [f"## {setting}", "", f"Samples with a full 5 s future: {', '.join(map(str, n))} — {same}.", "",
+                  "ADE (m) per run, mean and range:", "",
+                  "| Horizon | Predictor | " + " | ".join(labels) + " | mean | range |",
+                  "|---|---|" + "---|" * (len(labels) + 2)]
+        for h in ("1s", "3s", "5s"):
+            for name in first[setting]["predictors"]:
+                v = [runs[k]["settings"][setting]["predictors"][name]["metrics"][h]["ade"] for k in labels]
+                lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(f"{x:.3f}" for x in v)
+                             + f" | {sum(v) / len(v):.3f} | {max(v) - min(v):.3f} |")
+        paired = [runs[k]["settings"][setting].get("paired") or {} for k in labels]
+        if all(p.get("5s", {}).get("ade", {}).get("versus") for p in paired):
+            ref = paired[0]["5s"]["ade"]["reference"]
+            lines += ["", f"{PRETTY.get(ref, ref)} − other, ADE (m), 95 % vehicle-bootstrap interval per run:", "",
+                      "| Horizon | versus | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
+            for h in ("1s", "3s", "5s"):
+                for name in paired[0][h]["ade"]["versus"]:
+                    cells = []
+                    for p in paired:
+                        v = p[h]["ade"]["versus"][name]
+                        cells.append(f"{v['diff']:+.3f} [{v['diff_ci'][0]:+.3f}, {v['diff_ci'][1]:+.3f}]")
+                    lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m lagat.compare", description=__doc__.split("\n")[0])
+    ap.add_argument("dirs", nargs="+", type=Path, help="folders holding a results.json each")
+    ap.add_argument("--out", type=Path, default=None, help="write the Markdown here (default: print only)")
+    a = ap.parse_args(argv)
+    try:
+        md = comparison_markdown(load_results(a.dirs))
+    except (OSError, ValueError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    if a.out:
+        atomic_write_text(a.out, md + "\n")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

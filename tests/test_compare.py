@@ -1,0 +1,55 @@
+"""lagat.compare: one table over several evaluation outputs (training seeds), with clear errors."""
+import json
+
+import torch
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.compare import main
+from lagat.evaluate import evaluate_predictors, write_outputs
+from lagat.synthetic import synthetic_scenes
+
+
+def _run(tmp_path, name: str, seed: int, accel: float):
+    scenes = synthetic_scenes(3, seed=seed, accel_std=accel, n=8)
+    for s in scenes:
+        s.vehicle_id = torch.arange(1, 9)
+    res = evaluate_predictors([ConstantAcceleration(), ConstantVelocity()], scenes, progress=False)
+    write_outputs({"synthetic": res}, tmp_path / name, extra={"summary": {"seed": seed}})
+    return res
+
+
+def test_table_over_runs_has_every_value_mean_and_paired_differences(tmp_path, capsys):
+    a = _run(tmp_path, "a", 1, 0.3)
+    b = _run(tmp_path, "b", 2, 0.6)
+    out = tmp_path / "cmp.md"
+    assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
+    md = out.read_text()
+    ade = [r["predictors"]["cv"]["metrics"]["5s"]["ade"] for r in (a, b)]
+    row = next(line for line in md.splitlines() if line.startswith("| 5s | Constant velocity |"))
+    assert f"{ade[0]:.3f}" in row and f"{ade[1]:.3f}" in row and f"{sum(ade) / 2:.3f}" in row
+    assert "`a (seed 1)`" in md and "`b (seed 2)`" in md and "equal in every run" in md
+    d = b["paired"]["5s"]["ade"]["versus"]["cv"]["diff"]
+    assert any(line.startswith("| 5s | Constant velocity |") and f"{d:+.3f}" in line for line in md.splitlines()
+               if "[" in line)
+    assert capsys.readouterr().out.startswith("# Comparison over runs")
+
+
+def test_missing_partial_or_mismatched_runs_are_refused(tmp_path, capsys):
+    _run(tmp_path, "a", 1, 0.3)
+    assert main([str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
+    assert "nope/results.json" in capsys.readouterr().err
+    data = json.loads((tmp_path / "a" / "results.json").read_text())
+    (tmp_path / "p").mkdir()
+    (tmp_path / "p" / "results.json").write_text(json.dumps({**data, "partial": True}))
+    assert main([str(tmp_path / "a"), str(tmp_path / "p")]) == 2
+    assert "partial" in capsys.readouterr().err
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "results.json").write_text(json.dumps({**data, "settings": {"other": data["settings"]["synthetic"]}}))
+    assert main([str(tmp_path / "a"), str(tmp_path / "o")]) == 2
+    assert "missing" in capsys.readouterr().err
+    one = data["settings"]["synthetic"]
+    (tmp_path / "q").mkdir()
+    (tmp_path / "q" / "results.json").write_text(json.dumps(
+        {**data, "settings": {"synthetic": {**one, "predictors": {"cv": one["predictors"]["cv"]}}}}))
+    assert main([str(tmp_path / "a"), str(tmp_path / "q")]) == 2
+    assert "other predictors" in capsys.readouterr().err
