@@ -99,6 +99,11 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
     return out
 
 
+def format_interval(value: float, interval: list[float]) -> str:
+    """``+0.059 [+0.033, +0.085]``: a signed difference with its interval."""
+    return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
+
+
 def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[str]:
     """Markdown lines of ``{horizon: {ade|fde: paired_bootstrap(...)}}``: differences with intervals, ratio."""
     first = next((v["ade"] for v in paired.values() if v["ade"]["versus"]), None)
@@ -106,7 +111,6 @@ def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[
         return []
     label = (pretty or {}).get
     ref = label(first["reference"], first["reference"])
-    ci = lambda v, lo_hi: f"{v:+.3f} [{lo_hi[0]:+.3f}, {lo_hi[1]:+.3f}]"  # noqa: E731
     lines = ["", f"Paired differences on the same samples, {ref} − other (m; negative = {ref} better), "
              f"{100 * first['level']:.0f} % cluster-bootstrap intervals ({first['resamples']} resamples of "
              f"whole vehicles; P = share of resamples in which {ref} has the lower ADE):", "",
@@ -115,7 +119,8 @@ def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[
     for h, pm in paired.items():
         for name, a in pm["ade"]["versus"].items():
             f = pm["fde"]["versus"][name]
-            lines.append(f"| {h} | {label(name, name)} | {pm['ade']['clusters']} | {ci(a['diff'], a['diff_ci'])} | "
+            lines.append(f"| {h} | {label(name, name)} | {pm['ade']['clusters']} | "
+                         f"{format_interval(a['diff'], a['diff_ci'])} | "
                          f"{a['ratio']:.3f} [{a['ratio_ci'][0]:.3f}, {a['ratio_ci'][1]:.3f}] | "
-                         f"{ci(f['diff'], f['diff_ci'])} | {a['p_lower']:.3f} |")
+                         f"{format_interval(f['diff'], f['diff_ci'])} | {a['p_lower']:.3f} |")
     return lines

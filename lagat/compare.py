@@ -13,6 +13,7 @@ import sys
 from pathlib import Path
 
 from lagat.atomic import atomic_write_text
+from lagat.bootstrap import format_interval
 from lagat.evaluate import PRETTY
 
 
@@ -54,7 +55,7 @@ def comparison_markdown(runs: dict[str, dict]) -> str:
                   "| Horizon | Predictor | " + " | ".join(labels) + " | mean | range |",
                   "|---|---|" + "---|" * (len(labels) + 2)]
         for h in ("1s", "3s", "5s"):
-            for name in first[setting]["predictors"]:
+            for name in names:
                 v = [runs[k]["settings"][setting]["predictors"][name]["metrics"][h]["ade"] for k in labels]
                 lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(f"{x:.3f}" for x in v)
                              + f" | {sum(v) / len(v):.3f} | {max(v) - min(v):.3f} |")
@@ -65,10 +66,8 @@ def comparison_markdown(runs: dict[str, dict]) -> str:
                       "| Horizon | versus | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
             for h in ("1s", "3s", "5s"):
                 for name in paired[0][h]["ade"]["versus"]:
-                    cells = []
-                    for p in paired:
-                        v = p[h]["ade"]["versus"][name]
-                        cells.append(f"{v['diff']:+.3f} [{v['diff_ci'][0]:+.3f}, {v['diff_ci'][1]:+.3f}]")
+                    vs = [p[h]["ade"]["versus"][name] for p in paired]
+                    cells = [format_interval(v["diff"], v["diff_ci"]) for v in vs]
                     lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(cells) + " |")
         lines.append("")
     return "\n".join(lines)
