@@ -5,12 +5,21 @@ step where both are present, vectorised over pairs and steps:
 - collision (centre): centre distance < ``collision_dist`` (2.0 m, paper);
 - collision (bbox): axis-aligned boxes in the road frame overlap (|Δx| < (Lᵢ+Lⱼ)/2 and |Δy| < (Wᵢ+Wⱼ)/2);
 - TTC, for j ahead of i (Δx = xⱼ − xᵢ > 0) with lateral overlap (|Δy| < (Wᵢ+Wⱼ)/2):
-  gap = Δx − (Lᵢ+Lⱼ)/2 (bumper to bumper), closing = vᵢ − vⱼ (longitudinal speeds by finite differences of
-  the trajectories), TTC = gap / closing when gap > 0 and closing > 0; violation if TTC < ``ttc_thr``;
+  gap = Δx − (Lᵢ+Lⱼ)/2 (bumper to bumper), closing = vᵢ − vⱼ (longitudinal speeds from the
+  trajectories, below), TTC = gap / closing when gap > 0 and closing > 0; violation if TTC < ``ttc_thr``;
 - DRAC = closing² / (2·gap) under the same conditions; exceedance if > ``drac_thr``.
-Finite differences: vₖ = (xₖ − xₖ₋₁)/dt, and v₀ = v₁ (or pass ``start`` = positions at t to use
-(x₀ − x_t)/dt). Results are per target (booleans and first-event step) and per pair (min TTC, max DRAC,
-first-event steps) so that the closed loop can compare pairs with SUMO's SSM device.
+Longitudinal speeds are the slope of a least-squares line through the positions of the steps k − m … k + m
+(m = ``SPEED_HALF_WINDOW``, present steps only; ``start`` = positions at t, when given, is one more point
+before step 0). Why not finite differences: a model's predicted means are regressed step by step and jitter
+(LA-GAT's reference checkpoint on the sqm_w2 test recording: median |second difference| of x 0.67 m per
+0.1 s step, simulated truth 0.006 m), so (xₖ − xₖ₋₁)/dt swings by several m/s from step to step, and most
+"predicted" TTC violations were those swings (28.5 % of the samples at 5 s, 5.9 % with the window; truth
+0.4 % either way). m = 2 (±0.2 s) is the widest window that leaves the Jaccard overlap with SUMO's SSM device
+on the simulated truth unchanged on both sites (0.82 / 0.77) while its speeds are closer to SUMO's own than
+finite differences (RMS 0.04 / 0.07 vs 0.08 / 0.11 m/s on sqm_w2 / sqm_w1). m = 0 gives the backward finite
+differences vₖ = (xₖ − xₖ₋₁)/dt (v₀ = v₁, or (x₀ − x_t)/dt with ``start``), for comparison. Results are per
+target (booleans and first-event step) and per pair (min TTC, max DRAC, first-event steps) so that the closed
+loop can compare pairs with SUMO's SSM device.
 """
 from __future__ import annotations
 
@@ -19,6 +28,7 @@ from dataclasses import dataclass
 import numpy as np
 
 SSM_KINDS = ("collision_centre", "collision_bbox", "ttc_violation", "drac_exceedance")
+SPEED_HALF_WINDOW = 2      # steps each side of the local line fit that gives the speeds (see above)
 
 
 def _np(a, dtype=None) -> np.ndarray:
@@ -73,8 +83,34 @@ class SSMEvents:
         return out
 
 
-def longitudinal_speed(x: np.ndarray, present: np.ndarray, dt: float, start: np.ndarray | None = None):
-    """Backward finite differences ``[N, T]`` and where they are valid; step 0 uses ``start`` or step 1."""
+def longitudinal_speed(x: np.ndarray, present: np.ndarray, dt: float, start: np.ndarray | None = None,
+                       half_window: int = SPEED_HALF_WINDOW) -> tuple[np.ndarray, np.ndarray]:
+    """Speeds ``[N, T]`` and where they are valid: slope of the least-squares line through the present
+    positions within ±``half_window`` steps (valid where the step is present and the window holds two or more
+    points); ``half_window = 0``: backward finite differences. ``start`` [N] is a present point at step −1."""
+    if half_window == 0:
+        return _backward_differences(x, present, dt, start)
+    if start is not None:
+        x = np.concatenate([np.asarray(start, np.float64).reshape(-1, 1), x], axis=1)
+        present = np.concatenate([np.ones((len(x), 1), bool), present], axis=1)
+    w = present.astype(np.float64)
+    k = np.arange(x.shape[1], dtype=np.float64) - 0.5 * (x.shape[1] - 1)   # centred: better conditioned sums
+    wx = np.where(present, x, 0.0)
+    s_w, s_k, s_kk, s_x, s_kx = (_window_sums(a, half_window) for a in (w, w * k, w * k * k, wx, wx * k))
+    den = s_w * s_kk - s_k * s_k                     # > 0 iff the window holds two or more present steps
+    ok = present & (den > 1e-9)
+    v = np.where(ok, (s_w * s_kx - s_k * s_x) / np.where(ok, den, 1.0), 0.0) / dt
+    return (v[:, 1:], ok[:, 1:]) if start is not None else (v, ok)
+
+
+def _window_sums(a: np.ndarray, m: int) -> np.ndarray:
+    """Sums of ``a`` over steps k − m … k + m (clipped to the trajectory) for every step k."""
+    c = np.concatenate([np.zeros((a.shape[0], 1)), np.cumsum(a, axis=1)], axis=1)
+    k = np.arange(a.shape[1])
+    return c[:, np.minimum(k + m + 1, a.shape[1])] - c[:, np.maximum(k - m, 0)]
+
+
+def _backward_differences(x: np.ndarray, present: np.ndarray, dt: float, start: np.ndarray | None):
     v = np.zeros_like(x)
     ok = np.zeros_like(present)
     v[:, 1:] = (x[:, 1:] - x[:, :-1]) / dt
@@ -107,13 +143,14 @@ def candidate_pairs(y: np.ndarray, present: np.ndarray, half_w: np.ndarray, marg
 
 
 def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: float = 1.5,
-               drac_thr: float = 3.4, collision_dist: float = 2.0, start=None, rows=None) -> SSMEvents:
+               drac_thr: float = 3.4, collision_dist: float = 2.0, start=None, rows=None,
+               speed_half_window: int = SPEED_HALF_WINDOW) -> SSMEvents:
     """SSMs of one scene's trajectories ``traj [N, T, 2]`` (absolute road-frame x, y of vehicle centres).
 
     ``present [N, T]`` (default all True) masks steps where a vehicle is absent (left the area / unknown
-    future); ``start [N, 2]`` optional positions at time t for the first finite difference; ``rows [N]``
+    future); ``start [N, 2]`` optional positions at time t (one more point for the speeds); ``rows [N]``
     optional bool: evaluate only these vehicles as targets i (against every j) — a speed-up when only some
-    vehicles are scored.
+    vehicles are scored; ``speed_half_window`` see ``longitudinal_speed``.
     """
     traj = _np(traj, np.float64)
     if traj.ndim != 3 or traj.shape[-1] != 2:
@@ -124,7 +161,8 @@ def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: floa
     present = np.ones((n, t), bool) if present is None else _np(present, bool).reshape(n, t)
     rows = np.ones(n, bool) if rows is None else _np(rows, bool).reshape(n)
     x, y = traj[..., 0], traj[..., 1]
-    vx, vok = longitudinal_speed(x, present, dt, None if start is None else _np(start, np.float64)[:, 0])
+    vx, vok = longitudinal_speed(x, present, dt, None if start is None else _np(start, np.float64)[:, 0],
+                                 speed_half_window)
 
     half_w_all = 0.5 * (width[:, None] + width[None, :])
     i, j = candidate_pairs(y, present, half_w_all, collision_dist, rows) if t else (np.zeros(0, int),) * 2

@@ -4,7 +4,7 @@ import math
 import numpy as np
 import pytest
 
-from lagat.ssm import ssm_events
+from lagat.ssm import SPEED_HALF_WINDOW, longitudinal_speed, ssm_events
 
 DT = 0.1
 L, W = 4.0, 2.0
@@ -80,9 +80,12 @@ def test_start_position_sets_first_speed():
 def _dense_reference(traj, length, width, dt=DT, ttc_thr=1.5, drac_thr=3.4, cd=2.0):
     """Unpruned all-pairs loop over steps: the definition written out, to check the vectorised pruning."""
     n, t, _ = traj.shape
+    m = SPEED_HALF_WINDOW
     v = np.zeros((n, t))
-    v[:, 1:] = (traj[:, 1:, 0] - traj[:, :-1, 0]) / dt
-    v[:, 0] = v[:, 1]
+    for i in range(n):                   # speed = slope of the line fitted through steps k − m … k + m
+        for k in range(t):
+            ks = np.arange(max(k - m, 0), min(k + m + 1, t))
+            v[i, k] = np.polyfit(ks * dt, traj[i, ks, 0], 1)[0]
     res = {k: np.zeros(n, bool) for k in ("collision_centre", "collision_bbox", "ttc_violation", "drac_exceedance")}
     min_ttc = np.full((n, n), np.inf)
     for i in range(n):
@@ -117,6 +120,31 @@ def test_pruned_vectorised_equals_unpruned_definition():
         assert np.array_equal(getattr(ev, k), r), k
     assert np.allclose(ev.min_ttc, ref_ttc)
     assert ref["ttc_violation"].any() or np.isfinite(ref_ttc).any()      # the case is not empty
+
+
+def test_speed_is_exact_on_constant_acceleration():
+    # a least-squares line through a symmetric window of a parabola has the parabola's slope at the centre
+    t = np.arange(40) * DT
+    x = (5.0 + 20.0 * t - 0.5 * 3.0 * t * t)[None]
+    v, ok = longitudinal_speed(x, np.ones_like(x, bool), DT)
+    m = SPEED_HALF_WINDOW
+    assert ok.all()
+    assert np.allclose(v[0, m:-m], (20.0 - 3.0 * t)[m:-m], atol=1e-9)
+    fd, _ = longitudinal_speed(x, np.ones_like(x, bool), DT, half_window=0)
+    assert np.allclose(fd[0, 1:], (20.0 - 3.0 * (t - DT / 2))[1:])     # backward differences lag half a step
+
+
+def test_step_jitter_of_a_prediction_is_not_a_conflict():
+    # Same speed, 3 m bumper gap: no conflict. ±0.1 m of step-to-step noise on the follower (what a model
+    # regressing each step gives) makes finite-difference closing speeds of ~2 m/s, i.e. TTC < 1.5 s; the
+    # windowed speed does not.
+    rng = np.random.default_rng(3)
+    traj, length, width = _pair(0.0, 25.0, 7.0, 25.0)
+    noisy = traj.copy()
+    noisy[0, :, 0] += rng.normal(0.0, 0.1, 50)
+    assert not ssm_events(traj, length, width, dt=DT).ttc_violation.any()
+    assert ssm_events(noisy, length, width, dt=DT, speed_half_window=0).ttc_violation[0]
+    assert not ssm_events(noisy, length, width, dt=DT).ttc_violation.any()
 
 
 def test_rows_restricts_targets_without_changing_their_results():
