@@ -339,7 +339,7 @@ def summary_lines(metrics: dict) -> list[str]:
                   "a vehicle changing lane into another's path is a (lateral / merge) conflict for us, while the "
                   "device classifies encounters by lanes and junction conflict areas (following / merging / "
                   "crossing) and sees a lane change on an edge only once both share a lane — late or not at all; "
-                  "our gap comes from centre positions and lengths and our speed from finite differences of x, "
+                  "our gap comes from centre positions and lengths and our speed from a line fitted to ±0.2 s of x, "
                   "the device uses SUMO's own gap and speed; the device only sees foes within its range."]
     cp = metrics.get("conflict_prediction")
     if cp:

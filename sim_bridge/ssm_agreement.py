@@ -16,8 +16,8 @@ conflict area; 111 collision) and by the lanes our trajectories show at the devi
 Agreement figures: Jaccard of the unordered pair sets (all pairs, and car-following only), and for
 car-following pairs found by both, the per-pair minTTC difference ours − device (median, p90 of the
 absolute value, signed median). The two definitions differ on purpose (gap from centre positions and
-lengths vs SUMO's own gap, speeds by finite differences vs SUMO's speed, our lateral-overlap TTC vs the
-device's lane-based encounters, the device's 50 m range), so disagreement is reported, never forced.
+lengths vs SUMO's own gap, speeds fitted to ±0.2 s of positions vs SUMO's speed, our lateral-overlap TTC vs
+the device's lane-based encounters, the device's 50 m range), so disagreement is reported, never forced.
 """
 from __future__ import annotations
 
