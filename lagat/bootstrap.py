@@ -52,14 +52,18 @@ class ClusterTotals:
 
 
 def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
-    """``[n_boot, P]`` mean errors over resamples of whole clusters (``sums`` ``[C, P]``, ``counts`` ``[C]``)."""
+    """``[n_boot, P]`` ratios of sums over resamples of whole clusters: ``sums`` ``[C, P]`` over ``counts``
+    ``[C]`` (mean errors: the same samples for every column) or ``[C, P]`` (a denominator per column, e.g.
+    F1 = 2·TP / (2·TP + FP + FN)); not finite where a resample's denominator is 0."""
     c = len(counts)
     rng = np.random.default_rng(seed)
     p = np.full(c, 1.0 / c)
     out = []
     for k in range(0, n_boot, _CHUNK):
         w = rng.multinomial(c, p, size=min(_CHUNK, n_boot - k)).astype(float)
-        out.append((w @ sums) / (w @ counts)[:, None])
+        den = w @ counts
+        with np.errstate(invalid="ignore", divide="ignore"):
+            out.append((w @ sums) / (den if den.ndim == 2 else den[:, None]))
     return np.concatenate(out)
 
 

@@ -29,7 +29,7 @@ from typing import Callable, Sequence
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import paired_markdown
+from lagat.bootstrap import format_interval, paired_markdown
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
@@ -357,10 +357,25 @@ def summary_lines(metrics: dict) -> list[str]:
             lead = "/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s"))
             label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
             lines.append(f"| {label} | {' | '.join(cells)} | {lead} |")
+        lines += _paired_f1_lines(cp.get("paired_f1"))
     ro = metrics.get("rollout")
     if ro:
         from sim_bridge.rollout import summary_lines as rollout_lines
         lines += rollout_lines(ro, metrics)
+    return lines
+
+
+def _paired_f1_lines(pf: dict | None) -> list[str]:
+    if not pf or not pf.get("horizons"):
+        return []
+    ref = pf["reference"]
+    lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
+             f"intervals from {pf['resamples']} resamples of whole vehicle pairs; P = share of resamples in which "
+             f"{ref} has the higher F1:", "", "| horizon | versus | pairs | F1 difference | P |", "|---|---|---|---|---|"]
+    for h, sec in pf["horizons"].items():
+        for name, v in sec["versus"].items():
+            cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
+            lines.append(f"| {h} | {name} | {sec['pairs']} | {cell} | {_f(v['p_higher'], '{:.3f}')} |")
     return lines
 
 

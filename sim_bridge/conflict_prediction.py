@@ -17,6 +17,12 @@ of the same scene at t (pairs with a vehicle we cannot predict are out of scope,
 Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
 detected at some tick, the conflict instant minus the earliest tick that flagged the pair for it (how far
 ahead it was anticipated; at most H); the median over detected conflicts.
+
+``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
+resampling whole vehicle pairs (all (tick, pair) instances of a pair together: a pair stays in conflict, or
+predicted so, over consecutive ticks), the same pairs for every predictor in each resample. A run has few
+device conflicts (10 on sqm_w2), so an F1 difference between two predictors is often within its noise; the
+interval says so.
 """
 from __future__ import annotations
 
@@ -26,6 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
+from lagat.bootstrap import LEVEL, N_BOOT, resampled_means
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -84,6 +91,36 @@ class _TickNodes:
     t: float
     ids: np.ndarray       # sorted ids of all nodes
     scene: np.ndarray     # scene index aligned with ids
+
+
+def paired_f1(counts: dict[str, np.ndarray], reference: str, n_boot: int = N_BOOT, seed: int = 0,
+              level: float = LEVEL) -> dict:
+    """F1 of ``reference`` minus every other predictor's over the same vehicle pairs: ``counts[name]`` is
+    ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors). F1 = 2·TP / (2·TP + FP + FN)
+    is a ratio of sums, so resampling pairs needs only these totals. ``p_higher`` = share of resamples in
+    which the reference has the higher F1."""
+    names = list(counts)
+    c = np.stack([np.asarray(counts[n], dtype=float).reshape(-1, 3) for n in names], axis=1)   # [C, P, 3]
+    num, den = 2 * c[..., 0], 2 * c[..., 0] + c[..., 1] + c[..., 2]
+    out = {"pairs": int(len(c)), "versus": {}}
+    if not len(c):
+        return out
+    with np.errstate(invalid="ignore", divide="ignore"):
+        full = num.sum(axis=0) / den.sum(axis=0)
+    boot = resampled_means(num, den, n_boot, seed)
+    r = names.index(reference)
+    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
+    for j, name in enumerate(names):
+        if j == r:
+            continue
+        diff = boot[:, r] - boot[:, j]
+        diff = diff[np.isfinite(diff)]
+        whole = full[r] - full[j]
+        out["versus"][name] = {
+            "diff": float(whole) if np.isfinite(whole) else None,
+            "diff_ci": [float(v) for v in np.percentile(diff, [lo, hi])] if len(diff) else None,
+            "p_higher": float((diff > 0).mean()) if len(diff) else None}
+    return out
 
 
 class ConflictPredictionScorer:
@@ -156,8 +193,10 @@ class ConflictPredictionScorer:
                      "ticks": len(self.ticks), "every_steps": self.every_steps,
                      "device_conflicts": int(len(events)), "partial": partial,
                      "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
+        paired: dict = {}
         for hi, h in enumerate(HORIZON_STEPS):
             hs = h * self.dt
+            pair_keys: dict[str, set] = {}
             # truth instances (tick, a, b) and the events behind them
             truth: dict[tuple[int, int, int], list[int]] = {}
             for e, (a, b, tc) in enumerate(zip(events["a"], events["b"], events["time"])):
@@ -187,4 +226,22 @@ class ConflictPredictionScorer:
                     "device_conflicts_in_scope": len(scoped), "device_conflicts_detected": len(first),
                     "median_lead_s": float(np.median(leads)) if leads else None,
                 }
+                pair_keys[name] = keys
+            # per vehicle pair, TP / FP / FN instances of every predictor (ground truth is the reference row,
+            # not compared): the clusters of the paired F1 intervals
+            compared = [n for n in self.names if n != GROUND_TRUTH]
+            pairs = sorted({k[1:] for k in truth} | {k[1:] for n in compared for k in pair_keys[n]})
+            row = {p: i for i, p in enumerate(pairs)}
+            counts = {}
+            for name in compared:
+                cnt = np.zeros((len(pairs), 3))
+                keys = pair_keys[name]
+                for col, inst in ((0, keys & truth.keys()), (1, keys - truth.keys()), (2, truth.keys() - keys)):
+                    np.add.at(cnt[:, col], np.array([row[k[1:]] for k in inst], dtype=np.int64), 1)
+                counts[name] = cnt
+            if len(compared) > 1:
+                paired.setdefault("horizons", {})[hname] = paired_f1(counts, compared[0])
+        if paired:
+            out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle pair", "resamples": N_BOOT,
+                                "level": LEVEL, **paired}
         return out

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.bootstrap import ClusterTotals, cluster_keys
+from lagat.bootstrap import ClusterTotals, cluster_keys, resampled_means
 from lagat.bootstrap import paired_bootstrap as paired_totals
 from lagat.evaluate import evaluate_predictors, markdown_table
 from lagat.synthetic import synthetic_scenes
@@ -86,3 +86,13 @@ def test_evaluation_reports_paired_intervals_on_its_samples():
     assert "Paired differences" in markdown_table({"s": res})
     with pytest.raises(ValueError, match="scene groups"):
         evaluate_predictors([ConstantVelocity()], scenes, progress=False, groups=[0])
+
+
+def test_resampled_ratios_take_a_denominator_per_column():
+    rng = np.random.default_rng(2)
+    sums, counts = rng.uniform(0, 5, (40, 2)), rng.integers(1, 9, 40).astype(float)
+    shared = resampled_means(sums, counts, n_boot=300, seed=4)
+    per_column = resampled_means(sums, np.stack([counts, 2 * counts], axis=1), n_boot=300, seed=4)
+    assert np.allclose(per_column[:, 0], shared[:, 0]) and np.allclose(per_column[:, 1], shared[:, 1] / 2)
+    zero = resampled_means(sums, np.zeros((40, 2)), n_boot=10)
+    assert not np.isfinite(zero).any()                   # an empty denominator is flagged, not an error

@@ -81,6 +81,14 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     cp = m["conflict_prediction"]
     for name in (*ALL, "ground_truth"):
         assert {"precision", "recall", "f1", "median_lead_s", "tp", "fp", "fn"} <= set(cp[name]["3s"])
+    pf = cp["paired_f1"]
+    assert pf["reference"] == ALL[0] and set(pf["horizons"]) == {"1s", "3s", "5s"}
+    for h, sec in pf["horizons"].items():            # the whole-sample difference is the table's
+        assert set(sec["versus"]) == (set(ALL[1:]) if sec["pairs"] else set())
+        for name, v in sec["versus"].items():
+            f_ref, f_other = cp[ALL[0]][h]["f1"], cp[name][h]["f1"]
+            if v["diff"] is not None and f_ref is not None and f_other is not None:
+                assert v["diff"] == pytest.approx(f_ref - f_other)
     for f in ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "ssm_pairs_ours.csv",
               "ssm_pairs_device.csv"):
         assert (w2_run / f).is_file(), f
@@ -92,7 +100,8 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     assert "--checkpoint" in prov["command"] and prov["seed"] == 2
     md = (w2_run / rf.SUMMARY_MD).read_text()
     for title in ("## Prediction vs simulated futures", "## Our SSM on the simulated ground truth",
-                  "## Predicted conflicts vs the SSM device", "Paired differences on the same samples"):
+                  "## Predicted conflicts vs the SSM device", "Paired differences on the same samples",
+                  "Paired F1 differences"):
         assert title in md
 
 

@@ -6,7 +6,7 @@ import pandas as pd
 import pytest
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from sim_bridge.conflict_prediction import device_events
+from sim_bridge.conflict_prediction import device_events, paired_f1
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
 
@@ -104,3 +104,20 @@ def test_device_rows_of_one_encounter_are_merged() -> None:
     # the later 1-2 encounter is a second conflict, dated by its DRAC (its TTC stayed above 1.5 s)
     assert ev[["a", "b"]].values.tolist() == [[1, 2], [1, 2]]
     assert ev["time"].tolist() == [12.0, 42.0] and ev["measure"].tolist() == ["ttc", "drac"]
+
+
+def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
+    rng = np.random.default_rng(1)
+    ref = rng.integers(0, 4, (60, 3)).astype(float)          # TP, FP, FN instances per vehicle pair
+    worse = ref.copy()
+    worse[:, 1] += 1                                         # one more false alarm on every pair
+    res = paired_f1({"a": ref, "same": ref.copy(), "worse": worse}, "a", n_boot=400)
+    assert res["pairs"] == 60
+    same, w = res["versus"]["same"], res["versus"]["worse"]
+    assert same["diff"] == 0.0 and same["diff_ci"] == [0.0, 0.0] and same["p_higher"] == 0.0
+
+    def f1(c):
+        return 2 * c[:, 0].sum() / (2 * c[:, 0].sum() + c[:, 1].sum() + c[:, 2].sum())
+    assert w["diff"] == pytest.approx(f1(ref) - f1(worse))
+    assert w["diff_ci"][0] > 0 and w["p_higher"] == 1.0      # better in every resample
+    assert paired_f1({"a": ref[:0], "b": ref[:0]}, "a") == {"pairs": 0, "versus": {}}
