@@ -102,7 +102,7 @@ def markdown_table(results: dict[str, dict]) -> str:
         lines.append(f"{res['n_scenes']} scenes; samples with a full future: "
                      + ", ".join(f"{h}: n = {n[h]}" for h in n) + (" — **PARTIAL**" if res.get("partial") else ""))
         lines.append("")
-        ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS]
+        ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS] + ["jitter (m)"]
         lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | Miss >2 m (%) | "
                      + " | ".join(ssm_cols) + " |")
         lines.append("|" + "---|" * (7 + len(ssm_cols)))
@@ -113,11 +113,16 @@ def markdown_table(results: dict[str, dict]) -> str:
                 s = pr["ssm"][h] if pr["ssm"] else {}
                 lines.append(f"| {h} | {PRETTY.get(name, name)} | {_f(m['ade'])} | {_f(m['fde'])} | "
                              f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_f(m['miss_rate'], True)} | "
-                             + " | ".join(_f(s.get(k), True) for k in SSM_KINDS) + " |")
+                             + " | ".join(_f(s.get(k), True) for k in SSM_KINDS) + f" | {_f(s.get('jitter_m'))} |")
             if res.get("ground_truth_ssm"):
                 g = res["ground_truth_ssm"][h]
                 lines.append(f"| {h} | *ground truth* | | | | | | " + " | ".join(_f(g[k], True) for k in SSM_KINDS)
-                             + " |")
+                             + f" | {_f(g.get('jitter_m'))} |")
+        if res.get("ground_truth_ssm"):
+            lines += ["", "SSM rates: share of samples with an event within the horizon (lagat.ssm.ssm_events, speeds "
+                      "from a line through ±0.2 s of positions); jitter: mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ per 0.1 s step of "
+                      "the predicted means (ground truth: of the true futures), the step-to-step noise that any "
+                      "speed taken from those positions inherits."]
         any_pred = next(iter(res["predictors"].values()), None)
         if any_pred:
             r = any_pred["metrics"]["rmse"]

@@ -105,14 +105,25 @@ def scene_slices(batch) -> list[slice]:
     return [slice(a, b) for a, b in zip(ptr[:-1], ptr[1:])]
 
 
+def step_jitter(start: np.ndarray, traj: np.ndarray) -> np.ndarray:
+    """Per trajectory, the mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ over its steps (``start [N, 2]`` = p at t, ``traj [N, T, 2]``):
+    the step-to-step noise of a trajectory, which any speed taken from its positions inherits (predicted
+    means of per-step heads jitter; simulated motion hardly does)."""
+    p = np.concatenate([start[:, None], traj], axis=1)
+    d2 = p[:, 2:] - 2 * p[:, 1:-1] + p[:, :-2]
+    return np.linalg.norm(d2, axis=-1).mean(axis=1) if d2.shape[1] else np.zeros(len(p))
+
+
 class SSMRateAccumulator:
     """SSM event counts over the horizon samples, on predicted futures of one predictor and optionally on
-    the true futures (``truth=True``: predictions are ignored and the true futures are scored)."""
+    the true futures (``truth=True``: predictions are ignored and the true futures are scored), and the mean
+    ``step_jitter`` of those futures beside them."""
 
     def __init__(self, truth: bool = False, dt: float = DT) -> None:
         self.truth = truth
         self.dt = dt
-        self.counts = {HORIZON_NAMES[t]: dict.fromkeys(SSM_KINDS, 0) | {"n": 0} for t in HORIZON_STEPS}
+        self.counts = {HORIZON_NAMES[t]: dict.fromkeys(SSM_KINDS, 0) | {"n": 0, "jitter_m": 0.0}
+                       for t in HORIZON_STEPS}
 
     def update(self, preds: dict[int, Tensor] | None, batch) -> None:
         last = batch.last_pos.detach().cpu().numpy().astype(np.float64)
@@ -128,6 +139,7 @@ class SSMRateAccumulator:
             if not any(s.any() for s in samples.values()):
                 continue
             start = last[sl]
+            disp = {t: fut[sl, :t] if self.truth else mu[t][sl] for t in HORIZON_STEPS}
             if self.truth:
                 ev = ssm_events(start[:, None] + fut[sl], length[sl], width[sl], mask[sl], self.dt, start=start,
                                 rows=samples[min(HORIZON_STEPS)])
@@ -147,7 +159,9 @@ class SSMRateAccumulator:
                 if t in per_h:
                     for k in SSM_KINDS:
                         c[k] += int((per_h[t][k] & s).sum())
+                    c["jitter_m"] += float(step_jitter(start[s], start[s, None] + disp[t][s]).sum())
 
     def result(self) -> dict:
-        return {h: {"n": c["n"], **{k: (c[k] / c["n"] if c["n"] else math.nan) for k in SSM_KINDS}}
+        kinds = (*SSM_KINDS, "jitter_m")
+        return {h: {"n": c["n"], **{k: (c[k] / c["n"] if c["n"] else math.nan) for k in kinds}}
                 for h, c in self.counts.items()}

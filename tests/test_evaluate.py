@@ -20,6 +20,9 @@ def test_evaluate_writes_table_and_plots(tmp_path):
     assert "nll" in res["predictors"]["lagat"]["metrics"]["1s"]
     assert "nll" not in res["predictors"]["cv"]["metrics"]["1s"]
     assert res["ground_truth_ssm"]["5s"]["n"] == 50
+    # jitter beside the SSM rates: none for constant velocity, some for the random model and the noisy truth
+    assert res["predictors"]["cv"]["ssm"]["5s"]["jitter_m"] < 1e-4            # float32 rounding only
+    assert res["predictors"]["lagat"]["ssm"]["5s"]["jitter_m"] > 0 and res["ground_truth_ssm"]["5s"]["jitter_m"] > 0
     hist = [{"epoch": 1, "train_total": 3.0, "val_total": 3.5}, {"epoch": 2, "train_total": 2.0, "val_total": 2.5}]
     (tmp_path / "in.bin").write_bytes(b"abc")
     files = write_outputs({"synthetic": res}, tmp_path, {"lagat": hist}, inputs={"data.in": tmp_path / "in.bin"})

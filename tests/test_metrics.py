@@ -1,10 +1,12 @@
 """Metrics: hand-computed ADE/FDE/RMSE/miss rate, horizon sample selection, SSM rates pred vs truth."""
 import math
 
+import numpy as np
+import pytest
 import torch
 
 from lagat.baselines import ConstantVelocity
-from lagat.metrics import MetricAccumulator, SSMRateAccumulator
+from lagat.metrics import MetricAccumulator, SSMRateAccumulator, step_jitter
 from lagat.synthetic import synthetic_scene
 
 
@@ -58,3 +60,14 @@ def test_ssm_rates_equal_on_truth_when_prediction_is_perfect():
     assert truth.result()["5s"]["n"] == 20
     # Synthetic lanes hold random, overlapping placements: some events must be found.
     assert truth.result()["5s"]["collision_bbox"] > 0
+
+
+def test_step_jitter_is_the_mean_second_difference():
+    t = np.arange(1, 31) * 0.1
+    start = np.zeros((3, 2))
+    smooth = np.stack([20 * t + 1.5 * t * t, 0 * t], -1)               # constant acceleration 3 m/s²
+    noisy = smooth + np.stack([0.05 * (-1.0) ** np.arange(30), 0 * t], -1)
+    traj = np.stack([smooth, noisy, np.stack([20 * t, 0.5 * t], -1)])
+    j = step_jitter(start, traj)
+    assert j[0] == pytest.approx(3.0 * 0.1 ** 2)                        # a·dt² per step
+    assert j[1] > 0.15 and j[2] == pytest.approx(0.0, abs=1e-12)        # ±5 cm alternation ≈ 0.2 m per step
