@@ -193,7 +193,7 @@ class ConflictPredictionScorer:
                      "ticks": len(self.ticks), "every_steps": self.every_steps,
                      "device_conflicts": int(len(events)), "partial": partial,
                      "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
-        paired: dict = {}
+        paired: dict[str, dict] = {}         # horizon -> paired_f1 section
         for hi, h in enumerate(HORIZON_STEPS):
             hs = h * self.dt
             pair_keys: dict[str, set] = {}
@@ -240,8 +240,8 @@ class ConflictPredictionScorer:
                     np.add.at(cnt[:, col], np.array([row[k[1:]] for k in inst], dtype=np.int64), 1)
                 counts[name] = cnt
             if len(compared) > 1:
-                paired.setdefault("horizons", {})[hname] = paired_f1(counts, compared[0])
+                paired[hname] = paired_f1(counts, compared[0])
         if paired:
             out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle pair", "resamples": N_BOOT,
-                                "level": LEVEL, **paired}
+                                "level": LEVEL, "horizons": paired}
         return out
