@@ -8,12 +8,15 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import lru_cache
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import Tensor
 
 from lagat.schema import DT
+from lagat.ssm import SPEED_HALF_WINDOW, longitudinal_speed
 
 LOG_2PI = math.log(2.0 * math.pi)
 RHO_MAX = 0.999  # ρ = tanh(ρ_raw) (paper), clamped to ±0.999 so 1 − ρ² never underflows to 0 in float32
@@ -53,21 +56,34 @@ def valid_mask(batch, steps: int) -> Tensor:
     return batch.fut_mask[:, :steps] & batch.target_mask[:, None]
 
 
+@lru_cache(maxsize=8)
+def speed_filter(steps: int, dt: float, half_window: int = SPEED_HALF_WINDOW) -> np.ndarray:
+    """``[steps + 1, steps]`` matrix W with speeds = [x_t, x_1 … x_T] @ W: the SSM function's speeds
+    (``lagat.ssm.longitudinal_speed``) are linear in the positions when every step is present, so the penalty
+    takes them from that very function (applied to unit vectors) and stays differentiable."""
+    eye = np.eye(steps + 1)
+    v, ok = longitudinal_speed(eye[:, 1:], np.ones((steps + 1, steps), bool), dt, start=eye[:, 0],
+                               half_window=half_window)
+    assert ok.all()
+    return v
+
+
 def ttc_penalty(pred: Tensor, batch, threshold: float = TTC_PENALTY_THRESHOLD, dt: float = DT) -> Tensor:
     """Mean over graph edges × steps of relu(threshold − TTC) on PREDICTED positions, vectorised.
 
     For edge j→i (j = source, i = target) at every predicted step: j ahead of i (x_j > x_i), same lane code
-    (r = 0) or lateral overlap (|y_j − y_i| < (w_i + w_j)/2), closing (v_i > v_j, speeds from finite
-    differences of the predicted means, first step from ``last_pos``); gap = bumper-to-bumper.
-    Differentiable in the predicted means; the conditions only select entries.
+    (r = 0) or lateral overlap (|y_j − y_i| < (w_i + w_j)/2), closing (v_i > v_j, longitudinal speeds as the
+    SSM function takes them: the slope of a line through ±``SPEED_HALF_WINDOW`` steps, ``last_pos`` one more
+    point before the first step — so the step-to-step jitter of the means is not counted as closing);
+    gap = bumper-to-bumper. Differentiable in the predicted means; the conditions only select entries.
     """
     ei = batch.edge_index
     if ei.shape[1] == 0:
         return pred.new_zeros(())
     j, i = ei[0], ei[1]
     pos = batch.last_pos[:, None, :] + pred[..., 0:2]                     # [N, T, 2] absolute
-    prev = torch.cat([batch.last_pos[:, None, :], pos[:, :-1]], dim=1)
-    vel = (pos[..., 0] - prev[..., 0]) / dt                               # [N, T] longitudinal speed
+    xs = torch.cat([batch.last_pos[:, None, 0], pos[..., 0]], dim=1)      # [N, T + 1], position at t first
+    vel = xs @ torch.as_tensor(speed_filter(pos.shape[1], dt), dtype=xs.dtype)   # [N, T] longitudinal speed
     dx = pos[j, :, 0] - pos[i, :, 0]
     dy = (pos[j, :, 1] - pos[i, :, 1]).abs()
     gap = dx - 0.5 * (batch.length[i] + batch.length[j])[:, None]

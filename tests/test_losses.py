@@ -1,10 +1,12 @@
 """Loss: NLL equals MultivariateNormal's, masking, ADE term, TTC penalty is vectorised and differentiable."""
 import math
 
+import numpy as np
 import torch
 from torch_geometric.data import Batch
 
-from lagat.losses import LossConfig, bivariate_nll, lagat_loss, ttc_penalty
+from lagat.losses import LossConfig, bivariate_nll, lagat_loss, speed_filter, ttc_penalty
+from lagat.ssm import longitudinal_speed
 from lagat.synthetic import synthetic_scene
 
 
@@ -98,3 +100,25 @@ def test_ttc_penalty_batched_equals_per_scene_mean_structure():
     b = Batch.from_data_list([a, a])
     pb = torch.cat([pa, pa])
     assert torch.allclose(ttc_penalty(pb, b), ttc_penalty(pa, a))
+
+
+def test_penalty_speeds_are_the_ssm_functions_speeds():
+    rng = np.random.default_rng(3)
+    x = np.cumsum(rng.uniform(0.5, 3.0, (6, 50)), axis=1)
+    start = rng.uniform(-1.0, 0.0, 6)
+    want, _ = longitudinal_speed(x, np.ones_like(x, bool), 0.1, start=start)
+    got = np.concatenate([start[:, None], x], axis=1) @ speed_filter(50, 0.1)
+    np.testing.assert_allclose(got, want, atol=1e-9)
+    fd, _ = longitudinal_speed(x, np.ones_like(x, bool), 0.1, start=start, half_window=0)
+    np.testing.assert_allclose(np.concatenate([start[:, None], x], axis=1) @ speed_filter(50, 0.1, 0), fd, atol=1e-9)
+
+
+def test_ttc_penalty_ignores_step_jitter_of_the_means():
+    """Follower 3 m behind a leader at the same speed, ±0.1 m alternating noise on its predicted means:
+    finite differences would read ±2 m/s closing (TTC 1.5 s < 3 s); the windowed speeds read none."""
+    sc, pred = _pair_scene(3.0, 20.0, 20.0)
+    pred[0, :, 0] += 0.1 * (-1.0) ** torch.arange(50)
+    assert float(ttc_penalty(pred, sc)) == 0.0
+    xs = torch.cat([sc.last_pos[:, None, 0], sc.last_pos[:, None, 0] + pred[..., 0]], 1).numpy()
+    fd = xs @ speed_filter(50, 0.1, 0)
+    assert (fd[0] - fd[1]).max() > 1.5          # what the penalty would have counted as closing
