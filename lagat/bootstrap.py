@@ -67,6 +67,12 @@ def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, 
     return np.concatenate(out)
 
 
+def percentile_interval(values: np.ndarray, level: float = LEVEL) -> list[float] | None:
+    """Central ``level`` percentile interval of the finite resampled values; None when there are none."""
+    v = values[np.isfinite(values)]
+    return [float(x) for x in np.percentile(v, [50 * (1 - level), 50 * (1 + level)])] if len(v) else None
+
+
 def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: int = N_BOOT, seed: int = 0,
                      level: float = LEVEL) -> dict:
     """Reference vs every other predictor on the same samples: mean difference (reference − other) and ratio
@@ -89,15 +95,14 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
     sums = np.stack(cols, axis=1)
     full = sums.sum(axis=0) / counts.sum()
     boot = resampled_means(sums, counts, n_boot, seed)
-    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
     r = names.index(reference)
     for j, name in enumerate(names):
         if j == r:
             continue
         diff, ratio = boot[:, r] - boot[:, j], boot[:, r] / boot[:, j]
         out["versus"][name] = {
-            "diff": float(full[r] - full[j]), "diff_ci": [float(v) for v in np.percentile(diff, [lo, hi])],
-            "ratio": float(full[r] / full[j]), "ratio_ci": [float(v) for v in np.percentile(ratio, [lo, hi])],
+            "diff": float(full[r] - full[j]), "diff_ci": percentile_interval(diff, level),
+            "ratio": float(full[r] / full[j]), "ratio_ci": percentile_interval(ratio, level),
             "p_lower": float((diff < 0).mean()),
         }
     return out

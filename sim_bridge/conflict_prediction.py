@@ -32,7 +32,7 @@ from dataclasses import dataclass
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import LEVEL, N_BOOT, resampled_means
+from lagat.bootstrap import LEVEL, N_BOOT, percentile_interval, resampled_means
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -109,7 +109,6 @@ def paired_f1(counts: dict[str, np.ndarray], reference: str, n_boot: int = N_BOO
         full = num.sum(axis=0) / den.sum(axis=0)
     boot = resampled_means(num, den, n_boot, seed)
     r = names.index(reference)
-    lo, hi = 100 * (1 - level) / 2, 100 * (1 + level) / 2
     for j, name in enumerate(names):
         if j == r:
             continue
@@ -118,7 +117,7 @@ def paired_f1(counts: dict[str, np.ndarray], reference: str, n_boot: int = N_BOO
         whole = full[r] - full[j]
         out["versus"][name] = {
             "diff": float(whole) if np.isfinite(whole) else None,
-            "diff_ci": [float(v) for v in np.percentile(diff, [lo, hi])] if len(diff) else None,
+            "diff_ci": percentile_interval(diff, level),
             "p_higher": float((diff > 0).mean()) if len(diff) else None}
     return out
 

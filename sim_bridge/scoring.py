@@ -10,7 +10,9 @@ counts for horizon H only if its future covers all H steps; vehicles that end ea
 per horizon (``masked_departed`` / ``masked_teleported``); at the end of a run, futures still open are
 counted as ``unresolved_at_end``. Displacement metrics are ``lagat.metrics.MetricAccumulator`` — the same
 definitions as offline evaluation (ADE/FDE per horizon from that horizon's head, RMSE at 1..5 s from the
-5 s head, CS-LSTM style), on the same (tick, vehicle) samples for every predictor.
+5 s head, CS-LSTM style), on the same (tick, vehicle) samples for every predictor, with the mean
+``lagat.metrics.step_jitter`` of each predictor's means and of the simulated futures on those samples (the
+step-to-step noise that turns into false TTC / DRAC alarms, beside the truth's).
 """
 from __future__ import annotations
 
@@ -21,12 +23,13 @@ from types import SimpleNamespace
 import numpy as np
 import torch
 
-from lagat.metrics import MetricAccumulator, paired_horizons
+from lagat.metrics import MetricAccumulator, horizon_samples, paired_horizons, step_jitter
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 
 from sim_bridge.online import TickPrediction
 
 T_FUT = max(HORIZON_STEPS)
+TRUTH = "\0truth"          # key of the simulated futures' jitter sums (no predictor can be named so)
 ALIVE, DEPARTED, TELEPORTED = 0, 1, 2
 
 
@@ -115,6 +118,7 @@ class FutureScorer:
         self._queue: list[PendingTick] = []
         zero = {HORIZON_NAMES[t]: 0 for t in HORIZON_STEPS}
         self.masked = {"departed": dict(zero), "teleported": dict(zero), "unresolved_at_end": dict(zero)}
+        self.jitter = {n: dict.fromkeys(zero, 0.0) for n in [*self.names, TRUTH]}   # sums over samples
         self.ticks_scored = 0
         self.samples = 0
 
@@ -180,7 +184,17 @@ class FutureScorer:
         for name in self.names:
             preds = {t: torch.cat([p.pred.raw[name][t] for p in self._queue]) for t in HORIZON_STEPS}
             self.acc[name].update(preds, batch, vehicles)
+            self._add_jitter(name, preds, batch)
+        self._add_jitter(TRUTH, {t: batch.fut[:, :t] for t in HORIZON_STEPS}, batch)
         self._queue = []
+
+    def _add_jitter(self, name: str, disp: dict[int, torch.Tensor], batch) -> None:
+        """Sum of ``step_jitter`` over the horizon samples (displacements from the position at t)."""
+        for t in HORIZON_STEPS:
+            keep = horizon_samples(batch, t).numpy()
+            if keep.any():
+                d = disp[t][keep, :, 0:2].numpy().astype(np.float64)
+                self.jitter[name][HORIZON_NAMES[t]] += float(step_jitter(np.zeros((len(d), 2)), d).sum())
 
     def flush(self) -> list[PendingTick]:
         """End of the run: the still-pending ticks resolved with the future frames there are (score them with
@@ -205,6 +219,9 @@ class FutureScorer:
                 h = HORIZON_NAMES[t]
                 row = dict(r[h])
                 row["rmse"] = r["rmse"].get(h)
+                n = row["n"]
+                row["jitter_m"] = self.jitter[name][h] / n if n else float("nan")
+                row["truth_jitter_m"] = self.jitter[TRUTH][h] / n if n else float("nan")
                 row["masked_departed"] = self.masked["departed"][h]
                 row["masked_teleported"] = self.masked["teleported"][h]
                 row["unresolved_at_end"] = self.masked["unresolved_at_end"][h]

@@ -66,6 +66,12 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
         n = counts
     assert n[0] > n[1] > n[2] > 0
     assert m["prediction"]["cv"]["1s"]["ade"] < m["prediction"]["cv"]["5s"]["ade"]
+    # jitter on the same samples: CV's straight lines ~0 (float32), the simulated futures' small but > 0, the
+    # same for every predictor; an untrained network's means are noisy
+    truth = {m["prediction"][name]["5s"]["truth_jitter_m"] for name in ALL}
+    assert len(truth) == 1 and 0.0 < truth.pop() < 0.1
+    assert m["prediction"]["cv"]["5s"]["jitter_m"] < 1e-3 < m["prediction"]["lagat"]["5s"]["jitter_m"]
+    assert "jitter 1s / 5s (m)" in (w2_run / rf.SUMMARY_MD).read_text()
     paired = m["prediction_paired"]["5s"]["ade"]             # the first predictor against each other one
     ref = paired["reference"]
     assert paired["n"] == n[2] and set(paired["versus"]) == set(ALL) - {ref}

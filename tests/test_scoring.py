@@ -4,6 +4,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 import pytest
+import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from sim_bridge.conflict_prediction import device_events, paired_f1
@@ -22,11 +23,12 @@ def _frame(ids, frame, speed):
             "follower_id": np.zeros(n, np.int64), "leader_gap": np.zeros(n)}
 
 
-def _drive(depart_at: dict[int, int], teleport_at: dict[int, int], steps: int, tick_frames: set[int]):
+def _drive(depart_at: dict[int, int], teleport_at: dict[int, int], steps: int, tick_frames: set[int],
+           predictors: list | None = None):
     """Four vehicles at constant speeds; some leave (arrive) or teleport at given frames. Returns the scorer."""
     speed = np.array([10.0, 15.0, 20.0, 25.0])
-    online = OnlinePredictor([ConstantVelocity(), ConstantAcceleration()])
-    scorer = FutureScorer(online.names, {"cv": False, "ca": False})
+    online = OnlinePredictor(predictors or [ConstantVelocity(), ConstantAcceleration()])
+    scorer = FutureScorer(online.names, {n: False for n in online.names})
     buf = HistoryBuffer()
     gone: set[int] = set()
     for f in range(steps):
@@ -54,6 +56,9 @@ def test_constant_velocity_is_exact_on_constant_speed_motion() -> None:
         assert res["ca"][h]["fde"] == pytest.approx(0.0, abs=1e-4)
         assert res["cv"][h]["masked_departed"] == 0
     assert res["cv"]["rmse_by_second"]["5s"] == pytest.approx(0.0, abs=1e-4)
+    for h in ("1s", "3s", "5s"):          # straight constant-speed lines: no step-to-step noise anywhere
+        assert res["cv"][h]["jitter_m"] == pytest.approx(0.0, abs=1e-4)
+        assert res["cv"][h]["truth_jitter_m"] == pytest.approx(0.0, abs=1e-9)
 
 
 def test_departed_and_teleported_vehicles_are_masked_and_counted_per_horizon() -> None:
@@ -121,3 +126,26 @@ def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
     assert w["diff"] == pytest.approx(f1(ref) - f1(worse))
     assert w["diff_ci"][0] > 0 and w["p_higher"] == 1.0      # better in every resample
     assert paired_f1({"a": ref[:0], "b": ref[:0]}, "a") == {"pairs": 0, "versus": {}}
+
+
+
+class _Alternating(ConstantVelocity):
+    """CV plus ±5 cm alternating along x: known step-to-step noise."""
+    name = "alt"
+
+    def predict(self, batch):
+        out = super().predict(batch)
+        for t, p in out.items():
+            p[..., 0] += 0.05 * (-1.0) ** torch.arange(t)
+        return out
+
+
+def test_jitter_is_the_mean_second_difference_on_the_scored_samples() -> None:
+    scorer = _drive({2: 29 + 21}, {}, steps=29 + 51, tick_frames={29}, predictors=[_Alternating()])
+    res = scorer.result()["alt"]
+    for h, t in (("1s", 10), ("5s", 50)):
+        pts = np.concatenate([[0.0], 0.05 * (-1.0) ** np.arange(t)])      # displacement 0 at t, then the steps
+        want = np.abs(pts[2:] - 2 * pts[1:-1] + pts[:-2]).mean()          # CV's straight line adds nothing
+        assert res[h]["n"] == (4 if h == "1s" else 3)                      # vehicle 2 left after 2 s
+        assert res[h]["jitter_m"] == pytest.approx(want, abs=1e-5)
+        assert res[h]["truth_jitter_m"] == pytest.approx(0.0, abs=1e-9)
