@@ -4,6 +4,9 @@ Variants, run back to back and alternated ``--repeats`` times on the same seed (
 - ``sumo``: SUMO with the SSM device on every vehicle, ``simulationStep`` only (no subscriptions);
 - ``stream``: the same plus subscriptions and the canonical frame every step (what ``run`` does, without
   writing files);
+- ``subscribe``: the same subscriptions and their results fetched every step, no frame built: splits the
+  streaming cost into SUMO's part (evaluating the subscriptions, building the result dicts) and the Python
+  frame (the rest of ``stream``);
 - ``sumo_no_ssm`` (with ``--no-ssm-variant`` off): SUMO alone without the device, for reference.
 Prints real-time factors and the ratio stream / sumo (target <= 1.5). Figures, not assertions.
 Both CPU time of this process (libsumo runs in-process, so this is SUMO + Python; robust when other jobs share
@@ -37,11 +40,12 @@ from sim_bridge.scenario import load_scenario
 from sim_bridge.simulation import Simulation
 
 
-def time_variant(scenario: str, duration: float, warmup: float, seed: int, stream: bool, ssm: bool,
+def time_variant(scenario: str, duration: float, warmup: float, seed: int, stream: str | None, ssm: bool,
                  out_dir: Path) -> tuple[float, float, float, int]:
-    """(cpu s, wall s, simulated s, frame rows) of one run; frames built only when ``stream``."""
+    """(cpu s, wall s, simulated s, frame rows) of one run; ``stream``: None (SUMO alone), ``"results"``
+    (subscription results fetched, no frame) or ``"frames"`` (canonical frames, as ``run`` builds them)."""
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
-    sim = Simulation(cfg, out_dir, stream=stream, ssm=ssm)
+    sim = Simulation(cfg, out_dir, stream=stream is not None, ssm=ssm)
     rows = 0
     with quiet_console():
         sim.start(seed)
@@ -50,10 +54,12 @@ def time_variant(scenario: str, duration: float, warmup: float, seed: int, strea
             for _ in range(sim.n_warmup_steps):
                 sim.advance()
             for _ in range(sim.n_steps):
-                if stream:
+                if stream == "frames":
                     rows += len(sim.step()["x"])
                 else:
                     sim.advance()
+                    if stream == "results":
+                        sim.stream.results()
         finally:
             wall, cpu = time.perf_counter() - t0, time.process_time() - c0
             sim.close()
@@ -126,9 +132,9 @@ def main(argv: list[str] | None = None) -> int:
     cfg = load_scenario(args.scenario)
     duration = args.duration or cfg.duration_s
     warmup = cfg.warmup_s if args.warmup is None else args.warmup
-    variants = [("sumo", False, True), ("stream", True, True)]
+    variants = [("sumo", None, True), ("stream", "frames", True), ("subscribe", "results", True)]
     if not args.no_ssm_variant:
-        variants.append(("sumo_no_ssm", False, False))
+        variants.append(("sumo_no_ssm", None, False))
     walls: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     cpus: dict[str, list[float]] = {name: [] for name, _, _ in variants}
     rows = 0
@@ -195,6 +201,8 @@ def main(argv: list[str] | None = None) -> int:
               f"wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f})")
     print(f"  streaming / SUMO alone (both with SSM device): {med['stream'] / med['sumo']:.2f}x cpu, "
           f"{medw['stream'] / medw['sumo']:.2f}x wall  (target <= 1.5x)")
+    print(f"    of which the subscriptions (SUMO evaluating them, libsumo handing the results to Python as dicts): "
+          f"{med['subscribe'] / med['sumo']:.2f}x cpu; the Python frame: {(med['stream'] - med['subscribe']) / med['sumo']:.2f}x")
     if "sumo_no_ssm" in med:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:

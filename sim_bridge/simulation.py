@@ -142,12 +142,16 @@ class FrameStream:
             except libsumo.TraCIException:   # left between its departure and the next frame: never framed
                 pass
 
-    def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
-        """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
+    def results(self) -> dict[str, dict]:
+        """This step's raw subscription results (vehicles queued since the last call subscribed first)."""
         if self._unsubscribed or not self._framed:
             self._subscribe_queued()
+        return self._vehicle.getAllSubscriptionResults()
+
+    def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
+        """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
         P, A, S, ACC, L, LEAD = self._vars
-        res = self._vehicle.getAllSubscriptionResults()
+        res = self.results()
         n = len(res)
         if n == 0:
             return empty_frame()
