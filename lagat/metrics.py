@@ -105,13 +105,20 @@ def scene_slices(batch) -> list[slice]:
     return [slice(a, b) for a, b in zip(ptr[:-1], ptr[1:])]
 
 
-def step_jitter(start: np.ndarray, traj: np.ndarray) -> np.ndarray:
-    """Per trajectory, the mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ over its steps (``start [N, 2]`` = p at t, ``traj [N, T, 2]``):
-    the step-to-step noise of a trajectory, which any speed taken from its positions inherits (predicted
-    means of per-step heads jitter; simulated motion hardly does)."""
-    p = np.concatenate([start[:, None], traj], axis=1)
-    d2 = p[:, 2:] - 2 * p[:, 1:-1] + p[:, :-2]
-    return np.linalg.norm(d2, axis=-1).mean(axis=1) if d2.shape[1] else np.zeros(len(p))
+def step_jitter(start: np.ndarray | None, traj: np.ndarray) -> np.ndarray:
+    """Per trajectory, the mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ over its steps (``traj [N, T, 2]``, ``start [N, 2]`` = p at
+    t; None: the origin, i.e. ``traj`` are displacements from p at t): the step-to-step noise of a trajectory,
+    which any speed taken from its positions inherits (predicted means of per-step heads jitter; simulated
+    motion hardly does). x and y are taken apart: a norm over a trailing axis of two is several times slower
+    on these arrays, and the closed loop computes this for every scored sample."""
+    n, steps = traj.shape[:2]
+    if steps < 2:
+        return np.zeros(n)
+    x, y = np.ascontiguousarray(traj[..., 0]), np.ascontiguousarray(traj[..., 1])
+    sx, sy = (0.0, 0.0) if start is None else (start[:, 0], start[:, 1])
+    fx, fy = x[:, 1] - 2 * x[:, 0] + sx, y[:, 1] - 2 * y[:, 0] + sy          # the step around p₁ (p₀ = start)
+    ax, ay = x[:, 2:] - 2 * x[:, 1:-1] + x[:, :-2], y[:, 2:] - 2 * y[:, 1:-1] + y[:, :-2]
+    return (np.sqrt(fx * fx + fy * fy) + np.sqrt(ax * ax + ay * ay).sum(axis=1)) / (steps - 1)
 
 
 class SSMRateAccumulator:
@@ -159,7 +166,7 @@ class SSMRateAccumulator:
                 if t in per_h:
                     for k in SSM_KINDS:
                         c[k] += int((per_h[t][k] & s).sum())
-                    c["jitter_m"] += float(step_jitter(start[s], start[s, None] + disp[t][s]).sum())
+                    c["jitter_m"] += float(step_jitter(None, disp[t][s]).sum())
 
     def result(self) -> dict:
         kinds = (*SSM_KINDS, "jitter_m")

@@ -181,20 +181,21 @@ class FutureScorer:
         parts = [p.displacement_batch() for p in self._queue]
         batch = SimpleNamespace(**{k: torch.cat([getattr(b, k) for b in parts]) for k in ("target_mask", "fut", "fut_mask")})
         vehicles = np.concatenate([p.ids for p in self._queue])     # ids are unique within a run
+        keep = {t: horizon_samples(batch, t).numpy() for t in HORIZON_STEPS}
         for name in self.names:
             preds = {t: torch.cat([p.pred.raw[name][t] for p in self._queue]) for t in HORIZON_STEPS}
             self.acc[name].update(preds, batch, vehicles)
-            self._add_jitter(name, preds, batch)
-        self._add_jitter(TRUTH, {t: batch.fut[:, :t] for t in HORIZON_STEPS}, batch)
+            self._add_jitter(name, preds, keep)
+        self._add_jitter(TRUTH, {t: batch.fut[:, :t] for t in HORIZON_STEPS}, keep)
         self._queue = []
 
-    def _add_jitter(self, name: str, disp: dict[int, torch.Tensor], batch) -> None:
-        """Sum of ``step_jitter`` over the horizon samples (displacements from the position at t)."""
+    def _add_jitter(self, name: str, disp: dict[int, torch.Tensor], keep: dict[int, np.ndarray]) -> None:
+        """Sum of ``step_jitter`` over the horizon samples ``keep`` (displacements from the position at t;
+        computed for every row and summed over the kept ones: cheaper than gathering them first)."""
         for t in HORIZON_STEPS:
-            keep = horizon_samples(batch, t).numpy()
-            if keep.any():
-                d = disp[t][keep, :, 0:2].numpy().astype(np.float64)
-                self.jitter[name][HORIZON_NAMES[t]] += float(step_jitter(np.zeros((len(d), 2)), d).sum())
+            if keep[t].any():
+                per_row = step_jitter(None, disp[t][..., 0:2].numpy())
+                self.jitter[name][HORIZON_NAMES[t]] += float(per_row[keep[t]].sum())
 
     def flush(self) -> list[PendingTick]:
         """End of the run: the still-pending ticks resolved with the future frames there are (score them with

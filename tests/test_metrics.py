@@ -71,3 +71,9 @@ def test_step_jitter_is_the_mean_second_difference():
     j = step_jitter(start, traj)
     assert j[0] == pytest.approx(3.0 * 0.1 ** 2)                        # a·dt² per step
     assert j[1] > 0.15 and j[2] == pytest.approx(0.0, abs=1e-12)        # ±5 cm alternation ≈ 0.2 m per step
+    p = np.concatenate([start[:, None], traj], axis=1)                 # written out: all second differences
+    want = np.linalg.norm(p[:, 2:] - 2 * p[:, 1:-1] + p[:, :-2], axis=-1).mean(axis=1)
+    np.testing.assert_allclose(j, want, atol=1e-12)
+    shifted = np.array([[5.0, -2.0]])[:, None] + traj                  # translation-invariant; None = origin
+    np.testing.assert_allclose(step_jitter(np.full((3, 2), [5.0, -2.0]), shifted), step_jitter(None, traj), atol=1e-9)
+    assert step_jitter(start, traj[:, :1]).tolist() == [0.0, 0.0, 0.0]   # one step: no second difference
