@@ -12,6 +12,7 @@ Both classes hold no SUMO state: the gym env and offline replays feed them frame
 """
 from __future__ import annotations
 
+import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
@@ -221,6 +222,8 @@ class OnlinePredictor:
 # ------------------------------------------------------------------------------------- predictor loading
 BASELINES = ("cv", "ca")
 MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
+LABEL = re.compile(r"[a-z][a-z0-9_-]*")   # a predictor's name: a key of metrics.json and a table row
+RESERVED = "ground_truth"                 # the conflict tables' row of the simulated futures
 
 
 def sibling_checkpoint(reference: Path, kind: str) -> Path | None:
@@ -239,8 +242,10 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
     """``[(name, checkpoint or None for a baseline)]``.
 
     ``names=None`` (the CLI default) = every model whose checkpoint exists (LA-GAT from ``checkpoint``,
-    the ablations beside it) plus cv and ca. ``"lstm=FILE"`` names a model's checkpoint explicitly. Naming a
-    model whose checkpoint is missing is an error.
+    the ablations beside it) plus cv and ca. ``"lstm=FILE"`` names a model's checkpoint explicitly, and
+    ``"LABEL=FILE"`` adds a checkpoint under a name of one's own (its model kind is read from the file), so
+    two checkpoints of one model — say the reference and a λ₂ variant — are scored on the same ticks and
+    paired in one run. Naming a model whose checkpoint is missing, or one name twice, is an error.
     """
     if names is None:
         out: list[tuple[str, Path | None]] = []
@@ -253,9 +258,10 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
     for raw in names:
         name, _, path = raw.strip().partition("=")
         name = name.strip().lower()
-        if path:                       # "kind=FILE": an explicit checkpoint for that model
-            if name not in MODEL_FILES:
-                raise ValueError(f"predictor {raw!r}: only {', '.join(MODEL_FILES)} take a checkpoint")
+        if path:                       # "kind=FILE" or "LABEL=FILE": an explicit checkpoint
+            if name in BASELINES or not LABEL.fullmatch(name) or name == RESERVED:
+                raise ValueError(f"predictor {raw!r}: a checkpoint takes a model name ({', '.join(MODEL_FILES)}) or "
+                                 f"a label of letters, digits, '_' or '-' (not {', '.join(BASELINES)} or {RESERVED})")
             if not Path(path).is_file():
                 raise FileNotFoundError(f"predictor {name!r}: checkpoint {path} not found")
             out.append((name, Path(path)))
@@ -268,7 +274,11 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
                                         f"{checkpoint if name == 'lagat' else checkpoint.parent / MODEL_FILES[name]})")
             out.append((name, p))
         else:
-            raise ValueError(f"unknown predictor {raw!r}; choose from {', '.join((*MODEL_FILES, *BASELINES))}")
+            raise ValueError(f"unknown predictor {raw!r}; choose from {', '.join((*MODEL_FILES, *BASELINES))} "
+                             f"or give LABEL=CHECKPOINT")
+    twice = sorted({n for n, _ in out if [m for m, _ in out].count(n) > 1})
+    if twice:
+        raise ValueError(f"predictor name(s) {', '.join(twice)} given twice; give each checkpoint its own label")
     return out
 
 

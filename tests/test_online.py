@@ -156,5 +156,28 @@ def test_unknown_or_missing_predictor_is_a_clear_error(tmp_path) -> None:
     ck = tmp_path / "elsewhere.pt"
     ck.write_bytes(b"")
     assert resolve_predictors(["lstm=" + str(ck), "cv"], tmp_path / "x.pt") == [("lstm", ck), ("cv", None)]
-    with pytest.raises(ValueError, match="take a checkpoint"):
+    with pytest.raises(ValueError, match="a checkpoint takes a model name"):
         resolve_predictors(["cv=" + str(ck)], tmp_path / "x.pt")
+    for bad in ("ground_truth=", "9lives=", "two words="):
+        with pytest.raises(ValueError, match="a checkpoint takes a model name"):
+            resolve_predictors([bad + str(ck)], tmp_path / "x.pt")
+    with pytest.raises(ValueError, match="lstm given twice"):
+        resolve_predictors(["lstm=" + str(ck), "cv", "lstm=" + str(ck)], tmp_path / "x.pt")
+    assert resolve_predictors(["ttc10=" + str(ck), "lstm=" + str(ck)], tmp_path / "x.pt") == [("ttc10", ck),
+                                                                                            ("lstm", ck)]
+
+
+def test_a_labelled_checkpoint_is_scored_beside_its_model_kind(recorded, models) -> None:
+    """``LABEL=FILE``: the model kind comes from the checkpoint, the label names it in every table, so two
+    checkpoints of one kind predict on the same ticks (here the no-lane-bias file under a label of its own)."""
+    predictors = load_predictors(resolve_predictors(["nolane", "alt=" + str(models / "nolane_finetuned.pt")],
+                                                    models / "lagat_finetuned.pt"))
+    assert [p.name for p in predictors] == ["nolane", "alt"]
+    assert predictors[1].model.config.kind == "nolane"
+    buf = HistoryBuffer()
+    for frame in _frames(recorded["sqm_w2"]):
+        buf.push(frame)
+    tick = OnlinePredictor(predictors).predict(buf.windows(), int(frame["frame"][0]))
+    assert not tick.failed and set(tick.raw) == {"nolane", "alt"}
+    for t in tick.raw["nolane"]:
+        assert torch.equal(tick.raw["nolane"][t], tick.raw["alt"][t])
