@@ -60,6 +60,21 @@ def start_record() -> dict:
     return {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "git": git_state()}
 
 
+def cpu_record() -> dict[str, str]:
+    """The CPU and the SIMD level torch dispatches to: the same seed gives the same weights on one machine
+    (tested), but another CPU's kernels round differently and a training run then diverges (measured: the
+    λ₂ = 10 variant retrained with the same command, code and data on another VM), so a reader of a result
+    needs to know where it was computed."""
+    import torch
+    model = platform.processor()
+    try:
+        model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
+                      if ln.startswith("model name")), model)
+    except OSError:
+        pass
+    return {"model": model, "torch_capability": torch.backends.cpu.get_cpu_capability()}
+
+
 def provenance(inputs: dict[str, str | Path | None] | None = None, command: list[str] | None = None,
                start: dict | None = None, **extra: object) -> dict:
     """The provenance record: command line (default: this process's), UTC start and git state (``start``,
@@ -71,6 +86,7 @@ def provenance(inputs: dict[str, str | Path | None] | None = None, command: list
         "started_utc": start["started_utc"],
         "python": platform.python_version(),
         "platform": platform.platform(),
+        "cpu": cpu_record(),
         "packages": package_versions(),
         "git": start["git"],
         "inputs": {k: (None if v is None else file_digest(v)) for k, v in (inputs or {}).items()},

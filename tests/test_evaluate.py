@@ -28,6 +28,7 @@ def test_evaluate_writes_table_and_plots(tmp_path):
     files = write_outputs({"synthetic": res}, tmp_path, {"lagat": hist}, inputs={"data.in": tmp_path / "in.bin"})
     prov = json.loads((tmp_path / "provenance.json").read_text())
     assert prov["inputs"]["data.in"]["sha256"] == hashlib.sha256(b"abc").hexdigest() and prov["packages"]["torch"]
+    assert prov["cpu"]["model"] and prov["cpu"]["torch_capability"]   # where the numbers were computed
     data = json.loads((tmp_path / "results.json").read_text())
     assert data["settings"]["synthetic"]["n_scenes"] == 5 and data["partial"] is False
     md = (tmp_path / "results.md").read_text()
