@@ -261,7 +261,7 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
         if path:                       # "kind=FILE" or "LABEL=FILE": an explicit checkpoint
             if name in BASELINES or not LABEL.fullmatch(name) or name == RESERVED:
                 raise ValueError(f"predictor {raw!r}: a checkpoint takes a model name ({', '.join(MODEL_FILES)}) or "
-                                 f"a label of letters, digits, '_' or '-' (not {', '.join(BASELINES)} or {RESERVED})")
+                                 f"a label: a letter, then letters, digits, '_' or '-' (not {', '.join(BASELINES)} or {RESERVED})")
             if not Path(path).is_file():
                 raise FileNotFoundError(f"predictor {name!r}: checkpoint {path} not found")
             out.append((name, Path(path)))
