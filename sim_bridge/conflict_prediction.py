@@ -36,9 +36,9 @@ from lagat.bootstrap import LEVEL, N_BOOT, percentile_interval, resampled_means
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
+from sim_bridge.online import GROUND_TRUTH
 from sim_bridge.scoring import PendingTick
 
-GROUND_TRUTH = "ground_truth"
 _EPS = 1e-6
 
 

@@ -223,7 +223,7 @@ class OnlinePredictor:
 BASELINES = ("cv", "ca")
 MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
 LABEL = re.compile(r"[a-z][a-z0-9_-]*")   # a predictor's name: a key of metrics.json and a table row
-RESERVED = "ground_truth"                 # the conflict tables' row of the simulated futures
+GROUND_TRUTH = "ground_truth"             # the conflict tables' row of the simulated futures: no predictor's name
 
 
 def sibling_checkpoint(reference: Path, kind: str) -> Path | None:
@@ -259,9 +259,10 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
         name, _, path = raw.strip().partition("=")
         name = name.strip().lower()
         if path:                       # "kind=FILE" or "LABEL=FILE": an explicit checkpoint
-            if name in BASELINES or not LABEL.fullmatch(name) or name == RESERVED:
+            if name in BASELINES or not LABEL.fullmatch(name) or name == GROUND_TRUTH:
                 raise ValueError(f"predictor {raw!r}: a checkpoint takes a model name ({', '.join(MODEL_FILES)}) or "
-                                 f"a label: a letter, then letters, digits, '_' or '-' (not {', '.join(BASELINES)} or {RESERVED})")
+                                 f"a label: a letter, then letters, digits, '_' or '-' "
+                                 f"(not {', '.join(BASELINES)} or {GROUND_TRUTH})")
             if not Path(path).is_file():
                 raise FileNotFoundError(f"predictor {name!r}: checkpoint {path} not found")
             out.append((name, Path(path)))
