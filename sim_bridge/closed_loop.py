@@ -24,7 +24,7 @@ import warnings
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
@@ -33,13 +33,22 @@ from lagat.bootstrap import format_interval, paired_markdown
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
 from sim_bridge.observers import RunMeta
-from sim_bridge.online import HistoryBuffer, OnlinePredictor, TickPrediction, set_torch_threads
+from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePredictor, TickPrediction,
+                               set_torch_threads)
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import ssm_agreement
 
 log = logging.getLogger(__name__)
-PLOT_PREDICTORS = ("lagat", "cv")
+TIME_SPACE_DEFAULT = ("lagat", "cv")   # of the built-in predictors, the two one lane's diagram shows legibly
+
+
+def time_space_predictors(names: Iterable[str]) -> list[str]:
+    """Predictors drawn in the time–space diagram: LA-GAT, constant velocity and every checkpoint the user
+    labelled (``--predictors LABEL=FILE``); the first predictor if none of these runs."""
+    names = list(names)
+    builtin = (*MODEL_FILES, *BASELINES)
+    return [n for n in names if n in TIME_SPACE_DEFAULT or n not in builtin] or names[:1]
 
 
 @dataclass(frozen=True)
@@ -190,7 +199,7 @@ class ClosedLoopObserver:
             self._last_plot = p.pred.frame // self.config.plot_every
             rec_names = np.array(p.pred.recordings, dtype=object)[p.scene]
             means = {n: p.pred.means(n)[50][..., 0].astype(np.float64) + p.last_pos[:, :1]
-                     for n in PLOT_PREDICTORS if n in p.pred.raw}
+                     for n in time_space_predictors(p.pred.raw)}
             self.plot_samples.append({"t": p.t, "ids": p.ids, "lane": p.lane, "recording": rec_names,
                                       "x0": p.last_pos[:, 0], "true_x": p.future[..., 0].copy(),
                                       "present": p.present.copy(), "pred_x": means})

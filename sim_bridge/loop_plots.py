@@ -3,7 +3,8 @@
 - ``prediction_by_horizon.png``: ADE and FDE at 1/3/5 s per predictor (from metrics ``prediction``);
 - ``conflict_pr_by_horizon.png``: precision and recall of predicted conflicts vs the SSM device by horizon;
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
-  made at sampled ticks (coloured, one colour per predictor) and the simulated futures of the same ticks.
+  made at sampled ticks (coloured, one colour per predictor: ``closed_loop.time_space_predictors``) and the simulated
+  futures of the same ticks.
 Every plotted value comes from this run's measurements.
 """
 from __future__ import annotations
@@ -22,6 +23,15 @@ from lagat.plots import save_figure  # noqa: E402
 HORIZONS = ("1s", "3s", "5s")
 COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
            "ca": "tab:green", "ground_truth": "black"}
+LABEL_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")   # checkpoints named LABEL=FILE
+
+
+def palette(names) -> dict[str, str]:
+    """Colour per predictor: fixed for the built-in names, the next free one for each labelled checkpoint
+    (matplotlib's own cycle starts with constant velocity's blue)."""
+    labelled = [n for n in names if n not in COLOURS]
+    return {**{n: COLOURS[n] for n in names if n in COLOURS},
+            **{n: LABEL_COLOURS[i % len(LABEL_COLOURS)] for i, n in enumerate(labelled)}}
 
 
 def _num(v) -> float:
@@ -31,9 +41,10 @@ def _num(v) -> float:
 def prediction_by_horizon(prediction: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     x = np.arange(len(HORIZONS))
+    colours = palette(prediction)
     for name, sec in prediction.items():
         for ax, key in zip(axes, ("ade", "fde")):
-            ax.plot(x, [_num(sec[h][key]) for h in HORIZONS], marker="o", label=name, color=COLOURS.get(name))
+            ax.plot(x, [_num(sec[h][key]) for h in HORIZONS], marker="o", label=name, color=colours[name])
     for ax, key in zip(axes, ("ADE (m)", "FDE (m)")):
         ax.set_xticks(x, HORIZONS)
         ax.set_xlabel("horizon")
@@ -49,10 +60,11 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     x = np.arange(len(HORIZONS))
     names = [k for k, v in conflicts.items() if isinstance(v, dict) and "1s" in v]
+    colours = palette(names)
     for name in names:
         for ax, key in zip(axes, ("precision", "recall")):
             ax.plot(x, [_num(conflicts[name][h][key]) for h in HORIZONS], marker="o", label=name,
-                    color=COLOURS.get(name), linestyle="--" if name == "ground_truth" else "-")
+                    color=colours[name], linestyle="--" if name == "ground_truth" else "-")
     for ax, key in zip(axes, ("precision", "recall")):
         ax.set_xticks(x, HORIZONS)
         ax.set_ylim(-0.02, 1.02)
@@ -86,6 +98,7 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
         for a, b in zip(np.r_[0, brk], np.r_[brk, len(tt)]):
             ax.plot(tt[a:b], xx[a:b], color="0.75", lw=0.8, zorder=1)
     seen = set()
+    colours = palette(samples[0]["pred_x"])
     for s in samples[:max_ticks]:
         pick = np.flatnonzero((s["recording"] == rec) & (s["lane"] == lane))
         steps = s["t"] + 0.1 * np.arange(1, s["true_x"].shape[1] + 1)
@@ -97,7 +110,7 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
             for name, px in s["pred_x"].items():
                 lab = name if name not in seen else None
                 seen.add(name)
-                ax.plot(np.r_[s["t"], steps], np.r_[s["x0"][r], px[r]], color=COLOURS.get(name), lw=1.0,
+                ax.plot(np.r_[s["t"], steps], np.r_[s["x0"][r], px[r]], color=colours[name], lw=1.0,
                         ls="--", zorder=4, label=lab)
     ax.set_xlabel("simulation time (s)")
     ax.set_ylabel("x along travel (m)")

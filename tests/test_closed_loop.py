@@ -18,7 +18,7 @@ from lagat.checkpoint import read_checkpoint, save_checkpoint
 from lagat.baselines import ConstantVelocity
 from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
-from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver, time_space_predictors
 from sim_bridge.online import load_predictors, resolve_predictors
 from sim_bridge.predict_worker import PredictionWorker, resolve_pipeline, usable_cores
 from sim_bridge.run import main, run
@@ -204,6 +204,15 @@ def test_a_slow_worker_never_delays_a_tick_past_its_future(tmp_path: Path) -> No
     a, b = out[None], out["thread"]
     assert "observer_errors" not in b and b["closed_loop"]["ticks_in_worker"] > 0
     assert a["prediction"] == b["prediction"] and a["conflict_prediction"] == b["conflict_prediction"]
+
+
+def test_time_space_diagram_shows_labelled_checkpoints_in_colours_of_their_own() -> None:
+    from sim_bridge.loop_plots import COLOURS, palette
+    names = ["ttc10", "lagat", "nolane", "lstm", "cv", "ca", "mine"]
+    assert time_space_predictors(names) == ["ttc10", "lagat", "cv", "mine"]
+    assert time_space_predictors(["lstm", "ca"]) == ["lstm"]
+    colours = palette(names)
+    assert colours["cv"] == COLOURS["cv"] and len(set(colours.values())) == len(names)
 
 
 def test_auto_pipeline_needs_two_cores_and_a_model(ckpt_dir: Path) -> None:
