@@ -51,16 +51,30 @@ class ClusterTotals:
         return keys[order], self._sum[:k][order], self._n[:k][order]
 
 
-def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, seed: int = 0) -> np.ndarray:
+def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, seed: int = 0,
+                    ends: np.ndarray | None = None) -> np.ndarray:
     """``[n_boot, P]`` ratios of sums over resamples of whole clusters: ``sums`` ``[C, P]`` over ``counts``
     ``[C]`` (mean errors: the same samples for every column) or ``[C, P]`` (a denominator per column, e.g.
-    F1 = 2·TP / (2·TP + FP + FN)); not finite where a resample's denominator is 0."""
-    c = len(counts)
+    F1 = 2·TP / (2·TP + FP + FN)); not finite where a resample's denominator is 0.
+
+    ``ends`` ``[C, 2]``: the rows are pairs of vehicles (any int keys), and the vehicles are resampled, not the
+    pairs: a pair counts as often as the product of its two vehicles' draws (the vertex bootstrap of dyadic
+    data), so the pairs that share a vehicle — a follower in conflict with two leaders in turn — move together
+    and the interval keeps their dependence."""
     rng = np.random.default_rng(seed)
+    if ends is not None:
+        ends = np.asarray(ends, dtype=np.int64).reshape(-1, 2)
+        if len(ends) != len(counts):
+            raise ValueError(f"{len(ends)} vehicle pairs for {len(counts)} rows")
+        keys, inv = np.unique(ends, return_inverse=True)
+        a, b = inv.reshape(-1, 2).T
+    c = len(counts) if ends is None else len(keys)
     p = np.full(c, 1.0 / c)
     out = []
     for k in range(0, n_boot, _CHUNK):
         w = rng.multinomial(c, p, size=min(_CHUNK, n_boot - k)).astype(float)
+        if ends is not None:
+            w = w[:, a] * w[:, b]
         den = w @ counts
         with np.errstate(invalid="ignore", divide="ignore"):
             out.append((w @ sums) / (den if den.ndim == 2 else den[:, None]))

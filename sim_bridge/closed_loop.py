@@ -384,12 +384,14 @@ def _paired_f1_lines(pf: dict | None) -> list[str]:
         return []
     ref = pf["reference"]
     lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
-             f"intervals from {pf['resamples']} resamples of whole vehicle pairs; P = share of resamples in which "
-             f"{ref} has the higher F1:", "", "| horizon | versus | pairs | F1 difference | P |", "|---|---|---|---|---|"]
+             f"intervals from {pf['resamples']} resamples of whole vehicles (each pair weighted by both its "
+             f"vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
+             "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
     for h, sec in pf["horizons"].items():
         for name, v in sec["versus"].items():
             cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
-            lines.append(f"| {h} | {name} | {sec['pairs']} | {cell} | {_f(v['p_higher'], '{:.3f}')} |")
+            lines.append(f"| {h} | {name} | {sec['pairs']} | {sec['vehicles']} | {cell} | "
+                         f"{_f(v['p_higher'], '{:.3f}')} |")
     return lines
 
 

@@ -19,8 +19,9 @@ detected at some tick, the conflict instant minus the earliest tick that flagged
 ahead it was anticipated; at most H); the median over detected conflicts.
 
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
-resampling whole vehicle pairs (all (tick, pair) instances of a pair together: a pair stays in conflict, or
-predicted so, over consecutive ticks), the same pairs for every predictor in each resample. A run has few
+resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
+predicted so, over consecutive ticks — and each pair weighted by both its vehicles' draws, so the pairs that
+share a vehicle move together), the same vehicles for every predictor in each resample. A run has few
 device conflicts (10 on sqm_w2), so an F1 difference between two predictors is often within its noise; the
 interval says so.
 """
@@ -93,21 +94,22 @@ class _TickNodes:
     scene: np.ndarray     # scene index aligned with ids
 
 
-def paired_f1(counts: dict[str, np.ndarray], reference: str, n_boot: int = N_BOOT, seed: int = 0,
-              level: float = LEVEL) -> dict:
+def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray, reference: str, n_boot: int = N_BOOT,
+              seed: int = 0, level: float = LEVEL) -> dict:
     """F1 of ``reference`` minus every other predictor's over the same vehicle pairs: ``counts[name]`` is
-    ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors). F1 = 2·TP / (2·TP + FP + FN)
-    is a ratio of sums, so resampling pairs needs only these totals. ``p_higher`` = share of resamples in
-    which the reference has the higher F1."""
+    ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` ``[C, 2]`` the
+    two vehicles of each row. F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so resampling vehicles needs
+    only these totals. ``p_higher`` = share of resamples in which the reference has the higher F1."""
     names = list(counts)
     c = np.stack([np.asarray(counts[n], dtype=float).reshape(-1, 3) for n in names], axis=1)   # [C, P, 3]
     num, den = 2 * c[..., 0], 2 * c[..., 0] + c[..., 1] + c[..., 2]
-    out = {"pairs": int(len(c)), "versus": {}}
+    ends = np.asarray(pairs, dtype=np.int64).reshape(-1, 2)
+    out = {"pairs": int(len(c)), "vehicles": int(len(np.unique(ends))), "versus": {}}
     if not len(c):
         return out
     with np.errstate(invalid="ignore", divide="ignore"):
         full = num.sum(axis=0) / den.sum(axis=0)
-    boot = resampled_means(num, den, n_boot, seed)
+    boot = resampled_means(num, den, n_boot, seed, ends=ends)
     r = names.index(reference)
     for j, name in enumerate(names):
         if j == r:
@@ -227,7 +229,7 @@ class ConflictPredictionScorer:
                 }
                 pair_keys[name] = keys
             # per vehicle pair, TP / FP / FN instances of every predictor (ground truth is the reference row,
-            # not compared): the clusters of the paired F1 intervals
+            # not compared); the pairs' vehicles are what the paired F1 intervals resample
             compared = [n for n in self.names if n != GROUND_TRUTH]
             pairs = sorted({k[1:] for k in truth} | {k[1:] for n in compared for k in pair_keys[n]})
             row = {p: i for i, p in enumerate(pairs)}
@@ -239,8 +241,8 @@ class ConflictPredictionScorer:
                     np.add.at(cnt[:, col], np.array([row[k[1:]] for k in inst], dtype=np.int64), 1)
                 counts[name] = cnt
             if len(compared) > 1:
-                paired[hname] = paired_f1(counts, compared[0])
+                paired[hname] = paired_f1(counts, np.array(pairs, dtype=np.int64).reshape(-1, 2), compared[0])
         if paired:
-            out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle pair", "resamples": N_BOOT,
+            out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
                                 "level": LEVEL, "horizons": paired}
         return out

@@ -96,3 +96,5 @@ def test_resampled_ratios_take_a_denominator_per_column():
     assert np.allclose(per_column[:, 0], shared[:, 0]) and np.allclose(per_column[:, 1], shared[:, 1] / 2)
     zero = resampled_means(sums, np.zeros((40, 2)), n_boot=10)
     assert not np.isfinite(zero).any()                   # an empty denominator is flagged, not an error
+    with pytest.raises(ValueError, match="vehicle pairs for 40 rows"):
+        resampled_means(sums, counts, n_boot=10, ends=np.zeros((39, 2)))

@@ -116,8 +116,9 @@ def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
     ref = rng.integers(0, 4, (60, 3)).astype(float)          # TP, FP, FN instances per vehicle pair
     worse = ref.copy()
     worse[:, 1] += 1                                         # one more false alarm on every pair
-    res = paired_f1({"a": ref, "same": ref.copy(), "worse": worse}, "a", n_boot=400)
-    assert res["pairs"] == 60
+    pairs = np.c_[np.arange(60), 100 + np.arange(60)]
+    res = paired_f1({"a": ref, "same": ref.copy(), "worse": worse}, pairs, "a", n_boot=400)
+    assert res["pairs"] == 60 and res["vehicles"] == 120
     same, w = res["versus"]["same"], res["versus"]["worse"]
     assert same["diff"] == 0.0 and same["diff_ci"] == [0.0, 0.0] and same["p_higher"] == 0.0
 
@@ -125,7 +126,28 @@ def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
         return 2 * c[:, 0].sum() / (2 * c[:, 0].sum() + c[:, 1].sum() + c[:, 2].sum())
     assert w["diff"] == pytest.approx(f1(ref) - f1(worse))
     assert w["diff_ci"][0] > 0 and w["p_higher"] == 1.0      # better in every resample
-    assert paired_f1({"a": ref[:0], "b": ref[:0]}, "a") == {"pairs": 0, "versus": {}}
+    assert paired_f1({"a": ref[:0], "b": ref[:0]}, pairs[:0], "a") == {"pairs": 0, "vehicles": 0, "versus": {}}
+
+
+def test_paired_f1_resamples_vehicles_so_pairs_sharing_one_move_together() -> None:
+    """20 of 60 pairs share one vehicle, and only on those is ``a`` better: resampling vehicles draws that
+    vehicle 0, 1, 2… times, so the interval is wider than if the 20 pairs were independent and reaches 0."""
+    rng = np.random.default_rng(3)
+    same = rng.integers(0, 3, (40, 3)).astype(float)
+    a = np.r_[np.tile([1.0, 0, 0], (20, 1)), same]            # the hub's pairs: a true positive for a
+    b = np.r_[np.tile([0.0, 0, 1], (20, 1)), same]            # ... and a miss for b
+    hub = np.c_[np.zeros(20, int), 1 + np.arange(20)]
+    rest = np.c_[100 + np.arange(40), 200 + np.arange(40)]
+    shared = paired_f1({"a": a, "b": b}, np.r_[hub, rest], "a", n_boot=1000)
+    apart = paired_f1({"a": a, "b": b}, np.r_[np.c_[300 + np.arange(20), hub[:, 1]], rest], "a", n_boot=1000)
+    d = shared["versus"]["b"]["diff"]
+    assert d == apart["versus"]["b"]["diff"] > 0 and shared["vehicles"] == apart["vehicles"] - 19
+
+    def width(r):
+        lo, hi = r["versus"]["b"]["diff_ci"]
+        return hi - lo
+    assert width(shared) > 1.5 * width(apart)
+    assert shared["versus"]["b"]["diff_ci"][0] <= 0 < apart["versus"]["b"]["diff_ci"][0]
 
 
 
