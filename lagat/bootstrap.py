@@ -60,7 +60,9 @@ def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, 
     ``ends`` ``[C, 2]``: the rows are pairs of vehicles (any int keys), and the vehicles are resampled, not the
     pairs: a pair counts as often as the product of its two vehicles' draws (the vertex bootstrap of dyadic
     data), so the pairs that share a vehicle — a follower in conflict with two leaders in turn — move together
-    and the interval keeps their dependence."""
+    and the interval keeps their dependence. It errs wide: a pair's own weight has variance 3 (both draws
+    vary), so where pairs share no vehicle the interval is about √3 as wide as resampling pairs would give;
+    resampling pairs errs narrow wherever they do share one."""
     rng = np.random.default_rng(seed)
     if ends is not None:
         ends = np.asarray(ends, dtype=np.int64).reshape(-1, 2)

@@ -21,7 +21,8 @@ ahead it was anticipated; at most H); the median over detected conflicts.
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
 predicted so, over consecutive ticks — and each pair weighted by both its vehicles' draws, so the pairs that
-share a vehicle move together), the same vehicles for every predictor in each resample. A run has few
+share a vehicle move together; conservative, see ``lagat.bootstrap.resampled_means``), the same vehicles for
+every predictor in each resample. A run has few
 device conflicts (10 on sqm_w2), so an F1 difference between two predictors is often within its noise; the
 interval says so.
 """
