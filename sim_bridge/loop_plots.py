@@ -3,13 +3,14 @@
 - ``prediction_by_horizon.png``: ADE and FDE at 1/3/5 s per predictor (from metrics ``prediction``);
 - ``conflict_pr_by_horizon.png``: precision and recall of predicted conflicts vs the SSM device by horizon;
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
-  made at sampled ticks (coloured, one colour per predictor: ``closed_loop.time_space_predictors``) and the simulated
-  futures of the same ticks.
+  made at sampled ticks (coloured, one colour per predictor; which predictors:
+  ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks.
 Every plotted value comes from this run's measurements.
 """
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Iterable
 
 import matplotlib
 
@@ -26,7 +27,7 @@ COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv
 LABEL_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")   # checkpoints named LABEL=FILE
 
 
-def palette(names) -> dict[str, str]:
+def palette(names: Iterable[str]) -> dict[str, str]:
     """Colour per predictor: fixed for the built-in names, the next free one for each labelled checkpoint
     (matplotlib's own cycle starts with constant velocity's blue)."""
     labelled = [n for n in names if n not in COLOURS]
