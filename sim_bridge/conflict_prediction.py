@@ -95,12 +95,13 @@ class _TickNodes:
     scene: np.ndarray     # scene index aligned with ids
 
 
-def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray, reference: str, n_boot: int = N_BOOT,
+def paired_f1(counts: dict[str, np.ndarray], pairs, reference: str, n_boot: int = N_BOOT,
               seed: int = 0, level: float = LEVEL) -> dict:
     """F1 of ``reference`` minus every other predictor's over the same vehicle pairs: ``counts[name]`` is
-    ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` ``[C, 2]`` the
-    two vehicles of each row. F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so resampling vehicles needs
-    only these totals. ``p_higher`` = share of resamples in which the reference has the higher F1."""
+    ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` the two vehicles of
+    each row (``[C, 2]``, array or list of tuples). F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so
+    resampling vehicles needs only these totals. ``p_higher`` = share of resamples in which the reference has
+    the higher F1."""
     names = list(counts)
     c = np.stack([np.asarray(counts[n], dtype=float).reshape(-1, 3) for n in names], axis=1)   # [C, P, 3]
     num, den = 2 * c[..., 0], 2 * c[..., 0] + c[..., 1] + c[..., 2]
@@ -242,7 +243,7 @@ class ConflictPredictionScorer:
                     np.add.at(cnt[:, col], np.array([row[k[1:]] for k in inst], dtype=np.int64), 1)
                 counts[name] = cnt
             if len(compared) > 1:
-                paired[hname] = paired_f1(counts, np.array(pairs, dtype=np.int64).reshape(-1, 2), compared[0])
+                paired[hname] = paired_f1(counts, pairs, compared[0])
         if paired:
             out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
                                 "level": LEVEL, "horizons": paired}
