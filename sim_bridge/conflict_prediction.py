@@ -22,14 +22,14 @@ ahead it was anticipated; at most H); the median over detected conflicts.
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
 predicted so, over consecutive ticks — and each pair weighted by both its vehicles' draws, so the pairs that
 share a vehicle move together; conservative, see ``lagat.bootstrap.resampled_means``), the same vehicles for
-every predictor in each resample. A run has few
-device conflicts (10 on sqm_w2), so an F1 difference between two predictors is often within its noise; the
-interval says so.
+every predictor in each resample. A run has few device conflicts (10 on sqm_w2), so an F1 difference between
+two predictors is often within its noise; the interval says so.
 """
 from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Sequence
 
 import numpy as np
 import pandas as pd
@@ -95,8 +95,8 @@ class _TickNodes:
     scene: np.ndarray     # scene index aligned with ids
 
 
-def paired_f1(counts: dict[str, np.ndarray], pairs, reference: str, n_boot: int = N_BOOT,
-              seed: int = 0, level: float = LEVEL) -> dict:
+def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[int, int]], reference: str,
+              n_boot: int = N_BOOT, seed: int = 0, level: float = LEVEL) -> dict:
     """F1 of ``reference`` minus every other predictor's over the same vehicle pairs: ``counts[name]`` is
     ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` the two vehicles of
     each row (``[C, 2]``, array or list of tuples). F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so
