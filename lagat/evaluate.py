@@ -103,21 +103,24 @@ def markdown_table(results: dict[str, dict]) -> str:
                      + ", ".join(f"{h}: n = {n[h]}" for h in n) + (" — **PARTIAL**" if res.get("partial") else ""))
         lines.append("")
         ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS] + ["jitter (m)"]
-        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | Miss >2 m (%) | "
+        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | In 95 % ellipse (%) | Miss >2 m (%) | "
                      + " | ".join(ssm_cols) + " |")
-        lines.append("|" + "---|" * (7 + len(ssm_cols)))
+        lines.append("|" + "---|" * (8 + len(ssm_cols)))
         for t in HORIZON_STEPS:
             h = HORIZON_NAMES[t]
             for name, pr in res["predictors"].items():
                 m = pr["metrics"][h]
                 s = pr["ssm"][h] if pr["ssm"] else {}
                 lines.append(f"| {h} | {PRETTY.get(name, name)} | {_f(m['ade'])} | {_f(m['fde'])} | "
-                             f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_f(m['miss_rate'], True)} | "
+                             f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_f(m.get('coverage95'), True)} | "
+                             f"{_f(m['miss_rate'], True)} | "
                              + " | ".join(_f(s.get(k), True) for k in SSM_KINDS) + f" | {_f(s.get('jitter_m'))} |")
             if res.get("ground_truth_ssm"):
                 g = res["ground_truth_ssm"][h]
-                lines.append(f"| {h} | *ground truth* | | | | | | " + " | ".join(_f(g[k], True) for k in SSM_KINDS)
+                lines.append(f"| {h} | *ground truth* | | | | | | | " + " | ".join(_f(g[k], True) for k in SSM_KINDS)
                              + f" | {_f(g.get('jitter_m'))} |")
+        lines += ["", "In 95 % ellipse: share of samples whose true position at the horizon lies inside the predicted "
+                  "Gaussian's 95 % ellipse: 95 % when the spreads are calibrated, less when they are too narrow."]
         if res.get("ground_truth_ssm"):
             lines += ["", "SSM rates: share of samples with an event within the horizon (lagat.ssm.ssm_events, speeds "
                       "from a line through ±0.2 s of positions); jitter: mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ per 0.1 s step of "

@@ -28,17 +28,29 @@ def gaussian_params(pred: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor, Tenso
     return pred[..., 0], pred[..., 1], pred[..., 2].exp(), pred[..., 3].exp(), torch.tanh(pred[..., 4]).clamp(-RHO_MAX, RHO_MAX)
 
 
+def mahalanobis_sq(pred: Tensor, target: Tensor) -> tuple[Tensor, Tensor]:
+    """(d², 1 − ρ²) per entry: d² = z/(1−ρ²), the squared Mahalanobis distance of ``target [..., 2]`` from the
+    bivariate Gaussian ``pred [..., 5]`` (χ² with 2 degrees of freedom when the target is drawn from it)."""
+    mx, my, sx, sy, rho = gaussian_params(pred)
+    dx = (target[..., 0] - mx) / sx
+    dy = (target[..., 1] - my) / sy
+    one_m = 1.0 - rho * rho
+    return (dx * dx + dy * dy - 2.0 * rho * dx * dy) / one_m, one_m
+
+
 def bivariate_nll(pred: Tensor, target: Tensor) -> Tensor:
     """Per-entry negative log-density of ``target [..., 2]`` under the bivariate Gaussian ``pred [..., 5]``.
 
     Textbook form (paper eq. 18–19): z/(2(1−ρ²)) + log σx + log σy + ½ log(1−ρ²) + log 2π.
     """
-    mx, my, sx, sy, rho = gaussian_params(pred)
-    dx = (target[..., 0] - mx) / sx
-    dy = (target[..., 1] - my) / sy
-    one_m = 1.0 - rho * rho
-    z = dx * dx + dy * dy - 2.0 * rho * dx * dy
-    return z / (2.0 * one_m) + pred[..., 2] + pred[..., 3] + 0.5 * torch.log(one_m) + LOG_2PI
+    d2, one_m = mahalanobis_sq(pred, target)
+    return d2 / 2.0 + pred[..., 2] + pred[..., 3] + 0.5 * torch.log(one_m) + LOG_2PI
+
+
+def in_ellipse(pred: Tensor, target: Tensor, level: float) -> Tensor:
+    """Whether ``target`` lies inside the predicted Gaussian's ``level`` ellipse (P(d² ≤ c) = 1 − e^(−c/2) for
+    2 degrees of freedom): a calibrated predictor has a share ``level`` of its targets inside."""
+    return mahalanobis_sq(pred, target)[0] <= -2.0 * math.log(1.0 - level)
 
 
 def displacement_error(pred: Tensor, target: Tensor) -> Tensor:

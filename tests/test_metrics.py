@@ -28,6 +28,26 @@ def test_constant_offset_gives_known_errors():
     assert all(math.isclose(v, 3.0, rel_tol=1e-5) for v in r["rmse"].values())
 
 
+@pytest.mark.parametrize("spread, expected", [(1.0, 0.95), (2.0, 1 - math.exp(-5.991 / 8))])
+def test_coverage95_is_share_inside_the_predicted_ellipse(spread, expected):
+    """Truths drawn from the predicted correlated Gaussian land inside its 95 % ellipse 95 % of the time; drawn
+    with twice its spread (an overconfident predictor), 1 − e^(−χ²/8) ≈ 53 % of the time."""
+    sc = synthetic_scene(n=2000, seed=2)
+    g = torch.Generator().manual_seed(0)
+    sx, sy, rho = 0.5, 2.0, 0.6
+    z1, z2 = torch.randn(2000, generator=g), torch.randn(2000, generator=g)
+    noise = spread * torch.stack([sx * z1, sy * (rho * z1 + math.sqrt(1 - rho ** 2) * z2)], -1)
+    params = torch.tensor([math.log(sx), math.log(sy), math.atanh(rho)])
+    pred = {t: torch.cat([sc.fut[:, :t], params.expand(sc.num_nodes, t, 3)], -1) for t in (10, 30, 50)}
+    for t in pred:
+        pred[t][:, -1, 0:2] -= noise      # truth − mean = noise at the horizon's last step
+    acc = MetricAccumulator(probabilistic=True)
+    acc.update(pred, sc)
+    r = acc.result()
+    for h in ("1s", "3s", "5s"):
+        assert abs(r[h]["coverage95"] - expected) < 0.015
+
+
 def test_rmse_is_sqrt_of_mean_square_not_mean_of_errors():
     sc = synthetic_scene(n=2, seed=0)
     pred = _pred_with_offset(sc, 0.0)
