@@ -92,6 +92,10 @@ def _f(v, pct: bool = False) -> str:
     return f"{100 * v:.1f}" if pct else f"{v:.3f}"
 
 
+def _coverage(m: dict) -> str:
+    return "—" if m.get("coverage95") is None else f"{_f(m['coverage50'], True)} / {_f(m['coverage95'], True)}"
+
+
 def markdown_table(results: dict[str, dict]) -> str:
     """One table per setting: predictor × horizon × metric, the ground-truth SSM row beside."""
     lines = []
@@ -103,7 +107,7 @@ def markdown_table(results: dict[str, dict]) -> str:
                      + ", ".join(f"{h}: n = {n[h]}" for h in n) + (" — **PARTIAL**" if res.get("partial") else ""))
         lines.append("")
         ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS] + ["jitter (m)"]
-        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | In 95 % ellipse (%) | Miss >2 m (%) | "
+        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | In 50 / 95 % ellipse (%) | Miss >2 m (%) | "
                      + " | ".join(ssm_cols) + " |")
         lines.append("|" + "---|" * (8 + len(ssm_cols)))
         for t in HORIZON_STEPS:
@@ -112,15 +116,16 @@ def markdown_table(results: dict[str, dict]) -> str:
                 m = pr["metrics"][h]
                 s = pr["ssm"][h] if pr["ssm"] else {}
                 lines.append(f"| {h} | {PRETTY.get(name, name)} | {_f(m['ade'])} | {_f(m['fde'])} | "
-                             f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_f(m.get('coverage95'), True)} | "
+                             f"{_f(pr['metrics']['rmse'][h])} | {_f(m.get('nll'))} | {_coverage(m)} | "
                              f"{_f(m['miss_rate'], True)} | "
                              + " | ".join(_f(s.get(k), True) for k in SSM_KINDS) + f" | {_f(s.get('jitter_m'))} |")
             if res.get("ground_truth_ssm"):
                 g = res["ground_truth_ssm"][h]
                 lines.append(f"| {h} | *ground truth* | | | | | | | " + " | ".join(_f(g[k], True) for k in SSM_KINDS)
                              + f" | {_f(g.get('jitter_m'))} |")
-        lines += ["", "In 95 % ellipse: share of samples whose true position at the horizon lies inside the predicted "
-                  "Gaussian's 95 % ellipse: 95 % when the spreads are calibrated, less when they are too narrow."]
+        lines += ["", "In 50 / 95 % ellipse: shares of samples whose true position at the horizon lies inside the "
+                  "predicted Gaussian's 50 % / 95 % ellipse: 50 / 95 when the spreads are calibrated, less when they "
+                  "are too narrow; more than 50 with less than 95 means heavier tails than a Gaussian."]
         if res.get("ground_truth_ssm"):
             lines += ["", "SSM rates: share of samples with an event within the horizon (lagat.ssm.ssm_events, speeds "
                       "from a line through ±0.2 s of positions); jitter: mean ‖pₖ₊₁ − 2pₖ + pₖ₋₁‖ per 0.1 s step of "

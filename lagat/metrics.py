@@ -2,8 +2,9 @@
 
 Samples: target nodes (``target_mask``). For ADE/FDE/NLL/miss rate at horizon H (T_H steps) only samples
 whose known future covers all T_H steps count, using that horizon's own head; ``n`` is reported.
-``coverage95``: share of those samples whose true position at H lies inside the predicted 95 % ellipse. NLL
-alone cannot say whether a model's spreads are too narrow or too wide; this can (< 0.95: overconfident).
+``coverage50`` / ``coverage95``: shares of those samples whose true position at H lies inside the predicted
+50 % / 95 % ellipse. NLL alone cannot say whether a model's spreads are too narrow or too wide; these can
+(below the level: too narrow), and the two together show heavy tails (50 % over, 95 % under).
 RMSE at 1..5 s follows the CS-LSTM protocol: from the 5 s head, sqrt of the mean over samples of the
 squared Euclidean error at that step (samples with a known future at that step).
 SSM rates: share of the same samples with ≥ 1 event within H, on predicted futures (horizon H's head) and
@@ -24,7 +25,7 @@ from lagat.schema import DT, HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS, ssm_events
 
 MISS_THRESHOLD_M = 2.0
-COVERAGE_LEVEL = 0.95
+COVERAGE_LEVELS = (0.5, 0.95)
 RMSE_STEPS = (10, 20, 30, 40, 50)
 
 
@@ -34,7 +35,7 @@ def horizon_samples(batch, steps: int) -> Tensor:
 
 
 class MetricAccumulator:
-    """Sums over batches; ``result()`` gives ``{"1s": {ade, fde, nll?, coverage95?, miss_rate, n}, ..., "rmse": {...}}``."""
+    """Sums over batches; ``result()`` gives ``{"1s": {ade, fde, nll?, coverage50?, coverage95?, miss_rate, n}, ..., "rmse": {...}}``."""
 
     def __init__(self, probabilistic: bool = True, miss_threshold: float = MISS_THRESHOLD_M) -> None:
         self.probabilistic = probabilistic
@@ -62,7 +63,8 @@ class MetricAccumulator:
             s["miss"] += float((err[:, -1] > self.miss_threshold).sum())
             if self.probabilistic:
                 s["nll"] += float(bivariate_nll(p, y).mean(dim=1).sum())
-                s["cover"] += float(in_ellipse(p[:, -1], y[:, -1], COVERAGE_LEVEL).sum())
+                for level in COVERAGE_LEVELS:
+                    s[_coverage_key(level)] += float(in_ellipse(p[:, -1], y[:, -1], level).sum())
             if clusters is not None:
                 key = clusters[keep.numpy()]
                 self.clusters[HORIZON_NAMES[t]]["ade"].add(key, err.mean(dim=1).numpy())
@@ -86,12 +88,17 @@ class MetricAccumulator:
                 row.update(ade=s["ade"] / n, fde=s["fde"] / n, miss_rate=s["miss"] / n)
             if self.probabilistic:
                 row["nll"] = s["nll"] / n if n else math.nan
-                row["coverage95"] = s["cover"] / n if n else math.nan
+                for key in map(_coverage_key, COVERAGE_LEVELS):
+                    row[key] = s[key] / n if n else math.nan
             out[name] = row
         out["rmse"] = {f"{k // 10}s": (math.sqrt(self.rmse_sq[k] / self.rmse_n[k]) if self.rmse_n[k] else math.nan)
                        for k in RMSE_STEPS}
         out["rmse_n"] = {f"{k // 10}s": int(self.rmse_n[k]) for k in RMSE_STEPS}
         return out
+
+
+def _coverage_key(level: float) -> str:
+    return f"coverage{round(100 * level)}"
 
 
 def paired_horizons(acc: dict[str, MetricAccumulator], reference: str) -> dict:

@@ -312,13 +312,13 @@ def summary_lines(metrics: dict) -> list[str]:
                   + (f" The prediction worker failed ({cl['worker_failed']}); the run went on predicting inline."
                      if cl.get("worker_failed") else ""), "",
                   "| predictor | ADE 1s | FDE 1s | ADE 3s | FDE 3s | ADE 5s | FDE 5s | RMSE 1/2/3/4/5 s | NLL 5s | "
-                  "in 95 % ellipse 5s | jitter 1s / 5s (m) | n 1s / 3s / 5s |",
+                  "in 50 / 95 % ellipse 5s | jitter 1s / 5s (m) | n 1s / 3s / 5s |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, s in pred.items():
             rm = "/".join(_f(s["rmse_by_second"].get(f"{k}s")) for k in range(1, 6))
             lines.append(f"| {name} | {_f(s['1s']['ade'])} | {_f(s['1s']['fde'])} | {_f(s['3s']['ade'])} | "
                          f"{_f(s['3s']['fde'])} | {_f(s['5s']['ade'])} | {_f(s['5s']['fde'])} | {rm} | "
-                         f"{_f(s['5s'].get('nll'))} | {_f(s['5s'].get('coverage95'), '{:.1%}')} | "
+                         f"{_f(s['5s'].get('nll'))} | {_f(s['5s'].get('coverage50'), '{:.0%}')} / {_f(s['5s'].get('coverage95'), '{:.0%}')} | "
                          f"{_f(s['1s'].get('jitter_m'), '{:.3f}')} / "
                          f"{_f(s['5s'].get('jitter_m'), '{:.3f}')} | {s['1s']['n']} / {s['3s']['n']} / {s['5s']['n']} |")
         any_p = next(iter(pred.values()))

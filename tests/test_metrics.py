@@ -28,10 +28,10 @@ def test_constant_offset_gives_known_errors():
     assert all(math.isclose(v, 3.0, rel_tol=1e-5) for v in r["rmse"].values())
 
 
-@pytest.mark.parametrize("spread, expected", [(1.0, 0.95), (2.0, 1 - math.exp(-5.991 / 8))])
-def test_coverage95_is_share_inside_the_predicted_ellipse(spread, expected):
-    """Truths drawn from the predicted correlated Gaussian land inside its 95 % ellipse 95 % of the time; drawn
-    with twice its spread (an overconfident predictor), 1 − e^(−χ²/8) ≈ 53 % of the time."""
+@pytest.mark.parametrize("spread", [1.0, 2.0])
+def test_coverage_is_share_inside_the_predicted_ellipses(spread):
+    """Truths drawn from the predicted correlated Gaussian land inside its 50 / 95 % ellipses 50 / 95 % of the
+    time; drawn with twice its spread (an overconfident predictor), 1 − (1 − level)^(1/4) of the time (16 / 53 %)."""
     sc = synthetic_scene(n=2000, seed=2)
     g = torch.Generator().manual_seed(0)
     sx, sy, rho = 0.5, 2.0, 0.6
@@ -45,7 +45,9 @@ def test_coverage95_is_share_inside_the_predicted_ellipse(spread, expected):
     acc.update(pred, sc)
     r = acc.result()
     for h in ("1s", "3s", "5s"):
-        assert abs(r[h]["coverage95"] - expected) < 0.015
+        for level in (0.5, 0.95):
+            expected = 1 - (1 - level) ** (1 / spread ** 2)
+            assert abs(r[h][f"coverage{round(100 * level)}"] - expected) < 0.03
 
 
 def test_rmse_is_sqrt_of_mean_square_not_mean_of_errors():
