@@ -40,6 +40,7 @@ from lagat.atomic import atomic_write_text
 from lagat.train import TrainConfig, set_threads, train
 
 KINDS = ("lagat", "nolane", "lstm")
+PRETRAIN_SCENARIOS = ("us101", "i80")
 
 
 @dataclass(frozen=True)
@@ -221,7 +222,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     def spec(scenarios: tuple[str, ...], split: str, stride: int, r_max: float | None = None) -> DataSpec:
         return DataSpec(tuple(str(p) for s in scenarios for p in files[s]), stride, split, seed, r_max, cache_dir)
 
-    pre_spec = spec(("us101", "i80"), "70/15/15", plan.pretrain_stride)
+    pre_spec = spec(PRETRAIN_SCENARIOS, "70/15/15", plan.pretrain_stride)
     pre = pre_spec.load()
     r_max = pre.r_max
     w1_spec = spec(("sqm_w1",), "70/30", plan.stride, r_max)
@@ -321,7 +322,20 @@ def _reuse_note(training: dict) -> str:
             f"and evaluated them; the table gives the wall time of their original training)")
 
 
-def main(argv: list[str] | None = None) -> int:
+def plan_from_args(a: argparse.Namespace) -> Plan:
+    """The quick or full plan with the command line's overrides."""
+    plan = QUICK if a.quick else FULL
+    recs = plan.recordings
+    if a.pretrain_duration is not None:
+        recs = tuple(replace(r, duration_s=a.pretrain_duration) if r.scenario in PRETRAIN_SCENARIOS else r
+                     for r in recs)
+    return replace(plan, recordings=recs, stride=a.stride or plan.stride,
+                   pretrain_stride=a.pretrain_stride or plan.pretrain_stride,
+                   pretrain_epochs=a.pretrain_epochs or plan.pretrain_epochs,
+                   finetune_epochs=a.finetune_epochs or plan.finetune_epochs)
+
+
+def build_parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(prog="python -m lagat.reproduce", description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="short recordings, 1 epoch: a smoke test of the pipeline")
     ap.add_argument("--data-dir", default=None, help="recordings (default results/reproduce[-quick]/data)")
@@ -333,6 +347,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--pretrain-stride", type=int, default=None, help="same for us101 + i80")
     ap.add_argument("--pretrain-epochs", type=int, default=None)
     ap.add_argument("--finetune-epochs", type=int, default=None)
+    ap.add_argument("--pretrain-duration", type=float, default=None,
+                    help="simulated seconds of each us101 / i80 recording (default 1800; quick: 60)")
     ap.add_argument("--models", nargs="+", choices=KINDS, default=list(KINDS),
                     help="trainable predictors to run (default all three)")
     ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
@@ -343,14 +359,18 @@ def main(argv: list[str] | None = None) -> int:
                     help="training processes: each trains one model kind's pre-train + fine-tune chain "
                          "(default: one per core, at most 3)")
     ap.add_argument("--cache-dir", default=".cache/lagat")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     a = ap.parse_args(argv)
     if "lagat" not in a.models:
         ap.error("--models must include lagat (its fine-tuned checkpoint is the reference)")
-    plan = QUICK if a.quick else FULL
-    plan = replace(plan, stride=a.stride or plan.stride, pretrain_stride=a.pretrain_stride or plan.pretrain_stride,
-                   pretrain_epochs=a.pretrain_epochs or plan.pretrain_epochs,
-                   finetune_epochs=a.finetune_epochs or plan.finetune_epochs)
+    if a.pretrain_duration is not None and a.pretrain_duration <= 0:
+        ap.error(f"--pretrain-duration must be > 0 s, got {a.pretrain_duration:g}")
+    plan = plan_from_args(a)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
     out = Path(a.out) if a.out else (base / "reference" if a.quick else Path("results/reference"))
     try:

@@ -7,7 +7,7 @@ import pytest
 
 from fixtures_data import NGSIM_SAMPLE
 from lagat.checkpoint import load_checkpoint
-from lagat.reproduce import main
+from lagat.reproduce import build_parser, main, plan_from_args
 
 SAMPLE = NGSIM_SAMPLE
 
@@ -84,3 +84,12 @@ def test_parallel_chains_train_the_same_models_as_one_process(tmp_path):
         a, b = (torch.load(runs[j][name]["best"], weights_only=True)["state_dict"] for j in (1, 2))
         assert a.keys() == b.keys() and all(torch.equal(a[k], b[k]) for k in a), name
         assert runs[1][name]["history"][-1]["val_total"] == runs[2][name]["history"][-1]["val_total"]
+
+
+def test_pretrain_duration_lengthens_only_the_pretraining_recordings():
+    plan = plan_from_args(build_parser().parse_args(["--pretrain-duration", "3600"]))
+    durations = {r.scenario: r.duration_s for r in plan.recordings}
+    assert durations == {"us101": 3600, "i80": 3600, "sqm_w1": 333, "sqm_w2": 400}
+    assert {r.folder for r in plan.recordings} >= {"us101-s1-d3600", "i80-s2-d3600"}   # recorded apart from 1800 s
+    with pytest.raises(SystemExit):
+        main(["--pretrain-duration", "0"])
