@@ -107,8 +107,8 @@ def markdown_table(results: dict[str, dict]) -> str:
                      + ", ".join(f"{h}: n = {n[h]}" for h in n) + (" — **PARTIAL**" if res.get("partial") else ""))
         lines.append("")
         ssm_cols = [plots.SSM_LABELS[k] + " %" for k in SSM_KINDS] + ["jitter (m)"]
-        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | In 50 / 95 % ellipse (%) | Miss >2 m (%) | "
-                     + " | ".join(ssm_cols) + " |")
+        lines.append("| Horizon | Predictor | ADE (m) | FDE (m) | RMSE (m) | NLL | In 50 / 95 % ellipse (%) | "
+                     "Miss >2 m (%) | " + " | ".join(ssm_cols) + " |")
         lines.append("|" + "---|" * (8 + len(ssm_cols)))
         for t in HORIZON_STEPS:
             h = HORIZON_NAMES[t]

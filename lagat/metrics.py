@@ -35,7 +35,8 @@ def horizon_samples(batch, steps: int) -> Tensor:
 
 
 class MetricAccumulator:
-    """Sums over batches; ``result()`` gives ``{"1s": {ade, fde, nll?, coverage50?, coverage95?, miss_rate, n}, ..., "rmse": {...}}``."""
+    """Sums over batches; ``result()`` gives ``{"1s": {ade, fde, nll?, coverage50?, coverage95?, miss_rate, n},
+    ..., "rmse": {...}}`` (the ``?`` keys for probabilistic predictors)."""
 
     def __init__(self, probabilistic: bool = True, miss_threshold: float = MISS_THRESHOLD_M) -> None:
         self.probabilistic = probabilistic

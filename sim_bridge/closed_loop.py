@@ -318,7 +318,8 @@ def summary_lines(metrics: dict) -> list[str]:
             rm = "/".join(_f(s["rmse_by_second"].get(f"{k}s")) for k in range(1, 6))
             lines.append(f"| {name} | {_f(s['1s']['ade'])} | {_f(s['1s']['fde'])} | {_f(s['3s']['ade'])} | "
                          f"{_f(s['3s']['fde'])} | {_f(s['5s']['ade'])} | {_f(s['5s']['fde'])} | {rm} | "
-                         f"{_f(s['5s'].get('nll'))} | {_f(s['5s'].get('coverage50'), '{:.0%}')} / {_f(s['5s'].get('coverage95'), '{:.0%}')} | "
+                         f"{_f(s['5s'].get('nll'))} | {_f(s['5s'].get('coverage50'), '{:.0%}')} / "
+                         f"{_f(s['5s'].get('coverage95'), '{:.0%}')} | "
                          f"{_f(s['1s'].get('jitter_m'), '{:.3f}')} / "
                          f"{_f(s['5s'].get('jitter_m'), '{:.3f}')} | {s['1s']['n']} / {s['3s']['n']} / {s['5s']['n']} |")
         any_p = next(iter(pred.values()))
