@@ -47,10 +47,10 @@ def bivariate_nll(pred: Tensor, target: Tensor) -> Tensor:
     return d2 / 2.0 + pred[..., 2] + pred[..., 3] + 0.5 * torch.log(one_m) + LOG_2PI
 
 
-def in_ellipse(pred: Tensor, target: Tensor, level: float) -> Tensor:
-    """Whether ``target`` lies inside the predicted Gaussian's ``level`` ellipse (P(d² ≤ c) = 1 − e^(−c/2) for
-    2 degrees of freedom): a calibrated predictor has a share ``level`` of its targets inside."""
-    return mahalanobis_sq(pred, target)[0] <= -2.0 * math.log(1.0 - level)
+def ellipse_d2(level: float) -> float:
+    """The d² bound of a bivariate Gaussian's ``level`` ellipse: P(d² ≤ c) = 1 − e^(−c/2) (χ², 2 degrees of
+    freedom), so a calibrated predictor has a share ``level`` of its targets with ``mahalanobis_sq`` ≤ c."""
+    return -2.0 * math.log(1.0 - level)
 
 
 def displacement_error(pred: Tensor, target: Tensor) -> Tensor:

@@ -20,7 +20,7 @@ import torch
 from torch import Tensor
 
 from lagat.bootstrap import ClusterTotals, paired_bootstrap
-from lagat.losses import bivariate_nll, displacement_error, in_ellipse
+from lagat.losses import bivariate_nll, displacement_error, ellipse_d2, mahalanobis_sq
 from lagat.schema import DT, HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS, ssm_events
 
@@ -64,8 +64,9 @@ class MetricAccumulator:
             s["miss"] += float((err[:, -1] > self.miss_threshold).sum())
             if self.probabilistic:
                 s["nll"] += float(bivariate_nll(p, y).mean(dim=1).sum())
+                d2 = mahalanobis_sq(p[:, -1], y[:, -1])[0]
                 for level in COVERAGE_LEVELS:
-                    s[_coverage_key(level)] += float(in_ellipse(p[:, -1], y[:, -1], level).sum())
+                    s[_coverage_key(level)] += float((d2 <= ellipse_d2(level)).sum())
             if clusters is not None:
                 key = clusters[keep.numpy()]
                 self.clusters[HORIZON_NAMES[t]]["ade"].add(key, err.mean(dim=1).numpy())
