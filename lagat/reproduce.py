@@ -13,7 +13,8 @@ training times), figures, and ``lagat_finetuned.pt`` (the checkpoint ``sim_bridg
 Training runs live in ``--work-dir``: a finished run is reused and an interrupted one resumed only when its
 training config (threads aside) and its data (dataset cache key) match; otherwise it is trained again, and
 so is the fine-tune of a pre-training that was redone. ``--quick`` is a
-small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke tests.
+small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke tests. ``--models nolane lstm
+--out DIR`` trains the ablations alone (e.g. at the budget of an LA-GAT variant trained before), into DIR only.
 """
 from __future__ import annotations
 
@@ -31,7 +32,7 @@ from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
-from lagat.evaluate import (eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,
+from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,
                             write_outputs)
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
@@ -261,7 +262,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
             target = out_dir / f"{kind}_finetuned.pt"
             shutil.copyfile(runs[f"finetune/{kind}"]["best"], target.with_suffix(".pt.tmp"))
             target.with_suffix(".pt.tmp").replace(target)
-    lagat_model = load_checkpoint(out_dir / "lagat_finetuned.pt")[0]
+    first = kinds[0]       # LA-GAT when trained; otherwise the first ablation stands in for the header's figures
+    first_model = load_checkpoint(out_dir / f"{first}_finetuned.pt")[0]
     summary = {
         "argv": list(argv or []),
         "plan": {"stride": plan.stride, "pretrain_stride": plan.pretrain_stride, "pretrain_epochs": plan.pretrain_epochs,
@@ -269,7 +271,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
                  "recordings": [r.__dict__ for r in plan.recordings]},
         "seed": seed, "cv_residual": cv_residual, "lambda_ttc": lambda_ttc, "threads": job_threads,
         "jobs": jobs,
-        "r_max_m": r_max, "trainable_parameters": count_trainable(lagat_model),
+        "r_max_m": r_max, "trainable_parameters": count_trainable(first_model), "parameters_of": first,
         "datasets": {"pretrain us101+i80": pre.summary(), "sqm_w1": w1.summary(), "sqm_w2": w2.summary()},
         "training": {k: {"wall_s": v["wall_s"], "reused": v["reused"], "epochs": len(v["history"]),
                          "best_val": min(r["val_total"] for r in v["history"]),
@@ -277,8 +279,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
                      for k, v in runs.items()},
         "timing_s": {"data": data_s, "evaluation": eval_s, "total": time.perf_counter() - t_start},
     }
-    histories = {"pre-train (LA-GAT)": runs["pretrain/lagat"]["history"],
-                 "fine-tune (LA-GAT)": runs["finetune/lagat"]["history"]}
+    histories = {f"pre-train ({PRETTY[first]})": runs[f"pretrain/{first}"]["history"],
+                 f"fine-tune ({PRETTY[first]})": runs[f"finetune/{first}"]["history"]}
     inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in ("lagat", "nolane", "lstm")
                  if f"finetune/{k}" in runs},
               **{f"recording.{p.name}": p for paths in files.values() for p in paths}}
@@ -296,7 +298,8 @@ def header(s: dict) -> str:
              f"pre-train / {s['plan']['finetune_epochs']} fine-tune, batch {s['plan']['batch_size']} scenes, "
              f"{s.get('jobs', 1)} training process(es) × {s['threads']} thread(s); "
              f"cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
-             f"- R_max = {s['r_max_m']:.1f} m; LA-GAT trainable parameters: {s['trainable_parameters']:,}",
+             f"- R_max = {s['r_max_m']:.1f} m; {PRETTY[s.get('parameters_of', 'lagat')]} trainable parameters: "
+             f"{s['trainable_parameters']:,}",
              f"- wall time: total {s['timing_s']['total'] / 60:.1f} min (data {s['timing_s']['data']:.0f} s, "
              f"evaluation {s['timing_s']['evaluation']:.0f} s)" + _reuse_note(s["training"]), "",
              "| Training run | epochs | wall (s) | "
@@ -366,8 +369,8 @@ def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
     a = ap.parse_args(argv)
-    if "lagat" not in a.models:
-        ap.error("--models must include lagat (its fine-tuned checkpoint is the reference)")
+    if "lagat" not in a.models and a.out is None and not a.quick:
+        ap.error("--models without lagat needs --out: results/reference must keep its LA-GAT checkpoint")
     if a.pretrain_duration is not None and a.pretrain_duration <= 0:
         ap.error(f"--pretrain-duration must be > 0 s, got {a.pretrain_duration:g}")
     plan = plan_from_args(a)
@@ -376,11 +379,11 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
                   a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
-                  kinds=tuple(a.models), jobs=a.jobs)
+                  kinds=tuple(k for k in KINDS if k in a.models), jobs=a.jobs)
     except KeyboardInterrupt:
         print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
         return 130
-    print(f"wrote {out}/results.md, results.json, lagat_finetuned.pt "
+    print(f"wrote {out}/results.md, results.json, {', '.join(f'{k}_finetuned.pt' for k in KINDS if k in a.models)} "
           f"({res['summary']['timing_s']['total'] / 60:.1f} min)")
     return 0
 

@@ -16,14 +16,7 @@ SAMPLE = NGSIM_SAMPLE
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
 def test_reproduce_quick_pipeline(tmp_path):
     data = tmp_path / "data"
-    for s in ("us101", "sqm_w1", "sqm_w2"):
-        (data / s).mkdir(parents=True)
-        (data / s / "NGSIM.csv").symlink_to(SAMPLE)
-    # the pre-training pair must be two different recordings: shift the clock of a copy by one hour
-    (data / "i80").mkdir()
-    df = pd.read_csv(SAMPLE)
-    df["Global_Time"] += 3_600_000
-    df.to_csv(data / "i80" / "NGSIM.csv", index=False)
+    _sample_recordings(data)
     out = tmp_path / "ref"
     rc = main(["--quick", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"), "--out", str(out),
                "--stride", "10", "--cache-dir", str(tmp_path / "cache"), "--threads", "2"])
@@ -62,6 +55,35 @@ def test_stored_run_is_reused_only_with_the_same_settings_and_data(tmp_path):
     assert _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"})["reused"]
     assert not _train_or_reuse(replace(cfg, lr=5e-4), tr, va, 60.0, run, {"cache_key": "B"},
                                may_reuse=False)["reused"]
+
+
+def _sample_recordings(data) -> None:
+    """The shared sample as every recording; the pre-training pair must be two different recordings, so the
+    i80 copy's clock is shifted by one hour."""
+    for s in ("us101", "sqm_w1", "sqm_w2"):
+        (data / s).mkdir(parents=True)
+        (data / s / "NGSIM.csv").symlink_to(SAMPLE)
+    (data / "i80").mkdir()
+    df = pd.read_csv(SAMPLE)
+    df["Global_Time"] += 3_600_000
+    df.to_csv(data / "i80" / "NGSIM.csv", index=False)
+
+
+@pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
+def test_ablations_alone_need_their_own_out_dir(tmp_path):
+    """``--models`` without lagat (an ablation trained at another budget) writes only its own checkpoints, and
+    only into a named ``--out``: the default results/reference keeps its LA-GAT checkpoint."""
+    with pytest.raises(SystemExit):
+        main(["--models", "lstm"])
+    data, out = tmp_path / "data", tmp_path / "ref"
+    _sample_recordings(data)
+    assert main(["--quick", "--models", "lstm", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"),
+                 "--out", str(out), "--stride", "20", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 0
+    res = json.loads((out / "results.json").read_text())
+    for setting in res["settings"].values():
+        assert set(setting["predictors"]) == {"lstm", "cv", "ca"}
+    assert sorted(p.name for p in out.glob("*.pt")) == ["lstm_finetuned.pt"]
+    assert "LSTM-only trainable parameters:" in (out / "results.md").read_text()
 
 
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
