@@ -257,11 +257,10 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
     # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).
-    for kind in ("lagat", "nolane", "lstm"):
-        if f"finetune/{kind}" in runs:
-            target = out_dir / f"{kind}_finetuned.pt"
-            shutil.copyfile(runs[f"finetune/{kind}"]["best"], target.with_suffix(".pt.tmp"))
-            target.with_suffix(".pt.tmp").replace(target)
+    for kind in kinds:
+        target = out_dir / f"{kind}_finetuned.pt"
+        shutil.copyfile(runs[f"finetune/{kind}"]["best"], target.with_suffix(".pt.tmp"))
+        target.with_suffix(".pt.tmp").replace(target)
     first = kinds[0]       # LA-GAT when trained; otherwise the first ablation stands in for the header's figures
     first_model = load_checkpoint(out_dir / f"{first}_finetuned.pt")[0]
     summary = {
@@ -281,8 +280,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     }
     histories = {f"pre-train ({PRETTY[first]})": runs[f"pretrain/{first}"]["history"],
                  f"fine-tune ({PRETTY[first]})": runs[f"finetune/{first}"]["history"]}
-    inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in ("lagat", "nolane", "lstm")
-                 if f"finetune/{k}" in runs},
+    inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in kinds},
               **{f"recording.{p.name}": p for paths in files.values() for p in paths}}
     write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs, start=start)
     atomic_write_text(out_dir / "results.md", header(summary) + markdown_table(settings))
@@ -374,16 +372,17 @@ def main(argv: list[str] | None = None) -> int:
     if a.pretrain_duration is not None and a.pretrain_duration <= 0:
         ap.error(f"--pretrain-duration must be > 0 s, got {a.pretrain_duration:g}")
     plan = plan_from_args(a)
+    kinds = tuple(k for k in KINDS if k in a.models)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
     out = Path(a.out) if a.out else (base / "reference" if a.quick else Path("results/reference"))
     try:
         res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
                   a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
-                  kinds=tuple(k for k in KINDS if k in a.models), jobs=a.jobs)
+                  kinds=kinds, jobs=a.jobs)
     except KeyboardInterrupt:
         print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
         return 130
-    print(f"wrote {out}/results.md, results.json, {', '.join(f'{k}_finetuned.pt' for k in KINDS if k in a.models)} "
+    print(f"wrote {out}/results.md, results.json, {', '.join(f'{k}_finetuned.pt' for k in kinds)} "
           f"({res['summary']['timing_s']['total'] / 60:.1f} min)")
     return 0
 
