@@ -163,6 +163,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     history: list[dict] = []
     best_val = math.inf
     start_epoch = 1
+    earlier_s = 0.0
     last_path, best_path = out / "last.pt", out / "best.pt"
     if resume:
         if not last_path.is_file():
@@ -177,10 +178,13 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         history = list(ck["training"].get("history", []))
         best_val = float(st["best_val"])
         start_epoch = int(st["epoch"]) + 1
+        # the kept epochs' wall time, so that a resumed run reports its whole training time
+        if (out / "status.json").is_file():
+            earlier_s = float(json.loads((out / "status.json").read_text()).get("wall_s", 0.0))
     meta = {"stage": cfg.stage, "config": asdict(cfg), "n_train_scenes": len(train_scenes),
             "n_val_scenes": len(val_scenes),
             "n_train_targets": int(sum(int(s.target_mask.sum()) for s in train_scenes))}
-    status = {"partial": True, "epochs_done": start_epoch - 1, "epochs": cfg.epochs, **meta}
+    status = {"partial": True, "epochs_done": start_epoch - 1, "epochs": cfg.epochs, "wall_s": earlier_s, **meta}
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
     t0 = time.perf_counter()
     try:
@@ -224,7 +228,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                             extra_state={"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                          "epoch": epoch, "best_val": best_val})
             write_log(out, history)
-            status.update(epochs_done=epoch, best_val=best_val)
+            status.update(epochs_done=epoch, best_val=best_val, wall_s=earlier_s + time.perf_counter() - t0)
             atomic_write_text(out / "status.json", json.dumps(status, indent=1))
             # one line per epoch, with or without bars (the log of a parallel job has no bars)
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
@@ -235,10 +239,10 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
         print(f"interrupted: {status['epochs_done']} epoch(s) saved in {out} (resume with --resume)",
               file=sys.stderr)
-        return TrainResult(out, best_path, last_path, history, best_val, True, time.perf_counter() - t0)
-    status.update(partial=False, wall_s=time.perf_counter() - t0)
+        return TrainResult(out, best_path, last_path, history, best_val, True, earlier_s + time.perf_counter() - t0)
+    status.update(partial=False, wall_s=earlier_s + time.perf_counter() - t0)
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
-    return TrainResult(out, best_path, last_path, history, best_val, False, time.perf_counter() - t0)
+    return TrainResult(out, best_path, last_path, history, best_val, False, status["wall_s"])
 
 
 def load_splits(paths: list[str], fmt: str | None, stride: int, split: str, split_seed: int,

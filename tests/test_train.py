@@ -44,9 +44,10 @@ def test_same_seed_same_numbers_and_resume_matches(tmp_path):
     again = train(_cfg(), tr, va, 60.0, tmp_path / "b")
     assert [r["val_total"] for r in full.history] == [r["val_total"] for r in again.history]
     # "interrupted" after 2 epochs, then resumed to 3
-    train(_cfg(epochs=2), tr, va, 60.0, tmp_path / "c")
+    first = train(_cfg(epochs=2), tr, va, 60.0, tmp_path / "c")
     resumed = train(_cfg(), tr, va, 60.0, tmp_path / "c", resume=True)
     assert len(resumed.history) == 3
+    assert resumed.wall_s > first.wall_s      # the kept epochs' time counts: a resumed run reports all of it
     assert resumed.history[-1]["val_total"] == pytest.approx(full.history[-1]["val_total"], rel=1e-6)
     a, _ = load_checkpoint(full.last_path)
     c, _ = load_checkpoint(resumed.last_path)
