@@ -187,6 +187,11 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     status = {"partial": True, "epochs_done": start_epoch - 1, "epochs": cfg.epochs, "wall_s": earlier_s, **meta}
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
     t0 = time.perf_counter()
+
+    def wall_s() -> float:
+        """Training time of this run so far, the kept epochs of earlier calls included."""
+        return earlier_s + time.perf_counter() - t0
+
     try:
         for epoch in range(start_epoch, cfg.epochs + 1):
             model.train()
@@ -228,7 +233,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                             extra_state={"optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                                          "epoch": epoch, "best_val": best_val})
             write_log(out, history)
-            status.update(epochs_done=epoch, best_val=best_val, wall_s=earlier_s + time.perf_counter() - t0)
+            status.update(epochs_done=epoch, best_val=best_val, wall_s=wall_s())
             atomic_write_text(out / "status.json", json.dumps(status, indent=1))
             # one line per epoch, with or without bars (the log of a parallel job has no bars)
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
@@ -239,8 +244,8 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
         print(f"interrupted: {status['epochs_done']} epoch(s) saved in {out} (resume with --resume)",
               file=sys.stderr)
-        return TrainResult(out, best_path, last_path, history, best_val, True, earlier_s + time.perf_counter() - t0)
-    status.update(partial=False, wall_s=earlier_s + time.perf_counter() - t0)
+        return TrainResult(out, best_path, last_path, history, best_val, True, wall_s())
+    status.update(partial=False, wall_s=wall_s())
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
     return TrainResult(out, best_path, last_path, history, best_val, False, status["wall_s"])
 
