@@ -83,7 +83,11 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {a.checkpoint} is a {model.config.kind!r} model without graph layers", file=sys.stderr)
         return 2
     seed = int(ck.get("provenance", {}).get("settings", {}).get("split_seed", 0))
-    scenes, _, _ = load_eval_scenes(a.data, None, a.split, a.stride, ck["r_max"], seed, a.cache_dir)
+    try:
+        scenes, _, _ = load_eval_scenes(a.data, None, a.split, a.stride, ck["r_max"], seed, a.cache_dir)
+    except ValueError as exc:                       # DataError: names the file, column and row
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     scenes = scenes[::max(1, a.every)]
     if not scenes:
         print("error: no scenes", file=sys.stderr)

@@ -238,8 +238,12 @@ def main(argv: list[str] | None = None) -> int:
     first = models[0].checkpoint
     split_seed = a.split_seed if a.split_seed is not None else int(
         first.get("provenance", {}).get("settings", {}).get("split_seed", 0))
-    scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
-                                          a.cache_dir)
+    try:
+        scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
+                                              a.cache_dir)
+    except ValueError as exc:                       # DataError: names the file, column and row
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if not scenes:
         print("error: no evaluation scenes with target vehicles", file=sys.stderr)
         return 2

@@ -253,10 +253,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
 def load_splits(paths: list[str], fmt: str | None, stride: int, split: str, split_seed: int,
                 r_max: float | None, cache_dir: str):
     """Scenes per split from recorded files through the data layer (``lagat.samples.load_dataset``)."""
-    try:
-        from lagat.samples import load_dataset
-    except ImportError as exc:  # the data layer is built in parallel; make the dependency explicit
-        raise SystemExit(f"lagat.samples.load_dataset is not available ({exc})") from exc
+    from lagat.samples import load_dataset
     ds = load_dataset(paths, format=fmt, stride=stride, split=split, split_seed=split_seed, r_max=r_max,
                       cache_dir=cache_dir)
     return ds
@@ -296,11 +293,11 @@ def main(argv: list[str] | None = None) -> int:
         init_r_max = read_checkpoint(a.init)["r_max"] if a.init else None
         if a.init and a.cv_residual != bool(read_checkpoint(a.init)["model_config"].get("cv_residual")):
             cfg = replace(cfg, cv_residual=bool(read_checkpoint(a.init)["model_config"].get("cv_residual")))
-    except (ValueError, CheckpointError) as exc:
+        ds = load_splits(a.data, a.format, a.stride, d["split"], a.split_seed, init_r_max, a.cache_dir)
+    except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
         print(f"error: {exc}", file=sys.stderr)
         return 2
     out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
-    ds = load_splits(a.data, a.format, a.stride, d["split"], a.split_seed, init_r_max, a.cache_dir)
     res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out,
                 provenance=ds.provenance, resume=a.resume)
     print(json.dumps({"out": str(res.out_dir), "best": str(res.best_path), "best_val": res.best_val,

@@ -131,3 +131,20 @@ def test_two_files_with_the_same_recording_tag_are_refused(tmp_path):
     a = write_csv(BASE, tmp_path / "a.csv")
     with pytest.raises(DataError, match="also comes from"):
         read_tables([a, a], None, {})
+
+
+def test_clis_report_bad_data_in_one_line(tmp_path, capsys):
+    """The CLIs print the data layer's message (file, column, row) and exit 2 instead of a traceback."""
+    from lagat.attention import main as attention
+    from lagat.evaluate import main as evaluate
+    from lagat.train import main as train
+    bad = ngsim(setval("Local_X", 6, "12,5ft"))(tmp_path / "bad.csv")
+    ckpt = "results/reference/lagat_finetuned.pt"
+    for cli, args in ((train, ["pretrain", "--out", str(tmp_path / "t")]), (evaluate, ["--checkpoint", ckpt]),
+                      (attention, ["--checkpoint", ckpt])):
+        for data, pattern in ((tmp_path / "missing.txt", "missing.txt: no such file"),
+                              (bad, r"bad\.csv.*'Local_X', row 7 \(line 8\): non-numeric value '12,5ft'")):
+            assert cli([*args, "--data", str(data), "--cache-dir", str(tmp_path / "cache")]) == 2
+            err = capsys.readouterr().err
+            assert re.search(pattern, err) and "Traceback" not in err, err
+    assert not (tmp_path / "t").exists()                 # nothing written for a refused run
