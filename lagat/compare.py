@@ -1,4 +1,4 @@
-"""``python -m lagat.compare DIR [DIR ...] [--out FILE]``: one table over several evaluation outputs.
+"""``python -m lagat.compare [LABEL=]DIR [[LABEL=]DIR ...] [--out FILE]``: one table over several evaluation outputs.
 
 Why: the paired intervals of one ``results.json`` cover the test samples, not training randomness; runs that
 differ only in the training seed (``lagat.reproduce --seed N``) show how far a ranking of models survives it.
@@ -17,10 +17,15 @@ from lagat.bootstrap import format_interval
 from lagat.evaluate import PRETTY
 
 
-def load_results(dirs: list[Path]) -> dict[str, dict]:
-    """``{run label: results.json payload}``; a missing or partial result is a clear error."""
+def load_results(dirs: list[str | Path]) -> dict[str, dict]:
+    """``{run label: results.json payload}``; a missing or partial result is a clear error.
+
+    A ``LABEL=DIR`` argument names its column ``LABEL``; a bare ``DIR`` is labelled by its folder name and seed.
+    """
     out = {}
-    for d in dirs:
+    for spec in dirs:
+        given, _, d = str(spec).rpartition("=") if "=" in str(spec) else ("", "", str(spec))
+        d = Path(d)
         path = d / "results.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no results.json (an output of lagat.evaluate / lagat.reproduce)")
@@ -28,7 +33,9 @@ def load_results(dirs: list[Path]) -> dict[str, dict]:
         if data.get("partial"):
             raise ValueError(f"{path}: partial results (interrupted run) cannot be compared")
         seed = data.get("summary", {}).get("seed")
-        label = f"{d.name} (seed {seed})" if seed is not None else d.name
+        label = given or (f"{d.name} (seed {seed})" if seed is not None else d.name)
+        if given and given in out:
+            raise ValueError(f"label {given!r} is given twice")
         out[str(d) if label in out else label] = data       # two folders of one name keep apart
     return out
 
@@ -75,7 +82,7 @@ def comparison_markdown(runs: dict[str, dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lagat.compare", description=__doc__.split("\n")[0])
-    ap.add_argument("dirs", nargs="+", type=Path, help="folders holding a results.json each")
+    ap.add_argument("dirs", nargs="+", help="folders holding a results.json each, optionally LABEL=DIR")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown here (default: print only)")
     a = ap.parse_args(argv)
     try:

@@ -32,6 +32,10 @@ def test_table_over_runs_has_every_value_mean_and_paired_differences(tmp_path, c
     assert any(line.startswith("| 5s | Constant velocity |") and f"{d:+.3f}" in line for line in md.splitlines()
                if "[" in line)
     assert capsys.readouterr().out.startswith("# Comparison over runs")
+    assert main([f"seed1={tmp_path / 'a'}", f"seed2={tmp_path / 'b'}"]) == 0          # LABEL=DIR names the column
+    assert "Runs: `seed1`, `seed2`" in capsys.readouterr().out
+    assert main([f"s={tmp_path / 'a'}", f"s={tmp_path / 'b'}"]) == 2
+    assert "'s' is given twice" in capsys.readouterr().err
 
 
 def test_missing_partial_or_mismatched_runs_are_refused(tmp_path, capsys):
