@@ -7,7 +7,8 @@ horizon, RMSE at 1..5 s, and SSM rates on its predictions, with the ground-truth
 (lagat.metrics). Writes ``results.json``, ``results.md`` and plots (loss curves from the checkpoints' logs,
 ADE/FDE by horizon, SSM rates). ``--split test`` uses the checkpoint's own split seed on the 70/15/15 split
 (the test part of its training recordings); ``all`` makes every vehicle a target (a held-out recording).
-An interrupted evaluation writes what it has, marked ``"partial": true``.
+Checkpoints trained with different R_max each predict on the scene graphs of their own R_max (as in the
+closed loop), on the same samples. An interrupted evaluation writes what it has, marked ``"partial": true``.
 """
 from __future__ import annotations
 
@@ -40,12 +41,29 @@ PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-on
           "ca": "Constant acceleration"}
 
 
+def graph_radius(predictor: Predictor) -> float | None:
+    """The R_max a model was trained with (rounded: the key of its scene graphs); None for the baselines."""
+    r = getattr(predictor, "r_max", None)
+    return None if r is None else round(float(r), 6)
+
+
+def same_samples(own: Batch, base: Batch, r_max: float) -> Batch:
+    """``own`` (the scenes' graphs at ``r_max``) if it holds the same vehicles and targets as ``base``."""
+    if not (torch.equal(own.vehicle_id, base.vehicle_id) and torch.equal(own.target_mask, base.target_mask)
+            and torch.equal(own.last_pos, base.last_pos)):
+        raise ValueError(f"the scenes built with R_max {r_max} m hold other samples than the first checkpoint's")
+    return own
+
+
 def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: int = 32, ssm: bool = True,
-                        progress: bool = True, desc: str = "evaluate", groups: Sequence[int] | None = None) -> dict:
+                        progress: bool = True, desc: str = "evaluate", groups: Sequence[int] | None = None,
+                        graphs: dict[float, list] | None = None) -> dict:
     """Score predictors on the same scenes; returns the per-setting result dict (see module docstring).
 
     ``groups``: the recording of each scene (vehicle ids repeat across recordings; default one recording),
     so that the paired bootstrap (``paired``: the first predictor against each other one) resamples vehicles.
+    ``graphs``: the same scenes with the graphs of another R_max, by ``graph_radius``: a model trained with
+    that R_max predicts on them (a graph is part of a model's input), every predictor is scored on ``scenes``.
     """
     acc = {p.name: MetricAccumulator(probabilistic=p.probabilistic) for p in predictors}
     group = np.zeros(len(scenes), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
@@ -59,10 +77,11 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     try:
         for k in tqdm(range(0, len(scenes), batch_size), disable=not progress, desc=desc, file=sys.stderr):
             b = Batch.from_data_list(scenes[k:k + batch_size])
+            own = {r: same_samples(Batch.from_data_list(sc[k:k + batch_size]), b, r) for r, sc in (graphs or {}).items()}
             keys = cluster_keys(group[k + b.batch.numpy()], b.vehicle_id.numpy())
             for p in predictors:
                 with torch.no_grad():
-                    out = p.predict(b)
+                    out = p.predict(own.get(graph_radius(p), b))
                 acc[p.name].update(out, b, keys)
                 if ssm:
                     rates[p.name].update(out, b)
@@ -76,6 +95,8 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     for p in predictors:
         res["predictors"][p.name] = {"probabilistic": p.probabilistic, "metrics": acc[p.name].result(),
                                      "ssm": rates[p.name].result() if ssm else None}
+        if graphs and graph_radius(p) is not None:        # only with mixed radii: other tables stay as they were
+            res["predictors"][p.name]["r_max_m"] = graph_radius(p)
     res["ground_truth_ssm"] = truth.result() if ssm else None
     try:
         res["paired"] = paired_horizons(acc, predictors[0].name) if predictors else {}
@@ -230,26 +251,32 @@ def main(argv: list[str] | None = None) -> int:
     except CheckpointError as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    r_maxes = {round(float(m.r_max), 6) for m in models}
-    if len(r_maxes) > 1:
-        print(f"error: checkpoints were trained with different R_max {sorted(r_maxes)}; graphs would differ",
-              file=sys.stderr)
-        return 2
     first = models[0].checkpoint
     split_seed = a.split_seed if a.split_seed is not None else int(
         first.get("provenance", {}).get("settings", {}).get("split_seed", 0))
+    other_radii = sorted({graph_radius(m) for m in models} - {graph_radius(models[0])})
     try:
         scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
                                               a.cache_dir)
+        graphs = {r: load_eval_scenes(a.data, a.format, a.split, a.stride, r, split_seed, a.cache_dir)[0]
+                  for r in other_radii}
     except ValueError as exc:                       # DataError: names the file, column and row
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    if other_radii:
+        print(f"checkpoints trained with R_max {[graph_radius(m) for m in models]} m: each predicts on its own "
+              "scene graphs, all are scored on the same samples", file=sys.stderr)
     if not scenes:
         print("error: no evaluation scenes with target vehicles", file=sys.stderr)
         return 2
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
     setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"
-    res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups)
+    try:
+        res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups,
+                                  graphs=graphs)
+    except ValueError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     res["data_provenance"] = ds.provenance
     histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
     inputs = {**{f"checkpoint.{m.name}": m.path for m in models},

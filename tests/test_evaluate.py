@@ -49,3 +49,27 @@ def test_provenance_names_the_code_at_the_start_of_a_long_job(tmp_path):
     assert prov["started_utc"] == "2000-01-01T00:00:00Z" and prov["git"] == start["git"]
     write_outputs({"s": res}, tmp_path / "now")
     assert json.loads((tmp_path / "now" / "provenance.json").read_text())["started_utc"] != "2000-01-01T00:00:00Z"
+
+
+def test_checkpoints_of_different_r_max_each_predict_on_their_own_graphs(tmp_path):
+    """Side by side on the same samples, a model trained with another R_max gets the scene graphs of its own
+    R_max: its figures equal those of evaluating it alone (a dense three-lane UTE file: 12 vehicles, 10 s)."""
+    from fixtures_data import ute_frame, write_csv
+    from lagat.checkpoint import load_checkpoint, save_checkpoint
+    from lagat.evaluate import main
+    tracks = [{"id": 1 + 4 * lane + k, "x0": 25.0 * k + 7 * lane, "v": 20.0 + lane + 0.5 * k, "lane": lane + 1,
+               "y": 1.75 + 3.5 * lane, "n": 240} for lane in range(3) for k in range(4)]
+    data = write_csv(ute_frame(tracks), tmp_path / "dense.csv")
+    ref = "results/reference/lagat_finetuned.pt"
+    model, ck = load_checkpoint(ref)
+    small = save_checkpoint(tmp_path / "small.pt", model, r_max=8.0, provenance=ck.get("provenance"))
+    common = ["--data", str(data), "--split", "all", "--no-ssm", "--no-baselines", "--threads", "1",
+              "--cache-dir", str(tmp_path / "cache")]
+    assert main(["--checkpoint", f"ref={ref}", f"small={small}", *common, "--out", str(tmp_path / "both")]) == 0
+    assert main(["--checkpoint", f"small={small}", *common, "--out", str(tmp_path / "alone")]) == 0
+    both, alone = (json.loads((tmp_path / d / "results.json").read_text())["settings"] for d in ("both", "alone"))
+    both, alone = next(iter(both.values()))["predictors"], next(iter(alone.values()))["predictors"]
+    assert both["ref"]["r_max_m"] == round(ck["r_max"], 6) and both["small"]["r_max_m"] == 8.0
+    assert both["small"]["metrics"] == alone["small"]["metrics"]
+    assert both["small"]["metrics"]["5s"]["n"] == both["ref"]["metrics"]["5s"]["n"] > 0
+    assert both["small"]["metrics"]["5s"]["ade"] != both["ref"]["metrics"]["5s"]["ade"]   # the graph matters
