@@ -77,7 +77,8 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     try:
         for k in tqdm(range(0, len(scenes), batch_size), disable=not progress, desc=desc, file=sys.stderr):
             b = Batch.from_data_list(scenes[k:k + batch_size])
-            own = {r: same_samples(Batch.from_data_list(sc[k:k + batch_size]), b, r) for r, sc in (graphs or {}).items()}
+            own = {r: same_samples(Batch.from_data_list(sc[k:k + batch_size]), b, r)
+                   for r, sc in (graphs or {}).items()}
             keys = cluster_keys(group[k + b.batch.numpy()], b.vehicle_id.numpy())
             for p in predictors:
                 with torch.no_grad():
