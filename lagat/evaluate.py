@@ -32,6 +32,7 @@ from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
 from lagat.predictors import ModelPredictor, Predictor, load_predictor
 from lagat.provenance import provenance, start_record
+from lagat.report import DataError
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import SSM_KINDS
 from lagat.atomic import atomic_write_text
@@ -51,7 +52,7 @@ def same_samples(own: Batch, base: Batch, r_max: float) -> Batch:
     """``own`` (the scenes' graphs at ``r_max``) if it holds the same vehicles and targets as ``base``."""
     if not (torch.equal(own.vehicle_id, base.vehicle_id) and torch.equal(own.target_mask, base.target_mask)
             and torch.equal(own.last_pos, base.last_pos)):
-        raise ValueError(f"the scenes built with R_max {r_max} m hold other samples than the first checkpoint's")
+        raise DataError(f"the scenes built with R_max {r_max} m hold other samples than the first checkpoint's")
     return own
 
 
@@ -275,7 +276,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups,
                                   graphs=graphs)
-    except ValueError as exc:
+    except DataError as exc:                        # only the sample check of same_samples: a bug stays a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     res["data_provenance"] = ds.provenance

@@ -73,3 +73,15 @@ def test_checkpoints_of_different_r_max_each_predict_on_their_own_graphs(tmp_pat
     assert both["small"]["metrics"] == alone["small"]["metrics"]
     assert both["small"]["metrics"]["5s"]["n"] == both["ref"]["metrics"]["5s"]["n"] > 0
     assert both["small"]["metrics"]["5s"]["ade"] != both["ref"]["metrics"]["5s"]["ade"]   # the graph matters
+
+
+def test_graphs_of_other_samples_are_refused():
+    import pytest
+    from torch_geometric.data import Batch
+    from lagat.evaluate import same_samples
+    from lagat.report import DataError
+    a, b = (Batch.from_data_list(synthetic_scenes(2, seed=s, n=6)) for s in (1, 2))
+    assert same_samples(a, a, 8.0) is a
+    b.vehicle_id = a.vehicle_id.clone()
+    with pytest.raises(DataError, match="R_max 8.0 m hold other samples"):
+        same_samples(b, a, 8.0)                     # same ids, other positions
