@@ -30,7 +30,7 @@ from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.bootstrap import cluster_keys, paired_markdown
 from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
-from lagat.predictors import ModelPredictor, Predictor, load_predictor
+from lagat.predictors import ModelPredictor, Predictor, load_predictor, predictor_r_max
 from lagat.provenance import provenance, start_record
 from lagat.report import DataError
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -43,9 +43,9 @@ PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-on
 
 
 def graph_radius(predictor: Predictor) -> float | None:
-    """The R_max a model was trained with (rounded: the key of its scene graphs); None for the baselines."""
-    r = getattr(predictor, "r_max", None)
-    return None if r is None else round(float(r), 6)
+    """``predictor_r_max`` rounded: the key of a model's scene graphs; None for the baselines."""
+    r = predictor_r_max(predictor)
+    return None if r is None else round(r, 6)
 
 
 def same_samples(own: Batch, base: Batch, r_max: float) -> Batch:

@@ -72,6 +72,12 @@ class ModelPredictor:
         return self._forward(batch)
 
 
+def predictor_r_max(predictor: Predictor) -> float | None:
+    """The graph radius a model was trained with (its scene graphs must use it); None for the baselines."""
+    r = getattr(predictor, "r_max", None)
+    return None if r is None else float(r)
+
+
 def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> Predictor:
     """``"cv"``/``"ca"`` → baseline; ``"lagat"`` → the shipped reference checkpoint; a path → that checkpoint."""
     key = str(name_or_checkpoint)

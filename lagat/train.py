@@ -250,15 +250,6 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     return TrainResult(out, best_path, last_path, history, best_val, False, status["wall_s"])
 
 
-def load_splits(paths: list[str], fmt: str | None, stride: int, split: str, split_seed: int,
-                r_max: float | None, cache_dir: str):
-    """Scenes per split from recorded files through the data layer (``lagat.samples.load_dataset``)."""
-    from lagat.samples import load_dataset
-    ds = load_dataset(paths, format=fmt, stride=stride, split=split, split_seed=split_seed, r_max=r_max,
-                      cache_dir=cache_dir)
-    return ds
-
-
 def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m lagat.train", description=__doc__.split("\n")[0])
     p.add_argument("stage", choices=list(STAGES))
@@ -293,7 +284,9 @@ def main(argv: list[str] | None = None) -> int:
         init_r_max = read_checkpoint(a.init)["r_max"] if a.init else None
         if a.init and a.cv_residual != bool(read_checkpoint(a.init)["model_config"].get("cv_residual")):
             cfg = replace(cfg, cv_residual=bool(read_checkpoint(a.init)["model_config"].get("cv_residual")))
-        ds = load_splits(a.data, a.format, a.stride, d["split"], a.split_seed, init_r_max, a.cache_dir)
+        from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
+        ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
+                          r_max=init_r_max, cache_dir=a.cache_dir)
     except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
         print(f"error: {exc}", file=sys.stderr)
         return 2

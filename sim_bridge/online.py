@@ -22,6 +22,7 @@ import numpy as np
 import torch
 from torch_geometric.data import Batch, Data
 
+from lagat.predictors import predictor_r_max
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
 from lagat.schema import HORIZON_STEPS, T_OBS
 
@@ -138,11 +139,6 @@ class TickPrediction:
         """``(vehicle_id [N], mean positions [N, horizon, 2])`` in the canonical frame (last_pos + displacement)."""
         mu = self.raw[name][horizon][..., 0:2].numpy().astype(np.float64)
         return self.batch.vehicle_id.numpy(), self.batch.last_pos.numpy().astype(np.float64)[:, None] + mu
-
-
-def predictor_r_max(predictor) -> float | None:
-    r = getattr(predictor, "r_max", None)
-    return None if r is None else float(r)
 
 
 class OnlinePredictor:
