@@ -29,9 +29,9 @@ from typing import Callable, Iterable, Sequence
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import format_interval, paired_markdown
+from lagat.bootstrap import paired_markdown
 from sim_bridge import run_folder as rf
-from sim_bridge.conflict_prediction import GROUND_TRUTH, ConflictPredictionScorer
+from sim_bridge.conflict_prediction import ConflictPredictionScorer, conflict_table_lines
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePredictor, TickPrediction,
                                set_torch_threads)
@@ -222,6 +222,7 @@ class ClosedLoopObserver:
         if device_on:
             cp = self.conflicts.result(conflicts, partial=meta.partial)
             metrics["conflict_prediction"] = cp
+            rf.atomic_write_df(out / rf.CONFLICT_PAIRS, self.conflicts.pair_table)
             if self.config.ssm_agreement and len(traj):
                 t = time.perf_counter()
                 sec, ours, dev = ssm_agreement(traj, conflicts, meta.dt, self.ttc_thr, self.drac_thr)
@@ -361,39 +362,12 @@ def summary_lines(metrics: dict) -> list[str]:
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",
                   f"Ticks scored: {cp['ticks']} (every {cp['every_steps']} steps); device conflicts: "
-                  f"{cp['device_conflicts']}; a device conflict is dated at {cp['time_of_device_conflict']}.", "",
-                  "| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
-                  "|---|---|---|---|---|---|---|---|---|---|---|"]
-        for name, s in cp.items():
-            if not isinstance(s, dict) or "1s" not in s:
-                continue
-            cells = []
-            for h in ("1s", "3s", "5s"):
-                cells += [_f(s[h]["precision"]), _f(s[h]["recall"]), _f(s[h]["f1"])]
-            lead = "/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s"))
-            label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
-            lines.append(f"| {label} | {' | '.join(cells)} | {lead} |")
-        lines += _paired_f1_lines(cp.get("paired_f1"))
+                  f"{cp['device_conflicts']}; a device conflict is dated at {cp['time_of_device_conflict']}.", ""]
+        lines += conflict_table_lines(cp)
     ro = metrics.get("rollout")
     if ro:
         from sim_bridge.rollout import summary_lines as rollout_lines
         lines += rollout_lines(ro, metrics)
-    return lines
-
-
-def _paired_f1_lines(pf: dict | None) -> list[str]:
-    if not pf or not pf.get("horizons"):
-        return []
-    ref = pf["reference"]
-    lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
-             f"intervals from {pf['resamples']} resamples of whole vehicles (each pair weighted by both its "
-             f"vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
-             "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
-    for h, sec in pf["horizons"].items():
-        for name, v in sec["versus"].items():
-            cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
-            lines.append(f"| {h} | {name} | {sec['pairs']} | {sec['vehicles']} | {cell} | "
-                         f"{_f(v['p_higher'], '{:.3f}')} |")
     return lines
 
 

@@ -34,7 +34,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import LEVEL, N_BOOT, percentile_interval, resampled_means
+from lagat.bootstrap import LEVEL, N_BOOT, format_interval, percentile_interval, resampled_means
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -126,6 +126,50 @@ def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[
     return out
 
 
+def precision_recall_f1(tp: int, fp: int, fn: int) -> tuple[float | None, float | None, float | None]:
+    """Micro-averaged over instances; None where undefined (nothing flagged / nothing to find)."""
+    prec = tp / (tp + fp) if tp + fp else None
+    rec = tp / (tp + fn) if tp + fn else None
+    f1 = 2 * prec * rec / (prec + rec) if prec and rec else (0.0 if prec is not None and rec is not None else None)
+    return prec, rec, f1
+
+
+PAIR_COLUMNS = ("horizon", "predictor", "a", "b", "tp", "fp", "fn")
+
+
+def pair_count_rows(horizon: str, flagged: dict[str, set], truth: dict) -> pd.DataFrame:
+    """The run's conflict scoring per vehicle pair, one row per (predictor, pair) with any instance: TP / FP /
+    FN (tick, pair) instances of each predictor's ``flagged`` set against the ``truth`` instances of one
+    horizon. Lossless for what follows from it (every F1 and ``paired_f1``), so runs can be pooled later
+    (``sim_bridge.pool``); a device pair has a row for every predictor (its TP or FN)."""
+    recs = []
+    for name, keys in flagged.items():
+        cnt: dict[tuple[int, int], list[int]] = {}
+        for col, inst in ((0, keys & truth.keys()), (1, keys - truth.keys()), (2, truth.keys() - keys)):
+            for key in inst:
+                cnt.setdefault(key[1:], [0, 0, 0])[col] += 1
+        recs += [(horizon, name, a, b, *c) for (a, b), c in sorted(cnt.items())]
+    df = pd.DataFrame.from_records(recs, columns=list(PAIR_COLUMNS))
+    return df.astype({"a": np.int64, "b": np.int64, "tp": np.int64, "fp": np.int64, "fn": np.int64})
+
+
+def paired_from_pairs(table: pd.DataFrame, compared: list[str]) -> dict | None:
+    """``paired_f1`` of ``compared[0]`` against the others from one horizon's pair rows, over every pair that
+    any of ``compared`` flagged or the device logged (None with fewer than two predictors)."""
+    if len(compared) < 2:
+        return None
+    t = table[table["predictor"].isin(compared)]
+    pairs = sorted(set(zip(t["a"].tolist(), t["b"].tolist())))
+    row = {p: i for i, p in enumerate(pairs)}
+    counts = {}
+    for name in compared:
+        mine = t[t["predictor"] == name]
+        cnt = np.zeros((len(pairs), 3))
+        cnt[[row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]] = mine[["tp", "fp", "fn"]].to_numpy(float)
+        counts[name] = cnt
+    return paired_f1(counts, pairs, compared[0])
+
+
 class ConflictPredictionScorer:
     """Collects predicted conflict pairs per scored tick; matches them with the device at the end."""
 
@@ -137,6 +181,7 @@ class ConflictPredictionScorer:
         self._rows: list[np.ndarray] = []     # [k, 5]: tick index, horizon index, predictor index, a, b
         self.ticks: list[_TickNodes] = []
         self._last: int | None = None
+        self.pair_table = pd.DataFrame(columns=list(PAIR_COLUMNS))   # set by ``result`` (pair_count_rows)
 
     def wants(self, frame: int) -> bool:
         """Whether the (completed, in order) tick of ``frame`` is scored: the first tick of each block of
@@ -197,9 +242,10 @@ class ConflictPredictionScorer:
                      "device_conflicts": int(len(events)), "partial": partial,
                      "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
+        rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)
         for hi, h in enumerate(HORIZON_STEPS):
             hs = h * self.dt
-            pair_keys: dict[str, set] = {}
+            pair_keys: dict[str, set] = {}       # predictor -> its flagged (tick, a, b) instances
             # truth instances (tick, a, b) and the events behind them
             truth: dict[tuple[int, int, int], list[int]] = {}
             for e, (a, b, tc) in enumerate(zip(events["a"], events["b"], events["time"])):
@@ -220,9 +266,7 @@ class ConflictPredictionScorer:
                         t = tick_t[key[0]]
                         first[e] = min(first.get(e, math.inf), t)
                 leads = [float(events["time"].iloc[e] - t) for e, t in first.items()]
-                prec = tp / (tp + fp) if tp + fp else None
-                rec = tp / (tp + fn) if tp + fn else None
-                f1 = 2 * prec * rec / (prec + rec) if prec and rec else (0.0 if prec is not None and rec is not None else None)
+                prec, rec, f1 = precision_recall_f1(tp, fp, fn)
                 out.setdefault(name, {})[hname] = {
                     "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
                     "predicted_pairs": len(keys), "device_pairs": len(truth),
@@ -230,21 +274,49 @@ class ConflictPredictionScorer:
                     "median_lead_s": float(np.median(leads)) if leads else None,
                 }
                 pair_keys[name] = keys
-            # per vehicle pair, TP / FP / FN instances of every predictor (ground truth is the reference row,
-            # not compared); the pairs' vehicles are what the paired F1 intervals resample
-            compared = [n for n in self.names if n != GROUND_TRUTH]
-            pairs = sorted({k[1:] for k in truth} | {k[1:] for n in compared for k in pair_keys[n]})
-            row = {p: i for i, p in enumerate(pairs)}
-            counts = {}
-            for name in compared:
-                cnt = np.zeros((len(pairs), 3))
-                keys = pair_keys[name]
-                for col, inst in ((0, keys & truth.keys()), (1, keys - truth.keys()), (2, truth.keys() - keys)):
-                    np.add.at(cnt[:, col], np.array([row[k[1:]] for k in inst], dtype=np.int64), 1)
-                counts[name] = cnt
-            if len(compared) > 1:
-                paired[hname] = paired_f1(counts, pairs, compared[0])
+            rows.append(pair_count_rows(hname, pair_keys, truth))
+            paired_h = paired_from_pairs(rows[-1], [n for n in self.names if n != GROUND_TRUTH])
+            if paired_h is not None:
+                paired[hname] = paired_h
+        self.pair_table = pd.concat(rows, ignore_index=True)
         if paired:
             out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
                                 "level": LEVEL, "horizons": paired}
         return out
+
+
+def conflict_table_lines(section: dict) -> list[str]:
+    """Markdown: P / R / F1 and median lead per predictor and horizon, then the paired F1 differences, of a
+    ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
+    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for name, s in section.items():
+        if not isinstance(s, dict) or "1s" not in s:
+            continue
+        cells = []
+        for h in ("1s", "3s", "5s"):
+            cells += [_f(s[h]["precision"]), _f(s[h]["recall"]), _f(s[h]["f1"])]
+        lead = "/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s"))
+        label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
+        lines.append(f"| {label} | {' | '.join(cells)} | {lead} |")
+    return lines + paired_f1_lines(section.get("paired_f1"))
+
+
+def paired_f1_lines(pf: dict | None) -> list[str]:
+    if not pf or not pf.get("horizons"):
+        return []
+    ref = pf["reference"]
+    lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
+             f"intervals from {pf['resamples']} resamples of whole vehicles (each pair weighted by both its "
+             f"vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
+             "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
+    for h, sec in pf["horizons"].items():
+        for name, v in sec["versus"].items():
+            cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
+            lines.append(f"| {h} | {name} | {sec['pairs']} | {sec['vehicles']} | {cell} | "
+                         f"{_f(v['p_higher'], '{:.3f}')} |")
+    return lines
+
+
+def _f(v, fmt: str = "{:.2f}") -> str:
+    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)

@@ -4,6 +4,7 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -20,6 +21,7 @@ from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver, time_space_predictors
 from sim_bridge.online import load_predictors, resolve_predictors
+from sim_bridge.pool import PoolError, load_run, pool
 from sim_bridge.predict_worker import PredictionWorker, resolve_pipeline, usable_cores
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
@@ -261,6 +263,27 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
     ag = m["ssm_agreement"]
     assert ag["car_following"]["pairs_both"] == 1 and ag["jaccard_all"] == 1.0
     assert ag["car_following"]["min_ttc_diff_median_abs_s"] < 0.3
+    _assert_pooled_alone_is_the_run(out)
+
+
+def _assert_pooled_alone_is_the_run(run: Path) -> None:
+    """The per-pair counts a run writes give back its own conflict figures when it is pooled alone."""
+    cp = json.loads((run / rf.METRICS_JSON).read_text())["conflict_prediction"]
+    pooled = pool([load_run(run)])
+    assert pooled["paired_f1"] == cp["paired_f1"]
+    for name, sec in cp.items():
+        if isinstance(sec, dict) and "1s" in sec:
+            for h, v in sec.items():
+                assert {k: pooled[name][h][k] for k in ("precision", "recall", "f1", "tp", "fp", "fn")} == \
+                       {k: v[k] for k in ("precision", "recall", "f1", "tp", "fp", "fn")}, (name, h)
+
+
+def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: Path, tmp_path: Path) -> None:
+    _assert_pooled_alone_is_the_run(w2_run)
+    copy = tmp_path / "copy"
+    shutil.copytree(w2_run, copy)
+    with pytest.raises(PoolError, match="the same simulation"):
+        pool([load_run(w2_run), load_run(copy)])
 
 
 def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_path: Path, ckpt_dir) -> None:
@@ -353,3 +376,6 @@ def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path, pipeline: lis
     assert m["closed_loop"]["partial"] is True and m["conflict_prediction"]["partial"] is True
     assert m["prediction"]["cv"]["1s"]["n"] > 0
     assert "PARTIAL RUN" in (out / rf.SUMMARY_MD).read_text()
+    with pytest.raises(PoolError, match="partial run"):
+        pool([load_run(out)])
+    assert pool([load_run(out)], allow_partial=True)["partial"] is True

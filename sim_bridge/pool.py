@@ -1,0 +1,201 @@
+"""Pool the conflict prediction of several closed-loop runs: ``python -m sim_bridge.pool RUN [RUN ...]``.
+
+One run has few device conflicts (10–65 on sqm_w2 at the default calibration), so its F1 differences between
+predictors mostly have intervals that reach 0. Runs of other simulation seeds (or sites) are independent
+samples of the same question, and pooling them is what the README means by "a study of conflicts should pool
+seeds". Pooled precision / recall / F1 are micro-averaged over every (tick, pair) instance of every run; the
+paired F1 differences resample whole vehicles of all runs together, as ``paired_f1`` does within one run (a
+vehicle id in two runs is two vehicles). Pooling one run gives that run's own figures exactly.
+
+Input: run folders (``metrics.json`` with ``conflict_prediction`` and the per-pair counts
+``conflict_pairs.parquet``), or folders holding run folders one level down (a sweep's). Refused, with the
+folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``), runs whose SSM
+thresholds or scoring tick spacing differ, and two runs of the same simulation (identical ``config.json``:
+their vehicles would count twice). Predictors compared: those of the first run present in every run (the
+first run's first predictor is the reference); the others are listed as dropped. Median lead times are per
+run (see each run's summary); they are not pooled.
+"""
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+
+import pandas as pd
+import pyarrow as pa
+
+from lagat.atomic import atomic_write_text
+from lagat.bootstrap import LEVEL, N_BOOT
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
+from sim_bridge import run_folder as rf
+from sim_bridge.conflict_prediction import (GROUND_TRUTH, PAIR_COLUMNS, conflict_table_lines, paired_from_pairs,
+                                            precision_recall_f1)
+
+HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
+RUN_BITS = 32          # pooled vehicle key = run index << 32 | the run's own int id
+
+
+class PoolError(ValueError):
+    """Runs that cannot be pooled; the message names the folder and why."""
+
+
+@dataclass(frozen=True)
+class ScoredRun:
+    """What pooling needs of one closed-loop run folder."""
+    path: Path
+    scenario: str
+    seed: int
+    partial: bool
+    section: dict             # metrics.json's conflict_prediction
+    pairs: pd.DataFrame       # conflict_pairs.parquet
+    simulation: str           # sha256 of config.json: two runs with the same one simulated the same traffic
+
+    @property
+    def predictors(self) -> list[str]:
+        return [k for k, v in self.section.items() if isinstance(v, dict) and HORIZONS[0] in v]
+
+
+def run_folders(paths: list[Path]) -> list[Path]:
+    """Each path itself if it is a run folder, else its direct subfolders that are (sorted), e.g. a sweep's."""
+    out = []
+    for p in map(Path, paths):
+        if (p / rf.METRICS_JSON).is_file():
+            out.append(p)
+            continue
+        inner = sorted(d for d in p.iterdir() if (d / rf.METRICS_JSON).is_file()) if p.is_dir() else []
+        if not inner:
+            raise PoolError(f"{p}: not a run folder (no {rf.METRICS_JSON}) and holds none")
+        out += inner
+    return out
+
+
+def load_run(path: Path) -> ScoredRun:
+    try:
+        metrics = json.loads((path / rf.METRICS_JSON).read_text())
+    except json.JSONDecodeError as exc:
+        raise PoolError(f"{path / rf.METRICS_JSON}: not valid JSON ({exc})") from exc
+    section = metrics.get("conflict_prediction")
+    if not section:
+        raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction (a run with --no-predict, "
+                        f"or without the SSM device)")
+    pairs_file = path / rf.CONFLICT_PAIRS
+    if not pairs_file.is_file():
+        raise PoolError(f"{pairs_file}: missing (the run predates per-pair counts; run it again with the "
+                        f"command in its provenance.json)")
+    try:
+        pairs = pd.read_parquet(pairs_file)
+    except pa.ArrowException as exc:
+        raise PoolError(f"{pairs_file}: not a readable parquet file ({exc})") from exc
+    missing = [c for c in PAIR_COLUMNS if c not in pairs.columns]
+    if missing:
+        raise PoolError(f"{pairs_file}: missing column(s) {', '.join(missing)}")
+    config = path / rf.CONFIG_JSON
+    simulation = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else str(path.resolve())
+    return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
+                     partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
+                     pairs=pairs, simulation=simulation)
+
+
+def check_poolable(runs: list[ScoredRun], allow_partial: bool = False) -> None:
+    if not runs:
+        raise PoolError("no runs to pool")
+    seen: dict[str, Path] = {}
+    first = runs[0].section
+    for r in runs:
+        if r.partial and not allow_partial:
+            raise PoolError(f"{r.path}: partial run (interrupted); pass --allow-partial to pool it anyway")
+        if r.simulation in seen:
+            raise PoolError(f"{seen[r.simulation]} and {r.path}: the same simulation (identical "
+                            f"{rf.CONFIG_JSON}); its vehicles would count twice")
+        seen[r.simulation] = r.path
+        for key in ("ttc_threshold_s", "drac_threshold_mps2", "every_steps"):
+            if r.section.get(key) != first.get(key):
+                raise PoolError(f"{r.path}: conflict_prediction.{key} = {r.section.get(key)!r}, but "
+                                f"{runs[0].path} has {first.get(key)!r}")
+    if runs[0].predictors[0] not in set.intersection(*(set(r.predictors) for r in runs)):
+        raise PoolError(f"the reference predictor {runs[0].predictors[0]!r} (first of {runs[0].path}) is not "
+                        f"in every run")
+
+
+def pool(runs: list[ScoredRun], allow_partial: bool = False) -> dict:
+    """The pooled ``conflict_prediction``-shaped section (predictor → horizon → P / R / F1 and counts,
+    ``paired_f1``) plus ``runs`` and ``dropped``."""
+    check_poolable(runs, allow_partial)
+    common = set.intersection(*(set(r.predictors) for r in runs))
+    names = [n for n in runs[0].predictors if n in common]
+    compared = [n for n in names if n != GROUND_TRUTH]
+    table = pd.concat([r.pairs.assign(a=(i << RUN_BITS) | r.pairs["a"], b=(i << RUN_BITS) | r.pairs["b"])
+                       for i, r in enumerate(runs)], ignore_index=True)
+    first = runs[0].section
+    out: dict = {"runs": [{"path": str(r.path), "scenario": r.scenario, "seed": r.seed, "partial": r.partial,
+                           "device_conflicts": r.section["device_conflicts"]} for r in runs],
+                 "dropped": sorted({n for r in runs for n in r.predictors} - common),
+                 "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
+                 "every_steps": first["every_steps"], "ticks": sum(r.section["ticks"] for r in runs),
+                 "device_conflicts": sum(r.section["device_conflicts"] for r in runs),
+                 "partial": any(r.partial for r in runs)}
+    paired = {}
+    for h in HORIZONS:
+        rows = table[table["horizon"] == h]
+        for name in names:
+            mine = rows[rows["predictor"] == name]
+            tp, fp, fn = (int(mine[c].sum()) for c in ("tp", "fp", "fn"))
+            prec, rec, f1 = precision_recall_f1(tp, fp, fn)
+            out.setdefault(name, {})[h] = {
+                "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
+                "device_conflicts_in_scope": sum(r.section[name][h]["device_conflicts_in_scope"] for r in runs),
+                "device_conflicts_detected": sum(r.section[name][h]["device_conflicts_detected"] for r in runs),
+                "median_lead_s": None}
+        sec = paired_from_pairs(rows, compared)
+        if sec is not None:
+            paired[h] = sec
+    if paired:
+        out["paired_f1"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
+                            "horizons": paired}
+    return out
+
+
+def pooled_markdown(pooled: dict) -> str:
+    n = len(pooled["runs"])
+    lines = [f"# Conflict prediction pooled over {n} run{'s' if n != 1 else ''}", "",
+             "| run | scenario | seed | device conflicts |", "|---|---|---|---|"]
+    lines += [f"| {r['path']}{' (partial)' if r['partial'] else ''} | {r['scenario']} | {r['seed']} | "
+              f"{r['device_conflicts']} |" for r in pooled["runs"]]
+    lines += ["", f"Device conflicts: {pooled['device_conflicts']}; ticks scored: {pooled['ticks']} (every "
+              f"{pooled['every_steps']} steps); TTC < {pooled['ttc_threshold_s']} s or DRAC > "
+              f"{pooled['drac_threshold_mps2']} m/s². Median lead times are per run (each run's summary.md)."
+              + (f" Not in every run, so not compared: {', '.join(pooled['dropped'])}." if pooled["dropped"] else ""),
+              ""]
+    return "\n".join(lines + conflict_table_lines(pooled)) + "\n"
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m sim_bridge.pool", description=__doc__.splitlines()[0])
+    p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
+    p.add_argument("--out", type=Path, help="write pooled.json and pooled.md here")
+    p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    try:
+        runs = [load_run(p) for p in run_folders(args.runs)]
+        pooled = pool(runs, args.allow_partial)
+    except (PoolError, OSError) as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    text = pooled_markdown(pooled)
+    if args.out:
+        args.out.mkdir(parents=True, exist_ok=True)
+        rf.write_json(args.out / "pooled.json", pooled)
+        atomic_write_text(args.out / "pooled.md", text)
+    print(text, end="")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
