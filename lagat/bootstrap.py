@@ -43,6 +43,18 @@ class ClusterTotals:
         self._sum[idx] += np.bincount(inv, weights=np.asarray(errors, dtype=float), minlength=len(keys))
         self._n[idx] += np.bincount(inv, minlength=len(keys))
 
+    @classmethod
+    def from_table(cls, keys: np.ndarray, sums: np.ndarray, counts: np.ndarray) -> "ClusterTotals":
+        """The totals ``table()`` gave (e.g. written to a file and read back, or several runs' concatenated
+        with keys kept apart): rebuilt, not re-added sample by sample."""
+        keys = np.asarray(keys, dtype=np.int64)
+        if len(np.unique(keys)) != len(keys):
+            raise ValueError("cluster keys repeat")
+        out = cls()
+        out._index = {int(k): i for i, k in enumerate(keys)}
+        out._sum, out._n = np.asarray(sums, dtype=float).copy(), np.asarray(counts, dtype=float).copy()
+        return out
+
     def table(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(keys, sums, counts), sorted by key."""
         k = len(self._index)

@@ -219,6 +219,7 @@ class ClosedLoopObserver:
         traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
         device_on = conflicts is not None and (out / "ssm.xml").is_file()
         metrics: dict = {"prediction": self.scorer.result(), "prediction_paired": self.scorer.paired()}
+        rf.atomic_write_df(out / rf.PREDICTION_VEHICLES, self.scorer.vehicle_table())
         if device_on:
             cp = self.conflicts.result(conflicts, partial=meta.partial)
             metrics["conflict_prediction"] = cp

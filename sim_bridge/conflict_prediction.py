@@ -285,20 +285,21 @@ class ConflictPredictionScorer:
         return out
 
 
-def conflict_table_lines(section: dict) -> list[str]:
-    """Markdown: P / R / F1 and median lead per predictor and horizon, then the paired F1 differences, of a
-    ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
-    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+def conflict_table_lines(section: dict, lead: bool = True) -> list[str]:
+    """Markdown: P / R / F1 (and median lead) per predictor and horizon, then the paired F1 differences, of a
+    ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``, which has no lead)."""
+    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s |"
+             + (" median lead 1/3/5 s |" if lead else ""), "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if lead else "")]
     for name, s in section.items():
         if not isinstance(s, dict) or "1s" not in s:
             continue
         cells = []
         for h in ("1s", "3s", "5s"):
             cells += [_f(s[h]["precision"]), _f(s[h]["recall"]), _f(s[h]["f1"])]
-        lead = "/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s"))
+        if lead:
+            cells.append("/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
         label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
-        lines.append(f"| {label} | {' | '.join(cells)} | {lead} |")
+        lines.append(f"| {label} | {' | '.join(cells)} |")
     return lines + paired_f1_lines(section.get("paired_f1"))
 
 

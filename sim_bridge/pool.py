@@ -1,19 +1,20 @@
-"""Pool the conflict prediction of several closed-loop runs: ``python -m sim_bridge.pool RUN [RUN ...]``.
+"""Pool several closed-loop runs (e.g. simulation seeds): ``python -m sim_bridge.pool RUN [RUN ...]``.
 
-One run has few device conflicts (10–65 on sqm_w2 at the default calibration), so its F1 differences between
-predictors mostly have intervals that reach 0. Runs of other simulation seeds (or sites) are independent
-samples of the same question, and pooling them is what the README means by "a study of conflicts should pool
-seeds". Pooled precision / recall / F1 are micro-averaged over every (tick, pair) instance of every run; the
-paired F1 differences resample whole vehicles of all runs together, as ``paired_f1`` does within one run (a
-vehicle id in two runs is two vehicles). Pooling one run gives that run's own figures exactly.
+One run has few device conflicts (10–65 on sqm_w2 at the default calibration), so most of its F1 differences
+between predictors have intervals that reach 0, and its ADE differences between close predictors can go
+either way from seed to seed. Runs of other simulation seeds (or sites) are independent samples of the same
+question; pooling them is what the README means by "a study of conflicts should pool seeds". Pooled ADE /
+FDE and precision / recall / F1 are over every sample / (tick, pair) instance of every run; the paired
+differences resample whole vehicles of all runs together, exactly as one run's ``prediction_paired`` and
+``paired_f1`` do (a vehicle id in two runs is two vehicles), so pooling one run gives that run's own figures.
 
-Input: run folders (``metrics.json`` with ``conflict_prediction`` and the per-pair counts
-``conflict_pairs.parquet``), or folders holding run folders one level down (a sweep's). Refused, with the
-folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``), runs whose SSM
-thresholds or scoring tick spacing differ, and two runs of the same simulation (identical ``config.json``:
-their vehicles would count twice). Predictors compared: those of the first run present in every run (the
-first run's first predictor is the reference); the others are listed as dropped. Median lead times are per
-run (see each run's summary); they are not pooled.
+Input: run folders (``metrics.json`` and the per-vehicle files ``prediction_vehicles.parquet`` /
+``conflict_pairs.parquet`` the closed loop writes), or folders holding run folders one level down (a sweep's).
+Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
+runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same simulation (identical
+``config.json``: their vehicles would count twice). Predictors compared: those of the first run present in
+every run (the first run's first predictor is the reference); the others are listed as dropped. Median lead
+times are per run (see each run's summary); they are not pooled.
 """
 from __future__ import annotations
 
@@ -28,11 +29,12 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
-from lagat.bootstrap import LEVEL, N_BOOT
+from lagat.bootstrap import LEVEL, N_BOOT, ClusterTotals, paired_bootstrap, paired_markdown
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import (GROUND_TRUTH, PAIR_COLUMNS, conflict_table_lines, paired_from_pairs,
                                             precision_recall_f1)
+from sim_bridge.scoring import VEHICLE_COLUMNS
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
 RUN_BITS = 32          # pooled vehicle key = run index << 32 | the run's own int id
@@ -51,6 +53,7 @@ class ScoredRun:
     partial: bool
     section: dict             # metrics.json's conflict_prediction
     pairs: pd.DataFrame       # conflict_pairs.parquet
+    vehicles: pd.DataFrame    # prediction_vehicles.parquet
     simulation: str           # sha256 of config.json: two runs with the same one simulated the same traffic
 
     @property
@@ -81,22 +84,27 @@ def load_run(path: Path) -> ScoredRun:
     if not section:
         raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction (a run with --no-predict, "
                         f"or without the SSM device)")
-    pairs_file = path / rf.CONFLICT_PAIRS
-    if not pairs_file.is_file():
-        raise PoolError(f"{pairs_file}: missing (the run predates per-pair counts; run it again with the "
-                        f"command in its provenance.json)")
-    try:
-        pairs = pd.read_parquet(pairs_file)
-    except pa.ArrowException as exc:
-        raise PoolError(f"{pairs_file}: not a readable parquet file ({exc})") from exc
-    missing = [c for c in PAIR_COLUMNS if c not in pairs.columns]
-    if missing:
-        raise PoolError(f"{pairs_file}: missing column(s) {', '.join(missing)}")
+    pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS)
+    vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS)
     config = path / rf.CONFIG_JSON
     simulation = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else str(path.resolve())
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
-                     pairs=pairs, simulation=simulation)
+                     pairs=pairs, vehicles=vehicles, simulation=simulation)
+
+
+def _table(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    if not file.is_file():
+        raise PoolError(f"{file}: missing (the run predates per-vehicle counts; run it again with the command "
+                        f"in its provenance.json)")
+    try:
+        df = pd.read_parquet(file)
+    except pa.ArrowException as exc:
+        raise PoolError(f"{file}: not a readable parquet file ({exc})") from exc
+    missing = [c for c in columns if c not in df.columns]
+    if missing:
+        raise PoolError(f"{file}: missing column(s) {', '.join(missing)}")
+    return df
 
 
 def check_poolable(runs: list[ScoredRun], allow_partial: bool = False) -> None:
@@ -121,22 +129,51 @@ def check_poolable(runs: list[ScoredRun], allow_partial: bool = False) -> None:
 
 
 def pool(runs: list[ScoredRun], allow_partial: bool = False) -> dict:
-    """The pooled ``conflict_prediction``-shaped section (predictor → horizon → P / R / F1 and counts,
-    ``paired_f1``) plus ``runs`` and ``dropped``."""
+    """``runs``, ``prediction`` / ``prediction_paired`` (``pool_prediction``) and ``conflict_prediction``
+    (``pool_conflicts``), shaped as in a run's metrics.json."""
     check_poolable(runs, allow_partial)
+    return {"runs": [{"path": str(r.path), "scenario": r.scenario, "seed": r.seed, "partial": r.partial,
+                      "device_conflicts": r.section["device_conflicts"]} for r in runs],
+            "partial": any(r.partial for r in runs), **pool_prediction(runs),
+            "conflict_prediction": pool_conflicts(runs)}
+
+
+def pool_prediction(runs: list[ScoredRun]) -> dict:
+    """Pooled ``prediction`` (per predictor and horizon: samples, mean ADE / FDE) and ``prediction_paired``
+    (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs)."""
+    order = [list(pd.unique(r.vehicles["predictor"])) for r in runs]
+    names = [n for n in order[0] if all(n in o for o in order)]
+    table = pd.concat([r.vehicles.assign(vehicle=(i << RUN_BITS) | r.vehicles["vehicle"])
+                       for i, r in enumerate(runs)], ignore_index=True)
+    prediction: dict = {}
+    paired: dict = {}
+    for h in HORIZONS:
+        for m in ("ade", "fde"):
+            rows = table[(table["horizon"] == h) & (table["metric"] == m)]
+            totals = {}
+            for name in names:
+                mine = rows[rows["predictor"] == name]
+                totals[name] = ClusterTotals.from_table(mine["vehicle"], mine["sum"], mine["n"])
+                n = int(mine["n"].sum())
+                prediction.setdefault(name, {}).setdefault(h, {"n": n})[m] = float(mine["sum"].sum()) / n if n else None
+            if len(names) > 1:
+                paired.setdefault(h, {})[m] = paired_bootstrap(totals, names[0])
+    return {"prediction": prediction, "prediction_paired": paired,
+            "prediction_dropped": sorted({n for o in order for n in o} - set(names))}
+
+
+def pool_conflicts(runs: list[ScoredRun]) -> dict:
+    """The pooled ``conflict_prediction`` (predictor → horizon → P / R / F1 and counts; ``paired_f1``)."""
     common = set.intersection(*(set(r.predictors) for r in runs))
     names = [n for n in runs[0].predictors if n in common]
     compared = [n for n in names if n != GROUND_TRUTH]
     table = pd.concat([r.pairs.assign(a=(i << RUN_BITS) | r.pairs["a"], b=(i << RUN_BITS) | r.pairs["b"])
                        for i, r in enumerate(runs)], ignore_index=True)
     first = runs[0].section
-    out: dict = {"runs": [{"path": str(r.path), "scenario": r.scenario, "seed": r.seed, "partial": r.partial,
-                           "device_conflicts": r.section["device_conflicts"]} for r in runs],
-                 "dropped": sorted({n for r in runs for n in r.predictors} - common),
+    out: dict = {"dropped": sorted({n for r in runs for n in r.predictors} - common),
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
                  "every_steps": first["every_steps"], "ticks": sum(r.section["ticks"] for r in runs),
-                 "device_conflicts": sum(r.section["device_conflicts"] for r in runs),
-                 "partial": any(r.partial for r in runs)}
+                 "device_conflicts": sum(r.section["device_conflicts"] for r in runs)}
     paired = {}
     for h in HORIZONS:
         rows = table[table["horizon"] == h]
@@ -147,8 +184,7 @@ def pool(runs: list[ScoredRun], allow_partial: bool = False) -> dict:
             out.setdefault(name, {})[h] = {
                 "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
                 "device_conflicts_in_scope": sum(r.section[name][h]["device_conflicts_in_scope"] for r in runs),
-                "device_conflicts_detected": sum(r.section[name][h]["device_conflicts_detected"] for r in runs),
-                "median_lead_s": None}
+                "device_conflicts_detected": sum(r.section[name][h]["device_conflicts_detected"] for r in runs)}
         sec = paired_from_pairs(rows, compared)
         if sec is not None:
             paired[h] = sec
@@ -160,16 +196,29 @@ def pool(runs: list[ScoredRun], allow_partial: bool = False) -> dict:
 
 def pooled_markdown(pooled: dict) -> str:
     n = len(pooled["runs"])
-    lines = [f"# Conflict prediction pooled over {n} run{'s' if n != 1 else ''}", "",
+    lines = [f"# {n} closed-loop run{'s' if n != 1 else ''} pooled", "",
              "| run | scenario | seed | device conflicts |", "|---|---|---|---|"]
     lines += [f"| {r['path']}{' (partial)' if r['partial'] else ''} | {r['scenario']} | {r['seed']} | "
               f"{r['device_conflicts']} |" for r in pooled["runs"]]
-    lines += ["", f"Device conflicts: {pooled['device_conflicts']}; ticks scored: {pooled['ticks']} (every "
-              f"{pooled['every_steps']} steps); TTC < {pooled['ttc_threshold_s']} s or DRAC > "
-              f"{pooled['drac_threshold_mps2']} m/s². Median lead times are per run (each run's summary.md)."
-              + (f" Not in every run, so not compared: {', '.join(pooled['dropped'])}." if pooled["dropped"] else ""),
-              ""]
-    return "\n".join(lines + conflict_table_lines(pooled)) + "\n"
+    lines += ["", "## Prediction against the simulated futures", "",
+              "| predictor | ADE 1s | ADE 3s | ADE 5s | FDE 1s | FDE 3s | FDE 5s | samples 5s |",
+              "|---|---|---|---|---|---|---|---|"]
+    for name, sec in pooled["prediction"].items():
+        cells = [_f(sec[h][m]) for m in ("ade", "fde") for h in HORIZONS]
+        lines.append(f"| {name} | {' | '.join(cells)} | {sec[HORIZONS[-1]]['n']} |")
+    lines += paired_markdown(pooled["prediction_paired"])
+    cp = pooled["conflict_prediction"]
+    dropped = sorted(set(pooled["prediction_dropped"]) | set(cp["dropped"]))
+    lines += ["", "## Predicted conflicts vs the SSM device", "",
+              f"Device conflicts: {cp['device_conflicts']}; ticks scored: {cp['ticks']} (every {cp['every_steps']} "
+              f"steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead "
+              f"times are per run (each run's summary.md)."
+              + (f" Not in every run, so not compared: {', '.join(dropped)}." if dropped else ""), ""]
+    return "\n".join(lines + conflict_table_lines(cp, lead=False)) + "\n"
+
+
+def _f(v: float | None) -> str:
+    return "—" if v is None else f"{v:.3f}"
 
 
 def build_parser() -> argparse.ArgumentParser:

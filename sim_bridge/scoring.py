@@ -21,12 +21,15 @@ from dataclasses import dataclass
 from types import SimpleNamespace
 
 import numpy as np
+import pandas as pd
 import torch
 
 from lagat.metrics import MetricAccumulator, horizon_samples, paired_horizons, step_jitter
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 
 from sim_bridge.online import TickPrediction
+
+VEHICLE_COLUMNS = ("predictor", "horizon", "metric", "vehicle", "n", "sum")
 
 T_FUT = max(HORIZON_STEPS)
 TRUTH = "\0truth"          # key of the simulated futures' jitter sums (no predictor can be named so)
@@ -208,6 +211,20 @@ class FutureScorer:
         """The first predictor against each other one: paired differences with vehicle-bootstrap intervals."""
         self._drain()
         return paired_horizons(self.acc, self.names[0]) if len(self.names) > 1 else {}
+
+    def vehicle_table(self) -> pd.DataFrame:
+        """Per predictor, horizon, metric (ade / fde) and vehicle (cluster key): scored samples and error sum —
+        what ``paired`` resamples, written as ``prediction_vehicles.parquet`` so runs can be pooled
+        (``sim_bridge.pool``)."""
+        self._drain()
+        parts = []
+        for name in self.names:
+            for h, metrics in self.acc[name].clusters.items():
+                for m, totals in metrics.items():
+                    keys, sums, counts = totals.table()
+                    parts.append(pd.DataFrame({"predictor": name, "horizon": h, "metric": m, "vehicle": keys,
+                                               "n": counts.astype(np.int64), "sum": sums}))
+        return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=list(VEHICLE_COLUMNS))
 
     def result(self) -> dict:
         """The ``prediction`` section: ``{predictor: {"1s"|"3s"|"5s": {...}, "rmse_by_second": {...}}}``."""

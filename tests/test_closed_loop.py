@@ -268,8 +268,14 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
 
 def _assert_pooled_alone_is_the_run(run: Path) -> None:
     """The per-pair counts a run writes give back its own conflict figures when it is pooled alone."""
-    cp = json.loads((run / rf.METRICS_JSON).read_text())["conflict_prediction"]
-    pooled = pool([load_run(run)])
+    m = json.loads((run / rf.METRICS_JSON).read_text())
+    cp, whole = m["conflict_prediction"], pool([load_run(run)])
+    assert whole["prediction_paired"] == m["prediction_paired"]
+    for name, sec in m["prediction"].items():
+        for h in ("1s", "3s", "5s"):
+            assert whole["prediction"][name][h]["n"] == sec[h]["n"]
+            assert whole["prediction"][name][h]["ade"] == pytest.approx(sec[h]["ade"], abs=1e-5)   # float32 batches
+    pooled = whole["conflict_prediction"]
     assert pooled["paired_f1"] == cp["paired_f1"]
     for name, sec in cp.items():
         if isinstance(sec, dict) and "1s" in sec:

@@ -7,26 +7,40 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+import numpy as np
+
+from lagat.bootstrap import ClusterTotals, paired_bootstrap
 from sim_bridge.conflict_prediction import PAIR_COLUMNS, paired_from_pairs
-from sim_bridge.pool import PoolError, ScoredRun, main, pool
+from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, main, pool
+from sim_bridge.scoring import VEHICLE_COLUMNS
 
 
-def _run(tmp: Path, name: str, rows: list[tuple], predictors=("a", "b"), ttc: float = 1.5) -> ScoredRun:
-    """A run of the given (horizon, predictor, a, b, tp, fp, fn) rows, every horizon alike."""
-    table = pd.DataFrame([(h, *r) for h in ("1s", "3s", "5s") for r in rows], columns=list(PAIR_COLUMNS))
+def _run(tmp: Path, name: str, rows: list[tuple], predictors=("a", "b"), ttc: float = 1.5,
+         vehicles: pd.DataFrame | None = None) -> ScoredRun:
+    """A run of the given (predictor, a, b, tp, fp, fn) pair rows, every horizon alike, and per-vehicle error
+    sums (default: one vehicle, the same error for every predictor)."""
+    table = pd.DataFrame([(h, *r) for h in HORIZONS for r in rows], columns=list(PAIR_COLUMNS))
     section: dict = {"ttc_threshold_s": ttc, "drac_threshold_mps2": 3.4, "every_steps": 10, "ticks": 100,
                      "device_conflicts": 2, "partial": False}
     for p in predictors:
-        section[p] = {h: {"device_conflicts_in_scope": 2, "device_conflicts_detected": 1} for h in ("1s", "3s", "5s")}
+        section[p] = {h: {"device_conflicts_in_scope": 2, "device_conflicts_detected": 1} for h in HORIZONS}
+    if vehicles is None:
+        vehicles = _vehicles({p: {1: (4, 2.0)} for p in predictors})
     return ScoredRun(path=tmp / name, scenario="sqm_w2", seed=len(name), partial=False, section=section,
-                     pairs=table, simulation=name)
+                     pairs=table, vehicles=vehicles, simulation=name)
+
+
+def _vehicles(per_predictor: dict[str, dict[int, tuple[int, float]]]) -> pd.DataFrame:
+    """prediction_vehicles rows: predictor → {vehicle: (samples, error sum)}, every horizon and metric alike."""
+    return pd.DataFrame([(p, h, m, v, n, e) for p, per in per_predictor.items() for h in HORIZONS
+                         for m in ("ade", "fde") for v, (n, e) in per.items()], columns=list(VEHICLE_COLUMNS))
 
 
 def test_pooled_counts_add_up_and_the_vehicles_of_two_runs_stay_apart(tmp_path: Path) -> None:
     rows1 = [("a", 1, 2, 3, 1, 0), ("b", 1, 2, 1, 0, 2), ("a", 2, 3, 0, 4, 0), ("b", 5, 6, 0, 1, 0)]
     rows2 = [("a", 1, 2, 0, 2, 1), ("b", 1, 2, 1, 0, 0), ("c", 1, 2, 1, 0, 0), ("c", 7, 8, 0, 1, 0)]
     r1, r2 = _run(tmp_path, "one", rows1), _run(tmp_path, "two", rows2, predictors=("a", "b", "c"))
-    out = pool([r1, r2])
+    out = pool([r1, r2])["conflict_prediction"]
     assert out["dropped"] == ["c"] and list(out["paired_f1"]["horizons"]["5s"]["versus"]) == ["b"]
     a = out["a"]["5s"]
     assert (a["tp"], a["fp"], a["fn"]) == (3, 7, 1)
@@ -36,7 +50,30 @@ def test_pooled_counts_add_up_and_the_vehicles_of_two_runs_stay_apart(tmp_path: 
     # run one: pairs (1,2) (2,3) (5,6) over vehicles 1, 2, 3, 5, 6; run two: (1,2) over 1, 2 — its own vehicles
     assert sec["pairs"] == 4 and sec["vehicles"] == 7
     alone = paired_from_pairs(r1.pairs[r1.pairs["horizon"] == "3s"], ["a", "b"])
-    assert pool([r1])["paired_f1"]["horizons"]["3s"] == alone         # one run pooled is that run
+    assert pool([r1])["conflict_prediction"]["paired_f1"]["horizons"]["3s"] == alone   # one run pooled is that run
+
+
+def test_pooled_errors_are_sample_weighted_and_each_run_keeps_its_vehicles(tmp_path: Path) -> None:
+    one = _vehicles({"a": {1: (10, 5.0), 2: (10, 7.0)}, "b": {1: (10, 6.0), 2: (10, 9.0)}})
+    two = _vehicles({"a": {1: (30, 9.0)}, "b": {1: (30, 12.0)}, "c": {1: (30, 1.0)}})
+    out = pool([_run(tmp_path, "one", [], vehicles=one), _run(tmp_path, "two", [], vehicles=two)])
+    assert out["prediction_dropped"] == ["c"] and set(out["prediction"]) == {"a", "b"}
+    assert out["prediction"]["a"]["5s"] == {"n": 50, "ade": pytest.approx(21 / 50), "fde": pytest.approx(21 / 50)}
+    paired = out["prediction_paired"]["3s"]["ade"]
+    assert paired["clusters"] == 3 and paired["n"] == 50                 # vehicle 1 of each run: two vehicles
+    assert paired["versus"]["b"]["diff"] == pytest.approx((21 - 27) / 50)
+
+
+def test_cluster_totals_rebuilt_from_their_table_resample_alike() -> None:
+    rng = np.random.default_rng(0)
+    keys = rng.integers(0, 40, 500)
+    totals = {n: ClusterTotals() for n in ("a", "b")}
+    for t in totals.values():
+        t.add(keys, rng.random(500))
+    rebuilt = {n: ClusterTotals.from_table(*t.table()) for n, t in totals.items()}
+    assert paired_bootstrap(rebuilt, "a") == paired_bootstrap(totals, "a")
+    with pytest.raises(ValueError, match="repeat"):
+        ClusterTotals.from_table(np.array([1, 1]), np.ones(2), np.ones(2))
 
 
 def test_runs_that_cannot_be_pooled_are_refused_with_the_folder_named(tmp_path: Path) -> None:
