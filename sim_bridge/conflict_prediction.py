@@ -22,7 +22,8 @@ ahead it was anticipated; at most H); the median over detected conflicts.
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
 predicted so, over consecutive ticks — and each pair weighted by both its vehicles' draws, so the pairs that
 share a vehicle move together; conservative, see ``lagat.bootstrap.resampled_means``), the same vehicles for
-every predictor in each resample. A run has few device conflicts (10 on sqm_w2), so an F1 difference between
+both predictors in each resample. Each comparison is over the pairs that either of its two predictors flagged
+or the device logged, so it is the same whichever other predictors ran beside. A run has few device conflicts (10 on sqm_w2), so an F1 difference between
 two predictors is often within its noise; the interval says so.
 """
 from __future__ import annotations
@@ -154,20 +155,27 @@ def pair_count_rows(horizon: str, flagged: dict[str, set], truth: dict) -> pd.Da
 
 
 def paired_from_pairs(table: pd.DataFrame, compared: list[str]) -> dict | None:
-    """``paired_f1`` of ``compared[0]`` against the others from one horizon's pair rows, over every pair that
-    any of ``compared`` flagged or the device logged (None with fewer than two predictors)."""
+    """``compared[0]`` against each other predictor from one horizon's pair rows: ``paired_f1`` of the two over
+    the pairs either of them flagged or the device logged, with their count and vehicles. Each comparison
+    takes only its own pairs, so it does not depend on which other predictors ran beside (a pair that only a
+    third one flagged would add its vehicles to those resampled). None with fewer than two predictors."""
     if len(compared) < 2:
         return None
-    t = table[table["predictor"].isin(compared)]
-    pairs = sorted(set(zip(t["a"].tolist(), t["b"].tolist())))
-    row = {p: i for i, p in enumerate(pairs)}
-    counts = {}
-    for name in compared:
-        mine = t[t["predictor"] == name]
-        cnt = np.zeros((len(pairs), 3))
-        cnt[[row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]] = mine[["tp", "fp", "fn"]].to_numpy(float)
-        counts[name] = cnt
-    return paired_f1(counts, pairs, compared[0])
+    ref, out = compared[0], {"versus": {}}
+    for other in compared[1:]:
+        t = table[table["predictor"].isin([ref, other])]
+        pairs = sorted(set(zip(t["a"].tolist(), t["b"].tolist())))
+        row = {p: i for i, p in enumerate(pairs)}
+        counts = {}
+        for name in (ref, other):
+            mine = t[t["predictor"] == name]
+            cnt = np.zeros((len(pairs), 3))
+            cnt[[row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]] = mine[["tp", "fp", "fn"]].to_numpy(float)
+            counts[name] = cnt
+        res = paired_f1(counts, pairs, ref)
+        versus = res["versus"].get(other, {"diff": None, "diff_ci": None, "p_higher": None})
+        out["versus"][other] = {**versus, "pairs": res["pairs"], "vehicles": res["vehicles"]}
+    return out
 
 
 class ConflictPredictionScorer:
@@ -314,7 +322,7 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
     for h, sec in pf["horizons"].items():
         for name, v in sec["versus"].items():
             cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
-            lines.append(f"| {h} | {name} | {sec['pairs']} | {sec['vehicles']} | {cell} | "
+            lines.append(f"| {h} | {name} | {v['pairs']} | {v['vehicles']} | {cell} | "
                          f"{_f(v['p_higher'], '{:.3f}')} |")
     return lines
 

@@ -13,7 +13,8 @@ Input: run folders (``metrics.json`` and the per-vehicle files ``prediction_vehi
 Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
 runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same simulation (identical
 ``config.json``: their vehicles would count twice). Predictors compared: those of the first run present in
-every run (the first run's first predictor is the reference); the others are listed as dropped. Median lead
+every run; the reference is the first run's first predictor, or ``--reference NAME`` (so one run with
+several predictors can be read paired against any of them); the others are listed as dropped. Median lead
 times are per run (see each run's summary); they are not pooled.
 """
 from __future__ import annotations
@@ -107,7 +108,8 @@ def _table(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     return df
 
 
-def check_poolable(runs: list[ScoredRun], allow_partial: bool = False) -> None:
+def check_poolable(runs: list[ScoredRun], allow_partial: bool = False, reference: str | None = None) -> str:
+    """The reference predictor, once the runs are found poolable (else PoolError)."""
     if not runs:
         raise PoolError("no runs to pool")
     seen: dict[str, Path] = {}
@@ -123,26 +125,28 @@ def check_poolable(runs: list[ScoredRun], allow_partial: bool = False) -> None:
             if r.section.get(key) != first.get(key):
                 raise PoolError(f"{r.path}: conflict_prediction.{key} = {r.section.get(key)!r}, but "
                                 f"{runs[0].path} has {first.get(key)!r}")
-    if runs[0].predictors[0] not in set.intersection(*(set(r.predictors) for r in runs)):
-        raise PoolError(f"the reference predictor {runs[0].predictors[0]!r} (first of {runs[0].path}) is not "
-                        f"in every run")
+    ref = reference or runs[0].predictors[0]
+    missing = [str(r.path) for r in runs if ref not in r.predictors or ref not in set(r.vehicles["predictor"])]
+    if missing or ref == GROUND_TRUTH:
+        raise PoolError(f"the reference predictor {ref!r} is not in {', '.join(missing) or 'any run as a predictor'}")
+    return ref
 
 
-def pool(runs: list[ScoredRun], allow_partial: bool = False) -> dict:
+def pool(runs: list[ScoredRun], allow_partial: bool = False, reference: str | None = None) -> dict:
     """``runs``, ``prediction`` / ``prediction_paired`` (``pool_prediction``) and ``conflict_prediction``
     (``pool_conflicts``), shaped as in a run's metrics.json."""
-    check_poolable(runs, allow_partial)
+    ref = check_poolable(runs, allow_partial, reference)
     return {"runs": [{"path": str(r.path), "scenario": r.scenario, "seed": r.seed, "partial": r.partial,
                       "device_conflicts": r.section["device_conflicts"]} for r in runs],
-            "partial": any(r.partial for r in runs), **pool_prediction(runs),
-            "conflict_prediction": pool_conflicts(runs)}
+            "partial": any(r.partial for r in runs), **pool_prediction(runs, ref),
+            "conflict_prediction": pool_conflicts(runs, ref)}
 
 
-def pool_prediction(runs: list[ScoredRun]) -> dict:
+def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
     """Pooled ``prediction`` (per predictor and horizon: samples, mean ADE / FDE) and ``prediction_paired``
     (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs)."""
     order = [list(pd.unique(r.vehicles["predictor"])) for r in runs]
-    names = [n for n in order[0] if all(n in o for o in order)]
+    names = _reference_first([n for n in order[0] if all(n in o for o in order)], reference)
     table = pd.concat([r.vehicles.assign(vehicle=(i << RUN_BITS) | r.vehicles["vehicle"])
                        for i, r in enumerate(runs)], ignore_index=True)
     prediction: dict = {}
@@ -162,10 +166,10 @@ def pool_prediction(runs: list[ScoredRun]) -> dict:
             "prediction_dropped": sorted({n for o in order for n in o} - set(names))}
 
 
-def pool_conflicts(runs: list[ScoredRun]) -> dict:
+def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
     """The pooled ``conflict_prediction`` (predictor → horizon → P / R / F1 and counts; ``paired_f1``)."""
     common = set.intersection(*(set(r.predictors) for r in runs))
-    names = [n for n in runs[0].predictors if n in common]
+    names = _reference_first([n for n in runs[0].predictors if n in common], reference)
     compared = [n for n in names if n != GROUND_TRUTH]
     table = pd.concat([r.pairs.assign(a=(i << RUN_BITS) | r.pairs["a"], b=(i << RUN_BITS) | r.pairs["b"])
                        for i, r in enumerate(runs)], ignore_index=True)
@@ -192,6 +196,10 @@ def pool_conflicts(runs: list[ScoredRun]) -> dict:
         out["paired_f1"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
                             "horizons": paired}
     return out
+
+
+def _reference_first(names: list[str], reference: str) -> list[str]:
+    return [reference, *(n for n in names if n != reference)]
 
 
 def pooled_markdown(pooled: dict) -> str:
@@ -226,6 +234,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
     p.add_argument("--out", type=Path, help="write pooled.json and pooled.md here")
     p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
+    p.add_argument("--reference", help="the predictor compared with every other one (default: the first run's "
+                                       "first); any predictor of the runs, so one run can be re-read paired otherwise")
     return p
 
 
@@ -233,7 +243,7 @@ def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
         runs = [load_run(p) for p in run_folders(args.runs)]
-        pooled = pool(runs, args.allow_partial)
+        pooled = pool(runs, args.allow_partial, args.reference)
     except (PoolError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

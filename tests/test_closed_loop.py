@@ -92,7 +92,7 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     pf = cp["paired_f1"]
     assert pf["reference"] == ALL[0] and set(pf["horizons"]) == {"1s", "3s", "5s"}
     for h, sec in pf["horizons"].items():            # the whole-sample difference is the table's
-        assert set(sec["versus"]) == (set(ALL[1:]) if sec["pairs"] else set())
+        assert set(sec["versus"]) == set(ALL[1:])
         for name, v in sec["versus"].items():
             f_ref, f_other = cp[ALL[0]][h]["f1"], cp[name][h]["f1"]
             if v["diff"] is not None and f_ref is not None and f_other is not None:

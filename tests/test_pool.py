@@ -46,11 +46,13 @@ def test_pooled_counts_add_up_and_the_vehicles_of_two_runs_stay_apart(tmp_path: 
     assert (a["tp"], a["fp"], a["fn"]) == (3, 7, 1)
     assert a["f1"] == pytest.approx(2 * 3 / (2 * 3 + 7 + 1)) and a["precision"] == pytest.approx(0.3)
     assert a["device_conflicts_in_scope"] == 4 and out["device_conflicts"] == 4 and out["ticks"] == 200
-    sec = out["paired_f1"]["horizons"]["3s"]
+    b = out["paired_f1"]["horizons"]["3s"]["versus"]["b"]
     # run one: pairs (1,2) (2,3) (5,6) over vehicles 1, 2, 3, 5, 6; run two: (1,2) over 1, 2 — its own vehicles
-    assert sec["pairs"] == 4 and sec["vehicles"] == 7
+    assert b["pairs"] == 4 and b["vehicles"] == 7
     alone = paired_from_pairs(r1.pairs[r1.pairs["horizon"] == "3s"], ["a", "b"])
     assert pool([r1])["conflict_prediction"]["paired_f1"]["horizons"]["3s"] == alone   # one run pooled is that run
+    flipped = pool([r1], reference="b")["conflict_prediction"]["paired_f1"]["horizons"]["3s"]["versus"]["a"]
+    assert flipped["diff"] == pytest.approx(-alone["versus"]["b"]["diff"]) and flipped["pairs"] == 3
 
 
 def test_pooled_errors_are_sample_weighted_and_each_run_keeps_its_vehicles(tmp_path: Path) -> None:

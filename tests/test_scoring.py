@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from sim_bridge.conflict_prediction import device_events, paired_f1
+from sim_bridge.conflict_prediction import PAIR_COLUMNS, device_events, paired_f1, paired_from_pairs
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
 
@@ -171,3 +171,15 @@ def test_jitter_is_the_mean_second_difference_on_the_scored_samples() -> None:
         assert res[h]["n"] == (4 if h == "1s" else 3)                      # vehicle 2 left after 2 s
         assert res[h]["jitter_m"] == pytest.approx(want, abs=1e-5)
         assert res[h]["truth_jitter_m"] == pytest.approx(0.0, abs=1e-9)
+
+
+def test_a_paired_f1_comparison_does_not_depend_on_the_predictors_run_beside() -> None:
+    """``c`` alone flags pairs of vehicles 50-89: they must not enter ``a`` vs ``b`` (their vehicles would be
+    resampled too and shift its interval)."""
+    rng = np.random.default_rng(2)
+    rows = [(p, i, 100 + i, *rng.integers(0, 3, 3)) for p in ("a", "b") for i in range(40)]
+    rows += [("c", 50 + i, 150 + i, 0, 2, 0) for i in range(40)]
+    table = pd.DataFrame([("5s", *r) for r in rows], columns=list(PAIR_COLUMNS))
+    three, two = paired_from_pairs(table, ["a", "b", "c"]), paired_from_pairs(table, ["a", "b"])
+    assert three["versus"]["b"] == two["versus"]["b"] and two["versus"]["b"]["vehicles"] == 80
+    assert three["versus"]["c"]["pairs"] == 80
