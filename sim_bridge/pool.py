@@ -11,16 +11,17 @@ differences resample whole vehicles of all runs together, exactly as one run's `
 Input: run folders (``metrics.json`` and the per-vehicle files ``prediction_vehicles.parquet`` /
 ``conflict_pairs.parquet`` the closed loop writes), or folders holding run folders one level down (a sweep's).
 Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
-runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same simulation (identical
-``config.json``: their vehicles would count twice). Predictors compared: those of the first run present in
+runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same traffic (``config.json``
+equal but for its duration and the scenario file's path: a copy, a command run twice, or a shorter run of the
+same seed — its vehicles would count twice). Predictors compared: those of the first run present in
 every run; the reference is the first run's first predictor, or ``--reference NAME`` (so one run with
 several predictors can be read paired against any of them); the others are listed as dropped. Median lead
-times are per run (see each run's summary); they are not pooled.
+times are per run (see each run's summary); they are not pooled. ``--out DIR`` writes ``pooled.json``,
+``pooled.md`` and ``provenance.json`` (the files read, with each run's own provenance).
 """
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 import sys
 from dataclasses import dataclass
@@ -30,6 +31,7 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
+from lagat.provenance import provenance
 from lagat.bootstrap import LEVEL, N_BOOT, ClusterTotals, paired_bootstrap, paired_markdown
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
@@ -55,7 +57,7 @@ class ScoredRun:
     section: dict             # metrics.json's conflict_prediction
     pairs: pd.DataFrame       # conflict_pairs.parquet
     vehicles: pd.DataFrame    # prediction_vehicles.parquet
-    simulation: str           # sha256 of config.json: two runs with the same one simulated the same traffic
+    simulation: str           # config.json but duration and file path: equal for runs of the same traffic
 
     @property
     def predictors(self) -> list[str]:
@@ -88,7 +90,12 @@ def load_run(path: Path) -> ScoredRun:
     pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS)
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS)
     config = path / rf.CONFIG_JSON
-    simulation = hashlib.sha256(config.read_bytes()).hexdigest() if config.is_file() else str(path.resolve())
+    if not config.is_file():
+        raise PoolError(f"{config}: missing")
+    # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
+    # wherever the scenario file lies (its path differs between checkouts)
+    traffic = {k: v for k, v in json.loads(config.read_text()).items() if k not in ("duration_s", "source")}
+    simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
                      pairs=pairs, vehicles=vehicles, simulation=simulation)
@@ -118,7 +125,7 @@ def check_poolable(runs: list[ScoredRun], allow_partial: bool = False, reference
         if r.partial and not allow_partial:
             raise PoolError(f"{r.path}: partial run (interrupted); pass --allow-partial to pool it anyway")
         if r.simulation in seen:
-            raise PoolError(f"{seen[r.simulation]} and {r.path}: the same simulation (identical "
+            raise PoolError(f"{seen[r.simulation]} and {r.path}: the same traffic (scenario, seed and demand in "
                             f"{rf.CONFIG_JSON}); its vehicles would count twice")
         seen[r.simulation] = r.path
         for key in ("ttc_threshold_s", "drac_threshold_mps2", "every_steps"):
@@ -229,6 +236,19 @@ def _f(v: float | None) -> str:
     return "—" if v is None else f"{v:.3f}"
 
 
+def pool_provenance(runs: list[ScoredRun]) -> dict:
+    """This command's provenance, the digests of the files it read, and each run's own git state and inputs."""
+    files = {f"{r.path}/{name}": r.path / name for r in runs
+             for name in (rf.METRICS_JSON, rf.CONFLICT_PAIRS, rf.PREDICTION_VEHICLES)}
+    own = {}
+    for r in runs:
+        f = r.path / rf.PROVENANCE_JSON
+        rec = json.loads(f.read_text()) if f.is_file() else {}
+        own[str(r.path)] = {k: rec.get(k) for k in ("command", "git", "inputs")}
+        files[f"{r.path}/{rf.PROVENANCE_JSON}"] = f if f.is_file() else None
+    return provenance(files, runs=own)
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.pool", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
@@ -252,6 +272,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         rf.write_json(args.out / "pooled.json", pooled)
         atomic_write_text(args.out / "pooled.md", text)
+        rf.write_json(args.out / rf.PROVENANCE_JSON, pool_provenance(runs))
     print(text, end="")
     return 0
 

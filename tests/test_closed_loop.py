@@ -288,7 +288,7 @@ def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: 
     _assert_pooled_alone_is_the_run(w2_run)
     copy = tmp_path / "copy"
     shutil.copytree(w2_run, copy)
-    with pytest.raises(PoolError, match="the same simulation"):
+    with pytest.raises(PoolError, match="the same traffic"):
         pool([load_run(w2_run), load_run(copy)])
 
 

@@ -85,7 +85,7 @@ def test_runs_that_cannot_be_pooled_are_refused_with_the_folder_named(tmp_path: 
         pool([one, _run(tmp_path, "two", rows, ttc=2.0)])
     with pytest.raises(PoolError, match="reference predictor 'a'"):
         pool([one, _run(tmp_path, "two", [("b", 1, 2, 0, 0, 1)], predictors=("b",))])
-    with pytest.raises(PoolError, match="the same simulation"):
+    with pytest.raises(PoolError, match="the same traffic"):
         pool([one, _run(tmp_path, "one", rows)])
 
 
