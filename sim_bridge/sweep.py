@@ -12,6 +12,7 @@ import hashlib
 import itertools
 import json
 import os
+import re
 import subprocess
 import sys
 import time
@@ -52,7 +53,7 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         """Readable and stable: the same grid point always maps to the same folder (enables resume)."""
-        parts = [self.scenario, f"ds{self.demand_scale:g}", f"seed{self.seed}", f"p-{self.predictor}"]
+        parts = [self.scenario, f"ds{self.demand_scale:g}", f"seed{self.seed}", f"p-{predictor_tag(self.predictor)}"]
         if self.driver:
             digest = hashlib.sha1(repr(self.driver).encode()).hexdigest()[:6]
             parts.append("drv-" + "-".join(f"{k.split('.')[-1]}{v:g}" for k, v in self.driver) + f"-{digest}")
@@ -71,6 +72,17 @@ class RunSpec:
         for key, value in self.driver:
             cmd += ["--set", f"{key}={value:g}"]
         return cmd + list(self.extra_args)
+
+
+def predictor_tag(predictor: str) -> str:
+    """The ``--predictors`` value as a folder name: labels joined by ``+`` (SUMO splits its file options at
+    commas, so ``p-lagat,cv/routes.rou.xml`` would name two files), and a digest where a checkpoint path is
+    named (its slashes would nest folders; two checkpoints under one label stay apart)."""
+    items = predictor.split(",")
+    tag = "+".join(re.sub(r"[^A-Za-z0-9_.-]", "_", item.split("=", 1)[0]) for item in items)
+    if any("=" in item or "/" in item for item in items):
+        tag += "-" + hashlib.sha1(predictor.encode()).hexdigest()[:6]
+    return tag
 
 
 @dataclass
@@ -164,11 +176,12 @@ def _scenario_file(name: str) -> Path | None:
 
 
 def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:
-    """Flattened metrics.json plus the run's own predictor's ADE/FDE at 5 s under predictor-neutral names."""
+    """Flattened metrics.json plus the run's (first) predictor's ADE/FDE at 5 s under predictor-neutral names."""
     metrics = json.loads((run_dir / METRICS_JSON).read_text())
     flat = _flatten(metrics)
+    first = (metrics.get("closed_loop", {}).get("predictors") or [spec.predictor])[0]
     for metric in ("ade", "fde"):
-        flat[f"{metric}_5s"] = flat.get(f"prediction.{spec.predictor}.5s.{metric}")
+        flat[f"{metric}_5s"] = flat.get(f"prediction.{first}.5s.{metric}")
     return {**flat, **_targets_row(metrics, spec)}
 
 

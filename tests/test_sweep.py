@@ -8,7 +8,8 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
-from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main
+from sim_bridge import pool
+from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main, predictor_tag
 
 SPEC = """
 [sweep]
@@ -70,6 +71,24 @@ def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
     assert (again.loc[failed.run_id, "status"] == "failed").all()      # failures are retried, not skipped
     assert again.loc[list(before), "sim.vehicles_inserted"].to_dict() == before
     assert pd.read_parquet(out / "sweep.parquet").shape[0] == 4
+
+
+def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
+    """A ``--predictors`` list in the run folder's name once made SUMO split its file options at the comma."""
+    text = SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"').replace('["none"]', '["cv,ca"]')
+    text = text.replace("duration = 4", "duration = 12").replace('"--warmup", "4"', '"--warmup", "30"')
+    out = tmp_path / "out"
+    assert main([str(_write(tmp_path, text)), "--workers", "2", "--out", str(out)]) == 0
+    table = pd.read_csv(out / "sweep.csv")
+    assert list(table.run_id.str.endswith("p-cv+ca")) == [True, True]
+    assert (table["ade_5s"] == table["prediction.cv.5s.ade"]).all() and table["ade_5s"].notna().all()
+    assert pool.main([str(out)]) == 0                       # a sweep's folder pools its runs
+
+
+def test_predictor_tags_are_folder_names() -> None:
+    assert predictor_tag("cv") == "cv" and predictor_tag("lagat,cv") == "lagat+cv"
+    a, b = predictor_tag("ttc10=results/a/lagat.pt,cv"), predictor_tag("ttc10=results/b/lagat.pt,cv")
+    assert a.startswith("ttc10+cv-") and a != b and "/" not in a + b
 
 
 def test_unfinished_run_is_not_skipped(tmp_path: Path) -> None:
