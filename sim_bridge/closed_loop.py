@@ -32,6 +32,7 @@ import pandas as pd
 from lagat.bootstrap import paired_markdown
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import ConflictPredictionScorer, conflict_table_lines
+from sim_bridge.conflict_prediction import fmt_cell as _f   # one cell format for every summary table
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePredictor, TickPrediction,
                                set_torch_threads)
@@ -292,10 +293,6 @@ class ClosedLoopObserver:
 
 def _ms(v: float | None) -> float | None:
     return None if v is None else 1e3 * v
-
-
-def _f(v, fmt="{:.2f}") -> str:
-    return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)
 
 
 def summary_lines(metrics: dict) -> list[str]:

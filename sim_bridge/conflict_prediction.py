@@ -23,8 +23,8 @@ resampling whole vehicles (every (tick, pair) instance of a pair together — a 
 predicted so, over consecutive ticks — and each pair weighted by both its vehicles' draws, so the pairs that
 share a vehicle move together; conservative, see ``lagat.bootstrap.resampled_means``), the same vehicles for
 both predictors in each resample. Each comparison is over the pairs that either of its two predictors flagged
-or the device logged, so it is the same whichever other predictors ran beside. A run has few device conflicts (10 on sqm_w2), so an F1 difference between
-two predictors is often within its noise; the interval says so.
+or the device logged, so it is the same whichever other predictors ran beside. A run has few device conflicts
+(10 on sqm_w2), so an F1 difference between two predictors is often within its noise; the interval says so.
 """
 from __future__ import annotations
 
@@ -170,7 +170,8 @@ def paired_from_pairs(table: pd.DataFrame, compared: list[str]) -> dict | None:
         for name in (ref, other):
             mine = t[t["predictor"] == name]
             cnt = np.zeros((len(pairs), 3))
-            cnt[[row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]] = mine[["tp", "fp", "fn"]].to_numpy(float)
+            at = [row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]
+            cnt[at] = mine[["tp", "fp", "fn"]].to_numpy(float)
             counts[name] = cnt
         res = paired_f1(counts, pairs, ref)
         versus = res["versus"].get(other, {"diff": None, "diff_ci": None, "p_higher": None})
@@ -297,15 +298,15 @@ def conflict_table_lines(section: dict, lead: bool = True) -> list[str]:
     """Markdown: P / R / F1 (and median lead) per predictor and horizon, then the paired F1 differences, of a
     ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``, which has no lead)."""
     lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s |"
-             + (" median lead 1/3/5 s |" if lead else ""), "|---|---|---|---|---|---|---|---|---|---|" + ("---|" if lead else "")]
+             + (" median lead 1/3/5 s |" if lead else ""), "|---" * (11 if lead else 10) + "|"]
     for name, s in section.items():
         if not isinstance(s, dict) or "1s" not in s:
             continue
         cells = []
         for h in ("1s", "3s", "5s"):
-            cells += [_f(s[h]["precision"]), _f(s[h]["recall"]), _f(s[h]["f1"])]
+            cells += [fmt_cell(s[h][k]) for k in ("precision", "recall", "f1")]
         if lead:
-            cells.append("/".join(_f(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
+            cells.append("/".join(fmt_cell(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
         label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
         lines.append(f"| {label} | {' | '.join(cells)} |")
     return lines + paired_f1_lines(section.get("paired_f1"))
@@ -323,9 +324,10 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
         for name, v in sec["versus"].items():
             cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
             lines.append(f"| {h} | {name} | {v['pairs']} | {v['vehicles']} | {cell} | "
-                         f"{_f(v['p_higher'], '{:.3f}')} |")
+                         f"{fmt_cell(v['p_higher'], '{:.3f}')} |")
     return lines
 
 
-def _f(v, fmt: str = "{:.2f}") -> str:
+def fmt_cell(v, fmt: str = "{:.2f}") -> str:
+    """A table cell: "—" for a missing or non-finite value."""
     return "—" if v is None or (isinstance(v, float) and not np.isfinite(v)) else fmt.format(v)

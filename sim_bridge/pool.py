@@ -31,12 +31,12 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
-from lagat.provenance import provenance
 from lagat.bootstrap import LEVEL, N_BOOT, ClusterTotals, paired_bootstrap, paired_markdown
+from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
-from sim_bridge.conflict_prediction import (GROUND_TRUTH, PAIR_COLUMNS, conflict_table_lines, paired_from_pairs,
-                                            precision_recall_f1)
+from sim_bridge.conflict_prediction import (GROUND_TRUTH, PAIR_COLUMNS, conflict_table_lines, fmt_cell,
+                                            paired_from_pairs, precision_recall_f1)
 from sim_bridge.scoring import VEHICLE_COLUMNS
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
@@ -219,7 +219,7 @@ def pooled_markdown(pooled: dict) -> str:
               "| predictor | ADE 1s | ADE 3s | ADE 5s | FDE 1s | FDE 3s | FDE 5s | samples 5s |",
               "|---|---|---|---|---|---|---|---|"]
     for name, sec in pooled["prediction"].items():
-        cells = [_f(sec[h][m]) for m in ("ade", "fde") for h in HORIZONS]
+        cells = [fmt_cell(sec[h][m], "{:.3f}") for m in ("ade", "fde") for h in HORIZONS]
         lines.append(f"| {name} | {' | '.join(cells)} | {sec[HORIZONS[-1]]['n']} |")
     lines += paired_markdown(pooled["prediction_paired"])
     cp = pooled["conflict_prediction"]
@@ -230,10 +230,6 @@ def pooled_markdown(pooled: dict) -> str:
               f"times are per run (each run's summary.md)."
               + (f" Not in every run, so not compared: {', '.join(dropped)}." if dropped else ""), ""]
     return "\n".join(lines + conflict_table_lines(cp, lead=False)) + "\n"
-
-
-def _f(v: float | None) -> str:
-    return "—" if v is None else f"{v:.3f}"
 
 
 def pool_provenance(runs: list[ScoredRun]) -> dict:
@@ -252,7 +248,7 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.pool", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
-    p.add_argument("--out", type=Path, help="write pooled.json and pooled.md here")
+    p.add_argument("--out", type=Path, help="write pooled.json, pooled.md and provenance.json here")
     p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
     p.add_argument("--reference", help="the predictor compared with every other one (default: the first run's "
                                        "first); any predictor of the runs, so one run can be re-read paired otherwise")
