@@ -79,26 +79,30 @@ def run_folders(paths: list[Path]) -> list[Path]:
 
 
 def load_run(path: Path) -> ScoredRun:
-    try:
-        metrics = json.loads((path / rf.METRICS_JSON).read_text())
-    except json.JSONDecodeError as exc:
-        raise PoolError(f"{path / rf.METRICS_JSON}: not valid JSON ({exc})") from exc
+    metrics = _read_json(path / rf.METRICS_JSON)
     section = metrics.get("conflict_prediction")
     if not section:
         raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction (a run with --no-predict, "
                         f"or without the SSM device)")
     pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS)
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS)
-    config = path / rf.CONFIG_JSON
-    if not config.is_file():
-        raise PoolError(f"{config}: missing")
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
-    traffic = {k: v for k, v in json.loads(config.read_text()).items() if k not in ("duration_s", "source")}
+    traffic = {k: v for k, v in _read_json(path / rf.CONFIG_JSON).items() if k not in ("duration_s", "source")}
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
                      pairs=pairs, vehicles=vehicles, simulation=simulation)
+
+
+def _read_json(file: Path) -> dict:
+    """A run's JSON file; missing or corrupt is a PoolError naming it (every JSON file pooling reads)."""
+    if not file.is_file():
+        raise PoolError(f"{file}: missing")
+    try:
+        return json.loads(file.read_text())
+    except json.JSONDecodeError as exc:
+        raise PoolError(f"{file}: not valid JSON ({exc})") from exc
 
 
 def _table(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
@@ -239,7 +243,7 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
     own = {}
     for r in runs:
         f = r.path / rf.PROVENANCE_JSON
-        rec = json.loads(f.read_text()) if f.is_file() else {}
+        rec = _read_json(f) if f.is_file() else {}
         own[str(r.path)] = {k: rec.get(k) for k in ("command", "git", "inputs")}
         files[f"{r.path}/{rf.PROVENANCE_JSON}"] = f if f.is_file() else None
     return provenance(files, runs=own)
@@ -260,6 +264,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         runs = [load_run(p) for p in run_folders(args.runs)]
         pooled = pool(runs, args.allow_partial, args.reference)
+        prov = pool_provenance(runs) if args.out else None     # read before anything is written
     except (PoolError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
@@ -268,7 +273,7 @@ def main(argv: list[str] | None = None) -> int:
         args.out.mkdir(parents=True, exist_ok=True)
         rf.write_json(args.out / "pooled.json", pooled)
         atomic_write_text(args.out / "pooled.md", text)
-        rf.write_json(args.out / rf.PROVENANCE_JSON, pool_provenance(runs))
+        rf.write_json(args.out / rf.PROVENANCE_JSON, prov)
     print(text, end="")
     return 0
 

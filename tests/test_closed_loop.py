@@ -290,6 +290,9 @@ def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: 
     shutil.copytree(w2_run, copy)
     with pytest.raises(PoolError, match="the same traffic"):
         pool([load_run(w2_run), load_run(copy)])
+    (copy / rf.CONFIG_JSON).write_text("{ not json")
+    with pytest.raises(PoolError, match=f"{copy / rf.CONFIG_JSON}: not valid JSON"):
+        load_run(copy)
 
 
 def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_path: Path, ckpt_dir) -> None:
