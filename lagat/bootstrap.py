@@ -19,9 +19,18 @@ LEVEL = 0.95
 _CHUNK = 250        # resamples per multinomial draw (bounds memory at 250 × clusters weights)
 
 
-def cluster_keys(group: np.ndarray, vehicle_id: np.ndarray) -> np.ndarray:
-    """One int64 key per sample for (recording group, vehicle id): ids repeat across recordings."""
-    return np.asarray(group, dtype=np.int64) * (1 << 32) + np.asarray(vehicle_id, dtype=np.int64)
+GROUP_BITS = 32     # a cluster key is group << 32 | vehicle id (ids 0 … 2³² − 1)
+
+
+def cluster_keys(group: np.ndarray | int, vehicle_id: np.ndarray) -> np.ndarray:
+    """One int64 key per sample for (group, vehicle id): ids repeat across recordings (offline) or runs
+    (``sim_bridge.pool``), so the group — recording or run — is part of the key."""
+    return np.asarray(group, dtype=np.int64) * (1 << GROUP_BITS) + np.asarray(vehicle_id, dtype=np.int64)
+
+
+def key_groups(keys: np.ndarray) -> np.ndarray:
+    """The group of each ``cluster_keys`` key (the strata of a stratified bootstrap)."""
+    return np.asarray(keys, dtype=np.int64) >> GROUP_BITS
 
 
 class ClusterTotals:
@@ -64,7 +73,7 @@ class ClusterTotals:
 
 
 def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, seed: int = 0,
-                    ends: np.ndarray | None = None) -> np.ndarray:
+                    ends: np.ndarray | None = None, strata: np.ndarray | None = None) -> np.ndarray:
     """``[n_boot, P]`` ratios of sums over resamples of whole clusters: ``sums`` ``[C, P]`` over ``counts``
     ``[C]`` (mean errors: the same samples for every column) or ``[C, P]`` (a denominator per column, e.g.
     F1 = 2·TP / (2·TP + FP + FN)); not finite where a resample's denominator is 0.
@@ -74,19 +83,36 @@ def resampled_means(sums: np.ndarray, counts: np.ndarray, n_boot: int = N_BOOT, 
     data), so the pairs that share a vehicle — a follower in conflict with two leaders in turn — move together
     and the interval keeps their dependence. It errs wide: a pair's own weight has variance 3 (both draws
     vary), so where pairs share no vehicle the interval is about √3 as wide as resampling pairs would give;
-    resampling pairs errs narrow wherever they do share one."""
+    resampling pairs errs narrow wherever they do share one.
+
+    ``strata`` ``[C]``: a label per row (e.g. the run it came from, ``key_groups``); the clusters of each
+    stratum are resampled apart, so every resample keeps each stratum's cluster count — independent runs of
+    fixed size pooled, where resampling them together would let a run's share vary. With ``ends``, both
+    vehicles of a row must lie in its stratum. One stratum draws exactly what no strata draws."""
     rng = np.random.default_rng(seed)
+    rows = np.zeros(len(counts), np.int64) if strata is None else np.asarray(strata, dtype=np.int64)
+    if len(rows) != len(counts):
+        raise ValueError(f"{len(rows)} strata for {len(counts)} rows")
     if ends is not None:
         ends = np.asarray(ends, dtype=np.int64).reshape(-1, 2)
         if len(ends) != len(counts):
             raise ValueError(f"{len(ends)} vehicle pairs for {len(counts)} rows")
         keys, inv = np.unique(ends, return_inverse=True)
         a, b = inv.reshape(-1, 2).T
-    c = len(counts) if ends is None else len(keys)
-    p = np.full(c, 1.0 / c)
+        unit_stratum = np.zeros(len(keys), np.int64)
+        unit_stratum[a], unit_stratum[b] = rows, rows
+        if not (np.array_equal(unit_stratum[a], rows) and np.array_equal(unit_stratum[b], rows)):
+            raise ValueError("a vehicle lies in more than one stratum")
+    else:
+        unit_stratum = rows
+    groups = [np.flatnonzero(unit_stratum == s) for s in np.unique(unit_stratum)]
+    c = len(unit_stratum)
     out = []
     for k in range(0, n_boot, _CHUNK):
-        w = rng.multinomial(c, p, size=min(_CHUNK, n_boot - k)).astype(float)
+        size = min(_CHUNK, n_boot - k)
+        w = np.zeros((size, c))
+        for g in groups:
+            w[:, g] = rng.multinomial(len(g), np.full(len(g), 1.0 / len(g)), size=size)
         if ends is not None:
             w = w[:, a] * w[:, b]
         den = w @ counts
@@ -102,10 +128,11 @@ def percentile_interval(values: np.ndarray, level: float = LEVEL) -> list[float]
 
 
 def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: int = N_BOOT, seed: int = 0,
-                     level: float = LEVEL) -> dict:
+                     level: float = LEVEL, stratified: bool = False) -> dict:
     """Reference vs every other predictor on the same samples: mean difference (reference − other) and ratio
     (reference / other) with percentile intervals, and ``p_lower``, the share of resamples in which the
-    reference has the lower mean error."""
+    reference has the lower mean error. ``stratified``: the vehicles of each key group (``key_groups``: a run
+    when pooling runs) are resampled apart (``resampled_means``)."""
     names = list(totals)
     if reference not in totals:
         raise ValueError(f"reference predictor {reference!r} not among {names}")
@@ -118,11 +145,13 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
         cols.append(s)
     out = {"reference": reference, "n": int(counts.sum()), "clusters": int(len(keys)), "resamples": n_boot,
            "level": level, "versus": {}}
+    if stratified:
+        out["strata"] = int(len(np.unique(key_groups(keys))))
     if not len(keys):
         return out
     sums = np.stack(cols, axis=1)
     full = sums.sum(axis=0) / counts.sum()
-    boot = resampled_means(sums, counts, n_boot, seed)
+    boot = resampled_means(sums, counts, n_boot, seed, strata=key_groups(keys) if stratified else None)
     r = names.index(reference)
     for j, name in enumerate(names):
         if j == r:
@@ -148,9 +177,10 @@ def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[
         return []
     label = (pretty or {}).get
     ref = label(first["reference"], first["reference"])
+    within = f", drawn within each of the {first['strata']} runs" if first.get("strata", 1) > 1 else ""
     lines = ["", f"Paired differences on the same samples, {ref} − other (m; negative = {ref} better), "
              f"{100 * first['level']:.0f} % cluster-bootstrap intervals ({first['resamples']} resamples of "
-             f"whole vehicles; P = share of resamples in which {ref} has the lower ADE):", "",
+             f"whole vehicles{within}; P = share of resamples in which {ref} has the lower ADE):", "",
              "| Horizon | versus | vehicles | ADE difference | ADE ratio | FDE difference | P |",
              "|---|---|---|---|---|---|---|"]
     for h, pm in paired.items():

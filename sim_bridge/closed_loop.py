@@ -225,6 +225,7 @@ class ClosedLoopObserver:
             cp = self.conflicts.result(conflicts, partial=meta.partial)
             metrics["conflict_prediction"] = cp
             rf.atomic_write_df(out / rf.CONFLICT_PAIRS, self.conflicts.pair_table)
+            rf.atomic_write_df(out / rf.CONFLICT_LEADS, self.conflicts.lead_table)
             if self.config.ssm_agreement and len(traj):
                 t = time.perf_counter()
                 sec, ours, dev = ssm_agreement(traj, conflicts, meta.dt, self.ttc_thr, self.drac_thr)

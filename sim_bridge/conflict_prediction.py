@@ -35,7 +35,7 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import LEVEL, N_BOOT, format_interval, percentile_interval, resampled_means
+from lagat.bootstrap import LEVEL, N_BOOT, format_interval, key_groups, percentile_interval, resampled_means
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -97,12 +97,12 @@ class _TickNodes:
 
 
 def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[int, int]], reference: str,
-              n_boot: int = N_BOOT, seed: int = 0, level: float = LEVEL) -> dict:
+              n_boot: int = N_BOOT, seed: int = 0, level: float = LEVEL, stratified: bool = False) -> dict:
     """F1 of ``reference`` minus every other predictor's over the same vehicle pairs: ``counts[name]`` is
     ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` the two vehicles of
     each row (``[C, 2]``, array or list of tuples). F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so
     resampling vehicles needs only these totals. ``p_higher`` = share of resamples in which the reference has
-    the higher F1."""
+    the higher F1. ``stratified``: vehicles resampled apart per key group (a run when pooling, ``key_groups``)."""
     names = list(counts)
     c = np.stack([np.asarray(counts[n], dtype=float).reshape(-1, 3) for n in names], axis=1)   # [C, P, 3]
     num, den = 2 * c[..., 0], 2 * c[..., 0] + c[..., 1] + c[..., 2]
@@ -112,7 +112,7 @@ def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[
         return out
     with np.errstate(invalid="ignore", divide="ignore"):
         full = num.sum(axis=0) / den.sum(axis=0)
-    boot = resampled_means(num, den, n_boot, seed, ends=ends)
+    boot = resampled_means(num, den, n_boot, seed, ends=ends, strata=key_groups(ends[:, 0]) if stratified else None)
     r = names.index(reference)
     for j, name in enumerate(names):
         if j == r:
@@ -154,7 +154,24 @@ def pair_count_rows(horizon: str, flagged: dict[str, set], truth: dict) -> pd.Da
     return df.astype({"a": np.int64, "b": np.int64, "tp": np.int64, "fp": np.int64, "fn": np.int64})
 
 
-def paired_from_pairs(table: pd.DataFrame, compared: list[str]) -> dict | None:
+LEAD_COLUMNS = ("horizon", "predictor", "a", "b", "time", "lead_s")
+
+
+def lead_rows(detections: list[tuple]) -> pd.DataFrame:
+    """The run's detected device conflicts, one row per (horizon, predictor, conflict): its pair, instant and
+    lead time. What a median lead over several runs needs (``sim_bridge.pool``); sorted, so runs compare."""
+    df = pd.DataFrame.from_records(detections, columns=list(LEAD_COLUMNS))
+    df = df.astype({"a": np.int64, "b": np.int64, "time": float, "lead_s": float})
+    return df.sort_values(["horizon", "predictor", "time", "a", "b"], kind="stable").reset_index(drop=True)
+
+
+def median_lead(leads) -> float | None:
+    """The median lead time (s) over detected conflicts; None when none was detected."""
+    leads = np.asarray(leads, dtype=float)
+    return float(np.median(leads)) if len(leads) else None
+
+
+def paired_from_pairs(table: pd.DataFrame, compared: list[str], stratified: bool = False) -> dict | None:
     """``compared[0]`` against each other predictor from one horizon's pair rows: ``paired_f1`` of the two over
     the pairs either of them flagged or the device logged, with their count and vehicles. Each comparison
     takes only its own pairs, so it does not depend on which other predictors ran beside (a pair that only a
@@ -173,7 +190,7 @@ def paired_from_pairs(table: pd.DataFrame, compared: list[str]) -> dict | None:
             at = [row[p] for p in zip(mine["a"].tolist(), mine["b"].tolist())]
             cnt[at] = mine[["tp", "fp", "fn"]].to_numpy(float)
             counts[name] = cnt
-        res = paired_f1(counts, pairs, ref)
+        res = paired_f1(counts, pairs, ref, stratified=stratified)
         versus = res["versus"].get(other, {"diff": None, "diff_ci": None, "p_higher": None})
         out["versus"][other] = {**versus, "pairs": res["pairs"], "vehicles": res["vehicles"]}
     return out
@@ -191,6 +208,7 @@ class ConflictPredictionScorer:
         self.ticks: list[_TickNodes] = []
         self._last: int | None = None
         self.pair_table = pd.DataFrame(columns=list(PAIR_COLUMNS))   # set by ``result`` (pair_count_rows)
+        self.lead_table = pd.DataFrame(columns=list(LEAD_COLUMNS))   # set by ``result``: one row per detection
 
     def wants(self, frame: int) -> bool:
         """Whether the (completed, in order) tick of ``frame`` is scored: the first tick of each block of
@@ -252,6 +270,7 @@ class ConflictPredictionScorer:
                      "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
         rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)
+        detections: list[tuple] = []         # LEAD_COLUMNS rows
         for hi, h in enumerate(HORIZON_STEPS):
             hs = h * self.dt
             pair_keys: dict[str, set] = {}       # predictor -> its flagged (tick, a, b) instances
@@ -275,12 +294,14 @@ class ConflictPredictionScorer:
                         t = tick_t[key[0]]
                         first[e] = min(first.get(e, math.inf), t)
                 leads = [float(events["time"].iloc[e] - t) for e, t in first.items()]
+                detections += [(hname, name, int(events["a"].iloc[e]), int(events["b"].iloc[e]),
+                                float(events["time"].iloc[e]), lead) for e, lead in zip(first, leads)]
                 prec, rec, f1 = precision_recall_f1(tp, fp, fn)
                 out.setdefault(name, {})[hname] = {
                     "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
                     "predicted_pairs": len(keys), "device_pairs": len(truth),
                     "device_conflicts_in_scope": len(scoped), "device_conflicts_detected": len(first),
-                    "median_lead_s": float(np.median(leads)) if leads else None,
+                    "median_lead_s": median_lead(leads),
                 }
                 pair_keys[name] = keys
             rows.append(pair_count_rows(hname, pair_keys, truth))
@@ -288,25 +309,25 @@ class ConflictPredictionScorer:
             if paired_h is not None:
                 paired[hname] = paired_h
         self.pair_table = pd.concat(rows, ignore_index=True)
+        self.lead_table = lead_rows(detections)
         if paired:
             out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
                                 "level": LEVEL, "horizons": paired}
         return out
 
 
-def conflict_table_lines(section: dict, lead: bool = True) -> list[str]:
-    """Markdown: P / R / F1 (and median lead) per predictor and horizon, then the paired F1 differences, of a
-    ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``, which has no lead)."""
-    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s |"
-             + (" median lead 1/3/5 s |" if lead else ""), "|---" * (11 if lead else 10) + "|"]
+def conflict_table_lines(section: dict) -> list[str]:
+    """Markdown: P / R / F1 and median lead per predictor and horizon, then the paired F1 differences, of a
+    ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
+    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
+             "|---" * 11 + "|"]
     for name, s in section.items():
         if not isinstance(s, dict) or "1s" not in s:
             continue
         cells = []
         for h in ("1s", "3s", "5s"):
             cells += [fmt_cell(s[h][k]) for k in ("precision", "recall", "f1")]
-        if lead:
-            cells.append("/".join(fmt_cell(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
+        cells.append("/".join(fmt_cell(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
         label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
         lines.append(f"| {label} | {' | '.join(cells)} |")
     return lines + paired_f1_lines(section.get("paired_f1"))
@@ -316,9 +337,10 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
     if not pf or not pf.get("horizons"):
         return []
     ref = pf["reference"]
+    within = f", drawn within each of the {pf['strata']} runs" if pf.get("strata", 1) > 1 else ""
     lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
-             f"intervals from {pf['resamples']} resamples of whole vehicles (each pair weighted by both its "
-             f"vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
+             f"intervals from {pf['resamples']} resamples of whole vehicles{within} (each pair weighted by both "
+             f"its vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
              "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
     for h, sec in pf["horizons"].items():
         for name, v in sec["versus"].items():

@@ -5,19 +5,22 @@ between predictors have intervals that reach 0, and its ADE differences between 
 either way from seed to seed. Runs of other simulation seeds (or sites) are independent samples of the same
 question; pooling them is what the README means by "a study of conflicts should pool seeds". Pooled ADE /
 FDE and precision / recall / F1 are over every sample / (tick, pair) instance of every run; the paired
-differences resample whole vehicles of all runs together, exactly as one run's ``prediction_paired`` and
-``paired_f1`` do (a vehicle id in two runs is two vehicles), so pooling one run gives that run's own figures.
+differences resample whole vehicles as one run's ``prediction_paired`` and ``paired_f1`` do, stratified by
+run (each run's vehicles are drawn from that run, so every resample keeps each run's vehicle count: the runs
+are independent experiments of fixed size; a vehicle id in two runs is two vehicles), so pooling one run
+gives that run's own figures.
 
-Input: run folders (``metrics.json`` and the per-vehicle files ``prediction_vehicles.parquet`` /
-``conflict_pairs.parquet`` the closed loop writes), or folders holding run folders one level down (a sweep's).
+Input: run folders (``metrics.json`` and the files ``prediction_vehicles.parquet``, ``conflict_pairs.parquet``
+and ``conflict_leads.parquet`` the closed loop writes), or folders holding run folders one level down (a
+sweep's).
 Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
 runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same traffic (``config.json``
 equal but for its duration and the scenario file's path: a copy, a command run twice, or a shorter run of the
 same seed — its vehicles would count twice). Predictors compared: those of the first run present in
 every run; the reference is the first run's first predictor, or ``--reference NAME`` (so one run with
-several predictors can be read paired against any of them); the others are listed as dropped. Median lead
-times are per run (see each run's summary); they are not pooled. ``--out DIR`` writes ``pooled.json``,
-``pooled.md`` and ``provenance.json`` (the files read, with each run's own provenance).
+several predictors can be read paired against any of them); the others are listed as dropped. The median
+lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``). ``--out DIR``
+writes ``pooled.json``, ``pooled.md`` and ``provenance.json`` (the files read, with each run's own provenance).
 """
 from __future__ import annotations
 
@@ -31,16 +34,15 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
-from lagat.bootstrap import LEVEL, N_BOOT, ClusterTotals, paired_bootstrap, paired_markdown
+from lagat.bootstrap import GROUP_BITS, LEVEL, N_BOOT, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
-from sim_bridge.conflict_prediction import (GROUND_TRUTH, PAIR_COLUMNS, conflict_table_lines, fmt_cell,
-                                            paired_from_pairs, precision_recall_f1)
+from sim_bridge.conflict_prediction import (GROUND_TRUTH, LEAD_COLUMNS, PAIR_COLUMNS, conflict_table_lines,
+                                            fmt_cell, median_lead, paired_from_pairs, precision_recall_f1)
 from sim_bridge.scoring import VEHICLE_COLUMNS
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
-RUN_BITS = 32          # pooled vehicle key = run index << 32 | the run's own int id
 
 
 class PoolError(ValueError):
@@ -56,6 +58,7 @@ class ScoredRun:
     partial: bool
     section: dict             # metrics.json's conflict_prediction
     pairs: pd.DataFrame       # conflict_pairs.parquet
+    leads: pd.DataFrame       # conflict_leads.parquet
     vehicles: pd.DataFrame    # prediction_vehicles.parquet
     simulation: str           # config.json but duration and file path: equal for runs of the same traffic
 
@@ -84,15 +87,16 @@ def load_run(path: Path) -> ScoredRun:
     if not section:
         raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction (a run with --no-predict, "
                         f"or without the SSM device)")
-    pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS)
-    vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS)
+    pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS, ("a", "b"))
+    leads = _table(path / rf.CONFLICT_LEADS, LEAD_COLUMNS, ("a", "b"))
+    vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
     traffic = {k: v for k, v in _read_json(path / rf.CONFIG_JSON).items() if k not in ("duration_s", "source")}
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
-                     pairs=pairs, vehicles=vehicles, simulation=simulation)
+                     pairs=pairs, leads=leads, vehicles=vehicles, simulation=simulation)
 
 
 def _read_json(file: Path) -> dict:
@@ -105,7 +109,8 @@ def _read_json(file: Path) -> dict:
         raise PoolError(f"{file}: not valid JSON ({exc})") from exc
 
 
-def _table(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+def _table(file: Path, columns: tuple[str, ...], ids: tuple[str, ...]) -> pd.DataFrame:
+    """A run's parquet table with ``columns``; its vehicle ``ids`` must fit a pooled key (``cluster_keys``)."""
     if not file.is_file():
         raise PoolError(f"{file}: missing (the run predates per-vehicle counts; run it again with the command "
                         f"in its provenance.json)")
@@ -116,6 +121,10 @@ def _table(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise PoolError(f"{file}: missing column(s) {', '.join(missing)}")
+    for c in ids:
+        bad = df.index[(df[c] < 0) | (df[c] >= 1 << GROUP_BITS)]
+        if len(bad):
+            raise PoolError(f"{file}: row {bad[0]}, column {c}: vehicle id {df[c][bad[0]]} outside 0 … 2³² − 1")
     return df
 
 
@@ -158,7 +167,7 @@ def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
     (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs)."""
     order = [list(pd.unique(r.vehicles["predictor"])) for r in runs]
     names = _reference_first([n for n in order[0] if all(n in o for o in order)], reference)
-    table = pd.concat([r.vehicles.assign(vehicle=(i << RUN_BITS) | r.vehicles["vehicle"])
+    table = pd.concat([r.vehicles.assign(vehicle=cluster_keys(i, r.vehicles["vehicle"]))
                        for i, r in enumerate(runs)], ignore_index=True)
     prediction: dict = {}
     paired: dict = {}
@@ -172,7 +181,7 @@ def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
                 n = int(mine["n"].sum())
                 prediction.setdefault(name, {}).setdefault(h, {"n": n})[m] = float(mine["sum"].sum()) / n if n else None
             if len(names) > 1:
-                paired.setdefault(h, {})[m] = paired_bootstrap(totals, names[0])
+                paired.setdefault(h, {})[m] = paired_bootstrap(totals, names[0], stratified=True)
     return {"prediction": prediction, "prediction_paired": paired,
             "prediction_dropped": sorted({n for o in order for n in o} - set(names))}
 
@@ -182,7 +191,7 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
     common = set.intersection(*(set(r.predictors) for r in runs))
     names = _reference_first([n for n in runs[0].predictors if n in common], reference)
     compared = [n for n in names if n != GROUND_TRUTH]
-    table = pd.concat([r.pairs.assign(a=(i << RUN_BITS) | r.pairs["a"], b=(i << RUN_BITS) | r.pairs["b"])
+    table = pd.concat([r.pairs.assign(a=cluster_keys(i, r.pairs["a"]), b=cluster_keys(i, r.pairs["b"]))
                        for i, r in enumerate(runs)], ignore_index=True)
     first = runs[0].section
     out: dict = {"dropped": sorted({n for r in runs for n in r.predictors} - common),
@@ -196,17 +205,28 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
             mine = rows[rows["predictor"] == name]
             tp, fp, fn = (int(mine[c].sum()) for c in ("tp", "fp", "fn"))
             prec, rec, f1 = precision_recall_f1(tp, fp, fn)
+            leads = pd.concat([_detections(r, name, h) for r in runs])["lead_s"]
             out.setdefault(name, {})[h] = {
                 "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
                 "device_conflicts_in_scope": sum(r.section[name][h]["device_conflicts_in_scope"] for r in runs),
-                "device_conflicts_detected": sum(r.section[name][h]["device_conflicts_detected"] for r in runs)}
-        sec = paired_from_pairs(rows, compared)
+                "device_conflicts_detected": len(leads), "median_lead_s": median_lead(leads)}
+        sec = paired_from_pairs(rows, compared, stratified=True)
         if sec is not None:
             paired[h] = sec
     if paired:
         out["paired_f1"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
-                            "horizons": paired}
+                            "strata": len(runs), "horizons": paired}
     return out
+
+
+def _detections(run: ScoredRun, name: str, horizon: str) -> pd.DataFrame:
+    """One run's detected device conflicts of a predictor and horizon; as many as its metrics.json counts."""
+    rows = run.leads[(run.leads["predictor"] == name) & (run.leads["horizon"] == horizon)]
+    counted = run.section[name][horizon]["device_conflicts_detected"]
+    if len(rows) != counted:
+        raise PoolError(f"{run.path / rf.CONFLICT_LEADS}: {len(rows)} detections of {name} at {horizon}, but "
+                        f"{rf.METRICS_JSON} counts {counted}")
+    return rows
 
 
 def _reference_first(names: list[str], reference: str) -> list[str]:
@@ -230,16 +250,16 @@ def pooled_markdown(pooled: dict) -> str:
     dropped = sorted(set(pooled["prediction_dropped"]) | set(cp["dropped"]))
     lines += ["", "## Predicted conflicts vs the SSM device", "",
               f"Device conflicts: {cp['device_conflicts']}; ticks scored: {cp['ticks']} (every {cp['every_steps']} "
-              f"steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead "
-              f"times are per run (each run's summary.md)."
+              f"steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead: "
+              f"over the detected device conflicts of all runs."
               + (f" Not in every run, so not compared: {', '.join(dropped)}." if dropped else ""), ""]
-    return "\n".join(lines + conflict_table_lines(cp, lead=False)) + "\n"
+    return "\n".join(lines + conflict_table_lines(cp)) + "\n"
 
 
 def pool_provenance(runs: list[ScoredRun]) -> dict:
     """This command's provenance, the digests of the files it read, and each run's own git state and inputs."""
     files = {f"{r.path}/{name}": r.path / name for r in runs
-             for name in (rf.METRICS_JSON, rf.CONFLICT_PAIRS, rf.PREDICTION_VEHICLES)}
+             for name in (rf.METRICS_JSON, rf.CONFLICT_PAIRS, rf.CONFLICT_LEADS, rf.PREDICTION_VEHICLES)}
     own = {}
     for r in runs:
         f = r.path / rf.PROVENANCE_JSON

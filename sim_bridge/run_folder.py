@@ -27,6 +27,7 @@ CONFLICTS = "conflicts.parquet"
 CONFLICTS_CSV = "conflicts.csv"
 VEHICLE_IDS = "vehicle_ids.csv"
 CONFLICT_PAIRS = "conflict_pairs.parquet"   # conflict prediction per vehicle pair (sim_bridge.pool reads it)
+CONFLICT_LEADS = "conflict_leads.parquet"   # lead time per detected device conflict (sim_bridge.pool reads it)
 PREDICTION_VEHICLES = "prediction_vehicles.parquet"   # ADE / FDE sums per vehicle (sim_bridge.pool reads it)
 CONFIG_JSON = "config.json"
 PROVENANCE_JSON = "provenance.json"   # command, software versions, git commit, input digests

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.bootstrap import ClusterTotals, cluster_keys, resampled_means
+from lagat.bootstrap import ClusterTotals, cluster_keys, key_groups, resampled_means
 from lagat.bootstrap import paired_bootstrap as paired_totals
 from lagat.evaluate import evaluate_predictors, markdown_table
 from lagat.synthetic import synthetic_scenes
@@ -98,3 +98,20 @@ def test_resampled_ratios_take_a_denominator_per_column():
     assert not np.isfinite(zero).any()                   # an empty denominator is flagged, not an error
     with pytest.raises(ValueError, match="vehicle pairs for 40 rows"):
         resampled_means(sums, counts, n_boot=10, ends=np.zeros((39, 2)))
+
+
+def test_strata_keep_each_groups_cluster_count():
+    # 10 clusters of error 1 in one run, 30 of error 0 in another: drawn within each run, every resample
+    # keeps 10 of the first, so its mean is 0.25 exactly; drawn together, the first run's share varies
+    sums, counts = np.r_[np.ones(10), np.zeros(30)][:, None], np.ones(40)
+    strata = key_groups(cluster_keys(np.r_[np.zeros(10), np.ones(30)], np.arange(40)))
+    assert np.allclose(resampled_means(sums, counts, n_boot=300, strata=strata), 0.25)
+    assert resampled_means(sums, counts, n_boot=300).std() > 0.03
+    # one stratum draws what no strata draws
+    assert np.array_equal(resampled_means(sums, counts, n_boot=300, seed=2, strata=np.zeros(40)),
+                          resampled_means(sums, counts, n_boot=300, seed=2))
+    pairs = np.array([[1, 2], [2, 3]])
+    with pytest.raises(ValueError, match="more than one stratum"):
+        resampled_means(np.ones((2, 1)), np.ones(2), n_boot=10, ends=pairs, strata=np.array([0, 1]))
+    with pytest.raises(ValueError, match="3 strata for 2 rows"):
+        resampled_means(np.ones((2, 1)), np.ones(2), n_boot=10, strata=np.zeros(3))

@@ -270,18 +270,19 @@ def _assert_pooled_alone_is_the_run(run: Path) -> None:
     """The per-pair counts a run writes give back its own conflict figures when it is pooled alone."""
     m = json.loads((run / rf.METRICS_JSON).read_text())
     cp, whole = m["conflict_prediction"], pool([load_run(run)])
-    assert whole["prediction_paired"] == m["prediction_paired"]
+    assert whole["prediction_paired"] == {h: {k: {**v, "strata": 1} for k, v in sec.items()}
+                                          for h, sec in m["prediction_paired"].items()}   # one run: one stratum
     for name, sec in m["prediction"].items():
         for h in ("1s", "3s", "5s"):
             assert whole["prediction"][name][h]["n"] == sec[h]["n"]
             assert whole["prediction"][name][h]["ade"] == pytest.approx(sec[h]["ade"], abs=1e-5)   # float32 batches
     pooled = whole["conflict_prediction"]
-    assert pooled["paired_f1"] == cp["paired_f1"]
+    assert pooled["paired_f1"] == {**cp["paired_f1"], "strata": 1}
+    keys = ("precision", "recall", "f1", "tp", "fp", "fn", "device_conflicts_detected", "median_lead_s")
     for name, sec in cp.items():
         if isinstance(sec, dict) and "1s" in sec:
             for h, v in sec.items():
-                assert {k: pooled[name][h][k] for k in ("precision", "recall", "f1", "tp", "fp", "fn")} == \
-                       {k: v[k] for k in ("precision", "recall", "f1", "tp", "fp", "fn")}, (name, h)
+                assert {k: pooled[name][h][k] for k in keys} == {k: v[k] for k in keys}, (name, h)
 
 
 def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: Path, tmp_path: Path) -> None:

@@ -10,24 +10,29 @@ import pytest
 import numpy as np
 
 from lagat.bootstrap import ClusterTotals, paired_bootstrap
-from sim_bridge.conflict_prediction import PAIR_COLUMNS, paired_from_pairs
-from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, main, pool
+from sim_bridge.conflict_prediction import LEAD_COLUMNS, PAIR_COLUMNS, paired_from_pairs
+from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, main, pool, pooled_markdown
 from sim_bridge.scoring import VEHICLE_COLUMNS
 
 
 def _run(tmp: Path, name: str, rows: list[tuple], predictors=("a", "b"), ttc: float = 1.5,
-         vehicles: pd.DataFrame | None = None) -> ScoredRun:
-    """A run of the given (predictor, a, b, tp, fp, fn) pair rows, every horizon alike, and per-vehicle error
-    sums (default: one vehicle, the same error for every predictor)."""
+         vehicles: pd.DataFrame | None = None, leads: dict[str, list[float]] | None = None) -> ScoredRun:
+    """A run of the given (predictor, a, b, tp, fp, fn) pair rows, every horizon alike, per-vehicle error
+    sums (default: one vehicle, the same error for every predictor) and lead times of the detected device
+    conflicts per predictor (default: one, 2 s ahead)."""
+    leads = {p: (leads or {}).get(p, [2.0]) for p in predictors}
+    lead_table = pd.DataFrame([(h, p, 1, 2, 10.0 + k, lead) for h in HORIZONS for p, ls in leads.items()
+                               for k, lead in enumerate(ls)], columns=list(LEAD_COLUMNS))
     table = pd.DataFrame([(h, *r) for h in HORIZONS for r in rows], columns=list(PAIR_COLUMNS))
     section: dict = {"ttc_threshold_s": ttc, "drac_threshold_mps2": 3.4, "every_steps": 10, "ticks": 100,
                      "device_conflicts": 2, "partial": False}
     for p in predictors:
-        section[p] = {h: {"device_conflicts_in_scope": 2, "device_conflicts_detected": 1} for h in HORIZONS}
+        section[p] = {h: {"device_conflicts_in_scope": 2, "device_conflicts_detected": len(leads[p])}
+                      for h in HORIZONS}
     if vehicles is None:
         vehicles = _vehicles({p: {1: (4, 2.0)} for p in predictors})
     return ScoredRun(path=tmp / name, scenario="sqm_w2", seed=len(name), partial=False, section=section,
-                     pairs=table, vehicles=vehicles, simulation=name)
+                     pairs=table, leads=lead_table, vehicles=vehicles, simulation=name)
 
 
 def _vehicles(per_predictor: dict[str, dict[int, tuple[int, float]]]) -> pd.DataFrame:
@@ -55,6 +60,21 @@ def test_pooled_counts_add_up_and_the_vehicles_of_two_runs_stay_apart(tmp_path: 
     assert flipped["diff"] == pytest.approx(-alone["versus"]["b"]["diff"]) and flipped["pairs"] == 3
 
 
+def test_the_pooled_median_lead_is_over_the_detections_of_all_runs(tmp_path: Path) -> None:
+    rows = [("a", 1, 2, 1, 0, 0), ("b", 1, 2, 0, 0, 1)]
+    one = _run(tmp_path, "one", rows, leads={"a": [1.0, 4.0, 5.0], "b": []})
+    two = _run(tmp_path, "two", rows, leads={"a": [0.5], "b": [3.0]})
+    out = pool([one, two])["conflict_prediction"]
+    assert out["a"]["3s"]["median_lead_s"] == 2.5 and out["a"]["3s"]["device_conflicts_detected"] == 4
+    assert out["b"]["3s"]["median_lead_s"] == 3.0
+    assert pool([one])["conflict_prediction"]["b"]["5s"]["median_lead_s"] is None      # nothing detected
+    assert "| 2.5/2.5/2.5 |" in pooled_markdown(pool([one, two]))
+    one.section["a"]["1s"]["device_conflicts_detected"] = 2               # a lead file that is not the run's
+    with pytest.raises(PoolError, match=r"one/conflict_leads.parquet: 3 detections of a at 1s, but metrics.json "
+                                        r"counts 2"):
+        pool([one, two])
+
+
 def test_pooled_errors_are_sample_weighted_and_each_run_keeps_its_vehicles(tmp_path: Path) -> None:
     one = _vehicles({"a": {1: (10, 5.0), 2: (10, 7.0)}, "b": {1: (10, 6.0), 2: (10, 9.0)}})
     two = _vehicles({"a": {1: (30, 9.0)}, "b": {1: (30, 12.0)}, "c": {1: (30, 1.0)}})
@@ -64,6 +84,13 @@ def test_pooled_errors_are_sample_weighted_and_each_run_keeps_its_vehicles(tmp_p
     paired = out["prediction_paired"]["3s"]["ade"]
     assert paired["clusters"] == 3 and paired["n"] == 50                 # vehicle 1 of each run: two vehicles
     assert paired["versus"]["b"]["diff"] == pytest.approx((21 - 27) / 50)
+    # resampled within each run: run two's one vehicle is in every resample, once, so the difference varies
+    # only with run one's two vehicles (diffs −1 and −2 over 10 samples each, plus run two's −3 over 30):
+    # always 50 samples, the difference between (−1 −1 −3) / 50 and (−2 −2 −3) / 50
+    assert paired["strata"] == 2
+    lo, hi = paired["versus"]["b"]["diff_ci"]
+    assert lo == pytest.approx(-7 / 50) and hi == pytest.approx(-5 / 50)
+    assert "drawn within each of the 2 runs" in pooled_markdown(out)
 
 
 def test_cluster_totals_rebuilt_from_their_table_resample_alike() -> None:
