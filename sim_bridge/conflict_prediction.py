@@ -16,7 +16,8 @@ of the same scene at t (pairs with a vehicle we cannot predict are out of scope,
 
 Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
 detected at some tick, the conflict instant minus the earliest tick that flagged the pair for it (how far
-ahead it was anticipated; at most H); the median over detected conflicts.
+ahead it was anticipated; at most H); the median over detected conflicts. ``paired_lead``: on the conflicts
+both the first predictor and another detected, the mean difference of their leads (``paired_leads``).
 
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
@@ -171,6 +172,35 @@ def median_lead(leads) -> float | None:
     return float(np.median(leads)) if len(leads) else None
 
 
+def paired_leads(table: pd.DataFrame, compared: list[str], stratified: bool = False) -> dict | None:
+    """``compared[0]`` against each other predictor from one horizon's ``lead_rows``: on the device conflicts
+    both detected, the mean of (reference's lead − other's) in seconds (positive = the reference warned
+    earlier), with a percentile interval resampling vehicles as ``paired_f1`` does (a conflict weighted by both
+    its vehicles' draws); ``p_earlier`` = share of resamples in which the reference's mean lead is longer; and
+    how many conflicts only one of the two detected (a lead is only defined where a predictor detected).
+    None with fewer than two predictors."""
+    if len(compared) < 2:
+        return None
+    key = ["a", "b", "time"]
+    ref, out = compared[0], {"versus": {}}
+    mine = table[table["predictor"] == ref][key + ["lead_s"]]
+    for other in compared[1:]:
+        theirs = table[table["predictor"] == other][key + ["lead_s"]]
+        both = mine.merge(theirs, on=key, suffixes=("", "_other"))
+        diff = (both["lead_s"] - both["lead_s_other"]).to_numpy(float)
+        ends = both[["a", "b"]].to_numpy(np.int64)
+        row = {"conflicts": int(len(both)), "only_reference": int(len(mine) - len(both)),
+               "only_other": int(len(theirs) - len(both)), "diff_s": None, "diff_ci": None, "p_earlier": None}
+        if len(both):
+            boot = resampled_means(diff[:, None], np.ones(len(diff)), N_BOOT, 0, ends=ends,
+                                   strata=key_groups(ends[:, 0]) if stratified else None)[:, 0]
+            boot = boot[np.isfinite(boot)]
+            row.update(diff_s=float(diff.mean()), diff_ci=percentile_interval(boot, LEVEL),
+                       p_earlier=float((boot > 0).mean()) if len(boot) else None)
+        out["versus"][other] = row
+    return out
+
+
 def paired_from_pairs(table: pd.DataFrame, compared: list[str], stratified: bool = False) -> dict | None:
     """``compared[0]`` against each other predictor from one horizon's pair rows: ``paired_f1`` of the two over
     the pairs either of them flagged or the device logged, with their count and vehicles. Each comparison
@@ -269,6 +299,7 @@ class ConflictPredictionScorer:
                      "device_conflicts": int(len(events)), "partial": partial,
                      "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
+        paired_lead: dict[str, dict] = {}    # horizon -> paired_leads section
         rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)
         detections: list[tuple] = []         # LEAD_COLUMNS rows
         for hi, h in enumerate(HORIZON_STEPS):
@@ -310,9 +341,17 @@ class ConflictPredictionScorer:
                 paired[hname] = paired_h
         self.pair_table = pd.concat(rows, ignore_index=True)
         self.lead_table = lead_rows(detections)
+        compared = [n for n in self.names if n != GROUND_TRUTH]
+        for h in map(HORIZON_NAMES.get, HORIZON_STEPS):
+            sec = paired_leads(self.lead_table[self.lead_table["horizon"] == h], compared)
+            if sec is not None:
+                paired_lead[h] = sec
         if paired:
             out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
                                 "level": LEVEL, "horizons": paired}
+        if paired_lead:
+            out["paired_lead"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
+                                  "level": LEVEL, "horizons": paired_lead}
         return out
 
 
@@ -330,7 +369,7 @@ def conflict_table_lines(section: dict) -> list[str]:
         cells.append("/".join(fmt_cell(s[h]["median_lead_s"], "{:.1f}") for h in ("1s", "3s", "5s")))
         label = f"{name} (upper reference)" if name == GROUND_TRUTH else name
         lines.append(f"| {label} | {' | '.join(cells)} |")
-    return lines + paired_f1_lines(section.get("paired_f1"))
+    return lines + paired_f1_lines(section.get("paired_f1")) + paired_lead_lines(section.get("paired_lead"))
 
 
 def paired_f1_lines(pf: dict | None) -> list[str]:
@@ -347,6 +386,24 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
             cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
             lines.append(f"| {h} | {name} | {v['pairs']} | {v['vehicles']} | {cell} | "
                          f"{fmt_cell(v['p_higher'], '{:.3f}')} |")
+    return lines
+
+
+def paired_lead_lines(pl: dict | None) -> list[str]:
+    if not pl or not pl.get("horizons"):
+        return []
+    ref = pl["reference"]
+    within = f", drawn within each of the {pl['strata']} runs" if pl.get("strata", 1) > 1 else ""
+    lines = ["", f"Paired lead times on the device conflicts both detected, {ref} − other (s; positive = {ref} "
+             f"warned earlier), mean with {100 * pl['level']:.0f} % intervals from {pl['resamples']} resamples of "
+             f"whole vehicles{within}; P = share of resamples in which {ref}'s mean lead is longer:", "",
+             "| horizon | versus | both detected | only the reference | only the other | lead difference | P |",
+             "|---|---|---|---|---|---|---|"]
+    for h, sec in pl["horizons"].items():
+        for name, v in sec["versus"].items():
+            cell = "—" if v["diff_s"] is None or v["diff_ci"] is None else format_interval(v["diff_s"], v["diff_ci"])
+            lines.append(f"| {h} | {name} | {v['conflicts']} | {v['only_reference']} | {v['only_other']} | {cell} | "
+                         f"{fmt_cell(v['p_earlier'], '{:.3f}')} |")
     return lines
 
 

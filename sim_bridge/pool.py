@@ -39,7 +39,8 @@ from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import (GROUND_TRUTH, LEAD_COLUMNS, PAIR_COLUMNS, conflict_table_lines,
-                                            fmt_cell, median_lead, paired_from_pairs, precision_recall_f1)
+                                            fmt_cell, median_lead, paired_from_pairs, paired_leads,
+                                            precision_recall_f1)
 from sim_bridge.scoring import VEHICLE_COLUMNS
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
@@ -198,24 +199,34 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
                  "every_steps": first["every_steps"], "ticks": sum(r.section["ticks"] for r in runs),
                  "device_conflicts": sum(r.section["device_conflicts"] for r in runs)}
-    paired = {}
+    paired, paired_lead = {}, {}
     for h in HORIZONS:
         rows = table[table["horizon"] == h]
+        detected = []
         for name in names:
             mine = rows[rows["predictor"] == name]
             tp, fp, fn = (int(mine[c].sum()) for c in ("tp", "fp", "fn"))
             prec, rec, f1 = precision_recall_f1(tp, fp, fn)
-            leads = pd.concat([_detections(r, name, h) for r in runs])["lead_s"]
+            leads = pd.concat([_detections(r, name, h).assign(a=lambda d, i=i: cluster_keys(i, d["a"]),
+                                                              b=lambda d, i=i: cluster_keys(i, d["b"]))
+                               for i, r in enumerate(runs)])
+            detected.append(leads)
             out.setdefault(name, {})[h] = {
                 "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
                 "device_conflicts_in_scope": sum(r.section[name][h]["device_conflicts_in_scope"] for r in runs),
-                "device_conflicts_detected": len(leads), "median_lead_s": median_lead(leads)}
+                "device_conflicts_detected": len(leads), "median_lead_s": median_lead(leads["lead_s"])}
         sec = paired_from_pairs(rows, compared, stratified=True)
         if sec is not None:
             paired[h] = sec
+        sec = paired_leads(pd.concat(detected), compared, stratified=True)
+        if sec is not None:
+            paired_lead[h] = sec
     if paired:
         out["paired_f1"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
                             "strata": len(runs), "horizons": paired}
+    if paired_lead:
+        out["paired_lead"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
+                              "strata": len(runs), "horizons": paired_lead}
     return out
 
 

@@ -278,6 +278,7 @@ def _assert_pooled_alone_is_the_run(run: Path) -> None:
             assert whole["prediction"][name][h]["ade"] == pytest.approx(sec[h]["ade"], abs=1e-5)   # float32 batches
     pooled = whole["conflict_prediction"]
     assert pooled["paired_f1"] == {**cp["paired_f1"], "strata": 1}
+    assert pooled["paired_lead"] == {**cp["paired_lead"], "strata": 1}
     keys = ("precision", "recall", "f1", "tp", "fp", "fn", "device_conflicts_detected", "median_lead_s")
     for name, sec in cp.items():
         if isinstance(sec, dict) and "1s" in sec:

@@ -69,6 +69,14 @@ def test_the_pooled_median_lead_is_over_the_detections_of_all_runs(tmp_path: Pat
     assert out["b"]["3s"]["median_lead_s"] == 3.0
     assert pool([one])["conflict_prediction"]["b"]["5s"]["median_lead_s"] is None      # nothing detected
     assert "| 2.5/2.5/2.5 |" in pooled_markdown(pool([one, two]))
+    # paired: run one has no b detection, run two's conflict at t = 10 s both detected (0.5 − 3.0 s)
+    lead = pool([one, two])["conflict_prediction"]["paired_lead"]["horizons"]["5s"]["versus"]["b"]
+    assert (lead["conflicts"], lead["only_reference"], lead["only_other"]) == (1, 3, 0)
+    assert lead["diff_s"] == pytest.approx(-2.5) and lead["diff_ci"] == pytest.approx([-2.5, -2.5])
+    three = _run(tmp_path, "three", rows, leads={"a": [1.0, 4.0], "b": [2.0, 1.0, 0.5]})
+    lead = pool([three])["conflict_prediction"]["paired_lead"]["horizons"]["1s"]["versus"]["b"]
+    assert (lead["conflicts"], lead["only_other"], lead["diff_s"]) == (2, 1, pytest.approx(1.0))   # (−1 + 3) / 2
+    assert lead["p_earlier"] == 1.0
     one.section["a"]["1s"]["device_conflicts_detected"] = 2               # a lead file that is not the run's
     with pytest.raises(PoolError, match=r"one/conflict_leads.parquet: 3 detections of a at 1s, but metrics.json "
                                         r"counts 2"):
