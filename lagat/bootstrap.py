@@ -165,6 +165,12 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
     return out
 
 
+def strata_phrase(section: dict) -> str:
+    """``, drawn within each of the K runs`` for a table's caption when its resamples were stratified."""
+    k = section.get("strata", 1)
+    return f", drawn within each of the {k} runs" if k > 1 else ""
+
+
 def format_interval(value: float, interval: list[float]) -> str:
     """``+0.059 [+0.033, +0.085]``: a signed difference with its interval."""
     return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
@@ -177,10 +183,9 @@ def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[
         return []
     label = (pretty or {}).get
     ref = label(first["reference"], first["reference"])
-    within = f", drawn within each of the {first['strata']} runs" if first.get("strata", 1) > 1 else ""
     lines = ["", f"Paired differences on the same samples, {ref} − other (m; negative = {ref} better), "
              f"{100 * first['level']:.0f} % cluster-bootstrap intervals ({first['resamples']} resamples of "
-             f"whole vehicles{within}; P = share of resamples in which {ref} has the lower ADE):", "",
+             f"whole vehicles{strata_phrase(first)}; P = share of resamples in which {ref} has the lower ADE):", "",
              "| Horizon | versus | vehicles | ADE difference | ADE ratio | FDE difference | P |",
              "|---|---|---|---|---|---|---|"]
     for h, pm in paired.items():

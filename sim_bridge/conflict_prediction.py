@@ -36,7 +36,8 @@ from typing import Sequence
 import numpy as np
 import pandas as pd
 
-from lagat.bootstrap import LEVEL, N_BOOT, format_interval, key_groups, percentile_interval, resampled_means
+from lagat.bootstrap import (LEVEL, N_BOOT, format_interval, key_groups, percentile_interval, resampled_means,
+                             strata_phrase)
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -376,9 +377,8 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
     if not pf or not pf.get("horizons"):
         return []
     ref = pf["reference"]
-    within = f", drawn within each of the {pf['strata']} runs" if pf.get("strata", 1) > 1 else ""
     lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
-             f"intervals from {pf['resamples']} resamples of whole vehicles{within} (each pair weighted by both "
+             f"intervals from {pf['resamples']} resamples of whole vehicles{strata_phrase(pf)} (each pair weighted by both "
              f"its vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
              "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
     for h, sec in pf["horizons"].items():
@@ -393,10 +393,9 @@ def paired_lead_lines(pl: dict | None) -> list[str]:
     if not pl or not pl.get("horizons"):
         return []
     ref = pl["reference"]
-    within = f", drawn within each of the {pl['strata']} runs" if pl.get("strata", 1) > 1 else ""
     lines = ["", f"Paired lead times on the device conflicts both detected, {ref} − other (s; positive = {ref} "
              f"warned earlier), mean with {100 * pl['level']:.0f} % intervals from {pl['resamples']} resamples of "
-             f"whole vehicles{within}; P = share of resamples in which {ref}'s mean lead is longer:", "",
+             f"whole vehicles{strata_phrase(pl)}; P = share of resamples in which {ref}'s mean lead is longer:", "",
              "| horizon | versus | both detected | only the reference | only the other | lead difference | P |",
              "|---|---|---|---|---|---|---|"]
     for h, sec in pl["horizons"].items():
