@@ -12,6 +12,7 @@ import threading
 import time
 from pathlib import Path
 
+import pandas as pd
 import pytest
 import torch
 
@@ -260,6 +261,12 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
         assert cp[name]["3s"]["device_conflicts_detected"] == 1, name
         assert cp[name]["3s"]["recall"] == 1.0, name
     assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds ahead
+    leads = pd.read_parquet(out / rf.CONFLICT_LEADS)
+    cv5 = leads[(leads["predictor"] == "cv") & (leads["horizon"] == "5s")]
+    assert len(cv5) == 1 and cv5["lead_s"].iloc[0] == cp["cv"]["5s"]["median_lead_s"]
+    pl = cp["paired_lead"]["horizons"]["5s"]["versus"]["ca"]     # cv's lead against ca's on the same conflict
+    assert pl["conflicts"] + pl["only_reference"] == 1
+    assert pl["conflicts"] + pl["only_other"] == cp["ca"]["5s"]["device_conflicts_detected"]
     ag = m["ssm_agreement"]
     assert ag["car_following"]["pairs_both"] == 1 and ag["jaccard_all"] == 1.0
     assert ag["car_following"]["min_ttc_diff_median_abs_s"] < 0.3
