@@ -374,36 +374,40 @@ def conflict_table_lines(section: dict) -> list[str]:
 
 
 def paired_f1_lines(pf: dict | None) -> list[str]:
-    if not pf or not pf.get("horizons"):
-        return []
-    ref = pf["reference"]
-    lines = ["", f"Paired F1 differences, {ref} − other (positive = {ref} better), {100 * pf['level']:.0f} % "
-             f"intervals from {pf['resamples']} resamples of whole vehicles{strata_phrase(pf)} (each pair weighted by both "
-             f"its vehicles' draws); P = share of resamples in which {ref} has the higher F1:", "",
-             "| horizon | versus | pairs | vehicles | F1 difference | P |", "|---|---|---|---|---|---|"]
-    for h, sec in pf["horizons"].items():
-        for name, v in sec["versus"].items():
-            cell = "—" if v["diff"] is None or v["diff_ci"] is None else format_interval(v["diff"], v["diff_ci"])
-            lines.append(f"| {h} | {name} | {v['pairs']} | {v['vehicles']} | {cell} | "
-                         f"{fmt_cell(v['p_higher'], '{:.3f}')} |")
-    return lines
+    return _paired_lines(
+        pf, lambda ref, iv: f"Paired F1 differences, {ref} − other (positive = {ref} better), {iv} (each pair "
+                            f"weighted by both its vehicles' draws); P = share of resamples in which {ref} has the "
+                            f"higher F1:",
+        ["pairs", "vehicles", "F1 difference", "P"],
+        lambda v: [str(v["pairs"]), str(v["vehicles"]), _diff_cell(v, "diff"), fmt_cell(v["p_higher"], "{:.3f}")])
 
 
 def paired_lead_lines(pl: dict | None) -> list[str]:
-    if not pl or not pl.get("horizons"):
+    return _paired_lines(
+        pl, lambda ref, iv: f"Paired lead times on the device conflicts both detected, {ref} − other (s; positive "
+                            f"= {ref} warned earlier), mean with {iv}; P = share of resamples in which {ref}'s mean "
+                            f"lead is longer:",
+        ["both detected", "only the reference", "only the other", "lead difference", "P"],
+        lambda v: [str(v["conflicts"]), str(v["only_reference"]), str(v["only_other"]), _diff_cell(v, "diff_s"),
+                   fmt_cell(v["p_earlier"], "{:.3f}")])
+
+
+def _paired_lines(section: dict | None, caption, columns: list[str], cells) -> list[str]:
+    """A paired section's table (none without one): ``caption(reference, the intervals' description)``, then a
+    row per horizon and predictor compared, ``cells(its versus entry)``."""
+    if not section or not section.get("horizons"):
         return []
-    ref = pl["reference"]
-    lines = ["", f"Paired lead times on the device conflicts both detected, {ref} − other (s; positive = {ref} "
-             f"warned earlier), mean with {100 * pl['level']:.0f} % intervals from {pl['resamples']} resamples of "
-             f"whole vehicles{strata_phrase(pl)}; P = share of resamples in which {ref}'s mean lead is longer:", "",
-             "| horizon | versus | both detected | only the reference | only the other | lead difference | P |",
-             "|---|---|---|---|---|---|---|"]
-    for h, sec in pl["horizons"].items():
-        for name, v in sec["versus"].items():
-            cell = "—" if v["diff_s"] is None or v["diff_ci"] is None else format_interval(v["diff_s"], v["diff_ci"])
-            lines.append(f"| {h} | {name} | {v['conflicts']} | {v['only_reference']} | {v['only_other']} | {cell} | "
-                         f"{fmt_cell(v['p_earlier'], '{:.3f}')} |")
+    intervals = (f"{100 * section['level']:.0f} % intervals from {section['resamples']} resamples of whole "
+                 f"vehicles{strata_phrase(section)}")
+    lines = ["", caption(section["reference"], intervals), "", f"| horizon | versus | {' | '.join(columns)} |",
+             "|---" * (len(columns) + 2) + "|"]
+    for h, sec in section["horizons"].items():
+        lines += [f"| {h} | {name} | {' | '.join(cells(v))} |" for name, v in sec["versus"].items()]
     return lines
+
+
+def _diff_cell(v: dict, key: str) -> str:
+    return "—" if v[key] is None or v["diff_ci"] is None else format_interval(v[key], v["diff_ci"])
 
 
 def fmt_cell(v, fmt: str = "{:.2f}") -> str:
