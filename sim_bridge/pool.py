@@ -19,7 +19,8 @@ equal but for its duration and the scenario file's path: a copy, a command run t
 same seed — its vehicles would count twice). Predictors compared: those of the first run present in
 every run; the reference is the first run's first predictor, or ``--reference NAME`` (so one run with
 several predictors can be read paired against any of them); the others are listed as dropped. The median
-lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``). ``--out DIR``
+lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``), and the paired lead
+difference over the conflicts both predictors detected in any run (``paired_leads``). ``--out DIR``
 writes ``pooled.json``, ``pooled.md`` and ``provenance.json`` (the files read, with each run's own provenance).
 """
 from __future__ import annotations
