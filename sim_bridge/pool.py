@@ -166,7 +166,8 @@ def pool(runs: list[ScoredRun], allow_partial: bool = False, reference: str | No
 
 def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
     """Pooled ``prediction`` (per predictor and horizon: samples, mean ADE / FDE) and ``prediction_paired``
-    (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs)."""
+    (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs, drawn within
+    each run)."""
     order = [list(pd.unique(r.vehicles["predictor"])) for r in runs]
     names = _reference_first([n for n in order[0] if all(n in o for o in order)], reference)
     table = pd.concat([r.vehicles.assign(vehicle=cluster_keys(i, r.vehicles["vehicle"]))
