@@ -38,7 +38,7 @@ from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePred
                                set_torch_threads)
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
 from sim_bridge.scoring import FutureScorer, PendingTick
-from sim_bridge.ssm_agreement import ssm_agreement
+from sim_bridge.ssm_agreement import agreement_lines, ssm_agreement
 
 log = logging.getLogger(__name__)
 TIME_SPACE_DEFAULT = ("lagat", "cv")   # of the built-in predictors, the two one lane's diagram shows legibly
@@ -232,8 +232,8 @@ class ClosedLoopObserver:
                 sec["wall_s"] = time.perf_counter() - t
                 sec["partial"] = meta.partial
                 metrics["ssm_agreement"] = sec
-                rf.atomic_write_df(out / "ssm_pairs_ours.csv", ours)
-                rf.atomic_write_df(out / "ssm_pairs_device.csv", dev)
+                rf.atomic_write_df(out / rf.SSM_PAIRS_OURS, ours)
+                rf.atomic_write_df(out / rf.SSM_PAIRS_DEVICE, dev)
         steps = self.timing["step"]
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
@@ -333,30 +333,7 @@ def summary_lines(metrics: dict) -> list[str]:
             s = any_p[h]
             lines.append(f"| {h} | {s['masked_departed']} | {s['masked_teleported']} | {s['unresolved_at_end']} |")
         lines += paired_markdown(metrics.get("prediction_paired") or {})
-    ag = metrics.get("ssm_agreement")
-    if ag:
-        cf = ag["car_following"]
-        lat = ag["lateral_merge"]
-        lines += ["", "## Our SSM on the simulated ground truth vs SUMO's SSM device", "",
-                  f"Method: {ag.get('method')}; pairs with TTC < {ag['ttc_threshold_s']} s or DRAC > "
-                  f"{ag['drac_threshold_mps2']} m/s².", "",
-                  "| class | pairs (ours) | pairs (device) | both | Jaccard |", "|---|---|---|---|---|",
-                  f"| all | {ag['pairs_ours']} | {ag['pairs_device']} | {ag['pairs_both']} | {_f(ag['jaccard_all'])} |",
-                  f"| car-following (same lane) | {cf['pairs_ours']} | {cf['pairs_device']} | {cf['pairs_both']} | "
-                  f"{_f(cf['jaccard'])} |",
-                  f"| lateral / merge | {lat['pairs_ours']} | {lat['pairs_device']} | "
-                  f"{lat['pairs_ours_also_logged_by_device']} | — |", "",
-                  f"Car-following pairs found by both: min TTC ours − device, |median| "
-                  f"{_f(cf.get('min_ttc_diff_median_abs_s'))} s, |p90| {_f(cf.get('min_ttc_diff_p90_abs_s'))} s, "
-                  f"signed median {_f(cf.get('min_ttc_diff_median_signed_s'))} s "
-                  f"({cf.get('min_ttc_pairs_compared', 0)} pairs). Device collision pairs: "
-                  f"{ag.get('device_collision_pairs', 0)}.", "",
-                  "Why they differ (not forced to agree): our TTC needs only lateral overlap of the two boxes, so "
-                  "a vehicle changing lane into another's path is a (lateral / merge) conflict for us, while the "
-                  "device classifies encounters by lanes and junction conflict areas (following / merging / "
-                  "crossing) and sees a lane change on an edge only once both share a lane — late or not at all; "
-                  "our gap comes from centre positions and lengths and our speed from a line fitted to ±0.2 s of x, "
-                  "the device uses SUMO's own gap and speed; the device only sees foes within its range."]
+    lines += agreement_lines(metrics.get("ssm_agreement"))
     cp = metrics.get("conflict_prediction")
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",

@@ -11,7 +11,8 @@ are independent experiments of fixed size; a vehicle id in two runs is two vehic
 gives that run's own figures.
 
 Input: run folders (``metrics.json`` and the files ``prediction_vehicles.parquet``, ``conflict_pairs.parquet``
-and ``conflict_leads.parquet`` the closed loop writes), or folders holding run folders one level down (a
+and ``conflict_leads.parquet`` the closed loop writes; with ``ssm_pairs_ours.csv`` / ``ssm_pairs_device.csv``
+in every run, the SSM agreement is pooled too), or folders holding run folders one level down (a
 sweep's).
 Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
 runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same traffic (``config.json``
@@ -43,8 +44,12 @@ from sim_bridge.conflict_prediction import (GROUND_TRUTH, LEAD_COLUMNS, PAIR_COL
                                             fmt_cell, median_lead, paired_from_pairs, paired_leads,
                                             precision_recall_f1)
 from sim_bridge.scoring import VEHICLE_COLUMNS
+from sim_bridge.ssm_agreement import agreement, agreement_lines
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
+
+
+SSM_COLUMNS = ("a", "b", "min_ttc", "cls")      # what ssm_agreement.agreement reads of a pair table
 
 
 class PoolError(ValueError):
@@ -62,6 +67,7 @@ class ScoredRun:
     pairs: pd.DataFrame       # conflict_pairs.parquet
     leads: pd.DataFrame       # conflict_leads.parquet
     vehicles: pd.DataFrame    # prediction_vehicles.parquet
+    ssm_pairs: tuple[pd.DataFrame, pd.DataFrame] | None   # ssm_pairs_ours / _device.csv (None: not written)
     simulation: str           # config.json but duration and file path: equal for runs of the same traffic
 
     @property
@@ -91,6 +97,9 @@ def load_run(path: Path) -> ScoredRun:
                         f"or without the SSM device)")
     pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS, ("a", "b"))
     leads = _table(path / rf.CONFLICT_LEADS, LEAD_COLUMNS, ("a", "b"))
+    ours, device = path / rf.SSM_PAIRS_OURS, path / rf.SSM_PAIRS_DEVICE
+    ssm_pairs = ((_csv(ours, SSM_COLUMNS), _csv(device, (*SSM_COLUMNS, "type_cls")))
+                 if ours.is_file() and device.is_file() else None)
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
@@ -98,7 +107,7 @@ def load_run(path: Path) -> ScoredRun:
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
-                     pairs=pairs, leads=leads, vehicles=vehicles, simulation=simulation)
+                     pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation)
 
 
 def _read_json(file: Path) -> dict:
@@ -109,6 +118,21 @@ def _read_json(file: Path) -> dict:
         return json.loads(file.read_text())
     except json.JSONDecodeError as exc:
         raise PoolError(f"{file}: not valid JSON ({exc})") from exc
+
+
+def _csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
+    """One of a run's SSM pair tables (``ssm_agreement.agreement`` reads ``columns``); empty when no pair."""
+    try:
+        df = pd.read_csv(file)
+    except (pd.errors.ParserError, UnicodeDecodeError) as exc:
+        raise PoolError(f"{file}: not a readable CSV file ({exc})") from exc
+    except pd.errors.EmptyDataError:
+        df = pd.DataFrame()
+    if len(df):
+        missing = [c for c in columns if c not in df.columns]
+        if missing:
+            raise PoolError(f"{file}: missing column(s) {', '.join(missing)}")
+    return df
 
 
 def _table(file: Path, columns: tuple[str, ...], ids: tuple[str, ...]) -> pd.DataFrame:
@@ -161,7 +185,7 @@ def pool(runs: list[ScoredRun], allow_partial: bool = False, reference: str | No
     return {"runs": [{"path": str(r.path), "scenario": r.scenario, "seed": r.seed, "partial": r.partial,
                       "device_conflicts": r.section["device_conflicts"]} for r in runs],
             "partial": any(r.partial for r in runs), **pool_prediction(runs, ref),
-            "conflict_prediction": pool_conflicts(runs, ref)}
+            "ssm_agreement": pool_agreement(runs), "conflict_prediction": pool_conflicts(runs, ref)}
 
 
 def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
@@ -187,6 +211,23 @@ def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
                 paired.setdefault(h, {})[m] = paired_bootstrap(totals, names[0], stratified=True)
     return {"prediction": prediction, "prediction_paired": paired,
             "prediction_dropped": sorted({n for o in order for n in o} - set(names))}
+
+
+def pool_agreement(runs: list[ScoredRun]) -> dict | None:
+    """``ssm_agreement`` over the pairs of all runs (``agreement`` on their concatenated pair tables, a pair of
+    two runs kept apart); None unless every run wrote its pair tables."""
+    if any(r.ssm_pairs is None for r in runs):
+        return None
+    tables = []
+    for k in (0, 1):
+        parts = [t.assign(a=cluster_keys(i, t["a"]), b=cluster_keys(i, t["b"]))
+                 for i, r in enumerate(runs) if len(t := r.ssm_pairs[k])]
+        tables.append(pd.concat(parts, ignore_index=True) if parts else pd.DataFrame())
+    sec = agreement(*tables)
+    sec.update(method=f"the pair tables of {len(runs)} runs pooled (each: ssm_events on chunks of its streamed "
+                      f"trajectories)", ttc_threshold_s=runs[0].section["ttc_threshold_s"],
+               drac_threshold_mps2=runs[0].section["drac_threshold_mps2"])   # the runs' (check_poolable)
+    return sec
 
 
 def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
@@ -259,6 +300,8 @@ def pooled_markdown(pooled: dict) -> str:
         cells = [fmt_cell(sec[h][m], "{:.3f}") for m in ("ade", "fde") for h in HORIZONS]
         lines.append(f"| {name} | {' | '.join(cells)} | {sec[HORIZONS[-1]]['n']} |")
     lines += paired_markdown(pooled["prediction_paired"])
+    lines += (agreement_lines(pooled["ssm_agreement"]) if pooled["ssm_agreement"] else
+              ["", "SSM agreement not pooled: a run without its pair tables (run with the SSM agreement off)."])
     cp = pooled["conflict_prediction"]
     dropped = sorted(set(pooled["prediction_dropped"]) | set(cp["dropped"]))
     lines += ["", "## Predicted conflicts vs the SSM device", "",

@@ -24,6 +24,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
+from sim_bridge.conflict_prediction import fmt_cell as _f
+
 from lagat.ssm import ssm_events
 
 FOLLOWING_TYPES = {1, 2, 3}
@@ -216,3 +218,31 @@ def bbox_contacts(traj: pd.DataFrame, dt: float = 0.1, chunk_steps: int = 100) -
             key = (int(min(ids[i], ids[j])), int(max(ids[i], ids[j])))
             best[key] = min(best.get(key, np.inf), (start + int(first[i, j])) * dt)
     return pd.DataFrame({"a": [k[0] for k in best], "b": [k[1] for k in best], "time": list(best.values())})
+
+
+def agreement_lines(ag: dict | None) -> list[str]:
+    """Markdown of an ``ssm_agreement`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
+    if not ag:
+        return []
+    cf = ag["car_following"]
+    lat = ag["lateral_merge"]
+    return ["", "## Our SSM on the simulated ground truth vs SUMO's SSM device", "",
+            f"Method: {ag.get('method')}; pairs with TTC < {ag['ttc_threshold_s']} s or DRAC > "
+            f"{ag['drac_threshold_mps2']} m/s².", "",
+            "| class | pairs (ours) | pairs (device) | both | Jaccard |", "|---|---|---|---|---|",
+            f"| all | {ag['pairs_ours']} | {ag['pairs_device']} | {ag['pairs_both']} | {_f(ag['jaccard_all'])} |",
+            f"| car-following (same lane) | {cf['pairs_ours']} | {cf['pairs_device']} | {cf['pairs_both']} | "
+            f"{_f(cf['jaccard'])} |",
+            f"| lateral / merge | {lat['pairs_ours']} | {lat['pairs_device']} | "
+            f"{lat['pairs_ours_also_logged_by_device']} | — |", "",
+            f"Car-following pairs found by both: min TTC ours − device, |median| "
+            f"{_f(cf.get('min_ttc_diff_median_abs_s'))} s, |p90| {_f(cf.get('min_ttc_diff_p90_abs_s'))} s, "
+            f"signed median {_f(cf.get('min_ttc_diff_median_signed_s'))} s "
+            f"({cf.get('min_ttc_pairs_compared', 0)} pairs). Device collision pairs: "
+            f"{ag.get('device_collision_pairs', 0)}.", "",
+            "Why they differ (not forced to agree): our TTC needs only lateral overlap of the two boxes, so "
+            "a vehicle changing lane into another's path is a (lateral / merge) conflict for us, while the "
+            "device classifies encounters by lanes and junction conflict areas (following / merging / "
+            "crossing) and sees a lane change on an edge only once both share a lane — late or not at all; "
+            "our gap comes from centre positions and lengths and our speed from a line fitted to ±0.2 s of x, "
+            "the device uses SUMO's own gap and speed; the device only sees foes within its range."]

@@ -283,6 +283,8 @@ def _assert_pooled_alone_is_the_run(run: Path) -> None:
         for h in ("1s", "3s", "5s"):
             assert whole["prediction"][name][h]["n"] == sec[h]["n"]
             assert whole["prediction"][name][h]["ade"] == pytest.approx(sec[h]["ade"], abs=1e-5)   # float32 batches
+    ag = {k: v for k, v in m["ssm_agreement"].items() if k not in ("method", "wall_s", "partial")}
+    assert {k: v for k, v in whole["ssm_agreement"].items() if k != "method"} == ag
     pooled = whole["conflict_prediction"]
     assert pooled["paired_f1"] == {**cp["paired_f1"], "strata": 1}
     assert pooled["paired_lead"] == {**cp["paired_lead"], "strata": 1}

@@ -16,7 +16,8 @@ from sim_bridge.scoring import VEHICLE_COLUMNS
 
 
 def _run(tmp: Path, name: str, rows: list[tuple], predictors=("a", "b"), ttc: float = 1.5,
-         vehicles: pd.DataFrame | None = None, leads: dict[str, list[float]] | None = None) -> ScoredRun:
+         vehicles: pd.DataFrame | None = None, leads: dict[str, list[float]] | None = None,
+         ssm_pairs: tuple[pd.DataFrame, pd.DataFrame] | None = None) -> ScoredRun:
     """A run of the given (predictor, a, b, tp, fp, fn) pair rows, every horizon alike, per-vehicle error
     sums (default: one vehicle, the same error for every predictor) and lead times of the detected device
     conflicts per predictor (default: one, 2 s ahead)."""
@@ -32,7 +33,7 @@ def _run(tmp: Path, name: str, rows: list[tuple], predictors=("a", "b"), ttc: fl
     if vehicles is None:
         vehicles = _vehicles({p: {1: (4, 2.0)} for p in predictors})
     return ScoredRun(path=tmp / name, scenario="sqm_w2", seed=len(name), partial=False, section=section,
-                     pairs=table, leads=lead_table, vehicles=vehicles, simulation=name)
+                     pairs=table, leads=lead_table, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=name)
 
 
 def _vehicles(per_predictor: dict[str, dict[int, tuple[int, float]]]) -> pd.DataFrame:
@@ -81,6 +82,23 @@ def test_the_pooled_median_lead_is_over_the_detections_of_all_runs(tmp_path: Pat
     with pytest.raises(PoolError, match=r"one/conflict_leads.parquet: 3 detections of a at 1s, but metrics.json "
                                         r"counts 2"):
         pool([one, two])
+
+
+def test_ssm_agreement_pools_the_pair_tables_of_every_run_and_needs_them_all(tmp_path: Path) -> None:
+    def pairs(rows):      # (a, b, min_ttc, cls), as the device's also classed by its encounter type
+        return pd.DataFrame(rows, columns=["a", "b", "min_ttc", "cls"]).assign(type_cls="following")
+    one = _run(tmp_path, "one", [], ssm_pairs=(pairs([(1, 2, 1.0, "car_following"), (3, 4, 0.5, "lateral_merge")]),
+                                               pairs([(1, 2, 1.2, "car_following")])))
+    two = _run(tmp_path, "two", [], ssm_pairs=(pairs([(1, 2, 0.8, "car_following")]),
+                                               pairs([(1, 2, 0.7, "car_following"), (5, 6, 1.0, "lateral_merge")])))
+    ag = pool([one, two])["ssm_agreement"]
+    assert (ag["pairs_ours"], ag["pairs_device"], ag["pairs_both"]) == (3, 3, 2)     # (1, 2) of each run: two pairs
+    cf = ag["car_following"]
+    assert cf["jaccard"] == 1.0 and cf["min_ttc_pairs_compared"] == 2
+    assert cf["min_ttc_diff_median_abs_s"] == pytest.approx(0.15)                    # |1.0 − 1.2|, |0.8 − 0.7|
+    assert ag["lateral_merge"]["pairs_ours"] == 1 and ag["lateral_merge"]["pairs_device"] == 1
+    without = pool([one, _run(tmp_path, "three", [])])
+    assert without["ssm_agreement"] is None and "SSM agreement not pooled" in pooled_markdown(without)
 
 
 def test_pooled_errors_are_sample_weighted_and_each_run_keeps_its_vehicles(tmp_path: Path) -> None:
