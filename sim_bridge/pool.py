@@ -36,7 +36,8 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
-from lagat.bootstrap import GROUP_BITS, LEVEL, N_BOOT, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
+from lagat.bootstrap import (GROUP_BITS, LEVEL, N_BOOT, ClusterTotals, cluster_keys, paired_bootstrap,
+                             paired_markdown)
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
@@ -47,8 +48,6 @@ from sim_bridge.scoring import VEHICLE_COLUMNS
 from sim_bridge.ssm_agreement import agreement, agreement_lines
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
-
-
 SSM_COLUMNS = ("a", "b", "min_ttc", "cls")      # what ssm_agreement.agreement reads of a pair table
 
 
@@ -138,8 +137,8 @@ def _csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
 def _table(file: Path, columns: tuple[str, ...], ids: tuple[str, ...]) -> pd.DataFrame:
     """A run's parquet table with ``columns``; its vehicle ``ids`` must fit a pooled key (``cluster_keys``)."""
     if not file.is_file():
-        raise PoolError(f"{file}: missing (the run predates per-vehicle counts; run it again with the command "
-                        f"in its provenance.json)")
+        raise PoolError(f"{file}: missing (the run predates this file; run it again with the command in its "
+                        f"provenance.json)")
     try:
         df = pd.read_parquet(file)
     except pa.ArrowException as exc:
