@@ -145,13 +145,14 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
         cols.append(s)
     out = {"reference": reference, "n": int(counts.sum()), "clusters": int(len(keys)), "resamples": n_boot,
            "level": level, "versus": {}}
+    strata = key_groups(keys) if stratified else None
     if stratified:
-        out["strata"] = int(len(np.unique(key_groups(keys))))
+        out["strata"] = int(len(np.unique(strata)))
     if not len(keys):
         return out
     sums = np.stack(cols, axis=1)
     full = sums.sum(axis=0) / counts.sum()
-    boot = resampled_means(sums, counts, n_boot, seed, strata=key_groups(keys) if stratified else None)
+    boot = resampled_means(sums, counts, n_boot, seed, strata=strata)
     r = names.index(reference)
     for j, name in enumerate(names):
         if j == r:

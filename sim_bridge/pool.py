@@ -219,8 +219,7 @@ def pool_agreement(runs: list[ScoredRun]) -> dict | None:
         return None
     tables = []
     for k in (0, 1):
-        parts = [t.assign(a=cluster_keys(i, t["a"]), b=cluster_keys(i, t["b"]))
-                 for i, r in enumerate(runs) if len(t := r.ssm_pairs[k])]
+        parts = [_pair_keys(r.ssm_pairs[k], i) for i, r in enumerate(runs) if len(r.ssm_pairs[k])]
         tables.append(pd.concat(parts, ignore_index=True) if parts else pd.DataFrame())
     sec = agreement(*tables)
     sec.update(method=f"the pair tables of {len(runs)} runs pooled (each: ssm_events on chunks of its streamed "
@@ -234,8 +233,7 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
     common = set.intersection(*(set(r.predictors) for r in runs))
     names = _reference_first([n for n in runs[0].predictors if n in common], reference)
     compared = [n for n in names if n != GROUND_TRUTH]
-    table = pd.concat([r.pairs.assign(a=cluster_keys(i, r.pairs["a"]), b=cluster_keys(i, r.pairs["b"]))
-                       for i, r in enumerate(runs)], ignore_index=True)
+    table = pd.concat([_pair_keys(r.pairs, i) for i, r in enumerate(runs)], ignore_index=True)
     first = runs[0].section
     out: dict = {"dropped": sorted({n for r in runs for n in r.predictors} - common),
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
@@ -249,9 +247,7 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
             mine = rows[rows["predictor"] == name]
             tp, fp, fn = (int(mine[c].sum()) for c in ("tp", "fp", "fn"))
             prec, rec, f1 = precision_recall_f1(tp, fp, fn)
-            leads = pd.concat([_detections(r, name, h).assign(a=lambda d, i=i: cluster_keys(i, d["a"]),
-                                                              b=lambda d, i=i: cluster_keys(i, d["b"]))
-                               for i, r in enumerate(runs)])
+            leads = pd.concat([_pair_keys(_detections(r, name, h), i) for i, r in enumerate(runs)])
             detected.append(leads)
             out.setdefault(name, {})[h] = {
                 "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
@@ -270,6 +266,11 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
         out["paired_lead"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
                               "strata": len(runs), "horizons": paired_lead}
     return out
+
+
+def _pair_keys(table: pd.DataFrame, run: int) -> pd.DataFrame:
+    """A run's pair table with its vehicle ids ``a`` / ``b`` made pooled keys (``cluster_keys(run, id)``)."""
+    return table.assign(a=cluster_keys(run, table["a"]), b=cluster_keys(run, table["b"]))
 
 
 def _detections(run: ScoredRun, name: str, horizon: str) -> pd.DataFrame:
