@@ -22,7 +22,8 @@ every run; the reference is the first run's first predictor, or ``--reference NA
 several predictors can be read paired against any of them); the others are listed as dropped. The median
 lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``), and the paired lead
 difference over the conflicts both predictors detected in any run (``paired_leads``). ``--out DIR``
-writes ``pooled.json``, ``pooled.md`` and ``provenance.json`` (the files read, with each run's own provenance).
+writes ``pooled.json``, ``pooled.md``, ``provenance.json`` (the files read, with each run's own provenance) and
+the run's two by-horizon figures (``--no-plots``: none).
 """
 from __future__ import annotations
 
@@ -325,11 +326,24 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
     return provenance(files, runs=own)
 
 
+def pool_plots(pooled: dict, out: Path) -> list[Path]:
+    """The run's two by-horizon figures, of the pooled figures; a failed plot is reported, never fatal."""
+    from sim_bridge import loop_plots
+    try:
+        return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png"),
+                loop_plots.conflict_pr_by_horizon(pooled["conflict_prediction"], out / "conflict_pr_by_horizon.png")]
+    except Exception as exc:   # a plot must never cost the pooled figures
+        print(f"warning: pooled plots failed: {exc}", file=sys.stderr)
+        return []
+
+
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.pool", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
     p.add_argument("--out", type=Path, help="write pooled.json, pooled.md and provenance.json here")
     p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
+    p.add_argument("--no-plots", action="store_true", help="with --out: no figures (ADE / FDE and precision / "
+                                                          "recall by horizon, as a run's)")
     p.add_argument("--reference", help="the predictor compared with every other one (default: the first run's "
                                        "first); any predictor of the runs, so one run can be re-read paired otherwise")
     return p
@@ -350,6 +364,8 @@ def main(argv: list[str] | None = None) -> int:
         rf.write_json(args.out / "pooled.json", pooled)
         atomic_write_text(args.out / "pooled.md", text)
         rf.write_json(args.out / rf.PROVENANCE_JSON, prov)
+        if not args.no_plots:
+            pool_plots(pooled, args.out)
     print(text, end="")
     return 0
 

@@ -82,7 +82,10 @@ def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
     table = pd.read_csv(out / "sweep.csv")
     assert list(table.run_id.str.endswith("p-cv+ca")) == [True, True]
     assert (table["ade_5s"] == table["prediction.cv.5s.ade"]).all() and table["ade_5s"].notna().all()
-    assert pool.main([str(out)]) == 0                       # a sweep's folder pools its runs
+    assert pool.main([str(out), "--out", str(tmp_path / "pooled")]) == 0        # a sweep's folder pools its runs
+    written = {f.name for f in (tmp_path / "pooled").iterdir()}
+    assert {"pooled.json", "pooled.md", "provenance.json", "prediction_by_horizon.png",
+            "conflict_pr_by_horizon.png"} == written
 
 
 def test_predictor_tags_are_folder_names() -> None:
