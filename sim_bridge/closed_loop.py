@@ -280,6 +280,8 @@ class ClosedLoopObserver:
             if "conflict_prediction" in metrics:
                 written.append(loop_plots.conflict_pr_by_horizon(metrics["conflict_prediction"],
                                                                  out / "conflict_pr_by_horizon.png"))
+                written.append(loop_plots.conflict_leads(self.conflicts.lead_table, self.conflicts.names,
+                                                         out / "conflict_leads.png"))
             ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space")
             if ts is not None:
                 written.append(ts)

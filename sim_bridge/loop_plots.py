@@ -2,6 +2,8 @@
 
 - ``prediction_by_horizon.png``: ADE and FDE at 1/3/5 s per predictor (from metrics ``prediction``);
 - ``conflict_pr_by_horizon.png``: precision and recall of predicted conflicts vs the SSM device by horizon;
+- ``conflict_leads.png``: per horizon, the share of detected device conflicts anticipated at least L seconds ahead
+  (from ``conflict_leads.parquet``: how early each predictor warned, not only its median);
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
   made at sampled ticks (coloured, one colour per predictor; which predictors:
   ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks.
@@ -75,6 +77,31 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
     axes[0].legend(fontsize=8)
     fig.suptitle(f"Predicted TTC/DRAC conflicts vs SUMO's SSM device "
                  f"({conflicts.get('device_conflicts', 0)} device conflicts)", fontsize=10)
+    return save_figure(fig, path)
+
+
+def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
+    """Survival curve of lead times per predictor (of ``names``, in that order) and horizon: the share of its
+    detections with lead ≥ L."""
+    fig, axes = plt.subplots(1, len(HORIZONS), figsize=(12, 3.6), sharey=True)
+    colours = palette(names)
+    for ax, h in zip(axes, HORIZONS):
+        for name in names:
+            v = np.sort(leads.loc[(leads["horizon"] == h) & (leads["predictor"] == name), "lead_s"].to_numpy(float))
+            if len(v):
+                ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
+                        label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
+        ax.set_title(f"horizon {h}", fontsize=9)
+        ax.set_xlabel("lead time L (s)")
+        ax.set_ylim(-0.02, 1.02)
+        ax.grid(alpha=0.3)
+        if ax.lines:
+            ax.legend(fontsize=7)
+        else:
+            ax.text(0.5, 0.5, "no detection", ha="center", va="center", transform=ax.transAxes)
+    axes[0].set_ylabel("share of detections with lead ≥ L")
+    fig.suptitle("How early the detected device conflicts were anticipated (detections per predictor in brackets)",
+                 fontsize=10)
     return save_figure(fig, path)
 
 

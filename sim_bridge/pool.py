@@ -23,7 +23,7 @@ several predictors can be read paired against any of them); the others are liste
 lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``), and the paired lead
 difference over the conflicts both predictors detected in any run (``paired_leads``). ``--out DIR``
 writes ``pooled.json``, ``pooled.md``, ``provenance.json`` (the files read, with each run's own provenance) and
-the run's two by-horizon figures (``--no-plots``: none).
+a run's by-horizon and lead-time figures (``--no-plots``: none).
 """
 from __future__ import annotations
 
@@ -326,12 +326,16 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
     return provenance(files, runs=own)
 
 
-def pool_plots(pooled: dict, out: Path) -> list[Path]:
-    """The run's two by-horizon figures, of the pooled figures; a failed plot is reported, never fatal."""
+def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
+    """A run's by-horizon and lead-time figures, of the pooled runs; a failed plot is reported, never fatal."""
     from sim_bridge import loop_plots
     try:
+        cp = pooled["conflict_prediction"]
+        names = [k for k, v in cp.items() if isinstance(v, dict) and HORIZONS[0] in v]
+        leads = pd.concat([_pair_keys(r.leads, i) for i, r in enumerate(runs)], ignore_index=True)
         return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png"),
-                loop_plots.conflict_pr_by_horizon(pooled["conflict_prediction"], out / "conflict_pr_by_horizon.png")]
+                loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png"),
+                loop_plots.conflict_leads(leads, names, out / "conflict_leads.png")]
     except Exception as exc:   # a plot must never cost the pooled figures
         print(f"warning: pooled plots failed: {exc}", file=sys.stderr)
         return []
@@ -342,8 +346,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
     p.add_argument("--out", type=Path, help="write pooled.json, pooled.md and provenance.json here")
     p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
-    p.add_argument("--no-plots", action="store_true", help="with --out: no figures (ADE / FDE and precision / "
-                                                          "recall by horizon, as a run's)")
+    p.add_argument("--no-plots", action="store_true", help="with --out: no figures (ADE / FDE, precision / recall "
+                                                          "by horizon and lead times, as a run's)")
     p.add_argument("--reference", help="the predictor compared with every other one (default: the first run's "
                                        "first); any predictor of the runs, so one run can be re-read paired otherwise")
     return p
@@ -365,7 +369,7 @@ def main(argv: list[str] | None = None) -> int:
         atomic_write_text(args.out / "pooled.md", text)
         rf.write_json(args.out / rf.PROVENANCE_JSON, prov)
         if not args.no_plots:
-            pool_plots(pooled, args.out)
+            pool_plots(pooled, runs, args.out)
     print(text, end="")
     return 0
 

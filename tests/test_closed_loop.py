@@ -98,7 +98,7 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
             f_ref, f_other = cp[ALL[0]][h]["f1"], cp[name][h]["f1"]
             if v["diff"] is not None and f_ref is not None and f_other is not None:
                 assert v["diff"] == pytest.approx(f_ref - f_other)
-    for f in ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "ssm_pairs_ours.csv",
+    for f in ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "conflict_leads.png", "ssm_pairs_ours.csv",
               "ssm_pairs_device.csv"):
         assert (w2_run / f).is_file(), f
     assert list(w2_run.glob("time_space_lane*.png"))

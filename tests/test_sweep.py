@@ -85,7 +85,7 @@ def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
     assert pool.main([str(out), "--out", str(tmp_path / "pooled")]) == 0        # a sweep's folder pools its runs
     written = {f.name for f in (tmp_path / "pooled").iterdir()}
     assert {"pooled.json", "pooled.md", "provenance.json", "prediction_by_horizon.png",
-            "conflict_pr_by_horizon.png"} == written
+            "conflict_pr_by_horizon.png", "conflict_leads.png"} == written
 
 
 def test_predictor_tags_are_folder_names() -> None:
