@@ -344,7 +344,7 @@ def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m sim_bridge.pool", description=__doc__.splitlines()[0])
     p.add_argument("runs", nargs="+", type=Path, help="run folders, or folders of run folders (a sweep's)")
-    p.add_argument("--out", type=Path, help="write pooled.json, pooled.md and provenance.json here")
+    p.add_argument("--out", type=Path, help="write pooled.json, pooled.md, provenance.json and the figures here")
     p.add_argument("--allow-partial", action="store_true", help="pool interrupted runs too (marked partial)")
     p.add_argument("--no-plots", action="store_true", help="with --out: no figures (ADE / FDE, precision / recall "
                                                           "by horizon and lead times, as a run's)")
