@@ -348,12 +348,21 @@ class ConflictPredictionScorer:
             if sec is not None:
                 paired_lead[h] = sec
         if paired:
-            out["paired_f1"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
-                                "level": LEVEL, "horizons": paired}
+            out["paired_f1"] = paired_section(self.names[0], paired)
         if paired_lead:
-            out["paired_lead"] = {"reference": self.names[0], "unit": "vehicle", "resamples": N_BOOT,
-                                  "level": LEVEL, "horizons": paired_lead}
+            out["paired_lead"] = paired_section(self.names[0], paired_lead)
         return out
+
+
+def scored_predictors(section: dict) -> list[str]:
+    """The predictors (and ground truth) of a ``conflict_prediction`` section, in its order."""
+    return [k for k, v in section.items() if isinstance(v, dict) and HORIZON_NAMES[HORIZON_STEPS[0]] in v]
+
+
+def paired_section(reference: str, horizons: dict, **extra) -> dict:
+    """A ``paired_f1`` / ``paired_lead`` section: its reference, how it was resampled, the per-horizon results."""
+    return {"reference": reference, "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL, **extra,
+            "horizons": horizons}
 
 
 def conflict_table_lines(section: dict) -> list[str]:
@@ -361,9 +370,8 @@ def conflict_table_lines(section: dict) -> list[str]:
     of a ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
     lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
              "|---" * 11 + "|"]
-    for name, s in section.items():
-        if not isinstance(s, dict) or "1s" not in s:
-            continue
+    for name in scored_predictors(section):
+        s = section[name]
         cells = []
         for h in ("1s", "3s", "5s"):
             cells += [fmt_cell(s[h][k]) for k in ("precision", "recall", "f1")]

@@ -22,6 +22,7 @@ import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
 from lagat.plots import save_figure  # noqa: E402
+from sim_bridge.conflict_prediction import scored_predictors  # noqa: E402
 
 HORIZONS = ("1s", "3s", "5s")
 COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
@@ -62,7 +63,7 @@ def prediction_by_horizon(prediction: dict, path: Path) -> Path:
 def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     x = np.arange(len(HORIZONS))
-    names = [k for k, v in conflicts.items() if isinstance(v, dict) and "1s" in v]
+    names = scored_predictors(conflicts)
     colours = palette(names)
     for name in names:
         for ax, key in zip(axes, ("precision", "recall")):

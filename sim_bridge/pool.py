@@ -37,14 +37,13 @@ import pandas as pd
 import pyarrow as pa
 
 from lagat.atomic import atomic_write_text
-from lagat.bootstrap import (GROUP_BITS, LEVEL, N_BOOT, ClusterTotals, cluster_keys, paired_bootstrap,
-                             paired_markdown)
+from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import (GROUND_TRUTH, LEAD_COLUMNS, PAIR_COLUMNS, conflict_table_lines,
-                                            fmt_cell, median_lead, paired_from_pairs, paired_leads,
-                                            precision_recall_f1)
+                                            fmt_cell, median_lead, paired_from_pairs, paired_leads, paired_section,
+                                            precision_recall_f1, scored_predictors)
 from sim_bridge.scoring import VEHICLE_COLUMNS
 from sim_bridge.ssm_agreement import agreement, agreement_lines
 
@@ -72,7 +71,7 @@ class ScoredRun:
 
     @property
     def predictors(self) -> list[str]:
-        return [k for k, v in self.section.items() if isinstance(v, dict) and HORIZONS[0] in v]
+        return scored_predictors(self.section)
 
 
 def run_folders(paths: list[Path]) -> list[Path]:
@@ -261,11 +260,9 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
         if sec is not None:
             paired_lead[h] = sec
     if paired:
-        out["paired_f1"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
-                            "strata": len(runs), "horizons": paired}
+        out["paired_f1"] = paired_section(compared[0], paired, strata=len(runs))
     if paired_lead:
-        out["paired_lead"] = {"reference": compared[0], "unit": "vehicle", "resamples": N_BOOT, "level": LEVEL,
-                              "strata": len(runs), "horizons": paired_lead}
+        out["paired_lead"] = paired_section(compared[0], paired_lead, strata=len(runs))
     return out
 
 
@@ -331,11 +328,10 @@ def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
     from sim_bridge import loop_plots
     try:
         cp = pooled["conflict_prediction"]
-        names = [k for k, v in cp.items() if isinstance(v, dict) and HORIZONS[0] in v]
         leads = pd.concat([_pair_keys(r.leads, i) for i, r in enumerate(runs)], ignore_index=True)
         return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png"),
                 loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png"),
-                loop_plots.conflict_leads(leads, names, out / "conflict_leads.png")]
+                loop_plots.conflict_leads(leads, scored_predictors(cp), out / "conflict_leads.png")]
     except Exception as exc:   # a plot must never cost the pooled figures
         print(f"warning: pooled plots failed: {exc}", file=sys.stderr)
         return []
