@@ -313,7 +313,8 @@ def pooled_markdown(pooled: dict) -> str:
 def pool_provenance(runs: list[ScoredRun]) -> dict:
     """This command's provenance, the digests of the files it read, and each run's own git state and inputs."""
     files = {f"{r.path}/{name}": r.path / name for r in runs
-             for name in (rf.METRICS_JSON, rf.CONFLICT_PAIRS, rf.CONFLICT_LEADS, rf.PREDICTION_VEHICLES)}
+             for name in (rf.METRICS_JSON, rf.CONFLICT_PAIRS, rf.CONFLICT_LEADS, rf.PREDICTION_VEHICLES,
+                          *((rf.SSM_PAIRS_OURS, rf.SSM_PAIRS_DEVICE) if r.ssm_pairs is not None else ()))}
     own = {}
     for r in runs:
         f = r.path / rf.PROVENANCE_JSON
