@@ -131,7 +131,7 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
                      level: float = LEVEL, stratified: bool = False) -> dict:
     """Reference vs every other predictor on the same samples: mean difference (reference − other) and ratio
     (reference / other) with percentile intervals, and ``p_lower``, the share of resamples in which the
-    reference has the lower mean error. ``stratified``: the vehicles of each key group (``key_groups``: a run
+    reference has the lower mean error (``share_ahead``). ``stratified``: the vehicles of each key group (``key_groups``: a run
     when pooling runs) are resampled apart (``resampled_means``)."""
     names = list(totals)
     if reference not in totals:
@@ -161,9 +161,16 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
         out["versus"][name] = {
             "diff": float(full[r] - full[j]), "diff_ci": percentile_interval(diff, level),
             "ratio": float(full[r] / full[j]), "ratio_ci": percentile_interval(ratio, level),
-            "p_lower": float((diff < 0).mean()),
+            "p_lower": share_ahead(-diff),
         }
     return out
+
+
+def share_ahead(diff: np.ndarray) -> float | None:
+    """The share of resamples whose difference is positive, ties counted half: a resample in which two
+    predictors do equally well favours neither (leads quantised by the tick spacing often tie exactly)."""
+    diff = np.asarray(diff, dtype=float)
+    return float((diff > 0).mean() + 0.5 * (diff == 0).mean()) if len(diff) else None
 
 
 def strata_phrase(section: dict) -> str:

@@ -73,13 +73,6 @@ class ClosedLoopConfig:
             raise ValueError(f"pipeline must be one of {PIPELINE_MODES} or None, got {self.pipeline!r}")
 
 
-def _libsumo_teleports(id_map: dict[str, int]) -> Callable[[], set[int]]:
-    def get() -> set[int]:
-        import libsumo
-        return {id_map[v] for v in libsumo.simulation.getStartingTeleportIDList() if v in id_map}
-    return get
-
-
 def _pct(a: list[float], q: float) -> float | None:
     return float(np.percentile(a, q)) if a else None
 
@@ -124,7 +117,8 @@ class ClosedLoopObserver:
         self.conflicts = ConflictPredictionScorer(self.online.names, self.ttc_thr, self.drac_thr, meta.dt,
                                                   self.config.conflict_every)
         if self._teleports is None:
-            self._teleports = _libsumo_teleports(meta.id_map)
+            from sim_bridge.simulation import starting_teleports
+            self._teleports = lambda: starting_teleports(meta.id_map)
         self.ticks = 0
         self.failed_ticks = 0
         self.failures: dict[str, int] = {}
@@ -137,11 +131,12 @@ class ClosedLoopObserver:
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         t0 = time.perf_counter()
         # the frame is the future of earlier ticks
-        done = self.scorer.observe(frame, self._teleports())
+        teleported = self._teleports()
+        done = self.scorer.observe(frame, teleported)
         for p in done:
             self._complete(p)
         t1 = time.perf_counter()
-        self.buffer.push(frame)
+        self.buffer.push(frame, restart=teleported)
         tick = step % self.config.predict_every == 0 and len(frame["frame"])
         windows = self.buffer.windows() if tick else None
         t2 = time.perf_counter()

@@ -5,14 +5,16 @@ At each scored tick t and horizon H, a pair (i, j) of the same scene is *predict
 head, ``start = last_pos``) finds a TTC below ``ttc_thr`` or a DRAC above ``drac_thr`` within the H steps.
 As in ``lagat.metrics.SSMRateAccumulator``, predicted and true futures use the same true presence mask, so
 pairs and steps are identical in the two. The ground-truth row applies the same function to the simulated
-futures — the reference a predictor can at best reach with our SSM definition.
+futures, cut to the same H steps (speeds are fitted over neighbouring steps, so the steps after H must not
+enter) — the reference a predictor can at best reach with our SSM definition.
 
 The device's side: one *device conflict* per logged encounter (ego/foe rows of one encounter merged) whose
 min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``, at the instant of its extreme value (``min_ttc_time``, or
 ``max_drac_time`` when only DRAC breached). The device does not log the instant a threshold was first
-crossed (that needs its per-step trajectory output), so the extreme's instant stands for "when". A pair is
-*in conflict in [t, t+H]* when a device conflict's instant lies in that window and both vehicles are nodes
-of the same scene at t (pairs with a vehicle we cannot predict are out of scope, counted separately).
+crossed (that needs its per-step trajectory output), so the extreme's instant stands for "when" (on the
+frames' clock, ``ssm_device``). A pair is *in conflict within H of t* when a device conflict's instant lies in
+(t, t+H] — the instants the H predicted steps cover — and both vehicles are nodes of the same scene at t (pairs
+with a vehicle we cannot predict are out of scope, counted separately).
 
 Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
 detected at some tick, the conflict instant minus the earliest tick that flagged the pair for it (how far
@@ -37,7 +39,7 @@ import numpy as np
 import pandas as pd
 
 from lagat.bootstrap import (LEVEL, N_BOOT, format_interval, key_groups, percentile_interval, resampled_means,
-                             strata_phrase)
+                             share_ahead, strata_phrase)
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
@@ -91,6 +93,12 @@ def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> p
     return ev[cols].sort_values(["time", "a", "b"]).reset_index(drop=True)
 
 
+def ticks_before(tick_t: np.ndarray, instant: float, horizon_s: float) -> range:
+    """Indices of the (sorted) tick times t whose horizon covers ``instant``: t < instant ≤ t + H. The H
+    predicted steps of tick t are the instants t + dt … t + H; the state at t itself is observed, not predicted."""
+    return range(int(np.searchsorted(tick_t, instant - horizon_s - _EPS)), int(np.searchsorted(tick_t, instant - _EPS)))
+
+
 @dataclass
 class _TickNodes:
     t: float
@@ -104,7 +112,7 @@ def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[
     ``[C, 3]`` (TP, FP, FN instances per pair, rows aligned across predictors), ``pairs`` the two vehicles of
     each row (``[C, 2]``, array or list of tuples). F1 = 2·TP / (2·TP + FP + FN) is a ratio of sums, so
     resampling vehicles needs only these totals. ``p_higher`` = share of resamples in which the reference has
-    the higher F1. ``stratified``: vehicles resampled apart per key group (a run when pooling, ``key_groups``)."""
+    the higher F1 (ties count half). ``stratified``: vehicles resampled apart per key group (a run when pooling, ``key_groups``)."""
     names = list(counts)
     c = np.stack([np.asarray(counts[n], dtype=float).reshape(-1, 3) for n in names], axis=1)   # [C, P, 3]
     num, den = 2 * c[..., 0], 2 * c[..., 0] + c[..., 1] + c[..., 2]
@@ -125,15 +133,17 @@ def paired_f1(counts: dict[str, np.ndarray], pairs: np.ndarray | Sequence[tuple[
         out["versus"][name] = {
             "diff": float(whole) if np.isfinite(whole) else None,
             "diff_ci": percentile_interval(diff, level),
-            "p_higher": float((diff > 0).mean()) if len(diff) else None}
+            "p_higher": share_ahead(diff)}
     return out
 
 
 def precision_recall_f1(tp: int, fp: int, fn: int) -> tuple[float | None, float | None, float | None]:
-    """Micro-averaged over instances; None where undefined (nothing flagged / nothing to find)."""
+    """Micro-averaged over instances; precision None when nothing was flagged, recall None when there was
+    nothing to find. F1 = 2·TP / (2·TP + FP + FN), the form ``paired_f1`` resamples: 0 for a predictor that
+    flagged nothing while the device logged conflicts, None only when there was neither."""
     prec = tp / (tp + fp) if tp + fp else None
     rec = tp / (tp + fn) if tp + fn else None
-    f1 = 2 * prec * rec / (prec + rec) if prec and rec else (0.0 if prec is not None and rec is not None else None)
+    f1 = 2 * tp / (2 * tp + fp + fn) if tp + fp + fn else None
     return prec, rec, f1
 
 
@@ -177,7 +187,8 @@ def paired_leads(table: pd.DataFrame, compared: list[str], stratified: bool = Fa
     """``compared[0]`` against each other predictor from one horizon's ``lead_rows``: on the device conflicts
     both detected, the mean of (reference's lead − other's) in seconds (positive = the reference warned
     earlier), with a percentile interval resampling vehicles as ``paired_f1`` does (a conflict weighted by both
-    its vehicles' draws); ``p_earlier`` = share of resamples in which the reference's mean lead is longer; and
+    its vehicles' draws); ``p_earlier`` = share of resamples in which the reference's mean lead is longer (ties
+    count half); and
     how many conflicts only one of the two detected (a lead is only defined where a predictor detected).
     None with fewer than two predictors."""
     if len(compared) < 2:
@@ -197,7 +208,7 @@ def paired_leads(table: pd.DataFrame, compared: list[str], stratified: bool = Fa
                                    strata=key_groups(ends[:, 0]) if stratified else None)[:, 0]
             boot = boot[np.isfinite(boot)]
             row.update(diff_s=float(diff.mean()), diff_ci=percentile_interval(boot, LEVEL),
-                       p_earlier=float((boot > 0).mean()) if len(boot) else None)
+                       p_earlier=share_ahead(boot))
         out["versus"][other] = row
     return out
 
@@ -265,15 +276,12 @@ class ConflictPredictionScorer:
             ids, L, W = p.ids[rows], length[rows], width[rows]
             start, pres = p.last_pos[rows], p.present[rows]
             for k, name in enumerate(self.names):
-                if name == GROUND_TRUTH:
-                    found = flagged_pairs(p.future[rows], L, W, pres, start, HORIZON_STEPS, self.ttc_thr,
-                                          self.drac_thr, self.dt)
-                else:
-                    found = {}
-                    for h in HORIZON_STEPS:
-                        traj = start[:, None] + means[name][h][rows].astype(np.float64)
-                        found[h] = flagged_pairs(traj, L, W, pres[:, :h], start, (h,), self.ttc_thr,
-                                                 self.drac_thr, self.dt)[h]
+                found = {}
+                for h in HORIZON_STEPS:
+                    traj = (p.future[rows, :h] if name == GROUND_TRUTH
+                            else start[:, None] + means[name][h][rows].astype(np.float64))
+                    found[h] = flagged_pairs(traj, L, W, pres[:, :h], start, (h,), self.ttc_thr,
+                                             self.drac_thr, self.dt)[h]
                 for hi, h in enumerate(HORIZON_STEPS):
                     i, j = found[h]
                     if len(i):
@@ -298,7 +306,8 @@ class ConflictPredictionScorer:
         out: dict = {"ttc_threshold_s": self.ttc_thr, "drac_threshold_mps2": self.drac_thr,
                      "ticks": len(self.ticks), "every_steps": self.every_steps,
                      "device_conflicts": int(len(events)), "partial": partial,
-                     "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"}
+                     "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"
+                                                 ", on the frames' clock; in conflict within H of tick t: in (t, t+H]"}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
         paired_lead: dict[str, dict] = {}    # horizon -> paired_leads section
         rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)
@@ -309,8 +318,7 @@ class ConflictPredictionScorer:
             # truth instances (tick, a, b) and the events behind them
             truth: dict[tuple[int, int, int], list[int]] = {}
             for e, (a, b, tc) in enumerate(zip(events["a"], events["b"], events["time"])):
-                lo, hi_ = np.searchsorted(tick_t, tc - hs - _EPS), np.searchsorted(tick_t, tc + _EPS, "right")
-                for k in range(lo, hi_):
+                for k in ticks_before(tick_t, tc, hs):
                     if self._in_scope(self.ticks[k], int(a), int(b)):
                         truth.setdefault((k, int(a), int(b)), []).append(e)
             scoped = {e for es in truth.values() for e in es}
@@ -385,7 +393,7 @@ def paired_f1_lines(pf: dict | None) -> list[str]:
     return _paired_lines(
         pf, lambda ref, iv: f"Paired F1 differences, {ref} − other (positive = {ref} better), {iv} (each pair "
                             f"weighted by both its vehicles' draws); P = share of resamples in which {ref} has the "
-                            f"higher F1:",
+                            f"higher F1 (ties count half):",
         ["pairs", "vehicles", "F1 difference", "P"],
         lambda v: [str(v["pairs"]), str(v["vehicles"]), _diff_cell(v, "diff"), fmt_cell(v["p_higher"], "{:.3f}")])
 
@@ -394,7 +402,7 @@ def paired_lead_lines(pl: dict | None) -> list[str]:
     return _paired_lines(
         pl, lambda ref, iv: f"Paired lead times on the device conflicts both detected, {ref} − other (s; positive "
                             f"= {ref} warned earlier), mean with {iv}; P = share of resamples in which {ref}'s mean "
-                            f"lead is longer:",
+                            f"lead is longer (ties count half):",
         ["both detected", "only the reference", "only the other", "lead difference", "P"],
         lambda v: [str(v["conflicts"]), str(v["only_reference"]), str(v["only_other"]), _diff_cell(v, "diff_s"),
                    fmt_cell(v["p_earlier"], "{:.3f}")])

@@ -4,7 +4,8 @@
 carriageway), a ``lagat.scene.SceneWindow`` of the vehicles whose last 30 frames are all present — the
 same node set, row order (vehicle id ascending) and fields as the offline ``lagat.samples.scene_windows``,
 so ``lagat.scene.build_scene`` turns both into identical graphs. A vehicle that misses a frame (left the
-study area, teleported) starts a new history, as a gap splits a track offline.
+study area, teleported) starts a new history, and so does one named in ``push(..., restart=)``: SUMO may put a
+teleported vehicle back on a later edge within the same step, so a teleport need not leave a gap.
 
 ``OnlinePredictor`` builds one scene per recording with ``build_scene``, batches them, and runs ONE forward
 pass per predictor per tick (``torch.inference_mode``); predictors that share an R_max share the graphs.
@@ -59,8 +60,9 @@ class HistoryBuffer:
         self.run = np.concatenate([self.run, np.zeros(old, dtype=np.int64)])
         self.free.extend(range(self.capacity - 1, old - 1, -1))
 
-    def push(self, frame: dict[str, np.ndarray]) -> None:
-        """Append one frame (canonical columns, one row per vehicle)."""
+    def push(self, frame: dict[str, np.ndarray], restart: set[int] | frozenset = frozenset()) -> None:
+        """Append one frame (canonical columns, one row per vehicle); the vehicles in ``restart`` (ids) begin a
+        new history with it (a teleport: their position in it is after the jump)."""
         ids = np.asarray(frame["vehicle_id"], dtype=np.int64)
         if len(np.unique(ids)) != len(ids):
             raise ValueError("HistoryBuffer.push: a frame lists a vehicle id twice")
@@ -69,6 +71,9 @@ class HistoryBuffer:
             slot = self.slot_of.pop(vid)
             self.run[slot] = 0
             self.free.append(slot)
+        for vid in restart:
+            if vid in self.slot_of:
+                self.run[self.slot_of[vid]] = 0
         slots = np.empty(len(ids), dtype=np.int64)
         for r, vid in enumerate(ids.tolist()):
             slot = self.slot_of.get(vid)

@@ -49,6 +49,7 @@ from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
+from sim_bridge.simulation import starting_teleports
 
 log = logging.getLogger(__name__)
 BASELINE_DIR = "sumo_driven"
@@ -213,7 +214,7 @@ class RolloutObserver:
         self._refresh_ids()
         self._release_collided()
         self._check_commands(frame)
-        self.buffer.push(frame)
+        self.buffer.push(frame, restart=starting_teleports(self.meta.id_map))
         if not self.driven:
             return
         wins = self.buffer.windows()

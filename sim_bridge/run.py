@@ -188,10 +188,10 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             wall: float, partial_reason: str | None, observers: Sequence[StepObserver], ssm: bool = True) -> dict:
     out = meta.out_dir
     ids = sim.stream.ids if sim.stream is not None else {}
-    conflicts = parse_ssm(out / SSM_XML, ids, window_start=config.warmup_s)
+    conflicts = parse_ssm(out / SSM_XML, ids, window_start=config.warmup_s, clock_offset=config.step_s)
     rf.atomic_write_df(out / rf.CONFLICTS, conflicts)
     rf.atomic_write_df(out / rf.CONFLICTS_CSV, conflicts)
-    collisions = parse_collisions(out / COLLISIONS_XML)
+    collisions = parse_collisions(out / COLLISIONS_XML, clock_offset=config.step_s)
     rf.atomic_write_df(out / "collisions.csv", collisions)
     vtypes = sim.stream.vtype_of if sim.stream is not None else {}
     rf.atomic_write_df(out / rf.VEHICLE_IDS, pd.DataFrame(

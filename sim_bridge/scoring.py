@@ -5,7 +5,9 @@ last 5 s of frames (``FrameRing``), and a tick's true future (absolute x, y of i
 it when the tick is 50 steps (5 s) old. Only the ≤ 50 pending ticks are held, never a run's predictions.
 
 A vehicle that disappears from the stream ends its future at that step: ``teleported`` when SUMO reported a
-teleport start for it, else ``departed`` (arrived at its destination or left the study area). A sample
+teleport start for it, else ``departed`` (arrived at its destination or left the study area). A teleport
+start also ends the future of a vehicle still in the frame (SUMO may put it back on a later edge within the
+same step): its position there is after the jump, not where it drove to. A sample
 counts for horizon H only if its future covers all H steps; vehicles that end earlier are masked and counted
 per horizon (``masked_departed`` / ``masked_teleported``); at the end of a run, futures still open are
 counted as ``unresolved_at_end``. Displacement metrics are ``lagat.metrics.MetricAccumulator`` — the same
@@ -148,7 +150,7 @@ class FutureScorer:
 
     def _resolve(self, p: PendingTick, steps: int) -> PendingTick:
         xy, here, tele = self.ring.gather(p.ids, p.first, steps)
-        alive = np.cumprod(here, axis=1).astype(bool)        # the first absence ends a future
+        alive = np.cumprod(here & ~tele, axis=1).astype(bool)    # the first absence or teleport ends a future
         n = len(p.ids)
         p.future = np.zeros((n, T_FUT, 2))
         p.present = np.zeros((n, T_FUT), dtype=bool)
@@ -157,7 +159,7 @@ class FutureScorer:
         p.end_reason = np.full(n, ALIVE, dtype=np.int8)
         ended = ~alive[:, -1] if steps else np.zeros(n, dtype=bool)
         if ended.any():
-            k = alive.sum(axis=1)                            # index of the first absent frame
+            k = alive.sum(axis=1)                            # index of the first frame that ended it
             rows = np.flatnonzero(ended)
             p.end_reason[rows] = np.where(tele[rows, k[rows]], TELEPORTED, DEPARTED)
         p.steps = steps

@@ -33,6 +33,13 @@ SUMO_LOG = "sumo.log"
 ROUTES_XML = "routes.rou.xml"
 
 
+def starting_teleports(id_map: dict[str, int]) -> set[int]:
+    """Int ids of the vehicles whose teleport began in the last step. SUMO may put a teleported vehicle back
+    on a later edge within that step, so it need not miss a frame; its history and future break there all
+    the same (``HistoryBuffer.push(restart=)``, ``FutureScorer.observe``)."""
+    return {id_map[v] for v in libsumo.simulation.getStartingTeleportIDList() if v in id_map}
+
+
 class SimulationError(RuntimeError):
     """SUMO could not start or failed mid-run (message carries SUMO's error)."""
 

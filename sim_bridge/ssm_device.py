@@ -4,6 +4,13 @@ The SSM device logs one ``<conflict>`` per (ego, foe) encounter with the extreme
 (``minTTC``, ``maxDRAC``, ``PET``); "NA" means the measure was not defined in that encounter. The device
 logs each encounter from both sides (ego/foe swapped), so ``conflicts`` counts logged rows and
 ``pairs`` the unordered vehicle pairs.
+
+Clocks: SUMO's outputs stamp the state a step computes with the time at which that step began, while
+libsumo's ``simulation.getTime()`` after the step — the time of our frames — is one step later. So the device's
+minTTC of a pair is reproduced from our frame at its logged time + one step, not at its logged time
+(measured on a real run: TTC and DRAC from SUMO's own speeds and gaps match the device's values there). The
+parsers add ``clock_offset`` (the step length) to every time, so the tables are on the frames' clock;
+``ssm.xml`` / ``collisions.xml`` keep SUMO's own stamps.
 """
 from __future__ import annotations
 
@@ -51,30 +58,33 @@ def _iter_elements(path: Path, tag: str):
     # an unterminated root (run killed before SUMO closed the file) is fine: complete elements were yielded
 
 
-def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0) -> pd.DataFrame:
-    """Conflicts table of one SSM XML file; ``in_window`` marks conflicts that begin after the warm-up."""
+def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0,
+              clock_offset: float = 0.0) -> pd.DataFrame:
+    """Conflicts table of one SSM XML file, times + ``clock_offset``; ``in_window`` marks conflicts that begin
+    after the warm-up."""
     path = Path(path)
     if not path.is_file():
         return pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS})
     id_map = id_map or {}
     rows = []
+    at = lambda val: _num(val) + clock_offset  # noqa: E731  (NaN stays NaN)
     for el in _iter_elements(path, "conflict"):
         try:
             ttc = el.find("minTTC")
             drac = el.find("maxDRAC")
             pet = el.find("PET")
             x, y = _xy(ttc.get("position") if ttc is not None else None)
-            begin = float(el.get("begin"))
+            begin = float(el.get("begin")) + clock_offset
             rows.append({
-                "ego": el.get("ego"), "foe": el.get("foe"), "begin": begin, "end": float(el.get("end")),
+                "ego": el.get("ego"), "foe": el.get("foe"), "begin": begin, "end": float(el.get("end")) + clock_offset,
                 "min_ttc": _num(ttc.get("value")) if ttc is not None else np.nan,
-                "min_ttc_time": _num(ttc.get("time")) if ttc is not None else np.nan,
+                "min_ttc_time": at(ttc.get("time")) if ttc is not None else np.nan,
                 "min_ttc_x": x, "min_ttc_y": y,
                 "min_ttc_type": _num(ttc.get("type")) if ttc is not None else np.nan,
                 "max_drac": _num(drac.get("value")) if drac is not None else np.nan,
-                "max_drac_time": _num(drac.get("time")) if drac is not None else np.nan,
+                "max_drac_time": at(drac.get("time")) if drac is not None else np.nan,
                 "min_pet": _num(pet.get("value")) if pet is not None else np.nan,
-                "min_pet_time": _num(pet.get("time")) if pet is not None else np.nan,
+                "min_pet_time": at(pet.get("time")) if pet is not None else np.nan,
                 "ego_id": id_map.get(el.get("ego"), 0), "foe_id": id_map.get(el.get("foe"), 0),
                 "in_window": begin >= window_start - 1e-9,
             })
@@ -104,15 +114,15 @@ def ssm_summary(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> dic
     }
 
 
-def parse_collisions(path: Path) -> pd.DataFrame:
-    """Collision-output XML → table (one row per collision SUMO detected)."""
+def parse_collisions(path: Path, clock_offset: float = 0.0) -> pd.DataFrame:
+    """Collision-output XML → table (one row per collision SUMO detected), times + ``clock_offset``."""
     path = Path(path)
     if not path.is_file():
         return pd.DataFrame({c: pd.Series(dtype=float) for c in COLLISION_COLUMNS})
     rows = []
     for el in _iter_elements(path, "collision"):
         try:
-            rows.append({"time": float(el.get("time")), "collider": el.get("collider"), "victim": el.get("victim"),
+            rows.append({"time": float(el.get("time")) + clock_offset, "collider": el.get("collider"), "victim": el.get("victim"),
                          "type": el.get("type"), "lane": el.get("lane"), "pos": _num(el.get("pos")),
                          "collider_speed": _num(el.get("colliderSpeed")), "victim_speed": _num(el.get("victimSpeed"))})
         except (TypeError, ValueError) as exc:

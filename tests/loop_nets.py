@@ -69,3 +69,19 @@ def write_rear_end_routes(path: Path, follower_depart: float = 20.0) -> Path:
         f'  <vehicle id="follower" type="fast" route="r" depart="{follower_depart:g}" departSpeed="max"/>\n'
         '</routes>\n')
     return path
+
+
+def write_blocked_routes(path: Path) -> Path:
+    """Both lanes of the lane-drop net blocked by stopped vehicles at 250 m and a flow queueing behind them:
+    with a 1 s time-to-teleport SUMO teleports queued vehicles past the blockage, some within one step."""
+    path.write_text(
+        '<routes>\n'
+        '  <vType id="car" length="5" minGap="2" sigma="0"/>\n'
+        '  <route id="r" edges="e1 e2"/>\n'
+        '  <vehicle id="blocker0" type="car" route="r" depart="0" departSpeed="max">'
+        '<stop lane="e1_0" endPos="250" duration="200"/></vehicle>\n'
+        '  <vehicle id="blocker1" type="car" route="r" depart="0" departLane="1" departSpeed="max">'
+        '<stop lane="e1_1" endPos="250" duration="200"/></vehicle>\n'
+        '  <flow id="f" type="car" route="r" begin="1" end="30" period="1.5" departSpeed="max"/>\n'
+        '</routes>\n')
+    return path

@@ -1,6 +1,7 @@
 """The closed loop end to end on real SUMO runs: keys, determinism, a known conflict, user networks, faults."""
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -25,11 +26,11 @@ from sim_bridge.online import load_predictors, resolve_predictors
 from sim_bridge.pool import PoolError, load_run, pool
 from sim_bridge.predict_worker import PredictionWorker, resolve_pipeline, usable_cores
 from sim_bridge.run import main, run
-from sim_bridge.scenario import load_scenario
+from sim_bridge.scenario import SumoSettings, load_scenario, user_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from loop_nets import (build_lane_drop_net, build_single_lane_net, write_flow_routes,  # noqa: E402
-                       write_rear_end_routes)
+from loop_nets import (build_lane_drop_net, build_single_lane_net, write_blocked_routes,  # noqa: E402
+                       write_flow_routes, write_rear_end_routes)
 
 REPO = Path(__file__).resolve().parent.parent
 ALL = ("lagat", "nolane", "lstm", "cv", "ca")
@@ -267,6 +268,18 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
     pl = cp["paired_lead"]["horizons"]["5s"]["versus"]["ca"]     # cv's lead against ca's on the same conflict
     assert pl["conflicts"] + pl["only_reference"] == 1
     assert pl["conflicts"] + pl["only_other"] == cp["ca"]["5s"]["device_conflicts_detected"]
+    # the parsed device times are on the frames' clock: its min TTC is the follower's TTC in our frame at
+    # that time (SUMO stamps a step's state with the time the step began, one step before getTime())
+    c, traj = pd.read_parquet(out / rf.CONFLICTS), pd.read_parquet(out / rf.TRAJECTORIES)
+    row = c[c["ego"] == "follower"].iloc[0]
+    at = traj.set_index(["vehicle_id", "frame"]).sort_index()         # frame k holds t = k · 0.1 s
+
+    def ttc(t: float) -> float:
+        k = int(round(t / 0.1))
+        fo, le = at.loc[(int(row["ego_id"]), k)], at.loc[(int(row["foe_id"]), k)]
+        return float(((le["x"] - fo["x"]) - (le["length"] + fo["length"]) / 2) / (fo["v"] - le["v"]))
+    assert abs(ttc(row["min_ttc_time"]) - row["min_ttc"]) < 0.01           # the device rounds to 0.01 s
+    assert abs(ttc(row["min_ttc_time"] - 0.1) - row["min_ttc"]) > 0.05
     ag = m["ssm_agreement"]
     assert ag["car_following"]["pairs_both"] == 1 and ag["jaccard_all"] == 1.0
     assert ag["car_following"]["min_ttc_diff_median_abs_s"] < 0.3
@@ -323,6 +336,19 @@ def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_
     # vehicles reach the end of the 500 m road during the horizon: masked and counted, not dropped
     assert m["prediction"]["cv"]["5s"]["masked_departed"] > 0
     assert m["prediction"]["lagat"]["5s"]["masked_departed"] == m["prediction"]["cv"]["5s"]["masked_departed"]
+
+
+def test_teleported_vehicles_are_masked_even_when_they_never_leave_the_frame(tmp_path: Path) -> None:
+    net = build_lane_drop_net(tmp_path / "net")
+    cfg = user_scenario(str(net), str(write_blocked_routes(tmp_path / "r.rou.xml")), duration_s=30, warmup_s=1)
+    cfg = dataclasses.replace(cfg, sumo=SumoSettings(time_to_teleport_s=1.0))
+    obs = ClosedLoopObserver([ConstantVelocity()], ClosedLoopConfig(plots=False, ssm_agreement=False))
+    m = run(cfg, tmp_path / "run", [obs], progress=False)
+    assert m["sim"]["teleports"] >= 2
+    cv = m["prediction"]["cv"]
+    # each teleported vehicle's futures end at its jump (tens of metres in 0.1 s), none is scored as motion
+    assert cv["1s"]["masked_teleported"] >= 10 and cv["5s"]["masked_teleported"] > cv["1s"]["masked_teleported"]
+    assert cv["1s"]["ade"] < 0.6         # 1.4 m when the jumps were scored
 
 
 def test_nan_prediction_is_logged_and_skipped(tmp_path: Path) -> None:

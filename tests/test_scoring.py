@@ -7,7 +7,8 @@ import pytest
 import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from sim_bridge.conflict_prediction import PAIR_COLUMNS, device_events, paired_f1, paired_from_pairs
+from sim_bridge.conflict_prediction import (PAIR_COLUMNS, device_events, paired_f1, paired_from_pairs,
+                                            precision_recall_f1, ticks_before)
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
 
@@ -24,24 +25,30 @@ def _frame(ids, frame, speed):
 
 
 def _drive(depart_at: dict[int, int], teleport_at: dict[int, int], steps: int, tick_frames: set[int],
-           predictors: list | None = None):
-    """Four vehicles at constant speeds; some leave (arrive) or teleport at given frames. Returns the scorer."""
+           predictors: list | None = None, jump_at: dict[int, int] | None = None, nodes: dict | None = None):
+    """Four vehicles at constant speeds; some leave (arrive) or teleport (gone from then on) at given frames, or
+    teleport and stay in the frame 66 m further on (``jump_at``, as SUMO does when the next edge has room).
+    ``nodes`` collects the vehicles predicted at each tick. Returns the scorer."""
     speed = np.array([10.0, 15.0, 20.0, 25.0])
     online = OnlinePredictor(predictors or [ConstantVelocity(), ConstantAcceleration()])
     scorer = FutureScorer(online.names, {n: False for n in online.names})
     buf = HistoryBuffer()
     gone: set[int] = set()
+    jump_at = jump_at or {}
     for f in range(steps):
-        tele = {v for v, at in teleport_at.items() if at == f}
-        gone |= {v for v, at in depart_at.items() if at == f} | tele
+        tele = {v for v, at in {**teleport_at, **jump_at}.items() if at == f}
+        gone |= {v for v, at in depart_at.items() if at == f} | (tele - jump_at.keys())
         frame = _frame([v for v in (1, 2, 3, 4) if v not in gone], f, speed)
+        frame["x"] = frame["x"] + np.array([66.0 if f >= jump_at.get(v, f + 1) else 0.0 for v in frame["vehicle_id"]])
         for p in scorer.observe(frame, tele):
             scorer.score(p)
-        buf.push(frame)
+        buf.push(frame, restart=tele)
         if f in tick_frames:
             tick = online.predict(buf.windows(), f)
             assert tick is not None and not tick.failed
             scorer.add(tick, f * 0.1)
+            if nodes is not None:
+                nodes[f] = tick.batch.vehicle_id.tolist()
     for p in scorer.flush():
         scorer.score(p, at_end=True)
     return scorer
@@ -71,6 +78,19 @@ def test_departed_and_teleported_vehicles_are_masked_and_counted_per_horizon() -
     assert res["5s"]["unresolved_at_end"] == 0
     # RMSE at each second counts the vehicles still present at that step
     assert scorer.result()["cv"]["rmse_n_by_second"] == {"1s": 4, "2s": 4, "3s": 3, "4s": 3, "5s": 2}
+
+
+def test_a_teleport_that_stays_in_the_frame_ends_the_future_and_restarts_the_history() -> None:
+    # vehicle 3 teleports 2 s into the tick's future and reappears 66 m on in the same step (no gap)
+    nodes: dict[int, list[int]] = {}
+    scorer = _drive({}, {}, steps=29 + 51, tick_frames={29, 78, 79}, jump_at={3: 50},
+                    nodes=nodes)
+    res = scorer.result()["cv"]
+    assert [res[h]["masked_teleported"] for h in ("1s", "3s", "5s")] == [0, 1, 1]
+    assert [res[h]["n"] for h in ("1s", "3s", "5s")] == [4, 3, 3]
+    assert res["5s"]["ade"] == pytest.approx(0.0, abs=1e-4)          # the jump is never scored as motion
+    # its history starts again with the frame of the jump (50): a node again once it holds 30 frames (79)
+    assert nodes[29] == [1, 2, 3, 4] and nodes[78] == [1, 2, 4] and nodes[79] == [1, 2, 3, 4]
 
 
 def test_end_of_run_futures_are_counted_as_unresolved_not_dropped() -> None:
@@ -111,6 +131,21 @@ def test_device_rows_of_one_encounter_are_merged() -> None:
     assert ev["time"].tolist() == [12.0, 42.0] and ev["measure"].tolist() == ["ttc", "drac"]
 
 
+def test_a_device_conflict_counts_for_the_ticks_whose_predicted_steps_cover_it() -> None:
+    ticks = np.arange(10.0, 20.0, 1.0)                     # scored once a second
+    assert list(ticks_before(ticks, 13.0, 1.0)) == [2]     # 12 s: its step 10 is 13.0; not 13 s (observed there)
+    assert list(ticks_before(ticks, 13.4, 1.0)) == [3]
+    assert list(ticks_before(ticks, 13.0, 3.0)) == [0, 1, 2]
+    assert list(ticks_before(ticks, 10.0, 5.0)) == []      # before the first tick's first predicted step
+
+
+def test_f1_is_zero_for_a_predictor_that_flags_nothing_while_the_device_logs_conflicts() -> None:
+    assert precision_recall_f1(0, 0, 5) == (None, 0.0, 0.0)    # as paired_f1 computes it: 2·TP / (2·TP+FP+FN)
+    assert precision_recall_f1(0, 3, 0) == (0.0, None, 0.0)
+    assert precision_recall_f1(0, 0, 0) == (None, None, None)
+    assert precision_recall_f1(2, 2, 2) == (0.5, 0.5, 0.5)
+
+
 def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
     rng = np.random.default_rng(1)
     ref = rng.integers(0, 4, (60, 3)).astype(float)          # TP, FP, FN instances per vehicle pair
@@ -120,7 +155,7 @@ def test_paired_f1_is_exact_for_identical_and_dominated_predictors() -> None:
     res = paired_f1({"a": ref, "same": ref.copy(), "worse": worse}, pairs, "a", n_boot=400)
     assert res["pairs"] == 60 and res["vehicles"] == 120
     same, w = res["versus"]["same"], res["versus"]["worse"]
-    assert same["diff"] == 0.0 and same["diff_ci"] == [0.0, 0.0] and same["p_higher"] == 0.0
+    assert same["diff"] == 0.0 and same["diff_ci"] == [0.0, 0.0] and same["p_higher"] == 0.5   # ties count half
 
     def f1(c):
         return 2 * c[:, 0].sum() / (2 * c[:, 0].sum() + c[:, 1].sum() + c[:, 2].sum())

@@ -307,7 +307,8 @@ class MergeZoneEnv(gym.Env):
     def _push(self, frame: dict[str, np.ndarray]) -> None:
         self._frame = frame
         if self._buffer is not None:
-            self._buffer.push(frame)
+            from sim_bridge.simulation import starting_teleports
+            self._buffer.push(frame, restart=starting_teleports(self._sim.stream.ids))
 
     def _accel(self, a: float) -> float:
         return a * (self.config["max_accel"] if a >= 0 else self.config["max_decel"])
