@@ -50,17 +50,11 @@ _EPS = 1e-6
 
 
 def flagged_pairs(traj: np.ndarray, length: np.ndarray, width: np.ndarray, present: np.ndarray,
-                  start: np.ndarray, horizons: tuple[int, ...], ttc_thr: float, drac_thr: float,
-                  dt: float) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Row pairs ``(i, j)``, i < j, in TTC/DRAC breach within each horizon, from ONE ssm_events call."""
+                  start: np.ndarray, ttc_thr: float, drac_thr: float, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Row pairs ``(i, j)``, i < j, in TTC/DRAC breach at any of the steps of ``traj`` (one horizon's)."""
     ev = ssm_events(traj, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr, start=start)
-    ttc, drac = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
-    out = {}
-    for h in horizons:
-        f = ((ttc >= 0) & (ttc < h)) | ((drac >= 0) & (drac < h))
-        f = np.triu(f | f.T, 1)
-        out[h] = np.nonzero(f)
-    return out
+    f = (ev.pair_first_step["ttc_violation"] >= 0) | (ev.pair_first_step["drac_exceedance"] >= 0)
+    return np.nonzero(np.triu(f | f.T, 1))
 
 
 def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> pd.DataFrame:
@@ -276,14 +270,10 @@ class ConflictPredictionScorer:
             ids, L, W = p.ids[rows], length[rows], width[rows]
             start, pres = p.last_pos[rows], p.present[rows]
             for k, name in enumerate(self.names):
-                found = {}
-                for h in HORIZON_STEPS:
+                for hi, h in enumerate(HORIZON_STEPS):
                     traj = (p.future[rows, :h] if name == GROUND_TRUTH
                             else start[:, None] + means[name][h][rows].astype(np.float64))
-                    found[h] = flagged_pairs(traj, L, W, pres[:, :h], start, (h,), self.ttc_thr,
-                                             self.drac_thr, self.dt)[h]
-                for hi, h in enumerate(HORIZON_STEPS):
-                    i, j = found[h]
+                    i, j = flagged_pairs(traj, L, W, pres[:, :h], start, self.ttc_thr, self.drac_thr, self.dt)
                     if len(i):
                         a, bb = np.minimum(ids[i], ids[j]), np.maximum(ids[i], ids[j])
                         self._rows.append(np.stack([np.full(len(i), tick), np.full(len(i), hi),
