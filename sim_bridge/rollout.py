@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import json
 import logging
+import math
 import os
 import resource
 import subprocess
@@ -65,6 +66,7 @@ class RolloutConfig:
     seed: int = 1
     compare: bool = True        # run the SUMO-driven reference of the same seed at the end
     max_rss_fraction: float = 0.5   # stop driving (all vehicles back to SUMO) above this share of RAM
+    scenario_args: tuple[str, ...] = ()   # the run's --demand-scale / --set flags, repeated for the reference
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.share <= 1.0:
@@ -134,7 +136,8 @@ class RolloutObserver:
         self.commands: dict[int, tuple[int, float, float]] = {}   # id -> (cw, x, y) commanded for next frame
         self.counts = {"vehicle_steps_driven": 0, "off_road": 0, "lane_invalid": 0, "move_failed": 0,
                        "ticks_failed": 0, "released_after_collision": 0, "released_stuck": 0,
-                       "released_memory_guard": 0}
+                       "released_left_area": 0, "released_memory_guard": 0}
+        self.control: dict[int, list[float]] = {}   # id -> [first, last] time under predictor control
         self.stuck: dict[int, int] = {}        # id -> consecutive failed placements
         self.stopped: str | None = None
         self.snap: list[float] = []
@@ -184,11 +187,20 @@ class RolloutObserver:
             self.sumo.vehicle.setSpeedMode(sid, SUMO_SPEED_MODE)
             self.sumo.vehicle.setLaneChangeMode(sid, SUMO_LANE_CHANGE_MODE)
         except self.sumo.TraCIException:
-            pass
+            pass                                # arrived: nothing to hand back
+        if vid in self.control:
+            self.control[vid][1] = self.sumo.simulation.getTime()
         self.driven.discard(vid)
         self.stuck.pop(vid, None)
         self.commands.pop(vid, None)
         self.counts[why] += 1
+
+    def _release_departed(self, frame: dict[str, np.ndarray]) -> None:
+        """Hand back driven vehicles that left the study area (or arrived): commands reach only vehicles in the
+        frame, so one outside it would keep its last speed with SUMO's safety checks off."""
+        present = set(np.asarray(frame["vehicle_id"], dtype=np.int64).tolist())
+        for vid in [v for v in self.active & self.driven if v not in present]:
+            self._release(vid, "released_left_area")
 
     def _release_collided(self) -> None:
         """Hand driven vehicles that collided in the last step back to SUMO."""
@@ -213,6 +225,7 @@ class RolloutObserver:
         self._memory_guard(step)
         self._refresh_ids()
         self._release_collided()
+        self._release_departed(frame)
         self._check_commands(frame)
         self.buffer.push(frame, restart=starting_teleports(self.meta.id_map))
         if not self.driven:
@@ -249,6 +262,7 @@ class RolloutObserver:
                     v.setSpeedMode(sid, 0)
                     v.setLaneChangeMode(sid, 0)
                     self.active.add(vid)
+                    self.control[vid] = [self.sumo.simulation.getTime(), math.inf]
                 v.setSpeed(sid, max(0.0, float(step1[r, 0]) / self.meta.dt))
                 v.moveToXY(sid, "", -1, float(front[k, 0]), float(front[k, 1]), invalid, keepRoute=1)
                 self.commands[vid] = (int(cw[r]), float(target[r, 0]), float(target[r, 1]))
@@ -265,16 +279,17 @@ class RolloutObserver:
     def on_end(self) -> dict:
         out = self.meta.out_dir
         coll = pd.read_csv(out / "collisions.csv") if (out / "collisions.csv").is_file() else pd.DataFrame()
-        driven_sumo = {self.sumo_of[v - 1] for v in self.active if v - 1 < len(self.sumo_of)}
+        int_of = self.meta.id_map
         involve, pairs = 0, 0
         if len(coll):
-            hit = coll["collider"].isin(driven_sumo) | coll["victim"].isin(driven_sumo)
+            hit = np.array([self._controlled(int_of.get(a, 0), t) or self._controlled(int_of.get(b, 0), t)
+                            for a, b, t in zip(coll["collider"], coll["victim"], coll["time"])], dtype=bool)
             involve = int(hit.sum())
             pairs = len({tuple(sorted(p)) for p in zip(coll.loc[hit, "collider"], coll.loc[hit, "victim"])})
         steps = max(self.counts["vehicle_steps_driven"], 1)
         contacts = self._contacts(out)
-        driven_int = set(self.active)
-        contacts_driven = int(sum((a in driven_int) or (b in driven_int) for a, b in zip(contacts["a"], contacts["b"])))
+        contacts_driven = int(sum(self._controlled(a, t) or self._controlled(b, t)
+                                  for a, b, t in zip(contacts["a"], contacts["b"], contacts["time"])))
         sec = {
             "drive_share": self.config.share, "predictor": self.predictor.name, "seed": self.config.seed,
             "vehicles_chosen": len(self.chosen), "vehicles_driven": len(self.active), **self.counts,
@@ -291,6 +306,12 @@ class RolloutObserver:
             sec["sumo_driven"] = self._reference_run(out / BASELINE_DIR)
         return {"rollout": sec}
 
+    def _controlled(self, vid: int, t: float) -> bool:
+        """Whether vehicle ``vid`` was moved by the predictor at time ``t`` (frames' clock; the step in which a
+        collision made it be handed back included)."""
+        span = self.control.get(int(vid))
+        return span is not None and span[0] - 1e-6 <= t <= span[1] + 1e-6
+
     def _contacts(self, folder: Path) -> pd.DataFrame:
         """Pairs in physical contact (bounding boxes overlap) on a run's trajectories (``lagat.ssm``)."""
         from sim_bridge.ssm_agreement import bbox_contacts
@@ -300,11 +321,13 @@ class RolloutObserver:
         return bbox_contacts(pd.read_parquet(path), self.meta.dt)
 
     def _reference_run(self, folder: Path) -> dict:
-        """The same scenario, seed, duration and warm-up with SUMO's driver models only (subprocess)."""
+        """The same scenario, seed, duration, warm-up, demand and driver settings with SUMO's driver models only
+        (subprocess)."""
         cfg = self.meta.config
         src = ["--net", cfg.net, "--routes", cfg.routes_file] if cfg.routes_file else ["--scenario", cfg.source or cfg.name]
-        cmd = [sys.executable, "-m", "sim_bridge.run", *src, "--seed", str(cfg.seed), "--duration", f"{cfg.duration_s:g}",
-               "--warmup", f"{cfg.warmup_s:g}", "--out", str(folder), "--no-predict", "--no-progress"]
+        cmd = [sys.executable, "-m", "sim_bridge.run", *src, "--seed", str(cfg.seed), "--duration", f"{cfg.duration_s!r}",
+               "--warmup", f"{cfg.warmup_s!r}", *self.config.scenario_args, "--out", str(folder), "--no-predict",
+               "--no-progress"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         mpath = folder / rf.METRICS_JSON
         if res.returncode != 0 or not mpath.is_file():

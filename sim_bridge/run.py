@@ -329,7 +329,11 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
         if driver is None:
             raise ValueError(f"--drive-predictor {drive_name!r} is not among the predictors "
                              f"{[p.name for p in predictors]}")
-        observers.append(RolloutObserver(driver, RolloutConfig(share=args.drive_share, seed=config.seed)))
+        scale = getattr(args, "demand_scale", None)
+        knobs = ([] if scale is None else ["--demand-scale", repr(scale)]) + \
+            [f for a in getattr(args, "set", []) for f in ("--set", a)]
+        observers.append(RolloutObserver(driver, RolloutConfig(share=args.drive_share, seed=config.seed,
+                                                               scenario_args=tuple(knobs))))
     return observers
 
 

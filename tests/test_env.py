@@ -247,6 +247,25 @@ def test_second_env_takes_over_libsumo_and_the_first_refuses_to_step(checkpoint:
         second.close()
 
 
+def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_close_works() -> None:
+    import gc
+    first = gym.make(ENV_ID, predictor="none", **FAST)
+    first.reset(seed=1)
+    del first                                 # no close(): its simulation is orphaned
+    gc.collect()
+    env = gym.make(ENV_ID, predictor="none", **FAST)
+    try:
+        env.reset(seed=1)
+        env.close()
+        env.reset(seed=2)                     # a closed env can be reset again, with a folder of its own
+        folder = env.unwrapped._tmp
+        assert folder.is_dir()
+        env.step(np.zeros(1, np.float32))
+    finally:
+        env.close()
+    assert not folder.exists()                # and close() removes it
+
+
 @pytest.mark.parametrize("kw, key", [
     ({"warmup": 5}, "warmup"), ({"predictor": "lstm_x"}, "predictor"), ({"neighbours": 0}, "neighbours"),
     ({"max_decel": -1.0}, "max_decel"), ({"checkpoint": "/no/such.pt"}, "checkpoint"),

@@ -14,6 +14,7 @@ from sim_bridge.network import load_lane_map
 from sim_bridge.rollout import chosen, to_sumo_xy
 from sim_bridge.ssm_agreement import bbox_contacts
 from sim_bridge.run import main
+from sim_bridge.scenario import config_dict, load_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop_nets import build_lane_drop_net, write_flow_routes  # noqa: E402
@@ -50,6 +51,7 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     assert ro["vehicles_driven"] > 5 and ro["vehicle_steps_driven"] > 500
     ref = ro["sumo_driven"]
     assert "error" not in ref and (out / "sumo_driven" / rf.METRICS_JSON).is_file()
+    assert ro["collisions_involving_driven"] <= len(pd.read_csv(out / "collisions.csv"))
     # constant velocity neither brakes nor changes lane: on a lane drop it produces collisions or vehicles
     # held at the end of the dropped lane, which SUMO's own drivers avoid
     assert ro["collisions_involving_driven"] + ro["lane_invalid"] + ro["off_road"] > 0
@@ -72,6 +74,27 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     acc = traj.groupby("vehicle_id")["x"].diff().diff().abs() / 0.01          # |second difference| / dt²
     is_driven = traj["vehicle_id"].isin(driven)
     assert acc[is_driven].median() < 0.5 * acc[~is_driven].median()
+
+
+def test_driven_vehicles_are_handed_back_when_they_leave_and_counted_only_while_driven(tmp_path: Path) -> None:
+    out = tmp_path / "run"        # sqm_w1's exit edges lie outside the study area (not in the frames)
+    assert main(["--scenario", "sqm_w1", "--duration", "30", "--warmup", "30", "--out", str(out), "--predictors",
+                 "cv", "--drive-predictor", "cv", "--drive-share", "0.5", "--no-progress", "--no-plots"]) == 0
+    ro = json.loads((out / rf.METRICS_JSON).read_text())["rollout"]
+    released = sum(ro[k] for k in ("released_after_collision", "released_stuck", "released_left_area"))
+    assert ro["released_left_area"] > 0 and released <= ro["vehicles_driven"]
+    assert ro["collisions_involving_driven"] <= len(pd.read_csv(out / "collisions.csv"))
+
+
+def test_the_sumo_driven_reference_has_the_runs_demand_and_driver_settings(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    rc = main(["--scenario", "sqm_w2", "--duration", "5", "--warmup", "10", "--demand-scale", "0.5", "--set",
+               "car_normal.tau=0.8", "--predictors", "cv", "--drive-predictor", "cv", "--drive-share", "0.2",
+               "--out", str(out), "--no-progress", "--no-plots"])
+    assert rc == 0
+    mine, theirs = (json.loads((d / rf.CONFIG_JSON).read_text()) for d in (out, out / "sumo_driven"))
+    assert (mine["flows"], mine["vtypes"]) == (theirs["flows"], theirs["vtypes"])
+    assert mine["flows"] != json.loads(json.dumps(rf.jsonable(config_dict(load_scenario("sqm_w2")))))["flows"]  # scaled
 
 
 def test_bbox_contacts_finds_overlapping_boxes_only() -> None:

@@ -225,6 +225,12 @@ class MergeZoneEnv(gym.Env):
         if owner is not None and owner is not self:
             owner._stop_sumo()
             owner._preempted = True
+        elif _OWNER is not None and owner is None and libsumo.simulation.isLoaded():
+            libsumo.close()          # its env was dropped without close(): nobody can step that simulation
+            _OWNER = None
+        if not self._cleanup.alive:  # reset() after close(): a new folder for this episode's files
+            self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_"))
+            self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
         if libsumo.simulation.isLoaded():
             raise RuntimeError("libsumo already runs a simulation in this process (not a MergeZoneEnv's); "
                                "a MergeZoneEnv needs the process's libsumo to itself")
