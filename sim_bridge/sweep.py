@@ -133,9 +133,11 @@ def load_spec(path: Path) -> SweepSpec:
     return SweepSpec(name=str(sweep.get("name", path.stem)), runs=runs)
 
 
-def is_finished(run_dir: Path, scenario_file: Path | None = None) -> bool:
+def is_finished(run_dir: Path, scenario_file: Path | None = None, command: list[str] | None = None) -> bool:
     """A run is finished when its metrics.json exists and is not marked partial, and (where its
-    provenance.json records it) ``scenario_file`` has not been edited since: an edited scenario is run again."""
+    provenance.json records them) ``scenario_file`` has not been edited since and the run was made by
+    ``command`` (the grid point's: another duration, extra argument or checkpoint is another run, though the
+    folder name does not say so); an edited scenario or another command is run again."""
     try:
         metrics = json.loads((run_dir / METRICS_JSON).read_text())
     except (OSError, json.JSONDecodeError):
@@ -143,10 +145,24 @@ def is_finished(run_dir: Path, scenario_file: Path | None = None) -> bool:
     if metrics.get("partial") is not False:
         return False
     try:
-        recorded = json.loads((run_dir / PROVENANCE_JSON).read_text())["inputs"]["scenario"]["sha256"]
-    except (OSError, json.JSONDecodeError, KeyError, TypeError):
+        prov = json.loads((run_dir / PROVENANCE_JSON).read_text())
+    except (OSError, json.JSONDecodeError):
         return True                       # a run folder of older code: no record to compare with
-    return scenario_file is None or recorded == file_digest(scenario_file)["sha256"]
+    recorded = ((prov.get("inputs") or {}).get("scenario") or {}).get("sha256")
+    if scenario_file is not None and recorded is not None and recorded != file_digest(scenario_file)["sha256"]:
+        return False
+    made_by = prov.get("command")
+    return command is None or not isinstance(made_by, list) or _arguments(made_by) == _arguments(command)
+
+
+def _arguments(command: list[str]) -> list[str]:
+    """A run's command line as compared for resuming: without the interpreter's path and the ``--out`` folder
+    (a moved sweep folder is the same run)."""
+    args = [str(a) for a in command[1:]]
+    if "--out" in args:
+        k = args.index("--out")
+        del args[k:k + 2]
+    return args
 
 
 def execute(spec: RunSpec, out_root: str) -> dict:
@@ -154,7 +170,7 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     run_dir = Path(out_root) / spec.run_id
     row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
     row.update({f"driver.{k}": v for k, v in spec.driver})
-    if is_finished(run_dir, _scenario_file(spec.scenario)):
+    if is_finished(run_dir, _scenario_file(spec.scenario), spec.command(run_dir)):
         return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()

@@ -119,6 +119,19 @@ def test_a_run_of_an_edited_scenario_file_is_not_finished(tmp_path: Path) -> Non
     assert not is_finished(folder, scenario)
 
 
+def test_a_run_made_by_another_command_is_not_finished(tmp_path: Path) -> None:
+    from sim_bridge.sweep import RunSpec, is_finished
+    folder = tmp_path / "run"
+    short, full = RunSpec("sqm_w2", 1, duration=4.0), RunSpec("sqm_w2", 1, duration=400.0)
+    assert short.run_id == full.run_id                     # the folder name does not carry the duration
+    folder.mkdir()
+    (folder / "metrics.json").write_text(json.dumps({"partial": False}))
+    (folder / "provenance.json").write_text(json.dumps({"inputs": {"scenario": None},
+                                                        "command": ["/other/python", *short.command(folder)[1:]]}))
+    assert is_finished(folder, None, short.command(tmp_path / "moved"))   # interpreter and --out do not count
+    assert not is_finished(folder, None, full.command(folder))
+
+
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
 def test_ray_backend_local(tmp_path: Path) -> None:
     spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"'))
