@@ -247,6 +247,28 @@ def test_second_env_takes_over_libsumo_and_the_first_refuses_to_step(checkpoint:
         second.close()
 
 
+def test_a_vehicle_that_appears_during_an_agent_step_makes_no_ssm_event() -> None:
+    env = gym.make(ENV_ID, predictor="none", **FAST)
+    try:
+        env.reset(seed=1)
+        u = env.unwrapped
+        ego = u._ego_id
+
+        def frame(ids: list[int], xs: list[float]) -> dict:
+            n = len(ids)
+            return {"vehicle_id": np.array(ids, np.int64), "x": np.array(xs, float), "y": np.full(n, 5.0),
+                    "v": np.full(n, 20.0), "recording": np.full(n, "r", dtype=object), "length": np.full(n, 4.5),
+                    "width": np.full(n, 1.8)}
+        # five frames per agent step: the ego and, from the second frame on, a vehicle 40 m behind at the same
+        # speed (2 m per 0.1 s, as the ego): no conflict
+        frames = [frame([ego], [100.0])] + [frame([ego, 99_999], [100.0 + 2 * k, 60.0 + 2 * k]) for k in range(1, 5)]
+        u._ssm_prev, u._frame = frame([ego], [98.0]), frames[-1]
+        res = u._ssm(frames)
+        assert not res["ttc_violation"] and not res["drac_exceedance"] and res["min_ttc_s"] == np.inf
+    finally:
+        env.close()
+
+
 def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_close_works() -> None:
     import gc
     first = gym.make(ENV_ID, predictor="none", **FAST)

@@ -438,6 +438,10 @@ class MergeZoneEnv(gym.Env):
         near &= f["recording"] == f["recording"][ego]
         ids = f["vehicle_id"][near]
         traj, present = track_positions(frames, ids)
+        # a vehicle that appeared during the step has no position before it to start from (its made-up start
+        # would read as hundreds of m/s): it enters the SSM from the next step on
+        near[near] = present[:, 0]
+        ids, traj, present = ids[present[:, 0]], traj[present[:, 0]], present[present[:, 0]]
         start = traj[:, 0] - np.stack([f["v"][near] * self.scenario.step_s, np.zeros(len(ids))], axis=1)
         prev = self._prev_positions(ids)
         start = np.where(np.isnan(prev), start, prev)
