@@ -307,10 +307,11 @@ class RolloutObserver:
         return {"rollout": sec}
 
     def _controlled(self, vid: int, t: float) -> bool:
-        """Whether vehicle ``vid`` was moved by the predictor at time ``t`` (frames' clock; the step in which a
-        collision made it be handed back included)."""
+        """Whether vehicle ``vid`` was moved by the predictor at time ``t`` (frames' clock): after its first
+        command (given at a frame's time, it moves the vehicle in the next step) and up to its hand-back, the step
+        whose collision made it be handed back included."""
         span = self.control.get(int(vid))
-        return span is not None and span[0] - 1e-6 <= t <= span[1] + 1e-6
+        return span is not None and span[0] + 1e-6 < t <= span[1] + 1e-6
 
     def _contacts(self, folder: Path) -> pd.DataFrame:
         """Pairs in physical contact (bounding boxes overlap) on a run's trajectories (``lagat.ssm``)."""
