@@ -211,13 +211,15 @@ class ClosedLoopObserver:
         out = meta.out_dir
         conflicts_path = out / rf.CONFLICTS
         conflicts = pd.read_parquet(conflicts_path) if conflicts_path.is_file() else None
+        steps_path = out / rf.CONFLICT_STEPS
+        steps = pd.read_parquet(steps_path) if steps_path.is_file() else None
         traj_path = out / rf.TRAJECTORIES
         traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
         device_on = conflicts is not None and (out / "ssm.xml").is_file()
         metrics: dict = {"prediction": self.scorer.result(), "prediction_paired": self.scorer.paired()}
         rf.atomic_write_df(out / rf.PREDICTION_VEHICLES, self.scorer.vehicle_table())
         if device_on:
-            cp = self.conflicts.result(conflicts, partial=meta.partial)
+            cp = self.conflicts.result(conflicts, steps, partial=meta.partial)
             metrics["conflict_prediction"] = cp
             rf.atomic_write_df(out / rf.CONFLICT_PAIRS, self.conflicts.pair_table)
             rf.atomic_write_df(out / rf.CONFLICT_LEADS, self.conflicts.lead_table)
@@ -335,7 +337,7 @@ def summary_lines(metrics: dict) -> list[str]:
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",
                   f"Ticks scored: {cp['ticks']} (every {cp['every_steps']} steps); device conflicts: "
-                  f"{cp['device_conflicts']}; a device conflict is dated at {cp['time_of_device_conflict']}.", ""]
+                  f"{cp['device_conflicts']}; a device conflict is {cp['time_of_device_conflict']}.", ""]
         lines += conflict_table_lines(cp)
     ro = metrics.get("rollout")
     if ro:

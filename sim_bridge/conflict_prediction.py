@@ -9,17 +9,21 @@ futures, cut to the same H steps (speeds are fitted over neighbouring steps, so 
 enter) — the reference a predictor can at best reach with our SSM definition.
 
 The device's side: one *device conflict* per logged encounter (ego/foe rows of one encounter merged) whose
-min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``, at the instant of its extreme value (``min_ttc_time``, or
-``max_drac_time`` when only DRAC breached). The device does not log the instant a threshold was first
-crossed (that needs its per-step trajectory output), so the extreme's instant stands for "when" (on the
-frames' clock, ``ssm_device``). A pair is *in conflict within H of t* when a device conflict's instant lies in
-(t, t+H] — the instants the H predicted steps cover — and both vehicles are nodes of the same scene at t (pairs
-with a vehicle we cannot predict are out of scope, counted separately).
+min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``, dated by its *breach steps*: the steps of the device's
+per-step output (``--device.ssm.trajectories``, ``ssm_device.read_ssm``) at which its TTC was below or its DRAC
+above the threshold, on the frames' clock (``ssm_device``). A pair is *in conflict within H of t* when one of its
+breach steps lies in (t, t+H] — the instants the H predicted steps cover — and both vehicles are nodes of the
+same scene at t (pairs with a vehicle we cannot predict are out of scope, counted separately). So a pair that
+stays in breach over several ticks is in conflict at each of them, as our SSM on the simulated truth finds it.
+Without per-step output (``steps`` None) a conflict has one breach step, the instant of its extreme value
+(``min_ttc_time``, or ``max_drac_time`` when only DRAC breached) — how the scoring dated it before.
 
 Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
-detected at some tick, the conflict instant minus the earliest tick that flagged the pair for it (how far
-ahead it was anticipated; at most H); the median over detected conflicts. ``paired_lead``: on the conflicts
-both the first predictor and another detected, the mean difference of their leads (``paired_leads``).
+detected at some tick, its onset (first breach step) minus the earliest tick that flagged the pair for it — how
+far ahead of the breach's start it was anticipated: at most H, and negative when the first warning came only
+once the breach was under way (or the pair first became a scene's nodes then); the median over detected
+conflicts. ``paired_lead``: on the conflicts both the first predictor and another detected, the mean difference
+of their leads (``paired_leads``).
 
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
@@ -57,12 +61,16 @@ def flagged_pairs(traj: np.ndarray, length: np.ndarray, width: np.ndarray, prese
     return np.nonzero(np.triu(f | f.T, 1))
 
 
-def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> pd.DataFrame:
-    """Device conflicts as ``(a, b, time, measure)`` with a < b int ids, one row per encounter."""
-    cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin"]
+def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float,
+                  steps: pd.DataFrame | None = None) -> pd.DataFrame:
+    """Device conflicts as ``(a, b, time, …)`` with a < b int ids, one row per encounter: ``time`` its onset,
+    ``extreme_time`` the instant of its min TTC (max DRAC when only DRAC breached), ``instants`` the sorted
+    breach steps (``steps``: ``ssm_device.STEP_COLUMNS``, row ``conflict`` of ``conflicts``; without them, or for
+    a conflict with none in breach, the extreme's instant alone)."""
+    cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin", "extreme_time", "instants"]
     if conflicts is None or len(conflicts) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
-    c = conflicts
+    c = conflicts.reset_index(drop=True)
     ttc = c["min_ttc"].to_numpy(float)
     drac = c["max_drac"].to_numpy(float)
     by_ttc = np.isfinite(ttc) & (ttc < ttc_thr)
@@ -70,27 +78,39 @@ def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> p
     keep = (by_ttc | by_drac) & (c["ego_id"].to_numpy() > 0) & (c["foe_id"].to_numpy() > 0)
     ego, foe = c["ego_id"].to_numpy(np.int64)[keep], c["foe_id"].to_numpy(np.int64)[keep]
     t = np.where(by_ttc, c["min_ttc_time"].to_numpy(float), c["max_drac_time"].to_numpy(float))[keep]
-    ev = pd.DataFrame({"a": np.minimum(ego, foe), "b": np.maximum(ego, foe), "time": t,
+    breach: dict[int, np.ndarray] = {}
+    if steps is not None and len(steps):
+        st = steps[(steps["ttc"].to_numpy(float) < ttc_thr) | (steps["drac"].to_numpy(float) > drac_thr)]
+        breach = {int(k): g.to_numpy(float) for k, g in st.groupby("conflict")["time"]}
+    instants = [breach.get(int(r), np.array([tr])) for r, tr in zip(np.flatnonzero(keep), t)]
+    ev = pd.DataFrame({"a": np.minimum(ego, foe), "b": np.maximum(ego, foe), "extreme_time": t,
                        "measure": np.where(by_ttc[keep], "ttc", "drac"), "min_ttc": ttc[keep],
                        "max_drac": drac[keep], "begin": c["begin"].to_numpy(float)[keep],
-                       "end": c["end"].to_numpy(float)[keep] if "end" in c else c["begin"].to_numpy(float)[keep]})
+                       "end": c["end"].to_numpy(float)[keep] if "end" in c else c["begin"].to_numpy(float)[keep],
+                       "instants": instants})
     # the device logs an encounter from both sides (begin may differ by a step): rows of one pair whose
-    # [begin, end] intervals overlap are one encounter
+    # [begin, end] intervals overlap are one encounter, its breach steps the union of both sides'
     ev = ev.sort_values(["a", "b", "begin"]).reset_index(drop=True)
     same_pair = (ev["a"].to_numpy()[1:] == ev["a"].to_numpy()[:-1]) & (ev["b"].to_numpy()[1:] == ev["b"].to_numpy()[:-1])
     prev_end = ev.groupby(["a", "b"])["end"].cummax().to_numpy()[:-1]
     new = np.r_[True, ~(same_pair & (ev["begin"].to_numpy()[1:] <= prev_end + 0.1 + _EPS))]
     ev["enc"] = np.cumsum(new)
-    ev = (ev.sort_values("time").groupby("enc", as_index=False)
-          .agg(a=("a", "first"), b=("b", "first"), time=("time", "min"), measure=("measure", "first"),
-               min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), begin=("begin", "min")))
+    ev = (ev.sort_values("extreme_time").groupby("enc", as_index=False)
+          .agg(a=("a", "first"), b=("b", "first"), extreme_time=("extreme_time", "min"), measure=("measure", "first"),
+               min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), begin=("begin", "min"),
+               instants=("instants", lambda v: np.unique(np.round(np.concatenate(list(v)), 6)))))
+    ev["time"] = [float(i[0]) for i in ev["instants"]]
     return ev[cols].sort_values(["time", "a", "b"]).reset_index(drop=True)
 
 
-def ticks_before(tick_t: np.ndarray, instant: float, horizon_s: float) -> range:
-    """Indices of the (sorted) tick times t whose horizon covers ``instant``: t < instant ≤ t + H. The H
-    predicted steps of tick t are the instants t + dt … t + H; the state at t itself is observed, not predicted."""
-    return range(int(np.searchsorted(tick_t, instant - horizon_s - _EPS)), int(np.searchsorted(tick_t, instant - _EPS)))
+def ticks_covering(tick_t: np.ndarray, instants: np.ndarray, horizon_s: float) -> np.ndarray:
+    """Indices of the (sorted) tick times t whose horizon covers one of the (sorted) ``instants``: some
+    instant in (t, t + H]. The H predicted steps of tick t are the instants t + dt … t + H; the state at t itself
+    is observed, not predicted."""
+    instants = np.asarray(instants, dtype=float)
+    first_after = np.searchsorted(instants, tick_t + _EPS, side="right")          # first instant > t
+    first_beyond = np.searchsorted(instants, tick_t + horizon_s + _EPS, side="right")   # first instant > t + H
+    return np.flatnonzero(first_beyond > first_after)
 
 
 @dataclass
@@ -288,16 +308,22 @@ class ConflictPredictionScorer:
             return False
         return tick.scene[pos[0]] == tick.scene[pos[1]]
 
-    def result(self, conflicts: pd.DataFrame, partial: bool = False) -> dict:
-        """The ``conflict_prediction`` section, from the parsed device conflicts of the same run."""
-        events = device_events(conflicts, self.ttc_thr, self.drac_thr)
+    def result(self, conflicts: pd.DataFrame, steps: pd.DataFrame | None = None, partial: bool = False) -> dict:
+        """The ``conflict_prediction`` section, from the parsed device conflicts of the same run and their
+        per-step values (``ssm_device.read_ssm``; None: each conflict dated by its extreme alone)."""
+        events = device_events(conflicts, self.ttc_thr, self.drac_thr, steps)
         tick_t = np.array([k.t for k in self.ticks])
         pred = (np.concatenate(self._rows) if self._rows else np.zeros((0, 5), np.int64))
         out: dict = {"ttc_threshold_s": self.ttc_thr, "drac_threshold_mps2": self.drac_thr,
                      "ticks": len(self.ticks), "every_steps": self.every_steps,
                      "device_conflicts": int(len(events)), "partial": partial,
-                     "time_of_device_conflict": "instant of the device's min TTC (max DRAC when only DRAC breached)"
-                                                 ", on the frames' clock; in conflict within H of tick t: in (t, t+H]"}
+                     "time_of_device_conflict": (
+                         "dated by its breach steps (the device's per-step TTC below / DRAC above the threshold, on "
+                         "the frames' clock): in conflict within H of tick t when a breach step lies in (t, t+H]; "
+                         "lead = onset − first warning" if steps is not None else
+                         "dated at the instant of its min TTC (max DRAC when only DRAC breached, on the frames' "
+                         "clock): in conflict within H of tick t when it lies in (t, t+H]; lead = that instant − "
+                         "first warning")}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
         paired_lead: dict[str, dict] = {}    # horizon -> paired_leads section
         rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)
@@ -307,8 +333,8 @@ class ConflictPredictionScorer:
             pair_keys: dict[str, set] = {}       # predictor -> its flagged (tick, a, b) instances
             # truth instances (tick, a, b) and the events behind them
             truth: dict[tuple[int, int, int], list[int]] = {}
-            for e, (a, b, tc) in enumerate(zip(events["a"], events["b"], events["time"])):
-                for k in ticks_before(tick_t, tc, hs):
+            for e, (a, b, inst) in enumerate(zip(events["a"], events["b"], events["instants"])):
+                for k in ticks_covering(tick_t, inst, hs):
                     if self._in_scope(self.ticks[k], int(a), int(b)):
                         truth.setdefault((k, int(a), int(b)), []).append(e)
             scoped = {e for es in truth.values() for e in es}

@@ -166,7 +166,7 @@ def check_poolable(runs: list[ScoredRun], allow_partial: bool = False, reference
             raise PoolError(f"{seen[r.simulation]} and {r.path}: the same traffic (scenario, seed and demand in "
                             f"{rf.CONFIG_JSON}); its vehicles would count twice")
         seen[r.simulation] = r.path
-        for key in ("ttc_threshold_s", "drac_threshold_mps2", "every_steps"):
+        for key in ("ttc_threshold_s", "drac_threshold_mps2", "every_steps", "time_of_device_conflict"):
             if r.section.get(key) != first.get(key):
                 raise PoolError(f"{r.path}: conflict_prediction.{key} = {r.section.get(key)!r}, but "
                                 f"{runs[0].path} has {first.get(key)!r}")
@@ -237,7 +237,8 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
     first = runs[0].section
     out: dict = {"dropped": sorted({n for r in runs for n in r.predictors} - common),
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
-                 "every_steps": first["every_steps"], "ticks": sum(r.section["ticks"] for r in runs),
+                 "every_steps": first["every_steps"], "time_of_device_conflict": first.get("time_of_device_conflict"),
+                 "ticks": sum(r.section["ticks"] for r in runs),
                  "device_conflicts": sum(r.section["device_conflicts"] for r in runs)}
     paired, paired_lead = {}, {}
     for h in HORIZONS:

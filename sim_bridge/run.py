@@ -3,8 +3,8 @@
 Per measured 0.1 s step: SUMO step → canonical frame (one vectorised pass over subscriptions) → trajectory
 writer → each ``StepObserver``. At the end (also after Ctrl-C or a SUMO error, then marked
 ``"partial": true``): the SSM device XML and collision output are parsed and the run folder of DESIGN §8 is
-written (metrics.json, summary.md, trajectories.parquet, conflicts.parquet/.csv, ssm.xml, collisions.xml,
-vehicle_ids.csv, config.json, routes.rou.xml, sumo.log).
+written (metrics.json, summary.md, trajectories.parquet, conflicts.parquet/.csv, conflict_steps.parquet, ssm.xml,
+collisions.xml, vehicle_ids.csv, config.json, routes.rou.xml, sumo.log).
 """
 from __future__ import annotations
 
@@ -27,7 +27,7 @@ from sim_bridge import calibration, run_folder as rf
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
-from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, parse_ssm, ssm_summary
+from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
 
 @contextlib.contextmanager
@@ -188,9 +188,10 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             wall: float, partial_reason: str | None, observers: Sequence[StepObserver], ssm: bool = True) -> dict:
     out = meta.out_dir
     ids = sim.stream.ids if sim.stream is not None else {}
-    conflicts = parse_ssm(out / SSM_XML, ids, window_start=config.warmup_s, clock_offset=config.step_s)
+    conflicts, steps = read_ssm(out / SSM_XML, ids, window_start=config.warmup_s, clock_offset=config.step_s)
     rf.atomic_write_df(out / rf.CONFLICTS, conflicts)
     rf.atomic_write_df(out / rf.CONFLICTS_CSV, conflicts)
+    rf.atomic_write_df(out / rf.CONFLICT_STEPS, steps)
     collisions = parse_collisions(out / COLLISIONS_XML, clock_offset=config.step_s)
     rf.atomic_write_df(out / "collisions.csv", collisions)
     vtypes = sim.stream.vtype_of if sim.stream is not None else {}

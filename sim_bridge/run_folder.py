@@ -25,6 +25,7 @@ SUMMARY_MD = "summary.md"
 TRAJECTORIES = "trajectories.parquet"
 CONFLICTS = "conflicts.parquet"
 CONFLICTS_CSV = "conflicts.csv"
+CONFLICT_STEPS = "conflict_steps.parquet"   # the device's per-step TTC / DRAC of each conflict (its row in conflicts)
 VEHICLE_IDS = "vehicle_ids.csv"
 CONFLICT_PAIRS = "conflict_pairs.parquet"   # conflict prediction per vehicle pair (sim_bridge.pool reads it)
 SSM_PAIRS_OURS = "ssm_pairs_ours.csv"        # our SSM's pairs on the simulated truth (ssm_agreement; pooled)

@@ -3,7 +3,9 @@
 The SSM device logs one ``<conflict>`` per (ego, foe) encounter with the extreme values of each measure
 (``minTTC``, ``maxDRAC``, ``PET``); "NA" means the measure was not defined in that encounter. The device
 logs each encounter from both sides (ego/foe swapped), so ``conflicts`` counts logged rows and
-``pairs`` the unordered vehicle pairs.
+``pairs`` the unordered vehicle pairs. With ``--device.ssm.trajectories`` (the runner sets it) each conflict
+also holds its per-step values (``timeSpan``, ``TTCSpan``, ``DRACSpan``): ``read_ssm`` returns them as a
+long table, one row per step, so a breach can be dated by the steps it lasted and not only by its extreme.
 
 Clocks: SUMO's outputs stamp the state a step computes with the time at which that step began, while
 libsumo's ``simulation.getTime()`` after the step — the time of our frames — is one step later. So the device's
@@ -16,6 +18,7 @@ from __future__ import annotations
 
 import xml.etree.ElementTree as ET
 from pathlib import Path
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -23,6 +26,7 @@ import pandas as pd
 CONFLICT_COLUMNS = ["ego", "foe", "begin", "end", "min_ttc", "min_ttc_time", "min_ttc_x", "min_ttc_y",
                     "min_ttc_type", "max_drac", "max_drac_time", "min_pet", "min_pet_time",
                     "ego_id", "foe_id", "in_window"]
+STEP_COLUMNS = ["conflict", "time", "ttc", "drac"]   # conflict: row of the conflicts table
 COLLISION_COLUMNS = ["time", "collider", "victim", "type", "lane", "pos", "collider_speed", "victim_speed"]
 
 
@@ -58,15 +62,30 @@ def _iter_elements(path: Path, tag: str):
     # an unterminated root (run killed before SUMO closed the file) is fine: complete elements were yielded
 
 
-def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0,
-              clock_offset: float = 0.0) -> pd.DataFrame:
-    """Conflicts table of one SSM XML file, times + ``clock_offset``; ``in_window`` marks conflicts that begin
-    after the warm-up."""
+class SSMLog(NamedTuple):
+    conflicts: pd.DataFrame   # one row per logged conflict (CONFLICT_COLUMNS)
+    steps: pd.DataFrame       # one row per step of each conflict (STEP_COLUMNS); empty without trajectories
+
+
+def _span(el: ET.Element, tag: str) -> np.ndarray:
+    """A ``<tagSpan values="…"/>`` child as floats ("NA" → NaN); empty when the device wrote none."""
+    child = el.find(tag)
+    if child is None or not child.get("values"):
+        return np.empty(0)
+    return np.array([_num(v) for v in child.get("values").split()], dtype=float)
+
+
+def read_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0,
+             clock_offset: float = 0.0) -> SSMLog:
+    """Conflicts and their per-step values of one SSM XML file, times + ``clock_offset``; ``in_window`` marks
+    conflicts that begin after the warm-up."""
     path = Path(path)
+    empty = SSMLog(pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS}),
+                   pd.DataFrame({c: pd.Series(dtype=float) for c in STEP_COLUMNS}))
     if not path.is_file():
-        return pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS})
+        return empty
     id_map = id_map or {}
-    rows = []
+    rows, steps = [], []
     at = lambda val: _num(val) + clock_offset  # noqa: E731  (NaN stays NaN)
     for el in _iter_elements(path, "conflict"):
         try:
@@ -75,6 +94,14 @@ def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: fl
             pet = el.find("PET")
             x, y = _xy(ttc.get("position") if ttc is not None else None)
             begin = float(el.get("begin")) + clock_offset
+            times, ttcs, dracs = _span(el, "timeSpan"), _span(el, "TTCSpan"), _span(el, "DRACSpan")
+            if len(times):
+                for name, v in (("TTCSpan", ttcs), ("DRACSpan", dracs)):
+                    if len(v) not in (0, len(times)):
+                        raise ValueError(f"{name} has {len(v)} values for {len(times)} steps in timeSpan")
+                full = lambda v: v if len(v) else np.full(len(times), np.nan)  # noqa: E731  (measure not logged)
+                steps.append(pd.DataFrame({"conflict": len(rows), "time": times + clock_offset,
+                                           "ttc": full(ttcs), "drac": full(dracs)}))
             rows.append({
                 "ego": el.get("ego"), "foe": el.get("foe"), "begin": begin, "end": float(el.get("end")) + clock_offset,
                 "min_ttc": _num(ttc.get("value")) if ttc is not None else np.nan,
@@ -92,8 +119,9 @@ def parse_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: fl
             raise SSMParseError(f"{path}: bad <conflict ego={el.get('ego')!r} foe={el.get('foe')!r} "
                                 f"begin={el.get('begin')!r}>: {exc}") from exc
     if not rows:
-        return pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS})
-    return pd.DataFrame(rows, columns=CONFLICT_COLUMNS)
+        return empty
+    return SSMLog(pd.DataFrame(rows, columns=CONFLICT_COLUMNS),
+                  pd.concat(steps, ignore_index=True).astype({"conflict": np.int64}) if steps else empty.steps)
 
 
 def ssm_summary(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float) -> dict:

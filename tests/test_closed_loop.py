@@ -260,8 +260,13 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
     assert cp["device_conflicts"] == 1
     for name in ("cv", "ground_truth"):
         assert cp[name]["3s"]["device_conflicts_detected"] == 1, name
-        assert cp[name]["3s"]["recall"] == 1.0, name
-    assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds ahead
+        assert cp[name]["3s"]["recall"] > 0.9, name              # the ticks whose window holds a breach step
+    # dated by its breach steps, the device's conflict holds every tick our SSM flags on the simulated truth
+    assert all(cp["ground_truth"][h]["fp"] == 0 and cp["ground_truth"][h]["tp"] > 0 for h in ("1s", "3s", "5s"))
+    assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds before the breach began
+    steps = pd.read_parquet(out / rf.CONFLICT_STEPS)
+    onset = steps[(steps["ttc"] < 1.5) | (steps["drac"] > 3.4)]["time"].min()
+    assert onset < pd.read_parquet(out / rf.CONFLICTS)["min_ttc_time"].min()   # the breach began before its extreme
     leads = pd.read_parquet(out / rf.CONFLICT_LEADS)
     cv5 = leads[(leads["predictor"] == "cv") & (leads["horizon"] == "5s")]
     assert len(cv5) == 1 and cv5["lead_s"].iloc[0] == cp["cv"]["5s"]["median_lead_s"]

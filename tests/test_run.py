@@ -61,6 +61,12 @@ def test_60s_run_writes_every_metrics_key(runs: dict[str, Path], name: str) -> N
         assert (folder / f).is_file(), f
     conflicts = pd.read_parquet(folder / rf.CONFLICTS)
     assert m["sumo_ssm"]["conflicts"] == int(conflicts["in_window"].sum())
+    # the device's per-step output: each conflict's steps hold its logged extremes (the scoring dates by them)
+    steps = pd.read_parquet(folder / rf.CONFLICT_STEPS).groupby("conflict")
+    if len(conflicts):
+        assert sorted(steps.groups) == list(range(len(conflicts)))
+        np.testing.assert_allclose(steps["ttc"].min().to_numpy(), conflicts["min_ttc"].to_numpy())
+        np.testing.assert_allclose(steps["drac"].max().to_numpy(), conflicts["max_drac"].to_numpy())
     # canonical frame sanity: lanes within lane_count, y within the carriageway, x within the site
     assert (traj["lane"] >= 1).all() and (traj["lane"] <= traj["lane_count"]).all()
     assert traj["y"].between(0, traj["lane_count"].max() * 3.7 + 1).all()

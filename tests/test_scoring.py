@@ -8,9 +8,10 @@ import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from sim_bridge.conflict_prediction import (PAIR_COLUMNS, device_events, paired_f1, paired_from_pairs,
-                                            precision_recall_f1, ticks_before)
+                                            precision_recall_f1, ticks_covering)
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
+from sim_bridge.ssm_device import SSMParseError, read_ssm
 
 
 def _frame(ids, frame, speed):
@@ -129,14 +130,60 @@ def test_device_rows_of_one_encounter_are_merged() -> None:
     # the later 1-2 encounter is a second conflict, dated by its DRAC (its TTC stayed above 1.5 s)
     assert ev[["a", "b"]].values.tolist() == [[1, 2], [1, 2]]
     assert ev["time"].tolist() == [12.0, 42.0] and ev["measure"].tolist() == ["ttc", "drac"]
+    assert [i.tolist() for i in ev["instants"]] == [[12.0, 12.1], [42.0]]   # no per-step output: the extremes
+
+
+def test_device_conflicts_are_dated_by_their_breach_steps() -> None:
+    c = pd.DataFrame({"ego_id": [1, 2, 3], "foe_id": [2, 1, 4], "begin": [10.0, 10.1, 20.0],
+                      "end": [15.0, 14.0, 25.0], "min_ttc": [1.2, 1.2, 1.0], "min_ttc_time": [12.0, 12.1, 21.0],
+                      "max_drac": [2.0, 2.1, np.nan], "max_drac_time": [12.0, 12.0, np.nan]})
+    steps = pd.DataFrame({"conflict": [0, 0, 0, 0, 1, 1, 1, 2],          # rows of c
+                          "time": [11.0, 11.1, 11.2, 12.0, 11.1, 11.2, 11.3, 30.0],
+                          "ttc": [1.6, 1.4, 1.3, 1.2, 1.45, 1.3, 1.7, np.nan],
+                          "drac": [np.nan, 1.0, 1.0, 2.0, 1.0, 1.0, 3.5, np.nan]})
+    ev = device_events(c, 1.5, 3.4, steps)
+    # the two sides' breach steps are united (11.3 by DRAC alone); onset 11.1 s, not the 12.0 s extreme; the
+    # 3-4 conflict has no step in breach among those logged, so its extreme stands in
+    assert [i.tolist() for i in ev["instants"]] == [[11.1, 11.2, 11.3, 12.0], [21.0]]
+    assert ev["time"].tolist() == [11.1, 21.0] and ev["extreme_time"].tolist() == [12.0, 21.0]
+    ticks = np.arange(8.0, 14.0, 1.0)
+    # 1 s: 11 s covers (11, 12] (11.1 … 12.0); 10 s covers (10, 11] — no breach step there; 12 s covers none
+    assert ticks_covering(ticks, ev["instants"].iloc[0], 1.0).tolist() == [3]
+    assert ticks_covering(ticks, ev["instants"].iloc[0], 3.0).tolist() == [1, 2, 3]
+
+
+_SSM_XML = """<SSMLog>
+    <conflict begin="10.00" end="10.20" ego="f" foe="l">
+        <timeSpan values="10.00 10.10 10.20"/>
+        <TTCSpan values="NA 1.40 1.30"/>
+        <minTTC time="10.20" position="5.0,1.0" type="2" value="1.30" speed="3.0"/>
+        <DRACSpan values="NA 2.00 {drac}"/>
+        <maxDRAC time="10.20" position="5.0,1.0" type="2" value="2.10" speed="3.0"/>
+        <PET time="NA" position="NA" type="NA" value="NA" speed="NA"/>
+    </conflict>
+"""
+
+
+def test_the_device_xml_gives_conflicts_and_their_steps_on_the_frames_clock(tmp_path) -> None:
+    path = tmp_path / "ssm.xml"
+    path.write_text(_SSM_XML.format(drac="2.10"))       # unterminated root: an interrupted run
+    conflicts, steps = read_ssm(path, {"f": 1, "l": 2}, clock_offset=0.1)
+    assert conflicts[["ego_id", "foe_id"]].values.tolist() == [[1, 2]]
+    assert conflicts[["min_ttc", "min_ttc_time"]].values.tolist() == [pytest.approx([1.3, 10.3])]
+    assert steps["time"].tolist() == pytest.approx([10.1, 10.2, 10.3]) and steps["conflict"].tolist() == [0, 0, 0]
+    assert np.isnan(steps["ttc"].iloc[0]) and steps["drac"].iloc[2] == 2.1
+    path.write_text(_SSM_XML.format(drac=""))            # one value short
+    with pytest.raises(SSMParseError, match=r"ssm\.xml: bad <conflict ego='f' foe='l' begin='10.00'>: DRACSpan has 2"):
+        read_ssm(path)
 
 
 def test_a_device_conflict_counts_for_the_ticks_whose_predicted_steps_cover_it() -> None:
     ticks = np.arange(10.0, 20.0, 1.0)                     # scored once a second
-    assert list(ticks_before(ticks, 13.0, 1.0)) == [2]     # 12 s: its step 10 is 13.0; not 13 s (observed there)
-    assert list(ticks_before(ticks, 13.4, 1.0)) == [3]
-    assert list(ticks_before(ticks, 13.0, 3.0)) == [0, 1, 2]
-    assert list(ticks_before(ticks, 10.0, 5.0)) == []      # before the first tick's first predicted step
+    assert ticks_covering(ticks, [13.0], 1.0).tolist() == [2]    # 12 s: its step 10 is 13.0; not 13 s (observed)
+    assert ticks_covering(ticks, [13.4], 1.0).tolist() == [3]
+    assert ticks_covering(ticks, [13.0], 3.0).tolist() == [0, 1, 2]
+    assert ticks_covering(ticks, [10.0], 5.0).tolist() == []     # before the first tick's first predicted step
+    assert ticks_covering(ticks, [12.5, 15.0], 1.0).tolist() == [2, 4]
 
 
 def test_f1_is_zero_for_a_predictor_that_flags_nothing_while_the_device_logs_conflicts() -> None:
