@@ -2,8 +2,8 @@
 
 - ``prediction_by_horizon.png``: ADE and FDE at 1/3/5 s per predictor (from metrics ``prediction``);
 - ``conflict_pr_by_horizon.png``: precision and recall of predicted conflicts vs the SSM device by horizon;
-- ``conflict_leads.png``: per horizon, the share of detected device conflicts anticipated at least L seconds ahead
-  (from ``conflict_leads.parquet``: how early each predictor warned, not only its median);
+- ``conflict_leads.png``: per horizon, the share of detected device conflicts first flagged at least L seconds before
+  their onset (from ``conflict_leads.parquet``: how early each predictor warned, not only its median);
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
   made at sampled ticks (coloured, one colour per predictor; which predictors:
   ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks.
@@ -93,7 +93,8 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
                 ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
                         label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
         ax.set_title(f"horizon {h}", fontsize=9)
-        ax.set_xlabel("lead time L (s)")
+        ax.axvline(0.0, color="grey", linewidth=0.8)
+        ax.set_xlabel("lead time L = onset − first warning (s)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
         if ax.lines:
@@ -101,7 +102,8 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
         else:
             ax.text(0.5, 0.5, "no detection", ha="center", va="center", transform=ax.transAxes)
     axes[0].set_ylabel("share of detections with lead ≥ L")
-    fig.suptitle("How early the detected device conflicts were anticipated (detections per predictor in brackets)",
+    fig.suptitle("How long before its onset each detected device conflict was first flagged (detections per "
+                 "predictor in brackets; < 0: first flagged once under way)",
                  fontsize=10)
     return save_figure(fig, path)
 

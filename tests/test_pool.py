@@ -136,6 +136,10 @@ def test_runs_that_cannot_be_pooled_are_refused_with_the_folder_named(tmp_path: 
     one = _run(tmp_path, "one", rows)
     with pytest.raises(PoolError, match=r"two: conflict_prediction.ttc_threshold_s = 2.0"):
         pool([one, _run(tmp_path, "two", rows, ttc=2.0)])
+    old = _run(tmp_path, "old", rows)
+    old.section["time_of_device_conflict"] = "dated at the instant of its min TTC"   # a run of before the 19th session
+    with pytest.raises(PoolError, match=r"old: conflict_prediction.time_of_device_conflict = 'dated at the instant"):
+        pool([one, old])
     with pytest.raises(PoolError, match="reference predictor 'a'"):
         pool([one, _run(tmp_path, "two", [("b", 1, 2, 0, 0, 1)], predictors=("b",))])
     with pytest.raises(PoolError, match="the same traffic"):
