@@ -337,7 +337,8 @@ def summary_lines(metrics: dict) -> list[str]:
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",
                   f"Ticks scored: {cp['ticks']} (every {cp['every_steps']} steps); device conflicts: "
-                  f"{cp['device_conflicts']}; a device conflict is {cp['time_of_device_conflict']}.", ""]
+                  f"{cp['device_conflicts']} (in {cp['device_encounters']} encounters); a device conflict is "
+                  f"{cp['time_of_device_conflict']}.", ""]
         lines += conflict_table_lines(cp)
     ro = metrics.get("rollout")
     if ro:

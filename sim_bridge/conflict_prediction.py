@@ -8,21 +8,23 @@ pairs and steps are identical in the two. The ground-truth row applies the same 
 futures, cut to the same H steps (speeds are fitted over neighbouring steps, so the steps after H must not
 enter) — the reference a predictor can at best reach with our SSM definition.
 
-The device's side: one *device conflict* per logged encounter (ego/foe rows of one encounter merged) whose
-min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``, dated by its *breach steps*: the steps of the device's
-per-step output (``--device.ssm.trajectories``, ``ssm_device.read_ssm``) at which its TTC was below or its DRAC
-above the threshold, on the frames' clock (``ssm_device``). A pair is *in conflict within H of t* when one of its
-breach steps lies in (t, t+H] — the instants the H predicted steps cover — and both vehicles are nodes of the
-same scene at t (pairs with a vehicle we cannot predict are out of scope, counted separately). So a pair that
-stays in breach over several ticks is in conflict at each of them, as our SSM on the simulated truth finds it.
-Without per-step output (``steps`` None) a conflict has one breach step, the instant of its extreme value
-(``min_ttc_time``, or ``max_drac_time`` when only DRAC breached) — how the scoring dated it before.
+The device's side: the device logs one conflict per encounter (ego/foe rows of one encounter merged) whose
+min TTC < ``ttc_thr`` or max DRAC > ``drac_thr``; its per-step output (``--device.ssm.trajectories``,
+``ssm_device.read_ssm``) gives the *breach steps*, at which its TTC was below or its DRAC above the threshold,
+on the frames' clock (``ssm_device``). A *device conflict* here is one breach episode: an encounter's breach
+steps split where more than ``EPISODE_GAP_S`` (1 s) passes without one (on sqm_w1 one encounter can hold breaches
+a minute apart). A pair is *in conflict within H of t* when one of its breach steps lies in (t, t+H] — the
+instants the H predicted steps cover — and both vehicles are nodes of the same scene at t (pairs with a vehicle
+we cannot predict are out of scope, counted separately). So a pair that stays in breach over several ticks is in
+conflict at each of them, as our SSM on the simulated truth finds it. Without per-step output (``steps`` None) an
+encounter is one conflict with one breach step, the instant of its extreme value (``min_ttc_time``, or
+``max_drac_time`` when only DRAC breached) — how the scoring dated it before.
 
 Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead time: per device conflict
 detected at some tick, its onset (first breach step) minus the earliest tick that flagged the pair for it — how
-far ahead of the breach's start it was anticipated: at most H, and negative when the first warning came only
-once the breach was under way (or the pair first became a scene's nodes then); the median over detected
-conflicts. ``paired_lead``: on the conflicts both the first predictor and another detected, the mean difference
+far ahead of the breach's start it was anticipated: at most H, and negative (by at most the episode's length)
+when the first warning came only once the breach was under way (or the pair first became a scene's nodes then);
+the median over detected conflicts. ``paired_lead``: on the conflicts both the first predictor and another detected, the mean difference
 of their leads (``paired_leads``).
 
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
@@ -61,13 +63,19 @@ def flagged_pairs(traj: np.ndarray, length: np.ndarray, width: np.ndarray, prese
     return np.nonzero(np.triu(f | f.T, 1))
 
 
-def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float,
-                  steps: pd.DataFrame | None = None) -> pd.DataFrame:
-    """Device conflicts as ``(a, b, time, …)`` with a < b int ids, one row per encounter: ``time`` its onset,
-    ``extreme_time`` the instant of its min TTC (max DRAC when only DRAC breached), ``instants`` the sorted
-    breach steps (``steps``: ``ssm_device.STEP_COLUMNS``, row ``conflict`` of ``conflicts``; without them, or for
-    a conflict with none in breach, the extreme's instant alone)."""
-    cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin", "extreme_time", "instants"]
+EPISODE_GAP_S = 1.0   # breach steps closer than this are one conflict: the scoring's finest tick spacing and horizon
+
+
+def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float, steps: pd.DataFrame | None = None,
+                  episode_gap_s: float = EPISODE_GAP_S) -> pd.DataFrame:
+    """Device conflicts as ``(a, b, time, …)`` with a < b int ids: one row per *breach episode* of an encounter
+    — its breach steps (``steps``: ``ssm_device.STEP_COLUMNS``, row ``conflict`` of ``conflicts``; TTC below /
+    DRAC above the threshold) split where more than ``episode_gap_s`` passes without one, since the device logs a
+    whole encounter as one conflict and on a congesting site one encounter can hold breaches a minute apart.
+    ``time`` is the episode's onset, ``instants`` its sorted breach steps, ``encounter`` numbers the encounters,
+    ``extreme_time`` the instant of the encounter's min TTC (max DRAC when only DRAC breached). Without per-step
+    output, or for an encounter none of whose steps breached, one row dated at that extreme (as before them)."""
+    cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin", "extreme_time", "instants", "encounter"]
     if conflicts is None or len(conflicts) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     c = conflicts.reset_index(drop=True)
@@ -82,25 +90,33 @@ def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float,
     if steps is not None and len(steps):
         st = steps[(steps["ttc"].to_numpy(float) < ttc_thr) | (steps["drac"].to_numpy(float) > drac_thr)]
         breach = {int(k): g.to_numpy(float) for k, g in st.groupby("conflict")["time"]}
-    instants = [breach.get(int(r), np.array([tr])) for r, tr in zip(np.flatnonzero(keep), t)]
     ev = pd.DataFrame({"a": np.minimum(ego, foe), "b": np.maximum(ego, foe), "extreme_time": t,
                        "measure": np.where(by_ttc[keep], "ttc", "drac"), "min_ttc": ttc[keep],
                        "max_drac": drac[keep], "begin": c["begin"].to_numpy(float)[keep],
                        "end": c["end"].to_numpy(float)[keep] if "end" in c else c["begin"].to_numpy(float)[keep],
-                       "instants": instants})
+                       "stepped": [breach.get(int(r), np.empty(0)) for r in np.flatnonzero(keep)]})
     # the device logs an encounter from both sides (begin may differ by a step): rows of one pair whose
     # [begin, end] intervals overlap are one encounter, its breach steps the union of both sides'
     ev = ev.sort_values(["a", "b", "begin"]).reset_index(drop=True)
     same_pair = (ev["a"].to_numpy()[1:] == ev["a"].to_numpy()[:-1]) & (ev["b"].to_numpy()[1:] == ev["b"].to_numpy()[:-1])
     prev_end = ev.groupby(["a", "b"])["end"].cummax().to_numpy()[:-1]
     new = np.r_[True, ~(same_pair & (ev["begin"].to_numpy()[1:] <= prev_end + 0.1 + _EPS))]
-    ev["enc"] = np.cumsum(new)
-    ev = (ev.sort_values("extreme_time").groupby("enc", as_index=False)
+    ev["encounter"] = np.cumsum(new) - 1
+    ev = (ev.sort_values("extreme_time").groupby("encounter", as_index=False)
           .agg(a=("a", "first"), b=("b", "first"), extreme_time=("extreme_time", "min"), measure=("measure", "first"),
                min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), begin=("begin", "min"),
-               instants=("instants", lambda v: np.unique(np.round(np.concatenate(list(v)), 6)))))
+               stepped=("stepped", lambda v: np.unique(np.round(np.concatenate(list(v)), 6)))))
+    episodes = [_episodes(inst, episode_gap_s) if len(inst) else [np.array([tx])]
+                for inst, tx in zip(ev["stepped"], ev["extreme_time"])]
+    ev = ev.loc[np.repeat(ev.index, [len(e) for e in episodes])].reset_index(drop=True)
+    ev["instants"] = [i for e in episodes for i in e]
     ev["time"] = [float(i[0]) for i in ev["instants"]]
     return ev[cols].sort_values(["time", "a", "b"]).reset_index(drop=True)
+
+
+def _episodes(instants: np.ndarray, gap_s: float) -> list[np.ndarray]:
+    """Sorted breach steps split where more than ``gap_s`` passes between two of them."""
+    return np.split(instants, np.flatnonzero(np.diff(instants) > gap_s + _EPS) + 1)
 
 
 def ticks_covering(tick_t: np.ndarray, instants: np.ndarray, horizon_s: float) -> np.ndarray:
@@ -316,14 +332,17 @@ class ConflictPredictionScorer:
         pred = (np.concatenate(self._rows) if self._rows else np.zeros((0, 5), np.int64))
         out: dict = {"ttc_threshold_s": self.ttc_thr, "drac_threshold_mps2": self.drac_thr,
                      "ticks": len(self.ticks), "every_steps": self.every_steps,
-                     "device_conflicts": int(len(events)), "partial": partial,
+                     "device_conflicts": int(len(events)),
+                     "device_encounters": int(events["encounter"].nunique()) if len(events) else 0,
+                     "partial": partial,
                      "time_of_device_conflict": (
-                         "dated by its breach steps (the device's per-step TTC below / DRAC above the threshold, on "
-                         "the frames' clock): in conflict within H of tick t when a breach step lies in (t, t+H]; "
-                         "lead = onset − first warning" if steps is not None else
-                         "dated at the instant of its min TTC (max DRAC when only DRAC breached, on the frames' "
-                         "clock): in conflict within H of tick t when it lies in (t, t+H]; lead = that instant − "
-                         "first warning")}
+                         f"a breach episode of an encounter (the device's per-step TTC below / DRAC above the "
+                         f"threshold, on the frames' clock; breach steps more than {EPISODE_GAP_S:g} s apart are two "
+                         f"episodes): in conflict within H of tick t when one of its breach steps lies in (t, t+H]; "
+                         f"lead = onset − first warning" if steps is not None else
+                         "an encounter dated at the instant of its min TTC (max DRAC when only DRAC breached, on "
+                         "the frames' clock): in conflict within H of tick t when it lies in (t, t+H]; lead = that "
+                         "instant − first warning")}
         paired: dict[str, dict] = {}         # horizon -> paired_f1 section
         paired_lead: dict[str, dict] = {}    # horizon -> paired_leads section
         rows: list[pd.DataFrame] = []        # per horizon, the pair table (``pair_count_rows``)

@@ -87,9 +87,11 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
     fig, axes = plt.subplots(1, len(HORIZONS), figsize=(12, 3.6), sharey=True)
     colours = palette(names)
     for ax, h in zip(axes, HORIZONS):
+        drawn = False
         for name in names:
             v = np.sort(leads.loc[(leads["horizon"] == h) & (leads["predictor"] == name), "lead_s"].to_numpy(float))
             if len(v):
+                drawn = True
                 ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
                         label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
         ax.set_title(f"horizon {h}", fontsize=9)
@@ -97,7 +99,7 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
         ax.set_xlabel("lead time L = onset − first warning (s)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        if ax.lines:
+        if drawn:
             ax.legend(fontsize=7)
         else:
             ax.text(0.5, 0.5, "no detection", ha="center", va="center", transform=ax.transAxes)

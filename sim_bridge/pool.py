@@ -239,7 +239,8 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
                  "every_steps": first["every_steps"], "time_of_device_conflict": first.get("time_of_device_conflict"),
                  "ticks": sum(r.section["ticks"] for r in runs),
-                 "device_conflicts": sum(r.section["device_conflicts"] for r in runs)}
+                 "device_conflicts": sum(r.section["device_conflicts"] for r in runs),
+                 "device_encounters": sum(r.section.get("device_encounters", 0) for r in runs)}
     paired, paired_lead = {}, {}
     for h in HORIZONS:
         rows = table[table["horizon"] == h]
@@ -304,7 +305,8 @@ def pooled_markdown(pooled: dict) -> str:
     cp = pooled["conflict_prediction"]
     dropped = sorted(set(pooled["prediction_dropped"]) | set(cp["dropped"]))
     lines += ["", "## Predicted conflicts vs the SSM device", "",
-              f"Device conflicts: {cp['device_conflicts']}; ticks scored: {cp['ticks']} (every {cp['every_steps']} "
+              f"Device conflicts: {cp['device_conflicts']} (in {cp['device_encounters']} encounters); a device "
+              f"conflict is {cp['time_of_device_conflict']}. Ticks scored: {cp['ticks']} (every {cp['every_steps']} "
               f"steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead: "
               f"over the detected device conflicts of all runs."
               + (f" Not in every run, so not compared: {', '.join(dropped)}." if dropped else ""), ""]

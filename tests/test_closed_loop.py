@@ -257,21 +257,24 @@ def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp
     m = json.loads((out / rf.METRICS_JSON).read_text())
     assert m["sumo_ssm"]["ttc_below_threshold"] >= 1          # the device saw it
     cp = m["conflict_prediction"]
-    assert cp["device_conflicts"] == 1
+    # one encounter, three breach episodes: a DRAC spike, the main TTC breach 1.7 s later, a second approach ~10 s on
+    assert cp["device_encounters"] == 1 and cp["device_conflicts"] == 3
     for name in ("cv", "ground_truth"):
-        assert cp[name]["3s"]["device_conflicts_detected"] == 1, name
+        assert cp[name]["3s"]["device_conflicts_detected"] >= 2, name
         assert cp[name]["3s"]["recall"] > 0.9, name              # the ticks whose window holds a breach step
     # dated by its breach steps, the device's conflict holds every tick our SSM flags on the simulated truth
     assert all(cp["ground_truth"][h]["fp"] == 0 and cp["ground_truth"][h]["tp"] > 0 for h in ("1s", "3s", "5s"))
-    assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds before the breach began
+    assert cp["cv"]["5s"]["device_conflicts_detected"] == 3
+    assert cp["cv"]["5s"]["median_lead_s"] > 2.0                 # anticipated seconds before each breach began
     steps = pd.read_parquet(out / rf.CONFLICT_STEPS)
     onset = steps[(steps["ttc"] < 1.5) | (steps["drac"] > 3.4)]["time"].min()
     assert onset < pd.read_parquet(out / rf.CONFLICTS)["min_ttc_time"].min()   # the breach began before its extreme
     leads = pd.read_parquet(out / rf.CONFLICT_LEADS)
     cv5 = leads[(leads["predictor"] == "cv") & (leads["horizon"] == "5s")]
-    assert len(cv5) == 1 and cv5["lead_s"].iloc[0] == cp["cv"]["5s"]["median_lead_s"]
-    pl = cp["paired_lead"]["horizons"]["5s"]["versus"]["ca"]     # cv's lead against ca's on the same conflict
-    assert pl["conflicts"] + pl["only_reference"] == 1
+    assert len(cv5) == 3 and cv5["lead_s"].median() == cp["cv"]["5s"]["median_lead_s"]
+    assert (cv5["lead_s"] <= 5.0 + 1e-9).all() and (cv5["lead_s"] > -1.0).all()   # within an episode's length
+    pl = cp["paired_lead"]["horizons"]["5s"]["versus"]["ca"]     # cv's lead against ca's on the same conflicts
+    assert pl["conflicts"] + pl["only_reference"] == 3
     assert pl["conflicts"] + pl["only_other"] == cp["ca"]["5s"]["device_conflicts_detected"]
     # the parsed device times are on the frames' clock: its min TTC is the follower's TTC in our frame at
     # that time (SUMO stamps a step's state with the time the step began, one step before getTime())

@@ -66,7 +66,8 @@ def test_60s_run_writes_every_metrics_key(runs: dict[str, Path], name: str) -> N
     if len(conflicts):
         assert sorted(steps.groups) == list(range(len(conflicts)))
         np.testing.assert_allclose(steps["ttc"].min().to_numpy(), conflicts["min_ttc"].to_numpy())
-        np.testing.assert_allclose(steps["drac"].max().to_numpy(), conflicts["max_drac"].to_numpy())
+        # (a collision logs maxDRAC 0 over an all-NA DRACSpan)
+        np.testing.assert_allclose(steps["drac"].max().fillna(0.0).to_numpy(), conflicts["max_drac"].to_numpy())
     # canonical frame sanity: lanes within lane_count, y within the carriageway, x within the site
     assert (traj["lane"] >= 1).all() and (traj["lane"] <= traj["lane_count"]).all()
     assert traj["y"].between(0, traj["lane_count"].max() * 3.7 + 1).all()

@@ -130,7 +130,7 @@ def test_device_rows_of_one_encounter_are_merged() -> None:
     # the later 1-2 encounter is a second conflict, dated by its DRAC (its TTC stayed above 1.5 s)
     assert ev[["a", "b"]].values.tolist() == [[1, 2], [1, 2]]
     assert ev["time"].tolist() == [12.0, 42.0] and ev["measure"].tolist() == ["ttc", "drac"]
-    assert [i.tolist() for i in ev["instants"]] == [[12.0, 12.1], [42.0]]   # no per-step output: the extremes
+    assert [i.tolist() for i in ev["instants"]] == [[12.0], [42.0]]   # no per-step output: the first extreme
 
 
 def test_device_conflicts_are_dated_by_their_breach_steps() -> None:
@@ -150,6 +150,19 @@ def test_device_conflicts_are_dated_by_their_breach_steps() -> None:
     # 1 s: 11 s covers (11, 12] (11.1 … 12.0); 10 s covers (10, 11] — no breach step there; 12 s covers none
     assert ticks_covering(ticks, ev["instants"].iloc[0], 1.0).tolist() == [3]
     assert ticks_covering(ticks, ev["instants"].iloc[0], 3.0).tolist() == [1, 2, 3]
+
+
+def test_breaches_of_one_encounter_more_than_a_second_apart_are_two_conflicts() -> None:
+    """On a congesting site one encounter can hold breaches a minute apart: each is a conflict of its own, so a
+    predictor that flags only the later one has a lead to that one's onset, not one of minus a minute."""
+    c = pd.DataFrame({"ego_id": [1], "foe_id": [2], "begin": [10.0], "end": [90.0], "min_ttc": [1.0],
+                      "min_ttc_time": [80.2], "max_drac": [1.0], "max_drac_time": [80.0]})
+    steps = pd.DataFrame({"conflict": 0, "time": [11.0, 11.1, 11.9, 80.0, 80.1, 80.2],
+                          "ttc": [1.4, 1.3, 1.4, 1.2, 1.1, 1.0], "drac": np.nan})
+    ev = device_events(c, 1.5, 3.4, steps)
+    assert ev["time"].tolist() == [11.0, 80.0] and ev["encounter"].tolist() == [0, 0]   # 11.1 → 11.9: one episode
+    assert [len(i) for i in ev["instants"]] == [3, 3]
+    assert device_events(c, 1.5, 3.4, steps, episode_gap_s=100.0)["time"].tolist() == [11.0]
 
 
 _SSM_XML = """<SSMLog>
