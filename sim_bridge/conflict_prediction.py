@@ -24,8 +24,8 @@ Precision, recall and F1 are micro-averaged over (tick, pair) instances. Lead ti
 detected at some tick, its onset (first breach step) minus the earliest tick that flagged the pair for it — how
 far ahead of the breach's start it was anticipated: at most H, and negative (by at most the episode's length)
 when the first warning came only once the breach was under way (or the pair first became a scene's nodes then);
-the median over detected conflicts. ``paired_lead``: on the conflicts both the first predictor and another detected, the mean difference
-of their leads (``paired_leads``).
+the median over detected conflicts. ``paired_lead``: on the conflicts both the first predictor and another
+detected, the mean difference of their leads (``paired_leads``).
 
 ``paired_f1``: the first predictor's F1 minus each other predictor's, with percentile intervals from
 resampling whole vehicles (every (tick, pair) instance of a pair together — a pair stays in conflict, or
