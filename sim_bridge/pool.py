@@ -240,7 +240,9 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
                  "every_steps": first["every_steps"], "time_of_device_conflict": first.get("time_of_device_conflict"),
                  "ticks": sum(r.section["ticks"] for r in runs),
                  "device_conflicts": sum(r.section["device_conflicts"] for r in runs),
-                 "device_encounters": sum(r.section.get("device_encounters", 0) for r in runs)}
+                 # None for runs made before the count existed (pooled only with runs dated alike)
+                 "device_encounters": (sum(r.section["device_encounters"] for r in runs)
+                                       if all("device_encounters" in r.section for r in runs) else None)}
     paired, paired_lead = {}, {}
     for h in HORIZONS:
         rows = table[table["horizon"] == h]
@@ -305,9 +307,10 @@ def pooled_markdown(pooled: dict) -> str:
     cp = pooled["conflict_prediction"]
     dropped = sorted(set(pooled["prediction_dropped"]) | set(cp["dropped"]))
     lines += ["", "## Predicted conflicts vs the SSM device", "",
-              f"Device conflicts: {cp['device_conflicts']} (in {cp['device_encounters']} encounters); a device "
-              f"conflict is {cp['time_of_device_conflict']}. Ticks scored: {cp['ticks']} (every {cp['every_steps']} "
-              f"steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead: "
+              f"Device conflicts: {cp['device_conflicts']}"
+              + (f" (in {cp['device_encounters']} encounters)" if cp["device_encounters"] is not None else "")
+              + f"; a device conflict is {cp['time_of_device_conflict']}. Ticks scored: {cp['ticks']} (every "
+              f"{cp['every_steps']} steps); TTC < {cp['ttc_threshold_s']} s or DRAC > {cp['drac_threshold_mps2']} m/s². Median lead: "
               f"over the detected device conflicts of all runs."
               + (f" Not in every run, so not compared: {', '.join(dropped)}." if dropped else ""), ""]
     return "\n".join(lines + conflict_table_lines(cp)) + "\n"
