@@ -78,7 +78,7 @@ def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: P
                  "--device.ssm.thresholds", " ".join(f"{t:g}" for t in cfg.ssm.thresholds),
                  "--device.ssm.range", f"{cfg.ssm.range_m:g}", "--device.ssm.extratime", f"{cfg.ssm.extratime_s:g}",
                  # per-step TTC / DRAC of each logged conflict: when a pair was in breach, not only its extreme
-                 # (the conflict scoring dates a breach by its steps; no measurable SUMO time on sqm_w2)
+                 # (the conflict scoring dates a breach by its steps; +1.6 % SUMO time on sqm_w2, within noise)
                  "--device.ssm.file", str(out_dir / SSM_XML), "--device.ssm.trajectories", "true",
                  "--device.ssm.geo", "false", "--device.ssm.write-positions", "false",
                  "--device.ssm.write-lane-positions", "false", "--device.ssm.mdrac.prt", "1"]
