@@ -10,8 +10,9 @@ first TTC/DRAC breach. Cost is O(N² · steps) per chunk, about a second for a 4
 Classes. A pair breaching TTC < thr or DRAC > thr is *car-following* when both vehicles are on the same
 lane at the first breach, else *lateral / merge* (one is changing lane into the other's path: our TTC needs
 only lateral overlap of the boxes, the device only looks along lanes). Device conflicts are classed by their
-encounter type at min TTC (SUMO codes 1-3 following; 4 adjacent lanes; 5-8 merging; 9+ crossing /
-conflict area; 111 collision) and by the lanes our trajectories show at the device's min-TTC instant.
+encounter type at the breaching measure's extreme — min TTC, or max DRAC for a DRAC-only breach (SUMO codes
+1-3 following; 4 adjacent lanes; 5-8 merging; 9+ crossing / conflict area; 111 collision) — and by the lanes
+our trajectories show at that instant.
 
 Agreement figures: Jaccard of the unordered pair sets (all pairs, and car-following only), and for
 car-following pairs found by both, the per-pair minTTC difference ours − device (median, p90 of the
@@ -119,15 +120,17 @@ def device_pairs(conflicts: pd.DataFrame, traj: pd.DataFrame, ttc_thr: float = 1
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     c = conflicts
     ttc, drac = c["min_ttc"].to_numpy(float), c["max_drac"].to_numpy(float)
-    t = np.where(np.isfinite(ttc) & (ttc < ttc_thr), c["min_ttc_time"].to_numpy(float),
-                 c["max_drac_time"].to_numpy(float))
-    keep = (((np.isfinite(ttc) & (ttc < ttc_thr)) | (np.isfinite(drac) & (drac > drac_thr)))
+    by_ttc = np.isfinite(ttc) & (ttc < ttc_thr)
+    # dated and typed by the measure that breached: min TTC where TTC did, else max DRAC (a DRAC-only conflict)
+    t = np.where(by_ttc, c["min_ttc_time"].to_numpy(float), c["max_drac_time"].to_numpy(float))
+    kind = np.where(by_ttc, c["min_ttc_type"].to_numpy(float), c["max_drac_type"].to_numpy(float))
+    keep = ((by_ttc | (np.isfinite(drac) & (drac > drac_thr)))
             & (c["ego_id"].to_numpy() > 0) & (c["foe_id"].to_numpy() > 0) & (t >= t_from - 1e-9))
     d = pd.DataFrame({"a": np.minimum(c["ego_id"], c["foe_id"])[keep].to_numpy(np.int64),
                       "b": np.maximum(c["ego_id"], c["foe_id"])[keep].to_numpy(np.int64),
                       "min_ttc": np.where(np.isfinite(ttc), ttc, np.inf)[keep],
                       "max_drac": np.where(np.isfinite(drac), drac, 0.0)[keep], "time": t[keep],
-                      "type_cls": [device_type_class(x) for x in c["min_ttc_type"].to_numpy(float)[keep]]})
+                      "type_cls": [device_type_class(x) for x in kind[keep]]})
     if len(d) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     d = d.sort_values("min_ttc").groupby(["a", "b"], as_index=False).agg(

@@ -24,7 +24,7 @@ import numpy as np
 import pandas as pd
 
 CONFLICT_COLUMNS = ["ego", "foe", "begin", "end", "min_ttc", "min_ttc_time", "min_ttc_x", "min_ttc_y",
-                    "min_ttc_type", "max_drac", "max_drac_time", "min_pet", "min_pet_time",
+                    "min_ttc_type", "max_drac", "max_drac_time", "max_drac_type", "min_pet", "min_pet_time",
                     "ego_id", "foe_id", "in_window"]
 STEP_COLUMNS = ["conflict", "time", "ttc", "drac"]   # conflict: row of the conflicts table
 COLLISION_COLUMNS = ["time", "collider", "victim", "type", "lane", "pos", "collider_speed", "victim_speed"]
@@ -110,6 +110,7 @@ def read_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: flo
                 "min_ttc_type": _num(ttc.get("type")) if ttc is not None else np.nan,
                 "max_drac": _num(drac.get("value")) if drac is not None else np.nan,
                 "max_drac_time": at(drac.get("time")) if drac is not None else np.nan,
+                "max_drac_type": _num(drac.get("type")) if drac is not None else np.nan,
                 "min_pet": _num(pet.get("value")) if pet is not None else np.nan,
                 "min_pet_time": at(pet.get("time")) if pet is not None else np.nan,
                 "ego_id": id_map.get(el.get("ego"), 0), "foe_id": id_map.get(el.get("foe"), 0),

@@ -11,6 +11,7 @@ from sim_bridge.conflict_prediction import (PAIR_COLUMNS, device_events, paired_
                                             precision_recall_f1, ticks_covering)
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
+from sim_bridge.ssm_agreement import device_pairs
 from sim_bridge.ssm_device import SSMParseError, read_ssm
 
 
@@ -188,6 +189,20 @@ def test_the_device_xml_gives_conflicts_and_their_steps_on_the_frames_clock(tmp_
     path.write_text(_SSM_XML.format(drac=""))            # one value short
     with pytest.raises(SSMParseError, match=r"ssm\.xml: bad <conflict ego='f' foe='l' begin='10.00'>: DRACSpan has 2"):
         read_ssm(path)
+
+
+def test_a_drac_only_device_conflict_is_dated_and_typed_by_its_max_drac(tmp_path) -> None:
+    """TTC never below 1.5 s but DRAC above 3.4 m/s²: the conflict's instant and encounter type are those of its
+    max DRAC element (here a merge), not of its min TTC element (a follow)."""
+    path = tmp_path / "ssm.xml"
+    path.write_text(_SSM_XML.replace('value="1.30"', 'value="2.50"').replace('TTCSpan values="NA 1.40 1.30"',
+                                                                             'TTCSpan values="NA 2.60 2.50"')
+                    .replace('<maxDRAC time="10.20" position="5.0,1.0" type="2" value="2.10"',
+                             '<maxDRAC time="10.10" position="5.0,1.0" type="6" value="3.90"').format(drac="3.90"))
+    conflicts, _ = read_ssm(path, {"f": 1, "l": 2}, clock_offset=0.1)
+    assert conflicts[["min_ttc_type", "max_drac_type"]].values.tolist() == [[2.0, 6.0]]
+    d = device_pairs(conflicts, pd.DataFrame())
+    assert d[["time", "type_cls", "cls"]].values.tolist() == [[pytest.approx(10.2), "merging", "lateral_merge"]]
 
 
 def test_a_device_conflict_counts_for_the_ticks_whose_predicted_steps_cover_it() -> None:
