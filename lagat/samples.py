@@ -25,6 +25,7 @@ from torch_geometric.data import Data
 from tqdm import tqdm
 
 from .atomic import atomic_torch_save
+from .features import N_NODE_FEATURES
 from .provenance import file_digest
 from . import harmonise
 from .readers import ReaderOptions, read_tables
@@ -143,7 +144,7 @@ def build_packed(df: pd.DataFrame, part_of_row: np.ndarray, stride: int, r_max: 
     n_nodes = torch.tensor([d.num_nodes for d in datas], dtype=torch.long)
     n_edges = torch.tensor([d.edge_index.shape[1] for d in datas], dtype=torch.long)
     zero = torch.zeros(1, dtype=torch.long)
-    packed = {k: torch.cat([getattr(d, k) for d in datas]) if datas else torch.zeros(0) for k in NODE_KEYS}
+    packed = {k: torch.cat([getattr(d, k) for d in datas]) for k in NODE_KEYS} if datas else _empty_nodes()
     packed["edge_index"] = torch.cat([d.edge_index for d in datas], 1) if datas else torch.zeros(2, 0).long()
     packed["edge_attr"] = torch.cat([d.edge_attr for d in datas]) if datas else torch.zeros(0, 5)
     packed["split_code"] = torch.cat(split_codes) if datas else torch.zeros(0, dtype=torch.int8)
@@ -152,6 +153,15 @@ def build_packed(df: pd.DataFrame, part_of_row: np.ndarray, stride: int, r_max: 
     packed["scene_recording"] = torch.tensor(recs, dtype=torch.long)
     packed["scene_frame"] = torch.tensor(frames, dtype=torch.long)
     return packed
+
+
+def _empty_nodes() -> dict[str, torch.Tensor]:
+    """Zero-node fields of their real shapes, so data too short for one window read as an empty dataset (and
+    the callers' "no scenes" errors) instead of failing on a missing dimension."""
+    z = lambda *shape, dtype=torch.float32: torch.zeros(0, *shape, dtype=dtype)  # noqa: E731
+    return {"hist": z(T_OBS, N_NODE_FEATURES), "last_pos": z(2), "last_vel": z(2), "last_acc": z(2),
+            "fut": z(T_FUT, 2), "fut_mask": z(T_FUT, dtype=torch.bool), "length": z(), "width": z(),
+            "vehicle_id": z(dtype=torch.long)}
 
 
 class SceneDataset:
