@@ -180,7 +180,11 @@ def strata_phrase(section: dict) -> str:
 
 
 def format_interval(value: float, interval: list[float]) -> str:
-    """``+0.059 [+0.033, +0.085]``: a signed difference with its interval."""
+    """``+0.059 [+0.033, +0.085]``: a signed difference with its interval (``—`` where there is none)."""
+    if value is None or not np.isfinite(value):
+        return "—"
+    if interval is None:
+        return f"{value:+.3f}"
     return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
 
 

@@ -25,6 +25,9 @@ FEATURE_LAYOUT = {"node": list(NODE_FEATURES), "edge": list(EDGE_FEATURES), "t_o
                   "history_positions": "relative_to_last", "output": "displacement_from_last_pos"}
 
 
+REQUIRED_KEYS = ("model_config", "state_dict", "r_max")
+
+
 class CheckpointError(ValueError):
     """A checkpoint cannot be used by this code (missing, corrupt, other format/version/layout)."""
 
@@ -87,6 +90,12 @@ def read_checkpoint(path: str | Path) -> dict:
         diff = {k: (layout.get(k) if isinstance(layout, dict) else None, v) for k, v in FEATURE_LAYOUT.items()
                 if not isinstance(layout, dict) or layout.get(k) != v}
         raise CheckpointError(f"{path}: feature layout mismatch (checkpoint, code): {diff}")
+    missing = [k for k in REQUIRED_KEYS if k not in ckpt]
+    if missing:
+        raise CheckpointError(f"{path}: checkpoint lacks {missing}")
+    r_max = ckpt["r_max"]
+    if isinstance(r_max, bool) or not isinstance(r_max, (int, float)) or not math.isfinite(r_max):
+        raise CheckpointError(f"{path}: r_max must be a finite number, got {r_max!r}")
     return ckpt
 
 
@@ -96,7 +105,11 @@ def model_from_checkpoint(ckpt: dict) -> LAGAT:
     except (TypeError, KeyError, ValueError) as exc:
         raise CheckpointError(f"bad model_config in checkpoint: {exc}") from exc
     model = LAGAT(config, Normaliser())
-    missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    try:
+        missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+    except (RuntimeError, TypeError, AttributeError) as exc:    # tensor sizes that do not fit the config
+        raise CheckpointError(f"checkpoint weights do not fit its model_config ({config.kind!r}): "
+                              f"{str(exc).strip().splitlines()[-1].strip()}") from exc
     if missing or unexpected:
         raise CheckpointError(f"checkpoint weights do not fit model kind {config.kind!r}: "
                               f"missing {missing[:5]}, unexpected {unexpected[:5]}")
@@ -107,4 +120,7 @@ def model_from_checkpoint(ckpt: dict) -> LAGAT:
 def load_checkpoint(path: str | Path) -> tuple[LAGAT, dict]:
     """``(model in eval mode, checkpoint dict)``; the dict carries r_max, provenance, training log."""
     ckpt = read_checkpoint(path)
-    return model_from_checkpoint(ckpt), ckpt
+    try:
+        return model_from_checkpoint(ckpt), ckpt
+    except CheckpointError as exc:
+        raise CheckpointError(f"{path}: {exc}") from exc

@@ -10,7 +10,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from .quality import QualityConfig
+from .reader_args import add_reader_arguments, reader_options
 from .readers import FORMATS, read_tables
 from .report import DataError
 
@@ -24,22 +24,13 @@ def build_parser() -> argparse.ArgumentParser:
     ins.add_argument("--json", action="store_true", help="print the report as JSON")
     ins.add_argument("--location", default=None, help="location tag (default: from the data or file name)")
     ins.add_argument("--recording", default=None, help="recording tag (default: from the data or file stem)")
-    ins.add_argument("--merge-lanes", type=int, nargs="*", default=None, help="merge/ramp lane numbers")
-    ins.add_argument("--units", choices=("m", "ft"), default="m", help="UTE position units (default m)")
-    ins.add_argument("--on-bad", choices=("error", "drop"), default="error",
-                     help="stop at the first bad value (default) or drop bad rows with counts")
-    ins.add_argument("--resample", choices=("linear", "nearest"), default="linear",
-                     help="24 fps -> 10 Hz: interpolate to exact grid times (default) or paper eq. 5")
-    ins.add_argument("--quality", action="store_true", help="run the optional quality filter")
+    add_reader_arguments(ins)
     return parser
 
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
-    opts = {"location": args.location, "recording": args.recording, "merge_lanes": args.merge_lanes,
-            "units": args.units, "on_bad": args.on_bad, "resample": args.resample}
-    if args.quality:
-        opts["quality"] = QualityConfig()
+    opts = reader_options(args)
     try:
         _, report = read_tables(args.paths, args.format, opts)
     except DataError as exc:

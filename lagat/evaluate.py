@@ -30,6 +30,7 @@ from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.bootstrap import cluster_keys, paired_markdown
 from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
+from lagat.reader_args import add_reader_arguments, reader_options
 from lagat.predictors import ModelPredictor, Predictor, load_predictor, predictor_r_max
 from lagat.provenance import provenance, start_record
 from lagat.report import DataError
@@ -54,6 +55,17 @@ def same_samples(own: Batch, base: Batch, r_max: float) -> Batch:
             and torch.equal(own.last_pos, base.last_pos)):
         raise DataError(f"the scenes built with R_max {r_max} m hold other samples than the first checkpoint's")
     return own
+
+
+class NonFiniteOutput(ValueError):
+    """A predictor gave NaN / inf: its table would be meaningless (a NaN error counts as no miss)."""
+
+
+def check_finite(out: dict, name: str, first: int, end: int) -> None:
+    bad = sum(int((~torch.isfinite(v)).flatten(1).any(1).sum()) for v in out.values())
+    if bad:
+        raise NonFiniteOutput(f"predictor {name!r} gave non-finite outputs (NaN / inf) for {bad} vehicle-horizons "
+                              f"in scenes {first}–{end - 1}; refusing to score it")
 
 
 def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: int = 32, ssm: bool = True,
@@ -84,6 +96,7 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
             for p in predictors:
                 with torch.no_grad():
                     out = p.predict(own.get(graph_radius(p), b))
+                check_finite(out, p.name, k, k + b.num_graphs)
                 acc[p.name].update(out, b, keys)
                 if ssm:
                     rates[p.name].update(out, b)
@@ -220,11 +233,12 @@ def scene_groups(ds, indices: np.ndarray) -> np.ndarray:
     return ds.packed["scene_recording"].numpy()[indices]
 
 
-def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int, cache_dir: str):
+def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int, cache_dir: str,
+                     reader_options: dict | None = None):
     """(scenes, their recording groups, dataset) of ``split`` (``test`` or ``all`` vehicles as targets)."""
     from lagat.samples import load_dataset
     ds = load_dataset(paths, format=fmt, stride=stride, split="70/15/15", split_seed=split_seed, r_max=r_max,
-                      cache_dir=cache_dir)
+                      cache_dir=cache_dir, reader_options=reader_options)
     idx = eval_scene_indices(ds, split)
     part = "test" if split == "test" else None
     return [ds.scene(int(s), part) for s in idx], scene_groups(ds, idx), ds
@@ -245,7 +259,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--cache-dir", default=".cache/lagat")
+    add_reader_arguments(ap)
     a = ap.parse_args(argv)
+    opts = reader_options(a)
     start = start_record()
     set_threads(a.threads)
     try:
@@ -259,8 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     other_radii = sorted({graph_radius(m) for m in models} - {graph_radius(models[0])})
     try:
         scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
-                                              a.cache_dir)
-        graphs = {r: load_eval_scenes(a.data, a.format, a.split, a.stride, r, split_seed, a.cache_dir)[0]
+                                              a.cache_dir, opts)
+        graphs = {r: load_eval_scenes(a.data, a.format, a.split, a.stride, r, split_seed, a.cache_dir, opts)[0]
                   for r in other_radii}
     except ValueError as exc:                       # DataError: names the file, column and row
         print(f"error: {exc}", file=sys.stderr)
@@ -276,7 +292,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups,
                                   graphs=graphs)
-    except DataError as exc:                        # only the sample check of same_samples: a bug stays a traceback
+    except (DataError, NonFiniteOutput) as exc:     # the sample check of same_samples, a broken model; a bug stays a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     res["data_provenance"] = ds.provenance

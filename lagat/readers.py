@@ -96,7 +96,7 @@ def default_location(path: Path) -> str:
 def detect_format(path: str | Path) -> str:
     """Format from the content: header names (CSV) or 18 numeric whitespace fields (NGSIM .txt)."""
     path = Path(path)
-    with open(path, "r", errors="replace") as fh:
+    with open(path, "r", encoding="utf-8-sig", errors="replace") as fh:    # -sig: a BOM (Excel export)
         first = fh.readline()
         while first and not first.strip():
             first = fh.readline()
@@ -211,7 +211,12 @@ def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> 
 
 
 # ------------------------------------------------------------------------------------------- checks
-def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, first_line: int, options: ReaderOptions,
+def _shown(value) -> str:
+    """A cell as the message shows it: text quoted, numbers plain (not ``np.float64(nan)``)."""
+    return repr(value) if isinstance(value, str) else str(value.item() if isinstance(value, np.generic) else value)
+
+
+def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, options: ReaderOptions,
              report: DataReport, nan_ok: tuple[str, ...] = ()) -> pd.DataFrame:
     """Coerce ``columns`` to numbers; a non-numeric or NaN value is an error naming file, column and row.
 
@@ -230,8 +235,8 @@ def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, first_line: int,
             if mask.any():
                 if options.on_bad == "error":
                     r = int(np.flatnonzero(mask)[0])
-                    raise DataError(f"{path}: column {col!r}, row {r + 1} (line {r + first_line}): "
-                                    f"{kind} value {s.iloc[r]!r}")
+                    raise DataError(f"{path}: column {col!r}, row {r + 1} (line {int(raw['_line'].iloc[r])}): "
+                                    f"{kind} value {_shown(s.iloc[r])}")
                 report.reject(f"{kind} {col}", int((mask & ~bad_rows).sum()))
                 bad_rows |= mask
         raw[col] = num
@@ -249,10 +254,24 @@ def _check_values(raw: pd.DataFrame, rules: list[tuple[str, np.ndarray, str]], p
             if options.on_bad == "error":
                 r = int(np.flatnonzero(mask)[0])
                 raise DataError(f"{path}: column {col!r}, line {int(raw['_line'].iloc[r])}: {why} "
-                                f"(value {raw[col].iloc[r]!r})")
+                                f"(value {_shown(raw[col].iloc[r])})")
             report.reject(f"{col}: {why}", int((mask & ~bad_rows).sum()))
             bad_rows |= mask
     return raw.loc[~bad_rows].reset_index(drop=True) if bad_rows.any() else raw
+
+
+def _line_numbers(path: Path, n_rows: int, header_lines: int) -> np.ndarray:
+    """The file line (1-based) of each data row. pandas skips blank and whitespace-only lines, so the row index
+    gives the line only without them; with them the lines are counted (the file is read once more)."""
+    simple = np.arange(header_lines + 1, header_lines + 1 + n_rows)
+    data = path.read_bytes()
+    if data.count(b"\n") + (not data.endswith(b"\n")) == header_lines + n_rows:    # no line was skipped
+        return simple
+    lines = data.split(b"\n")
+    if lines and not lines[-1].strip():
+        lines.pop()
+    numbers = np.array([i + 1 for i, line in enumerate(lines) if line.strip()][header_lines:], dtype=np.int64)
+    return numbers if len(numbers) == n_rows else simple    # e.g. quoted line breaks: keep the row-based count
 
 
 def _read_table(path: Path, **kw) -> pd.DataFrame:
@@ -283,9 +302,9 @@ def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> t
                         f"found {raw.shape[1]} (line 1)")
     raw.columns = NGSIM_TXT_COLUMNS
     raw = raw.rename(columns={"v_Length": "v_length"})
-    raw["_line"] = np.arange(1, len(raw) + 1)
+    raw["_line"] = _line_numbers(path, len(raw), 0)
     report.rows_read += len(raw)
-    raw = _numeric(raw, NGSIM_NUMERIC, path, 1, options, report)
+    raw = _numeric(raw, NGSIM_NUMERIC, path, options, report)
     location = options.location or default_location(path)
     recording = pd.Series(options.recording or path.stem, index=raw.index, dtype="string")
     return _ngsim_to_si(raw, pd.Series(location, index=raw.index, dtype="string"), recording, path,
@@ -315,9 +334,9 @@ def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> t
         raise DataError(f"{path}: NGSIM CSV column(s) {missing} missing (columns found: "
                         f"{list(raw.columns)[:10]}...){hint}")
     raw = raw.rename(columns={lower[c.lower()]: c for c in need})
-    raw["_line"] = np.arange(2, len(raw) + 2)
+    raw["_line"] = _line_numbers(path, len(raw), 1)
     report.rows_read += len(raw)
-    raw = _numeric(raw, NGSIM_NUMERIC, path, 2, options, report)
+    raw = _numeric(raw, NGSIM_NUMERIC, path, options, report)
     loc_col = raw["Location"].astype("string")
     bad_loc = loc_col.isna().to_numpy()
     raw = _check_values(raw, [("Location", bad_loc, "missing location")], path, options, report)
@@ -410,12 +429,12 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         tried = {m: aliases.get(m, aliases.get("time", [])) for m in missing}
         raise DataError(f"{path}: UTE column(s) missing for {missing} (aliases tried: {tried}; columns found: "
                         f"{list(raw.columns)[:12]}); pass aliases={{...}}{hint}")
-    raw["_line"] = np.arange(2, len(raw) + 2)
+    raw["_line"] = _line_numbers(path, len(raw), 1)
     report.rows_read += len(raw)
     numeric = [col[k] for k in ("vehicle_id", "frame", "time", "x", "y", "speed", "accel", "lane", "length",
                                 "width", "vclass", "leader_id", "follower_id", "leader_gap", "direction")
                if k in col]
-    raw = _numeric(raw, numeric, path, 2, options, report)
+    raw = _numeric(raw, numeric, path, options, report)
     scale = FEET if options.units == "ft" else 1.0
     g = lambda k: raw[col[k]].to_numpy(dtype=float)  # noqa: E731
     if "time" in col:
@@ -443,7 +462,7 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
                      f"{options.default_width_m} m used")
     if "length" in col and options.units == "m" and np.median(length) > 9.0:
         raise DataError(f"{path}: column {col['length']!r}: median vehicle length {np.median(length):.2f} m "
-                        f"is not plausible (cars are ~4.5 m): the data look like feet; pass units='ft'")
+                        f"is not plausible (cars are ~4.5 m): the data look like feet; pass units='ft' (--units ft)")
     location = options.location or default_location(path)
     recording = np.full(n, options.recording or path.stem, dtype=object)
     if "direction" in col:

@@ -330,10 +330,11 @@ def plan_from_args(a: argparse.Namespace) -> Plan:
     if a.pretrain_duration is not None:
         recs = tuple(replace(r, duration_s=a.pretrain_duration) if r.scenario in PRETRAIN_SCENARIOS else r
                      for r in recs)
-    return replace(plan, recordings=recs, stride=a.stride or plan.stride,
-                   pretrain_stride=a.pretrain_stride or plan.pretrain_stride,
-                   pretrain_epochs=a.pretrain_epochs or plan.pretrain_epochs,
-                   finetune_epochs=a.finetune_epochs or plan.finetune_epochs)
+    given = lambda value, default: default if value is None else value  # noqa: E731  (0 is an error, not "default")
+    return replace(plan, recordings=recs, stride=given(a.stride, plan.stride),
+                   pretrain_stride=given(a.pretrain_stride, plan.pretrain_stride),
+                   pretrain_epochs=given(a.pretrain_epochs, plan.pretrain_epochs),
+                   finetune_epochs=given(a.finetune_epochs, plan.finetune_epochs))
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -371,6 +372,9 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--models without lagat needs --out: results/reference must keep its LA-GAT checkpoint")
     if a.pretrain_duration is not None and a.pretrain_duration <= 0:
         ap.error(f"--pretrain-duration must be > 0 s, got {a.pretrain_duration:g}")
+    for flag in ("stride", "pretrain_stride", "pretrain_epochs", "finetune_epochs"):
+        if getattr(a, flag) is not None and getattr(a, flag) < 1:
+            ap.error(f"--{flag.replace('_', '-')} must be >= 1, got {getattr(a, flag)}")
     plan = plan_from_args(a)
     kinds = tuple(k for k in KINDS if k in a.models)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")

@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -268,8 +269,12 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
     cache_file = Path(cache_dir) / f"scenes-{key[:20]}.pt" if cache_dir is not None else None
     parts = tuple(n for n, _ in SPLITS[split])
     if cache_file is not None and cache_file.is_file():
-        blob = torch.load(cache_file, weights_only=True)
-        if blob.get("key") == key:
+        try:
+            blob = torch.load(cache_file, weights_only=True)
+        except Exception as exc:       # truncated / corrupt (e.g. the disk filled): rebuild it, say so
+            warnings.warn(f"{cache_file}: unreadable dataset cache ({exc.__class__.__name__}), rebuilding it")
+            blob = {}
+        if isinstance(blob, dict) and blob.get("key") == key:
             return _from_blob(blob, parts)
     df, report = read_tables(paths, format, reader_options)
     table = assign_splits(df, split, split_seed)

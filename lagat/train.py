@@ -31,6 +31,7 @@ from lagat.losses import LossConfig, lagat_loss
 from lagat.metrics import MetricAccumulator
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
 from lagat.normalisation import fit_normaliser
+from lagat.reader_args import add_reader_arguments, reader_options
 
 STAGES = {
     "pretrain": dict(lr=1e-3, epochs=10, split="70/15/15"),
@@ -141,6 +142,24 @@ class TrainResult:
     wall_s: float
 
 
+RESUME_FREE = ("epochs", "threads", "progress")   # may differ on --resume: the epochs trained stay what they were
+
+
+def check_resumable(ck: dict, cfg: TrainConfig, provenance: dict | None, path: Path) -> None:
+    """Refuse to continue a run with other settings or data: its log, checkpoint and provenance would claim
+    settings the kept epochs were not trained with (the optimizer state keeps the stored learning rate)."""
+    stored = (ck.get("training") or {}).get("config") or {}
+    mine = json.loads(json.dumps(asdict(cfg)))
+    diff = {k: (stored.get(k), v) for k, v in mine.items() if k not in RESUME_FREE and stored.get(k) != v}
+    if diff:
+        raise CheckpointError(f"--resume: {path} was trained with other settings (stored, now): {diff}; "
+                              "resume with the stored settings or train into another --out")
+    key, now = (ck.get("provenance") or {}).get("cache_key"), (provenance or {}).get("cache_key")
+    if key != now:
+        raise CheckpointError(f"--resume: {path} was trained on other data or data-layer code (dataset cache key "
+                              f"{str(key)[:12]} stored, {str(now)[:12]} now); train into another --out")
+
+
 def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, out_dir: str | Path,
           provenance: dict | None = None, resume: bool = False) -> TrainResult:
     """Train on in-memory scenes; the CLI and ``lagat.reproduce`` both call this."""
@@ -169,6 +188,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         if not last_path.is_file():
             raise CheckpointError(f"--resume: {last_path} does not exist")
         ck = read_checkpoint(last_path)
+        check_resumable(ck, cfg, provenance, last_path)
         model.load_state_dict(ck["state_dict"])
         st = ck.get("resume") or {}
         if not st:
@@ -271,6 +291,7 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
     p.add_argument("--cache-dir", default=".cache/lagat")
     p.add_argument("--no-progress", action="store_true", help="no progress bars (a line per epoch remains)")
+    add_reader_arguments(p)
     return p
 
 
@@ -278,21 +299,21 @@ def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
     d = STAGES[a.stage]
     try:
-        cfg = TrainConfig(stage=a.stage, model=a.model, epochs=a.epochs or d["epochs"], batch_size=a.batch_size,
-                          lr=a.lr or d["lr"], seed=a.seed, lambda_ttc=a.lambda_ttc, cv_residual=a.cv_residual,
+        cfg = TrainConfig(stage=a.stage, model=a.model, epochs=d["epochs"] if a.epochs is None else a.epochs,
+                          batch_size=a.batch_size, lr=d["lr"] if a.lr is None else a.lr, seed=a.seed, lambda_ttc=a.lambda_ttc, cv_residual=a.cv_residual,
                           init=a.init, threads=a.threads, progress=not a.no_progress)
         init_r_max = read_checkpoint(a.init)["r_max"] if a.init else None
         if a.init and a.cv_residual != bool(read_checkpoint(a.init)["model_config"].get("cv_residual")):
             cfg = replace(cfg, cv_residual=bool(read_checkpoint(a.init)["model_config"].get("cv_residual")))
         from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
-                          r_max=init_r_max, cache_dir=a.cache_dir)
+                          r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
+        out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
+        res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out,
+                    provenance=ds.provenance, resume=a.resume)
     except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
-    res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out,
-                provenance=ds.provenance, resume=a.resume)
     print(json.dumps({"out": str(res.out_dir), "best": str(res.best_path), "best_val": res.best_val,
                       "partial": res.partial, "wall_s": round(res.wall_s, 1)}))
     return 130 if res.partial else 0

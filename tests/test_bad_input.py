@@ -126,6 +126,24 @@ def test_any_corrupted_cell_is_reported_exactly(tmp_path, row, col, bad):
     assert f"column {col!r}, row {row + 1} (line {row + 2})" in msg, msg
 
 
+def test_line_numbers_count_the_blank_lines_pandas_skips(tmp_path):
+    lines = NGSIM_SAMPLE.read_text().splitlines()[:61]
+    cells = lines[40].split(",")
+    cells[list(BASE.columns).index("Local_Y")] = "NaN"      # data row 40 = file line 41 without blank lines
+    lines[40] = ",".join(cells)
+    path = tmp_path / "blank.csv"
+    path.write_text("\n".join(lines[:10] + ["", "   "] + lines[10:]) + "\n")
+    with pytest.raises(DataError, match=r"column 'Local_Y', row 40 \(line 43\): missing/NaN value nan$"):
+        read_trajectories(path)
+
+
+def test_a_byte_order_mark_does_not_hide_the_format(tmp_path):
+    from lagat.readers import detect_format
+    path = ute()(tmp_path / "excel.csv")
+    path.write_bytes(b"\xef\xbb\xbf" + path.read_bytes())   # UTF-8 BOM, as spreadsheet exports write
+    assert detect_format(path) == "ute"
+
+
 def test_two_files_with_the_same_recording_tag_are_refused(tmp_path):
     from lagat.readers import read_tables
     a = write_csv(BASE, tmp_path / "a.csv")

@@ -64,3 +64,18 @@ def test_no_partial_file_left_on_failed_save(tmp_path):
     with pytest.raises(CheckpointError):
         save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=float("nan"))
     assert list(tmp_path.iterdir()) == []
+
+
+def test_weights_of_other_sizes_and_missing_entries_are_refused_naming_the_file(tmp_path):
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0)
+    ck = torch.load(path, weights_only=True)
+    ck["model_config"]["hidden"] = 128                      # the weights were trained with 64
+    torch.save(ck, tmp_path / "hidden.pt")
+    with pytest.raises(CheckpointError, match=r"hidden\.pt: checkpoint weights do not fit .*size mismatch"):
+        load_checkpoint(tmp_path / "hidden.pt")
+    for key in ("state_dict", "r_max"):
+        ck = torch.load(path, weights_only=True)
+        del ck[key]
+        torch.save(ck, tmp_path / f"no_{key}.pt")
+        with pytest.raises(CheckpointError, match=rf"no_{key}\.pt: checkpoint lacks \['{key}'\]"):
+            read_checkpoint(tmp_path / f"no_{key}.pt")

@@ -85,3 +85,25 @@ def test_graphs_of_other_samples_are_refused():
     b.vehicle_id = a.vehicle_id.clone()
     with pytest.raises(DataError, match="R_max 8.0 m hold other samples"):
         same_samples(b, a, 8.0)                     # same ids, other positions
+
+
+def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, capsys):
+    """Data too short for one 30-frame window is "no evaluation scenes", not an index error; a model whose
+    outputs are NaN is refused, not scored (a NaN error would count as no miss) and no table is written."""
+    import torch
+    from fixtures_data import NGSIM_SAMPLE
+    from lagat.evaluate import main
+    short = tmp_path / "short.csv"
+    short.write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))
+    ref = "results/reference/lagat_finetuned.pt"
+    ck = torch.load(ref, weights_only=True)
+    ck["state_dict"]["heads.heads.10.mlp.0.weight"].fill_(float("nan"))
+    torch.save(ck, tmp_path / "nan.pt")
+    cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
+    for args, pattern in ((["--checkpoint", ref, "--data", str(short)], "no evaluation scenes"),
+                          (["--checkpoint", str(tmp_path / "nan.pt"), "--data", str(NGSIM_SAMPLE), "--split", "all"],
+                           "predictor 'lagat' gave non-finite outputs")):
+        assert main([*args, "--out", str(tmp_path / "out"), *cache]) == 2
+        err = capsys.readouterr().err
+        assert pattern in err and "Traceback" not in err, err
+    assert not (tmp_path / "out" / "results.json").exists()

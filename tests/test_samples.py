@@ -126,6 +126,16 @@ def test_cache_roundtrip_and_key(ngsim_txt, tmp_path):
     assert not list(tmp_path.glob("*.tmp"))              # atomic write leaves no temp file
 
 
+def test_a_corrupt_cache_file_is_rebuilt_with_a_warning(ngsim_txt, tmp_path):
+    a = load_dataset(ngsim_txt, cache_dir=tmp_path, progress=False)
+    (cache,) = tmp_path.glob("*.pt")
+    cache.write_bytes(cache.read_bytes()[:1000])          # e.g. the disk filled while another job wrote it
+    with pytest.warns(UserWarning, match=rf"{cache.name}: unreadable dataset cache"):
+        b = load_dataset(ngsim_txt, cache_dir=tmp_path, progress=False)
+    assert all(torch.equal(v, b.packed[k]) for k, v in a.packed.items())
+    assert torch.load(cache, weights_only=True)["key"]      # written again, whole
+
+
 def test_70_30_split_parts(ngsim_txt, tmp_path):
     d = load_dataset(ngsim_txt, split="70/30", cache_dir=None, progress=False)
     assert d.parts == ("train", "val")

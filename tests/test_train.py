@@ -1,11 +1,12 @@
 """Training: the loss goes down, seeded runs repeat, resume equals an uninterrupted run, finetune freezes
 the encoder, outputs (log, checkpoints, status) are written."""
 import json
+import re
 
 import pytest
 import torch
 
-from lagat.checkpoint import load_checkpoint
+from lagat.checkpoint import CheckpointError, load_checkpoint
 from lagat.train import TrainConfig, main, train
 from lagat.synthetic import synthetic_scenes
 
@@ -80,3 +81,43 @@ def test_bad_configuration_is_a_clear_error(tmp_path):
     with pytest.raises(ValueError, match="no validation scenes"):
         train(_cfg(), _data()[0], [], 60.0, tmp_path)
     assert main(["finetune", "--data", "x.txt"]) == 2
+
+
+def test_resume_with_other_settings_or_data_is_refused(tmp_path):
+    """A resumed run must be the run it continues: other settings would be claimed by its log and checkpoint
+    while the optimizer state kept the stored ones; other data would mix two datasets under one provenance."""
+    tr, va = _data()
+    train(_cfg(epochs=1), tr, va, 60.0, tmp_path, provenance={"cache_key": "A"})
+    with pytest.raises(CheckpointError, match=r"other settings .*'lr': \(0\.001, 0\.5\)"):
+        train(_cfg(epochs=2, lr=0.5), tr, va, 60.0, tmp_path, provenance={"cache_key": "A"}, resume=True)
+    with pytest.raises(CheckpointError, match=r"other settings .*'model': \('lagat', 'lstm'\)"):
+        train(_cfg(epochs=2, model="lstm"), tr, va, 60.0, tmp_path, provenance={"cache_key": "A"}, resume=True)
+    with pytest.raises(CheckpointError, match="other data"):
+        train(_cfg(epochs=2), tr, va, 60.0, tmp_path, provenance={"cache_key": "B"}, resume=True)
+    res = train(_cfg(epochs=2, threads=2), tr, va, 60.0, tmp_path, provenance={"cache_key": "A"}, resume=True)
+    assert len(res.history) == 2                             # more epochs and other threads: allowed
+
+
+def test_cli_errors_are_one_line_and_zero_is_not_the_default(tmp_path, capsys):
+    """Errors raised while training (a short file, a missing resume state) and a zero epoch count are
+    ``error:`` lines with exit status 2, not tracebacks or the default silently used."""
+    from fixtures_data import NGSIM_SAMPLE
+    short = tmp_path / "short.csv"
+    short.write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))   # 20 rows: no window
+    cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"]
+    for args, pattern in ((["--data", str(short)], "no training scenes|cannot compute R_max"),
+                          (["--data", str(NGSIM_SAMPLE), "--resume"], r"last\.pt does not exist"),
+                          (["--data", str(NGSIM_SAMPLE), "--epochs", "0"], "must be positive")):
+        assert main(["pretrain", *args, "--out", str(tmp_path / "t"), *cache]) == 2
+        err = capsys.readouterr().err
+        assert re.search(pattern, err) and "Traceback" not in err, err
+
+
+def test_reader_options_reach_the_dataset_and_its_provenance(tmp_path):
+    """What ``lagat.data inspect`` can tell the readers (feet, drop bad rows, quality filter), training can too."""
+    from fixtures_data import NGSIM_SAMPLE
+    out = tmp_path / "t"
+    assert main(["pretrain", "--data", str(NGSIM_SAMPLE), "--on-bad", "drop", "--epochs", "1", "--out", str(out),
+                 "--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"]) == 0
+    _, ck = load_checkpoint(out / "best.pt")
+    assert ck["provenance"]["settings"]["reader_options"] == {"on_bad": "drop"}
