@@ -14,11 +14,13 @@ Unannotated networks (a user's own ``--net``) are inferred:
   when all its successors are merge lanes; a lane netconvert flags ``acceleration`` is ``acceleration``;
   where two edges of one carriageway join, the lanes of the narrower one are ``onramp``; where one splits,
   the narrower outgoing edge's lanes are ``offramp``.
-- lane numbers are geometric: the lane's mid-point lateral offset from the carriageway's left edge divided
-  by the median lane width.
+- lane numbers are geometric: the lane's lateral offset from the carriageway's left edge divided by the
+  median lane width, taken at the lane's end nearer the road (a ramp at an angle is numbered where it joins
+  or leaves, next to the lane it meets).
 
-The canonical transform projects onto each carriageway's main travel direction (length-weighted mean of
-lane directions): x from the carriageway's upstream end, y from its left road edge increasing to the right.
+The canonical transform projects onto each carriageway's main travel direction (length-weighted mean of the
+directions of its ``main`` lanes, so a ramp at an angle does not tilt it): x from the carriageway's upstream
+end, y from the main road's left edge increasing to the right.
 This is exact for straight (or straightened) sites; on a curved user network it is a projection, and x/y
 drift from the true along/across-road coordinates with the curvature (documented limitation).
 """
@@ -136,6 +138,14 @@ def _lane_direction(shape: np.ndarray) -> tuple[np.ndarray, float]:
     return (total / norm if norm > 0 else np.array([1.0, 0.0])), length
 
 
+def _lane_offset(shape: np.ndarray, left: np.ndarray, left_edge: float, road_width: float) -> float:
+    """Lateral offset of a lane's centre line from the road's left edge, at the end of the lane nearer the road
+    (a ramp is numbered where it joins or leaves the road, not half-way along its approach)."""
+    ends = left_edge - shape[[0, -1]] @ left
+    off_road = np.maximum(0.0, np.maximum(-ends, ends - road_width))
+    return float(ends[int(np.argmin(off_road))])
+
+
 def _components(edges: list, edge_index: dict[str, int]) -> list[int]:
     """Connected components of normal edges linked by outgoing connections (union-find)."""
     parent = list(range(len(edges)))
@@ -250,16 +260,23 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
         rec = {e.getID(): e.getParams().get("lagat.record", "1") != "0" for e in cw_edges}
         cw_lanes = [ln for e in cw_edges for ln in e.getLanes()]
         shapes = {ln.getID(): np.asarray(ln.getShape(), dtype=float)[:, :2] for ln in cw_lanes}
-        dirs = [_lane_direction(shapes[ln.getID()]) for ln in cw_lanes]
+        role_of = {ln.getID(): ln.getParams().get("lagat.role", roles.get(ln.getID(), "main")) for ln in cw_lanes}
+        for lid, role in role_of.items():
+            if role not in ROLES:
+                raise NetworkError(f"{net_file}: lane {lid!r}: lagat.role={role!r} is not one of {sorted(ROLES)}")
+        ref_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
+        # the frame follows the main road: a ramp joining at an angle must not tilt it or move its left edge
+        road = [ln for ln in ref_lanes if role_of[ln.getID()] == "main"] or ref_lanes
+        dirs = [_lane_direction(shapes[ln.getID()]) for ln in road]
         mean_dir = sum(d * length for d, length in dirs)
         along = mean_dir / np.linalg.norm(mean_dir)
         left = np.array([-along[1], along[0]])
-        ref_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
         pts = np.vstack([shapes[ln.getID()] for ln in ref_lanes])
         proj = pts @ along
         origin = along * proj.min()
-        left_edge = max(float((shapes[ln.getID()] @ left).max()) + ln.getWidth() / 2 for ln in ref_lanes)
+        left_edge = max(float((shapes[ln.getID()] @ left).max()) + ln.getWidth() / 2 for ln in road)
         width = float(np.median([ln.getWidth() for ln in cw_lanes]))
+        road_width = max(left_edge - float((shapes[ln.getID()] @ left).min()) + ln.getWidth() / 2 for ln in road)
         numbers: dict[str, int] = {}
         for ln in cw_lanes:
             params = ln.getParams()
@@ -269,14 +286,10 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
                     raise NetworkError(f"{net_file}: lane {ln.getID()!r}: lagat.ngsim_lane_id={raw!r} is not an int >= 1")
                 numbers[ln.getID()] = int(raw)
             else:
-                shp = shapes[ln.getID()]
-                mid = shp.mean(axis=0) if len(shp) == 2 else shp[len(shp) // 2]
-                offset = left_edge - float(mid @ left) - ln.getWidth() / 2
+                offset = _lane_offset(shapes[ln.getID()], left, left_edge, road_width) - ln.getWidth() / 2
                 numbers[ln.getID()] = max(1, int(round(offset / width)) + 1)
-            role = params.get("lagat.role", roles.get(ln.getID(), "main"))
-            if role not in ROLES:
-                raise NetworkError(f"{net_file}: lane {ln.getID()!r}: lagat.role={role!r} is not one of {sorted(ROLES)}")
-            lanes[ln.getID()] = LaneInfo(ln.getID(), ci, numbers[ln.getID()], role, rec[ln.getEdge().getID()])
+            lanes[ln.getID()] = LaneInfo(ln.getID(), ci, numbers[ln.getID()], role_of[ln.getID()],
+                                         rec[ln.getEdge().getID()])
         rec_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
         direction = int(cw_edges[0].getParams().get("lagat.direction", ci + 1)) if annotated else ci + 1
         carriageways.append(Carriageway(

@@ -85,3 +85,39 @@ def write_blocked_routes(path: Path) -> Path:
         '  <flow id="f" type="car" route="r" begin="1" end="30" period="1.5" departSpeed="max"/>\n'
         '</routes>\n')
     return path
+
+
+def build_angled_ramps_net(folder: Path) -> Path:
+    """A straight 2-lane road along x with a 1-lane on-ramp joining at an angle into a 3-lane section whose
+    right lane ends, and a 1-lane off-ramp leaving at an angle further on (ramps 60 m off the road at their far
+    ends): the frame must follow the road, not the ramps."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "ramps.nod.xml").write_text(
+        '<nodes>\n'
+        '  <node id="a" x="0" y="0"/> <node id="b" x="300" y="0"/> <node id="c" x="500" y="0"/>\n'
+        '  <node id="d" x="800" y="0"/> <node id="e" x="1100" y="0"/>\n'
+        '  <node id="r" x="100" y="-60"/> <node id="s" x="1000" y="-60"/>\n'
+        '</nodes>\n')
+    (folder / "ramps.edg.xml").write_text(
+        '<edges>\n'
+        '  <edge id="m1" from="a" to="b" numLanes="2" speed="27.8"/>\n'
+        '  <edge id="on" from="r" to="b" numLanes="1" speed="22.2"/>\n'
+        '  <edge id="m2" from="b" to="c" numLanes="3" speed="27.8"/>\n'
+        '  <edge id="m3" from="c" to="d" numLanes="2" speed="27.8"/>\n'
+        '  <edge id="m4" from="d" to="e" numLanes="2" speed="27.8"/>\n'
+        '  <edge id="off" from="d" to="s" numLanes="1" speed="22.2"/>\n'
+        '</edges>\n')
+    (folder / "ramps.con.xml").write_text(
+        '<connections>\n'
+        '  <connection from="m1" to="m2" fromLane="0" toLane="1"/> <connection from="m1" to="m2" fromLane="1" toLane="2"/>\n'
+        '  <connection from="on" to="m2" fromLane="0" toLane="0"/>\n'
+        '  <connection from="m2" to="m3" fromLane="1" toLane="0"/> <connection from="m2" to="m3" fromLane="2" toLane="1"/>\n'
+        '  <connection from="m3" to="m4" fromLane="0" toLane="0"/> <connection from="m3" to="m4" fromLane="1" toLane="1"/>\n'
+        '  <connection from="m3" to="off" fromLane="0" toLane="0"/>\n'
+        '</connections>\n')
+    net = folder / "ramps.net.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "ramps.nod.xml"),
+                    "-e", str(folder / "ramps.edg.xml"), "-x", str(folder / "ramps.con.xml"),
+                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
+                   check=True, capture_output=True)
+    return net

@@ -119,3 +119,18 @@ def test_builds_without_the_venv_on_path(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("PATH", str(tmp_path / "empty"))
     net = build_net("sqm_w2", source_dir=src, build_dir=tmp_path / "build")
     assert net.is_file() and load_lane_map(net).annotated
+
+
+def test_ramps_at_an_angle_neither_tilt_the_frame_nor_stretch_the_lane_numbers(tmp_path: Path) -> None:
+    """A user's network whose ramps meet the road at an angle: the frame follows the main road, every edge's
+    lanes are numbered 1..n from the left, and a ramp takes the number of the place where it joins or leaves."""
+    from loop_nets import build_angled_ramps_net
+    lm = load_lane_map(build_angled_ramps_net(tmp_path))
+    (cw,) = lm.carriageways
+    assert np.allclose(cw.along, [1.0, 0.0], atol=1e-9) and cw.lane_count == 3
+    lanes = {k: (v.lane, v.role) for k, v in lm.lanes.items() if not k.startswith(":")}
+    assert lanes == {"m1_1": (1, "main"), "m1_0": (2, "main"), "m2_2": (1, "main"), "m2_1": (2, "main"),
+                     "m2_0": (3, "merge"), "m3_1": (1, "main"), "m3_0": (2, "main"), "m4_1": (1, "main"),
+                     "m4_0": (2, "main"), "on_0": (3, "merge"), "off_0": (3, "offramp")}
+    x, y = lm.to_canonical(np.array([[0.0, -1.6], [1100.0, -1.6]]), np.zeros(2, dtype=np.int64))
+    assert np.allclose(y, y[0]) and np.allclose(x, [0.0, 1100.0])     # a lane's centre line keeps its y
