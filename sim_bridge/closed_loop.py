@@ -215,7 +215,7 @@ class ClosedLoopObserver:
         steps = pd.read_parquet(steps_path) if steps_path.is_file() else None
         traj_path = out / rf.TRAJECTORIES
         traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
-        device_on = conflicts is not None and (out / "ssm.xml").is_file()
+        device_on = conflicts is not None and (out / rf.SSM_XML).is_file()   # this run's: cleared at its start
         metrics: dict = {"prediction": self.scorer.result(), "prediction_paired": self.scorer.paired()}
         rf.atomic_write_df(out / rf.PREDICTION_VEHICLES, self.scorer.vehicle_table())
         if device_on:

@@ -53,7 +53,7 @@ from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.simulation import starting_teleports
 
 log = logging.getLogger(__name__)
-BASELINE_DIR = "sumo_driven"
+BASELINE_DIR = rf.SUMO_DRIVEN_DIR
 PLACE_TOL_M = 1.0
 STUCK_STEPS = 50                   # 5 s of failed placements → back to SUMO's driver model
 SUMO_SPEED_MODE = 31               # SUMO's defaults, restored on release

@@ -121,6 +121,7 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
     sim = Simulation(config, out, ssm=ssm)
     inputs = {"scenario": config.source if Path(config.source).is_file() else None, "network": sim.net_file,
@@ -193,7 +194,7 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
     rf.atomic_write_df(out / rf.CONFLICTS_CSV, conflicts)
     rf.atomic_write_df(out / rf.CONFLICT_STEPS, steps)
     collisions = parse_collisions(out / COLLISIONS_XML, clock_offset=config.step_s)
-    rf.atomic_write_df(out / "collisions.csv", collisions)
+    rf.atomic_write_df(out / rf.COLLISIONS_CSV, collisions)
     vtypes = sim.stream.vtype_of if sim.stream is not None else {}
     rf.atomic_write_df(out / rf.VEHICLE_IDS, pd.DataFrame(
         {"sumo_id": list(ids), "vehicle_id": list(ids.values()), "vtype": [vtypes.get(k, "") for k in ids]}))

@@ -10,7 +10,7 @@ import datetime as _dt
 import json
 import os
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterable
 
 import numpy as np
 import pandas as pd
@@ -34,6 +34,19 @@ CONFLICT_LEADS = "conflict_leads.parquet"   # lead time per detected device conf
 PREDICTION_VEHICLES = "prediction_vehicles.parquet"   # ADE / FDE sums per vehicle (sim_bridge.pool reads it)
 CONFIG_JSON = "config.json"
 PROVENANCE_JSON = "provenance.json"   # command, software versions, git commit, input digests
+COLLISIONS_CSV = "collisions.csv"
+SSM_XML = "ssm.xml"                   # written by SUMO (its SSM device; none when no vehicle carries it)
+COLLISIONS_XML = "collisions.xml"     # written by SUMO
+SUMO_LOG = "sumo.log"                 # written by SUMO
+ROUTES_XML = "routes.rou.xml"         # the routes generated from a scenario's [[flows]]
+PLOTS = ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "conflict_leads.png")
+TIME_SPACE_PLOTS = "time_space_lane*.png"
+SUMO_DRIVEN_DIR = "sumo_driven"       # the --drive-share reference run (a run folder of its own)
+
+# every file a run writes into its folder: removed before a run starts (``clear_run_outputs``)
+RUN_OUTPUTS = (METRICS_JSON, SUMMARY_MD, TRAJECTORIES, CONFLICTS, CONFLICTS_CSV, CONFLICT_STEPS, VEHICLE_IDS,
+               CONFLICT_PAIRS, SSM_PAIRS_OURS, SSM_PAIRS_DEVICE, CONFLICT_LEADS, PREDICTION_VEHICLES, CONFIG_JSON,
+               PROVENANCE_JSON, COLLISIONS_CSV, SSM_XML, COLLISIONS_XML, SUMO_LOG, ROUTES_XML, *PLOTS)
 
 # metrics.json keys of DESIGN §8 (added over time, never renamed)
 SIM_KEYS = ("duration_s", "steps", "vehicles_inserted", "vehicles_arrived", "collisions", "teleports",
@@ -44,6 +57,29 @@ SSM_KEYS = ("conflicts", "ttc_below_threshold", "drac_above_threshold", "min_ttc
 def default_run_dir(scenario: str, seed: int, root: Path = Path("results")) -> Path:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S")
     return root / scenario / f"{stamp}-seed{seed}"
+
+
+def clear_run_outputs(folder: Path, keep: Iterable[Path | str | None] = ()) -> list[Path]:
+    """Remove the files an earlier run left in ``folder`` (``RUN_OUTPUTS``, the time-space plots, temp files
+    of interrupted writes, and the same in its ``sumo_driven/`` reference run), so that no old file is read as
+    this run's: SUMO writes no ssm.xml when it fails to start or no vehicle carries the device. Other files
+    are the user's and stay, and so does any path in ``keep`` (the run's inputs, e.g. a routes file kept
+    there). Returns the removed paths."""
+    folder = Path(folder)
+    if not folder.is_dir():
+        return []
+    kept = {Path(p).resolve() for p in keep if p}
+    names = [*RUN_OUTPUTS, TIME_SPACE_PLOTS, *(f".{n}.*.tmp" for n in RUN_OUTPUTS)]
+    found = {p for pattern in names for p in folder.glob(pattern)}
+    removed = sorted(p for p in found if p.is_file() and p.resolve() not in kept)
+    for p in removed:
+        p.unlink()
+    reference = folder / SUMO_DRIVEN_DIR
+    if reference.is_dir():
+        removed += clear_run_outputs(reference, kept)
+        if not any(reference.iterdir()):
+            reference.rmdir()
+    return removed
 
 
 def atomic_write_df(path: Path, df: pd.DataFrame) -> None:

@@ -22,15 +22,11 @@ from libsumo import constants as tc
 from lagat.schema import CANONICAL_COLUMNS
 from sim_bridge.network import (LT_AX, LT_AY, LT_CW, LT_LANE, LT_LANE_COUNT, LT_LEFT_EDGE, LT_LX, LT_LY,
                                 LT_MERGE, LT_O_ALONG, LT_RECORD, LaneMap, load_lane_map)
+# SSM_XML … ROUTES_XML: files a run writes into its folder (named in run_folder with the folder's other files)
+from sim_bridge.run_folder import COLLISIONS_XML, ROUTES_XML, SSM_XML, SUMO_LOG, atomic_write_text
 from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
 
 LEADER_LOOKAHEAD_M = 150.0
-
-# Output files a run writes into its folder (names used by run.py / record.py / tests).
-SSM_XML = "ssm.xml"
-COLLISIONS_XML = "collisions.xml"
-SUMO_LOG = "sumo.log"
-ROUTES_XML = "routes.rou.xml"
 
 
 def starting_teleports(id_map: dict[str, int]) -> set[int]:
@@ -287,7 +283,6 @@ class Simulation:
 
     def _write_routes(self) -> Path:
         from sim_bridge.scenario import routes_xml
-        from sim_bridge.run_folder import atomic_write_text
         if self.cfg.routes_file:
             return Path(self.cfg.routes_file)
         path = self.out_dir / ROUTES_XML

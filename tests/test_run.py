@@ -182,6 +182,30 @@ def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     assert saved["partial"] is True and saved["sim"]["steps"] == 30
 
 
+def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
+    """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
+    run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)
+    assert (tmp_path / rf.SSM_XML).is_file()
+    stale = [tmp_path / "time_space_lane1.png", tmp_path / "conflict_leads.png", tmp_path / rf.CONFLICT_PAIRS,
+             tmp_path / rf.SUMO_DRIVEN_DIR / rf.METRICS_JSON]
+    for p in stale:
+        p.parent.mkdir(exist_ok=True)
+        p.write_text("old run")
+    (tmp_path / "notes.txt").write_text("the user's")
+    m = run(_short("sqm_w2", 20.0, 10.0).with_demand_scale(0.0), tmp_path, progress=False)
+    assert m["sim"]["vehicles_inserted"] == 0 and m["sumo_ssm"]["conflicts"] == 0
+    assert not (tmp_path / rf.SSM_XML).exists() and not any(p.exists() for p in stale)
+    assert not (tmp_path / rf.SUMO_DRIVEN_DIR).exists() and (tmp_path / "notes.txt").read_text() == "the user's"
+
+
+def test_clearing_a_run_folder_keeps_the_runs_inputs_and_unknown_files(tmp_path: Path) -> None:
+    for name in (rf.ROUTES_XML, rf.METRICS_JSON, f".{rf.METRICS_JSON}.abc.tmp", "my.net.xml", "notes.md"):
+        (tmp_path / name).write_text("x")
+    removed = rf.clear_run_outputs(tmp_path, keep=[tmp_path / rf.ROUTES_XML, None])
+    assert sorted(p.name for p in removed) == sorted([rf.METRICS_JSON, f".{rf.METRICS_JSON}.abc.tmp"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([rf.ROUTES_XML, "my.net.xml", "notes.md"])
+
+
 NODES = """<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>"""
 EDGES = """<edges><edge id="A" from="a" to="b" numLanes="3" speed="25"/><edge id="B" from="b" to="c" numLanes="2" speed="25"/></edges>"""
 CONS = """<connections><connection from="A" to="B" fromLane="1" toLane="0"/><connection from="A" to="B" fromLane="2" toLane="1"/></connections>"""
