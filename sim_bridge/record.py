@@ -195,7 +195,7 @@ def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path) -> l
 def main(argv: list[str] | None = None) -> int:
     from sim_bridge.run import add_run_arguments, config_from_args, run
     from sim_bridge.scenario import ScenarioError, config_dict
-    from sim_bridge.simulation import resolve_net
+    from sim_bridge.simulation import SimulationError, resolve_net
     from sim_bridge.network import load_lane_map
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
@@ -230,7 +230,11 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"up to date: {p}")
             if current:
                 return 0
-        metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
+        try:
+            metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
+        except SimulationError as exc:   # SUMO refused to start: nothing recorded
+            print(f"error: {exc}", file=sys.stderr)
+            return 1
     traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)
     lane_map = load_lane_map(resolve_net(net))
     paths = recording_files(traj, lane_map, scenario, seed, args.format, out_dir)

@@ -2,9 +2,10 @@
 
 Per measured 0.1 s step: SUMO step → canonical frame (one vectorised pass over subscriptions) → trajectory
 writer → each ``StepObserver``. At the end (also after Ctrl-C or a SUMO error, then marked
-``"partial": true``): the SSM device XML and collision output are parsed and the run folder of DESIGN §8 is
-written (metrics.json, summary.md, trajectories.parquet, conflicts.parquet/.csv, conflict_steps.parquet, ssm.xml,
-collisions.xml, vehicle_ids.csv, config.json, routes.rou.xml, sumo.log).
+``"partial": true``; a SUMO that refuses to start is an error, with no metrics): the SSM device XML and
+collision output are parsed and the run folder of DESIGN §8 is written (metrics.json, summary.md,
+trajectories.parquet, conflicts.parquet/.csv, conflict_steps.parquet, ssm.xml, collisions.xml, vehicle_ids.csv,
+config.json, routes.rou.xml, sumo.log).
 """
 from __future__ import annotations
 
@@ -115,6 +116,8 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
         progress: bool = True, quiet: bool = True, ssm: bool = True, command: list[str] | None = None) -> dict:
     """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error).
 
+    A SUMO that refuses to start raises ``SimulationStartError`` (its reason in the message) and writes no metrics.
+
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
     null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
     recorded in provenance.json (default: this process's command line).
@@ -131,7 +134,6 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     rf.write_json(out / rf.PROVENANCE_JSON, provenance(inputs, command, seed=config.seed))
     meta = RunMeta(scenario=config.name, seed=config.seed, out_dir=out, config=config, lane_map=sim.lane_map,
                    dt=config.step_s, warmup_s=config.warmup_s, n_steps=sim.n_steps, location=sim.location)
-    writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
     stats = _SpeedStats(sim.n_steps)
     partial_reason: str | None = None
     error: BaseException | None = None
@@ -139,9 +141,12 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     started: list[StepObserver] = []   # only observers that saw on_start get on_end
     t0 = time.perf_counter()
     with quiet_console(quiet) as term, ctrl_c_between_steps() as interrupted:
+        # SimulationStartError propagates: no step ran, so the folder keeps only config.json, provenance.json,
+        # the generated routes and sumo.log (with SUMO's errors), no metrics a sweep could take for a run
+        sim.start(config.seed)
+        writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
         bar = None
         try:
-            sim.start(config.seed)
             meta.id_map = sim.stream.ids
             bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
                        unit="step", file=term, disable=not progress, mininterval=0.5)
@@ -382,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)
-    except SimulationError as exc:   # SUMO did not even start
+    except SimulationError as exc:   # SUMO did not even start (a bad network, routes or vType)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"run folder: {out}")

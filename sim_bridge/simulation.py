@@ -11,9 +11,14 @@ per vehicle type, not per step.
 """
 from __future__ import annotations
 
+import contextlib
 import math
+import os
+import sys
+import tempfile
 from dataclasses import dataclass
 from pathlib import Path
+from typing import IO, Iterator
 
 import libsumo
 import numpy as np
@@ -38,6 +43,32 @@ def starting_teleports(id_map: dict[str, int]) -> set[int]:
 
 class SimulationError(RuntimeError):
     """SUMO could not start or failed mid-run (message carries SUMO's error)."""
+
+
+class SimulationStartError(SimulationError):
+    """SUMO refused to start (bad network, routes or vType): no step ran. The message starts with SUMO's own
+    error lines, which it prints to stderr only, not to its --log."""
+
+
+@contextlib.contextmanager
+def stderr_into(fd: int) -> Iterator[None]:
+    """Point the process's fd 2 (where SUMO's C++ code prints) at ``fd``; restored on every exit path."""
+    sys.stderr.flush()
+    saved = os.dup(2)
+    try:
+        os.dup2(fd, 2)
+        yield
+    finally:
+        os.dup2(saved, 2)
+        os.close(saved)
+
+
+def start_error(exc: Exception, stderr_text: str) -> str:
+    """SUMO's reason for refusing to start, on one line: its ``Error:`` lines, then the exception's text where
+    it adds to them (libsumo's exception holds only the last message, e.g. "Invalid parsing embedded VType")."""
+    lines = [ln.strip().removeprefix("Error:").strip() for ln in stderr_text.splitlines() if ln.startswith("Error:")]
+    lines += [ln.strip() for ln in str(exc).splitlines() if ln.strip() and ln.strip() not in lines]
+    return "; ".join(lines) or type(exc).__name__
 
 
 def resolve_net(net: str) -> Path:
@@ -242,6 +273,11 @@ def _followers(int_id: np.ndarray, lead_row: np.ndarray, has_leader: np.ndarray,
     return out
 
 
+def _read_back(file: IO[bytes]) -> str:
+    file.seek(0)
+    return file.read().decode("utf-8", errors="replace")
+
+
 def empty_frame() -> dict[str, np.ndarray]:
     from lagat.schema import CANONICAL_DTYPES
     conv = {"string": object, "bool": bool}
@@ -294,10 +330,20 @@ class Simulation:
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.routes_file = self._write_routes()
         args = ["sumo", *sumo_args(self.cfg, self.net_file, self.routes_file, self.out_dir, self.seed, self.ssm)]
-        try:
-            libsumo.start(args)
-        except libsumo.TraCIException as exc:
-            raise SimulationError(f"SUMO failed to start ({' '.join(args)}): {exc}; see {self.out_dir / SUMO_LOG}") from exc
+        with tempfile.TemporaryFile() as captured:
+            try:
+                with stderr_into(captured.fileno()):
+                    libsumo.start(args)
+            except libsumo.TraCIException as exc:
+                text = _read_back(captured)
+                log = self.out_dir / SUMO_LOG
+                with open(log, "a", encoding="utf-8") as f:   # SUMO's --log lacks its start errors
+                    f.write(text.rstrip("\n") + "\n" if text else "")
+                    if str(exc) not in text:
+                        f.write(f"Error: {exc}\n")
+                raise SimulationStartError(f"SUMO failed to start: {start_error(exc, text)} "
+                                           f"(command: {' '.join(args)}; SUMO's messages are in {log})") from exc
+            os.write(2, _read_back(captured).encode())   # its load-time warnings, where they would have gone
         self._running = True
         self.stream = FrameStream(self.lane_map, self.location, f"seed{self.seed}")
         self.step_index = 0

@@ -206,6 +206,22 @@ def test_clearing_a_run_folder_keeps_the_runs_inputs_and_unknown_files(tmp_path:
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted([rf.ROUTES_XML, "my.net.xml", "notes.md"])
 
 
+BAD_TAU_ROUTES = """<routes><vType id="car" tau="-1"/><vehicle id="v" type="car" depart="0"><route edges="e"/></vehicle>
+</routes>"""
+
+
+def test_sumo_refusing_to_start_is_an_error_with_its_reason_and_no_metrics(tmp_path: Path, capsys) -> None:
+    """SUMO prints the cause ("tau … must be greater than 0") to stderr only; libsumo's exception lacks it."""
+    from loop_nets import build_single_lane_net
+    net, routes, out = build_single_lane_net(tmp_path / "net"), tmp_path / "bad.rou.xml", tmp_path / "run"
+    routes.write_text(BAD_TAU_ROUTES)
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "10", "--out", str(out), "--no-predict"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
+    assert "PARTIAL" not in err and not (out / rf.METRICS_JSON).exists() and not (out / rf.TRAJECTORIES).exists()
+    assert "Attribute tau" in (out / rf.SUMO_LOG).read_text() and (out / rf.CONFIG_JSON).is_file()
+
+
 NODES = """<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>"""
 EDGES = """<edges><edge id="A" from="a" to="b" numLanes="3" speed="25"/><edge id="B" from="b" to="c" numLanes="2" speed="25"/></edges>"""
 CONS = """<connections><connection from="A" to="B" fromLane="1" toLane="0"/><connection from="A" to="B" fromLane="2" toLane="1"/></connections>"""

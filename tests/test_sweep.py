@@ -94,6 +94,19 @@ def test_predictor_tags_are_folder_names() -> None:
     assert a.startswith("ttc10+cv-") and a != b and "/" not in a + b
 
 
+def test_a_run_sumo_refuses_to_start_has_the_cause_first_in_the_error_column(tmp_path: Path) -> None:
+    from loop_nets import build_single_lane_net
+    from sim_bridge.sweep import execute
+    (tmp_path / "bad.rou.xml").write_text('<routes><vType id="car" tau="-1"/>'
+                                          '<vehicle id="v" type="car" depart="0"><route edges="e"/></vehicle></routes>')
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(f'net = "{build_single_lane_net(tmp_path)}"\nduration_s = 10.0\n'
+                        f'routes_file = "{tmp_path / "bad.rou.xml"}"\n')
+    row = execute(RunSpec(scenario=str(scenario), seed=1), str(tmp_path / "out"))
+    assert row["status"] == "failed" and row["returncode"] == 1
+    assert row["error"].startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
+
+
 def test_unfinished_run_is_not_skipped(tmp_path: Path) -> None:
     run = RunSpec(scenario="sqm_w2", seed=3, duration=3, extra_args=("--warmup", "2", "--no-progress"))
     folder = tmp_path / run.run_id
