@@ -264,9 +264,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="random seed, passed to SUMO --seed (default: scenario's)")
     parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
-    parser.add_argument("--demand-scale", type=float, help="multiply every flow's rate (sweeps over demand)")
+    parser.add_argument("--demand-scale", type=float,
+                        help="multiply every flow's rate (sweeps over demand; a scenario's [[flows]], not --routes)")
     parser.add_argument("--set", action="append", default=[], metavar="VTYPE.PARAM=VALUE",
-                        help="set a driver parameter of a vehicle type, e.g. car_assertive.tau=0.6 (repeatable)")
+                        help="set a driver parameter of a scenario's vehicle type, e.g. car_assertive.tau=0.6 "
+                             "(repeatable; not with --routes)")
 
 
 def config_from_args(args: argparse.Namespace) -> ScenarioConfig:

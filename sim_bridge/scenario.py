@@ -32,6 +32,8 @@ VTYPE_ATTRIBUTES = frozenset({
     "jmIgnoreFoeProb", "jmIgnoreFoeSpeed", "jmSigmaMinor", "jmTimegapMinor", "jmIgnoreJunctionFoeProb",
     "jmAdvance", "jmExtraGap", "jmStopLineGap", "jmStoplineGapMinor",
 })
+# attributes SUMO needs as a number > 0 (the others may be text, e.g. speedFactor = "normc(…)", or <= 0)
+POSITIVE_VTYPE_ATTRIBUTES = ("tau", "accel", "decel", "length", "width", "actionStepLength")
 CAR_FOLLOW_MODELS = frozenset({"Krauss", "KraussOrig1", "KraussPS", "IDM", "IDMM", "EIDM", "ACC", "CACC",
                                "W99", "Wiedemann", "BKerner", "SmartSK", "Daniel1", "PWagner2009", "CC", "Rail"})
 VCLASS_TO_NGSIM = {"motorcycle": 1, "moped": 1, "passenger": 2, "taxi": 2, "private": 2, "evehicle": 2,
@@ -133,23 +135,55 @@ class ScenarioConfig:
         return replace(self, **{k: v for k, v in kw.items() if v is not None})
 
     def with_demand_scale(self, factor: float) -> "ScenarioConfig":
-        """A copy with every flow's rate multiplied by ``factor`` (sweeps over demand)."""
-        if not factor >= 0:
-            raise ScenarioError(f"{self.source or self.name}: demand scale {factor!r} must be >= 0")
+        """A copy with every flow's rate multiplied by ``factor`` (sweeps over demand). A routes file is
+        SUMO's to read, not scaled here: any factor but 1 is refused rather than silently ignored."""
+        where = self.source or self.name
+        if not (math.isfinite(factor) and factor >= 0):
+            raise ScenarioError(f"{where}: --demand-scale {factor!r}: must be a finite number >= 0")
+        if self.routes_file is not None:
+            if factor != 1:
+                raise ScenarioError(f"{where}: --demand-scale {factor:g}: not supported with a routes file "
+                                    f"({self.routes_file}); it scales the [[flows]] of a scenario TOML")
+            return self
         flows = tuple(replace(f, profile=tuple((b, r * factor) for b, r in f.profile)) for f in self.flows)
         return replace(self, flows=flows)
 
     def with_vtype_params(self, assignments: dict[str, float | str]) -> "ScenarioConfig":
-        """A copy with driver parameters set, keys ``<vtype id>.<SUMO vType attribute>`` (sweeps)."""
+        """A copy with driver parameters set, keys ``<vtype id>.<SUMO vType attribute>`` (``--set``, sweeps),
+        checked as the scenario file's are: SUMO ignores an unknown attribute, so a typo would give runs equal
+        to the default's under another name."""
+        where = self.source or self.name
+        if self.routes_file is not None:
+            raise ScenarioError(f"{where}: --set applies to the [[vtypes]] of a scenario TOML; it is not supported "
+                                f"with a routes file ({self.routes_file}): edit the vTypes there")
         vtypes = {vt.id: vt for vt in self.vtypes}
         for key, value in assignments.items():
             vt_id, _, param = key.partition(".")
+            flag = f"--set {key}={_fmt(value)}"
             if vt_id not in vtypes or not param:
-                raise ScenarioError(f"{self.source or self.name}: --set {key!r}: expected <vtype>.<param> with "
-                                    f"vtype one of {sorted(vtypes)}")
+                raise ScenarioError(f"{where}: {flag}: expected <vtype>.<param> with vtype one of {sorted(vtypes)}")
+            problem = vtype_param_problem(param, value)
+            if problem is not None:
+                raise ScenarioError(f"{where}: {flag}: vtype {vt_id!r}, parameter {param!r}: {problem}")
             vt = vtypes[vt_id]
             vtypes[vt_id] = replace(vt, params={**vt.params, param: value})
         return replace(self, vtypes=tuple(vtypes[vt.id] for vt in self.vtypes))
+
+
+def vtype_param_problem(param: str, value: Any) -> str | None:
+    """Why ``value`` cannot be SUMO vType attribute ``param`` (None: it can); the scenario file and ``--set``
+    share these checks."""
+    if param not in VTYPE_ATTRIBUTES:
+        return f"unknown key (valid: {', '.join(sorted(VTYPE_ATTRIBUTES))})"
+    if isinstance(value, bool) or not isinstance(value, (int, float, str)):
+        return f"expected a number or string, got {value!r}"
+    if isinstance(value, str):
+        return f"bad value {value!r} (must be a number > 0)" if param in POSITIVE_VTYPE_ATTRIBUTES else None
+    if not math.isfinite(value):
+        return f"bad value {value!r}"
+    if param in POSITIVE_VTYPE_ATTRIBUTES and value <= 0:
+        return f"bad value {value!r} (must be > 0)"
+    return None
 
 
 # ----------------------------------------------------------------------------------------------- validation
@@ -207,13 +241,9 @@ def _vtype(ctx: _Ctx, raw: Any, key: str) -> VType:
     d = ctx.table(raw, key, {"id", "vclass", "probability", "car_follow_model", "params"})
     params = ctx.table(d.get("params", {}), f"{key}.params", VTYPE_ATTRIBUTES)
     for pk, pv in params.items():
-        if isinstance(pv, bool) or not isinstance(pv, (int, float, str)):
-            raise ctx.fail(f"{key}.params.{pk}", f"expected a number or string, got {pv!r}")
-        if isinstance(pv, (int, float)) and not math.isfinite(pv):
-            raise ctx.fail(f"{key}.params.{pk}", f"bad value {pv!r}")
-    for pk in ("tau", "accel", "decel", "length", "width", "actionStepLength"):
-        if pk in params and isinstance(params[pk], (int, float)) and params[pk] <= 0:
-            raise ctx.fail(f"{key}.params.{pk}", f"bad value {params[pk]!r} (must be > 0)")
+        problem = vtype_param_problem(pk, pv)
+        if problem is not None:
+            raise ctx.fail(f"{key}.params.{pk}", problem)
     return VType(id=ctx.string(d, "id", key),
                  vclass=ctx.string(d, "vclass", key, "passenger", frozenset(VCLASS_TO_NGSIM)),
                  probability=ctx.number(d, "probability", key, 1.0, positive=True),

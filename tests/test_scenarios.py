@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from sim_bridge.scenario import ScenarioError, list_scenarios, load_scenario, routes_xml
+from sim_bridge.scenario import ScenarioError, list_scenarios, load_scenario, routes_xml, user_scenario
 
 # a small valid scenario (independent of the calibrated files, which change with calibration)
 GOOD = """
@@ -62,6 +62,7 @@ def _load(tmp_path: Path, text: str):
     (("duration_s = 400.0", "duration_s = -5.0"), "duration_s"),
     (("tau = 0.9", "tua = 0.9"), "vtypes[0].params.tua"),
     (("tau = 0.9", "tau = 0.0"), "vtypes[0].params.tau"),
+    (("tau = 0.9", 'tau = "slow"'), "vtypes[0].params.tau"),
     (('vclass = "truck"', 'vclass = "lorry"'), "vtypes[1].vclass"),
     (("vehs_per_hour = 11000.0", 'vehs_per_hour = "lots"'), "flows[0].vehs_per_hour"),
     (('depart_lane = "random"', 'depart_lane = "left"'), "flows[0].depart_lane"),
@@ -74,6 +75,33 @@ def test_bad_key_or_value_names_file_and_key(tmp_path: Path, edit: tuple[str, st
         _load(tmp_path, GOOD.replace(edit[0], edit[1], 1))
     msg = str(err.value)
     assert "bad.toml" in msg and repr(key) in msg
+
+
+@pytest.mark.parametrize("key, value, problem", [
+    ("car_assertive.nosuch", 1.0, "unknown key"),      # SUMO would ignore it: runs equal under another name
+    ("car_assertive.tau", -1.0, "must be > 0"),
+    ("car_assertive.tau", "abc", "must be a number > 0"),
+    ("car_assertive.tau", float("nan"), "bad value nan"),
+    ("car_assertive.sigma", float("inf"), "bad value inf"),
+])
+def test_set_is_checked_as_the_scenario_file_is(key: str, value, problem: str) -> None:
+    vtype, param = key.split(".")
+    with pytest.raises(ScenarioError, match=rf"--set {key}=.*vtype '{vtype}', parameter '{param}': .*{problem}"):
+        load_scenario("sqm_w2").with_vtype_params({key: value})
+    cfg = load_scenario("sqm_w2").with_vtype_params({"car_assertive.tau": 0.4, "car_assertive.speedFactor": "1.2"})
+    assert next(v for v in cfg.vtypes if v.id == "car_assertive").params["tau"] == 0.4
+
+
+def test_set_and_demand_scale_are_refused_with_a_routes_file(tmp_path: Path) -> None:
+    for name in ("my.net.xml", "my.rou.xml"):
+        (tmp_path / name).write_text("<x/>")
+    cfg = user_scenario(str(tmp_path / "my.net.xml"), str(tmp_path / "my.rou.xml"))
+    with pytest.raises(ScenarioError, match=r"--set applies to the \[\[vtypes\]\] of a scenario TOML; it is not "
+                                            r"supported with a routes file"):
+        cfg.with_vtype_params({"car.tau": 1.0})
+    with pytest.raises(ScenarioError, match=r"--demand-scale 0.5: not supported with a routes file"):
+        cfg.with_demand_scale(0.5)
+    assert cfg.with_demand_scale(1.0) == cfg          # a sweep passes 1: nothing to scale
 
 
 def test_malformed_toml_names_file(tmp_path: Path) -> None:
