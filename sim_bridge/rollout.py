@@ -50,6 +50,7 @@ from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
+from sim_bridge.scenario import ScenarioConfig
 from sim_bridge.simulation import starting_teleports
 
 log = logging.getLogger(__name__)
@@ -325,8 +326,8 @@ class RolloutObserver:
         """The same scenario, seed, duration, warm-up, demand and driver settings with SUMO's driver models only
         (subprocess)."""
         cfg = self.meta.config
-        src = ["--net", cfg.net, "--routes", cfg.routes_file] if cfg.routes_file else ["--scenario", cfg.source or cfg.name]
-        cmd = [sys.executable, "-m", "sim_bridge.run", *src, "--seed", str(cfg.seed), "--duration", f"{cfg.duration_s!r}",
+        cmd = [sys.executable, "-m", "sim_bridge.run", *scenario_flags(cfg), "--seed", str(cfg.seed),
+               "--duration", f"{cfg.duration_s!r}",
                "--warmup", f"{cfg.warmup_s!r}", *self.config.scenario_args, "--out", str(folder), "--no-predict",
                "--no-progress"]
         res = subprocess.run(cmd, capture_output=True, text=True)
@@ -339,6 +340,16 @@ class RolloutObserver:
                 "emergency_brakes": m["sim"]["emergency_brakes"], "mean_speed_mps": m["sim"]["mean_speed_mps"],
                 "sumo_ssm_conflicts": m["sumo_ssm"]["conflicts"],
                 "ttc_below_threshold": m["sumo_ssm"]["ttc_below_threshold"], "command": " ".join(cmd)}
+
+
+def scenario_flags(cfg: ScenarioConfig) -> list[str]:
+    """The ``sim_bridge.run`` flags that give ``cfg`` again: its scenario TOML when it came from one (all its
+    settings; its ``net`` may be a site name, which ``--net`` does not take), else the user's ``--net/--routes``."""
+    if cfg.source and Path(cfg.source).is_file():
+        return ["--scenario", cfg.source]
+    if cfg.routes_file:
+        return ["--net", cfg.net, "--routes", cfg.routes_file]
+    return ["--scenario", cfg.name]
 
 
 def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:

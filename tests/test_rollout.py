@@ -97,6 +97,20 @@ def test_the_sumo_driven_reference_has_the_runs_demand_and_driver_settings(tmp_p
     assert mine["flows"] != json.loads(json.dumps(rf.jsonable(config_dict(load_scenario("sqm_w2")))))["flows"]  # scaled
 
 
+def test_the_sumo_driven_reference_of_a_scenario_with_a_routes_file_and_a_site_name_runs(tmp_path: Path) -> None:
+    """``net = "sqm_w2"`` is a site name: the reference once got it as ``--net sqm_w2`` ("file not found")."""
+    from sim_bridge.scenario import routes_xml
+    routes, scenario, out = tmp_path / "w2.rou.xml", tmp_path / "my_w2.toml", tmp_path / "run"
+    routes.write_text(routes_xml(load_scenario("sqm_w2")))
+    scenario.write_text(f'name = "my_w2"\nnet = "sqm_w2"\nduration_s = 30.0\nwarmup_s = 10.0\n'
+                        f'routes_file = "{routes}"\n')
+    rc = main(["--scenario", str(scenario), "--duration", "5", "--predictors", "cv", "--drive-predictor", "cv",
+               "--drive-share", "0.2", "--out", str(out), "--no-progress", "--no-plots"])
+    ref = json.loads((out / rf.METRICS_JSON).read_text())["rollout"]["sumo_driven"]
+    assert rc == 0 and "error" not in ref and ref["command"].split().count(str(scenario)) == 1
+    assert json.loads((out / "sumo_driven" / rf.CONFIG_JSON).read_text())["source"] == str(scenario)
+
+
 def test_bbox_contacts_finds_overlapping_boxes_only() -> None:
     frames = np.arange(30)
     rows = []
