@@ -53,7 +53,8 @@ class RunSpec:
     @property
     def run_id(self) -> str:
         """Readable and stable: the same grid point always maps to the same folder (enables resume)."""
-        parts = [self.scenario, f"ds{self.demand_scale:g}", f"seed{self.seed}", f"p-{predictor_tag(self.predictor)}"]
+        parts = [scenario_tag(self.scenario), f"ds{self.demand_scale:g}", f"seed{self.seed}",
+                 f"p-{predictor_tag(self.predictor)}"]
         if self.driver:
             digest = hashlib.sha1(repr(self.driver).encode()).hexdigest()[:6]
             parts.append("drv-" + "-".join(f"{k.split('.')[-1]}{v:g}" for k, v in self.driver) + f"-{digest}")
@@ -72,6 +73,16 @@ class RunSpec:
         for key, value in self.driver:
             cmd += ["--set", f"{key}={value:g}"]
         return cmd + list(self.extra_args)
+
+
+def scenario_tag(scenario: str) -> str:
+    """The ``--scenario`` value as a folder name: a scenario name as it is; a path to a .toml as its stem and a
+    digest of the path, since the path itself would put the run folder outside the sweep folder (an absolute
+    one) or nest folders, and two files of one stem stay apart."""
+    if "/" not in scenario and "\\" not in scenario and not scenario.endswith(".toml"):
+        return scenario
+    stem = re.sub(r"[^A-Za-z0-9_.-]", "_", Path(scenario).stem)
+    return f"{stem}-{hashlib.sha1(scenario.encode()).hexdigest()[:6]}"
 
 
 def predictor_tag(predictor: str) -> str:

@@ -9,7 +9,8 @@ import pandas as pd
 import pytest
 
 from sim_bridge import pool
-from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main, predictor_tag
+from sim_bridge.scenario import SCENARIO_DIR
+from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main, predictor_tag, scenario_tag
 
 SPEC = """
 [sweep]
@@ -104,7 +105,26 @@ def test_a_run_sumo_refuses_to_start_has_the_cause_first_in_the_error_column(tmp
                         f'routes_file = "{tmp_path / "bad.rou.xml"}"\n')
     row = execute(RunSpec(scenario=str(scenario), seed=1), str(tmp_path / "out"))
     assert row["status"] == "failed" and row["returncode"] == 1
+    assert (tmp_path / "out" / row["run_id"] / "sweep_stdout.log").is_file()
     assert row["error"].startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
+
+
+def test_a_scenario_given_as_a_path_runs_inside_the_sweep_folder_and_pools(tmp_path: Path) -> None:
+    """The path once went into the folder name: an absolute one put the run outside the sweep folder."""
+    text = SPEC.replace('"sqm_w2", "no_such_site"', f'"{SCENARIO_DIR / "sqm_w2.toml"}"').replace('["none"]', '["cv"]')
+    text = text.replace("seed = [1, 2]", "seed = [1]").replace("duration = 4", "duration = 12")
+    out = tmp_path / "out"
+    assert main([str(_write(tmp_path, text.replace('"--warmup", "4"', '"--warmup", "30"'))), "--workers", "1",
+                 "--out", str(out)]) == 0
+    run_id = pd.read_csv(out / "sweep.csv").run_id.tolist()
+    assert len(run_id) == 1 and run_id[0].startswith("sqm_w2-") and (out / run_id[0] / "metrics.json").is_file()
+    assert pool.main([str(out), "--out", str(tmp_path / "pooled"), "--no-plots"]) == 0
+
+
+def test_scenario_tags_are_folder_names() -> None:
+    assert scenario_tag("sqm_w2") == "sqm_w2"
+    a, b, c = (scenario_tag(p) for p in ("/a/my w2.toml", "/b/my w2.toml", "rel/dir/my w2.toml"))
+    assert a.startswith("my_w2-") and len({a, b, c}) == 3 and "/" not in a + b + c
 
 
 def test_unfinished_run_is_not_skipped(tmp_path: Path) -> None:
