@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -286,10 +287,10 @@ def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
         cfg = cfg.with_demand_scale(args.demand_scale)
     if getattr(args, "set", None):
         cfg = cfg.with_vtype_params(dict(_parse_assignment(a) for a in args.set))
-    if cfg.duration_s <= 0:
-        raise ScenarioError(f"--duration {cfg.duration_s}: must be > 0")
-    if cfg.warmup_s < 0:
-        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be >= 0")
+    if not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
+        raise ScenarioError(f"--duration {cfg.duration_s}: must be a finite number > 0")
+    if not (math.isfinite(cfg.warmup_s) and cfg.warmup_s >= 0):
+        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be a finite number >= 0")
     return cfg
 
 

@@ -254,6 +254,14 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
     assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr
 
 
+@pytest.mark.parametrize("flag, value", [("--duration", "nan"), ("--duration", "inf"), ("--duration", "0"),
+                                         ("--warmup", "nan"), ("--warmup", "-1")])
+def test_cli_refuses_a_duration_or_warmup_that_is_not_a_finite_number(flag: str, value: str, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", flag, value, "--no-predict"])
+    assert stop.value.code == 2 and f"error: {flag} {float(value)}: must be a finite number" in capsys.readouterr().err
+
+
 # ------------------------------------------------------------------ calibration targets (full runs, slow)
 @pytest.mark.slow
 def test_sqm_w2_calibration_targets(tmp_path: Path) -> None:
