@@ -238,8 +238,10 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
         try:
             metrics = rf.merge_sections(metrics, obs.on_end() or {})
         except Exception as exc:  # one broken observer must not lose the rest of the run folder
-            metrics.setdefault("observer_errors", []).append(f"{type(obs).__name__}: {exc}")
+            failure = f"{type(obs).__name__}: {exc}"
+            metrics.setdefault("observer_errors", []).append(failure)
             metrics["partial"] = True
+            metrics.setdefault("partial_reason", f"observer {failure} (its results are missing)")
     rf.write_json(out / rf.METRICS_JSON, metrics)
     extra = calibration.summary_lines(metrics, config.targets)
     for obs in observers:   # observers may add tables to summary.md (closed loop, rollout)

@@ -182,7 +182,7 @@ def summary_markdown(metrics: dict, extra_lines: list[str] | None = None) -> str
 
     lines = [f"# Run {metrics.get('scenario')} (seed {metrics.get('seed')})", ""]
     if metrics.get("partial"):
-        lines += [f"**PARTIAL RUN** — stopped early: {metrics.get('partial_reason', 'unknown')}. "
+        lines += [f"**PARTIAL RUN** — {metrics.get('partial_reason', 'reason unknown')}. "
                   "Everything up to that point is in this folder.", ""]
     lim = sim.get("speed_limit_mps")
     ms = sim.get("mean_speed_mps")

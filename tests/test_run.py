@@ -170,6 +170,16 @@ def test_observer_error_leaves_partial_folder_and_reraises(tmp_path: Path) -> No
     assert saved["partial"] is True and "RuntimeError" in saved["partial_reason"]
 
 
+def test_an_observer_failing_at_the_end_is_the_partial_reason(tmp_path: Path) -> None:
+    class _FailsAtEnd(_StopAt):
+        def on_end(self) -> dict:
+            raise ValueError("zero-dimensional arrays cannot be concatenated")
+    m = run(_short("sqm_w2", 5.0, 5.0), tmp_path, observers=[_FailsAtEnd(10**9)], progress=False)
+    assert m["partial"] is True and m["partial_reason"] == (
+        "observer _FailsAtEnd: zero-dimensional arrays cannot be concatenated (its results are missing)")
+    assert m["partial_reason"] in (tmp_path / rf.SUMMARY_MD).read_text()
+
+
 def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     class _BadCommand(_StopAt):
         def on_step(self, frame, step: int) -> None:
