@@ -76,14 +76,17 @@ def device_events(conflicts: pd.DataFrame, ttc_thr: float, drac_thr: float, step
     ``extreme_time`` the instant of the encounter's min TTC (max DRAC when only DRAC breached). Without per-step
     output, or for an encounter none of whose steps breached, one row dated at that extreme (as before them)."""
     cols = ["a", "b", "time", "measure", "min_ttc", "max_drac", "begin", "extreme_time", "instants", "encounter"]
+    empty = pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     if conflicts is None or len(conflicts) == 0:
-        return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
+        return empty
     c = conflicts.reset_index(drop=True)
     ttc = c["min_ttc"].to_numpy(float)
     drac = c["max_drac"].to_numpy(float)
     by_ttc = np.isfinite(ttc) & (ttc < ttc_thr)
     by_drac = np.isfinite(drac) & (drac > drac_thr)
     keep = (by_ttc | by_drac) & (c["ego_id"].to_numpy() > 0) & (c["foe_id"].to_numpy() > 0)
+    if not keep.any():   # e.g. PET-only encounters, or vehicles never framed: none is a TTC / DRAC conflict
+        return empty
     ego, foe = c["ego_id"].to_numpy(np.int64)[keep], c["foe_id"].to_numpy(np.int64)[keep]
     t = np.where(by_ttc, c["min_ttc_time"].to_numpy(float), c["max_drac_time"].to_numpy(float))[keep]
     breach: dict[int, np.ndarray] = {}

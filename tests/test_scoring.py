@@ -134,6 +134,17 @@ def test_device_rows_of_one_encounter_are_merged() -> None:
     assert [i.tolist() for i in ev["instants"]] == [[12.0], [42.0]]   # no per-step output: the first extreme
 
 
+def test_device_rows_without_a_ttc_or_drac_breach_are_no_events() -> None:
+    """PET-only encounters (TTC and DRAC within their thresholds) and rows of unknown vehicles (id 0)."""
+    c = pd.DataFrame({"ego_id": [1, 0], "foe_id": [2, 3], "begin": [10.0, 20.0], "end": [15.0, 25.0],
+                      "min_ttc": [np.nan, 1.0], "min_ttc_time": [np.nan, 21.0],
+                      "max_drac": [0.5, 4.0], "max_drac_time": [12.0, 21.0]})
+    steps = pd.DataFrame({"conflict": [0, 1], "time": [12.0, 21.0], "ttc": [np.nan, 1.0], "drac": [0.5, 4.0]})
+    for s in (None, steps):
+        ev = device_events(c, 1.5, 3.4, s)
+        assert len(ev) == 0 and list(ev.columns) == list(device_events(c.iloc[:0], 1.5, 3.4).columns)
+
+
 def test_device_conflicts_are_dated_by_their_breach_steps() -> None:
     c = pd.DataFrame({"ego_id": [1, 2, 3], "foe_id": [2, 1, 4], "begin": [10.0, 10.1, 20.0],
                       "end": [15.0, 14.0, 25.0], "min_ttc": [1.2, 1.2, 1.0], "min_ttc_time": [12.0, 12.1, 21.0],
