@@ -92,8 +92,7 @@ def load_run(path: Path) -> ScoredRun:
     metrics = _read_json(path / rf.METRICS_JSON)
     section = metrics.get("conflict_prediction")
     if not section:
-        raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction (a run with --no-predict, "
-                        f"or without the SSM device)")
+        raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction: {_unscored_reason(path, metrics)}")
     pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS, ("a", "b"))
     leads = _table(path / rf.CONFLICT_LEADS, LEAD_COLUMNS, ("a", "b"))
     ours, device = path / rf.SSM_PAIRS_OURS, path / rf.SSM_PAIRS_DEVICE
@@ -107,6 +106,21 @@ def load_run(path: Path) -> ScoredRun:
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
                      pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation)
+
+
+def _unscored_reason(path: Path, metrics: dict) -> str:
+    """Why a run folder has no conflict prediction to pool, as far as its files tell."""
+    if "closed_loop" not in metrics:
+        return "no predictor ran (a run with --no-predict)"
+    if (metrics.get("sumo_ssm") or {}).get("device") == "off":
+        return "the run was made without the SSM device"
+    if (metrics.get("sim") or {}).get("vehicles_inserted") == 0:
+        return "no vehicle was inserted, so the SSM device logged nothing to score against"
+    if metrics.get("observer_errors"):
+        return "the closed loop failed at the end: " + "; ".join(metrics["observer_errors"])
+    if not (path / rf.SSM_XML).is_file():
+        return f"the SSM device wrote no {rf.SSM_XML}"
+    return "its closed loop did not score conflicts"
 
 
 def _read_json(file: Path) -> dict:

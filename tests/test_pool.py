@@ -146,6 +146,16 @@ def test_runs_that_cannot_be_pooled_are_refused_with_the_folder_named(tmp_path: 
         pool([one, _run(tmp_path, "one", rows)])
 
 
+def test_a_run_without_vehicles_is_refused_for_what_it_lacks(tmp_path: Path, capsys) -> None:
+    from sim_bridge.run import main as run_main
+    out = tmp_path / "empty"
+    assert run_main(["--scenario", "sqm_w2", "--demand-scale", "0", "--duration", "5", "--warmup", "5",
+                     "--predictors", "cv", "--pipeline", "off", "--no-plots", "--no-progress", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main([str(out)]) == 2
+    assert "no vehicle was inserted, so the SSM device logged nothing" in capsys.readouterr().err
+
+
 def test_cli_names_a_folder_that_is_not_a_run(tmp_path: Path, capsys) -> None:
     assert main([str(tmp_path)]) == 2
     assert f"{tmp_path}: not a run folder" in capsys.readouterr().err
