@@ -2,14 +2,16 @@
 
 Per measured 0.1 s step: SUMO step → canonical frame (one vectorised pass over subscriptions) → trajectory
 writer → each ``StepObserver``. At the end (also after Ctrl-C or a SUMO error, then marked
-``"partial": true``): the SSM device XML and collision output are parsed and the run folder of DESIGN §8 is
-written (metrics.json, summary.md, trajectories.parquet, conflicts.parquet/.csv, conflict_steps.parquet, ssm.xml,
-collisions.xml, vehicle_ids.csv, config.json, routes.rou.xml, sumo.log).
+``"partial": true``; a SUMO that refuses to start is an error, with no metrics): the SSM device XML and
+collision output are parsed and the run folder of DESIGN §8 is written (metrics.json, summary.md,
+trajectories.parquet, conflicts.parquet/.csv, conflict_steps.parquet, ssm.xml, collisions.xml, vehicle_ids.csv,
+config.json, routes.rou.xml, sumo.log).
 """
 from __future__ import annotations
 
 import argparse
 import contextlib
+import math
 import os
 import signal
 import sys
@@ -115,12 +117,15 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
         progress: bool = True, quiet: bool = True, ssm: bool = True, command: list[str] | None = None) -> dict:
     """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error).
 
+    A SUMO that refuses to start raises ``SimulationStartError`` (its reason in the message) and writes no metrics.
+
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
     null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
     recorded in provenance.json (default: this process's command line).
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
     sim = Simulation(config, out, ssm=ssm)
     inputs = {"scenario": config.source if Path(config.source).is_file() else None, "network": sim.net_file,
@@ -130,7 +135,6 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     rf.write_json(out / rf.PROVENANCE_JSON, provenance(inputs, command, seed=config.seed))
     meta = RunMeta(scenario=config.name, seed=config.seed, out_dir=out, config=config, lane_map=sim.lane_map,
                    dt=config.step_s, warmup_s=config.warmup_s, n_steps=sim.n_steps, location=sim.location)
-    writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
     stats = _SpeedStats(sim.n_steps)
     partial_reason: str | None = None
     error: BaseException | None = None
@@ -138,9 +142,12 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     started: list[StepObserver] = []   # only observers that saw on_start get on_end
     t0 = time.perf_counter()
     with quiet_console(quiet) as term, ctrl_c_between_steps() as interrupted:
+        # SimulationStartError propagates: no step ran, so the folder keeps only config.json, provenance.json,
+        # the generated routes and sumo.log (with SUMO's errors), no metrics a sweep could take for a run
+        sim.start(config.seed)
+        writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
         bar = None
         try:
-            sim.start(config.seed)
             meta.id_map = sim.stream.ids
             bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
                        unit="step", file=term, disable=not progress, mininterval=0.5)
@@ -193,7 +200,7 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
     rf.atomic_write_df(out / rf.CONFLICTS_CSV, conflicts)
     rf.atomic_write_df(out / rf.CONFLICT_STEPS, steps)
     collisions = parse_collisions(out / COLLISIONS_XML, clock_offset=config.step_s)
-    rf.atomic_write_df(out / "collisions.csv", collisions)
+    rf.atomic_write_df(out / rf.COLLISIONS_CSV, collisions)
     vtypes = sim.stream.vtype_of if sim.stream is not None else {}
     rf.atomic_write_df(out / rf.VEHICLE_IDS, pd.DataFrame(
         {"sumo_id": list(ids), "vehicle_id": list(ids.values()), "vtype": [vtypes.get(k, "") for k in ids]}))
@@ -231,8 +238,10 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
         try:
             metrics = rf.merge_sections(metrics, obs.on_end() or {})
         except Exception as exc:  # one broken observer must not lose the rest of the run folder
-            metrics.setdefault("observer_errors", []).append(f"{type(obs).__name__}: {exc}")
+            failure = f"{type(obs).__name__}: {exc}"
+            metrics.setdefault("observer_errors", []).append(failure)
             metrics["partial"] = True
+            metrics.setdefault("partial_reason", f"observer {failure} (its results are missing)")
     rf.write_json(out / rf.METRICS_JSON, metrics)
     extra = calibration.summary_lines(metrics, config.targets)
     for obs in observers:   # observers may add tables to summary.md (closed loop, rollout)
@@ -258,9 +267,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, help="random seed, passed to SUMO --seed (default: scenario's)")
     parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
-    parser.add_argument("--demand-scale", type=float, help="multiply every flow's rate (sweeps over demand)")
+    parser.add_argument("--demand-scale", type=float,
+                        help="multiply every flow's rate (sweeps over demand; a scenario's [[flows]], not --routes)")
     parser.add_argument("--set", action="append", default=[], metavar="VTYPE.PARAM=VALUE",
-                        help="set a driver parameter of a vehicle type, e.g. car_assertive.tau=0.6 (repeatable)")
+                        help="set a driver parameter of a scenario's vehicle type, e.g. car_assertive.tau=0.6 "
+                             "(repeatable; not with --routes)")
 
 
 def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
@@ -278,10 +289,10 @@ def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
         cfg = cfg.with_demand_scale(args.demand_scale)
     if getattr(args, "set", None):
         cfg = cfg.with_vtype_params(dict(_parse_assignment(a) for a in args.set))
-    if cfg.duration_s <= 0:
-        raise ScenarioError(f"--duration {cfg.duration_s}: must be > 0")
-    if cfg.warmup_s < 0:
-        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be >= 0")
+    if not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
+        raise ScenarioError(f"--duration {cfg.duration_s}: must be a finite number > 0")
+    if not (math.isfinite(cfg.warmup_s) and cfg.warmup_s >= 0):
+        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be a finite number >= 0")
     return cfg
 
 
@@ -381,7 +392,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)
-    except SimulationError as exc:   # SUMO did not even start
+    except SimulationError as exc:   # SUMO did not even start (a bad network, routes or vType)
         print(f"error: {exc}", file=sys.stderr)
         return 1
     print(f"run folder: {out}")

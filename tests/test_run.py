@@ -170,6 +170,16 @@ def test_observer_error_leaves_partial_folder_and_reraises(tmp_path: Path) -> No
     assert saved["partial"] is True and "RuntimeError" in saved["partial_reason"]
 
 
+def test_an_observer_failing_at_the_end_is_the_partial_reason(tmp_path: Path) -> None:
+    class _FailsAtEnd(_StopAt):
+        def on_end(self) -> dict:
+            raise ValueError("zero-dimensional arrays cannot be concatenated")
+    m = run(_short("sqm_w2", 5.0, 5.0), tmp_path, observers=[_FailsAtEnd(10**9)], progress=False)
+    assert m["partial"] is True and m["partial_reason"] == (
+        "observer _FailsAtEnd: zero-dimensional arrays cannot be concatenated (its results are missing)")
+    assert m["partial_reason"] in (tmp_path / rf.SUMMARY_MD).read_text()
+
+
 def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     class _BadCommand(_StopAt):
         def on_step(self, frame, step: int) -> None:
@@ -180,6 +190,46 @@ def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
         run(_short("sqm_w2", 30.0, 5.0), tmp_path, observers=[_BadCommand(10**9)], progress=False)
     saved = json.loads((tmp_path / rf.METRICS_JSON).read_text())
     assert saved["partial"] is True and saved["sim"]["steps"] == 30
+
+
+def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
+    """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
+    run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)
+    assert (tmp_path / rf.SSM_XML).is_file()
+    stale = [tmp_path / "time_space_lane1.png", tmp_path / "conflict_leads.png", tmp_path / rf.CONFLICT_PAIRS,
+             tmp_path / rf.SUMO_DRIVEN_DIR / rf.METRICS_JSON]
+    for p in stale:
+        p.parent.mkdir(exist_ok=True)
+        p.write_text("old run")
+    (tmp_path / "notes.txt").write_text("the user's")
+    m = run(_short("sqm_w2", 20.0, 10.0).with_demand_scale(0.0), tmp_path, progress=False)
+    assert m["sim"]["vehicles_inserted"] == 0 and m["sumo_ssm"]["conflicts"] == 0
+    assert not (tmp_path / rf.SSM_XML).exists() and not any(p.exists() for p in stale)
+    assert not (tmp_path / rf.SUMO_DRIVEN_DIR).exists() and (tmp_path / "notes.txt").read_text() == "the user's"
+
+
+def test_clearing_a_run_folder_keeps_the_runs_inputs_and_unknown_files(tmp_path: Path) -> None:
+    for name in (rf.ROUTES_XML, rf.METRICS_JSON, f".{rf.METRICS_JSON}.abc.tmp", "my.net.xml", "notes.md"):
+        (tmp_path / name).write_text("x")
+    removed = rf.clear_run_outputs(tmp_path, keep=[tmp_path / rf.ROUTES_XML, None])
+    assert sorted(p.name for p in removed) == sorted([rf.METRICS_JSON, f".{rf.METRICS_JSON}.abc.tmp"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted([rf.ROUTES_XML, "my.net.xml", "notes.md"])
+
+
+BAD_TAU_ROUTES = """<routes><vType id="car" tau="-1"/><vehicle id="v" type="car" depart="0"><route edges="e"/></vehicle>
+</routes>"""
+
+
+def test_sumo_refusing_to_start_is_an_error_with_its_reason_and_no_metrics(tmp_path: Path, capsys) -> None:
+    """SUMO prints the cause ("tau … must be greater than 0") to stderr only; libsumo's exception lacks it."""
+    from loop_nets import build_single_lane_net
+    net, routes, out = build_single_lane_net(tmp_path / "net"), tmp_path / "bad.rou.xml", tmp_path / "run"
+    routes.write_text(BAD_TAU_ROUTES)
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "10", "--out", str(out), "--no-predict"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err.startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
+    assert "PARTIAL" not in err and not (out / rf.METRICS_JSON).exists() and not (out / rf.TRAJECTORIES).exists()
+    assert "Attribute tau" in (out / rf.SUMO_LOG).read_text() and (out / rf.CONFIG_JSON).is_file()
 
 
 NODES = """<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>"""
@@ -212,6 +262,14 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
     proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "nope"], cwd=REPO,
                           capture_output=True, text=True)
     assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr
+
+
+@pytest.mark.parametrize("flag, value", [("--duration", "nan"), ("--duration", "inf"), ("--duration", "0"),
+                                         ("--warmup", "nan"), ("--warmup", "-1")])
+def test_cli_refuses_a_duration_or_warmup_that_is_not_a_finite_number(flag: str, value: str, capsys) -> None:
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", flag, value, "--no-predict"])
+    assert stop.value.code == 2 and f"error: {flag} {float(value)}: must be a finite number" in capsys.readouterr().err
 
 
 # ------------------------------------------------------------------ calibration targets (full runs, slow)
