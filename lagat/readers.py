@@ -207,6 +207,10 @@ def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> 
         for key, role in LANE_ROLES.items():
             merge |= (site == key) & df["lane"].isin(role.merge_lanes).to_numpy()
         df["is_merge_lane"] = merge
+        unknown = sorted(str(u) for u in uniques if site_key(u) not in LANE_ROLES)
+        if unknown:   # e.g. an NGSIM-layout file (no merge column) of a site the table does not know
+            report.notes.append(f"no merge-lane information for {', '.join(unknown)}: every lane taken as a normal "
+                                "lane (pass merge_lanes= / --merge-lanes)")
     return df
 
 

@@ -5,7 +5,8 @@ Layouts come from ``lagat.formats`` so that the readers of real data read these 
   10 Hz; Local_X = lateral / Local_Y = longitudinal of the FRONT centre; Frame_ID from 1; Global_Time in
   ms = a recording base + 100·Frame_ID (so Global_Time − 100·Frame_ID identifies the recording);
   Total_Frames per vehicle; Space_Headway front-to-front in ft (0 = no leader); Time_Headway s
-  (9999.99 when stopped or without leader); Lane_ID from the lane metadata (NGSIM ids on us101/i80).
+  = Space_Headway / v_Vel (as in the real data: 0 without leader, 9999.99 with a leader while stopped);
+  Lane_ID from the lane metadata (NGSIM ids on us101/i80).
   A two-way site writes one file per direction (``<scenario>_seed<seed>_<carriageway>.txt``).
 - UTE (``--format ute``): one CSV, metres, 24 fps by linear interpolation of positions/speeds (discrete
   fields — lane, leader/follower, leader distance, merge flag — from the nearest 10 Hz sample), vehicle
@@ -31,7 +32,6 @@ from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
 
 NGSIM_BASE_TIME_MS = 1_600_000_000_000   # 2020-09-13T12:26:40Z; recordings are offset from it by seed
-STOPPED_SPEED = 0.1                       # m/s below which a vehicle counts as stopped for Time_Headway
 _NGSIM_FMT = ["%d", "%d", "%d", "%d", "%.3f", "%.3f", "%.3f", "%.3f", "%.1f", "%.1f", "%d", "%.2f", "%.2f",
               "%d", "%d", "%d", "%.2f", "%.2f"]
 
@@ -65,9 +65,9 @@ def ngsim_table(df: pd.DataFrame, lane_map: LaneMap | None = None, base_ms: int 
     has_lead = (lead > 0) & np.isfinite(gap)
     space = np.where(has_lead, gap, 0.0)          # canonical leader_gap is already front-to-front
     v = df["v"].to_numpy()
-    moving = v > STOPPED_SPEED
-    time_hw = np.full(len(df), NGSIM_TIME_HEADWAY_STOPPED)
-    ok = has_lead & moving
+    # as the real files: 0 without a leader, 9999.99 behind one while standing, else spacing / speed
+    time_hw = np.where(has_lead, NGSIM_TIME_HEADWAY_STOPPED, 0.0)
+    ok = has_lead & (np.round(v / FEET, 2) > 0)        # moving as v_Vel (ft/s, 2 decimals) shows it
     time_hw[ok] = space[ok] / v[ok]
     cw_rows = cw if cw is not None else np.zeros(len(df), dtype=np.int64)
     gx, gy = _front_global(df, lane_map, cw_rows[: len(df)] if cw is not None else cw_rows)

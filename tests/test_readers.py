@@ -123,14 +123,15 @@ def test_ngsim_txt_roundtrip(tmp_path):
 def test_ngsim_txt_location_option(tmp_path):
     path = tmp_path / "run_seed4.txt"
     write_ngsim_txt(synthetic_traffic(10, frames=300, seed=4, n_lanes=7), path)
-    df, _ = read_trajectories(path)
+    df, rep = read_trajectories(path)
     assert set(df.location) == {"run"}
-    assert not df.is_merge_lane.any()
-    df, _ = read_trajectories(path, location="i-80", recording="r1")
+    assert not df.is_merge_lane.any()          # the NGSIM layout has no merge column: said, not guessed
+    assert any(n.startswith("no merge-lane information for run") for n in rep.notes)
+    df, rep = read_trajectories(path, location="i-80", recording="r1")
     assert set(df.location) == {"i-80"} and set(df.recording) == {"r1"}
-    assert (df.is_merge_lane == (df.lane == 7)).all()
-    df, _ = read_trajectories(path, merge_lanes=[3])
-    assert (df.is_merge_lane == (df.lane == 3)).all()
+    assert (df.is_merge_lane == (df.lane == 7)).all() and not any("merge-lane" in n for n in rep.notes)
+    df, rep = read_trajectories(path, merge_lanes=[3])
+    assert (df.is_merge_lane == (df.lane == 3)).all() and not any("merge-lane" in n for n in rep.notes)
 
 
 def test_ute_reader_and_derived_neighbours(tmp_path):

@@ -61,7 +61,9 @@ def test_ngsim_txt_layout_units_and_rate(recorded) -> None:
     assert (m["Following"] == m["follower_id"]).all() and (m["v_Class"] == m["vclass"]).all()
     none = m["Preceding"] == 0
     assert (m.loc[none, "Space_Headway"] == 0).all()
-    assert (m.loc[none, "Time_Headway"] == NGSIM_TIME_HEADWAY_STOPPED).all()
+    assert (m.loc[none, "Time_Headway"] == 0).all()               # as the real files have it
+    stopped = ~none & (m["v"] <= 0)
+    assert (m.loc[stopped, "Time_Headway"] == NGSIM_TIME_HEADWAY_STOPPED).all()
     lead = m[~none & (m["v"] > 1)]
     np.testing.assert_allclose(lead["Time_Headway"], lead["leader_gap"] / lead["v"], atol=0.01)
 
