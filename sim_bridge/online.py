@@ -286,11 +286,17 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
 
 def load_predictors(spec: list[tuple[str, Path | None]]) -> list:
     """Load each predictor (checkpoints are validated by lagat.checkpoint: a feature-layout mismatch raises
-    ``CheckpointError`` here, before any simulation starts)."""
+    ``CheckpointError`` here, before any simulation starts). A model's name promises its kind: ``lstm=FILE``
+    holding an LA-GAT would put LA-GAT's figures in the LSTM-only row, so it is refused (a label is the way)."""
+    from lagat.checkpoint import CheckpointError
     from lagat.predictors import load_predictor
     out = []
     for name, path in spec:
         p = load_predictor(name if path is None else path, name=name)
+        kind = getattr(getattr(p, "model", None), "config", None)
+        if name in MODEL_FILES and kind is not None and kind.kind != name:
+            raise CheckpointError(f"predictor {name!r}: {path} holds a {kind.kind!r} model, not {name!r}; score it "
+                                  f"under a label of its own (e.g. mine={path})")
         p.name = name
         out.append(p)
     return out

@@ -136,7 +136,10 @@ def load_spec(path: Path) -> SweepSpec:
                    for k, vals in sorted(grid.get("driver", {}).items())]
     duration = sweep.get("duration")
     if duration is not None:
-        duration = _as_list(duration, path, "sweep.duration", float)[0]
+        if isinstance(duration, list) or isinstance(duration, bool) or not isinstance(duration, (int, float)):
+            raise SweepSpecError(f"{path}: key 'sweep.duration' must be one number of seconds, not {duration!r} "
+                                 "(every run of a sweep has the same duration)")
+        duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
@@ -302,6 +305,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
     args = parser.parse_args(argv)
+    if args.workers < 1:   # Ray would start with no CPU and never schedule a run
+        parser.error(f"--workers {args.workers}: must be >= 1")
     try:
         spec = load_spec(args.spec)
     except SweepSpecError as exc:

@@ -17,7 +17,7 @@ import pandas as pd
 import pytest
 import torch
 
-from lagat.checkpoint import read_checkpoint, save_checkpoint
+from lagat.checkpoint import CheckpointError, read_checkpoint, save_checkpoint
 from lagat.baselines import ConstantVelocity
 from lagat.model import LAGAT, ModelConfig
 from sim_bridge import run_folder as rf
@@ -406,6 +406,14 @@ def test_mismatching_checkpoint_is_refused_before_sumo_starts(tmp_path: Path, ck
         main(["--scenario", "sqm_w2", "--duration", "5", "--out", str(out), "--checkpoint", str(bad), "--no-progress"])
     assert exc.value.code == 2
     assert not out.exists()                                       # nothing ran
+
+
+def test_a_model_name_with_a_checkpoint_of_another_kind_is_refused(ckpt_dir: Path) -> None:
+    """``lstm=<an LA-GAT checkpoint>`` would report LA-GAT's figures in the LSTM-only row; a label is the way."""
+    with pytest.raises(CheckpointError, match=r"predictor 'lstm': .*lagat_finetuned\.pt holds a 'lagat' model"):
+        load_predictors(resolve_predictors([f"lstm={ckpt_dir / 'lagat_finetuned.pt'}"], ckpt_dir / "lagat_finetuned.pt"))
+    (p,) = load_predictors(resolve_predictors([f"mine={ckpt_dir / 'lstm_finetuned.pt'}"], ckpt_dir / "x.pt"))
+    assert p.name == "mine" and p.model.config.kind == "lstm"
 
 
 @pytest.mark.parametrize("pipeline", [[], ["--pipeline", "process"]], ids=["inline", "worker-process"])

@@ -45,6 +45,7 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[grid]\nscenario = ["sqm_w2"]\nseed = ["one"]', "grid.seed"),
     ('[sweep]\nname = "x"', "grid.scenario"),
     ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = ["fast"]', "grid.driver.car_normal.tau"),
+    ('[sweep]\nduration = [20, 60]\n[grid]\nscenario = ["sqm_w2"]', "sweep.duration"),   # not cut to 20 s
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
@@ -176,3 +177,11 @@ def test_ray_backend_local(tmp_path: Path) -> None:
         ray.shutdown()
     table = pd.read_csv(out / "sweep.csv")
     assert list(table.status) == ["ok", "ok"]
+
+
+def test_workers_below_one_are_refused_before_anything_starts(tmp_path: Path) -> None:
+    """Ray would start with no CPU and wait for ever; the local pool would fail after making the folder."""
+    for backend in ("local", "ray"):
+        with pytest.raises(SystemExit) as exc:
+            main([str(_write(tmp_path, SPEC)), "--workers", "0", "--backend", backend, "--out", str(tmp_path / "o")])
+        assert exc.value.code == 2 and not (tmp_path / "o").exists()
