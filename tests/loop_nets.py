@@ -7,6 +7,17 @@ from pathlib import Path
 import sumolib
 
 
+def _netconvert(folder: Path, stem: str) -> Path:
+    """``<stem>.net.xml`` from the plain-XML files ``<stem>.nod/.edg[/.con].xml`` in ``folder``, frame kept."""
+    net = folder / f"{stem}.net.xml"
+    con = folder / f"{stem}.con.xml"
+    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / f"{stem}.nod.xml"),
+                    "-e", str(folder / f"{stem}.edg.xml"), *(["-x", str(con)] if con.is_file() else []),
+                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
+                   check=True, capture_output=True)
+    return net
+
+
 def build_lane_drop_net(folder: Path, length_2lane: float = 300.0, length_1lane: float = 200.0) -> Path:
     """A straight road: 2 lanes for ``length_2lane`` m, then the left lane ends (a lane drop), 1 lane after."""
     folder.mkdir(parents=True, exist_ok=True)
@@ -23,12 +34,7 @@ def build_lane_drop_net(folder: Path, length_2lane: float = 300.0, length_1lane:
         '</edges>\n')
     (folder / "drop.con.xml").write_text(
         '<connections>\n  <connection from="e1" to="e2" fromLane="0" toLane="0"/>\n</connections>\n')
-    net = folder / "drop.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "drop.nod.xml"),
-                    "-e", str(folder / "drop.edg.xml"), "-x", str(folder / "drop.con.xml"),
-                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
-                   check=True, capture_output=True)
-    return net
+    return _netconvert(folder, "drop")
 
 
 def write_flow_routes(path: Path, vehs_per_hour: float = 2400.0, end: float = 200.0) -> Path:
@@ -49,11 +55,7 @@ def build_single_lane_net(folder: Path, length: float = 1500.0) -> Path:
         f'<nodes>\n  <node id="a" x="0" y="0"/>\n  <node id="b" x="{length}" y="0"/>\n</nodes>\n')
     (folder / "one.edg.xml").write_text(
         '<edges>\n  <edge id="e" from="a" to="b" numLanes="1" speed="30"/>\n</edges>\n')
-    net = folder / "one.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "one.nod.xml"),
-                    "-e", str(folder / "one.edg.xml"), "-o", str(net), "--no-turnarounds", "true",
-                    "--offset.disable-normalization", "true"], check=True, capture_output=True)
-    return net
+    return _netconvert(folder, "one")
 
 
 def write_rear_end_routes(path: Path, follower_depart: float = 20.0) -> Path:
@@ -115,9 +117,4 @@ def build_angled_ramps_net(folder: Path) -> Path:
         '  <connection from="m3" to="m4" fromLane="0" toLane="0"/> <connection from="m3" to="m4" fromLane="1" toLane="1"/>\n'
         '  <connection from="m3" to="off" fromLane="0" toLane="0"/>\n'
         '</connections>\n')
-    net = folder / "ramps.net.xml"
-    subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / "ramps.nod.xml"),
-                    "-e", str(folder / "ramps.edg.xml"), "-x", str(folder / "ramps.con.xml"),
-                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
-                   check=True, capture_output=True)
-    return net
+    return _netconvert(folder, "ramps")
