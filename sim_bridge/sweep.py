@@ -136,7 +136,7 @@ def load_spec(path: Path) -> SweepSpec:
                    for k, vals in sorted(grid.get("driver", {}).items())]
     duration = sweep.get("duration")
     if duration is not None:
-        if isinstance(duration, list) or isinstance(duration, bool) or not isinstance(duration, (int, float)):
+        if isinstance(duration, bool) or not isinstance(duration, (int, float)):      # a list too
             raise SweepSpecError(f"{path}: key 'sweep.duration' must be one number of seconds, not {duration!r} "
                                  "(every run of a sweep has the same duration)")
         duration = float(duration)
