@@ -62,6 +62,7 @@ class NonFiniteOutput(ValueError):
 
 
 def check_finite(out: dict, name: str, first: int, end: int) -> None:
+    """Refuse a batch's outputs (scenes ``first`` … ``end - 1``) that hold NaN or inf."""
     bad = sum(int((~torch.isfinite(v)).flatten(1).any(1).sum()) for v in out.values())
     if bad:
         raise NonFiniteOutput(f"predictor {name!r} gave non-finite outputs (NaN / inf) for {bad} vehicle-horizons "
@@ -292,7 +293,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         res = evaluate_predictors(predictors, scenes, a.batch_size, ssm=not a.no_ssm, desc=setting, groups=groups,
                                   graphs=graphs)
-    except (DataError, NonFiniteOutput) as exc:     # the sample check of same_samples, a broken model; a bug stays a traceback
+    except (DataError, NonFiniteOutput) as exc:     # same_samples' check, a broken model; a bug stays a traceback
         print(f"error: {exc}", file=sys.stderr)
         return 2
     res["data_provenance"] = ds.provenance

@@ -300,11 +300,13 @@ def main(argv: list[str] | None = None) -> int:
     d = STAGES[a.stage]
     try:
         cfg = TrainConfig(stage=a.stage, model=a.model, epochs=d["epochs"] if a.epochs is None else a.epochs,
-                          batch_size=a.batch_size, lr=d["lr"] if a.lr is None else a.lr, seed=a.seed, lambda_ttc=a.lambda_ttc, cv_residual=a.cv_residual,
-                          init=a.init, threads=a.threads, progress=not a.no_progress)
-        init_r_max = read_checkpoint(a.init)["r_max"] if a.init else None
-        if a.init and a.cv_residual != bool(read_checkpoint(a.init)["model_config"].get("cv_residual")):
-            cfg = replace(cfg, cv_residual=bool(read_checkpoint(a.init)["model_config"].get("cv_residual")))
+                          batch_size=a.batch_size, lr=d["lr"] if a.lr is None else a.lr, seed=a.seed,
+                          lambda_ttc=a.lambda_ttc, cv_residual=a.cv_residual, init=a.init, threads=a.threads,
+                          progress=not a.no_progress)
+        init = read_checkpoint(a.init) if a.init else None
+        init_r_max = init["r_max"] if init else None
+        if init and a.cv_residual != bool(init["model_config"].get("cv_residual")):
+            cfg = replace(cfg, cv_residual=bool(init["model_config"].get("cv_residual")))
         from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
