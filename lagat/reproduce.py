@@ -27,7 +27,7 @@ import shutil
 import subprocess
 import sys
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
@@ -38,7 +38,7 @@ from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
 from lagat.provenance import start_record
 from lagat.atomic import atomic_write_text
-from lagat.train import TrainConfig, set_threads, train
+from lagat.train import TrainConfig, config_changes, set_threads, train
 
 KINDS = ("lagat", "nolane", "lstm")
 PRETRAIN_SCENARIOS = ("us101", "i80")
@@ -105,9 +105,6 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
     return files
 
 
-VOLATILE_CONFIG = ("threads", "progress")   # do not change the numbers a run produces
-
-
 def _same_run(out: Path, cfg: TrainConfig, provenance: dict) -> bool:
     """A stored run may be reused or resumed only if it was trained with this config (threads and progress
     aside) on this data (the dataset cache key covers source files, settings and data-layer code)."""
@@ -116,9 +113,8 @@ def _same_run(out: Path, cfg: TrainConfig, provenance: dict) -> bool:
         stored = read_checkpoint(out / "last.pt")
     except (OSError, ValueError, CheckpointError):
         return False
-    mine = {k: v for k, v in json.loads(json.dumps(asdict(cfg))).items() if k not in VOLATILE_CONFIG}
-    theirs = {k: v for k, v in status.get("config", {}).items() if k not in VOLATILE_CONFIG}
-    return mine == theirs and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key")
+    return (not config_changes(status.get("config", {}), cfg)
+            and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key"))
 
 
 def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance,

@@ -142,15 +142,20 @@ class TrainResult:
     wall_s: float
 
 
-RESUME_FREE = ("epochs", "threads", "progress")   # may differ on --resume: the epochs trained stay what they were
+VOLATILE_CONFIG = ("threads", "progress")         # do not change the numbers a run produces
+RESUME_FREE = (*VOLATILE_CONFIG, "epochs")        # may differ on --resume: the epochs trained stay what they were
+
+
+def config_changes(stored: dict, cfg: TrainConfig, ignore: tuple[str, ...] = VOLATILE_CONFIG) -> dict:
+    """``{field: (stored, now)}`` for the fields of ``cfg`` that differ from a stored run's config (its JSON form)."""
+    mine = json.loads(json.dumps(asdict(cfg)))
+    return {k: (stored.get(k), v) for k, v in mine.items() if k not in ignore and stored.get(k) != v}
 
 
 def check_resumable(ck: dict, cfg: TrainConfig, provenance: dict | None, path: Path) -> None:
     """Refuse to continue a run with other settings or data: its log, checkpoint and provenance would claim
     settings the kept epochs were not trained with (the optimizer state keeps the stored learning rate)."""
-    stored = (ck.get("training") or {}).get("config") or {}
-    mine = json.loads(json.dumps(asdict(cfg)))
-    diff = {k: (stored.get(k), v) for k, v in mine.items() if k not in RESUME_FREE and stored.get(k) != v}
+    diff = config_changes((ck.get("training") or {}).get("config") or {}, cfg, RESUME_FREE)
     if diff:
         raise CheckpointError(f"--resume: {path} was trained with other settings (stored, now): {diff}; "
                               "resume with the stored settings or train into another --out")
