@@ -104,6 +104,7 @@ def model_from_checkpoint(ckpt: dict) -> LAGAT:
         config = ModelConfig.from_dict(ckpt["model_config"])
     except (TypeError, KeyError, ValueError) as exc:
         raise CheckpointError(f"bad model_config in checkpoint: {exc}") from exc
+    _check_model_inputs(config)
     model = LAGAT(config, Normaliser())
     try:
         missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
@@ -115,6 +116,15 @@ def model_from_checkpoint(ckpt: dict) -> LAGAT:
                               f"missing {missing[:5]}, unexpected {unexpected[:5]}")
     model.eval()
     return model
+
+
+def _check_model_inputs(config: ModelConfig) -> None:
+    """A model built for other inputs or horizons would fail on every forward pass: refuse it at load time."""
+    want = {"in_dim": len(NODE_FEATURES), "edge_dim": len(EDGE_FEATURES), "horizons": tuple(HORIZON_STEPS)}
+    got = {"in_dim": config.in_dim, "edge_dim": config.edge_dim, "horizons": tuple(config.horizons)}
+    wrong = {k: (got[k], v) for k, v in want.items() if got[k] != v}
+    if wrong:
+        raise CheckpointError(f"model_config does not fit the feature layout (checkpoint, code): {wrong}")
 
 
 def load_checkpoint(path: str | Path) -> tuple[LAGAT, dict]:

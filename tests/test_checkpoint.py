@@ -79,3 +79,13 @@ def test_weights_of_other_sizes_and_missing_entries_are_refused_naming_the_file(
         torch.save(ck, tmp_path / f"no_{key}.pt")
         with pytest.raises(CheckpointError, match=rf"no_{key}\.pt: checkpoint lacks \['{key}'\]"):
             read_checkpoint(tmp_path / f"no_{key}.pt")
+
+
+@pytest.mark.parametrize("change", [{"horizons": (10, 30)}, {"in_dim": 7}, {"edge_dim": 4}])
+def test_a_model_built_for_other_inputs_or_horizons_is_refused_at_load(tmp_path, change):
+    """Its weights fit its config, but every forward pass on our features would fail (issue 5: refuse it
+    before the simulation starts, not skip every tick)."""
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(ModelConfig(**change)), r_max=50.0)
+    with pytest.raises(CheckpointError, match=rf"m\.pt: model_config does not fit the feature layout.*"
+                                              rf"{next(iter(change))}"):
+        load_predictor(path)
