@@ -221,4 +221,4 @@ def check_time_steps(df: pd.DataFrame, source: str) -> None:
         row = s.iloc[i]
         line = int(row["_line"]) if "_line" in s else -1
         raise DataError(f"{source}: column time, line {line}: non-positive time step within vehicle "
-                        f"{int(row['vehicle_id'])} (t={row['t']!r} after {t[i - 1]!r})")
+                        f"{int(row['vehicle_id'])} (t={float(row['t']):g} after {float(t[i - 1]):g})")

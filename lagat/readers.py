@@ -6,6 +6,7 @@ SI centre positions, then runs the shared harmonisation (``lagat.harmonise``).
 """
 from __future__ import annotations
 
+import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -20,6 +21,7 @@ from .report import DataError, DataReport
 from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
 
 FORMATS = ("ngsim_txt", "ngsim_csv", "ute")
+MIN_SOURCE_HZ, MAX_SOURCE_HZ = 1.0, 100.0    # a source rate outside this is a unit error (ms taken as s)
 
 
 @dataclass(frozen=True)
@@ -158,6 +160,11 @@ def harmonise_table(raw: pd.DataFrame, options: ReaderOptions, report: DataRepor
     """
     report.frame_rate_hz = _measured_rate(raw)
     df = harmonise.drop_duplicates(raw, report)
+    rate = report.frame_rate_hz
+    if resample and math.isfinite(rate) and not MIN_SOURCE_HZ <= rate <= MAX_SOURCE_HZ:
+        raise DataError(f"{source}: column time: the median time step inside tracks is "
+                        f"{1.0 / report.frame_rate_hz:g} s ({report.frame_rate_hz:g} Hz), outside "
+                        f"{MIN_SOURCE_HZ:g}-{MAX_SOURCE_HZ:g} Hz: times must be seconds (milliseconds? divide by 1000)")
     if resample:
         harmonise.check_time_steps(df, source)
         df = harmonise.resample_to_grid(df, report, options.resample, report.frame_rate_hz)
@@ -487,14 +494,8 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         "vclass": g("vclass").astype(np.int64) if "vclass" in col else np.zeros(n, dtype=np.int64),
         "_line": raw["_line"].to_numpy(),
     })
-    harmonise.check_time_steps(df, str(path))
     df["v"] = g("speed") * scale if "speed" in col else np.nan
     df["a"] = g("accel") * scale if "accel" in col else np.nan
-    if "speed" not in col or "accel" not in col:
-        df = _derive_kinematics(df)
-        notes.append("speed/acceleration derived from positions (no column in the file)")
-    if "speed" in col and "x" in col:
-        _check_speed_units(df, path, col["speed"])
     derive = not ("leader_id" in col and "follower_id" in col)
     df["leader_id"] = g("leader_id").astype(np.int64) if not derive else 0
     df["follower_id"] = g("follower_id").astype(np.int64) if not derive else 0
@@ -507,6 +508,14 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         df["leader_gap"] = _gap_from_positions(df)
     if "is_merge_lane" in col:
         df["is_merge_lane"] = g("is_merge_lane").astype(bool)
+    # every column is in file order up to here; duplicates go before the time check, which they would fail
+    df = harmonise.drop_duplicates(df, report)
+    harmonise.check_time_steps(df, str(path))
+    if "speed" not in col or "accel" not in col:
+        df = _derive_kinematics(df)            # re-sorts the rows: only after the columns taken from `raw`
+        notes.append("speed/acceleration derived from positions (no column in the file)")
+    if "speed" in col and "x" in col:
+        _check_speed_units(df, path, col["speed"])
     _check_direction_of_travel(df, path)
     return df, derive
 

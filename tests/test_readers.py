@@ -216,3 +216,41 @@ def test_recorder_layouts_read_through_the_same_readers(tmp_path):
     assert len(m2) == len(df2) >= len(t) - 2 * t.vehicle_id.nunique()
     assert np.abs(m2.x - m2.x_t).max() <= 0.5e-4 + 1e-9
     assert (m2.lane == m2.lane_t).all() and (m2.is_merge_lane == m2.is_merge_lane_t).all()
+
+
+def test_ute_without_kinematics_keeps_each_row_its_own_leader_and_merge_flag(tmp_path):
+    """Speeds derived from positions re-sort the rows; a frame-ordered file (as our recorder writes) must not
+    hand one vehicle's leader id, gap or merge flag to another."""
+    record = pytest.importorskip("sim_bridge.record")
+    from lagat.harmonise import derive_neighbours
+
+    t = synthetic_traffic(30, frames=200, seed=3)
+    t = derive_neighbours(t.assign(location="sqm_w2", recording="seed1", t=t.frame / 10))
+    t = t.assign(lane_count=5, is_merge_lane=t.lane == 5)
+    full = record.ute_table(t, {"seed1": 1}).sort_values(["Frame", "VehicleID"], kind="stable")
+    assert full["LeaderID"].ne(0).any() and full["IsMergeLane"].any()
+    bare = full.drop(columns=["Speed(m/s)", "Acceleration(m/s2)"])
+    cols = ["vehicle_id", "frame", "leader_id", "follower_id", "leader_gap", "is_merge_lane"]
+    a, _ = read_trajectories(write_csv(full, tmp_path / "full.csv"), x_offset=False)
+    b, rep = read_trajectories(write_csv(bare, tmp_path / "bare.csv"), x_offset=False)
+    assert any("derived from positions" in n for n in rep.notes)
+    pd.testing.assert_frame_equal(a[cols].sort_values(cols[:2]).reset_index(drop=True),
+                                  b[cols].sort_values(cols[:2]).reset_index(drop=True))
+
+
+def test_ute_true_duplicate_row_is_dropped_and_counted_not_a_time_error(tmp_path):
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48},
+                   {"id": 2, "x0": 30.0, "v": 20.0, "lane": 1, "n": 48}])
+    (tmp_path / "a").mkdir(), (tmp_path / "b").mkdir()
+    df, rep = read_trajectories(write_csv(pd.concat([f, f.iloc[[5]]], ignore_index=True), tmp_path / "a/r.csv"))
+    assert rep.duplicates_dropped == 1
+    pd.testing.assert_frame_equal(df, read_trajectories(write_csv(f, tmp_path / "b/r.csv"))[0])
+
+
+def test_ute_times_in_milliseconds_are_refused_naming_the_column(tmp_path):
+    from lagat.report import DataError
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48}]).drop(columns=["Speed(m/s)", "Frame"])
+    f["Time(s)"] *= 1000.0
+    with pytest.raises(DataError, match=r"ms\.csv: column time: the median time step .* 41\.6667 s .*"
+                                        r"milliseconds"):
+        read_trajectories(write_csv(f, tmp_path / "ms.csv"))
