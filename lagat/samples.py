@@ -29,7 +29,7 @@ from .atomic import atomic_torch_save
 from .features import N_NODE_FEATURES
 from .provenance import file_digest
 from . import harmonise
-from .readers import ReaderOptions, read_tables
+from .readers import ReaderOptions, default_location, read_tables
 from .report import DataError, DataReport
 from .scene import HIST_FIELDS, T_FUT, SceneWindow, build_scene
 from .schema import T_OBS, TRACK_KEY
@@ -264,7 +264,9 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
                 "r_max": None if r_max is None else float(r_max), "reader_options": _jsonable(reader_options),
                 "cache_version": CACHE_VERSION, "code": code_fingerprint()}
     files = [{"path": str(p), "sha256": file_digest(p)["sha256"]} for p in paths]
-    key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], **settings},
+    # the readers take a file's location and recording from its path (site table, lane roles): part of the key
+    named = [[default_location(p), p.stem] for p in paths]
+    key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], "named": named, **settings},
                                     sort_keys=True, default=str).encode()).hexdigest()
     cache_file = Path(cache_dir) / f"scenes-{key[:20]}.pt" if cache_dir is not None else None
     parts = tuple(n for n, _ in SPLITS[split])

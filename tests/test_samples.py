@@ -126,6 +126,19 @@ def test_cache_roundtrip_and_key(ngsim_txt, tmp_path):
     assert not list(tmp_path.glob("*.tmp"))              # atomic write leaves no temp file
 
 
+def test_the_same_file_under_another_site_name_is_not_served_from_the_cache(ngsim_txt, tmp_path):
+    """The readers take location and recording from the path (the site's lane roles decide the merge lanes):
+    a copy of the same bytes elsewhere is another dataset."""
+    (tmp_path / "plain").mkdir()
+    other = tmp_path / "plain" / "trajectories-a.txt"
+    other.write_bytes(ngsim_txt.read_bytes())
+    a = load_dataset(ngsim_txt, cache_dir=tmp_path / "c", progress=False)
+    b = load_dataset(other, cache_dir=tmp_path / "c", progress=False)
+    assert a.recordings == ["us-101/us-101_trajectories-a"]
+    assert b.recordings == ["trajectories-a/trajectories-a"]
+    assert len(list((tmp_path / "c").glob("*.pt"))) == 2
+
+
 def test_a_corrupt_cache_file_is_rebuilt_with_a_warning(ngsim_txt, tmp_path):
     a = load_dataset(ngsim_txt, cache_dir=tmp_path, progress=False)
     (cache,) = tmp_path.glob("*.pt")
