@@ -73,7 +73,7 @@ def scene_count(df: pd.DataFrame, stride: int) -> int:
 
 
 def _scene_index(df: pd.DataFrame, stride: int):
-    """Node rows (sorted by recording, frame, vehicle), their track codes, and scene bounds."""
+    """Node rows (sorted by recording, frame, vehicle), scene bounds, and a code per (track, segment)."""
     n = len(df)
     code = df.groupby(TRACK_KEY, sort=False, observed=True).ngroup().to_numpy(np.int64)
     seg = df["segment"].to_numpy(np.int64)
@@ -86,7 +86,8 @@ def _scene_index(df: pd.DataFrame, stride: int):
     node = node[np.lexsort((df["vehicle_id"].to_numpy()[node], frame[node], rec[node]))]
     scene_key = rec[node] * (int(frame.max()) + 1) + frame[node] if n else node
     bounds = np.r_[0, np.flatnonzero(np.diff(scene_key)) + 1, len(node)] if len(node) else np.zeros(1, int)
-    return code, node, bounds, rec, frame
+    piece = np.cumsum(new_seg) - 1
+    return piece, node, bounds, rec, frame
 
 
 def scene_windows(df: pd.DataFrame, stride: int, chunk_scenes: int = 2000):
@@ -100,14 +101,15 @@ def scene_windows(df: pd.DataFrame, stride: int, chunk_scenes: int = 2000):
     n = len(df)
     if n == 0:
         return
-    code, node, bounds, rec, frame = _scene_index(df, stride)
+    piece, node, bounds, rec, frame = _scene_index(df, stride)
     cols = {f: df[f].to_numpy(dtype=np.float64) for f in HIST_FIELDS}
     xy = df[["x", "y"]].to_numpy(dtype=np.float64)
     cur_all = {c: df[c].to_numpy() for c in ("vehicle_id", "length", "width", "is_merge_lane", "leader_id",
                                              "follower_id", "leader_gap")}
-    # future rows of the same track (any segment) via a sorted composite key track * span + frame
+    # future rows of the same track segment via a sorted composite key piece * span + frame: after a gap longer
+    # than the readers fill the id may be another vehicle (NGSIM re-uses ids), so the future ends there
     span = int(frame.max() - frame.min()) + T_FUT + 2
-    key = code * span + (frame - frame.min())
+    key = piece * span + (frame - frame.min())
     for c0 in range(0, len(bounds) - 1, chunk_scenes):
         c1 = min(c0 + chunk_scenes, len(bounds) - 1)
         nodes = node[bounds[c0]:bounds[c1]]

@@ -78,6 +78,29 @@ def test_windows_futures_and_masks_match_the_table(ngsim_txt, ds):
     assert short > 0, "vehicles leaving the road have shorter, masked futures"
 
 
+def test_a_future_ends_where_the_track_splits(tmp_path):
+    """A gap longer than the readers fill starts a new segment; NGSIM re-uses ids, so the frames after it may be
+    another vehicle: they are not the future of a window before the gap (the closed loop ends it alike)."""
+    t = synthetic_traffic(6, frames=300, seed=1, road_m=2000.0)
+    vid = int(t.vehicle_id.iloc[0])
+    frames = t.loc[t.vehicle_id == vid, "frame"]
+    cut = int(frames.min()) + 60
+    gap = (t.vehicle_id == vid) & t.frame.between(cut + 1, cut + 10)      # 10 frames missing: > max_gap 3
+    p = tmp_path / "us-101_gap.txt"
+    write_ngsim_txt(t[~gap], p)
+    df, rep = read_trajectories(p)
+    assert rep.tracks_split == 1
+    seen = False
+    for _, frame, w, _ in scene_windows(df, stride=1):
+        if frame > cut or vid not in w.vehicle_id:
+            continue
+        mask = w.future_mask[list(w.vehicle_id).index(vid)]
+        assert not mask[cut - frame:].any(), (frame, np.flatnonzero(mask))
+        assert mask[:cut - frame].all()
+        seen |= frame > cut - 50
+    assert seen
+
+
 def test_short_tracks_are_never_nodes(ngsim_txt, ds):
     df, _ = read_trajectories(ngsim_txt)
     first = df.groupby("vehicle_id").frame.min()
