@@ -269,6 +269,66 @@ def test_a_vehicle_that_appears_during_an_agent_step_makes_no_ssm_event() -> Non
         env.close()
 
 
+def test_ttc_and_drac_penalties_count_the_frames_in_violation_not_the_whole_agent_step() -> None:
+    """Five frames in one agent step, TTC < 1.5 s (and DRAC > 3.4 m/s²) in four of them: 0.4 s each, as five
+    one-frame steps would score them (it was 0.5 s: the whole step when any frame breached)."""
+    env = gym.make(ENV_ID, predictor="none", **FAST)
+    try:
+        env.reset(seed=1)
+        u = env.unwrapped
+        ego, lead = u._ego_id, 99_999
+
+        def frame(k: int) -> dict:
+            # ego 20 m/s, the leader 10 m/s ahead: bumper gap 15.3 − k m, TTC 1.53, 1.43, … s, DRAC 3.27, 3.50, …
+            return {"vehicle_id": np.array([ego, lead], np.int64), "x": np.array([100.0 + 2 * k, 119.8 + k]),
+                    "y": np.full(2, 5.0), "v": np.array([20.0, 10.0]), "recording": np.full(2, "r", dtype=object),
+                    "length": np.full(2, 4.5), "width": np.full(2, 1.8)}
+        frames = [frame(k) for k in range(5)]
+        u._ssm_prev, u._frame = frame(-1), frames[-1]
+        res = u._ssm(frames)
+        assert res["ttc_violation_s"] == pytest.approx(0.4) and res["drac_exceedance_s"] == pytest.approx(0.4)
+        assert res["min_ttc_s"] == pytest.approx(1.13) and res["ttc_violation"] and res["drac_exceedance"]
+    finally:
+        env.close()
+
+
+def test_a_teleported_ego_ends_the_episode_with_its_penalty_not_as_an_exit(tmp_path: Path) -> None:
+    """An ego that stands still is teleported by SUMO after time_to_teleport_s: an episode failure, not 'left'."""
+    text = (Path(__file__).parents[1] / "scenarios" / "sqm_w2.toml").read_text()
+    assert "time_to_teleport_s = 300.0" in text
+    sc = tmp_path / "sqm_w2_teleport.toml"
+    sc.write_text(text.replace('name = "sqm_w2"', 'name = "sqm_w2_teleport"')
+                  .replace("time_to_teleport_s = 300.0", "time_to_teleport_s = 5.0"))
+    env = gym.make(ENV_ID, scenario=str(sc), predictor="none", ego_lane="w2_a_1", warmup_s=10.0, duration_s=20.0)
+    try:
+        _, rewards, infos, term, trunc = run_episode(env, 1, np.full((1, 1), -1.0, np.float32))
+    finally:
+        env.close()
+    last = infos[-1]
+    assert term and not trunc and last["teleported"] and not last["left"]
+    assert last["reward_terms"]["teleport"] == -5.0 and last["reward_terms"]["progress"] == 0.0
+    assert not any(i["teleported"] for i in infos[:-1])
+
+
+def test_step_after_a_failed_reset_is_refused_clearly() -> None:
+    env = MergeZoneEnv(predictor="none", ego_lane="w2_c_0", **FAST)
+    try:
+        with pytest.raises(EnvConfigError):
+            env.reset(seed=1)
+        with pytest.raises(RuntimeError, match=r"reset\(\) failed\); call reset\(\)"):
+            env.step(np.zeros(1, np.float32))
+    finally:
+        env.close()
+
+
+def test_numpy_numbers_from_tuners_are_accepted() -> None:
+    env = MergeZoneEnv(predictor="none", neighbours=np.int64(4), max_accel=np.float32(2.5), **FAST)
+    try:
+        assert env.observation_space.shape == (N_EGO + 4 * N_NB,) and env.config["max_accel"] == 2.5
+    finally:
+        env.close()
+
+
 def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_close_works() -> None:
     import gc
     first = gym.make(ENV_ID, predictor="none", **FAST)
@@ -292,7 +352,8 @@ def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_cl
     ({"warmup": 5}, "warmup"), ({"predictor": "lstm_x"}, "predictor"), ({"neighbours": 0}, "neighbours"),
     ({"max_decel": -1.0}, "max_decel"), ({"checkpoint": "/no/such.pt"}, "checkpoint"),
     ({"scenario": "nowhere"}, "scenario"), ({"render_size": (10, 10)}, "render_size"),
-    ({"lane_change_action": 1}, "lane_change_action"),
+    ({"lane_change_action": 1}, "lane_change_action"), ({"scenario": None}, "scenario"),
+    ({"checkpoint": 5}, "checkpoint"), ({"ego_lane": 3}, "ego_lane"),
 ])
 def test_bad_config_names_the_key(kw: dict, key: str) -> None:
     with pytest.raises(EnvConfigError, match=key):

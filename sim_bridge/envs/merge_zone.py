@@ -18,14 +18,16 @@ scene graphs of ``lagat.scene.build_scene``); a neighbour without a full 3 s his
 Reward = Σ config weight × term (HighwayEnv style, weights signed), terms in ``info["reward_terms"]``:
 ``progress`` (metres along the road this step / 100), ``ttc`` and ``drac`` (seconds of this step in
 violation), ``collision``, ``lane_end`` (the ego reached the end of its lane without merging: SUMO holds it
-there, an infeasible stop) and ``merge`` (1 on the step the ego has finished its lane change onto a main
+there, an infeasible stop), ``teleport`` (SUMO teleported the ego after it stood still for the scenario's
+``time_to_teleport_s``: an episode failure, not an exit) and ``merge`` (1 on the step the ego has finished its lane change onto a main
 lane: on it, centre within ``merge_lateral_tol_m`` of the lane centre — SUMO switches the lane id half-way).
 TTC / DRAC come from ``lagat.ssm.ssm_events`` on the SIMULATED positions of this step's frames (ego and the
 vehicles within ``ssm_radius_m``; the ego as follower and as leader), not on the forecasts, so the reward is
 the same whichever predictor feeds the observation: ablations change only what the agent sees.
 Collisions are SUMO's (``simulation.getCollidingVehiclesIDList``).
 
-Terminated: merged, collision, lane end, or the ego left the study area; truncated after ``duration_s``.
+Terminated: merged, collision, lane end, teleport, or the ego left the study area; truncated after
+``duration_s``.
 ``reset(seed=s)`` restarts SUMO with ``--seed s`` (``reset()`` draws the next SUMO seed from the env's
 seeded generator): the same seed and actions give the same episode. libsumo runs one simulation per
 process, so one env instance at a time may be open per process (use ``AsyncVectorEnv`` for several).
@@ -33,6 +35,7 @@ process, so one env instance at a time may be open per process (use ``AsyncVecto
 from __future__ import annotations
 
 import dataclasses
+import numbers
 import shutil
 import tempfile
 import weakref
@@ -55,7 +58,8 @@ NEIGHBOUR_FEATURES = ("present", "dx", "dy", "dv", "dlane", "on_merge_lane", "le
                       *FORECAST_FEATURES)
 PREDICTOR_NAMES = ("lagat", "nolane", "lstm", "cv", "ca", "none")
 REWARD_KEYS = {"progress": "progress_reward", "ttc": "ttc_reward", "drac": "drac_reward",
-               "collision": "collision_reward", "lane_end": "lane_end_reward", "merge": "merge_reward"}
+               "collision": "collision_reward", "lane_end": "lane_end_reward", "merge": "merge_reward",
+               "teleport": "teleport_reward"}
 
 _OWNER: "weakref.ref[MergeZoneEnv] | None" = None   # the env that holds this process's libsumo
 
@@ -99,6 +103,7 @@ class MergeZoneEnv(gym.Env):
             "drac_reward": -1.0,           # per second with DRAC > threshold
             "collision_reward": -5.0,
             "lane_end_reward": -5.0,
+            "teleport_reward": -5.0,       # SUMO teleported the stuck ego (it stood for time_to_teleport_s)
             "merge_reward": 2.0,
             "torch_threads": 1,
             "sumo_warnings": False,        # SUMO's console warnings (emergency braking etc.)
@@ -134,6 +139,7 @@ class MergeZoneEnv(gym.Env):
     # ---------------------------------------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
         super().reset(seed=seed)
+        self._done = True               # until this reset succeeds: step() after a failed reset is refused
         if options:
             raise EnvConfigError(f"reset(options=...) is not used (got keys {sorted(options)}); "
                                  "give config keys when making the env")
@@ -149,6 +155,7 @@ class MergeZoneEnv(gym.Env):
         self._predict()
         info = self._info(ego, {k: 0.0 for k in REWARD_KEYS}, ssm={}, flags={})
         self._ssm_prev = self._frame
+        self._done = False
         return self._observation(ego), info
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
@@ -157,7 +164,7 @@ class MergeZoneEnv(gym.Env):
                    if self._preempted else "reset() was not called")
             raise RuntimeError(f"MergeZoneEnv.step: no simulation ({why}); call reset()")
         if self._done:
-            raise RuntimeError("MergeZoneEnv.step called after the episode ended; call reset()")
+            raise RuntimeError("MergeZoneEnv.step: no episode running (it ended, or reset() failed); call reset()")
         action = np.asarray(action, dtype=np.float32).reshape(self.action_space.shape)
         if not np.all(np.isfinite(action)):
             raise ValueError(f"MergeZoneEnv.step: non-finite action {action}")
@@ -165,28 +172,28 @@ class MergeZoneEnv(gym.Env):
         if self.config["lane_change_action"]:
             self._request_lane_change(float(action[1]))
         prev_x = float(self._frame["x"][self._ego_row(self._frame)])
-        frames, collision = self._advance(accel)
-        ego = self._ego_row(self._frame)
-        left = ego is None
-        ssm = {} if left else self._ssm(frames)
-        flags = {"collision": collision, "left": left,
-                 "merged": (not left) and self._merged(ego),
-                 "lane_end": (not left) and self._at_lane_end(ego)}
-        if left:
+        frames, collision, teleported = self._advance(accel)
+        ego = None if teleported else self._ego_row(self._frame)
+        left = ego is None and not teleported
+        ssm = {} if ego is None else self._ssm(frames)
+        flags = {"collision": collision, "left": left, "teleported": teleported,
+                 "merged": ego is not None and self._merged(ego),
+                 "lane_end": ego is not None and self._at_lane_end(ego)}
+        if ego is None:           # left, or teleported (a jump SUMO made is no progress)
             ego_x = prev_x
         else:
             ego_x = float(self._frame["x"][ego])
             self._predict()
         terms = {"progress": (ego_x - prev_x) / 100.0,
-                 "ttc": self.dt * float(ssm.get("ttc_violation", False)),
-                 "drac": self.dt * float(ssm.get("drac_exceedance", False)),
+                 "ttc": ssm.get("ttc_violation_s", 0.0),
+                 "drac": ssm.get("drac_exceedance_s", 0.0),
                  "collision": float(collision), "lane_end": float(flags["lane_end"]),
-                 "merge": float(flags["merged"])}
+                 "merge": float(flags["merged"]), "teleport": float(teleported)}
         weighted = {k: self.config[REWARD_KEYS[k]] * v for k, v in terms.items()}
-        terminated = bool(collision or left or flags["merged"] or terms["lane_end"])
+        terminated = bool(collision or left or teleported or flags["merged"] or terms["lane_end"])
         truncated = (not terminated) and self._sim.time - self._t0 >= self.config["duration_s"] - 1e-9
         self._done = terminated or truncated
-        obs = self._last_obs if left else self._observation(ego)
+        obs = self._last_obs if ego is None else self._observation(ego)
         self._ssm_prev = self._frame
         return obs, float(sum(weighted.values())), terminated, bool(truncated), self._info(ego, weighted, ssm, flags)
 
@@ -240,7 +247,6 @@ class MergeZoneEnv(gym.Env):
         self._preempted = False
         self._sumo = libsumo
         self.sumo_seed = sumo_seed
-        self._done = False
         self._ego_id = 0
         self._buffer = None
         self._tick = None
@@ -296,7 +302,7 @@ class MergeZoneEnv(gym.Env):
         except self._sumo.TraCIException as exc:
             raise EnvConfigError(f"ego could not be added (keys 'ego_vtype'={vtype!r}, "
                                  f"'ego_depart_speed'={cfg['ego_depart_speed']!r}): {exc}") from exc
-        for _ in range(int(round(cfg["insert_timeout_s"] / self.scenario.step_s))):
+        for _ in range(max(1, int(round(cfg["insert_timeout_s"] / self.scenario.step_s)))):
             self._push(self._sim.step())
             if EGO_ID in self._sim.stream.ids:
                 break
@@ -327,9 +333,10 @@ class MergeZoneEnv(gym.Env):
             except self._sumo.TraCIException:
                 pass   # no lane on that side: the request is ignored, as SUMO ignores an unsafe one
 
-    def _advance(self, accel: float) -> tuple[list[dict], bool]:
-        """``frames_per_action`` SUMO steps with the ego's speed set to v + a·dt each step."""
-        frames, collision = [], False
+    def _advance(self, accel: float) -> tuple[list[dict], bool, bool]:
+        """``frames_per_action`` SUMO steps with the ego's speed set to v + a·dt each step; ends early when
+        SUMO teleports the ego (it was stuck for ``time_to_teleport_s``)."""
+        frames, collision, teleported = [], False, False
         for _ in range(self.config["frames_per_action"]):
             ego = self._ego_row(self._frame)
             if ego is None:
@@ -339,7 +346,10 @@ class MergeZoneEnv(gym.Env):
             self._push(self._sim.step())
             frames.append(self._frame)
             collision |= EGO_ID in self._sumo.simulation.getCollidingVehiclesIDList()
-        return frames, collision
+            teleported = EGO_ID in self._sumo.simulation.getStartingTeleportIDList()
+            if teleported:
+                break
+        return frames, collision, teleported
 
     def _ego_row(self, frame: dict[str, np.ndarray] | None) -> int | None:
         if frame is None:
@@ -446,14 +456,21 @@ class MergeZoneEnv(gym.Env):
         prev = self._prev_positions(ids)
         start = np.where(np.isnan(prev), start, prev)
         e = int(np.flatnonzero(ids == self._ego_id)[0])
-        ev = ssm_events(traj, f["length"][near], f["width"][near], present, dt=self.scenario.step_s,
-                        ttc_thr=self.config["ttc_threshold_s"], drac_thr=self.config["drac_threshold_mps2"],
-                        start=start)
-        min_ttc = float(min(ev.min_ttc[e].min(initial=np.inf), ev.min_ttc[:, e].min(initial=np.inf)))
-        max_drac = float(max(ev.max_drac[e].max(initial=0.0), ev.max_drac[:, e].max(initial=0.0)))
+        ttc_thr, drac_thr, dt = self.config["ttc_threshold_s"], self.config["drac_threshold_mps2"], self.scenario.step_s
+        # frame by frame, each from the one before, so a step of k frames scores as its k one-frame steps would
+        min_ttc, max_drac, ttc_frames, drac_frames = np.inf, 0.0, 0, 0
+        for j in range(traj.shape[1]):
+            if j:
+                start = np.where(present[:, j - 1:j], traj[:, j - 1], start)
+            ev = ssm_events(traj[:, j:j + 1], f["length"][near], f["width"][near], present[:, j:j + 1], dt=dt,
+                            ttc_thr=ttc_thr, drac_thr=drac_thr, start=start)
+            ttc = float(min(ev.min_ttc[e].min(initial=np.inf), ev.min_ttc[:, e].min(initial=np.inf)))
+            drac = float(max(ev.max_drac[e].max(initial=0.0), ev.max_drac[:, e].max(initial=0.0)))
+            ttc_frames, drac_frames = ttc_frames + (ttc < ttc_thr), drac_frames + (drac > drac_thr)
+            min_ttc, max_drac = min(min_ttc, ttc), max(max_drac, drac)
         return {"min_ttc_s": min_ttc, "max_drac_mps2": max_drac,
-                "ttc_violation": min_ttc < self.config["ttc_threshold_s"],
-                "drac_exceedance": max_drac > self.config["drac_threshold_mps2"]}
+                "ttc_violation": ttc_frames > 0, "drac_exceedance": drac_frames > 0,
+                "ttc_violation_s": ttc_frames * dt, "drac_exceedance_s": drac_frames * dt}
 
     def _prev_positions(self, ids: np.ndarray) -> np.ndarray:
         """Positions of ``ids`` in the frame before this step (NaN where absent)."""
@@ -479,6 +496,7 @@ class MergeZoneEnv(gym.Env):
             "drac_exceedance": bool(ssm.get("drac_exceedance", False)),
             "collision": bool(flags.get("collision", False)), "merged": bool(flags.get("merged", False)),
             "lane_end": bool(flags.get("lane_end", False)), "left": bool(flags.get("left", False)),
+            "teleported": bool(flags.get("teleported", False)),
             "predictor": self.config["predictor"],
             "prediction_failed": (self._tick.failed or None) if self._tick is not None else None,
         }
@@ -500,8 +518,15 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
     for key in REWARD_KEYS.values():
         _number(cfg, key, lambda x: True, "finite")
     for key in ("frames_per_action", "neighbours", "torch_threads"):
-        if not isinstance(cfg[key], int) or isinstance(cfg[key], bool) or cfg[key] < 1:
+        if not isinstance(cfg[key], numbers.Integral) or isinstance(cfg[key], (bool, np.bool_)) or cfg[key] < 1:
             raise EnvConfigError(f"config key {key!r}: expected an integer >= 1, got {cfg[key]!r}")
+        cfg[key] = int(cfg[key])                        # numpy integers (from tuners) included
+    if not isinstance(cfg["scenario"], (str, Path)):
+        raise EnvConfigError(f"config key 'scenario': expected a scenario name or .toml path, got {cfg['scenario']!r}")
+    for key in ("checkpoint", "ego_lane", "ego_vtype"):
+        if cfg[key] is not None and not isinstance(cfg[key], (str, Path) if key == "checkpoint" else str):
+            raise EnvConfigError(f"config key {key!r}: expected None or a {'path' if key == 'checkpoint' else 'string'}"
+                                 f", got {cfg[key]!r}")
     for key in ("lane_change_action", "sumo_warnings"):
         if not isinstance(cfg[key], bool):
             raise EnvConfigError(f"config key {key!r}: expected True or False, got {cfg[key]!r}")
@@ -523,8 +548,9 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
 
 def _number(cfg: dict, key: str, ok, what: str) -> None:
     val = cfg[key]
-    if isinstance(val, bool) or not isinstance(val, (int, float)) or not np.isfinite(val) or not ok(val):
+    if isinstance(val, (bool, np.bool_)) or not isinstance(val, numbers.Real) or not np.isfinite(val) or not ok(val):
         raise EnvConfigError(f"config key {key!r}: expected a number {what}, got {val!r}")
+    cfg[key] = float(val)                               # numpy scalars included
 
 
 def episode_scenario(cfg: dict[str, Any]) -> ScenarioConfig:
