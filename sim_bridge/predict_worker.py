@@ -41,6 +41,7 @@ from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 log = logging.getLogger(__name__)
 PIPELINE_MODES = ("thread", "process")
+ANSWER_TIMEOUT_S = 60.0     # a tick's forward passes take milliseconds: a worker silent this long is hung
 PIPELINE_CHOICES = ("auto", "process", "thread", "off")
 
 
@@ -227,13 +228,21 @@ class PredictionWorker:
             self.compile_s = pickle.loads(self._recv())
             self.start_s = time.perf_counter() - self.t_spawn
         while self.unanswered and (block or self.conn.poll()):
-            out, failed, seconds, self.timing = pickle.loads(self._recv())
+            out, failed, seconds, self.timing = pickle.loads(self._recv(ANSWER_TIMEOUT_S))
             raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
             self.unanswered.popleft().answer = (raw, failed, seconds)
             block = False
 
-    def _recv(self) -> bytes:
+    def _recv(self, timeout_s: float | None = None) -> bytes:
+        """The next message; RuntimeError when the process died, or gave none for ``timeout_s`` (hung)."""
+        waited = 0.0
         try:
+            while not self.conn.poll(1.0):
+                waited += 1.0
+                if not self.process.is_alive():
+                    raise EOFError
+                if timeout_s is not None and waited >= timeout_s:
+                    raise RuntimeError(f"prediction worker process gave no answer for {timeout_s:g} s (hung)")
             return self.conn.recv_bytes()
         except (EOFError, OSError):
             raise RuntimeError(f"prediction worker process died (exit code {self.process.exitcode})") from None

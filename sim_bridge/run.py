@@ -237,8 +237,8 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
     for obs in observers:
         try:
             metrics = rf.merge_sections(metrics, obs.on_end() or {})
-        except Exception as exc:  # one broken observer must not lose the rest of the run folder
-            failure = f"{type(obs).__name__}: {exc}"
+        except (Exception, KeyboardInterrupt) as exc:  # a broken or interrupted observer keeps the run folder
+            failure = f"{type(obs).__name__}: {str(exc) or type(exc).__name__}"
             metrics.setdefault("observer_errors", []).append(failure)
             metrics["partial"] = True
             metrics.setdefault("partial_reason", f"observer {failure} (its results are missing)")

@@ -47,3 +47,23 @@ def test_many_large_ticks_in_flight_do_not_deadlock_the_pipe() -> None:
 def test_a_worker_mode_must_be_known() -> None:
     with pytest.raises(ValueError, match="pipeline mode"):
         PredictionWorker(OnlinePredictor([ConstantVelocity()]), "gpu")
+
+
+def test_a_hung_worker_is_given_up_instead_of_waited_for_for_ever(monkeypatch) -> None:
+    """A worker process that is alive but silent (stopped here with SIGSTOP) raises after ANSWER_TIMEOUT_S,
+    which the pipeline treats as a lost worker (its ticks lost, the run goes on inline)."""
+    import os
+    import sim_bridge.predict_worker as pw
+    monkeypatch.setattr(pw, "ANSWER_TIMEOUT_S", 2.0)
+    online = OnlinePredictor([ConstantVelocity()])
+    worker = PredictionWorker(online, "process")
+    try:
+        while not worker.ready:
+            worker.poll(block=True)
+        os.kill(worker.process.pid, signal.SIGSTOP)
+        worker.submit(PendingPrediction((0,), [], {online.default_r_max: synthetic_scene(n=5, seed=1)}, 0, 0.0))
+        with pytest.raises(RuntimeError, match=r"gave no answer for 2 s \(hung\)"):
+            worker.poll(block=True)
+    finally:
+        worker.process.kill()
+        worker.shutdown()

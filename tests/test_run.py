@@ -184,6 +184,17 @@ def test_an_observer_failing_at_the_end_is_the_partial_reason(tmp_path: Path) ->
     assert m["partial_reason"] in (tmp_path / rf.SUMMARY_MD).read_text()
 
 
+def test_ctrl_c_while_an_observer_ends_still_writes_the_partial_metrics(tmp_path: Path) -> None:
+    """E.g. Ctrl-C while the closed loop waits for its prediction worker's last answers."""
+    class _InterruptedAtEnd(_StopAt):
+        def on_end(self) -> dict:
+            raise KeyboardInterrupt
+    m = run(_short("sqm_w2", 5.0, 5.0), tmp_path, observers=[_InterruptedAtEnd(10**9)], progress=False)
+    saved = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert saved == m and m["partial"] is True
+    assert m["partial_reason"] == "observer _InterruptedAtEnd: KeyboardInterrupt (its results are missing)"
+
+
 def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     class _BadCommand(_StopAt):
         def on_step(self, frame, step: int) -> None:
