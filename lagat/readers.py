@@ -16,7 +16,7 @@ import pandas as pd
 
 from . import harmonise
 from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS
-from .quality import QualityConfig, quality_filter
+from .quality import QualityConfig, clear_absent_leaders, quality_filter
 from .report import DataError, DataReport
 from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
 
@@ -174,6 +174,8 @@ def harmonise_table(raw: pd.DataFrame, options: ReaderOptions, report: DataRepor
     if options.quality is not None:
         df = quality_filter(df, options.quality, report)
     df = harmonise.fill_gaps(df, report, options.max_gap)
+    if options.quality is not None:
+        df = clear_absent_leaders(df, report)
     df = _lane_info(df, options, report)
     if options.x_offset:
         df = harmonise.apply_x_offset(df, report)

@@ -101,6 +101,23 @@ def test_quality_filter_counts_what_it_removes(tmp_path):
     assert rep.gaps_filled == 2 and len(df) == 80
 
 
+def test_a_removed_record_refilled_by_gap_filling_keeps_no_invalid_leader(tmp_path):
+    """The leader's track ends at frame 29 but the follower still names it at frame 30: the filter removes that
+    record, gap filling puts it back with the leader of frame 29 copied, and that link is cleared."""
+    base = ute_frame([{"id": 1, "x0": 0.0, "v": 10.0, "lane": 1, "n": 40},
+                      {"id": 2, "x0": 20.0, "v": 10.0, "lane": 1, "n": 30}], fps=10.0)
+    one = base.VehicleID == 1
+    base["LeaderID"] = np.where(one & (base.Frame <= 30), 2, 0)
+    base["FollowerID"] = np.where(~one, 1, 0)
+    base["LeaderDistance(m)"] = np.where(base.LeaderID == 2, 20.0, 0.0)
+    df, rep = read_trajectories(write_csv(base, tmp_path / "q.csv"), quality=QualityConfig())
+    assert rep.quality_removed["leader id not present at that frame"] == 1 and rep.gaps_filled == 1
+    assert rep.quality_removed["leader link cleared on interpolated rows (leader absent at that frame)"] == 1
+    row = df[(df.vehicle_id == 1) & (df.frame == df.frame.min() + 30)].iloc[0]
+    assert row.leader_id == 0 and row.leader_gap == 0.0
+    assert len(df) == 70 and (df[df.vehicle_id == 1].leader_id.iloc[:30] == 2).all()
+
+
 def test_feet_units_option_converts(tmp_path):
     f = ute_frame([{"id": 1, "x0": 0.0, "v": 30.0, "lane": 1, "n": 48, "length": 15.0, "width": 6.0}])
     df, _ = read_trajectories(write_csv(f, tmp_path / "ft.csv"), units="ft")
