@@ -114,7 +114,8 @@ def ground_truth_pairs(traj: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5
 
 def device_pairs(conflicts: pd.DataFrame, traj: pd.DataFrame, ttc_thr: float = 1.5, drac_thr: float = 3.4,
                  t_from: float = -np.inf) -> pd.DataFrame:
-    """Unordered device pairs in TTC/DRAC breach with min TTC, type class and lanes at the min-TTC instant."""
+    """Unordered device pairs in TTC/DRAC breach: min TTC, max DRAC, and the type class and lanes of the pair's
+    earliest conflict (at its instant of breach: min TTC, or max DRAC for a DRAC-only conflict)."""
     cols = ["a", "b", "min_ttc", "max_drac", "time", "type_cls", "lane_a", "lane_b", "cls"]
     if conflicts is None or len(conflicts) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
@@ -133,8 +134,10 @@ def device_pairs(conflicts: pd.DataFrame, traj: pd.DataFrame, ttc_thr: float = 1
                       "type_cls": [device_type_class(x) for x in kind[keep]]})
     if len(d) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
-    d = d.sort_values("min_ttc").groupby(["a", "b"], as_index=False).agg(
-        min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), time=("time", "min"), type_cls=("type_cls", "first"))
+    # a pair logged more than once: type and lanes both of its earliest conflict (as ground_truth_pairs takes
+    # them at the first breach); the type had come from the lowest-TTC row and the lanes from the earliest
+    d = d.sort_values("time", kind="stable").groupby(["a", "b"], as_index=False).agg(
+        min_ttc=("min_ttc", "min"), max_drac=("max_drac", "max"), time=("time", "first"), type_cls=("type_cls", "first"))
     # lanes at the device's instant, from our trajectories (nearest frame)
     lanes = traj.set_index(["vehicle_id", "frame"])["lane"] if len(traj) else None
     dt = 0.1

@@ -216,6 +216,20 @@ def test_a_drac_only_device_conflict_is_dated_and_typed_by_its_max_drac(tmp_path
     assert d[["time", "type_cls", "cls"]].values.tolist() == [[pytest.approx(10.2), "merging", "lateral_merge"]]
 
 
+def test_a_pair_logged_twice_takes_type_and_lanes_from_its_earliest_conflict() -> None:
+    """A follow in one lane at 10 s, then a merge (the pair's lowest TTC) at 50 s: classed by the first, as
+    ground_truth_pairs classes our pairs by their first breach (the type had come from the lowest-TTC row,
+    the lanes from the earliest, mixing the two)."""
+    conflicts = pd.DataFrame({"ego_id": [1, 1], "foe_id": [2, 2], "min_ttc": [1.4, 0.6],
+                              "min_ttc_time": [10.0, 50.0], "min_ttc_type": [2.0, 6.0], "max_drac": [1.0, 1.0],
+                              "max_drac_time": [10.0, 50.0], "max_drac_type": [2.0, 6.0]})
+    traj = pd.DataFrame({"vehicle_id": [1, 2, 1, 2], "frame": [100, 100, 500, 500], "t": [10.0, 10.0, 50.0, 50.0],
+                         "lane": [1, 1, 1, 2]})
+    d = device_pairs(conflicts, traj)
+    assert d[["min_ttc", "time", "type_cls", "lane_a", "lane_b", "cls"]].values.tolist() == [
+        [0.6, 10.0, "following", 1, 1, "car_following"]]
+
+
 def test_a_device_conflict_counts_for_the_ticks_whose_predicted_steps_cover_it() -> None:
     ticks = np.arange(10.0, 20.0, 1.0)                     # scored once a second
     assert ticks_covering(ticks, [13.0], 1.0).tolist() == [2]    # 12 s: its step 10 is 13.0; not 13 s (observed)
