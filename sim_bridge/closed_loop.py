@@ -125,6 +125,7 @@ class ClosedLoopObserver:
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
                        "wait": 0.0}
         self.nodes = 0
+        self.teleport_frames: dict[int, list[int]] = {}
         self.plot_samples: list[dict] = []
         self._last_plot = -1
 
@@ -132,6 +133,9 @@ class ClosedLoopObserver:
         t0 = time.perf_counter()
         # the frame is the future of earlier ticks
         teleported = self._teleports()
+        if teleported and len(frame["frame"]):      # where our SSM must not fit a speed across the jump
+            for v in teleported:
+                self.teleport_frames.setdefault(int(v), []).append(int(frame["frame"][0]))
         done = self.scorer.observe(frame, teleported)
         for p in done:
             self._complete(p)
@@ -225,7 +229,8 @@ class ClosedLoopObserver:
             rf.atomic_write_df(out / rf.CONFLICT_LEADS, self.conflicts.lead_table)
             if self.config.ssm_agreement and len(traj):
                 t = time.perf_counter()
-                sec, ours, dev = ssm_agreement(traj, conflicts, meta.dt, self.ttc_thr, self.drac_thr)
+                sec, ours, dev = ssm_agreement(traj, conflicts, meta.dt, self.ttc_thr, self.drac_thr,
+                                               breaks=self.teleport_frames)
                 sec["wall_s"] = time.perf_counter() - t
                 sec["partial"] = meta.partial
                 metrics["ssm_agreement"] = sec

@@ -4,15 +4,16 @@ How the ONE SSM function (``lagat.ssm.ssm_events``) is applied to a whole run: t
 (``trajectories.parquet``, canonical frame) are cut per recording (carriageway) into chunks of
 ``chunk_steps`` frames (default 100 = 10 s) that overlap by one frame, so that every step's finite-difference
 speed is defined inside a chunk; each chunk is one ``ssm_events`` call over all vehicles present in it (with
-their presence mask). Per unordered pair we keep the minimum TTC, maximum DRAC and the time and lanes of the
-first TTC/DRAC breach. Cost is O(N² · steps) per chunk, about a second for a 400 s sqm_w2 run.
+their presence mask); a vehicle's track is split where it teleported (the closed loop passes the frames), so no
+speed is fitted across a jump. Per unordered pair we keep the minimum TTC, maximum DRAC and the time and lanes
+of the first TTC/DRAC breach. Cost is O(N² · steps) per chunk, about a second for a 400 s sqm_w2 run.
 
 Classes. A pair breaching TTC < thr or DRAC > thr is *car-following* when both vehicles are on the same
 lane at the first breach, else *lateral / merge* (one is changing lane into the other's path: our TTC needs
-only lateral overlap of the boxes, the device only looks along lanes). Device conflicts are classed by their
-encounter type at the breaching measure's extreme — min TTC, or max DRAC for a DRAC-only breach (SUMO codes
-1-3 following; 4 adjacent lanes; 5-8 merging; 9+ crossing / conflict area; 111 collision) — and by the lanes
-our trajectories show at that instant.
+only lateral overlap of the boxes, the device only looks along lanes). Device pairs are classed by the
+encounter type of their earliest conflict at its breaching measure's extreme — min TTC, or max DRAC for a
+DRAC-only breach (SUMO codes 1-3 following; 4 adjacent lanes; 5-8 merging; 9+ crossing / conflict area; 111
+collision) — and by the lanes our trajectories show at that instant.
 
 Agreement figures: Jaccard of the unordered pair sets (all pairs, and car-following only), and for
 car-following pairs found by both, the per-pair minTTC difference ours − device (median, p90 of the
@@ -32,6 +33,7 @@ from lagat.ssm import ssm_events
 FOLLOWING_TYPES = {1, 2, 3}
 MERGING_TYPES = {5, 6, 7, 8}
 COLLISION_TYPE = 111
+PIECE_BITS = 16        # row key = vehicle id << PIECE_BITS | track piece (ids < 2**32: fits in int64)
 
 
 def device_type_class(code: float) -> str:
@@ -49,16 +51,22 @@ def device_type_class(code: float) -> str:
     return "crossing_or_other"
 
 
-def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int):
+def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int, breaks: dict[int, list[int]] | None = None):
     """Per recording, consecutive windows of ``chunk_steps + overlap`` frames (starting every ``chunk_steps``)
     as dense arrays for ``ssm_events``: (start frame, ids, xy [n, T, 2], lane [n, T], present [n, T], length,
-    width; lanes stay 0 without a ``lane`` column); windows with fewer than two vehicles are skipped."""
+    width; lanes stay 0 without a ``lane`` column); windows with fewer than two vehicles are skipped.
+
+    ``breaks`` {vehicle id: frames}: a teleport at that frame (SUMO may put the vehicle back further on within
+    the step, without a gap) starts a new row of the same id, so no speed is fitted across the jump."""
     t = chunk_steps + overlap
     for _, g in traj.groupby("recording", sort=True, observed=True):
         fr = g["frame"].to_numpy(np.int64)
+        track = _track_pieces(g["vehicle_id"].to_numpy(np.int64), fr, breaks or {})
         for start in range(int(fr.min()), int(fr.max()) + 1 - overlap, chunk_steps):
-            c = g[(fr >= start) & (fr < start + t)]
-            ids, inv = np.unique(c["vehicle_id"].to_numpy(np.int64), return_inverse=True)
+            sel = (fr >= start) & (fr < start + t)
+            c = g[sel]
+            rows, inv = np.unique(track[sel], return_inverse=True)
+            ids = rows >> PIECE_BITS
             if len(ids) < 2:
                 continue
             n, col = len(ids), c["frame"].to_numpy(np.int64) - start
@@ -74,8 +82,17 @@ def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int):
             yield start, ids, xy, lane, present, length, width
 
 
+def _track_pieces(vid: np.ndarray, frame: np.ndarray, breaks: dict[int, list[int]]) -> np.ndarray:
+    """Per row, id << PIECE_BITS | the number of the vehicle's teleports at or before the row's frame."""
+    piece = np.zeros(len(vid), np.int64)
+    for v, frames in breaks.items():          # a few teleports per run at most
+        m = vid == v
+        piece[m] = np.searchsorted(np.sort(np.asarray(frames, np.int64)), frame[m], side="right")
+    return (vid << PIECE_BITS) | piece
+
+
 def ground_truth_pairs(traj: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5, drac_thr: float = 3.4,
-                       chunk_steps: int = 100) -> pd.DataFrame:
+                       chunk_steps: int = 100, breaks: dict[int, list[int]] | None = None) -> pd.DataFrame:
     """Pairs in TTC/DRAC breach on the simulated trajectories: a, b (ids, a < b), min_ttc, max_drac,
     time of the first breach, lanes of both at it, class (``car_following`` / ``lateral_merge``)."""
     cols = ["a", "b", "min_ttc", "max_drac", "time", "lane_a", "lane_b", "cls"]
@@ -83,13 +100,15 @@ def ground_truth_pairs(traj: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5
         return pd.DataFrame({c: pd.Series(dtype=float) for c in cols})
     best: dict[tuple[int, int], dict] = {}
     # chunks share their boundary frame, so no pair of consecutive steps falls between two chunks
-    for start, ids, xy, lane, present, length, width in _dense_chunks(traj, chunk_steps, overlap=1):
+    for start, ids, xy, lane, present, length, width in _dense_chunks(traj, chunk_steps, overlap=1, breaks=breaks):
         ev = ssm_events(xy, length, width, present, dt=dt, ttc_thr=ttc_thr, drac_thr=drac_thr)
         ft, fd = ev.pair_first_step["ttc_violation"], ev.pair_first_step["drac_exceedance"]
         breach = (ft >= 0) | (fd >= 0)
         for i, j in zip(*np.nonzero(breach)):
             k = min(s for s in (ft[i, j], fd[i, j]) if s >= 0)
             a, b = int(ids[i]), int(ids[j])
+            if a == b:                  # a vehicle before and after its teleport
+                continue
             key = (min(a, b), max(a, b))
             tk = (start + k) * dt
             la, lb = (lane[i, k], lane[j, k]) if a < b else (lane[j, k], lane[i, k])
@@ -195,10 +214,12 @@ def agreement(ours: pd.DataFrame, device: pd.DataFrame) -> dict:
 
 
 def ssm_agreement(traj: pd.DataFrame, conflicts: pd.DataFrame, dt: float = 0.1, ttc_thr: float = 1.5,
-                  drac_thr: float = 3.4, chunk_steps: int = 100) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
-    """(section, our pairs, device pairs) for one run; device conflicts before the first frame are left out."""
+                  drac_thr: float = 3.4, chunk_steps: int = 100, breaks: dict[int, list[int]] | None = None
+                  ) -> tuple[dict, pd.DataFrame, pd.DataFrame]:
+    """(section, our pairs, device pairs) for one run; device conflicts before the first frame are left out;
+    ``breaks``: the frames at which vehicles teleported (see ``_dense_chunks``)."""
     t_from = float(traj["t"].min()) if len(traj) else -np.inf
-    ours = ground_truth_pairs(traj, dt, ttc_thr, drac_thr, chunk_steps)
+    ours = ground_truth_pairs(traj, dt, ttc_thr, drac_thr, chunk_steps, breaks)
     if len(traj) and len(ours):
         # frames → simulation time: t = t0 + (frame − f0)·dt
         t0, f0 = float(traj["t"].iloc[0]), int(traj["frame"].iloc[0])
@@ -206,7 +227,8 @@ def ssm_agreement(traj: pd.DataFrame, conflicts: pd.DataFrame, dt: float = 0.1, 
     dev = device_pairs(conflicts, traj, ttc_thr, drac_thr, t_from=t_from)
     sec = agreement(ours, dev)
     sec.update(method=f"ssm_events per recording on {chunk_steps}-frame chunks of the streamed trajectories",
-               ttc_threshold_s=ttc_thr, drac_threshold_mps2=drac_thr)
+               ttc_threshold_s=ttc_thr, drac_threshold_mps2=drac_thr,
+               tracks_broken_at_teleports=sum(len(f) for f in (breaks or {}).values()))
     return sec, ours, dev
 
 

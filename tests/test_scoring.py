@@ -11,7 +11,7 @@ from sim_bridge.conflict_prediction import (PAIR_COLUMNS, device_events, paired_
                                             precision_recall_f1, ticks_covering)
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scoring import FutureScorer
-from sim_bridge.ssm_agreement import device_pairs
+from sim_bridge.ssm_agreement import device_pairs, ground_truth_pairs, ssm_agreement
 from sim_bridge.ssm_device import SSMParseError, read_ssm
 
 
@@ -318,3 +318,19 @@ def test_a_paired_f1_comparison_does_not_depend_on_the_predictors_run_beside() -
     three, two = paired_from_pairs(table, ["a", "b", "c"]), paired_from_pairs(table, ["a", "b"])
     assert three["versus"]["b"] == two["versus"]["b"] and two["versus"]["b"]["vehicles"] == 80
     assert three["versus"]["c"]["pairs"] == 80
+
+
+def test_a_vehicle_put_back_further_on_by_a_teleport_makes_no_conflict_of_our_ssm() -> None:
+    """Vehicle 1 jumps 66 m forward at frame 150 without a gap (SUMO re-inserted it within the step) and is
+    never closer than 84 m to vehicle 2 ahead: a speed fitted across the jump read ~660 m/s and a severe TTC
+    breach; with the teleport frame given, the track is split there and no pair is found."""
+    frames = np.arange(100, 300)
+    x1 = 20.0 * (frames - 100) * 0.1 + np.where(frames >= 150, 66.0, 0.0)
+    x2 = 250.0 + 20.0 * (frames - 100) * 0.1
+    traj = pd.DataFrame({"recording": "r", "vehicle_id": np.repeat([1, 2], len(frames)),
+                         "frame": np.tile(frames, 2), "t": np.tile(frames * 0.1, 2), "x": np.r_[x1, x2],
+                         "y": 1.75, "lane": 1, "length": 4.5, "width": 1.8})
+    assert np.min(x2 - x1) > 80
+    assert len(ground_truth_pairs(traj)) == 1                  # the artefact, without the teleport record
+    sec, ours, _ = ssm_agreement(traj, pd.DataFrame(), breaks={1: [150]})
+    assert len(ours) == 0 and sec["tracks_broken_at_teleports"] == 1
