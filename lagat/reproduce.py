@@ -38,7 +38,7 @@ from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
 from lagat.provenance import start_record
 from lagat.atomic import atomic_write_text
-from lagat.train import TrainConfig, config_changes, set_threads, train
+from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train
 
 KINDS = ("lagat", "nolane", "lstm")
 PRETRAIN_SCENARIOS = ("us101", "i80")
@@ -107,14 +107,16 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
 
 def _same_run(out: Path, cfg: TrainConfig, provenance: dict) -> bool:
     """A stored run may be reused or resumed only if it was trained with this config (threads and progress
-    aside) on this data (the dataset cache key covers source files, settings and data-layer code)."""
+    aside) on this data (the dataset cache key covers source files, settings and data-layer code), from the same
+    --init checkpoint (its sha256: the path stays when the pre-training is redone)."""
     try:
         status = json.loads((out / "status.json").read_text())
         stored = read_checkpoint(out / "last.pt")
     except (OSError, ValueError, CheckpointError):
         return False
     return (not config_changes(status.get("config", {}), cfg)
-            and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key"))
+            and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key")
+            and status.get("init_sha256") == init_digest(cfg))
 
 
 def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance,

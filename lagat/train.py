@@ -31,6 +31,7 @@ from lagat.losses import LossConfig, lagat_loss
 from lagat.metrics import MetricAccumulator
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
 from lagat.normalisation import fit_normaliser
+from lagat.provenance import file_digest
 from lagat.reader_args import add_reader_arguments, reader_options
 
 STAGES = {
@@ -152,6 +153,11 @@ def config_changes(stored: dict, cfg: TrainConfig, ignore: tuple[str, ...] = VOL
     return {k: (stored.get(k), v) for k, v in mine.items() if k not in ignore and stored.get(k) != v}
 
 
+def init_digest(cfg: TrainConfig) -> str | None:
+    """sha256 of the ``--init`` checkpoint: its path stays the same when the pre-training behind it is redone."""
+    return file_digest(Path(cfg.init))["sha256"] if cfg.init else None
+
+
 def check_resumable(ck: dict, cfg: TrainConfig, provenance: dict | None, path: Path) -> None:
     """Refuse to continue a run with other settings or data: its log, checkpoint and provenance would claim
     settings the kept epochs were not trained with (the optimizer state keeps the stored learning rate)."""
@@ -163,6 +169,11 @@ def check_resumable(ck: dict, cfg: TrainConfig, provenance: dict | None, path: P
     if key != now:
         raise CheckpointError(f"--resume: {path} was trained on other data or data-layer code (dataset cache key "
                               f"{str(key)[:12]} stored, {str(now)[:12]} now); train into another --out")
+    stored_init, init = (ck.get("training") or {}).get("init_sha256"), init_digest(cfg)
+    if stored_init != init:
+        raise CheckpointError(f"--resume: {path} was fine-tuned from another --init checkpoint (sha256 "
+                              f"{str(stored_init)[:12]} stored, {str(init)[:12]} now: {cfg.init}); train into "
+                              "another --out")
 
 
 def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, out_dir: str | Path,
@@ -206,7 +217,11 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         # the kept epochs' wall time, so that a resumed run reports its whole training time
         if (out / "status.json").is_file():
             earlier_s = float(json.loads((out / "status.json").read_text()).get("wall_s", 0.0))
-    meta = {"stage": cfg.stage, "config": asdict(cfg), "n_train_scenes": len(train_scenes),
+    else:   # a fresh start: an earlier run's checkpoints must not be taken for this run's (resume, reuse)
+        for stale in (last_path, best_path):
+            stale.unlink(missing_ok=True)
+    meta = {"stage": cfg.stage, "config": asdict(cfg), "init_sha256": init_digest(cfg),
+            "n_train_scenes": len(train_scenes),
             "n_val_scenes": len(val_scenes),
             "n_train_targets": int(sum(int(s.target_mask.sum()) for s in train_scenes))}
     status = {"partial": True, "epochs_done": start_epoch - 1, "epochs": cfg.epochs, "wall_s": earlier_s, **meta}
@@ -242,8 +257,9 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                 bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}", refresh=False)
             train_s = time.perf_counter() - te
             val = evaluate_loss(model, val_scenes, cfg.batch_size, loss_cfg)
+            lr = opt.param_groups[0]["lr"]          # the rate this epoch trained at, before the plateau step
             sched.step(val["total"])
-            row = {"epoch": epoch, "lr": opt.param_groups[0]["lr"],
+            row = {"epoch": epoch, "lr": lr,
                    **{f"train_{k}": v / max(n_sc, 1) for k, v in sums.items() if k != "ttc" or cfg.lambda_ttc},
                    **{f"val_{k}": v for k, v in val.items()},
                    "train_s": train_s, "scenes_per_s": n_sc / train_s, "vehicles_per_s": n_veh / train_s}

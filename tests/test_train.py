@@ -1,6 +1,7 @@
 """Training: the loss goes down, seeded runs repeat, resume equals an uninterrupted run, finetune freezes
 the encoder, outputs (log, checkpoints, status) are written."""
 import json
+from dataclasses import replace
 import re
 
 import pytest
@@ -121,3 +122,40 @@ def test_reader_options_reach_the_dataset_and_its_provenance(tmp_path):
                  "--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"]) == 0
     _, ck = load_checkpoint(out / "best.pt")
     assert ck["provenance"]["settings"]["reader_options"] == {"on_bad": "drop"}
+
+
+def test_each_epoch_logs_the_learning_rate_it_trained_at(tmp_path):
+    """ReduceLROnPlateau (patience 0) steps after validation: the row is the epoch's own rate, not the next's."""
+    tr = synthetic_scenes(48, seed=1, accel_std=0.5, drift=0.3)
+    va = synthetic_scenes(16, seed=2, accel_std=3.0, drift=2.0)
+    h = train(_cfg(epochs=6, batch_size=16, patience=0, lr=3e-3), tr, va, 60.0, tmp_path).history
+    lr, best = 3e-3, float("inf")
+    for row in h:
+        assert row["lr"] == pytest.approx(lr), (row["epoch"], row["lr"], lr)
+        if row["val_total"] < best * (1 - 1e-4):       # the scheduler's default relative threshold
+            best = row["val_total"]
+        else:
+            lr *= 0.5
+    assert lr < 3e-3, "the rate was cut at least once, so the check above is not vacuous"
+
+
+def test_a_fresh_start_leaves_no_earlier_checkpoint_to_be_resumed(tmp_path):
+    """Training again into a folder (no --resume) that fails in its first epoch must not leave the earlier run's
+    last.pt / best.pt there: a later --resume (or lagat.reproduce's reuse) would take them for this run's."""
+    tr, va = _data()
+    train(_cfg(epochs=1), tr, va, 60.0, tmp_path)
+    assert (tmp_path / "last.pt").is_file() and (tmp_path / "best.pt").is_file()
+    with pytest.raises(Exception):
+        train(_cfg(epochs=1), tr, [object()], 60.0, tmp_path)       # fails at its first validation
+    assert not (tmp_path / "last.pt").exists() and not (tmp_path / "best.pt").exists()
+
+
+def test_resume_from_another_init_checkpoint_at_the_same_path_is_refused(tmp_path):
+    """A fine-tune resumed after its pre-training was redone into the same file would mix two initialisations."""
+    tr, va = _data()
+    pre = train(_cfg(epochs=1), tr, va, 60.0, tmp_path / "pre")
+    ft = _cfg(stage="finetune", init=str(pre.best_path), epochs=1, lr=3e-4)
+    train(ft, tr, va, 60.0, tmp_path / "ft")
+    train(_cfg(epochs=2, seed=5), tr, va, 60.0, tmp_path / "pre")      # the pre-training redone, same path
+    with pytest.raises(CheckpointError, match=r"fine-tuned from another --init checkpoint"):
+        train(replace(ft, epochs=2), tr, va, 60.0, tmp_path / "ft", resume=True)
