@@ -28,6 +28,7 @@ import pandas as pd
 
 from lagat.atomic import atomic_write
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
+from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
 
@@ -175,15 +176,20 @@ def _simulation_settings(config: dict) -> dict:
     return {k: v for k, v in config.items() if k not in NON_SIMULATION_KEYS}
 
 
-def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path) -> list[Path]:
+def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path, net_file: Path) -> list[Path]:
     """The recording files already in ``out_dir`` if a complete run of this very configuration made them
-    (its config.json equals ``config`` up to ``NON_SIMULATION_KEYS``); [] when they must be recorded."""
+    (its config.json equals ``config`` up to ``NON_SIMULATION_KEYS``) on this very network (``net_file``: the
+    built net's name holds the digest of its sources, while the file itself carries netconvert's date);
+    [] when they must be recorded."""
     try:
         stored = json.loads((run_dir / rf.CONFIG_JSON).read_text())
         partial = json.loads((run_dir / rf.METRICS_JSON).read_text()).get("partial", True)
-    except (OSError, ValueError):
+        net = json.loads((run_dir / rf.PROVENANCE_JSON).read_text())["inputs"]["network"]
+        same_net = Path(net["path"]).name == net_file.name and (   # a user's --net file: by its content
+            net_file.parent.name == "_build" or net["sha256"] == file_digest(net_file)["sha256"])
+    except (OSError, ValueError, KeyError, TypeError):
         return []
-    if partial or _simulation_settings(stored) != _simulation_settings(config):
+    if partial or _simulation_settings(stored) != _simulation_settings(config) or not same_net:
         return []
     stem, ext = f"{config['name']}_seed{config['seed']}", ".txt" if fmt == "ngsim" else ".csv"
     files = sorted([*out_dir.glob(f"{stem}{ext}"), *out_dir.glob(f"{stem}_*{ext}")])
@@ -225,7 +231,8 @@ def main(argv: list[str] | None = None) -> int:
         scenario, seed, net = cfg.name, cfg.seed, cfg.net
         run_dir = out_dir / f"{scenario}_seed{seed}_run"
         if args.skip_if_current:
-            current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir)
+            current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir,
+                                        resolve_net(net))
             for p in current:
                 print(f"up to date: {p}")
             if current:

@@ -12,6 +12,7 @@ import argparse
 import functools
 import hashlib
 import os
+import re
 import shutil
 import subprocess
 import tempfile
@@ -99,8 +100,8 @@ def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path = BUILD_
         Path(tmp).unlink(missing_ok=True)
         raise NetBuildError(f"netconvert failed for site {site!r} (exit {proc.returncode}):\n{proc.stderr}{proc.stdout}")
     os.replace(tmp, target)
-    for stale in build_dir.glob(f"{site}-*.net.xml"):
-        if stale != target:
+    for stale in build_dir.glob(f"{site}-*.net.xml"):      # this site's older builds, not site "<site>-x"'s
+        if stale != target and re.fullmatch(rf"{re.escape(site)}-[0-9a-f]+\.net\.xml", stale.name):
             stale.unlink(missing_ok=True)
     return target
 

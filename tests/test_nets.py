@@ -36,6 +36,14 @@ def test_build_is_cached_and_rebuilt_on_source_change(tmp_path: Path) -> None:
     second = build_net("sqm_w2", source_dir=src, build_dir=out)
     assert second != first and second.is_file() and not first.exists()
     assert 'speed="20.00"' in second.read_text()
+    # the stale build is removed only for this site, not for a site whose name extends it ("sqm_w2-hov")
+    for f in (src / "sqm_w2").iterdir():
+        (src / "sqm_w2-hov").mkdir(exist_ok=True)
+        shutil.copy(f, src / "sqm_w2-hov" / f.name.replace("sqm_w2", "sqm_w2-hov"))
+    other = build_net("sqm_w2-hov", source_dir=src, build_dir=out)
+    edg.write_text(edg.read_text().replace('speed="20.00"', 'speed="21.00"', 1))
+    build_net("sqm_w2", source_dir=src, build_dir=out)
+    assert other.is_file()
 
 
 def test_unknown_site_lists_valid_ones() -> None:

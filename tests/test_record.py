@@ -146,3 +146,18 @@ def test_skip_if_current_records_only_what_changed(tmp_path: Path, capsys: pytes
     scenario.write_text(scenario.read_text().replace("vehs_per_hour = 6000.0", "vehs_per_hour = 5000.0"))
     assert record_main(args) == 0 and "up to date" not in capsys.readouterr().out
     assert csv.stat().st_mtime_ns != first
+
+
+def test_skip_if_current_records_again_on_an_edited_network(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
+    """The run's settings can be the same while the network under them changed: a user's --net file is compared
+    by content (our sites by their built net's name, which holds the digest of their sources)."""
+    from loop_nets import build_lane_drop_net, write_flow_routes
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=30.0)
+    args = ["--net", str(net), "--routes", str(routes), "--format", "ute", "--duration", "10", "--warmup", "5",
+            "--out", str(tmp_path / "rec"), "--no-progress", "--skip-if-current"]
+    assert record_main(args) == 0
+    capsys.readouterr()
+    assert record_main(args) == 0 and "up to date" in capsys.readouterr().out
+    build_lane_drop_net(tmp_path / "net", length_2lane=250.0)          # the same file, another road
+    assert record_main(args) == 0 and "up to date" not in capsys.readouterr().out
