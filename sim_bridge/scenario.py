@@ -14,6 +14,8 @@ from pathlib import Path
 from typing import Any
 from xml.sax.saxutils import quoteattr
 
+from lagat.schema import DT
+
 SCENARIO_DIR = Path(__file__).resolve().parent.parent / "scenarios"
 
 # SUMO vType attributes a scenario may set (car-following, lane-change, junction and geometry attributes).
@@ -317,9 +319,10 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     s = ctx.table(data.get("ssm", {}), "ssm", {"measures", "thresholds", "range_m", "extratime_s"})
     measures = s.get("measures", ["TTC", "DRAC", "PET"])
     thresholds = s.get("thresholds", [1.5, 3.4, 2.0])
-    if not isinstance(measures, list) or not all(m in {"TTC", "DRAC", "PET", "PPET", "MDRAC", "BR", "SGAP", "TGAP"}
-                                                  for m in measures):
-        raise ctx.fail("ssm.measures", f"bad value {measures!r}")
+    if (not isinstance(measures, list) or not measures or len(set(measures)) != len(measures)
+            or not all(m in {"TTC", "DRAC", "PET", "PPET", "MDRAC", "BR", "SGAP", "TGAP"} for m in measures)):
+        # SUMO turns the device off (and writes no ssm.xml) for a repeated measure: the run would read 0 conflicts
+        raise ctx.fail("ssm.measures", f"expected distinct names of SUMO's SSM measures, got {measures!r}")
     if (not isinstance(thresholds, list) or len(thresholds) != len(measures)
             or not all(isinstance(t, (int, float)) and not isinstance(t, bool) and t > 0 for t in thresholds)):
         raise ctx.fail("ssm.thresholds", f"expected {len(measures)} positive numbers, got {thresholds!r}")
@@ -340,7 +343,9 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
                         ctx.number(sm, "time_to_teleport_s", "sumo", 300.0), tuple(extra))
     pred = ctx.table(data.get("predictor", {}), "predictor", {"checkpoint"})
     targets = _targets(ctx, data.get("targets", {}))
-    step = ctx.number(data, "step_s", "", 0.1, positive=True)
+    step = ctx.number(data, "step_s", "", DT, positive=True)
+    if abs(step - DT) > 1e-9:     # histories, horizons, baselines and the recorders' layouts are 10 Hz frames
+        raise ctx.fail("step_s", f"must be {DT:g} s (the model and the NGSIM / UTE layouts are 10 Hz), got {step!r}")
     return ScenarioConfig(
         name=ctx.string(data, "name", "", default_name), net=ctx.string(data, "net", ""),
         duration_s=float(ctx.number(data, "duration_s", "", positive=True)),

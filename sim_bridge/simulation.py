@@ -34,6 +34,11 @@ from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
 LEADER_LOOKAHEAD_M = 150.0
 
 
+# SUMO's errors: TraCIException, and FatalTraCIError (not a subclass of it) for e.g. a route whose edges do not
+# connect or an impossible departLane, found only when the vehicle is to be inserted
+SUMO_ERRORS = (libsumo.TraCIException, libsumo.FatalTraCIError)
+
+
 def starting_teleports(id_map: dict[str, int]) -> set[int]:
     """Int ids of the vehicles whose teleport began in the last step. SUMO may put a teleported vehicle back
     on a later edge within that step, so it need not miss a frame; its history and future break there all
@@ -334,7 +339,7 @@ class Simulation:
             try:
                 with stderr_into(captured.fileno()):
                     libsumo.start(args)
-            except libsumo.TraCIException as exc:
+            except SUMO_ERRORS as exc:
                 text = _read_back(captured)
                 log = self.out_dir / SUMO_LOG
                 with open(log, "a", encoding="utf-8") as f:   # SUMO's --log lacks its start errors
@@ -352,7 +357,7 @@ class Simulation:
         """One SUMO step without building a frame (warm-up, or SUMO-alone benchmarking)."""
         try:
             libsumo.simulationStep()
-        except libsumo.TraCIException as exc:
+        except SUMO_ERRORS as exc:
             raise SimulationError(f"SUMO error at t={self.time:.1f}s: {exc}") from exc
         sim = libsumo.simulation
         departed = sim.getDepartedIDList()

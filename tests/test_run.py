@@ -207,6 +207,19 @@ def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     assert saved["partial"] is True and saved["sim"]["steps"] == 30
 
 
+def test_a_fatal_sumo_error_mid_run_is_a_sumo_error_of_a_partial_run(tmp_path: Path) -> None:
+    """A route whose edges do not connect fails only when its first vehicle is due, as libsumo's
+    FatalTraCIError (not a TraCIException): a SUMO error of a partial run, not an observer's traceback."""
+    import dataclasses
+    cfg = _short("sqm_w2", 3.0, 0.0)
+    flow = dataclasses.replace(cfg.flows[0], route=("w2_a", "w2_c"))
+    cfg = dataclasses.replace(cfg, flows=(flow, *cfg.flows[1:]))
+    m = run(cfg, tmp_path, progress=False)
+    assert m["partial"] is True and m["partial_reason"].startswith("SUMO error at measured step ")
+    assert ": SUMO error at t=" in m["partial_reason"]
+    assert "No connection between edge 'w2_a' and edge 'w2_c'" in m["partial_reason"]
+
+
 def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
     """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
     run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)

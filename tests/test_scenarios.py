@@ -68,6 +68,9 @@ def _load(tmp_path: Path, text: str):
     (('depart_lane = "random"', 'depart_lane = "left"'), "flows[0].depart_lane"),
     (("range_m = 50.0", "range_m = 50.0\nradius = 3"), "ssm.radius"),
     (("seed = 1", "seed = 1.5"), "seed"),
+    (("seed = 1", "seed = 1\nstep_s = 0.2"), "step_s"),           # the model and the layouts are 10 Hz
+    (("range_m = 50.0", 'range_m = 50.0\nmeasures = ["TTC", "TTC", "PET"]'), "ssm.measures"),   # SUMO: device off
+    (("range_m = 50.0", "range_m = 50.0\nmeasures = []\nthresholds = []"), "ssm.measures"),
 ])
 def test_bad_key_or_value_names_file_and_key(tmp_path: Path, edit: tuple[str, str], key: str) -> None:
     assert edit[0] in GOOD
