@@ -44,7 +44,11 @@ class ConstantVelocity:
 
 
 class ConstantAcceleration:
-    """Mean from ``last_vel`` and ``last_acc`` (no reversing, see constant_acceleration_displacement)."""
+    """Mean from ``last_vel`` and ``last_acc`` (no reversing, see constant_acceleration_displacement).
+
+    ``last_vel`` is the backward difference, the velocity half a step (0.05 s) before t, so on an exactly
+    constant-acceleration track the mean is off by a·dt·τ/2 (0.25·|a| m at 5 s); kept, since every committed
+    table's CA row was computed so (a v_t = last_vel + a·dt/2 start would change them all)."""
     name = "ca"
     probabilistic = False
 
