@@ -286,7 +286,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"checkpoints trained with R_max {[graph_radius(m) for m in models]} m: each predicts on its own "
               "scene graphs, all are scored on the same samples", file=sys.stderr)
     if not scenes:
-        print("error: no evaluation scenes with target vehicles", file=sys.stderr)
+        print(f"error: {', '.join(map(str, a.data))}: no evaluation scenes with target vehicles in split "
+              f"{a.split!r} (is the data too short for a 30-frame history + future?)", file=sys.stderr)
         return 2
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
     setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"

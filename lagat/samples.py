@@ -283,7 +283,10 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
     df, report = read_tables(paths, format, reader_options)
     table = assign_splits(df, split, split_seed)
     part_of_row = df[TRACK_KEY].merge(table, on=TRACK_KEY, how="left")["part"].to_numpy(np.int8)
-    rmax = float(r_max) if r_max is not None else compute_r_max(df, part_of_row == 0)
+    try:
+        rmax = float(r_max) if r_max is not None else compute_r_max(df, part_of_row == 0)
+    except DataError as exc:
+        raise DataError(f"{', '.join(map(str, paths))}: {exc}") from exc
     packed = build_packed(df, part_of_row, stride, rmax, progress)
     recordings = (df["location"].astype(str) + "/" + df["recording"].astype(str)).drop_duplicates().tolist()
     provenance = {"files": files, "settings": settings, "cache_key": key,

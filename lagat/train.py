@@ -332,8 +332,11 @@ def main(argv: list[str] | None = None) -> int:
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
         out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
-        res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out,
-                    provenance=ds.provenance, resume=a.resume)
+        train_sc, val_sc = ds.scenes("train"), ds.scenes("val")
+        if not train_sc or not val_sc:
+            raise ValueError(f"{', '.join(map(str, a.data))}: no {'training' if not train_sc else 'validation'} "
+                             "scenes (is the data too short for a 30-frame history + future?)")
+        res = train(cfg, train_sc, val_sc, ds.r_max, out, provenance=ds.provenance, resume=a.resume)
     except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
         print(f"error: {exc}", file=sys.stderr)
         return 2

@@ -100,7 +100,7 @@ def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, 
     ck["state_dict"]["heads.heads.10.mlp.0.weight"].fill_(float("nan"))
     torch.save(ck, tmp_path / "nan.pt")
     cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
-    for args, pattern in ((["--checkpoint", ref, "--data", str(short)], "no evaluation scenes"),
+    for args, pattern in ((["--checkpoint", ref, "--data", str(short)], "short.csv: no evaluation scenes"),
                           (["--checkpoint", str(tmp_path / "nan.pt"), "--data", str(NGSIM_SAMPLE), "--split", "all"],
                            "predictor 'lagat' gave non-finite outputs")):
         assert main([*args, "--out", str(tmp_path / "out"), *cache]) == 2

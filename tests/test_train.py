@@ -106,7 +106,7 @@ def test_cli_errors_are_one_line_and_zero_is_not_the_default(tmp_path, capsys):
     short = tmp_path / "short.csv"
     short.write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))   # 20 rows: no window
     cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"]
-    for args, pattern in ((["--data", str(short)], "no training scenes|cannot compute R_max"),
+    for args, pattern in ((["--data", str(short)], r"short\.csv: (no training scenes|cannot compute R_max)"),
                           (["--data", str(NGSIM_SAMPLE), "--resume"], r"last\.pt does not exist"),
                           (["--data", str(NGSIM_SAMPLE), "--epochs", "0"], "must be positive")):
         assert main(["pretrain", *args, "--out", str(tmp_path / "t"), *cache]) == 2
