@@ -22,8 +22,10 @@ process before and after the loop runs). ``loop`` runs inline; ``--pipeline-vari
 worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
 worker (and the share of ticks the worker predicted, with how long it took to start); ``--compile-variant`` and
 ``--threads-variant N`` add the loop with ``torch.compile``'d models (compiled once before the timed runs) / with
-N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's only
-(a worker process has its own). Without a checkpoint an untrained LA-GAT of the same architecture is used
+N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's, and
+the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:
+the warm-up runs SUMO alone in every variant (nothing is streamed or predicted), so including it would dilute
+every ratio towards 1 and flatter the real-time factors; the whole runs' walls are printed too. Without a checkpoint an untrained LA-GAT of the same architecture is used
 (same compute; said in the output).
 """
 from __future__ import annotations
@@ -42,17 +44,20 @@ from sim_bridge.simulation import Simulation
 
 def time_variant(scenario: str, duration: float, warmup: float, seed: int, stream: str | None, ssm: bool,
                  out_dir: Path) -> tuple[float, float, float, int]:
-    """(cpu s, wall s, simulated s, frame rows) of one run; ``stream``: None (SUMO alone), ``"results"``
-    (subscription results fetched, no frame) or ``"frames"`` (canonical frames, as ``run`` builds them)."""
+    """(cpu s, wall s of the measured steps, wall s with the warm-up, frame rows) of one run; ``stream``: None
+    (SUMO alone), ``"results"`` (subscription results fetched, no frame) or ``"frames"`` (canonical frames, as
+    ``run`` builds them). The warm-up streams nothing (subscriptions start with the first frame), so the
+    variants are compared on the measured steps."""
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     sim = Simulation(cfg, out_dir, stream=stream is not None, ssm=ssm)
     rows = 0
     with quiet_console():
         sim.start(seed)
-        t0, c0 = time.perf_counter(), time.process_time()
+        t_all = time.perf_counter()
         try:
             for _ in range(sim.n_warmup_steps):
                 sim.advance()
+            t0, c0 = time.perf_counter(), time.process_time()
             for _ in range(sim.n_steps):
                 if stream == "frames":
                     rows += len(sim.step()["x"])
@@ -61,9 +66,10 @@ def time_variant(scenario: str, duration: float, warmup: float, seed: int, strea
                     if stream == "results":
                         sim.stream.results()
         finally:
-            wall, cpu = time.perf_counter() - t0, time.process_time() - c0
+            end = time.perf_counter()
+            wall, cpu, wall_all = end - t0, time.process_time() - c0, end - t_all
             sim.close()
-    return cpu, wall, cfg.end_s, rows
+    return cpu, wall, wall_all, rows
 
 
 def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tuple[list, str]:
@@ -88,16 +94,20 @@ def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, p
                      predict_every: int, conflict_every: int, out_dir: Path,
                      pipeline: str | None = None, threads: int | None = None,
                      compile: bool = False) -> tuple[float, float, dict]:
-    """(cpu s, wall s, metrics) of one full closed-loop ``run`` (run folder written into ``out_dir``)."""
+    """(cpu s, wall s of the measured steps, wall s of the whole ``run``, metrics) of one closed-loop run (run
+    folder written into ``out_dir``); the measured span is ``closed_loop.measured_*_s``: the steps after the
+    warm-up with their predictions and scoring, not the warm-up (no prediction) or the end-of-run analysis.
+    The cpu is this process's (a worker process's is not in it)."""
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.run import run
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
                                                           plots=False, pipeline=pipeline,
                                                           threads=threads, compile=compile))
-    t0, c0 = time.perf_counter(), time.process_time()
+    t0 = time.perf_counter()
     metrics = run(cfg, out_dir, [obs], progress=False)
-    return time.process_time() - c0, time.perf_counter() - t0, metrics
+    cl = metrics["closed_loop"]
+    return cl["measured_cpu_s"], cl["measured_wall_s"], time.perf_counter() - t0, metrics
 
 
 def _max_rss_mib() -> float:
@@ -135,8 +145,9 @@ def main(argv: list[str] | None = None) -> int:
     variants = [("sumo", None, True), ("stream", "frames", True), ("subscribe", "results", True)]
     if not args.no_ssm_variant:
         variants.append(("sumo_no_ssm", None, False))
-    walls: dict[str, list[float]] = {name: [] for name, _, _ in variants}
+    walls: dict[str, list[float]] = {name: [] for name, _, _ in variants}      # the measured steps
     cpus: dict[str, list[float]] = {name: [] for name, _, _ in variants}
+    whole: dict[str, list[float]] = {}                                         # wall with the warm-up
     rows = 0
     loop = not args.no_closed_loop
     if loop:
@@ -173,7 +184,7 @@ def main(argv: list[str] | None = None) -> int:
             for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
                 if name.startswith("loop"):
                     rss_before = rss_before or _max_rss_mib()
-                    cpu, wall, m = time_closed_loop(args.scenario, duration, warmup, args.seed,
+                    cpu, wall, wall_all, m = time_closed_loop(args.scenario, duration, warmup, args.seed,
                                                     compiled if name == "loop_compiled" else preds,
                                                     args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
                                                     pipeline=pipeline if name == "loop_pipelined"
@@ -185,20 +196,26 @@ def main(argv: list[str] | None = None) -> int:
                         loop_metrics.append(m)
                     shared.setdefault(name, []).append(m["closed_loop"])
                 else:
-                    cpu, wall, simulated, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
-                                                           Path(tmp) / f"{name}{r}")
+                    cpu, wall, wall_all, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
+                                                          Path(tmp) / f"{name}{r}")
                     rows = max(rows, n)
                 walls[name].append(wall)
                 cpus[name].append(cpu)
-                print(f"  repeat {r + 1}/{args.repeats} {name:12s} cpu {cpu:6.2f} s  wall {wall:6.2f} s", flush=True)
-    simulated = warmup + duration
+                whole.setdefault(name, []).append(wall_all)
+                print(f"  repeat {r + 1}/{args.repeats} {name:12s} cpu {cpu:6.2f} s  wall {wall:6.2f} s "
+                      f"(with warm-up{' and end of run' if name.startswith('loop') else ''} {wall_all:6.2f} s)",
+                      flush=True)
+    simulated = duration
     med = {k: statistics.median(v) for k, v in cpus.items()}
     medw = {k: statistics.median(v) for k, v in walls.items()}
-    print(f"\n{args.scenario}: {simulated:g} s simulated ({warmup:g} s warm-up), seed {args.seed}, "
-          f"median of {args.repeats}; {rows} frame rows streamed")
+    print(f"\n{args.scenario}: {duration:g} s measured after a {warmup:g} s warm-up, seed {args.seed}, median of "
+          f"{args.repeats}; {rows} frame rows streamed. Real-time factors and ratios are over the measured steps "
+          f"(the warm-up streams and predicts nothing); the whole run's wall, warm-up included, in brackets")
     for name, _, _ in variants:
-        print(f"  {name:12s} cpu {med[name]:6.2f} s (real-time factor {simulated / med[name]:7.1f})   "
-              f"wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f})")
+        cpu = ("n/a (the worker's cpu is not this process's)" if name == "loop_pipelined" else
+               f"{med[name]:6.2f} s (real-time factor {simulated / med[name]:7.1f})")
+        print(f"  {name:12s} cpu {cpu}   wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f})"
+              f"   [whole run {statistics.median(whole[name]):6.2f} s]")
     print(f"  streaming / SUMO alone (both with SSM device): {med['stream'] / med['sumo']:.2f}x cpu, "
           f"{medw['stream'] / medw['sumo']:.2f}x wall  (target <= 1.5x)")
     print(f"    of which the subscriptions (SUMO evaluating them, libsumo handing the results to Python as dicts): "
@@ -207,7 +224,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:
         print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
-                          pipeline, shared.get("loop_pipelined", []))
+                          pipeline, shared.get("loop_pipelined", []), whole)
         if compile_s:
             print("  torch.compile time (once per process, before the timed runs): "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
@@ -216,9 +233,10 @@ def main(argv: list[str] | None = None) -> int:
 
 def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
                       rss_before: float | None, rss_after: float, pipeline: str | None = None,
-                      worker_runs: list[dict] | None = None) -> None:
-    """The closed-loop figures (medians over repeats; latencies and stage costs of the median-wall repeat)."""
-    walls = [m["sim"]["wall_s"] for m in metrics]
+                      worker_runs: list[dict] | None = None, whole: dict | None = None) -> None:
+    """The closed-loop figures (medians over repeats, over the measured steps; latencies and stage costs of
+    the inline loop's median-wall repeat)."""
+    walls = [m["closed_loop"]["measured_wall_s"] for m in metrics]
     m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
     cl = m["closed_loop"]
     print(f"\nclosed loop: predictors {','.join(cl['predictors'])} ({source}), every {cl['predict_every_steps']} "
@@ -243,15 +261,20 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
               f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
         for cl_w in worker_runs or []:
             share = cl_w["ticks_in_worker"] / max(cl_w["ticks"] + cl_w["ticks_failed"], 1)
-            start = cl_w["worker_start_s"]
+            start, rss = cl_w["worker_start_s"], cl_w.get("worker_peak_rss_mib")
             print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
-                  f"ready after {start:.1f} s)" if start is not None else "    the worker never started")
+                  f"ready after {start:.1f} s; its peak RSS {rss if rss is None else round(rss)} MiB)"
+                  if start is not None else "    the worker never started")
+    if whole:
+        print("  whole runs, warm-up (no prediction) and end-of-run analysis included: " + ", ".join(
+            f"{k} {statistics.median(v):.2f} s" for k, v in whole.items() if k.startswith("loop")))
     lat = cl["tick_latency_ms"]
-    print(f"  per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max {lat['max']:.2f} ms; "
+    print(f"  inline loop, per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max "
+          f"{lat['max']:.2f} ms; "
           f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")
     print("  stage cost (ms per measured step): " + ", ".join(f"{k} {v:.3f}" for k, v in cl["stage_ms_per_step"].items()))
     print(f"  peak memory (max RSS of this process): {rss_after:.0f} MiB (before the first closed-loop run "
-          f"{rss_before:.0f} MiB)")
+          f"{rss_before:.0f} MiB); a worker process adds its own (above)")
 
 
 if __name__ == "__main__":

@@ -110,6 +110,7 @@ class ClosedLoopObserver:
         if worker is None and self.config.pipeline is not None:
             worker = PredictionWorker(self.online, self.config.pipeline, self.threads, self.config.compile)
         self.pipeline = TickPipeline(self.online, worker)
+        self._span = [time.perf_counter(), time.process_time(), 0.0, 0.0]   # start; its last step's end (wall, cpu)
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
         self.buffer = HistoryBuffer()
@@ -151,6 +152,7 @@ class ClosedLoopObserver:
         self._collect_timed()
         self.timing["observe"].append(t1 - t0)
         self.timing["step"].append(time.perf_counter() - t0)
+        self._span[2:] = time.perf_counter(), time.process_time()
 
     def _collect_timed(self, final: bool = False) -> None:
         """Register the ticks that are done, in tick order. A tick in the worker is registered a few steps
@@ -206,10 +208,16 @@ class ClosedLoopObserver:
 
     def on_end(self) -> dict:
         meta = self.meta
+        w0, c0 = time.perf_counter(), time.process_time()
         try:
             self._collect_timed(final=True)
         finally:
             self.pipeline.shutdown()
+        # the measured steps (SUMO, streaming, predicting, scoring) and the last ticks' collection: what the
+        # issue's real-time factor is about; not the warm-up, start-up, or the end-of-run analysis below
+        last_wall, last_cpu = (self._span[2], self._span[3]) if self._span[2] else (w0, c0)
+        measured = {"measured_wall_s": last_wall - self._span[0] + time.perf_counter() - w0,
+                    "measured_cpu_s": last_cpu - self._span[1] + time.process_time() - c0}
         for p in self.scorer.flush():
             self._complete(p, at_end=True)
         out = meta.out_dir
@@ -248,7 +256,7 @@ class ClosedLoopObserver:
             "tick_latency_ms": {"p50": _ms(_pct(pred, 50)), "p99": _ms(_pct(pred, 99)), "max": _ms(max(pred, default=None))},
             "observer_step_ms": {"p50": _ms(_pct(steps, 50)), "p99": _ms(_pct(steps, 99))},
             "observer_wall_s": float(sum(steps)), "conflict_scoring_wall_s": self.timing["conflicts"],
-            "stage_ms_per_step": self._stage_ms(len(steps)),
+            "stage_ms_per_step": self._stage_ms(len(steps)), **measured,
             "partial": meta.partial,
         }
         if self.config.plots:
@@ -258,7 +266,8 @@ class ClosedLoopObserver:
     def _worker_metrics(self) -> dict:
         w, pl = self.pipeline.worker, self.pipeline
         return {"worker_start_s": w.start_s if w is not None else None, "worker_failed": pl.worker_failed,
-                "worker_compile_s": w.compile_s if w is not None else {}, "ticks_in_worker": pl.in_worker}
+                "worker_compile_s": w.compile_s if w is not None else {}, "ticks_in_worker": pl.in_worker,
+                "worker_peak_rss_mib": w.peak_rss_mib if w is not None else None}
 
     def _stage_ms(self, n_steps: int) -> dict[str, float]:
         """Wall time of each stage of the observer, in ms per measured step (all ticks, all predictors)."""

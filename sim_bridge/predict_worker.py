@@ -191,6 +191,7 @@ class PredictionWorker:
         self.timing: dict[str, float] = {}        # the worker's cumulative forward seconds per predictor
         self.unanswered: deque[PendingPrediction] = deque()
         self.closed = False
+        self.peak_rss_mib: float | None = None    # the process's VmHWM, read when it is stopped
         self.pool: ThreadPoolExecutor | None = None
         self.process = None
         if mode == "thread":   # its own OnlinePredictor (same predictor objects): timings are not shared
@@ -264,6 +265,7 @@ class PredictionWorker:
         if self.pool is not None:
             self.pool.shutdown(wait=True, cancel_futures=True)
             return
+        self.peak_rss_mib = _peak_rss_mib(self.process.pid)
         if not self.ready:       # still starting (a short run): it holds no tick, so no need to wait for it
             self.process.kill()
         try:
@@ -274,6 +276,15 @@ class PredictionWorker:
         if self.process.is_alive():
             self.process.kill()
         self.conn.close()
+
+
+def _peak_rss_mib(pid: int) -> float | None:
+    """A live process's peak resident memory (Linux ``VmHWM``), None where it cannot be read."""
+    try:
+        with open(f"/proc/{pid}/status") as f:
+            return next(int(line.split()[1]) / 1024.0 for line in f if line.startswith("VmHWM:"))
+    except (OSError, StopIteration, ValueError):
+        return None
 
 
 class TickPipeline:

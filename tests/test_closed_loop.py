@@ -86,6 +86,9 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     assert 1 < paired["clusters"] < n[2]                      # resampled by vehicle, not by sample
     cl = m["closed_loop"]
     assert cl["predict_every_steps"] == 1 and cl["ticks"] > 100 and cl["ticks_failed"] == 0
+    # the benchmark's span: the measured steps with their predictions, inside the run's wall, without its warm-up
+    assert sum(cl["observer_step_ms"].values()) > 0 and 0 < cl["measured_wall_s"] < m["sim"]["wall_s"]
+    assert cl["measured_wall_s"] >= cl["observer_wall_s"] and cl["measured_cpu_s"] > 0
     ag = m["ssm_agreement"]
     assert {"jaccard_all", "car_following", "lateral_merge", "pairs_ours", "pairs_device"} <= set(ag)
     cp = m["conflict_prediction"]
@@ -170,6 +173,7 @@ def test_ticks_shared_between_worker_and_main_process_give_the_same_numbers(w2_r
     cl = m["closed_loop"]
     assert 0 < cl["ticks_in_worker"] < cl["ticks"] and cl["ticks_failed"] == 0
     assert cl["worker_start_s"] is not None and cl["pipeline"] == mode
+    assert (cl["worker_peak_rss_mib"] > 100) if mode == "process" else cl["worker_peak_rss_mib"] is None
 
 
 def test_ticks_shared_on_a_two_carriageway_site_give_the_inline_numbers(ckpt_dir: Path, tmp_path: Path) -> None:
