@@ -68,6 +68,7 @@ class ScoredRun:
     vehicles: pd.DataFrame    # prediction_vehicles.parquet
     ssm_pairs: tuple[pd.DataFrame, pd.DataFrame] | None   # ssm_pairs_ours / _device.csv (None: not written)
     simulation: str           # config.json but duration and file path: equal for runs of the same traffic
+    teleport_breaks: int | None = None   # ssm_agreement.tracks_broken_at_teleports (None: a run made before it)
 
     @property
     def predictors(self) -> list[str]:
@@ -105,7 +106,8 @@ def load_run(path: Path) -> ScoredRun:
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
-                     pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation)
+                     pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation,
+                     teleport_breaks=(metrics.get("ssm_agreement") or {}).get("tracks_broken_at_teleports"))
 
 
 def _unscored_reason(path: Path, metrics: dict) -> str:
@@ -238,7 +240,9 @@ def pool_agreement(runs: list[ScoredRun]) -> dict | None:
     sec = agreement(*tables)
     sec.update(method=f"the pair tables of {len(runs)} runs pooled (each: ssm_events on chunks of its streamed "
                       f"trajectories)", ttc_threshold_s=runs[0].section["ttc_threshold_s"],
-               drac_threshold_mps2=runs[0].section["drac_threshold_mps2"])   # the runs' (check_poolable)
+               drac_threshold_mps2=runs[0].section["drac_threshold_mps2"],   # the runs' (check_poolable)
+               tracks_broken_at_teleports=(None if any(r.teleport_breaks is None for r in runs)
+                                           else sum(r.teleport_breaks for r in runs)))
     return sec
 
 
