@@ -25,8 +25,8 @@ worker (and the share of ticks the worker predicted, with how long it took to st
 N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's, and
 the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:
 the warm-up runs SUMO alone in every variant (nothing is streamed or predicted), so including it would dilute
-every ratio towards 1 and flatter the real-time factors; the whole runs' walls are printed too. Without a checkpoint an untrained LA-GAT of the same architecture is used
-(same compute; said in the output).
+every ratio towards 1 and flatter the real-time factors; the whole runs' walls are printed too. Without a
+checkpoint an untrained LA-GAT of the same architecture is used (same compute; said in the output).
 """
 from __future__ import annotations
 

@@ -17,10 +17,11 @@ scene graphs of ``lagat.scene.build_scene``); a neighbour without a full 3 s his
 
 Reward = Σ config weight × term (HighwayEnv style, weights signed), terms in ``info["reward_terms"]``:
 ``progress`` (metres along the road this step / 100), ``ttc`` and ``drac`` (seconds of this step in
-violation), ``collision``, ``lane_end`` (the ego reached the end of its lane without merging: SUMO holds it
-there, an infeasible stop), ``teleport`` (SUMO teleported the ego after it stood still for the scenario's
-``time_to_teleport_s``: an episode failure, not an exit) and ``merge`` (1 on the step the ego has finished its lane change onto a main
-lane: on it, centre within ``merge_lateral_tol_m`` of the lane centre — SUMO switches the lane id half-way).
+violation, counted frame by frame), ``collision``, ``lane_end`` (the ego reached the end of its lane without
+merging: SUMO holds it there, an infeasible stop), ``teleport`` (SUMO teleported the ego after it stood still
+for the scenario's ``time_to_teleport_s``: an episode failure, not an exit) and ``merge`` (1 on the step the
+ego has finished its lane change onto a main lane: on it, centre within ``merge_lateral_tol_m`` of the lane
+centre — SUMO switches the lane id half-way).
 TTC / DRAC come from ``lagat.ssm.ssm_events`` on the SIMULATED positions of this step's frames (ego and the
 vehicles within ``ssm_radius_m``; the ego as follower and as leader), not on the forecasts, so the reward is
 the same whichever predictor feeds the observation: ablations change only what the agent sees.
