@@ -179,10 +179,12 @@ def check_resumable(ck: dict, cfg: TrainConfig, provenance: dict | None, path: P
 def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, out_dir: str | Path,
           provenance: dict | None = None, resume: bool = False) -> TrainResult:
     """Train on in-memory scenes; the CLI and ``lagat.reproduce`` both call this."""
+    files = [str(f.get("path")) if isinstance(f, dict) else str(f) for f in (provenance or {}).get("files") or []]
+    source = f"{', '.join(files)}: " if files else ""            # errors name the data they are about
     if not train_scenes:
-        raise ValueError("no training scenes (is the data too short for a 30-frame history + future?)")
+        raise ValueError(f"{source}no training scenes (is the data too short for a 30-frame history + future?)")
     if not val_scenes:
-        raise ValueError("no validation scenes: the split gave the validation part no samples")
+        raise ValueError(f"{source}no validation scenes: the split gave the validation part no samples")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     set_threads(cfg.threads)
@@ -332,11 +334,8 @@ def main(argv: list[str] | None = None) -> int:
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
         out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
-        train_sc, val_sc = ds.scenes("train"), ds.scenes("val")
-        if not train_sc or not val_sc:
-            raise ValueError(f"{', '.join(map(str, a.data))}: no {'training' if not train_sc else 'validation'} "
-                             "scenes (is the data too short for a 30-frame history + future?)")
-        res = train(cfg, train_sc, val_sc, ds.r_max, out, provenance=ds.provenance, resume=a.resume)
+        res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out, provenance=ds.provenance,
+                    resume=a.resume)
     except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
         print(f"error: {exc}", file=sys.stderr)
         return 2
