@@ -39,6 +39,7 @@ from lagat.ssm import SSM_KINDS
 from lagat.atomic import atomic_write_text
 from lagat.train import set_threads
 
+BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
 PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
           "ca": "Constant acceleration"}
 
@@ -94,13 +95,15 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
             own = {r: same_samples(Batch.from_data_list(sc[k:k + batch_size]), b, r)
                    for r, sc in (graphs or {}).items()}
             keys = cluster_keys(group[k + b.batch.numpy()], b.vehicle_id.numpy())
-            for p in predictors:
+            outs = {}
+            for p in predictors:           # every prediction of the batch first: an interrupt drops it whole
                 with torch.no_grad():
-                    out = p.predict(own.get(graph_radius(p), b))
-                check_finite(out, p.name, k, k + b.num_graphs)
-                acc[p.name].update(out, b, keys)
+                    outs[p.name] = p.predict(own.get(graph_radius(p), b))
+                check_finite(outs[p.name], p.name, k, k + b.num_graphs)
+            for name, out in outs.items():
+                acc[name].update(out, b, keys)
                 if ssm:
-                    rates[p.name].update(out, b)
+                    rates[name].update(out, b)
             if ssm:
                 truth.update(None, b)
             done += b.num_graphs
@@ -204,6 +207,10 @@ def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list
             files[f"ssm_{slug}"] = str(plots.ssm_rates(res, out / f"ssm_rates_{slug}.png", setting))
     if histories and any(histories.values()):
         files["loss_curves"] = str(plots.loss_curves(histories, out / "loss_curves.png"))
+    # a reused --out: figures of an earlier table (other settings, --no-ssm, no training log) must not stay
+    for old in [*out.glob("ssm_rates_*.png"), out / "loss_curves.png"]:
+        if old.is_file() and str(old) not in files.values():
+            old.unlink()
     return files
 
 
@@ -211,6 +218,9 @@ def _checkpoint_predictors(specs: list[str]) -> list[ModelPredictor]:
     out, names = [], set()
     for spec in specs:
         name, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        if name in BASELINE_NAMES:
+            raise CheckpointError(f"--checkpoint {spec}: {name!r} is a baseline's name; label the checkpoint "
+                                  "otherwise")
         p = load_predictor(path, name=name or None)
         base = p.name
         k = 2

@@ -243,15 +243,16 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         return out + [ConstantVelocity(), ConstantAcceleration()]
 
     t_eval = time.perf_counter()
-    settings = {
-        "1 NGSIM-layout us101+i80 (pre-train test split)": evaluate_predictors(
-            predictors("pretrain"), [pre.scene(int(s), "test") for s in pre_idx], plan.batch_size,
-            desc="setting 1", groups=scene_groups(pre, pre_idx)),
-        "2 sqm_w2 zero-shot": evaluate_predictors(predictors("pretrain"), w2_all, plan.batch_size,
-                                                  desc="setting 2", groups=w2_groups),
-        "3 sqm_w2 fine-tuned on sqm_w1": evaluate_predictors(predictors("finetune"), w2_all, plan.batch_size,
-                                                             desc="setting 3", groups=w2_groups),
-    }
+    plan_of = {"1 NGSIM-layout us101+i80 (pre-train test split)":
+               ("pretrain", lambda: [pre.scene(int(s), "test") for s in pre_idx], scene_groups(pre, pre_idx)),
+               "2 sqm_w2 zero-shot": ("pretrain", lambda: w2_all, w2_groups),
+               "3 sqm_w2 fine-tuned on sqm_w1": ("finetune", lambda: w2_all, w2_groups)}
+    settings = {}
+    for k, (name, (stage, scenes, groups)) in enumerate(plan_of.items(), 1):
+        settings[name] = evaluate_predictors(predictors(stage), scenes(), plan.batch_size, desc=f"setting {k}",
+                                             groups=groups)
+        if settings[name]["partial"]:     # Ctrl-C: no table and no checkpoint copied over the reference's
+            raise KeyboardInterrupt
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
     # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).

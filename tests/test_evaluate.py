@@ -37,6 +37,39 @@ def test_evaluate_writes_table_and_plots(tmp_path):
         assert (tmp_path / files[key].split("/")[-1]).stat().st_size > 1000
 
 
+def test_a_reused_out_folder_keeps_no_figure_of_the_earlier_table(tmp_path):
+    scenes = synthetic_scenes(4, seed=3, accel_std=0.4, n=8)
+    res = evaluate_predictors([ConstantVelocity()], scenes, batch_size=2, progress=False)
+    hist = [{"epoch": 1, "train_total": 3.0, "val_total": 3.5}]
+    write_outputs({"first data": res}, tmp_path, {"cv": hist})
+    assert (tmp_path / "ssm_rates_first_data.png").is_file() and (tmp_path / "loss_curves.png").is_file()
+    no_ssm = evaluate_predictors([ConstantVelocity()], scenes, batch_size=2, progress=False, ssm=False)
+    write_outputs({"other data": no_ssm}, tmp_path)
+    assert sorted(p.name for p in tmp_path.glob("*.png")) == ["ade_fde_by_horizon.png"]
+
+
+class _InterruptedAt:
+    """Constant velocity that raises KeyboardInterrupt (Ctrl-C) on its n-th batch."""
+    probabilistic = False
+
+    def __init__(self, n: int) -> None:
+        self.name, self.n, self.cv = "late", n, ConstantVelocity()
+
+    def predict(self, batch):
+        self.n -= 1
+        if self.n == 0:
+            raise KeyboardInterrupt
+        return self.cv.predict(batch)
+
+
+def test_ctrl_c_in_a_batch_drops_the_whole_batch_for_every_predictor_and_the_truth():
+    scenes = synthetic_scenes(6, seed=3, accel_std=0.4, n=10)
+    res = evaluate_predictors([ConstantVelocity(), _InterruptedAt(2)], scenes, batch_size=2, progress=False)
+    assert res["partial"] and res["n_scenes"] == 2
+    ns = {name: pr["metrics"]["5s"]["n"] for name, pr in res["predictors"].items()}
+    assert ns == {"cv": 20, "late": 20} and res["ground_truth_ssm"]["5s"]["n"] == 20
+
+
 def test_provenance_names_the_code_at_the_start_of_a_long_job(tmp_path):
     """A job's provenance carries the git state taken when it started, not the checkout at write time."""
     from lagat.provenance import start_record
@@ -101,6 +134,7 @@ def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, 
     torch.save(ck, tmp_path / "nan.pt")
     cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
     for args, pattern in ((["--checkpoint", ref, "--data", str(short)], "short.csv: no evaluation scenes"),
+                          (["--checkpoint", f"cv={ref}", "--data", str(short)], "'cv' is a baseline's name"),
                           (["--checkpoint", str(tmp_path / "nan.pt"), "--data", str(NGSIM_SAMPLE), "--split", "all"],
                            "predictor 'lagat' gave non-finite outputs")):
         assert main([*args, "--out", str(tmp_path / "out"), *cache]) == 2
