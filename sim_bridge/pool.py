@@ -69,6 +69,7 @@ class ScoredRun:
     ssm_pairs: tuple[pd.DataFrame, pd.DataFrame] | None   # ssm_pairs_ours / _device.csv (None: not written)
     simulation: str           # config.json but duration and file path: equal for runs of the same traffic
     teleport_breaks: int | None = None   # ssm_agreement.tracks_broken_at_teleports (None: a run made before it)
+    checkpoints: dict[str, str | None] | None = None   # predictor → its checkpoint's sha256 (provenance.json)
 
     @property
     def predictors(self) -> list[str]:
@@ -102,12 +103,24 @@ def load_run(path: Path) -> ScoredRun:
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
-    traffic = {k: v for k, v in _read_json(path / rf.CONFIG_JSON).items() if k not in ("duration_s", "source")}
+    traffic = {k: v for k, v in _read_json(path / rf.CONFIG_JSON).items()
+               if k not in ("duration_s", *rf.NON_SIMULATION_KEYS)}
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,
                      pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation,
-                     teleport_breaks=(metrics.get("ssm_agreement") or {}).get("tracks_broken_at_teleports"))
+                     teleport_breaks=(metrics.get("ssm_agreement") or {}).get("tracks_broken_at_teleports"),
+                     checkpoints=_checkpoint_digests(path))
+
+
+def _checkpoint_digests(path: Path) -> dict[str, str | None] | None:
+    """Each predictor's checkpoint sha256 as the run's provenance.json recorded it (None: a baseline); None
+    when the file is missing or unreadable."""
+    try:
+        inputs = json.loads((path / rf.PROVENANCE_JSON).read_text()).get("inputs") or {}
+    except (OSError, ValueError):
+        return None
+    return {k.split(".", 1)[1]: (v or {}).get("sha256") for k, v in inputs.items() if k.startswith("checkpoint.")}
 
 
 def _unscored_reason(path: Path, metrics: dict) -> str:
@@ -182,6 +195,11 @@ def check_poolable(runs: list[ScoredRun], allow_partial: bool = False, reference
             raise PoolError(f"{seen[r.simulation]} and {r.path}: the same traffic (scenario, seed and demand in "
                             f"{rf.CONFIG_JSON}); its vehicles would count twice")
         seen[r.simulation] = r.path
+        for name, digest in (r.checkpoints or {}).items():
+            other = next((o for o in runs if o.checkpoints and o.checkpoints.get(name, digest) != digest), None)
+            if other is not None:                   # two models pooled under one name
+                raise PoolError(f"predictor {name!r} is checkpoint {str(digest)[:12]} in {r.path} but "
+                                f"{str(other.checkpoints[name])[:12]} in {other.path}: pool runs of one model per name")
         for key in ("ttc_threshold_s", "drac_threshold_mps2", "every_steps", "time_of_device_conflict"):
             if r.section.get(key) != first.get(key):
                 raise PoolError(f"{r.path}: conflict_prediction.{key} = {r.section.get(key)!r}, but "

@@ -168,17 +168,13 @@ def recording_files(traj: pd.DataFrame, lane_map: LaneMap | None, scenario: str,
     return written
 
 
-# config keys that do not change what SUMO simulates (a recording made before they changed is still current)
-NON_SIMULATION_KEYS = ("source", "checkpoint", "targets", "description")
-
-
 def _simulation_settings(config: dict) -> dict:
-    return {k: v for k, v in config.items() if k not in NON_SIMULATION_KEYS}
+    return {k: v for k, v in config.items() if k not in rf.NON_SIMULATION_KEYS}
 
 
 def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path, net_file: Path) -> list[Path]:
     """The recording files already in ``out_dir`` if a complete run of this very configuration made them
-    (its config.json equals ``config`` up to ``NON_SIMULATION_KEYS``) on this very network (``net_file``: the
+    (its config.json equals ``config`` up to ``run_folder.NON_SIMULATION_KEYS``) on this very network (``net_file``: the
     built net's name holds the digest of its sources, while the file itself carries netconvert's date);
     [] when they must be recorded."""
     try:

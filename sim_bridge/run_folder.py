@@ -33,6 +33,9 @@ SSM_PAIRS_DEVICE = "ssm_pairs_device.csv"    # the device's pairs, classed (ssm_
 CONFLICT_LEADS = "conflict_leads.parquet"   # lead time per detected device conflict (sim_bridge.pool reads it)
 PREDICTION_VEHICLES = "prediction_vehicles.parquet"   # ADE / FDE sums per vehicle (sim_bridge.pool reads it)
 CONFIG_JSON = "config.json"
+# config.json keys that do not change what SUMO simulates (a recording made before they changed is still current;
+# two runs differing only in them are the same traffic)
+NON_SIMULATION_KEYS = ("source", "checkpoint", "targets", "description")
 PROVENANCE_JSON = "provenance.json"   # command, software versions, git commit, input digests
 COLLISIONS_CSV = "collisions.csv"
 SSM_XML = "ssm.xml"                   # written by SUMO (its SSM device; none when no vehicle carries it)

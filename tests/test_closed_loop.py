@@ -326,6 +326,11 @@ def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: 
     shutil.copytree(w2_run, copy)
     with pytest.raises(PoolError, match="the same traffic"):
         pool([load_run(w2_run), load_run(copy)])
+    # the same traffic whatever checkpoint the run names (--checkpoint changes no vehicle's motion)
+    cfg = json.loads((copy / rf.CONFIG_JSON).read_text())
+    (copy / rf.CONFIG_JSON).write_text(json.dumps({**cfg, "checkpoint": "other/lagat_finetuned.pt"}))
+    with pytest.raises(PoolError, match="the same traffic"):
+        pool([load_run(w2_run), load_run(copy)])
     (copy / rf.CONFIG_JSON).write_text("{ not json")
     with pytest.raises(PoolError, match=f"{copy / rf.CONFIG_JSON}: not valid JSON"):
         load_run(copy)

@@ -2,6 +2,7 @@
 runs is tested in test_closed_loop.py (one run pooled gives that run's own figures)."""
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pandas as pd
@@ -144,6 +145,12 @@ def test_runs_that_cannot_be_pooled_are_refused_with_the_folder_named(tmp_path: 
         pool([one, _run(tmp_path, "two", [("b", 1, 2, 0, 0, 1)], predictors=("b",))])
     with pytest.raises(PoolError, match="the same traffic"):
         pool([one, _run(tmp_path, "one", rows)])
+    # one name, two models: their figures would be blended
+    one = dataclasses.replace(one, checkpoints={"a": "aaaa", "b": None})
+    two = dataclasses.replace(_run(tmp_path, "two", rows), checkpoints={"a": "bbbb", "b": None})
+    with pytest.raises(PoolError, match=r"predictor 'a' is checkpoint aaaa in .*one but bbbb in .*two"):
+        pool([one, two])
+    assert pool([one, dataclasses.replace(two, checkpoints={"a": "aaaa", "b": None})])["conflict_prediction"]
 
 
 def test_a_run_without_vehicles_is_refused_for_what_it_lacks(tmp_path: Path, capsys) -> None:
