@@ -13,6 +13,7 @@ import itertools
 import json
 import os
 import re
+import signal
 import subprocess
 import sys
 import time
@@ -63,16 +64,22 @@ class RunSpec:
     def command(self, out_dir: Path) -> list[str]:
         """The ``sim_bridge.run`` command line of this run."""
         cmd = [sys.executable, "-m", "sim_bridge.run", "--scenario", self.scenario, "--seed", str(self.seed),
-               "--out", str(out_dir), "--demand-scale", f"{self.demand_scale:g}"]
+               "--out", str(out_dir), "--demand-scale", _exact(self.demand_scale)]
         if self.duration is not None:
-            cmd += ["--duration", f"{self.duration:g}"]
+            cmd += ["--duration", _exact(self.duration)]
         if self.predictor == "none":
             cmd += ["--no-predict"]
         else:   # runs already fill the cores in parallel: a prediction worker per run would only compete
             cmd += ["--predictors", self.predictor, "--pipeline", "off"]
         for key, value in self.driver:
-            cmd += ["--set", f"{key}={value:g}"]
+            cmd += ["--set", f"{key}={_exact(value)}"]
         return cmd + list(self.extra_args)
+
+
+def _exact(value: float) -> str:
+    """A number for a command line: short where that is exact (``1``, ``0.5``), else every digit."""
+    short = f"{value:g}"
+    return short if float(short) == value else repr(float(value))
 
 
 def scenario_tag(scenario: str) -> str:
@@ -144,6 +151,12 @@ def load_spec(path: Path) -> SweepSpec:
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]
+    first: dict[str, RunSpec] = {}
+    for r in runs:       # a repeated value, or two that the folder name rounds alike, would share one folder
+        if r.run_id in first:
+            raise SweepSpecError(f"{path}: two grid points share the run folder {r.run_id!r} ({first[r.run_id]} and "
+                                 f"{r}): repeated values, or values that differ beyond 6 significant digits")
+        first[r.run_id] = r
     return SweepSpec(name=str(sweep.get("name", path.stem)), runs=runs)
 
 
@@ -179,11 +192,16 @@ def _arguments(command: list[str]) -> list[str]:
     return args
 
 
+def _base_row(spec: RunSpec) -> dict:
+    row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
+    row.update({f"driver.{k}": v for k, v in spec.driver})
+    return row
+
+
 def execute(spec: RunSpec, out_root: str) -> dict:
     """Run one grid point in its own process and return its sweep-table row (never raises)."""
     run_dir = Path(out_root) / spec.run_id
-    row: dict = {"run_id": spec.run_id, **{k: v for k, v in asdict(spec).items() if k not in ("driver", "extra_args")}}
-    row.update({f"driver.{k}": v for k, v in spec.driver})
+    row = _base_row(spec)
     if is_finished(run_dir, _scenario_file(spec.scenario), spec.command(run_dir)):
         return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
@@ -194,7 +212,8 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     row["wall_s"] = round(time.perf_counter() - start, 3)
     if proc.returncode != 0 or not is_finished(run_dir):
         tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-        return {**row, "status": "failed", "returncode": proc.returncode, "error": tail[0][:500]}
+        status = "interrupted" if proc.returncode in (130, -signal.SIGINT) else "failed"    # Ctrl-C
+        return {**row, "status": status, "returncode": proc.returncode, "error": tail[0][:500]}
     return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
 
 
@@ -235,13 +254,36 @@ def _flatten(metrics: dict, prefix: str = "") -> dict:
     return flat
 
 
+class SweepInterrupted(Exception):
+    """Ctrl-C during a sweep: ``rows`` holds the finished runs' rows and one per run not run."""
+
+    def __init__(self, rows: list[dict]) -> None:
+        super().__init__("sweep interrupted")
+        self.rows = rows
+
+
+def _interrupted(rows: list[dict], specs: list[RunSpec]) -> SweepInterrupted:
+    done = {r["run_id"] for r in rows}
+    return SweepInterrupted(rows + [{**_base_row(s), "status": "not run (interrupted)"} for s in specs
+                                    if s.run_id not in done])
+
+
 def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
-    """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo."""
-    rows = []
-    with ThreadPoolExecutor(max_workers=workers) as pool:
-        futures = [pool.submit(execute, s, str(out_root)) for s in specs]
+    """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo. On Ctrl-C (which
+    the runs under way get too, from the terminal: they stop and keep partial folders) no further run starts,
+    and ``SweepInterrupted`` carries the rows so far."""
+    rows: list[dict] = []
+    pool = ThreadPoolExecutor(max_workers=workers)
+    futures = [pool.submit(execute, s, str(out_root)) for s in specs]
+    try:
         for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
             rows.append(fut.result())
+    except KeyboardInterrupt:
+        pool.shutdown(wait=True, cancel_futures=True)
+        seen = {r["run_id"] for r in rows}
+        rows += [f.result() for f in futures if f.done() and not f.cancelled() and f.result()["run_id"] not in seen]
+        raise _interrupted(rows, specs) from None
+    pool.shutdown()
     return rows
 
 
@@ -257,11 +299,16 @@ def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: 
     remote = ray.remote(num_cpus=1)(execute)
     pending = [remote.remote(s, str(out_root)) for s in specs]
     rows = []
-    with tqdm(total=len(pending), desc="sweep (ray)", unit="run") as bar:
-        while pending:
-            done, pending = ray.wait(pending, num_returns=1)
-            rows.extend(ray.get(done))
-            bar.update(len(done))
+    try:
+        with tqdm(total=len(pending), desc="sweep (ray)", unit="run") as bar:
+            while pending:
+                done, pending = ray.wait(pending, num_returns=1)
+                rows.extend(ray.get(done))
+                bar.update(len(done))
+    except KeyboardInterrupt:
+        for ref in pending:
+            ray.cancel(ref)
+        raise _interrupted(rows, specs) from None
     return rows
 
 
@@ -314,10 +361,16 @@ def main(argv: list[str] | None = None) -> int:
     out_root = args.out or Path("results") / "sweeps" / spec.name
     out_root.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    if args.backend == "ray":
-        rows = run_ray(spec.runs, out_root, args.address, args.workers)
-    else:
-        rows = run_local(spec.runs, out_root, args.workers)
+    try:
+        if args.backend == "ray":
+            rows = run_ray(spec.runs, out_root, args.address, args.workers)
+        else:
+            rows = run_local(spec.runs, out_root, args.workers)
+    except SweepInterrupted as exc:       # a readable table of what ran; the next call resumes the rest
+        table = write_table(exc.rows, out_root)
+        print(f"sweep {spec.name} INTERRUPTED: {table['status'].value_counts().to_dict()} → {out_root}/sweep.csv "
+              "(run the same command again to resume)", file=sys.stderr)
+        return 130
     table = write_table(rows, out_root)
     plot_table(table, out_root)
     counts = table["status"].value_counts().to_dict()

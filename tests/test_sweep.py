@@ -46,6 +46,8 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nname = "x"', "grid.scenario"),
     ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = ["fast"]', "grid.driver.car_normal.tau"),
     ('[sweep]\nduration = [20, 60]\n[grid]\nscenario = ["sqm_w2"]', "sweep.duration"),   # not cut to 20 s
+    ('[grid]\nscenario = ["sqm_w2"]\nseed = [1, 1]', "share the run folder"),              # one folder, two writers
+    ('[grid]\nscenario = ["sqm_w2"]\ndemand_scale = [1.0, 1.0000004]', "share the run folder"),
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
@@ -73,6 +75,39 @@ def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
     assert (again.loc[failed.run_id, "status"] == "failed").all()      # failures are retried, not skipped
     assert again.loc[list(before), "sim.vehicles_inserted"].to_dict() == before
     assert pd.read_parquet(out / "sweep.parquet").shape[0] == 4
+
+
+def test_a_value_the_folder_name_rounds_reaches_the_run_exactly() -> None:
+    cmd = RunSpec("sqm_w2", 1, demand_scale=1.0000004, driver=(("car_normal.tau", 0.5),)).command(Path("o"))
+    assert cmd[cmd.index("--demand-scale") + 1] == "1.0000004" and "car_normal.tau=0.5" in cmd
+
+
+def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -> None:
+    """Ctrl-C from a terminal reaches the sweep and its runs (one process group): no further run starts, the run
+    under way keeps a partial folder, and sweep.csv says which ran, which was interrupted and which did not run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"').replace("seed = [1, 2]",
+                                                                                       "seed = [1, 2, 3, 4]")
+                  .replace("duration = 4", "duration = 300"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep", str(spec), "--workers", "1", "--out", str(out)],
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while not any(out.glob("*/provenance.json")) and time.time() < deadline:   # a run is starting SUMO
+        time.sleep(0.1)
+    time.sleep(1.5)                                        # inside its 300 s (~5 s of wall) of steps
+    os.killpg(proc.pid, signal.SIGINT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 130 and "INTERRUPTED" in err, err
+    table = pd.read_csv(out / "sweep.csv").set_index("run_id")
+    assert len(table) == 4 and (table.status == "interrupted").sum() == 1, table.status
+    assert (table.status == "not run (interrupted)").sum() >= 2
+    cut = json.loads((out / table.index[table.status == "interrupted"][0] / "metrics.json").read_text())
+    assert cut["partial"] is True and "interrupted" in cut["partial_reason"]
 
 
 def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
