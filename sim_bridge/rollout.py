@@ -57,6 +57,7 @@ log = logging.getLogger(__name__)
 BASELINE_DIR = rf.SUMO_DRIVEN_DIR
 PLACE_TOL_M = 1.0
 STUCK_STEPS = 50                   # 5 s of failed placements → back to SUMO's driver model
+CONTACT_GRACE_S = 2.0              # a driven vehicle handed back at a SUMO collision still caused the contact after it
 SUMO_SPEED_MODE = 31               # SUMO's defaults, restored on release
 SUMO_LANE_CHANGE_MODE = 1621
 
@@ -133,7 +134,8 @@ class RolloutObserver:
         self.chosen: set[int] = set()          # chosen int ids
         self.driven: set[int] = set()          # chosen and not removed / handed back
         self.active: set[int] = set()          # chosen and already under predictor control
-        self.seen: set[int] = set()
+        self.seen: set[int] = set()           # int ids met in a measured frame
+        self.collided: set[int] = set()       # handed back after a SUMO collision
         self.commands: dict[int, tuple[int, float, float]] = {}   # id -> (cw, x, y) commanded for next frame
         self.counts = {"vehicle_steps_driven": 0, "off_road": 0, "lane_invalid": 0, "move_failed": 0,
                        "ticks_failed": 0, "released_after_collision": 0, "released_stuck": 0,
@@ -143,16 +145,18 @@ class RolloutObserver:
         self.stopped: str | None = None
         self.snap: list[float] = []
 
-    def _refresh_ids(self) -> None:
+    def _refresh_ids(self, frame: dict[str, np.ndarray]) -> None:
+        """New SUMO ids; a vehicle is chosen (or not) when it first appears in a measured frame, so the count
+        leaves out the warm-up's vehicles that had left before the measurement began."""
         ids = self.meta.id_map
         if len(ids) > len(self.sumo_of):
-            new = list(ids)[len(self.sumo_of):]
-            self.sumo_of.extend(new)
-            for sid in new:
-                if chosen(sid, self.config.seed, self.config.share):
-                    self.chosen.add(ids[sid])
-                    if not self.stopped:
-                        self.driven.add(ids[sid])
+            self.sumo_of.extend(list(ids)[len(self.sumo_of):])
+        for vid in set(np.asarray(frame["vehicle_id"], dtype=np.int64).tolist()) - self.seen:
+            self.seen.add(vid)
+            if chosen(self.sumo_of[vid - 1], self.config.seed, self.config.share):
+                self.chosen.add(vid)
+                if not self.stopped:
+                    self.driven.add(vid)
 
     def _check_commands(self, frame: dict[str, np.ndarray]) -> None:
         """Compare last step's commanded positions with where SUMO put the vehicles."""
@@ -208,6 +212,7 @@ class RolloutObserver:
         colliding = set(self.sumo.simulation.getCollidingVehiclesIDList())
         for vid in [v for v in self.active if v in self.driven and self.sumo_of[v - 1] in colliding]:
             self._release(vid, "released_after_collision")
+            self.collided.add(vid)
 
     def _memory_guard(self, step: int) -> None:
         """Safety net: if the process grows past ``max_rss_fraction`` of RAM, stop driving for the rest of the run."""
@@ -224,7 +229,7 @@ class RolloutObserver:
 
     def on_step(self, frame: dict[str, np.ndarray], step: int) -> None:
         self._memory_guard(step)
-        self._refresh_ids()
+        self._refresh_ids(frame)
         self._release_collided()
         self._release_departed(frame)
         self._check_commands(frame)
@@ -289,7 +294,7 @@ class RolloutObserver:
             pairs = len({tuple(sorted(p)) for p in zip(coll.loc[hit, "collider"], coll.loc[hit, "victim"])})
         steps = max(self.counts["vehicle_steps_driven"], 1)
         contacts = self._contacts(out)
-        contacts_driven = int(sum(self._controlled(a, t) or self._controlled(b, t)
+        contacts_driven = int(sum(self._controlled(a, t, CONTACT_GRACE_S) or self._controlled(b, t, CONTACT_GRACE_S)
                                   for a, b, t in zip(contacts["a"], contacts["b"], contacts["time"])))
         sec = {
             "drive_share": self.config.share, "predictor": self.predictor.name, "seed": self.config.seed,
@@ -307,12 +312,16 @@ class RolloutObserver:
             sec["sumo_driven"] = self._reference_run(out / BASELINE_DIR)
         return {"rollout": sec}
 
-    def _controlled(self, vid: int, t: float) -> bool:
+    def _controlled(self, vid: int, t: float, after_collision_s: float = 0.0) -> bool:
         """Whether vehicle ``vid`` was moved by the predictor at time ``t`` (frames' clock): after its first
         command (given at a frame's time, it moves the vehicle in the next step) and up to its hand-back, the step
-        whose collision made it be handed back included."""
+        whose collision made it be handed back included — and ``after_collision_s`` beyond that hand-back: SUMO
+        reports a collision at a gap below minGap, so the boxes touch a few tenths of a second after it."""
         span = self.control.get(int(vid))
-        return span is not None and span[0] + 1e-6 < t <= span[1] + 1e-6
+        if span is None:
+            return False
+        extra = after_collision_s if int(vid) in self.collided else 0.0
+        return span[0] + 1e-6 < t <= span[1] + extra + 1e-6
 
     def _contacts(self, folder: Path) -> pd.DataFrame:
         """Pairs in physical contact (bounding boxes overlap) on a run's trajectories (``lagat.ssm``)."""
@@ -379,5 +388,5 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
                   f"({ssm.get('ttc_below_threshold')}) | {sim.get('mean_speed_mps') or float('nan'):.2f} |",
                   f"| SUMO-driven | {ref['collisions']} | {ref.get('contact_pairs_bbox')} | {ref['teleports']} | "
                   f"{ref['emergency_brakes']} | {ref['sumo_ssm_conflicts']} ({ref['ttc_below_threshold']}) | "
-                  f"{ref['mean_speed_mps']:.2f} |"]
+                  f"{ref['mean_speed_mps'] or float('nan'):.2f} |"]
     return lines

@@ -71,6 +71,7 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     ids = pd.read_csv(out / rf.VEHICLE_IDS)
     driven = set(ids.loc[[chosen(s, 1, 0.5) for s in ids["sumo_id"]], "vehicle_id"])
     assert driven and "## Predictor-driven rollout" in (out / rf.SUMMARY_MD).read_text()
+    assert ro["vehicles_chosen"] == len(driven & set(traj["vehicle_id"]))   # chosen among the measured vehicles
     acc = traj.groupby("vehicle_id")["x"].diff().diff().abs() / 0.01          # |second difference| / dt²
     is_driven = traj["vehicle_id"].isin(driven)
     assert acc[is_driven].median() < 0.5 * acc[~is_driven].median()
@@ -84,6 +85,27 @@ def test_driven_vehicles_are_handed_back_when_they_leave_and_counted_only_while_
     released = sum(ro[k] for k in ("released_after_collision", "released_stuck", "released_left_area"))
     assert ro["released_left_area"] > 0 and released <= ro["vehicles_driven"]
     assert ro["collisions_involving_driven"] <= len(pd.read_csv(out / "collisions.csv"))
+
+
+def test_contacts_just_after_a_collision_hand_back_count_as_the_driven_vehicles(tmp_path: Path) -> None:
+    """SUMO reports a collision at a gap below minGap and the driven vehicle is handed back then; its boxes touch
+    the other's a few tenths of a second later. The SUMO-driven reference has no contact at all here."""
+    out = tmp_path / "run"
+    assert main(["--scenario", "sqm_w2", "--duration", "30", "--warmup", "20", "--drive-share", "0.1", "--predictors",
+                 "cv", "--drive-predictor", "cv", "--out", str(out), "--no-progress", "--no-plots", "--pipeline",
+                 "off"]) == 0
+    ro = json.loads((out / rf.METRICS_JSON).read_text())["rollout"]
+    assert ro["sumo_driven"]["contact_pairs_bbox"] == 0 and ro["released_after_collision"] > 0
+    assert ro["contact_pairs_bbox"] > 0 and ro["contact_pairs_bbox_involving_driven"] >= ro["contact_pairs_bbox"] - 1
+
+
+def test_a_reference_run_without_vehicles_keeps_the_summary(tmp_path: Path) -> None:
+    out = tmp_path / "run"
+    assert main(["--scenario", "sqm_w2", "--duration", "1", "--warmup", "0", "--demand-scale", "0.001",
+                 "--drive-share", "1", "--predictors", "cv", "--drive-predictor", "cv", "--out", str(out),
+                 "--no-progress", "--no-plots", "--pipeline", "off"]) == 0
+    text = (out / rf.SUMMARY_MD).read_text()
+    assert "## Predictor-driven rollout" in text and "summary of" not in text
 
 
 def test_the_sumo_driven_reference_has_the_runs_demand_and_driver_settings(tmp_path: Path) -> None:
