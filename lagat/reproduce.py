@@ -243,13 +243,13 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         return out + [ConstantVelocity(), ConstantAcceleration()]
 
     t_eval = time.perf_counter()
-    plan_of = {"1 NGSIM-layout us101+i80 (pre-train test split)":
-               ("pretrain", lambda: [pre.scene(int(s), "test") for s in pre_idx], scene_groups(pre, pre_idx)),
-               "2 sqm_w2 zero-shot": ("pretrain", lambda: w2_all, w2_groups),
-               "3 sqm_w2 fine-tuned on sqm_w1": ("finetune", lambda: w2_all, w2_groups)}
+    cases = {"1 NGSIM-layout us101+i80 (pre-train test split)":
+             ("pretrain", [pre.scene(int(s), "test") for s in pre_idx], scene_groups(pre, pre_idx)),
+             "2 sqm_w2 zero-shot": ("pretrain", w2_all, w2_groups),
+             "3 sqm_w2 fine-tuned on sqm_w1": ("finetune", w2_all, w2_groups)}
     settings = {}
-    for k, (name, (stage, scenes, groups)) in enumerate(plan_of.items(), 1):
-        settings[name] = evaluate_predictors(predictors(stage), scenes(), plan.batch_size, desc=f"setting {k}",
+    for k, (name, (stage, scenes, groups)) in enumerate(cases.items(), 1):
+        settings[name] = evaluate_predictors(predictors(stage), scenes, plan.batch_size, desc=f"setting {k}",
                                              groups=groups)
         if settings[name]["partial"]:     # Ctrl-C: no table and no checkpoint copied over the reference's
             raise KeyboardInterrupt
