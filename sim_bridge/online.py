@@ -234,7 +234,7 @@ def sibling_checkpoint(reference: Path, kind: str) -> Path | None:
     stem = reference.name.replace("lagat", kind)
     for name in dict.fromkeys([stem, MODEL_FILES[kind], f"{kind}.pt", f"{kind}_finetuned.pt"]):
         p = reference.parent / name
-        if p.is_file():
+        if p.is_file() and name != reference.name:   # a name without "lagat" (best.pt) is the reference itself
             return p
     return None
 

@@ -153,6 +153,10 @@ def test_unknown_or_missing_predictor_is_a_clear_error(tmp_path) -> None:
     with pytest.raises(FileNotFoundError, match="no checkpoint"):
         resolve_predictors(["lstm"], tmp_path / "lagat_finetuned.pt")
     assert resolve_predictors(None, tmp_path / "lagat_finetuned.pt") == [("cv", None), ("ca", None)]
+    best = tmp_path / "run" / "best.pt"                # lagat.train's output: no ablation beside it
+    best.parent.mkdir()
+    best.write_bytes(b"")
+    assert resolve_predictors(None, best) == [("lagat", best), ("cv", None), ("ca", None)]
     ck = tmp_path / "elsewhere.pt"
     ck.write_bytes(b"")
     assert resolve_predictors(["lstm=" + str(ck), "cv"], tmp_path / "x.pt") == [("lstm", ck), ("cv", None)]
