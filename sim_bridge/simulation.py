@@ -26,7 +26,7 @@ from libsumo import constants as tc
 
 from lagat.schema import CANONICAL_COLUMNS
 from sim_bridge.network import (LT_AX, LT_AY, LT_CW, LT_LANE, LT_LANE_COUNT, LT_LEFT_EDGE, LT_LX, LT_LY,
-                                LT_MERGE, LT_O_ALONG, LT_RECORD, LaneMap, load_lane_map)
+                                LT_MERGE, LT_O_ALONG, LT_RECORD, LaneMap, NetworkError, load_lane_map)
 # SSM_XML … ROUTES_XML: files a run writes into its folder (named in run_folder with the folder's other files)
 from sim_bridge.run_folder import COLLISIONS_XML, ROUTES_XML, SSM_XML, SUMO_LOG, atomic_write_text
 from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
@@ -298,7 +298,10 @@ class Simulation:
         self.stream_enabled = stream
         self.ssm = ssm
         self.net_file = resolve_net(cfg.net)
-        self.lane_map = load_lane_map(self.net_file)
+        try:
+            self.lane_map = load_lane_map(self.net_file)
+        except NetworkError as exc:        # e.g. --net and --routes swapped, a .nod.xml, a truncated file
+            raise SimulationStartError(f"{exc} (--net / the scenario's net must be a SUMO .net.xml)") from exc
         self.routes_file: Path | None = None
         self.stream: FrameStream | None = None
         self.step_index = 0

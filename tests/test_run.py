@@ -220,6 +220,17 @@ def test_a_fatal_sumo_error_mid_run_is_a_sumo_error_of_a_partial_run(tmp_path: P
     assert "No connection between edge 'w2_a' and edge 'w2_c'" in m["partial_reason"]
 
 
+def test_a_file_that_is_no_sumo_network_is_an_error_line_not_a_traceback(tmp_path: Path, capsys) -> None:
+    """--net and --routes swapped, or the plain-XML nodes given: exit 1 with the file named."""
+    nodes = Path(rf.__file__).parents[1] / "sumo_nets" / "sqm_w2" / "sqm_w2.nod.xml"
+    routes = tmp_path / "r.rou.xml"
+    routes.write_text("<routes/>\n")
+    assert main(["--net", str(nodes), "--routes", str(routes), "--duration", "5", "--no-predict", "--no-progress",
+                 "--out", str(tmp_path / "run")]) == 1
+    err = capsys.readouterr().err
+    assert "sqm_w2.nod.xml: network has no normal edges" in err and "Traceback" not in err
+
+
 def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
     """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
     run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)
