@@ -159,3 +159,14 @@ def test_resume_from_another_init_checkpoint_at_the_same_path_is_refused(tmp_pat
     train(_cfg(epochs=2, seed=5), tr, va, 60.0, tmp_path / "pre")      # the pre-training redone, same path
     with pytest.raises(CheckpointError, match=r"fine-tuned from another --init checkpoint"):
         train(replace(ft, epochs=2), tr, va, 60.0, tmp_path / "ft", resume=True)
+
+
+def test_the_cli_says_what_the_data_report_notes(tmp_path, capsys):
+    """An NGSIM-layout file of a site the readers do not know has no merge-lane information: a model trained on it
+    has no merging edges, so training says so (as ``lagat.data inspect`` does)."""
+    from lagat.bench import synthetic_traffic, write_ngsim_txt
+    data = tmp_path / "mysite_seed1.txt"
+    write_ngsim_txt(synthetic_traffic(30, frames=300, seed=4), data)
+    assert main(["pretrain", "--data", str(data), "--epochs", "1", "--out", str(tmp_path / "t"), "--threads", "1",
+                 "--no-progress", "--cache-dir", str(tmp_path / "cache")]) == 0
+    assert "note: no merge-lane information for mysite" in capsys.readouterr().err
