@@ -79,7 +79,8 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt / not a torch file / unsafe pickle
-        raise CheckpointError(f"{path}: cannot be loaded with weights_only=True ({exc})") from exc
+        raise CheckpointError(f"{path}: not a checkpoint this code can read ({type(exc).__name__} from torch.load "
+                              "with weights_only=True)") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} file")
     if ckpt.get("version") != CHECKPOINT_VERSION:

@@ -47,8 +47,9 @@ def test_layout_and_version_mismatch_are_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         read_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="weights_only"):
+    with pytest.raises(CheckpointError, match="junk.pt: not a checkpoint this code can read .*weights_only") as err:
         read_checkpoint(tmp_path / "junk.pt")
+    assert "likely succeed" not in str(err.value)          # torch's advice to load it unsafely is not passed on
 
 
 def test_wrong_kind_weights_are_refused(tmp_path):
