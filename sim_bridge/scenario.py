@@ -293,6 +293,21 @@ def _flow(ctx: _Ctx, raw: Any, key: str, vtype_ids: set[str]) -> Flow:
                 depart_lane=lane, depart_speed=speed, vtype=vtype)
 
 
+def _file_key(ctx: _Ctx, data: dict, key: str) -> str:
+    """A ``net`` / ``routes_file`` value: a site name as it is; a file path relative to the scenario file's folder
+    (else to the working directory, as before), refused naming the file and key when it is in neither."""
+    value = ctx.string(data, key, "", None, None)
+    if not value.endswith(".xml") and "/" not in value:
+        return value                                      # a site of sumo_nets
+    path = Path(value)
+    here = Path(ctx.source).parent / path
+    if not path.is_absolute() and here.is_file():
+        return str(here)
+    if path.is_file():
+        return value
+    raise ctx.fail(key, f"file {value!r} not found (relative paths are taken from the scenario file's folder)")
+
+
 def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig:
     """Validate a parsed TOML document into a ``ScenarioConfig``."""
     ctx = _Ctx(source)
@@ -310,7 +325,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     flows = tuple(_flow(ctx, f, f"flows[{i}]", set(ids)) for i, f in enumerate(fl_raw))
     if len({f.id for f in flows}) != len(flows):
         raise ctx.fail("flows", "duplicate flow ids")
-    routes_file = ctx.string(data, "routes_file", "", None, None) if "routes_file" in data else None
+    routes_file = _file_key(ctx, data, "routes_file") if "routes_file" in data else None
     if routes_file is None and not flows:
         raise ctx.fail("flows", "a scenario needs [[flows]] (or routes_file)")
     if flows and not vtypes:
@@ -347,7 +362,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     if abs(step - DT) > 1e-9:     # histories, horizons, baselines and the recorders' layouts are 10 Hz frames
         raise ctx.fail("step_s", f"must be {DT:g} s (the model and the NGSIM / UTE layouts are 10 Hz), got {step!r}")
     return ScenarioConfig(
-        name=ctx.string(data, "name", "", default_name), net=ctx.string(data, "net", ""),
+        name=ctx.string(data, "name", "", default_name), net=_file_key(ctx, data, "net"),
         duration_s=float(ctx.number(data, "duration_s", "", positive=True)),
         warmup_s=float(ctx.number(data, "warmup_s", "", 60.0, minimum=0)), step_s=float(step),
         seed=int(ctx.number(data, "seed", "", 1, minimum=0, integer=True)),

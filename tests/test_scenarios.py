@@ -123,3 +123,18 @@ def test_routes_cover_whole_run_and_demand_ramp() -> None:
     assert f'end="{cfg.end_s:g}"' in xml   # demand lasts as long as the run (no stall on long runs)
     levels = sum(len(f.profile) for f in cfg.flows)
     assert xml.count("<flow ") == levels and any(len(f.profile) > 1 for f in cfg.flows)
+
+
+def test_a_network_file_named_in_a_scenario_is_found_beside_it(tmp_path: Path, monkeypatch) -> None:
+    """A scenario's own net / routes file lies beside it: relative paths are taken from its folder (wherever the
+    command runs), and one found nowhere is refused naming the scenario file and the key."""
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "my.net.xml").write_text("<net/>")
+    text = GOOD.replace('net = "sqm_w2"', 'net = "my.net.xml"')
+    (folder / "mine.toml").write_text(text)
+    monkeypatch.chdir(tmp_path)
+    assert load_scenario(str(folder / "mine.toml")).net == str(folder / "my.net.xml")
+    (folder / "lost.toml").write_text(text.replace("my.net.xml", "nowhere.net.xml"))
+    with pytest.raises(ScenarioError, match=r"lost\.toml: key 'net': file 'nowhere\.net\.xml' not found"):
+        load_scenario(str(folder / "lost.toml"))
