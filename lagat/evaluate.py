@@ -287,8 +287,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
                                               a.cache_dir, opts)
-        for note in ds.report.notes:     # e.g. no merge-lane information: the graphs would lack merging edges
-            print(f"note: {note}", file=sys.stderr)
+        for line in ds.report.note_lines():
+            print(line, file=sys.stderr)
         graphs = {r: load_eval_scenes(a.data, a.format, a.split, a.stride, r, split_seed, a.cache_dir, opts)[0]
                   for r in other_radii}
     except ValueError as exc:                       # DataError: names the file, column and row

@@ -138,5 +138,8 @@ class DataReport:
             f"speed range:           {rng(self.speed_range_mps, 'm/s')}",
             f"acceleration range:    {rng(self.accel_range_mps2, 'm/s^2')}",
         ]
-        lines += [f"note: {n}" for n in self.notes]
-        return "\n".join(lines)
+        return "\n".join(lines + self.note_lines())
+
+    def note_lines(self) -> list[str]:
+        """What the readers decided for the user to know (e.g. no merge-lane information: no merging edges)."""
+        return [f"note: {n}" for n in self.notes]

@@ -333,8 +333,8 @@ def main(argv: list[str] | None = None) -> int:
         from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
-        for note in ds.report.notes:     # e.g. no merge-lane information: the graphs would lack merging edges
-            print(f"note: {note}", file=sys.stderr)
+        for line in ds.report.note_lines():
+            print(line, file=sys.stderr)
         out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
         res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out, provenance=ds.provenance,
                     resume=a.resume)
