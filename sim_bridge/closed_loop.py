@@ -151,8 +151,9 @@ class ClosedLoopObserver:
             self.pipeline.put(job, windows, job[0])
         self._collect_timed()
         self.timing["observe"].append(t1 - t0)
-        self.timing["step"].append(time.perf_counter() - t0)
-        self._span[2:] = time.perf_counter(), time.process_time()
+        end = time.perf_counter()
+        self.timing["step"].append(end - t0)
+        self._span[2:] = end, time.process_time()
 
     def _collect_timed(self, final: bool = False) -> None:
         """Register the ticks that are done, in tick order. A tick in the worker is registered a few steps

@@ -279,10 +279,8 @@ def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
         for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
             rows.append(fut.result())
     except KeyboardInterrupt:
-        pool.shutdown(wait=True, cancel_futures=True)
-        seen = {r["run_id"] for r in rows}
-        rows += [f.result() for f in futures if f.done() and not f.cancelled() and f.result()["run_id"] not in seen]
-        raise _interrupted(rows, specs) from None
+        pool.shutdown(wait=True, cancel_futures=True)     # the runs under way end; every finished one has its row
+        raise _interrupted([f.result() for f in futures if f.done() and not f.cancelled()], specs) from None
     pool.shutdown()
     return rows
 
