@@ -78,7 +78,9 @@ def _span(el: ET.Element, tag: str) -> np.ndarray:
 def read_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: float = 0.0,
              clock_offset: float = 0.0) -> SSMLog:
     """Conflicts and their per-step values of one SSM XML file, times + ``clock_offset``; ``in_window`` marks
-    conflicts that begin after the warm-up."""
+    conflicts that begin after the warm-up of ``window_start`` s: SUMO stamp ≥ ``window_start``, i.e. at or after
+    the first measured frame (``window_start`` + one step on the frames' clock); one that began at the warm-up's
+    last state (frames' clock ``window_start``) began in the warm-up."""
     path = Path(path)
     empty = SSMLog(pd.DataFrame({c: pd.Series(dtype=float) for c in CONFLICT_COLUMNS}),
                    pd.DataFrame({c: pd.Series(dtype=float) for c in STEP_COLUMNS}))
@@ -114,7 +116,7 @@ def read_ssm(path: Path, id_map: dict[str, int] | None = None, window_start: flo
                 "min_pet": _num(pet.get("value")) if pet is not None else np.nan,
                 "min_pet_time": at(pet.get("time")) if pet is not None else np.nan,
                 "ego_id": id_map.get(el.get("ego"), 0), "foe_id": id_map.get(el.get("foe"), 0),
-                "in_window": begin >= window_start - 1e-9,
+                "in_window": begin - clock_offset >= window_start - 1e-9,   # SUMO's stamp vs the warm-up
             })
         except (TypeError, ValueError) as exc:
             raise SSMParseError(f"{path}: bad <conflict ego={el.get('ego')!r} foe={el.get('foe')!r} "

@@ -202,6 +202,18 @@ def test_the_device_xml_gives_conflicts_and_their_steps_on_the_frames_clock(tmp_
         read_ssm(path)
 
 
+def test_a_device_conflict_begun_at_the_last_warm_up_step_is_not_in_the_window(tmp_path) -> None:
+    """Warm-up 10 s: the frames measured start at 10.1 s. A conflict SUMO stamps 9.90 (state at 10.0 s, the
+    warm-up's last step) began in the warm-up; one stamped 10.00 (first measured frame, 10.1 s) is in the window."""
+    path = tmp_path / "ssm.xml"
+    path.write_text(_SSM_XML.format(drac="2.10") + _SSM_XML.format(drac="2.10").replace(
+        'begin="10.00"', 'begin="9.90"').replace("<SSMLog>", ""))
+    conflicts, _ = read_ssm(path, {"f": 1, "l": 2}, window_start=10.0, clock_offset=0.1)
+    assert conflicts["begin"].tolist() == pytest.approx([10.1, 10.0])
+    assert conflicts["in_window"].tolist() == [True, False]
+    assert read_ssm(path, window_start=10.0).conflicts["in_window"].tolist() == [True, False]   # SUMO's own clock
+
+
 def test_a_drac_only_device_conflict_is_dated_and_typed_by_its_max_drac(tmp_path) -> None:
     """TTC never below 1.5 s but DRAC above 3.4 m/s²: the conflict's instant and encounter type are those of its
     max DRAC element (here a merge), not of its min TTC element (a follow)."""
