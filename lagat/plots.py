@@ -47,7 +47,11 @@ def _bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: str) ->
     width = 0.8 / k
     for s, (name, vals) in enumerate(series.items()):
         xs = [g + (s - (k - 1) / 2) * width for g in range(len(groups))]
-        ax.bar(xs, [0 if (v is None or math.isnan(v)) else v for v in vals], width, label=name)
+        missing = [v is None or math.isnan(v) for v in vals]   # no samples: "n/a", not a bar of height 0
+        ax.bar(xs, [math.nan if m else v for v, m in zip(vals, missing)], width, label=name)
+        for x, m in zip(xs, missing):
+            if m:
+                ax.text(x, 0, "n/a", ha="center", va="bottom", rotation=90, fontsize=7, color="0.4")
     ax.set_xticks(range(len(groups)), groups)
     ax.set_ylabel(ylabel)
     ax.grid(axis="y", alpha=0.3)

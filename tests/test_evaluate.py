@@ -141,3 +141,22 @@ def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, 
         err = capsys.readouterr().err
         assert pattern in err and "Traceback" not in err, err
     assert not (tmp_path / "out" / "results.json").exists()
+
+
+def test_a_horizon_without_samples_is_drawn_as_n_a_not_as_a_zero_bar(tmp_path, monkeypatch):
+    import math
+
+    from lagat import plots
+    from lagat.metrics import MetricAccumulator
+    empty = MetricAccumulator(probabilistic=False).result()["5s"]     # no sample with a full 5 s future
+    assert empty["n"] == 0 and math.isnan(empty["ade"])
+    metrics = {"1s": {"ade": 0.3, "fde": 0.6, "n": 4}, "3s": {"ade": 1.0, "fde": 2.0, "n": 4}, "5s": empty}
+    figs = []
+    save = plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    plots.ade_fde_by_horizon({"short": {"predictors": {"cv": {"metrics": metrics}}}}, tmp_path / "a.png")
+    for ax in figs[0].axes:
+        heights = [p.get_height() for p in ax.patches]
+        assert heights[:2] == [0.3, 1.0] if ax is figs[0].axes[0] else heights[:2] == [0.6, 2.0]
+        assert math.isnan(heights[2])                    # no bar: 0 would read as a perfect score / a 0 % rate
+        assert [t.get_text() for t in ax.texts] == ["n/a"]
