@@ -36,7 +36,8 @@ def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
         ax.plot(ep, [r["val_total"] for r in h], "s-", label="validation")
         ax.set_title(name)
         ax.set_xlabel("epoch")
-        ax.set_ylabel("loss (NLL + 0.5·ADE)")
+        ttc = any("train_ttc" in r or "val_ttc" in r for r in h)   # trained with --lambda-ttc > 0
+        ax.set_ylabel("loss (NLL + 0.5·ADE + λ₂·TTC penalty)" if ttc else "loss (NLL + 0.5·ADE)")
         ax.grid(alpha=0.3)
         ax.legend()
     return save_figure(fig, path)

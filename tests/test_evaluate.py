@@ -160,3 +160,15 @@ def test_a_horizon_without_samples_is_drawn_as_n_a_not_as_a_zero_bar(tmp_path, m
         assert heights[:2] == [0.3, 1.0] if ax is figs[0].axes[0] else heights[:2] == [0.6, 2.0]
         assert math.isnan(heights[2])                    # no bar: 0 would read as a perfect score / a 0 % rate
         assert [t.get_text() for t in ax.texts] == ["n/a"]
+
+
+def test_loss_curves_of_a_run_with_the_ttc_penalty_name_it_in_the_axis(tmp_path, monkeypatch):
+    from lagat import plots
+    figs = []
+    save = plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    plain = [{"epoch": e, "train_total": 1.0 / e, "val_total": 1.2 / e} for e in (1, 2)]
+    ttc = [{**r, "train_ttc": 0.01, "val_ttc": 0.02} for r in plain]    # train.py keeps *_ttc only when λ₂ > 0
+    plots.loss_curves({"paper loss": plain, "lambda_ttc": ttc}, tmp_path / "loss.png")
+    assert [ax.get_ylabel() for ax in figs[0].axes] == ["loss (NLL + 0.5·ADE)",
+                                                       "loss (NLL + 0.5·ADE + λ₂·TTC penalty)"]
