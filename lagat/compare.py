@@ -20,11 +20,13 @@ from lagat.evaluate import PRETTY
 def load_results(dirs: list[str | Path]) -> dict[str, dict]:
     """``{run label: results.json payload}``; a missing or partial result is a clear error.
 
-    A ``LABEL=DIR`` argument names its column ``LABEL``; a bare ``DIR`` is labelled by its folder name and seed.
+    A ``LABEL=DIR`` argument names its column ``LABEL`` (the label ends at the first ``=``, so DIR may hold one);
+    a bare ``DIR`` (also one whose name holds ``=``, if it is a folder) is labelled by its folder name and seed.
     """
     out = {}
     for spec in dirs:
-        given, _, d = str(spec).rpartition("=") if "=" in str(spec) else ("", "", str(spec))
+        s = str(spec)
+        given, _, d = s.partition("=") if "=" in s and not Path(s).is_dir() else ("", "", s)
         d = Path(d)
         path = d / "results.json"
         if not path.is_file():

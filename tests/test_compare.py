@@ -57,3 +57,12 @@ def test_missing_partial_or_mismatched_runs_are_refused(tmp_path, capsys):
         {**data, "settings": {"synthetic": {**one, "predictors": {"cv": one["predictors"]["cv"]}}}}))
     assert main([str(tmp_path / "a"), str(tmp_path / "q")]) == 2
     assert "other predictors" in capsys.readouterr().err
+
+
+def test_a_folder_whose_name_holds_an_equals_sign_is_read_bare_or_labelled(tmp_path, capsys):
+    _run(tmp_path, "lr=0.1", 1, 0.3)
+    _run(tmp_path, "lr=0.2", 2, 0.6)
+    assert main([str(tmp_path / "lr=0.1"), str(tmp_path / "lr=0.2")]) == 0
+    assert "`lr=0.1 (seed 1)`" in capsys.readouterr().out
+    assert main([f"A={tmp_path / 'lr=0.1'}", f"B={tmp_path / 'lr=0.2'}"]) == 0
+    assert "Runs: `A`, `B`" in capsys.readouterr().out
