@@ -128,6 +128,8 @@ def load_spec(path: Path) -> SweepSpec:
         raise SweepSpecError(f"{path}: cannot read sweep spec: {exc}") from exc
     for section, allowed in (("", SPEC_KEYS), ("sweep", SWEEP_KEYS), ("grid", GRID_KEYS)):
         table = raw if not section else raw.get(section, {})
+        if not isinstance(table, dict):        # set() of a string would list its letters as unknown keys
+            raise SweepSpecError(f"{path}: key {section!r} must be a table ([{section}]), not {table!r}")
         unknown = sorted(set(table) - allowed)
         if unknown:
             where = f"[{section}] " if section else ""
@@ -139,8 +141,16 @@ def load_spec(path: Path) -> SweepSpec:
     seeds = _as_list(grid.get("seed", [sweep.get("base_seed", 0)]), path, "grid.seed", int)
     scales = _as_list(grid.get("demand_scale", [1.0]), path, "grid.demand_scale", float)
     predictors = _as_list(grid.get("predictor", ["none"]), path, "grid.predictor", str)
+    drivers = grid.get("driver", {})
+    if not isinstance(drivers, dict):
+        raise SweepSpecError(f"{path}: key 'grid.driver' must be a table ([grid.driver]), not {drivers!r}")
     driver_axes = [[(k, v) for v in _as_list(vals, path, f"grid.driver.{k}", float)]
-                   for k, vals in sorted(grid.get("driver", {}).items())]
+                   for k, vals in sorted(drivers.items())]
+    for key, values in [("grid.scenario", scenarios), ("grid.seed", seeds), ("grid.demand_scale", scales),
+                        ("grid.predictor", predictors),
+                        *((f"grid.driver.{k}", axis) for k, axis in zip(sorted(drivers), driver_axes))]:
+        if not values:                         # the grid would have no run (and the table no run_id column)
+            raise SweepSpecError(f"{path}: key {key!r} is an empty list")
     duration = sweep.get("duration")
     if duration is not None:
         if isinstance(duration, bool) or not isinstance(duration, (int, float)):      # a list too

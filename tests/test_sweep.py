@@ -48,6 +48,12 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nduration = [20, 60]\n[grid]\nscenario = ["sqm_w2"]', "sweep.duration"),   # not cut to 20 s
     ('[grid]\nscenario = ["sqm_w2"]\nseed = [1, 1]', "share the run folder"),              # one folder, two writers
     ('[grid]\nscenario = ["sqm_w2"]\ndemand_scale = [1.0, 1.0000004]', "share the run folder"),
+    ('sweep = 3\n[grid]\nscenario = ["sqm_w2"]', "'sweep' must be a table"),          # was a TypeError
+    ('grid = "x"', "'grid' must be a table"),                                         # was "unknown key 'x'"
+    ('[grid]\nscenario = ["sqm_w2"]\ndriver = 3', "grid.driver' must be a table"),     # was an AttributeError
+    ('[grid]\nscenario = []', "grid.scenario' is an empty list"),                     # was a KeyError 'run_id'
+    ('[grid]\nscenario = ["sqm_w2"]\nseed = []', "grid.seed' is an empty list"),
+    ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = []', "grid.driver.car_normal.tau' is an empty"),
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
