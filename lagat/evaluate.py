@@ -217,7 +217,8 @@ def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list
 def _checkpoint_predictors(specs: list[str]) -> list[ModelPredictor]:
     out, names = [], set()
     for spec in specs:
-        name, _, path = spec.rpartition("=") if "=" in spec else ("", "", spec)
+        # the label ends at the first "=", so the path may hold one (lr=0.1/best.pt); so may a bare existing file
+        name, _, path = spec.partition("=") if "=" in spec and not Path(spec).is_file() else ("", "", spec)
         if name in BASELINE_NAMES:
             raise CheckpointError(f"--checkpoint {spec}: {name!r} is a baseline's name; label the checkpoint "
                                   "otherwise")

@@ -1,6 +1,6 @@
 """Pool several closed-loop runs (e.g. simulation seeds): ``python -m sim_bridge.pool RUN [RUN ...]``.
 
-One run has few device conflicts (10–65 on sqm_w2 at the default calibration), so most of its F1 differences
+One run has few device conflicts (10–70 on sqm_w2 at the default calibration), so most of its F1 differences
 between predictors have intervals that reach 0, and its ADE differences between close predictors can go
 either way from seed to seed. Runs of other simulation seeds (or sites) are independent samples of the same
 question; pooling them is what the README means by "a study of conflicts should pool seeds". Pooled ADE /

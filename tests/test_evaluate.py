@@ -172,3 +172,16 @@ def test_loss_curves_of_a_run_with_the_ttc_penalty_name_it_in_the_axis(tmp_path,
     plots.loss_curves({"paper loss": plain, "lambda_ttc": ttc}, tmp_path / "loss.png")
     assert [ax.get_ylabel() for ax in figs[0].axes] == ["loss (NLL + 0.5·ADE)",
                                                        "loss (NLL + 0.5·ADE + λ₂·TTC penalty)"]
+
+
+def test_a_checkpoint_path_holding_an_equals_sign_is_read_labelled_or_bare(tmp_path):
+    """``--checkpoint LABEL=PATH``: the label ends at the first '=' (a folder named ``lr=0.1`` is common); a
+    bare existing file whose path holds '=' is taken whole."""
+    import shutil
+    from lagat.evaluate import _checkpoint_predictors
+    d = tmp_path / "lr=0.1"
+    d.mkdir()
+    ck = d / "best.pt"
+    shutil.copy("results/reference/lagat_finetuned.pt", ck)
+    labelled, bare = _checkpoint_predictors([f"mine={ck}", str(ck)])
+    assert labelled.name == "mine" and bare.name != "mine"
