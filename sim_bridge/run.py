@@ -36,7 +36,9 @@ from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read
 def ctrl_c_between_steps() -> Iterator[list[bool]]:
     """Ctrl-C takes effect between two steps: it sets the yielded flag, which the loop turns into
     KeyboardInterrupt before the next step, so a partial folder's trajectories, counters and observers agree
-    (a second Ctrl-C interrupts at once). Handlers can only be set in the main thread; elsewhere this is inert."""
+    (a second Ctrl-C interrupts at once). Handlers can only be set in the main thread; elsewhere this is inert.
+    SIGINT is unblocked meanwhile: a process started by one that blocks it (a Ray worker does, so a Ray sweep's
+    runs inherit the mask) would otherwise never see the SIGINT that stops it."""
     flag = [False]
     if threading.current_thread() is not threading.main_thread():
         yield flag
@@ -48,9 +50,11 @@ def ctrl_c_between_steps() -> Iterator[list[bool]]:
         flag[0] = True
 
     previous = signal.signal(signal.SIGINT, handler)
+    mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     try:
         yield flag
     finally:
+        signal.pthread_sigmask(signal.SIG_SETMASK, mask)
         signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
 
 

@@ -16,6 +16,7 @@ import re
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 import tomllib
 from concurrent.futures import ThreadPoolExecutor, as_completed
@@ -216,15 +217,37 @@ def execute(spec: RunSpec, out_root: str) -> dict:
         return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    proc = subprocess.run(spec.command(run_dir), capture_output=True, text=True,
-                          env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    (run_dir / "sweep_stdout.log").write_text(proc.stdout + proc.stderr)
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        proc = subprocess.Popen(spec.command(run_dir), stdout=out, stderr=err, text=True,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        returncode = _wait(proc)
+        stdout, stderr = (f.seek(0) or f.read() for f in (out, err))
+    (run_dir / "sweep_stdout.log").write_text(stdout + stderr)
     row["wall_s"] = round(time.perf_counter() - start, 3)
-    if proc.returncode != 0 or not is_finished(run_dir):
-        tail = (proc.stderr or proc.stdout).strip().splitlines()[-1:] or ["no output"]
-        status = "interrupted" if proc.returncode in (130, -signal.SIGINT) else "failed"    # Ctrl-C
-        return {**row, "status": status, "returncode": proc.returncode, "error": tail[0][:500]}
+    if returncode != 0 or not is_finished(run_dir):
+        tail = (stderr or stdout).strip().splitlines()[-1:] or ["no output"]
+        status = "interrupted" if returncode in (130, -signal.SIGINT) else "failed"    # Ctrl-C
+        return {**row, "status": status, "returncode": returncode, "error": tail[0][:500]}
     return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
+
+
+def _wait(proc: subprocess.Popen, grace_s: float = 120.0) -> int:
+    """The run's exit code. A KeyboardInterrupt here is Ray cancelling this task (a local sweep's runs get the
+    terminal's Ctrl-C themselves; a Ray worker's child is in another process group and does not): it is passed
+    on as SIGINT, so the run stops as a partial run, as under a local sweep. Polled with short sleeps: Ray's
+    interrupt did not reach a task blocked in ``Popen.wait``. The run is killed if it has not stopped after
+    ``grace_s``."""
+    try:
+        while (code := proc.poll()) is None:
+            time.sleep(0.1)
+        return code
+    except KeyboardInterrupt:
+        proc.send_signal(signal.SIGINT)
+        try:
+            return proc.wait(timeout=grace_s)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            return proc.wait()
 
 
 def _scenario_file(name: str) -> Path | None:
@@ -305,7 +328,9 @@ def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: 
         ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
                  log_to_driver=False, configure_logging=False)
     remote = ray.remote(num_cpus=1)(execute)
-    pending = [remote.remote(s, str(out_root)) for s in specs]
+    started = time.time()
+    spec_of = {remote.remote(s, str(out_root)): s for s in specs}
+    pending = list(spec_of)
     rows = []
     try:
         with tqdm(total=len(pending), desc="sweep (ray)", unit="run") as bar:
@@ -315,8 +340,34 @@ def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: 
                 bar.update(len(done))
     except KeyboardInterrupt:
         for ref in pending:
-            ray.cancel(ref)
-        raise _interrupted(rows, specs) from None
+            ray.cancel(ref)    # a queued run never starts; a running one gets SIGINT (``_wait``) and ends partial
+        cancelled = _cancelled_rows(ray, pending, [spec_of[r] for r in pending], out_root, started)
+        raise _interrupted(rows + cancelled, specs) from None
+    return rows
+
+
+def _cancelled_rows(ray, refs: list, specs: list[RunSpec], out_root: Path, since: float,
+                    timeout_s: float = 150.0) -> list[dict]:
+    """Rows of the cancelled runs that had started, once they have stopped: the task's own row (``interrupted``
+    for a run stopped partway), or, where Ray gives none, the row read from the folder it wrote (after
+    ``since``). A second Ctrl-C stops waiting."""
+    try:
+        ray.wait(refs, num_returns=len(refs), timeout=timeout_s)
+    except KeyboardInterrupt:
+        pass
+    rows = []
+    for ref, spec in zip(refs, specs):
+        try:
+            rows.append(ray.get(ref, timeout=0))
+            continue
+        except Exception:           # cancelled before it started, or its row lost with the cancel
+            pass
+        run_dir = out_root / spec.run_id
+        metrics = run_dir / METRICS_JSON
+        if metrics.is_file() and metrics.stat().st_mtime >= since:
+            status = "ok" if is_finished(run_dir) else "interrupted"
+            rows.append({**_base_row(spec), "status": status,
+                         **(_metrics_row(run_dir, spec) if status == "ok" else {})})
     return rows
 
 
@@ -328,8 +379,9 @@ def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
     return table
 
 
-def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
-    """Main metrics against the first swept parameter (the one with more than one value)."""
+def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> Path | None:
+    """Main metrics against the first swept parameter (the one with more than one value), ``note`` over them
+    (an interrupted sweep's); none to plot removes an earlier call's figure, which would show other runs."""
     from lagat.plots import plt, save_figure   # lagat.plots selects the Agg backend first
 
     ok = table[table["status"].isin(["ok", "skipped"])]
@@ -338,6 +390,7 @@ def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
     metrics = [m for m in ["sumo_ssm.ttc_below_threshold", "sim.mean_speed_mps", "sim.collisions", "ade_5s"]
                if m in ok and ok[m].notna().any()]
     if ok.empty or not axes_cols or not metrics:
+        (out_root / "sweep.png").unlink(missing_ok=True)
         return None
     x = axes_cols[0]
     fig, axs = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
@@ -348,6 +401,8 @@ def plot_table(table: pd.DataFrame, out_root: Path) -> Path | None:
         ax.set_xlabel(x)
         ax.set_title(metric, fontsize=9)
     axs[0][0].legend(fontsize=7)
+    if note:
+        fig.suptitle(note, fontsize=9, color="darkred")
     fig.tight_layout()
     return save_figure(fig, out_root / "sweep.png", dpi=120)
 
@@ -376,6 +431,7 @@ def main(argv: list[str] | None = None) -> int:
             rows = run_local(spec.runs, out_root, args.workers)
     except SweepInterrupted as exc:       # a readable table of what ran; the next call resumes the rest
         table = write_table(exc.rows, out_root)
+        plot_table(table, out_root, note=f"INTERRUPTED: {int(table['status'].isin(['ok', 'skipped']).sum())} of {len(table)} runs finished")
         print(f"sweep {spec.name} INTERRUPTED: {table['status'].value_counts().to_dict()} → {out_root}/sweep.csv "
               "(run the same command again to resume)", file=sys.stderr)
         return 130

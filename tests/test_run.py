@@ -365,19 +365,25 @@ def test_ctrl_c_mid_step_takes_effect_between_steps(tmp_path: Path) -> None:
     assert pd.read_parquet(tmp_path / rf.TRAJECTORIES)["frame"].nunique() == 50
 
 
-def test_real_sigint_leaves_partial_folder(tmp_path: Path) -> None:
-    """Ctrl-C on the CLI (SIGINT to the process) mid-run: exit 130, partial folder with readable files."""
+@pytest.mark.parametrize("blocked", [False, True], ids=["plain", "sigint_blocked_by_parent"])
+def test_real_sigint_leaves_partial_folder(tmp_path: Path, blocked: bool) -> None:
+    """Ctrl-C on the CLI (SIGINT to the process) mid-run: exit 130, partial folder with readable files — also
+    when the parent blocked SIGINT (a Ray worker does; its children inherit the mask)."""
     import time
     out = tmp_path / "run"
+    block = (lambda: signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})) if blocked else None
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
                              "--warmup", "5", "--duration", "3600", "--seed", "2", "--out", str(out)], cwd=REPO,
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, preexec_fn=block)
     deadline = time.time() + 60
     while not (out / "routes.rou.xml").is_file() and time.time() < deadline:
         time.sleep(0.2)
     time.sleep(2.0)                       # well inside the 3600 s measured window (over a minute of wall time)
     proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=120)
+    try:
+        _, err = proc.communicate(timeout=60 if blocked else 120)
+    finally:
+        proc.kill()                       # a run that never saw the SIGINT would go on for the whole hour
     assert proc.returncode == 130, err.decode()[-2000:]
     m = json.loads((out / rf.METRICS_JSON).read_text())
     assert m["partial"] is True and 0 < m["sim"]["steps"] < 36000

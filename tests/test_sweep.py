@@ -100,6 +100,8 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
                                                                                        "seed = [1, 2, 3, 4]")
                   .replace("duration = 4", "duration = 300"))
     out = tmp_path / "out"
+    out.mkdir()
+    (out / "sweep.png").write_bytes(b"an earlier sweep's figure")    # must not stay beside this sweep's table
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep", str(spec), "--workers", "1", "--out", str(out)],
                             start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -114,6 +116,7 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
     assert (table.status == "not run (interrupted)").sum() >= 2
     cut = json.loads((out / table.index[table.status == "interrupted"][0] / "metrics.json").read_text())
     assert cut["partial"] is True and "interrupted" in cut["partial_reason"]
+    assert not (out / "sweep.png").exists()                # no finished run to plot
 
 
 def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
@@ -226,3 +229,29 @@ def test_workers_below_one_are_refused_before_anything_starts(tmp_path: Path) ->
         with pytest.raises(SystemExit) as exc:
             main([str(_write(tmp_path, SPEC)), "--workers", "0", "--backend", backend, "--out", str(tmp_path / "o")])
         assert exc.value.code == 2 and not (tmp_path / "o").exists()
+
+
+def test_a_cancelled_task_passes_the_interrupt_on_to_its_run() -> None:
+    """Ray cancels a running task by raising KeyboardInterrupt in it; its run (in another process group, so no
+    terminal Ctrl-C reaches it) must get SIGINT and stop as a partial run, not finish or be killed."""
+    import signal
+    import subprocess
+    import sys
+    import time
+    from sim_bridge.sweep import _wait
+    child = subprocess.Popen([sys.executable, "-c", "import sys, time\ntry:\n    time.sleep(60)\n"
+                              "except KeyboardInterrupt:\n    sys.exit(130)"])
+
+    def cancel(signum, frame):
+        raise KeyboardInterrupt
+
+    previous = signal.signal(signal.SIGALRM, cancel)
+    try:
+        time.sleep(1.0)                                  # the child is past its start-up
+        signal.setitimer(signal.ITIMER_REAL, 0.5)
+        t = time.perf_counter()
+        assert _wait(child, grace_s=30) == 130
+        assert time.perf_counter() - t < 20
+    finally:
+        signal.signal(signal.SIGALRM, previous)
+        child.kill()
