@@ -3,7 +3,9 @@
 For each predictor (default ``lagat,cv,none``) the env runs seeded random-policy episodes until
 ``--steps`` agent steps are done; variants alternate ``--repeats`` times (median kept), all in this process
 and on the same seeds, so every variant drives the same SUMO episodes (the reward and the simulation do not
-depend on the predictor; only the observation's forecasts do). Reported: agent steps/s over ``step()`` calls
+depend on the predictor; only the observation's forecasts do). Before them, one short untimed pass of each
+variant (the process's first imports and libsumo start, each model's first forward pass: ~0.6 s that the
+first variant's reset would otherwise carry). Reported: agent steps/s over ``step()`` calls
 only (wall and CPU time of this process: libsumo and torch run in-process), the same including the resets
 (SUMO restart + warm-up + ego insertion), the median reset time, and the share of observed neighbours that
 carry a forecast; then the returns and outcomes of the complete episodes (identical across predictors
@@ -19,6 +21,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+
+WARMUP_STEPS = 5   # agent steps of the untimed pass of each variant before the measured ones
 
 
 def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int, env_options: dict) -> dict:
@@ -98,6 +102,8 @@ def main(argv: list[str] | None = None) -> int:
               "(same compute per step)")
     options = {"scenario": args.scenario, "warmup_s": args.warmup, "frames_per_action": args.frames_per_action,
                "torch_threads": args.torch_threads}
+    for name in names:      # untimed: imports, libsumo's first start and each model's first forward pass
+        bench_variant(name, ckpt, WARMUP_STEPS, args.seed, options)
     runs: dict[str, list[dict]] = {n: [] for n in names}
     for _ in range(args.repeats):
         for name in names:

@@ -12,3 +12,25 @@ def test_streaming_benchmark_prints_every_ratio(capsys) -> None:
     assert "streaming / SUMO alone" in out and "of which the subscriptions" in out
     rows = int(out.split("frame rows streamed")[0].rsplit(";", 1)[1])
     assert rows > 0
+
+
+def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys) -> None:
+    """The first env of a process pays its imports and libsumo's first start (~0.6 s in its first reset):
+    an untimed pass goes first, so no variant's figures carry it (a fake bench_variant: the first call is slow)."""
+    from sim_bridge import env_bench
+
+    calls: list[str] = []
+
+    def fake(predictor, checkpoint, steps, seed, env_options):
+        calls.append(predictor)
+        slow = len(calls) == 1
+        return {"predictor": predictor, "steps": steps, "episodes": 1, "steps_per_s_wall": 1.0 if slow else 100.0,
+                "steps_per_s_cpu": 100.0, "steps_per_s_with_resets": 100.0, "cpu_with_resets": 100.0,
+                "reset_s": 9.0 if slow else 0.02, "forecast_share": 0.5, "returns": [], "outcomes": {}}
+
+    monkeypatch.setattr(env_bench, "bench_variant", fake)
+    assert env_bench.main(["--predictors", "cv,none", "--repeats", "1", "--steps", "3"]) == 0
+    out = capsys.readouterr().out
+    rows = {line.split("|")[0].strip(): line.split("|") for line in out.splitlines() if line.count("|") == 6}
+    for name in ("cv", "none"):
+        assert float(rows[name][1]) == 100.0 and float(rows[name][4]) == 0.02
