@@ -352,14 +352,27 @@ def summary_lines(metrics: dict) -> list[str]:
     if cp:
         lines += ["", "## Predicted conflicts vs the SSM device", "",
                   f"Ticks scored: {cp['ticks']} (every {cp['every_steps']} steps); device conflicts: "
-                  f"{cp['device_conflicts']} (in {cp['device_encounters']} encounters); a device conflict is "
-                  f"{cp['time_of_device_conflict']}.", ""]
+                  f"{cp['device_conflicts']} (in {cp['device_encounters']} encounters){_in_scope_phrase(cp)}; a "
+                  f"device conflict is {cp['time_of_device_conflict']}.", ""]
         lines += conflict_table_lines(cp)
     ro = metrics.get("rollout")
     if ro:
         from sim_bridge.rollout import summary_lines as rollout_lines
         lines += rollout_lines(ro, metrics)
     return lines
+
+
+def _in_scope_phrase(cp: dict) -> str:
+    """How many device conflicts recall is over at each horizon: those a scored tick covers with both vehicles
+    nodes of one scene (the rest — in the warm-up's shadow, the run's last seconds, or with a vehicle we cannot
+    predict — no predictor can flag)."""
+    from sim_bridge.conflict_prediction import scored_predictors
+    names = scored_predictors(cp)
+    if not names:
+        return ""
+    n = [cp[names[0]][h]["device_conflicts_in_scope"] for h in ("1s", "3s", "5s")]
+    return f", of which in scope (covered by a scored tick, both vehicles in its scene) at 1 / 3 / 5 s: " \
+           f"{n[0]} / {n[1]} / {n[2]}"
 
 
 __all__ = ["ClosedLoopConfig", "ClosedLoopObserver", "summary_lines"]

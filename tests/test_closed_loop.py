@@ -116,6 +116,9 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
                   "## Predicted conflicts vs the SSM device", "Paired differences on the same samples",
                   "Paired F1 differences"):
         assert title in md
+    in_scope = [cp[ALL[0]][h]["device_conflicts_in_scope"] for h in ("1s", "3s", "5s")]
+    assert f"of which in scope (covered by a scored tick, both vehicles in its scene) at 1 / 3 / 5 s: " \
+           f"{in_scope[0]} / {in_scope[1]} / {in_scope[2]};" in md       # recall's denominator, beside the count
 
 
 @pytest.mark.parametrize("mode", ["off", "process"])
