@@ -9,7 +9,8 @@ Annotations read from the plain-XML sources (``<param>`` on edges / lanes, carri
 - lane ``lagat.role`` in ``ROLES`` and ``lagat.ngsim_lane_id`` (the NGSIM Lane_ID, e.g. US-101 7 = on-ramp).
 
 Unannotated networks (a user's own ``--net``) are inferred:
-- carriageways = connected components of normal edges (via lane connections), numbered by size;
+- carriageways = connected components of normal edges (via lane connections other than U-turns, which
+  netconvert adds at a two-way road's dead ends), numbered by size;
 - a lane is a ``merge`` lane when it ends without a successor while its edge continues (a lane drop), or
   when all its successors are merge lanes; a lane netconvert flags ``acceleration`` is ``acceleration``;
   where two edges of one carriageway join, the lanes of the narrower one are ``onramp``; where one splits,
@@ -146,6 +147,11 @@ def _lane_offset(shape: np.ndarray, left: np.ndarray, left_edge: float, road_wid
     return float(ends[int(np.argmin(off_road))])
 
 
+def _through(conns: list) -> list:
+    """The connections that are not U-turns (netconvert adds turnarounds, e.g. at a two-way road's dead ends)."""
+    return [c for c in conns if c.getDirection() not in ("t", "T")]
+
+
 def _components(edges: list, edge_index: dict[str, int]) -> list[int]:
     """Connected components of normal edges linked by outgoing connections (union-find)."""
     parent = list(range(len(edges)))
@@ -157,7 +163,9 @@ def _components(edges: list, edge_index: dict[str, int]) -> list[int]:
         return i
 
     for i, e in enumerate(edges):
-        for to_edge in e.getOutgoing():
+        for to_edge, conns in e.getOutgoing().items():
+            if not _through(conns):    # a U-turn joins the two directions of a road: not one carriageway
+                continue
             j = edge_index.get(to_edge.getID())
             if j is not None:
                 parent[find(i)] = find(j)
@@ -171,17 +179,17 @@ def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
         for lane in e.getLanes():
             if lane.isAccelerationLane():
                 roles[lane.getID()] = "acceleration"
-    for e in edges:   # lane drops: lane ends while its edge continues
-        if not e.getOutgoing():
+    for e in edges:   # lane drops: lane ends while its edge continues (a U-turn is no continuation)
+        if not any(_through(conns) for conns in e.getOutgoing().values()):
             continue
         for lane in e.getLanes():
-            if not lane.getOutgoing():
+            if not _through(lane.getOutgoing()):
                 roles[lane.getID()] = "merge"
     for _ in range(8):  # lanes that only lead into merge lanes are merge lanes too
         changed = False
         for e in edges:
             for lane in e.getLanes():
-                outs = [c.getToLane().getID() for c in lane.getOutgoing()]
+                outs = [c.getToLane().getID() for c in _through(lane.getOutgoing())]
                 if outs and lane.getID() not in roles and all(roles.get(o) == "merge" for o in outs):
                     roles[lane.getID()] = "merge"
                     changed = True

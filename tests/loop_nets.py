@@ -7,15 +7,31 @@ from pathlib import Path
 import sumolib
 
 
-def _netconvert(folder: Path, stem: str) -> Path:
-    """``<stem>.net.xml`` from the plain-XML files ``<stem>.nod/.edg[/.con].xml`` in ``folder``, frame kept."""
+def _netconvert(folder: Path, stem: str, turnarounds: bool = False) -> Path:
+    """``<stem>.net.xml`` from the plain-XML files ``<stem>.nod/.edg[/.con].xml`` in ``folder``, frame kept
+    (``turnarounds``: netconvert's default U-turns, as a user's own build would have them)."""
     net = folder / f"{stem}.net.xml"
     con = folder / f"{stem}.con.xml"
     subprocess.run([sumolib.checkBinary("netconvert"), "-n", str(folder / f"{stem}.nod.xml"),
                     "-e", str(folder / f"{stem}.edg.xml"), *(["-x", str(con)] if con.is_file() else []),
-                    "-o", str(net), "--no-turnarounds", "true", "--offset.disable-normalization", "true"],
+                    "-o", str(net), "--no-turnarounds", str(not turnarounds).lower(),
+                    "--offset.disable-normalization", "true"],
                    check=True, capture_output=True)
     return net
+
+
+def build_two_way_net(folder: Path, turnarounds: bool = True) -> Path:
+    """A straight two-way road along x, 2 lanes per direction, each direction two 300 m edges (e1 e2 east,
+    w1 w2 west) meeting at node b; with ``turnarounds`` netconvert adds U-turns at both dead ends."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "two.nod.xml").write_text(
+        '<nodes>\n  <node id="a" x="0" y="0"/> <node id="b" x="300" y="0"/> <node id="c" x="600" y="0"/>\n</nodes>\n')
+    (folder / "two.edg.xml").write_text(
+        '<edges>\n'
+        '  <edge id="e1" from="a" to="b" numLanes="2" speed="27"/> <edge id="e2" from="b" to="c" numLanes="2" speed="27"/>\n'
+        '  <edge id="w1" from="c" to="b" numLanes="2" speed="27"/> <edge id="w2" from="b" to="a" numLanes="2" speed="27"/>\n'
+        '</edges>\n')
+    return _netconvert(folder, "two", turnarounds=turnarounds)
 
 
 def build_lane_drop_net(folder: Path, length_2lane: float = 300.0, length_1lane: float = 200.0) -> Path:

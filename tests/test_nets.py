@@ -142,3 +142,18 @@ def test_ramps_at_an_angle_neither_tilt_the_frame_nor_stretch_the_lane_numbers(t
                      "m4_0": (2, "main"), "on_0": (3, "merge"), "off_0": (3, "offramp")}
     x, y = lm.to_canonical(np.array([[0.0, -1.6], [1100.0, -1.6]]), np.zeros(2, dtype=np.int64))
     assert np.allclose(y, y[0]) and np.allclose(x, [0.0, 1100.0])     # a lane's centre line keeps its y
+
+
+def test_two_way_user_net_with_netconverts_u_turns_is_two_carriageways(tmp_path: Path) -> None:
+    """netconvert's default turnarounds at a two-way road's dead ends link the directions: they are not one
+    carriageway (was: one, so the westbound x ran backwards), and a lane without a U-turn is no lane drop."""
+    from loop_nets import build_two_way_net
+    lm = load_lane_map(build_two_way_net(tmp_path, turnarounds=True))
+    assert len(lm.carriageways) == 2
+    east, west = (lm.carriageways[lm.lanes[e].carriageway] for e in ("e1_0", "w1_0"))
+    assert np.allclose(east.along, [1.0, 0.0]) and np.allclose(west.along, [-1.0, 0.0])
+    assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {
+        "e1_1": 1, "e1_0": 2, "e2_1": 1, "e2_0": 2, "w1_1": 1, "w1_0": 2, "w2_1": 1, "w2_0": 2}
+    assert not any(lm.lanes[f"{e}_0"].role == "merge" for e in ("e2", "w2"))
+    x, _ = lm.to_canonical(np.array([[500.0, 1.6], [100.0, 1.6]]), np.full(2, west.index))
+    assert x[1] - x[0] == pytest.approx(400.0)     # along the westbound travel
