@@ -196,9 +196,10 @@ def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
         if not changed:
             break
     nodes = {e.getToNode() for e in edges} | {e.getFromNode() for e in edges}
-    for node in nodes:
-        inc = [e for e in node.getIncoming() if e.getID() in cw_of_edge]
-        out = [e for e in node.getOutgoing() if e.getID() in cw_of_edge]
+    for node, cw in ((n, c) for n in nodes for c in set(cw_of_edge.values())):
+        # per carriageway: at a node both directions of a road pass, the other direction is no ramp
+        inc = [e for e in node.getIncoming() if cw_of_edge.get(e.getID()) == cw]
+        out = [e for e in node.getOutgoing() if cw_of_edge.get(e.getID()) == cw]
         for group, role in ((inc, "onramp"), (out, "offramp")):
             if len(group) < 2:
                 continue

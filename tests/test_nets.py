@@ -157,3 +157,12 @@ def test_two_way_user_net_with_netconverts_u_turns_is_two_carriageways(tmp_path:
     assert not any(lm.lanes[f"{e}_0"].role == "merge" for e in ("e2", "w2"))
     x, _ = lm.to_canonical(np.array([[500.0, 1.6], [100.0, 1.6]]), np.full(2, west.index))
     assert x[1] - x[0] == pytest.approx(400.0)     # along the westbound travel
+
+
+@pytest.mark.parametrize("turnarounds", [False, True])
+def test_the_other_direction_at_a_shared_node_is_no_ramp(tmp_path: Path, turnarounds: bool) -> None:
+    """Both directions of a two-way road pass node b: an edge of the other carriageway there is neither an
+    on-ramp nor an off-ramp (was: the westbound lanes were all 'onramp' / 'offramp', so is_merge_lane)."""
+    from loop_nets import build_two_way_net
+    lm = load_lane_map(build_two_way_net(tmp_path, turnarounds=turnarounds))
+    assert {v.role for k, v in lm.lanes.items() if not k.startswith(":")} == {"main"}
