@@ -23,10 +23,12 @@ The canonical transform projects onto each carriageway's main travel direction (
 directions of its ``main`` lanes, so a ramp at an angle does not tilt it): x from the carriageway's upstream
 end, y from the main road's left edge increasing to the right.
 This is exact for straight (or straightened) sites; on a curved user network it is a projection, and x/y
-drift from the true along/across-road coordinates with the curvature (documented limitation).
+and the lane numbers drift from the true along/across-road ones with the curvature (documented limitation;
+a ``UserWarning`` names the carriageway when its main lanes drift across the axis by more than half a lane).
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -299,6 +301,12 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
                 numbers[ln.getID()] = max(1, int(round(offset / width)) + 1)
             lanes[ln.getID()] = LaneInfo(ln.getID(), ci, numbers[ln.getID()], role_of[ln.getID()],
                                          rec[ln.getEdge().getID()])
+        widest = max(sum(x.getWidth() for x in e.getLanes()) for e in {ln.getEdge() for ln in road})
+        if road_width > widest + width / 2:   # the main road drifts across the axis by more than half a lane
+            warnings.warn(f"{net_file}: carriageway {name!r} is not straight: its main lanes span {road_width:.0f} m "
+                          f"across its travel axis while its widest cross-section is {widest:.1f} m, so x, y and the "
+                          f"lane numbers (up to {max(numbers.values())}) are a projection onto one straight axis that "
+                          "drifts with the bend; the canonical frame is right for straight roads only", stacklevel=2)
         rec_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
         direction = int(cw_edges[0].getParams().get("lagat.direction", ci + 1)) if annotated else ci + 1
         carriageways.append(Carriageway(

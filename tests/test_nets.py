@@ -166,3 +166,23 @@ def test_the_other_direction_at_a_shared_node_is_no_ramp(tmp_path: Path, turnaro
     from loop_nets import build_two_way_net
     lm = load_lane_map(build_two_way_net(tmp_path, turnarounds=turnarounds))
     assert {v.role for k, v in lm.lanes.items() if not k.startswith(":")} == {"main"}
+
+
+def test_a_bent_user_road_warns_that_its_frame_is_a_projection(tmp_path: Path) -> None:
+    """A 2-lane road bending 30 degrees: its main lanes drift 46 m across the straight axis, and loading it says
+    so (was: silent); a straight road with angled ramps and a shipped two-way site do not warn."""
+    import math
+    import warnings
+    from loop_nets import _netconvert, build_angled_ramps_net
+    pts = [(200 + 600 * math.sin(math.radians(a)), 600 * (1 - math.cos(math.radians(a)))) for a in range(0, 31, 3)]
+    (tmp_path / "bend.nod.xml").write_text(
+        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{pts[-1][0]:.2f}" y="{pts[-1][1]:.2f}"/></nodes>')
+    shape = " ".join(f"{x:.2f},{y:.2f}" for x, y in [(0, 0), *pts])
+    (tmp_path / "bend.edg.xml").write_text(
+        f'<edges><edge id="e" from="a" to="b" numLanes="2" speed="27" shape="{shape}"/></edges>')
+    with pytest.warns(UserWarning, match=r"carriageway 'cw1' is not straight.*right for straight roads only"):
+        load_lane_map(_netconvert(tmp_path, "bend"))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_lane_map(build_angled_ramps_net(tmp_path / "ramps"))
+        load_lane_map(build_net("sqm_w1"))
