@@ -390,6 +390,9 @@ def scenario_path(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> Path:
     cand = scenario_dir / f"{name_or_path}.toml"
     if cand.is_file():
         return cand
+    if not scenario_dir.is_dir():   # a non-editable install: scenarios/ and results/ stay in the checkout
+        raise ScenarioError(f"unknown scenario {name_or_path!r}: no scenario folder {scenario_dir} (the package is "
+                            f"used from its checkout: pip install -e . there; or give a path to a .toml)")
     raise ScenarioError(f"unknown scenario {name_or_path!r}; valid scenarios: {', '.join(list_scenarios(scenario_dir))}")
 
 

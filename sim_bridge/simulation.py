@@ -83,8 +83,11 @@ def resolve_net(net: str) -> Path:
         if not p.is_file():
             raise SimulationError(f"network file not found: {p}")
         return p
-    from sumo_nets.build import build_net
-    return build_net(net)
+    from sumo_nets.build import NetBuildError, build_net
+    try:
+        return build_net(net)
+    except NetBuildError as exc:    # an unknown site, netconvert failing, no writable cache: an error line
+        raise SimulationError(str(exc)) from exc
 
 
 def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: Path, seed: int,

@@ -81,15 +81,37 @@ def _cache_key(sources: dict[str, Path], exe: str) -> str:
     return h.hexdigest()[:16]
 
 
-def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path = BUILD_DIR, force: bool = False) -> Path:
-    """Return the built net of ``site``, running netconvert only when the cached build is missing or stale."""
+def user_build_dir() -> Path:
+    """Where built nets go when ``sumo_nets/_build/`` cannot be written (a read-only checkout or install):
+    ``$XDG_CACHE_HOME/lagat-merge-testbed/_build`` (default ``~/.cache/...``)."""
+    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lagat-merge-testbed" / "_build"
+
+
+def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path | None = None, force: bool = False) -> Path:
+    """Return the built net of ``site``, running netconvert only when the cached build is missing or stale.
+    Without ``build_dir`` the cache is ``sumo_nets/_build/``, or ``user_build_dir()`` where that cannot be
+    written."""
     sources = site_sources(site, source_dir)
     exe = _netconvert()
-    target = build_dir / f"{site}-{_cache_key(sources, exe)}.net.xml"
-    if target.is_file() and not force:
-        return target
-    build_dir.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{site}-", suffix=".net.xml", dir=build_dir)
+    name = f"{site}-{_cache_key(sources, exe)}.net.xml"
+    dirs = [build_dir] if build_dir is not None else [BUILD_DIR, user_build_dir()]
+    if not force:
+        for folder in dirs:
+            if (folder / name).is_file():
+                return folder / name
+    refused = []
+    for folder in dirs:
+        try:
+            folder.mkdir(parents=True, exist_ok=True)
+            fd, tmp = tempfile.mkstemp(prefix=f".{site}-", suffix=".net.xml", dir=folder)
+        except OSError as exc:
+            refused.append(f"{folder} ({exc.strerror or exc})")
+            continue
+        build_dir = folder
+        break
+    else:
+        raise NetBuildError(f"cannot write the built net of site {site!r}: {'; '.join(refused)}")
+    target = build_dir / name
     os.close(fd)
     cmd = [exe, "--node-files", str(sources["nodes"]), "--edge-files", str(sources["edges"])]
     if "connections" in sources:

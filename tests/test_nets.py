@@ -51,6 +51,22 @@ def test_unknown_site_lists_valid_ones() -> None:
         build_net("no_such_site")
 
 
+def test_an_unwritable_build_cache_falls_back_to_the_user_cache(tmp_path: Path, monkeypatch) -> None:
+    """A read-only checkout (sumo_nets/_build/ cannot be made): the net is built into the user's cache,
+    named ``_build`` like the package's (sim_bridge.record recognises a site's net by that folder), and reused."""
+    import sumo_nets.build as nb
+    (tmp_path / "ro").write_text("a file, so no folder can be made under it")
+    monkeypatch.setattr(nb, "BUILD_DIR", tmp_path / "ro" / "_build")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "cache"))
+    net = build_net("sqm_w2")
+    assert net.parent == tmp_path / "cache" / "lagat-merge-testbed" / "_build" and net.is_file()
+    mtime = net.stat().st_mtime_ns
+    assert build_net("sqm_w2") == net and net.stat().st_mtime_ns == mtime   # cache hit there
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "ro"))              # nowhere to write
+    with pytest.raises(NetBuildError, match=r"cannot write the built net of site 'sqm_w2': .*ro/_build"):
+        build_net("sqm_w2", force=True)
+
+
 def test_sqm_w2_lane_metadata_and_frame() -> None:
     lm = load_lane_map(build_net("sqm_w2"))
     assert len(lm.carriageways) == 1 and lm.carriageways[0].lane_count == 5

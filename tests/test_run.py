@@ -231,6 +231,17 @@ def test_a_file_that_is_no_sumo_network_is_an_error_line_not_a_traceback(tmp_pat
     assert "sqm_w2.nod.xml: network has no normal edges" in err and "Traceback" not in err
 
 
+def test_a_scenario_naming_an_unknown_site_is_an_error_line_not_a_traceback(tmp_path: Path, capsys) -> None:
+    scenario = tmp_path / "mine.toml"
+    text = (REPO / "scenarios" / "sqm_w2.toml").read_text()
+    assert '\nnet = "sqm_w2"\n' in text
+    scenario.write_text(text.replace('\nnet = "sqm_w2"\n', '\nnet = "sqm_w9"\n'))
+    assert main(["--scenario", str(scenario), "--duration", "5", "--no-predict", "--no-progress",
+                 "--out", str(tmp_path / "run")]) == 1
+    err = capsys.readouterr().err
+    assert "error: unknown site 'sqm_w9'; valid sites: " in err and "Traceback" not in err
+
+
 def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
     """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
     run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)

@@ -51,6 +51,12 @@ def test_unknown_scenario_lists_valid_names() -> None:
         load_scenario("nope")
 
 
+def test_a_missing_scenario_folder_says_the_package_is_used_from_its_checkout(tmp_path: Path) -> None:
+    """A non-editable install has no scenarios/ beside the package: say so, not "valid scenarios: " (none)."""
+    with pytest.raises(ScenarioError, match=r"no scenario folder .*missing.*pip install -e \."):
+        load_scenario("sqm_w2", scenario_dir=tmp_path / "missing")
+
+
 def _load(tmp_path: Path, text: str):
     p = tmp_path / "bad.toml"
     p.write_text(text)
