@@ -226,16 +226,16 @@ def main(argv: list[str] | None = None) -> int:
             parser.exit(2, f"error: {exc}\n")
         scenario, seed, net = cfg.name, cfg.seed, cfg.net
         run_dir = out_dir / f"{scenario}_seed{seed}_run"
-        if args.skip_if_current:
-            current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir,
-                                        resolve_net(net))
-            for p in current:
-                print(f"up to date: {p}")
-            if current:
-                return 0
         try:
+            if args.skip_if_current:
+                current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir,
+                                            resolve_net(net))
+                for p in current:
+                    print(f"up to date: {p}")
+                if current:
+                    return 0
             metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
-        except SimulationError as exc:   # SUMO refused to start: nothing recorded
+        except SimulationError as exc:   # no network to build, or SUMO refused to start: nothing recorded
             print(f"error: {exc}", file=sys.stderr)
             return 1
     traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)

@@ -240,6 +240,11 @@ def test_a_scenario_naming_an_unknown_site_is_an_error_line_not_a_traceback(tmp_
                  "--out", str(tmp_path / "run")]) == 1
     err = capsys.readouterr().err
     assert "error: unknown site 'sqm_w9'; valid sites: " in err and "Traceback" not in err
+    from sim_bridge.record import main as record_main      # the recorder, also on its --skip-if-current path
+    for skip in ([], ["--skip-if-current"]):
+        assert record_main(["--scenario", str(scenario), "--duration", "5", "--no-progress", "--format", "ute",
+                            "--out", str(tmp_path / "rec"), *skip]) == 1
+        assert "error: unknown site 'sqm_w9'" in capsys.readouterr().err
 
 
 def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
