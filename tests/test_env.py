@@ -329,6 +329,22 @@ def test_numpy_numbers_from_tuners_are_accepted() -> None:
         env.close()
 
 
+def test_ttc_and_drac_penalty_thresholds_are_the_scenarios_unless_set(tmp_path: Path) -> None:
+    """A scenario's [ssm] thresholds (TTC 2.5 s, DRAC 2.0 m/s²) are the env's penalties (they were 1.5 / 3.4 whatever
+    the scenario); an explicit config value still wins, and a shipped scenario keeps 1.5 / 3.4."""
+    text = (Path(__file__).parents[1] / "scenarios" / "sqm_w2.toml").read_text()
+    assert "thresholds = [1.5, 3.4, 2.0]" in text
+    sc = tmp_path / "my_w2.toml"
+    sc.write_text(text.replace("thresholds = [1.5, 3.4, 2.0]", "thresholds = [2.5, 2.0, 1.0]"))
+    for kw, expected in (({"scenario": str(sc)}, (2.5, 2.0)), ({}, (1.5, 3.4)),
+                         ({"scenario": str(sc), "ttc_threshold_s": 1.0, "drac_threshold_mps2": 5.0}, (1.0, 5.0))):
+        env = MergeZoneEnv(predictor="none", **kw, **FAST)
+        try:
+            assert (env.config["ttc_threshold_s"], env.config["drac_threshold_mps2"]) == expected
+        finally:
+            env.close()
+
+
 def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_close_works() -> None:
     import gc
     first = gym.make(ENV_ID, predictor="none", **FAST)

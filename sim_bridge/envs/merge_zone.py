@@ -87,8 +87,8 @@ class MergeZoneEnv(gym.Env):
             "neighbours": 6,               # K nearest vehicles in the observation
             "neighbour_radius_m": 100.0,   # farther vehicles are not observed (padding)
             "ssm_radius_m": 100.0,         # vehicles around the ego that enter the TTC / DRAC check
-            "ttc_threshold_s": 1.5,
-            "drac_threshold_mps2": 3.4,
+            "ttc_threshold_s": None,       # None = the scenario's [ssm] TTC threshold (1.5 s without one)
+            "drac_threshold_mps2": None,   # None = the scenario's [ssm] DRAC threshold (3.4 m/s² without one)
             "max_accel": 3.0,              # action +1 → +max_accel m/s²
             "max_decel": 6.0,              # action -1 → -max_decel m/s²
             "lane_change_action": False,   # add a lane-change request (2nd action component)
@@ -120,6 +120,10 @@ class MergeZoneEnv(gym.Env):
         self.render_mode = render_mode
         cfg = self.config
         self.scenario = episode_scenario(cfg)
+        thr = dict(zip(self.scenario.ssm.measures, self.scenario.ssm.thresholds))
+        for key, measure, fallback in (("ttc_threshold_s", "TTC", 1.5), ("drac_threshold_mps2", "DRAC", 3.4)):
+            if cfg[key] is None:
+                cfg[key] = float(thr.get(measure, fallback))
         self.dt = self.scenario.step_s * cfg["frames_per_action"]
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt, 6)}   # one frame per agent step
         self.predictors = load_env_predictors(cfg["predictor"], cfg["checkpoint"])
@@ -513,6 +517,8 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
     positive = ("duration_s", "neighbour_radius_m", "ssm_radius_m", "ttc_threshold_s", "drac_threshold_mps2",
                 "max_accel", "max_decel", "insert_timeout_s", "lane_end_cap_m", "render_view_m")
     for key in positive:
+        if cfg[key] is None and key in ("ttc_threshold_s", "drac_threshold_mps2"):
+            continue                                    # the scenario's threshold (MergeZoneEnv.__init__)
         _number(cfg, key, lambda x: x > 0, "> 0")
     for key in ("warmup_s", "lane_end_margin_m", "merge_lateral_tol_m"):
         _number(cfg, key, lambda x: x >= 0, ">= 0")
