@@ -40,6 +40,9 @@ CAR_FOLLOW_MODELS = frozenset({"Krauss", "KraussOrig1", "KraussPS", "IDM", "IDMM
                                "W99", "Wiedemann", "BKerner", "SmartSK", "Daniel1", "PWagner2009", "CC", "Rail"})
 VCLASS_TO_NGSIM = {"motorcycle": 1, "moped": 1, "passenger": 2, "taxi": 2, "private": 2, "evehicle": 2,
                    "delivery": 3, "truck": 3, "trailer": 3, "bus": 3, "coach": 3}
+# models whose vehicles use ``sigma`` (driver imperfection): the others load it and ignore it (measured on SUMO 1.28:
+# libsumo's vehicletype.getImperfection is -1 for them, and an IDM run with sigma 0.9 is that of sigma 0)
+SIGMA_CAR_FOLLOW_MODELS = frozenset({"Krauss", "KraussOrig1", "KraussPS", "SmartSK", "Daniel1", "PWagner2009"})
 DEPART_LANE_WORDS = frozenset({"random", "free", "allowed", "best", "first"})
 DEPART_SPEED_WORDS = frozenset({"random", "max", "desired", "speedLimit", "last", "avg"})
 
@@ -164,19 +167,22 @@ class ScenarioConfig:
             flag = f"--set {key}={_fmt(value)}"
             if vt_id not in vtypes or not param:
                 raise ScenarioError(f"{where}: {flag}: expected <vtype>.<param> with vtype one of {sorted(vtypes)}")
-            problem = vtype_param_problem(param, value)
+            vt = vtypes[vt_id]
+            problem = vtype_param_problem(param, value, vt.car_follow_model)
             if problem is not None:
                 raise ScenarioError(f"{where}: {flag}: vtype {vt_id!r}, parameter {param!r}: {problem}")
-            vt = vtypes[vt_id]
             vtypes[vt_id] = replace(vt, params={**vt.params, param: value})
         return replace(self, vtypes=tuple(vtypes[vt.id] for vt in self.vtypes))
 
 
-def vtype_param_problem(param: str, value: Any) -> str | None:
-    """Why ``value`` cannot be SUMO vType attribute ``param`` (None: it can); the scenario file and ``--set``
-    share these checks."""
+def vtype_param_problem(param: str, value: Any, car_follow_model: str | None = None) -> str | None:
+    """Why ``value`` cannot be SUMO vType attribute ``param`` (None: it can) of a type with ``car_follow_model``;
+    the scenario file and ``--set`` share these checks."""
     if param not in VTYPE_ATTRIBUTES:
         return f"unknown key (valid: {', '.join(sorted(VTYPE_ATTRIBUTES))})"
+    if param == "sigma" and car_follow_model is not None and car_follow_model not in SIGMA_CAR_FOLLOW_MODELS:
+        return (f"car_follow_model {car_follow_model!r} has no sigma: SUMO would ignore it (sigma applies to "
+                f"{', '.join(sorted(SIGMA_CAR_FOLLOW_MODELS))})")
     if isinstance(value, bool) or not isinstance(value, (int, float, str)):
         return f"expected a number or string, got {value!r}"
     if isinstance(value, str):
@@ -242,15 +248,15 @@ _TOP = {"name", "description", "net", "routes_file", "duration_s", "warmup_s", "
 def _vtype(ctx: _Ctx, raw: Any, key: str) -> VType:
     d = ctx.table(raw, key, {"id", "vclass", "probability", "car_follow_model", "params"})
     params = ctx.table(d.get("params", {}), f"{key}.params", VTYPE_ATTRIBUTES)
+    model = ctx.string(d, "car_follow_model", key, "Krauss", CAR_FOLLOW_MODELS)
     for pk, pv in params.items():
-        problem = vtype_param_problem(pk, pv)
+        problem = vtype_param_problem(pk, pv, model)
         if problem is not None:
             raise ctx.fail(f"{key}.params.{pk}", problem)
     return VType(id=ctx.string(d, "id", key),
                  vclass=ctx.string(d, "vclass", key, "passenger", frozenset(VCLASS_TO_NGSIM)),
                  probability=ctx.number(d, "probability", key, 1.0, positive=True),
-                 car_follow_model=ctx.string(d, "car_follow_model", key, "Krauss", CAR_FOLLOW_MODELS),
-                 params=dict(params))
+                 car_follow_model=model, params=dict(params))
 
 
 def _flow(ctx: _Ctx, raw: Any, key: str, vtype_ids: set[str]) -> Flow:

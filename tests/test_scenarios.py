@@ -101,6 +101,19 @@ def test_set_is_checked_as_the_scenario_file_is(key: str, value, problem: str) -
     assert next(v for v in cfg.vtypes if v.id == "car_assertive").params["tau"] == 0.4
 
 
+def test_sigma_of_a_car_following_model_without_one_is_refused(tmp_path: Path) -> None:
+    """SUMO loads sigma for IDM and ignores it (an IDM run with sigma 0.9 is the run with sigma 0): refused in the
+    file and by --set, as a typo is; Krauss keeps it."""
+    text = GOOD.replace('id = "car"\n', 'id = "car"\ncar_follow_model = "IDM"\n', 1)
+    assert text != GOOD
+    with pytest.raises(ScenarioError, match=r"'vtypes\[0\]\.params\.sigma'.*'IDM' has no sigma"):
+        _load(tmp_path, text)
+    cfg, _ = _load(tmp_path, text.replace("sigma = 0.5", "delta = 4.0"))
+    with pytest.raises(ScenarioError, match=r"--set car\.sigma=0\.3.*'IDM' has no sigma"):
+        cfg.with_vtype_params({"car.sigma": 0.3})
+    assert _load(tmp_path, GOOD)[0].vtypes[0].params["sigma"] == 0.5
+
+
 def test_set_and_demand_scale_are_refused_with_a_routes_file(tmp_path: Path) -> None:
     for name in ("my.net.xml", "my.rou.xml"):
         (tmp_path / name).write_text("<x/>")
