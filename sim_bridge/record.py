@@ -2,7 +2,8 @@
 
 Layouts come from ``lagat.formats`` so that the readers of real data read these files unchanged:
 - NGSIM (``--format ngsim``): the 18-column whitespace .txt of the original recordings, no header, feet,
-  10 Hz; Local_X = lateral / Local_Y = longitudinal of the FRONT centre; Frame_ID from 1; Global_Time in
+  10 Hz; Local_X = lateral / Local_Y = longitudinal of the FRONT centre; Frame_ID from 1 (the run's first
+  recorded frame, in every direction's file); Global_Time in
   ms = a recording base + 100·Frame_ID (so Global_Time − 100·Frame_ID identifies the recording);
   Total_Frames per vehicle; Space_Headway front-to-front in ft (0 = no leader); Time_Headway s
   = Space_Headway / v_Vel (as in the real data: 0 without leader, 9999.99 with a leader while stopped);
@@ -54,12 +55,13 @@ def _front_global(df: pd.DataFrame, lane_map: LaneMap | None, cw: np.ndarray) ->
 
 
 def ngsim_table(df: pd.DataFrame, lane_map: LaneMap | None = None, base_ms: int = NGSIM_BASE_TIME_MS,
-                cw: np.ndarray | None = None) -> pd.DataFrame:
-    """Canonical rows of ONE recording (10 Hz) → the 18 NGSIM columns in NGSIM units."""
+                cw: np.ndarray | None = None, first_frame: int | None = None) -> pd.DataFrame:
+    """Canonical rows of ONE recording (10 Hz) → the 18 NGSIM columns in NGSIM units (Frame_ID 1 = canonical
+    frame ``first_frame``, default the recording's first; the files of a two-way run share the run's)."""
     df = df.sort_values(["vehicle_id", "frame"], kind="stable").reset_index(drop=True)
     if len(df) == 0:
         return pd.DataFrame({c: pd.Series(dtype=float) for c in NGSIM_TXT_COLUMNS})
-    frame_id = (df["frame"] - df["frame"].min() + 1).to_numpy()
+    frame_id = (df["frame"] - (df["frame"].min() if first_frame is None else first_frame) + 1).to_numpy()
     total = df.groupby("vehicle_id")["frame"].transform("size").to_numpy()
     lead = df["leader_id"].to_numpy()
     gap = df["leader_gap"].to_numpy(dtype=float)
@@ -156,7 +158,8 @@ def recording_files(traj: pd.DataFrame, lane_map: LaneMap | None, scenario: str,
             base = NGSIM_BASE_TIME_MS + seed * 10_000_000 + (c.direction if c is not None else 1) * 1_000_000
             name = f"{stem}_{c.name}.txt" if (lane_map is not None and lane_map.two_way and c is not None) else f"{stem}.txt"
             path = out_dir / name
-            write_ngsim_txt(path, ngsim_table(part, lane_map, base, cw))
+            # one clock for both directions: Frame_ID 1 is the run's first recorded frame, not this direction's
+            write_ngsim_txt(path, ngsim_table(part, lane_map, base, cw, first_frame=int(traj["frame"].min())))
             written.append(path)
     elif fmt == "ute":
         direction_of = {rec: c.direction for rec, c in suffix_of.items()}

@@ -161,3 +161,20 @@ def test_skip_if_current_records_again_on_an_edited_network(tmp_path: Path, caps
     assert record_main(args) == 0 and "up to date" in capsys.readouterr().out
     build_lane_drop_net(tmp_path / "net", length_2lane=250.0)          # the same file, another road
     assert record_main(args) == 0 and "up to date" not in capsys.readouterr().out
+
+
+def test_two_way_ngsim_files_share_the_runs_frame_clock(tmp_path: Path) -> None:
+    """A user's two-way net whose second direction has no vehicle in the first seconds: Frame_ID 1 of both
+    direction files is the run's first recorded frame (was: each file's own first frame, 15 s apart here)."""
+    from loop_nets import build_two_way_net
+    lm = load_lane_map(build_two_way_net(tmp_path / "net"))
+    rows = []
+    for rec, vid, f0 in (("seed1_cw1", 1, 1), ("seed1_cw2", 2, 151)):   # cw2's first vehicle at t = 15.1 s
+        for f in range(f0, f0 + 20):
+            rows.append(dict(location="two", recording=rec, vehicle_id=vid, frame=f, t=f / 10, x=20.0 * f / 10,
+                             y=1.6, v=20.0, a=0.0, lane=1, lane_count=2, length=4.5, width=1.8, leader_id=0,
+                             follower_id=0, leader_gap=0.0, vclass=2, is_merge_lane=False))
+    traj = pd.DataFrame(rows)
+    files = recording_files(traj, lm, "two", 1, "ngsim", tmp_path / "rec")
+    first = {f.stem: int(_read_ngsim(f)["Frame_ID"].min()) for f in files}
+    assert first == {"two_seed1_cw1": 1, "two_seed1_cw2": 151}
