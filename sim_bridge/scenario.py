@@ -417,7 +417,9 @@ def user_scenario(net: str, routes: str, duration_s: float = 400.0, warmup_s: fl
     for label, p in (("--net", net), ("--routes", routes)):
         if not Path(p).is_file():
             raise ScenarioError(f"{label} {p}: file not found")
-    return ScenarioConfig(name=Path(net).name.split(".")[0], net=str(net), routes_file=str(routes),
+    # absolute: the run folder's config.json must name the files from any directory (record --from-run)
+    return ScenarioConfig(name=Path(net).name.split(".")[0], net=str(Path(net).resolve()),
+                          routes_file=str(Path(routes).resolve()),
                           duration_s=duration_s, warmup_s=warmup_s, seed=seed, source=f"--net {net} --routes {routes}")
 
 

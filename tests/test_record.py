@@ -178,3 +178,20 @@ def test_two_way_ngsim_files_share_the_runs_frame_clock(tmp_path: Path) -> None:
     files = recording_files(traj, lm, "two", 1, "ngsim", tmp_path / "rec")
     first = {f.stem: int(_read_ngsim(f)["Frame_ID"].min()) for f in files}
     assert first == {"two_seed1_cw1": 1, "two_seed1_cw2": 151}
+
+
+def test_from_run_of_a_relative_user_net_works_from_another_directory(tmp_path: Path,
+                                                                       monkeypatch: pytest.MonkeyPatch) -> None:
+    """``--net two/two.net.xml`` (relative) recorded, then ``--from-run`` from elsewhere (was: SimulationError
+    traceback 'network file not found: two/two.net.xml', the run's config.json holding the relative path)."""
+    from loop_nets import build_two_way_net, write_flow_routes
+    build_two_way_net(tmp_path / "two")
+    write_flow_routes(tmp_path / "two" / "two.rou.xml", end=10.0)
+    monkeypatch.chdir(tmp_path)
+    assert record_main(["--net", "two/two.net.xml", "--routes", "two/two.rou.xml", "--duration", "5",
+                        "--format", "ngsim", "--out", "rec", "--no-progress"]) == 0
+    (tmp_path / "elsewhere").mkdir()
+    monkeypatch.chdir(tmp_path / "elsewhere")
+    assert record_main(["--from-run", str(tmp_path / "rec" / "two_seed1_run"), "--format", "ute",
+                        "--out", str(tmp_path / "rec")]) == 0
+    assert (tmp_path / "rec" / "two_seed1.csv").is_file()
