@@ -36,8 +36,10 @@ VTYPE_ATTRIBUTES = frozenset({
 })
 # attributes SUMO needs as a number > 0 (the others may be text, e.g. speedFactor = "normc(…)", or <= 0)
 POSITIVE_VTYPE_ATTRIBUTES = ("tau", "accel", "decel", "length", "width", "actionStepLength")
+# road models only: "Rail" (trains; a passenger vType on it stopped SUMO with "Process Error") and "CC" (needs a
+# lanesCount attribute that vTypes here cannot carry; SUMO refuses to start) are left out
 CAR_FOLLOW_MODELS = frozenset({"Krauss", "KraussOrig1", "KraussPS", "IDM", "IDMM", "EIDM", "ACC", "CACC",
-                               "W99", "Wiedemann", "BKerner", "SmartSK", "Daniel1", "PWagner2009", "CC", "Rail"})
+                               "W99", "Wiedemann", "BKerner", "SmartSK", "Daniel1", "PWagner2009"})
 VCLASS_TO_NGSIM = {"motorcycle": 1, "moped": 1, "passenger": 2, "taxi": 2, "private": 2, "evehicle": 2,
                    "delivery": 3, "truck": 3, "trailer": 3, "bus": 3, "coach": 3}
 # models whose vehicles use ``sigma`` (driver imperfection): the others load it and ignore it (measured on SUMO 1.28:

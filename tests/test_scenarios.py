@@ -157,3 +157,12 @@ def test_a_network_file_named_in_a_scenario_is_found_beside_it(tmp_path: Path, m
     (folder / "lost.toml").write_text(text.replace("my.net.xml", "nowhere.net.xml"))
     with pytest.raises(ScenarioError, match=r"lost\.toml: key 'net': file 'nowhere\.net\.xml' not found"):
         load_scenario(str(folder / "lost.toml"))
+
+
+@pytest.mark.parametrize("model", ["Rail", "CC"])
+def test_car_following_models_that_cannot_run_here_are_refused(tmp_path: Path, model: str) -> None:
+    """Rail (trains: a passenger vType on it stopped SUMO mid-run with "Process Error") and CC (SUMO needs a
+    lanesCount attribute a vType here cannot carry) are refused at load, naming the key."""
+    text = GOOD.replace('id = "car"\n', f'id = "car"\ncar_follow_model = "{model}"\n', 1).replace(", sigma = 0.5", "")
+    with pytest.raises(ScenarioError, match=rf"'vtypes\[0\]\.car_follow_model'.*bad value '{model}'"):
+        _load(tmp_path, text)
