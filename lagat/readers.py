@@ -359,7 +359,47 @@ def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> t
     recording = pd.Series(_recording_tags(offset), index=raw.index, dtype="string")
     if options.recording:
         recording = options.recording + "/" + recording
-    return _ngsim_to_si(raw, location, recording, path, options, report), False
+    # a two-way site (an arterial: Direction 2 NB / 4 SB) mixes the directions in one recording: each
+    # direction is its own recording, so that scenes never mix them (as the UTE reader splits Direction)
+    if "direction" in lower:
+        direction = pd.to_numeric(raw[lower["direction"]], errors="coerce")
+        multi = direction.groupby(location.to_numpy()).transform("nunique").to_numpy() > 1
+        if multi.any():
+            tag = "/dir" + direction.astype("Int64").astype("string").fillna("NA")
+            recording = recording.where(~multi, recording + tag)
+            for loc in sorted(set(location[multi])):
+                dirs = sorted(int(d) for d in direction[multi & (location == loc).to_numpy()].dropna().unique())
+                report.notes.append(f"{loc}: recordings split by the Direction column ({', '.join(map(str, dirs))})")
+    df = _ngsim_to_si(raw, location, recording, path, options, report)
+    return _mirror_backward(df, report), False
+
+
+def _mirror_backward(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
+    """A recording whose vehicles move towards -Local_Y (the opposite direction of a two-way site) is mirrored
+    (x = -Local_Y, y = -Local_X) so that x increases along travel; its centre is half a length behind the
+    front along travel: x = -(x_front_centre + length/2) - length/2 = -x - length."""
+    s = df.sort_values(["location", "recording", "vehicle_id", "frame"], kind="stable")
+    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1]) & \
+           (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1]) & \
+           (s["location"].to_numpy()[1:] == s["location"].to_numpy()[:-1])
+    if not same.any():
+        return df
+    # decided per location and direction (the recordings of one direction together: a recording may hold a
+    # single row of it), per location and recording where the file has one direction
+    group = lambda t: t["location"].astype(str) + "/" + t["recording"].astype(str).str.replace(  # noqa: E731
+        r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
+    key = group(s).to_numpy()[1:][same]
+    med = pd.Series(np.diff(s["x"].to_numpy())[same]).groupby(key).median()
+    back = sorted(med.index[med < 0])
+    if not back:
+        return df
+    rows = group(df).isin(back).to_numpy()
+    df = df.copy()
+    df.loc[rows, "x"] = -df.loc[rows, "x"] - df.loc[rows, "length"]
+    df.loc[rows, "y"] = -df.loc[rows, "y"]
+    report.notes.append(f"{', '.join(back)}: vehicles move towards -Local_Y: mirrored (x = -Local_Y, "
+                        "y = -Local_X) so that x increases along travel")
+    return df
 
 
 def _ngsim_to_si(raw: pd.DataFrame, location: pd.Series, recording: pd.Series, path: Path,

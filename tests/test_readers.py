@@ -31,7 +31,9 @@ def test_sample_validates_and_keeps_recordings_apart(sample, raw_sample):
     assert list(df.columns[: len(CANONICAL_COLUMNS)]) == CANONICAL_COLUMNS
     to_canonical(df, "sample")  # validates
     offsets = raw_sample["Global_Time"] - 100 * raw_sample["Frame_ID"]
-    assert rep.recordings == offsets.nunique() == 2
+    assert offsets.nunique() == 2
+    # each recording period split by Direction (2 NB, 4 SB: both in both periods)
+    assert rep.recordings == raw_sample.assign(o=offsets)[["o", "Direction"]].drop_duplicates().shape[0] == 4
     # tracks keyed by (recording, vehicle id): ids re-used across the two periods stay separate tracks
     assert rep.tracks == raw_sample.assign(o=offsets)[["o", "Vehicle_ID"]].drop_duplicates().shape[0]
     reused = set(raw_sample.loc[offsets == offsets.min(), "Vehicle_ID"]) & \
@@ -49,10 +51,11 @@ def test_sample_validates_and_keeps_recordings_apart(sample, raw_sample):
 def test_sample_si_units_and_centre(sample, raw_sample):
     df, rep = sample
     off = rep.x_offset_m["peachtree"]
-    r = raw_sample.iloc[0]
+    first = int(np.flatnonzero(raw_sample.Direction == 2)[0])     # a northbound row (the file's +Local_Y)
+    r = raw_sample.iloc[first]
     rec_rows = df[(df.vehicle_id == r.Vehicle_ID) & (df.frame == r.Frame_ID)]
     offsets = (raw_sample["Global_Time"] - 100 * raw_sample["Frame_ID"])
-    rec_rows = rec_rows[rec_rows.recording.str.contains(str(offsets.iloc[0]))]
+    rec_rows = rec_rows[rec_rows.recording.str.contains(str(offsets.iloc[first]))]
     assert len(rec_rows) == 1
     row = rec_rows.iloc[0]
     assert row.x == pytest.approx(r.Local_Y * FEET - r.v_length * FEET / 2 + off)
@@ -174,7 +177,7 @@ def test_inspect_cli_json(capsys):
     for k in ("recordings", "tracks", "segments", "rows", "frame_rate_hz", "duplicates_dropped", "x_range_m",
               "y_range_m", "speed_range_mps", "accel_range_mps2"):
         assert k in out
-    assert out["recordings"] == 2 and out["segments"] >= out["tracks"]
+    assert out["recordings"] == 4 and out["segments"] >= out["tracks"]
     assert out["x_range_m"][0] == 0.0
     assert data_cli.main(["inspect", str(NGSIM_SAMPLE)]) == 0
     assert "duplicates dropped" in capsys.readouterr().out
@@ -254,3 +257,27 @@ def test_ute_times_in_milliseconds_are_refused_naming_the_column(tmp_path):
     with pytest.raises(DataError, match=r"ms\.csv: column time: the median time step .* 41\.6667 s .*"
                                         r"milliseconds"):
         read_trajectories(write_csv(f, tmp_path / "ms.csv"))
+
+
+def test_sample_directions_split_and_x_along_travel(sample, raw_sample):
+    """Peachtree is two-way: its southbound rows (Direction 4) move towards -Local_Y. They are their own
+    recording (scenes never mix directions) and mirrored so that x increases along travel, with the centre
+    half a length behind the front along travel (was: mixed into the northbound recording, moving towards -x,
+    the centre half a length ahead of the front)."""
+    df, rep = sample
+    off = rep.x_offset_m["peachtree"]
+    s = df.sort_values(["recording", "vehicle_id", "frame"])
+    same = (s.vehicle_id.to_numpy()[1:] == s.vehicle_id.to_numpy()[:-1]) & \
+        (s.recording.to_numpy()[1:] == s.recording.to_numpy()[:-1])
+    dx = pd.Series(np.diff(s.x.to_numpy())[same]).groupby(s.recording.to_numpy()[1:][same]).median()
+    assert (dx >= 0).all(), dx
+    sb = raw_sample[raw_sample.Direction == 4]
+    assert len(sb) and raw_sample.Direction.nunique() == 2
+    r = sb[sb.Vehicle_ID == 352].iloc[0]
+    row = df[(df.vehicle_id == 352) & (df.frame == r.Frame_ID)]
+    assert len(row) == 1 and row.recording.iloc[0].endswith("/dir4")
+    assert row.x.iloc[0] == pytest.approx(-r.Local_Y * FEET - r.v_length * FEET / 2 + off)
+    assert row.y.iloc[0] == pytest.approx(-r.Local_X * FEET)
+    nb = df[df.recording.str.endswith("/dir2")]
+    assert set(df.recording) == set(nb.recording) | set(df.loc[df.recording.str.endswith("/dir4"), "recording"])
+    assert any("Direction" in n for n in rep.notes)

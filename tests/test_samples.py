@@ -182,7 +182,7 @@ def test_70_30_split_parts(ngsim_txt, tmp_path):
 
 def test_real_sample_loads(tmp_path):
     d = load_dataset(NGSIM_SAMPLE, cache_dir=tmp_path, progress=False)
-    assert d.report.recordings == 2
+    assert d.report.recordings == 4   # 2 periods x 2 directions
     s = d.summary()
     assert s["train"]["target_nodes"] > 0 and s["scenes"] == len(d)
     # vehicles of both recordings that share an id stay different split keys
