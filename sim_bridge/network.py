@@ -21,18 +21,25 @@ Unannotated networks (a user's own ``--net``) are inferred:
 
 The canonical transform projects onto each carriageway's main travel direction (length-weighted mean of the
 directions of its ``main`` lanes, so a ramp at an angle does not tilt it): x from the carriageway's upstream
-end, y from the main road's left edge increasing to the right.
-This is exact for straight (or straightened) sites; on a curved user network it is a projection, and x/y
-and the lane numbers drift from the true along/across-road ones with the curvature (documented limitation;
-a ``UserWarning`` names the carriageway when its main lanes drift across the axis by more than half a lane).
+end, y from the main road's left edge increasing to the right. That is exact for straight (or straightened)
+sites. A carriageway whose main lanes drift across that axis by more than half a lane is bent: it gets a
+road-following frame (``Carriageway.frame``, a ``RoadFrame`` along its main road's left edge: x = arc length,
+y = distance to the right of it), and its lane numbers are read in that frame. Every conversion goes through
+``LaneMap.to_canonical`` / ``to_sumo`` / ``heading`` (the frame stream's vectorised gather for straight
+carriageways, then ``follow_bends``), so straight sites keep the straight projection bit for bit.
 """
 from __future__ import annotations
 
+import logging
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+
+from sim_bridge.road_frame import RoadFrame, miter_normals
+
+log = logging.getLogger(__name__)
 
 MERGE_ROLES = frozenset({"merge", "acceleration", "onramp", "offramp", "auxiliary", "diverge"})
 ROLES = MERGE_ROLES | {"main"}
@@ -49,7 +56,7 @@ class NetworkError(ValueError):
 
 @dataclass(frozen=True)
 class Carriageway:
-    """One travel direction of a site, with its canonical frame."""
+    """One travel direction of a site, with its canonical frame (the straight projection below, or ``frame``)."""
     index: int
     name: str
     direction: int              # UTE Direction code (1, 2, ...)
@@ -60,6 +67,7 @@ class Carriageway:
     lane_count: int             # max canonical lane number
     speed_limit: float          # max lane speed (m/s) of recorded lanes
     length: float               # extent along travel (m) of recorded lanes
+    frame: RoadFrame | None = None   # a bent carriageway's road-following frame (replaces the projection)
 
 
 @dataclass(frozen=True)
@@ -107,6 +115,7 @@ class LaneMap:
             np.einsum("ij,ij->i", self.cw_origin[c], self.cw_along[c]), self.cw_left_edge[c],
         ]).astype(float)
         self.lane_table = np.vstack([table, np.zeros((1, table.shape[1]))])   # last row: unknown lane
+        self.bent = {c.index: c.frame for c in cw if c.frame is not None}     # carriageway -> RoadFrame
 
     def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
         """Row index per SUMO lane id (-1 for a lane the map does not know)."""
@@ -118,7 +127,36 @@ class LaneMap:
         rel = xy - self.cw_origin[cw]
         x = np.einsum("ij,ij->i", rel, self.cw_along[cw])
         y = self.cw_left_edge[cw] - np.einsum("ij,ij->i", xy, self.cw_left[cw])
+        return self.follow_bends(xy, cw, x, y)
+
+    def follow_bends(self, xy: np.ndarray, cw: np.ndarray, x: np.ndarray,
+                     y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Canonical (x, y) of the straight projection with the rows on bent carriageways replaced by their
+        road-following frame (in place; a no-op on a site without bends)."""
+        for c, frame in self.bent.items():
+            rows = cw == c
+            if rows.any():
+                x[rows], y[rows] = frame.to_frame(xy[rows])
         return x, y
+
+    def to_sumo(self, x: np.ndarray, y: np.ndarray, cw: np.ndarray) -> np.ndarray:
+        """Inverse of ``to_canonical``: canonical (x, y) [N] on carriageways ``cw`` → SUMO (x, y) [N, 2]."""
+        xy = (self.cw_origin[cw] + x[:, None] * self.cw_along[cw]
+              + (self.cw_left_edge[cw] - y)[:, None] * self.cw_left[cw])
+        for c, frame in self.bent.items():
+            rows = cw == c
+            if rows.any():
+                xy[rows] = frame.to_xy(x[rows], y[rows])
+        return xy
+
+    def heading(self, x: np.ndarray, cw: np.ndarray) -> np.ndarray:
+        """Unit travel direction [N, 2] in SUMO coordinates at canonical x on carriageways ``cw``."""
+        out = self.cw_along[cw]
+        for c, frame in self.bent.items():
+            rows = cw == c
+            if rows.any():
+                out[rows] = frame.heading(x[rows])
+        return out
 
     @property
     def speed_limit(self) -> float:
@@ -141,12 +179,43 @@ def _lane_direction(shape: np.ndarray) -> tuple[np.ndarray, float]:
     return (total / norm if norm > 0 else np.array([1.0, 0.0])), length
 
 
-def _lane_offset(shape: np.ndarray, left: np.ndarray, left_edge: float, road_width: float) -> float:
+def _lane_offset(ends: np.ndarray, road_width: float) -> float:
     """Lateral offset of a lane's centre line from the road's left edge, at the end of the lane nearer the road
-    (a ramp is numbered where it joins or leaves the road, not half-way along its approach)."""
-    ends = left_edge - shape[[0, -1]] @ left
+    (``ends``: canonical y of its two ends; a ramp is numbered where it joins or leaves the road, not half-way
+    along its approach)."""
     off_road = np.maximum(0.0, np.maximum(-ends, ends - road_width))
     return float(ends[int(np.argmin(off_road))])
+
+
+def _main_chain(road: list) -> list:
+    """The main road's edges from upstream to downstream: the longest chain of main edges linked by
+    through connections (at a fork, the branch with more main lanes)."""
+    lanes_of: dict = {}
+    for ln in road:
+        lanes_of.setdefault(ln.getEdge(), []).append(ln)
+    nxt = {e: sorted((o for o, conns in e.getOutgoing().items() if o in lanes_of and _through(conns)),
+                     key=lambda o: (-len(lanes_of[o]), -o.getLength(), o.getID())) for e in lanes_of}
+    heads = {e for e in lanes_of} - {o for outs in nxt.values() for o in outs}
+
+    def walk(e) -> list:
+        chain = [e]
+        while nxt[chain[-1]] and nxt[chain[-1]][0] not in chain:
+            chain.append(nxt[chain[-1]][0])
+        return chain
+
+    starts = sorted(heads or lanes_of, key=lambda e: e.getID())   # a ring road has no head: any edge
+    return max((walk(e) for e in starts), key=lambda c: sum(e.getLength() for e in c))
+
+
+def _left_edge_line(road: list, shapes: dict[str, np.ndarray]) -> np.ndarray:
+    """The main road's left edge [P, 2]: along its chain of edges, the left border of each edge's leftmost
+    main lane (its centre line offset by half its width)."""
+    parts = []
+    for e in _main_chain(road):
+        lane = max((ln for ln in road if ln.getEdge() is e), key=lambda ln: ln.getIndex())
+        shape = shapes[lane.getID()]
+        parts.append(shape + lane.getWidth() / 2 * miter_normals(shape))
+    return np.vstack(parts)
 
 
 def _through(conns: list) -> list:
@@ -285,9 +354,21 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
         pts = np.vstack([shapes[ln.getID()] for ln in ref_lanes])
         proj = pts @ along
         origin = along * proj.min()
+        extent = float(proj.max() - proj.min())
         left_edge = max(float((shapes[ln.getID()] @ left).max()) + ln.getWidth() / 2 for ln in road)
         width = float(np.median([ln.getWidth() for ln in cw_lanes]))
         road_width = max(left_edge - float((shapes[ln.getID()] @ left).min()) + ln.getWidth() / 2 for ln in road)
+        widest = max(sum(x.getWidth() for x in e.getLanes()) for e in {ln.getEdge() for ln in road})
+        # a main road drifting across the axis by more than half a lane is bent: it gets a road-following frame
+        frame = _bent_frame(net_file, name, road, shapes, pts, widest) if road_width > widest + width / 2 else None
+
+        def across(points: np.ndarray) -> np.ndarray:
+            """Canonical y of SUMO points: distance to the right of the main road's left edge."""
+            return left_edge - points @ left if frame is None else frame.to_frame(points)[1]
+
+        if frame is not None:
+            extent = float(frame.to_frame(pts)[0].max())
+            road_width = max(float(across(shapes[ln.getID()]).max()) + ln.getWidth() / 2 for ln in road)
         numbers: dict[str, int] = {}
         for ln in cw_lanes:
             params = ln.getParams()
@@ -297,22 +378,16 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
                     raise NetworkError(f"{net_file}: lane {ln.getID()!r}: lagat.ngsim_lane_id={raw!r} is not an int >= 1")
                 numbers[ln.getID()] = int(raw)
             else:
-                offset = _lane_offset(shapes[ln.getID()], left, left_edge, road_width) - ln.getWidth() / 2
+                offset = _lane_offset(across(shapes[ln.getID()][[0, -1]]), road_width) - ln.getWidth() / 2
                 numbers[ln.getID()] = max(1, int(round(offset / width)) + 1)
             lanes[ln.getID()] = LaneInfo(ln.getID(), ci, numbers[ln.getID()], role_of[ln.getID()],
                                          rec[ln.getEdge().getID()])
-        widest = max(sum(x.getWidth() for x in e.getLanes()) for e in {ln.getEdge() for ln in road})
-        if road_width > widest + width / 2:   # the main road drifts across the axis by more than half a lane
-            warnings.warn(f"{net_file}: carriageway {name!r} is not straight: its main lanes span {road_width:.0f} m "
-                          f"across its travel axis while its widest cross-section is {widest:.1f} m, so x, y and the "
-                          f"lane numbers (up to {max(numbers.values())}) are a projection onto one straight axis that "
-                          "drifts with the bend; the canonical frame is right for straight roads only", stacklevel=2)
         rec_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
         direction = int(cw_edges[0].getParams().get("lagat.direction", ci + 1)) if annotated else ci + 1
         carriageways.append(Carriageway(
             index=ci, name=name, direction=direction, origin=origin, along=along, left=left,
             left_edge=left_edge, lane_count=max(numbers.values()),
-            speed_limit=max(ln.getSpeed() for ln in rec_lanes), length=float(proj.max() - proj.min())))
+            speed_limit=max(ln.getSpeed() for ln in rec_lanes), length=extent, frame=frame))
 
     # internal (junction) lanes inherit the metadata of the lane they come from
     for e in edges:
@@ -333,6 +408,22 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
                     lanes[ln.getID()] = LaneInfo(ln.getID(), *_fields_after_id(target))
                     break
     return LaneMap(net_file=net_file, carriageways=carriageways, lanes=lanes, annotated=annotated)
+
+
+def _bent_frame(net_file: Path, name: str, road: list, shapes: dict[str, np.ndarray], pts: np.ndarray,
+                widest: float) -> RoadFrame:
+    """The road-following frame of a bent carriageway, x = 0 at the upstream end of its lanes' points ``pts``;
+    warns where the bend is too sharp for it to be one-to-one across the road."""
+    frame = RoadFrame(_left_edge_line(road, shapes))
+    frame = frame.shifted(float(frame.to_frame(pts)[0].min()))
+    if frame.reach < widest:
+        warnings.warn(f"{net_file}: carriageway {name!r} bends so sharply that its road-following frame folds "
+                      f"{frame.reach:.1f} m right of the left road edge, inside its {widest:.1f} m cross-section: "
+                      "x and y of vehicles beyond that are taken from the nearest segment of the road's left "
+                      "edge and may jump", stacklevel=3)
+    log.info("%s: carriageway %r bends (its main lanes drift across a straight axis): canonical x, y and lane "
+             "numbers follow its left road edge", net_file, name)
+    return frame
 
 
 def _fields_after_id(info: LaneInfo) -> tuple[int, int, str, bool]:

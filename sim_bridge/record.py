@@ -48,9 +48,7 @@ def _front_global(df: pd.DataFrame, lane_map: LaneMap | None, cw: np.ndarray) ->
     y = df["y"].to_numpy()
     if lane_map is None:
         return front_x, y
-    along, left = lane_map.cw_along[cw], lane_map.cw_left[cw]
-    o_along = np.einsum("ij,ij->i", lane_map.cw_origin[cw], along)
-    p = (front_x + o_along)[:, None] * along + (lane_map.cw_left_edge[cw] - y)[:, None] * left
+    p = lane_map.to_sumo(front_x, y, cw)
     return p[:, 0], p[:, 1]
 
 

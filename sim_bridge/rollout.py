@@ -109,12 +109,6 @@ class LaneGeometry:
         return int(self.lane[np.flatnonzero(hit)[0]]), inside
 
 
-def to_sumo_xy(lane_map: LaneMap, x: np.ndarray, y: np.ndarray, cw: np.ndarray) -> np.ndarray:
-    """Inverse of ``LaneMap.to_canonical`` (centre positions): canonical (x, y) → SUMO (x, y)."""
-    return (lane_map.cw_origin[cw] + x[:, None] * lane_map.cw_along[cw]
-            + (lane_map.cw_left_edge[cw] - y)[:, None] * lane_map.cw_left[cw])
-
-
 class RolloutObserver:
     """Drives the chosen vehicles with ``predictor`` (its own history buffer, one forward pass per step)."""
 
@@ -163,7 +157,7 @@ class RolloutObserver:
         if not self.commands:
             return
         rows = {int(v): r for r, v in enumerate(frame["vehicle_id"])}
-        for vid, (cw, x, y) in self.commands.items():
+        for vid, (cw, x, y) in list(self.commands.items()):   # _release drops a command
             r = rows.get(vid)
             if r is None:
                 continue
@@ -255,9 +249,9 @@ class RolloutObserver:
         cw = np.concatenate([np.full(len(w.vehicle_id), rec_of.get(n, 0)) for n, w in wins]).astype(np.int64)
         target = last + step1
         rows = np.flatnonzero(want)
-        centre = to_sumo_xy(self.lane_map, target[rows, 0], target[rows, 1], cw[rows])
+        centre = self.lane_map.to_sumo(target[rows, 0], target[rows, 1], cw[rows])
         length = tick.batch.length.numpy().astype(np.float64)[rows]
-        front = centre + self.lane_map.cw_along[cw[rows]] * (length / 2)[:, None]
+        front = centre + self.lane_map.heading(target[rows, 0], cw[rows]) * (length / 2)[:, None]
         v = self.sumo.vehicle
         invalid = self.sumo.constants.INVALID_DOUBLE_VALUE
         for k, r in enumerate(rows):

@@ -6,7 +6,8 @@ between ``step()`` calls; ``sim_bridge.run.run`` is the one loop built on it.
 
 Per step the frame is built in one vectorised pass: every vehicle is subscribed on departure to the
 variables below, ``vehicle.getAllSubscriptionResults()`` returns them all at once, and the canonical
-transform / lane lookup run on numpy arrays. Static attributes (length, width, class, minGap) are read once
+transform / lane lookup run on numpy arrays (a per-lane table gather for straight carriageways, then
+``LaneMap.follow_bends`` for the rows on bent ones). Static attributes (length, width, class, minGap) are read once
 per vehicle type, not per step.
 """
 from __future__ import annotations
@@ -218,11 +219,14 @@ class FrameStream:
         half = length * 0.5
         cx = num[:, 0] - np.sin(ang) * half
         cy = num[:, 1] - np.cos(ang) * half
+        # straight projection from the lane table; rows on a bent carriageway then take its road-following frame
         x = cx * lt[:, LT_AX] + cy * lt[:, LT_AY] - lt[:, LT_O_ALONG]
         y = lt[:, LT_LEFT_EDGE] - (cx * lt[:, LT_LX] + cy * lt[:, LT_LY])
+        cw = lt[:, LT_CW].astype(np.int64)
+        if self.lane_map.bent:
+            x, y = self.lane_map.follow_bends(np.column_stack([cx, cy]), cw, x, y)
         int_id = num[:, 5].astype(np.int64)
         lead_id, lead_gap, follower = self._sumo_leaders(int_id, num, length, n)
-        cw = lt[:, LT_CW].astype(np.int64)
         return {
             "location": self._location_col(n),
             "recording": self.recordings[cw],

@@ -1,9 +1,11 @@
 """Tiny SUMO networks built inside the closed-loop tests with netconvert (not one of the project's sites)."""
 from __future__ import annotations
 
+import math
 import subprocess
 from pathlib import Path
 
+import numpy as np
 import sumolib
 
 
@@ -134,3 +136,73 @@ def build_angled_ramps_net(folder: Path) -> Path:
         '  <connection from="m3" to="off" fromLane="0" toLane="0"/>\n'
         '</connections>\n')
     return _netconvert(folder, "ramps")
+
+
+def bent_road_points(bend_deg: float, radius: float = 600.0, lead: float = 200.0, tail: float = 200.0,
+                     step_deg: float = 2.0) -> list[tuple[float, float, float]]:
+    """Centre line ``(arc length, x, y)`` of a road: ``lead`` m along +x, an arc of ``bend_deg`` degrees
+    (positive = to the left) of ``radius``, then ``tail`` m straight; a point every ``step_deg`` on the arc."""
+    side = math.copysign(1.0, bend_deg)
+    steps = max(1, int(math.ceil(abs(bend_deg) / step_deg)))
+    pts = [(0.0, 0.0, 0.0)]
+    for k in range(steps + 1):
+        a = math.radians(abs(bend_deg)) * k / steps
+        pts.append((lead + radius * a, lead + radius * math.sin(a), side * radius * (1 - math.cos(a))))
+    a = math.radians(abs(bend_deg))
+    s, x, y = pts[-1]
+    pts.append((s + tail, x + tail * math.cos(a), y + side * tail * math.sin(a)))
+    return pts
+
+
+def build_bent_net(folder: Path, bend_deg: float, radius: float = 600.0) -> Path:
+    """A 2-lane road bending ``bend_deg`` degrees (``bent_road_points``) with a 1-lane on-ramp joining from
+    the right on the arc (30 % along it) into a 3-lane section whose right lane ends at 80 % of the arc:
+    edges m1 (2 lanes) → m2 (3) → m3 (2), on → m2; a straight projection drifts across it."""
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = bent_road_points(bend_deg, radius)
+    arc = radius * math.radians(abs(bend_deg))
+
+    def at(s: float) -> tuple[float, float]:
+        return (float(np.interp(s, [p[0] for p in pts], [p[1] for p in pts])),
+                float(np.interp(s, [p[0] for p in pts], [p[2] for p in pts])))
+
+    def shape(s0: float, s1: float) -> str:
+        inner = [at(s0), *((x, y) for s, x, y in pts if s0 < s < s1), at(s1)]
+        return " ".join(f"{x:.3f},{y:.3f}" for x, y in inner)
+
+    s_b, s_c, s_d = 200.0 + 0.3 * arc, 200.0 + 0.8 * arc, pts[-1][0]
+    (bx, by), (ux, uy) = at(s_b - 60.0), np.subtract(at(s_b - 59.0), at(s_b - 60.0))
+    ramp = (bx + 30.0 * uy, by - 30.0 * ux)   # 30 m to the right of the road, 60 m before the merge
+    nodes = {"a": at(0.0), "b": at(s_b), "c": at(s_c), "d": at(s_d), "r": ramp}
+    (folder / "bent.nod.xml").write_text(
+        "<nodes>\n" + "".join(f'  <node id="{k}" x="{x:.3f}" y="{y:.3f}"/>\n' for k, (x, y) in nodes.items())
+        + "</nodes>\n")
+    (folder / "bent.edg.xml").write_text(
+        '<edges>\n'
+        f'  <edge id="m1" from="a" to="b" numLanes="2" speed="27.8" shape="{shape(0.0, s_b)}"/>\n'
+        '  <edge id="on" from="r" to="b" numLanes="1" speed="22.2"/>\n'
+        f'  <edge id="m2" from="b" to="c" numLanes="3" speed="27.8" shape="{shape(s_b, s_c)}"/>\n'
+        f'  <edge id="m3" from="c" to="d" numLanes="2" speed="27.8" shape="{shape(s_c, s_d)}"/>\n'
+        '</edges>\n')
+    (folder / "bent.con.xml").write_text(
+        '<connections>\n'
+        '  <connection from="m1" to="m2" fromLane="0" toLane="1"/> <connection from="m1" to="m2" fromLane="1" toLane="2"/>\n'
+        '  <connection from="on" to="m2" fromLane="0" toLane="0"/>\n'
+        '  <connection from="m2" to="m3" fromLane="1" toLane="0"/> <connection from="m2" to="m3" fromLane="2" toLane="1"/>\n'
+        '</connections>\n')
+    return _netconvert(folder, "bent")
+
+
+def write_bent_routes(path: Path, main_per_hour: float = 1800.0, ramp_per_hour: float = 500.0,
+                      end: float = 60.0) -> Path:
+    """Flows along the bent net's road (m1 m2 m3) and from its on-ramp (on m2 m3)."""
+    path.write_text(
+        '<routes>\n'
+        '  <vType id="car" length="4.5" width="1.8" minGap="1.5" sigma="0.5" lcAssertive="2"/>\n'
+        '  <route id="main" edges="m1 m2 m3"/> <route id="ramp" edges="on m2 m3"/>\n'
+        f'  <flow id="main" type="car" route="main" begin="0" end="{end:g}" vehsPerHour="{main_per_hour:g}"'
+        ' departLane="random" departSpeed="desired"/>\n'
+        f'  <flow id="ramp" type="car" route="ramp" begin="0" end="{end:g}" vehsPerHour="{ramp_per_hour:g}"'
+        ' departSpeed="desired"/>\n'
+        '</routes>\n')
+    return path

@@ -184,21 +184,96 @@ def test_the_other_direction_at_a_shared_node_is_no_ramp(tmp_path: Path, turnaro
     assert {v.role for k, v in lm.lanes.items() if not k.startswith(":")} == {"main"}
 
 
-def test_a_bent_user_road_warns_that_its_frame_is_a_projection(tmp_path: Path) -> None:
-    """A 2-lane road bending 30 degrees: its main lanes drift 46 m across the straight axis, and loading it says
-    so (was: silent); a straight road with angled ramps and a shipped two-way site do not warn."""
+def _bent_single_edge_net(folder: Path, bend_deg: int = 30) -> Path:
+    """One 2-lane edge: 200 m straight, then an arc of ``bend_deg`` degrees of 600 m radius (a point every 3°)."""
     import math
-    import warnings
-    from loop_nets import _netconvert, build_angled_ramps_net
-    pts = [(200 + 600 * math.sin(math.radians(a)), 600 * (1 - math.cos(math.radians(a)))) for a in range(0, 31, 3)]
-    (tmp_path / "bend.nod.xml").write_text(
+    from loop_nets import _netconvert
+    folder.mkdir(parents=True, exist_ok=True)
+    pts = [(200 + 600 * math.sin(math.radians(a)), 600 * (1 - math.cos(math.radians(a))))
+           for a in range(0, bend_deg + 1, 3)]
+    (folder / "bend.nod.xml").write_text(
         f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{pts[-1][0]:.2f}" y="{pts[-1][1]:.2f}"/></nodes>')
     shape = " ".join(f"{x:.2f},{y:.2f}" for x, y in [(0, 0), *pts])
-    (tmp_path / "bend.edg.xml").write_text(
+    (folder / "bend.edg.xml").write_text(
         f'<edges><edge id="e" from="a" to="b" numLanes="2" speed="27" shape="{shape}"/></edges>')
-    with pytest.warns(UserWarning, match=r"carriageway 'cw1' is not straight.*right for straight roads only"):
-        load_lane_map(_netconvert(tmp_path, "bend"))
+    return _netconvert(folder, "bend")
+
+
+def _lane_shape(lm, lane_id: str) -> np.ndarray:
+    import sumolib
+    return np.array(sumolib.net.readNet(str(lm.net_file)).getLane(lane_id).getShape())[:, :2]
+
+
+def test_a_bent_user_road_gets_a_road_following_frame_without_a_warning(tmp_path: Path, caplog) -> None:
+    """A 2-lane road bending 30 degrees drifts 46 m across a straight axis (was: a lane's centre line drifted
+    that far in y, and loading warned that the frame is a projection): x follows the road, each lane's centre
+    line keeps its y, and loading says so at info level only; straight nets keep the straight projection."""
+    import logging
+    import warnings
+    from loop_nets import build_angled_ramps_net
     with warnings.catch_warnings():
         warnings.simplefilter("error")
-        load_lane_map(build_angled_ramps_net(tmp_path / "ramps"))
-        load_lane_map(build_net("sqm_w1"))
+        with caplog.at_level(logging.INFO, logger="sim_bridge.network"):
+            lm = load_lane_map(_bent_single_edge_net(tmp_path))
+        assert "carriageway 'cw1' bends" in caplog.text
+        for straight in (load_lane_map(build_angled_ramps_net(tmp_path / "ramps")), load_lane_map(build_net("sqm_w1"))):
+            assert straight.bent == {} and all(c.frame is None for c in straight.carriageways)
+    (cw,) = lm.carriageways
+    assert cw.frame is not None and cw.lane_count == 2 and cw.length == pytest.approx(200 + 600 * np.radians(30), rel=2e-3)
+    assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {"e_1": 1, "e_0": 2}
+    for lane, y_centre in (("e_1", 1.6), ("e_0", 4.8)):
+        shape = _lane_shape(lm, lane)
+        x, y = lm.to_canonical(shape, np.zeros(len(shape), dtype=np.int64))
+        assert np.all(np.diff(x) > 0) and np.allclose(y, y_centre, atol=0.02)
+
+
+@pytest.mark.parametrize("bend", [20, -40])
+def test_lanes_of_a_bent_road_with_an_on_ramp_are_numbered_across_the_road(tmp_path: Path, bend: int) -> None:
+    """A 2-lane road with a 20° left / 40° right arc of 600 m radius and an on-ramp joining on the arc (was:
+    lanes 14-16 on the merge section of the 20° road; 34 for both lanes of the 40° road's approach): every
+    cross-section is numbered 1..n from the left, the ramp takes the number of the lane it joins, and
+    canonical → SUMO → canonical is exact across the road."""
+    from loop_nets import build_bent_net
+    lm = load_lane_map(build_bent_net(tmp_path, bend))
+    (cw,) = lm.carriageways
+    assert cw.frame is not None and cw.lane_count == 3
+    lanes = {k: (v.lane, v.role) for k, v in lm.lanes.items() if not k.startswith(":")}
+    assert lanes == {"m1_1": (1, "main"), "m1_0": (2, "main"), "m2_2": (1, "main"), "m2_1": (2, "main"),
+                     "m2_0": (3, "merge"), "m3_1": (1, "main"), "m3_0": (2, "main"), "on_0": (3, "merge")}
+    x, y = (a.ravel() for a in np.meshgrid(np.linspace(-20, cw.length + 20, 400), np.linspace(-2, 12, 15)))
+    cws = np.zeros(len(x), dtype=np.int64)
+    x2, y2 = lm.to_canonical(lm.to_sumo(x, y, cws), cws)
+    assert np.abs(x2 - x).max() < 0.01 and np.abs(y2 - y).max() < 0.01
+
+
+def test_shipped_sites_keep_their_straight_frame() -> None:
+    """The four sites are straight: no road-following frame, and the projection's values stay as pinned."""
+    pinned = {"sqm_w2": [((0, 0), (1, 0), 0.0, 386.0)], "us101": [((0, 0), (1, 0), 0.0, 640.0)],
+              "i80": [((0, 0), (1, 0), 0.0, 503.0)],
+              "sqm_w1": [((0, 0), (1, 0), -1.0, 427.0), ((427, 0), (-1, 0), -1.0, 423.0)]}
+    for site, cws in pinned.items():
+        lm = load_lane_map(build_net(site))
+        assert lm.bent == {}
+        for c, (origin, along, left_edge, length) in zip(lm.carriageways, cws, strict=True):
+            assert c.frame is None and np.array_equal(c.origin, origin) and np.array_equal(c.along, along)
+            assert (c.left_edge, c.length) == (left_edge, length)
+    lm = load_lane_map(build_net("sqm_w1"))
+    x, y = lm.to_canonical(np.array([[100.0, -2.75], [300.0, 2.75]]), np.array([0, 1]))
+    assert x.tolist() == [100.0, 127.0] and y.tolist() == [1.75, 1.75]
+
+
+def test_a_bend_sharper_than_the_road_is_wide_warns_that_its_frame_folds(tmp_path: Path) -> None:
+    """A 2-lane road turning right on a 5 m radius: the road-following frame is one-to-one only 4.9 m to the
+    right of the left edge, inside the 6.4 m road, so loading warns; the lanes are still numbered 1, 2."""
+    import math
+    from loop_nets import _netconvert
+    pts = [(100 + 5 * math.sin(math.radians(a)), -5 * (1 - math.cos(math.radians(a)))) for a in range(0, 91, 10)]
+    end = (pts[-1][0], pts[-1][1] - 100)
+    (tmp_path / "hp.nod.xml").write_text(
+        f'<nodes><node id="a" x="0" y="0"/><node id="b" x="{end[0]:.2f}" y="{end[1]:.2f}"/></nodes>')
+    shape = " ".join(f"{x:.2f},{y:.2f}" for x, y in [(0, 0), *pts, end])
+    (tmp_path / "hp.edg.xml").write_text(
+        f'<edges><edge id="e" from="a" to="b" numLanes="2" speed="15" shape="{shape}"/></edges>')
+    with pytest.warns(UserWarning, match=r"carriageway 'cw1' bends so sharply .* folds 4\.9 m right of the left"):
+        lm = load_lane_map(_netconvert(tmp_path, "hp"))
+    assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {"e_1": 1, "e_0": 2}

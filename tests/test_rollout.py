@@ -11,7 +11,7 @@ import pytest
 
 from sim_bridge import run_folder as rf
 from sim_bridge.network import load_lane_map
-from sim_bridge.rollout import chosen, to_sumo_xy
+from sim_bridge.rollout import chosen
 from sim_bridge.ssm_agreement import bbox_contacts
 from sim_bridge.run import main
 from sim_bridge.scenario import config_dict, load_scenario
@@ -35,7 +35,7 @@ def test_canonical_to_sumo_is_the_inverse_of_the_lane_map_transform(tmp_path: Pa
     xy = rng.uniform([0, -8], [500, 0], size=(50, 2))
     cw = np.zeros(50, dtype=np.int64)
     x, y = lm.to_canonical(xy, cw)
-    np.testing.assert_allclose(to_sumo_xy(lm, x, y, cw), xy, atol=1e-9)
+    np.testing.assert_allclose(lm.to_sumo(x, y, cw), xy, atol=1e-9)
 
 
 def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path: Path) -> None:

@@ -313,6 +313,57 @@ def test_user_net_and_routes_via_cli(tmp_path: Path) -> None:
     assert traj["location"].unique().tolist() == ["u"] and traj["recording"].unique().tolist() == ["seed2"]
 
 
+@pytest.mark.parametrize("bend", [20, -40])
+def test_frames_on_a_bent_road_follow_the_road(tmp_path: Path, bend: int) -> None:
+    """60 s on a 2-lane road with a 20° left / 40° right arc of 600 m radius and an on-ramp joining on it
+    (was: lanes up to 16 / 34, x and y of one straight axis): lanes 1..3, x grows along every path as SUMO's
+    odometer does (within 1.5 %: x is the arc length of the left road edge, so on the arc a lane y m to its
+    side runs y / 600 shorter or longer), y moves less than half a metre per step off the ramp outside lane
+    changes, canonical → SUMO → canonical is exact, and the recorded Global_X / Global_Y are SUMO's fronts."""
+    import libsumo
+    from loop_nets import build_bent_net, write_bent_routes
+    from lagat.formats import FEET
+    from sim_bridge.record import ngsim_table
+    from sim_bridge.scenario import user_scenario
+    from sim_bridge.simulation import Simulation
+    net = build_bent_net(tmp_path, bend)
+    cfg = user_scenario(str(net), str(write_bent_routes(tmp_path / "r.rou.xml")), duration_s=60)
+    parts = []
+    with Simulation(cfg, tmp_path / "run", ssm=False) as sim:
+        sim.start()
+        v = libsumo.vehicle
+        ramp = {"on_0", *(link[4] for link in libsumo.lane.getLinks("on_0"))}   # the ramp and its junction lane
+        for _ in range(sim.n_steps):
+            f = sim.step()
+            sumo_id = {i: s for s, i in sim.stream.ids.items()}
+            probe = [(v.getDistance(sumo_id[i]), v.getLaneID(sumo_id[i]) in ramp,
+                      v.getLateralLanePosition(sumo_id[i]) != 0, *v.getPosition(sumo_id[i])) for i in f["vehicle_id"]]
+            parts.append(pd.DataFrame(f).join(pd.DataFrame(probe, columns=["dist", "ramp", "changing", "fx", "fy"])))
+        lm = sim.lane_map
+    df = pd.concat(parts).sort_values(["vehicle_id", "frame"], kind="stable").reset_index(drop=True)
+    assert set(df["lane"]) == {1, 2, 3} and set(df["lane_count"]) == {3}
+    step = (df["vehicle_id"].diff() == 0) & (df["frame"].diff() == 1)
+    assert (df["x"].diff()[step] > 0).all()
+    road = step & ~df["ramp"] & ~df["ramp"].shift(fill_value=False)
+    steady = road & ~df["changing"] & ~df["changing"].shift(fill_value=False)
+    dy = df["y"].diff().abs()
+    # a lane change spreads over 3 s; as on a straight road, its start at low speed turns the heading (and so
+    # the centre, taken from the front and the heading) by up to ~15°
+    assert dy[steady].max() < 0.5 and dy[road].max() < 1.0
+    on_road = df[~df["ramp"]].groupby("vehicle_id")
+    ratio = (on_road["x"].last() - on_road["x"].first()) / (on_road["dist"].last() - on_road["dist"].first())
+    assert len(ratio) > 30 and (ratio - 1).abs().max() < 0.015
+    cw = np.zeros(len(df), dtype=np.int64)
+    x, y = lm.to_canonical(lm.to_sumo(df["x"].to_numpy(), df["y"].to_numpy(), cw), cw)
+    assert np.abs(x - df["x"]).max() < 0.01 and np.abs(y - df["y"]).max() < 0.01
+    table = ngsim_table(df, lm, cw=cw)
+    off = np.hypot(table["Global_X"] * FEET - df["fx"], table["Global_Y"] * FEET - df["fy"])
+    # the front is taken along the road (x + length / 2): SUMO's front within centimetres while a vehicle
+    # follows its lane, less closely mid lane change or at a junction, where SUMO's lane shapes kink
+    calm = ~df["ramp"] & ~df["changing"]
+    assert off[calm].quantile(0.99) < 0.1 and off[~df["ramp"]].max() < 0.6
+
+
 def test_cli_unknown_scenario_lists_valid_names() -> None:
     proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "nope"], cwd=REPO,
                           capture_output=True, text=True)
