@@ -219,7 +219,8 @@ def test_a_bent_user_road_gets_a_road_following_frame_without_a_warning(tmp_path
         for straight in (load_lane_map(build_angled_ramps_net(tmp_path / "ramps")), load_lane_map(build_net("sqm_w1"))):
             assert straight.bent == {} and all(c.frame is None for c in straight.carriageways)
     (cw,) = lm.carriageways
-    assert cw.frame is not None and cw.lane_count == 2 and cw.length == pytest.approx(200 + 600 * np.radians(30), rel=2e-3)
+    assert cw.frame is not None and cw.lane_count == 2
+    assert cw.length == pytest.approx(200 + 600 * np.radians(30), rel=2e-3)
     assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {"e_1": 1, "e_0": 2}
     for lane, y_centre in (("e_1", 1.6), ("e_0", 4.8)):
         shape = _lane_shape(lm, lane)
