@@ -43,6 +43,7 @@ log = logging.getLogger(__name__)
 
 MERGE_ROLES = frozenset({"merge", "acceleration", "onramp", "offramp", "auxiliary", "diverge"})
 ROLES = MERGE_ROLES | {"main"}
+_JOINT_TOL = 0.25   # m: two edges' left road borders closer than this at a node are one vertex
 
 
 # columns of LaneMap.lane_table (one row per lane + a sentinel row for unknown lanes)
@@ -214,7 +215,14 @@ def _left_edge_line(road: list, shapes: dict[str, np.ndarray]) -> np.ndarray:
     for e in _main_chain(road):
         lane = max((ln for ln in road if ln.getEdge() is e), key=lambda ln: ln.getIndex())
         shape = shapes[lane.getID()]
-        parts.append(shape + lane.getWidth() / 2 * miter_normals(shape))
+        part = shape + lane.getWidth() / 2 * miter_normals(shape)
+        if parts and np.hypot(*(part[0] - parts[-1][-1])) < _JOINT_TOL:
+            # edges meeting without a junction between them: their borders' ends coincide but for netconvert's
+            # rounding and the turn between the end segments; a stub segment there (often pointing backwards)
+            # would fold the frame, so the two ends become one vertex
+            part = np.vstack([(part[0] + parts[-1][-1]) / 2, part[1:]])
+            parts[-1] = parts[-1][:-1]
+        parts.append(part)
     return np.vstack(parts)
 
 

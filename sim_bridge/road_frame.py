@@ -57,7 +57,8 @@ class RoadFrame:
         """Distance to the right of the line (the road's side) within which the frame is one-to-one: where the
         bisectors at the ends of a segment turning right cross, its cell folds over."""
         spread = self.lean1 - self.lean0            # > 0: the segment's bisectors converge to its right
-        return float(np.min(self.length / spread, initial=np.inf, where=spread > 1e-12))
+        folds = spread > 1e-12                      # (dividing only there: a straight run has spread 0)
+        return float(np.min(self.length[folds] / spread[folds], initial=np.inf))
 
     def to_frame(self, xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SUMO (x, y) [N, 2] → (x along the line from ``start``, y to its right)."""

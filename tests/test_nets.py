@@ -278,3 +278,46 @@ def test_a_bend_sharper_than_the_road_is_wide_warns_that_its_frame_folds(tmp_pat
     with pytest.warns(UserWarning, match=r"carriageway 'cw1' bends so sharply .* folds 4\.9 m right of the left"):
         lm = load_lane_map(_netconvert(tmp_path, "hp"))
     assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {"e_1": 1, "e_0": 2}
+
+
+
+@pytest.mark.parametrize("heading", [0, 180])
+def test_a_bent_road_of_two_edges_meeting_without_a_junction_gap_keeps_its_frame(tmp_path: Path, heading: int) -> None:
+    """An S-curve (30° left then 30° right, 400 m radius; eastward / westward) split into two edges at the
+    inflection: the two edges' left borders meet within millimetres there (was: that stub segment pointed
+    backwards, so loading warned that the frame folds 0.0 m right of the left edge and the lanes' y swung
+    between -4.8 and 4.8 m along the first edge); each lane keeps its y and x grows along it. A straight run
+    split by a vertex on the line (spread 0) does not make loading divide by zero either."""
+    import math
+    import warnings
+    from loop_nets import _netconvert
+    h, pts = math.radians(heading), [(0.0, 0.0), (100 * math.cos(math.radians(heading)), 0.0)]
+    pts.insert(1, (pts[1][0] / 2, 0.0))                      # a collinear vertex on the straight approach
+    for turn in (1, -1):                                     # left arc, then right arc, a point every 2°
+        x0, y0 = pts[-1]
+        cx, cy = x0 - turn * 400 * math.sin(h), y0 + turn * 400 * math.cos(h)
+        for k in range(1, 16):
+            a = h + turn * math.radians(2 * k)
+            pts.append((cx + turn * 400 * math.sin(a), cy - turn * 400 * math.cos(a)))
+        h += turn * math.radians(30)
+        if turn == 1:
+            mid = len(pts) - 1
+    pts.append((pts[-1][0] + 100 * math.cos(h), pts[-1][1] + 100 * math.sin(h)))
+    fmt = lambda ps: " ".join(f"{x:.3f},{y:.3f}" for x, y in ps)   # noqa: E731
+    (tmp_path / "s.nod.xml").write_text("<nodes>" + "".join(
+        f'<node id="{k}" x="{pts[i][0]:.3f}" y="{pts[i][1]:.3f}"/>' for k, i in (("a", 0), ("b", mid), ("c", -1)))
+        + "</nodes>")
+    (tmp_path / "s.edg.xml").write_text(
+        f'<edges><edge id="m1" from="a" to="b" numLanes="2" speed="27" shape="{fmt(pts[:mid + 1])}"/>'
+        f'<edge id="m2" from="b" to="c" numLanes="2" speed="27" shape="{fmt(pts[mid:])}"/></edges>')
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        lm = load_lane_map(_netconvert(tmp_path, "s"))
+    (cw,) = lm.carriageways
+    assert cw.frame is not None and cw.frame.reach > 300
+    assert {k: v.lane for k, v in lm.lanes.items() if not k.startswith(":")} == {
+        "m1_1": 1, "m1_0": 2, "m2_1": 1, "m2_0": 2}
+    for lane, y_centre in (("m1_1", 1.6), ("m1_0", 4.8), ("m2_1", 1.6), ("m2_0", 4.8)):
+        shape = _lane_shape(lm, lane)
+        x, y = lm.to_canonical(shape, np.zeros(len(shape), dtype=np.int64))
+        assert np.all(np.diff(x) > 0) and np.allclose(y, y_centre, atol=0.03)
