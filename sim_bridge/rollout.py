@@ -81,29 +81,43 @@ def chosen(sumo_id: str, seed: int, share: float) -> bool:
 
 
 class LaneGeometry:
-    """Recorded lanes of each carriageway as canonical boxes: x range, centre y, width, lane number."""
+    """Recorded lanes of each carriageway in the canonical frame: the x range of each edge lane, and every lane's
+    centre line (junction lanes included) as segments, each with the lane's width and number.
+
+    A point is on a lane when it lies within half the lane's width of a segment of its centre line (measured
+    across the segment): a ramp at an angle to the road, whose y changes along it, and the junction lanes that
+    lead onto a ramp are lanes like the others (a box of x range and median y put a vehicle on them off-road)."""
 
     def __init__(self, lane_map: LaneMap) -> None:
         import sumolib
-        net = sumolib.net.readNet(str(lane_map.net_file))
-        rows = []
-        for lid, info in lane_map.lanes.items():
-            if lid.startswith(":") or not info.record:
-                continue
-            lane = net.getLane(lid)
-            shp = np.asarray(lane.getShape(), float)[:, :2]
-            cw = np.full(len(shp), info.carriageway)
-            x, y = lane_map.to_canonical(shp, cw)
-            rows.append((info.carriageway, x.min(), x.max(), float(np.median(y)), lane.getWidth(), info.lane))
-        a = np.array(rows, dtype=float).reshape(-1, 6)
-        self.cw, self.x0, self.x1, self.yc, self.w, self.lane = a.T
+        net = sumolib.net.readNet(str(lane_map.net_file), withInternal=True)
+        rows, segs = [], []
+        for internal in (False, True):          # edge lanes first: they answer where a junction lane overlaps
+            for lid, info in lane_map.lanes.items():
+                if lid.startswith(":") != internal or not info.record:
+                    continue
+                lane = net.getLane(lid)
+                shp = np.asarray(lane.getShape(), float)[:, :2]
+                cw = np.full(len(shp), info.carriageway)
+                x, y = lane_map.to_canonical(shp, cw)
+                if not internal:
+                    rows.append((info.carriageway, x.min(), x.max()))
+                for k in range(len(x) - 1):
+                    segs.append((info.carriageway, x[k], y[k], x[k + 1], y[k + 1], lane.getWidth(), info.lane))
+        self.cw, self.x0, self.x1 = np.array(rows, dtype=float).reshape(-1, 3).T
+        a = np.array(segs, dtype=float).reshape(-1, 7)
+        self.seg_cw, self.sx0, self.sy0, self.sx1, self.sy1, self.w, self.lane = a.T
 
     def lane_at(self, cw: int, x: float, y: float) -> tuple[int, bool]:
         """(canonical lane number or 0 when on no lane, whether x is within the carriageway's lanes)."""
-        on_cw = self.cw == cw
-        cover = on_cw & (self.x0 <= x) & (x <= self.x1)
-        hit = cover & (np.abs(self.yc - y) <= self.w / 2)
-        inside = bool(cover.any())
+        inside = bool((((self.cw == cw) & (self.x0 <= x) & (x <= self.x1))).any())
+        lo, hi = np.minimum(self.sx0, self.sx1), np.maximum(self.sx0, self.sx1)
+        cover = (self.seg_cw == cw) & (lo <= x) & (x <= hi) & (hi > lo)
+        dx, dy = self.sx1 - self.sx0, self.sy1 - self.sy0
+        with np.errstate(divide="ignore", invalid="ignore"):
+            yc = self.sy0 + (x - self.sx0) * dy / dx                  # centre line's y at x
+            across = np.abs(yc - y) * np.abs(dx) / np.hypot(dx, dy)   # distance across the segment
+        hit = cover & (across <= self.w / 2)
         if not hit.any():
             return 0, inside
         return int(self.lane[np.flatnonzero(hit)[0]]), inside

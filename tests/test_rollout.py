@@ -38,6 +38,27 @@ def test_canonical_to_sumo_is_the_inverse_of_the_lane_map_transform(tmp_path: Pa
     np.testing.assert_allclose(lm.to_sumo(x, y, cw), xy, atol=1e-9)
 
 
+def test_a_vehicle_on_an_angled_ramp_or_a_junction_lane_is_on_a_lane_not_off_road(tmp_path: Path) -> None:
+    # the angled ramps' y changes by 60 m along them, and the junction lanes onto the off-ramp lie where the
+    # off-ramp's x range covers them: a box of x range and median y per edge lane called both off-road
+    import sumolib
+    from loop_nets import build_angled_ramps_net
+    from sim_bridge.rollout import LaneGeometry
+    lm = load_lane_map(build_angled_ramps_net(tmp_path))
+    geom = LaneGeometry(lm)
+    net = sumolib.net.readNet(str(lm.net_file), withInternal=True)
+    for lid in ("on_0", "off_0", ":d_1_0", ":d_1_1"):
+        lane = net.getLane(lid)
+        shp = np.asarray(lane.getShape(), float)[:, :2]
+        pts = np.vstack([a + f * (b - a) for a, b in zip(shp[:-1], shp[1:]) for f in (0.25, 0.5, 0.75)])
+        x, y = lm.to_canonical(pts, np.zeros(len(pts), dtype=np.int64))
+        for xi, yi in zip(x, y):
+            assert geom.lane_at(0, float(xi), float(yi))[0] == lm.lanes[lid].lane, (lid, xi, yi)
+    x, y = lm.to_canonical(np.array([[200.0, -45.0]]), np.zeros(1, dtype=np.int64))   # beside the on-ramp
+    assert geom.lane_at(0, float(x[0]), float(y[0])) == (0, True)
+    assert geom.lane_at(0, 150.0, 1.6) == (1, True) and geom.lane_at(0, 600.0, 7.0) == (0, True)   # past lane 3's end
+
+
 def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path: Path) -> None:
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", vehs_per_hour=3000, end=80)
