@@ -34,6 +34,7 @@ import logging
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterator
 
 import numpy as np
 
@@ -134,30 +135,31 @@ class LaneMap:
                      y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Canonical (x, y) of the straight projection with the rows on bent carriageways replaced by their
         road-following frame (in place; a no-op on a site without bends)."""
-        for c, frame in self.bent.items():
-            rows = cw == c
-            if rows.any():
-                x[rows], y[rows] = frame.to_frame(xy[rows])
+        for frame, rows in self._on_bends(cw):
+            x[rows], y[rows] = frame.to_frame(xy[rows])
         return x, y
 
     def to_sumo(self, x: np.ndarray, y: np.ndarray, cw: np.ndarray) -> np.ndarray:
         """Inverse of ``to_canonical``: canonical (x, y) [N] on carriageways ``cw`` → SUMO (x, y) [N, 2]."""
         xy = (self.cw_origin[cw] + x[:, None] * self.cw_along[cw]
               + (self.cw_left_edge[cw] - y)[:, None] * self.cw_left[cw])
-        for c, frame in self.bent.items():
-            rows = cw == c
-            if rows.any():
-                xy[rows] = frame.to_xy(x[rows], y[rows])
+        for frame, rows in self._on_bends(cw):
+            xy[rows] = frame.to_xy(x[rows], y[rows])
         return xy
 
     def heading(self, x: np.ndarray, cw: np.ndarray) -> np.ndarray:
         """Unit travel direction [N, 2] in SUMO coordinates at canonical x on carriageways ``cw``."""
         out = self.cw_along[cw]
+        for frame, rows in self._on_bends(cw):
+            out[rows] = frame.heading(x[rows])
+        return out
+
+    def _on_bends(self, cw: np.ndarray) -> Iterator[tuple[RoadFrame, np.ndarray]]:
+        """(frame, row mask) of each bent carriageway that some of the rows of ``cw`` lie on."""
         for c, frame in self.bent.items():
             rows = cw == c
             if rows.any():
-                out[rows] = frame.heading(x[rows])
-        return out
+                yield frame, rows
 
     @property
     def speed_limit(self) -> float:
