@@ -221,7 +221,8 @@ def execute(spec: RunSpec, out_root: str) -> dict:
         proc = subprocess.Popen(spec.command(run_dir), stdout=out, stderr=err, text=True,
                                 env={**os.environ, "PYTHONUNBUFFERED": "1"})
         returncode = _wait(proc)
-        stdout, stderr = (f.seek(0) or f.read() for f in (out, err))
+        out.seek(0), err.seek(0)
+        stdout, stderr = out.read(), err.read()
     (run_dir / "sweep_stdout.log").write_text(stdout + stderr)
     row["wall_s"] = round(time.perf_counter() - start, 3)
     if returncode != 0 or not is_finished(run_dir):
@@ -431,7 +432,8 @@ def main(argv: list[str] | None = None) -> int:
             rows = run_local(spec.runs, out_root, args.workers)
     except SweepInterrupted as exc:       # a readable table of what ran; the next call resumes the rest
         table = write_table(exc.rows, out_root)
-        plot_table(table, out_root, note=f"INTERRUPTED: {int(table['status'].isin(['ok', 'skipped']).sum())} of {len(table)} runs finished")
+        finished = int(table["status"].isin(["ok", "skipped"]).sum())
+        plot_table(table, out_root, note=f"INTERRUPTED: {finished} of {len(table)} runs finished")
         print(f"sweep {spec.name} INTERRUPTED: {table['status'].value_counts().to_dict()} → {out_root}/sweep.csv "
               "(run the same command again to resume)", file=sys.stderr)
         return 130
