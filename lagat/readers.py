@@ -386,8 +386,10 @@ def _mirror_backward(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
         return df
     # decided per location and direction (the recordings of one direction together: a recording may hold a
     # single row of it), per location and recording where the file has one direction
-    group = lambda t: t["location"].astype(str) + "/" + t["recording"].astype(str).str.replace(  # noqa: E731
-        r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
+    def group(t: pd.DataFrame) -> pd.Series:
+        return t["location"].astype(str) + "/" + t["recording"].astype(str).str.replace(
+            r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
+
     key = group(s).to_numpy()[1:][same]
     med = pd.Series(np.diff(s["x"].to_numpy())[same]).groupby(key).median()
     back = sorted(med.index[med < 0])
