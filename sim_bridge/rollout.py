@@ -107,16 +107,18 @@ class LaneGeometry:
         self.cw, self.x0, self.x1 = np.array(rows, dtype=float).reshape(-1, 3).T
         a = np.array(segs, dtype=float).reshape(-1, 7)
         self.seg_cw, self.sx0, self.sy0, self.sx1, self.sy1, self.w, self.lane = a.T
+        # per segment, once (lane_at runs for every driven vehicle each step): x span, run, rise and length
+        self.lo, self.hi = np.minimum(self.sx0, self.sx1), np.maximum(self.sx0, self.sx1)
+        self.dx, self.dy = self.sx1 - self.sx0, self.sy1 - self.sy0
+        self.abs_dx, self.seg_len = np.abs(self.dx), np.hypot(self.dx, self.dy)
 
     def lane_at(self, cw: int, x: float, y: float) -> tuple[int, bool]:
         """(canonical lane number or 0 when on no lane, whether x is within the carriageway's lanes)."""
         inside = bool((((self.cw == cw) & (self.x0 <= x) & (x <= self.x1))).any())
-        lo, hi = np.minimum(self.sx0, self.sx1), np.maximum(self.sx0, self.sx1)
-        cover = (self.seg_cw == cw) & (lo <= x) & (x <= hi) & (hi > lo)
-        dx, dy = self.sx1 - self.sx0, self.sy1 - self.sy0
+        cover = (self.seg_cw == cw) & (self.lo <= x) & (x <= self.hi) & (self.hi > self.lo)
         with np.errstate(divide="ignore", invalid="ignore"):
-            yc = self.sy0 + (x - self.sx0) * dy / dx                  # centre line's y at x
-            across = np.abs(yc - y) * np.abs(dx) / np.hypot(dx, dy)   # distance across the segment
+            yc = self.sy0 + (x - self.sx0) * self.dy / self.dx        # centre line's y at x
+            across = np.abs(yc - y) * self.abs_dx / self.seg_len      # distance across the segment
         hit = cover & (across <= self.w / 2)
         if not hit.any():
             return 0, inside
