@@ -49,7 +49,7 @@ from gymnasium import spaces
 
 from lagat.schema import HORIZON_STEPS
 from lagat.ssm import ssm_events
-from sim_bridge.scenario import ScenarioConfig, load_scenario
+from sim_bridge.scenario import ScenarioConfig, SSMSettings, load_scenario
 
 EGO_ID = "lagat_ego"
 EGO_ROLES = frozenset({"merge", "acceleration", "onramp"})   # lanes an ego can start on and merge from
@@ -120,10 +120,12 @@ class MergeZoneEnv(gym.Env):
         self.render_mode = render_mode
         cfg = self.config
         self.scenario = episode_scenario(cfg)
-        thr = dict(zip(self.scenario.ssm.measures, self.scenario.ssm.thresholds))
-        for key, measure, fallback in (("ttc_threshold_s", "TTC", 1.5), ("drac_threshold_mps2", "DRAC", 3.4)):
+        # the scenario's thresholds; a measure it leaves out takes the scenario defaults' (SSMSettings)
+        thr = {**dict(zip(SSMSettings.measures, SSMSettings.thresholds)),
+               **dict(zip(self.scenario.ssm.measures, self.scenario.ssm.thresholds))}
+        for key, measure in (("ttc_threshold_s", "TTC"), ("drac_threshold_mps2", "DRAC")):
             if cfg[key] is None:
-                cfg[key] = float(thr.get(measure, fallback))
+                cfg[key] = float(thr[measure])
         self.dt = self.scenario.step_s * cfg["frames_per_action"]
         self.metadata = {**self.metadata, "render_fps": round(1.0 / self.dt, 6)}   # one frame per agent step
         self.predictors = load_env_predictors(cfg["predictor"], cfg["checkpoint"])
