@@ -17,7 +17,7 @@ from lagat.checkpoint import save_checkpoint
 from lagat.model import LAGAT, ModelConfig
 from lagat.predictors import REFERENCE_CHECKPOINT
 from sim_bridge.envs.merge_zone import (EGO_FEATURES, FORECAST_FEATURES, NEIGHBOUR_FEATURES, REWARD_KEYS,
-                                        EnvConfigError, MergeZoneEnv)
+                                        EnvConfigError, MergeZoneEnv, make_vector_env)
 
 ENV_ID = "lagat/MergeZone-v0"
 FAST = {"warmup_s": 10.0, "duration_s": 8.0}
@@ -479,6 +479,58 @@ def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_cl
     finally:
         env.close()
     assert not folder.exists()                # and close() removes it
+
+
+LEAVES_NOTHING = """
+import os, tempfile
+import gymnasium as gym
+import numpy as np
+import sim_bridge.envs
+KW = dict(predictor="none", warmup_s=2.0, duration_s=1.0)
+
+def left() -> list[str]:
+    return sorted(n for n in os.listdir(tempfile.gettempdir()) if n.startswith("lagat_"))
+
+def vector_env():
+    vec = gym.make_vec("lagat/MergeZone-v0", num_envs=1, **KW)
+    vec.reset(seed=1)
+    vec.step(np.zeros((1, 1), np.float32))
+    assert left(), "no SUMO folder while the vector env runs"
+    return vec
+
+for end in ("close", "terminate", "drop"):
+    vec = vector_env()
+    vec.close() if end == "close" else vec.close(terminate=True) if end == "terminate" else None
+    del vec
+    assert not left(), f"after {end}: {left()}"
+env = gym.make("lagat/MergeZone-v0", **KW)
+env.reset(seed=1)
+env.close()
+assert not left(), f"after a single env's close: {left()}"
+kept = vector_env()                      # both left open at exit
+env = gym.make("lagat/MergeZone-v0", **KW)
+env.reset(seed=1)
+env.step(np.zeros(1, np.float32))
+"""
+
+
+def test_vector_and_single_envs_leave_no_folder_after_close_or_at_exit(tmp_path: Path) -> None:
+    """gymnasium kills an AsyncVectorEnv's workers (close(terminate=True), collection without close, daemons at
+    exit) before their envs' clean-up runs: each sub-env left its SUMO folder in the temp dir. Now the vector
+    env's main process removes them. In a subprocess, to see what is left after it exits."""
+    import os
+    import subprocess
+    import sys
+    proc = subprocess.run([sys.executable, "-c", LEAVES_NOTHING], env={**os.environ, "TMPDIR": str(tmp_path)},
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert not [p.name for p in tmp_path.glob("lagat_*")], "left after exit without close"
+
+
+def test_a_missing_temp_dir_is_refused_naming_the_key(tmp_path: Path) -> None:
+    for make in (MergeZoneEnv, make_vector_env):
+        with pytest.raises(EnvConfigError, match=r"'temp_dir': .*nowhere is not a folder"):
+            make(predictor="none", temp_dir=str(tmp_path / "nowhere"))
 
 
 @pytest.mark.parametrize("kw, key", [

@@ -111,6 +111,7 @@ class MergeZoneEnv(gym.Env):
             "sumo_warnings": False,        # SUMO's console warnings (emergency braking etc.)
             "render_size": (960, 240),     # rgb_array width, height in pixels
             "render_view_m": 120.0,        # length of road shown around the ego
+            "temp_dir": None,              # folder for the env's SUMO files folder; None = the system temp dir
         }
 
     def __init__(self, config: dict[str, Any] | None = None, render_mode: str | None = None, **options: Any) -> None:
@@ -135,8 +136,8 @@ class MergeZoneEnv(gym.Env):
         self.observation_space = spaces.Box(-np.inf, np.inf, shape=(n_obs,), dtype=np.float32)
         n_act = 2 if cfg["lane_change_action"] else 1
         self.action_space = spaces.Box(-1.0, 1.0, shape=(n_act,), dtype=np.float32)
-        self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_"))
-        self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
+        self._tmp: Path | None = None
+        self._cleanup: weakref.finalize | None = None
         self._sim = None
         self._preempted = False
         self._superseded = False
@@ -243,7 +244,8 @@ class MergeZoneEnv(gym.Env):
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
-        self._cleanup()
+        if self._cleanup is not None:
+            self._cleanup()
 
     # ---------------------------------------------------------------------------------------------- SUMO
     def _start_sumo(self, sumo_seed: int) -> None:
@@ -264,9 +266,8 @@ class MergeZoneEnv(gym.Env):
         elif _OWNER is not None and owner is None and libsumo.simulation.isLoaded():
             libsumo.close()          # its env was dropped without close(): nobody can step that simulation
             _OWNER = None
-        if not self._cleanup.alive:  # reset() after close(): a new folder for this episode's files
-            self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_"))
-            self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
+        if self._cleanup is None or not self._cleanup.alive:   # the first reset, or a reset after close()
+            self._make_folder()
         if libsumo.simulation.isLoaded():
             raise RuntimeError("libsumo already runs a simulation in this process (not a MergeZoneEnv's); "
                                "a MergeZoneEnv needs the process's libsumo to itself")
@@ -288,6 +289,14 @@ class MergeZoneEnv(gym.Env):
             set_torch_threads(self.config["torch_threads"])
             self._buffer = HistoryBuffer()
             self._online = OnlinePredictor(self.predictors)
+
+    def _make_folder(self) -> None:
+        """A folder for SUMO's files (routes, collision output, log), removed on close(), when the env is
+        collected and at exit. Made at reset, not in ``__init__``: the env an ``AsyncVectorEnv`` makes in the main
+        process only to read the spaces never resets. Under ``temp_dir`` where set (``make_vector_env`` sets a
+        folder of the main process, which removes it: gymnasium kills its workers before this clean-up runs)."""
+        self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_", dir=self.config["temp_dir"]))
+        self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
 
     def _drop_superseded(self) -> None:
         """Let go of a simulation that another one of this process replaced (a ``sim_bridge.run`` or any
@@ -595,21 +604,46 @@ class MergeZoneEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------- helpers
-def make_vector_env(num_envs: int = 1, **kwargs: Any) -> gym.vector.AsyncVectorEnv:
-    """``num_envs`` MergeZone envs, each in a process of its own (``AsyncVectorEnv``); ``kwargs`` go to
-    ``gymnasium.make`` (config keys, ``render_mode``, ``max_episode_steps``).
+def make_vector_env(num_envs: int = 1, **kwargs: Any) -> "MergeZoneVectorEnv":
+    """``num_envs`` MergeZone envs, each in a process of its own (``MergeZoneVectorEnv``, an ``AsyncVectorEnv``);
+    ``kwargs`` go to ``gymnasium.make`` (config keys, ``render_mode``, ``max_episode_steps``).
 
     The env's ``vector_entry_point``, so that ``gymnasium.make_vec(id, num_envs=N)`` works: without one
     make_vec defaults to ``SyncVectorEnv``, all envs in one process, where libsumo runs one simulation, so each
     sub-env's reset took it from the one before and the first ``step`` raised. Pass
     ``vectorization_mode="async"`` to make_vec for its ``wrappers`` / ``vector_kwargs`` (this mode refuses
-    them)."""
-    from functools import partial
+    them; its workers' folders are then removed only by ``close()``)."""
     if not isinstance(num_envs, numbers.Integral) or num_envs < 1:
         raise EnvConfigError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
-    # the module-qualified id registers the env in a worker that did not inherit the registry (spawn)
-    return gym.vector.AsyncVectorEnv([partial(gym.make, "sim_bridge.envs:lagat/MergeZone-v0", **kwargs)
-                                      for _ in range(int(num_envs))])
+    return MergeZoneVectorEnv(int(num_envs), kwargs)
+
+
+class MergeZoneVectorEnv(gym.vector.AsyncVectorEnv):
+    """An ``AsyncVectorEnv`` of MergeZone envs whose SUMO folders lie in one folder of this (the main) process,
+    removed on ``close()``, when the vector env is collected and at exit.
+
+    gymnasium kills the workers (``close(terminate=True)``, collection without ``close()``, daemon processes at
+    exit) before their envs' own clean-up runs: each sub-env left its folder (~12 KB) in the temp dir."""
+
+    def __init__(self, num_envs: int, kwargs: dict[str, Any]) -> None:
+        from functools import partial
+        if kwargs.get("temp_dir") is not None:
+            merge_config(MergeZoneEnv.default_config(), {"temp_dir": kwargs["temp_dir"]})   # gym.make's error
+        folder = tempfile.mkdtemp(prefix="lagat_vec_", dir=kwargs.get("temp_dir"))
+        self._remove_folder = weakref.finalize(self, shutil.rmtree, folder, True)
+        # the module-qualified id registers the env in a worker that did not inherit the registry (spawn)
+        make = partial(gym.make, "sim_bridge.envs:lagat/MergeZone-v0", **{**kwargs, "temp_dir": folder})
+        try:
+            super().__init__([make] * num_envs)
+        except BaseException:
+            self._remove_folder()
+            raise
+
+    def close_extras(self, timeout: float | None = None, terminate: bool = False) -> None:
+        try:
+            super().close_extras(timeout=timeout, terminate=terminate)
+        finally:
+            self._remove_folder()
 
 
 def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
@@ -634,10 +668,13 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
         cfg[key] = int(cfg[key])                        # numpy integers (from tuners) included
     if not isinstance(cfg["scenario"], (str, Path)):
         raise EnvConfigError(f"config key 'scenario': expected a scenario name or .toml path, got {cfg['scenario']!r}")
-    for key in ("checkpoint", "ego_lane", "ego_vtype"):
-        if cfg[key] is not None and not isinstance(cfg[key], (str, Path) if key == "checkpoint" else str):
-            raise EnvConfigError(f"config key {key!r}: expected None or a {'path' if key == 'checkpoint' else 'string'}"
+    for key in ("checkpoint", "temp_dir", "ego_lane", "ego_vtype"):
+        path = key in ("checkpoint", "temp_dir")
+        if cfg[key] is not None and not isinstance(cfg[key], (str, Path) if path else str):
+            raise EnvConfigError(f"config key {key!r}: expected None or a {'path' if path else 'string'}"
                                  f", got {cfg[key]!r}")
+    if cfg["temp_dir"] is not None and not Path(cfg["temp_dir"]).is_dir():
+        raise EnvConfigError(f"config key 'temp_dir': {cfg['temp_dir']} is not a folder")
     for key in ("lane_change_action", "sumo_warnings"):
         if not isinstance(cfg[key], bool):
             raise EnvConfigError(f"config key {key!r}: expected True or False, got {cfg[key]!r}")
