@@ -173,19 +173,42 @@ def _simulation_settings(config: dict) -> dict:
     return {k: v for k, v in config.items() if k not in rf.NON_SIMULATION_KEYS}
 
 
+def network_match(recorded: dict, net_file: Path) -> str:
+    """How the network a run recorded (its provenance ``inputs["network"]``) stands to ``net_file``: "same" (the
+    same file unchanged, or a copy of it), "edited" (the same file, or the same site of ours, changed since) or
+    "other" (another network, e.g. a ``merge.net.xml`` from another folder: the same stem gives the same name).
+    Our sites' built nets go by their name, which holds the digest of their sources (the file carries
+    netconvert's date); a user's net by its path and content."""
+    path = Path(str(recorded.get("path", "")))
+    if path.parent.name == "_build" and net_file.parent.name == "_build":
+        if path.name == net_file.name:
+            return "same"
+        return "edited" if path.name.rsplit("-", 1)[0] == net_file.name.rsplit("-", 1)[0] else "other"
+    if recorded.get("sha256") == file_digest(net_file)["sha256"]:
+        return "same"
+    return "edited" if path.resolve() == net_file.resolve() else "other"
+
+
+def recorded_network(run_dir: Path) -> dict | None:
+    """The network record of the run in ``run_dir`` (its provenance.json), None where there is no readable one."""
+    try:
+        net = json.loads((run_dir / rf.PROVENANCE_JSON).read_text())["inputs"]["network"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+    return net if isinstance(net, dict) and "path" in net else None
+
+
 def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path, net_file: Path) -> list[Path]:
     """The recording files already in ``out_dir`` if a complete run of this very configuration made them
-    (its config.json equals ``config`` up to ``run_folder.NON_SIMULATION_KEYS``) on this very network (``net_file``: the
-    built net's name holds the digest of its sources, while the file itself carries netconvert's date) and with
-    this very routes file (a ``--routes`` / ``routes_file`` is compared by content); [] when they must be
-    recorded."""
+    (its config.json equals ``config`` up to ``run_folder.NON_SIMULATION_KEYS``) on this very network
+    (``network_match``) and with this very routes file (a ``--routes`` / ``routes_file`` is compared by content);
+    [] when they must be recorded."""
+    net = recorded_network(run_dir)
     try:
         stored = json.loads((run_dir / rf.CONFIG_JSON).read_text())
         partial = json.loads((run_dir / rf.METRICS_JSON).read_text()).get("partial", True)
         inputs = json.loads((run_dir / rf.PROVENANCE_JSON).read_text())["inputs"]
-        net = inputs["network"]
-        same_net = Path(net["path"]).name == net_file.name and (   # a user's --net file: by its content
-            net_file.parent.name == "_build" or net["sha256"] == file_digest(net_file)["sha256"])
+        same_net = net is not None and network_match(net, net_file) == "same"
         same_routes = not rf.changed_inputs(inputs, ["routes"])      # a --routes / routes_file edited in place
     except (OSError, ValueError, KeyError, TypeError):
         return []
@@ -196,6 +219,19 @@ def current_recording(run_dir: Path, config: dict, fmt: str, out_dir: Path, net_
     if not files or any(p.with_suffix(p.suffix + ".PARTIAL").exists() for p in files):
         return []
     return files
+
+
+def other_network_error(out_dir: Path, name: str, seed: int, net_file: Path, by_net: bool) -> str | None:
+    """Why recording into ``out_dir`` is refused: it holds ``<name>_seed<seed>`` recorded (its run folder beside
+    it) from another network, which this recording would replace; None when it does not. A recording is named
+    after the net file's stem or the scenario's name, so two ``merge.net.xml`` of different folders meet there."""
+    net = recorded_network(out_dir / f"{name}_seed{seed}_run")
+    if net is None or network_match(net, net_file) != "other":
+        return None
+    named, rename = (("the --net file's stem", "rename one of the net files") if by_net else
+                     ("the scenario's name", "give one scenario another name"))
+    return (f"--out {out_dir} already holds {name}_seed{seed} recorded from {net['path']}, another network than "
+            f"{net_file} (the name {name!r} is {named}); record into another --out, or {rename}")
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -222,29 +258,38 @@ def main(argv: list[str] | None = None) -> int:
         if not (args.from_run / rf.TRAJECTORIES).is_file() or not cfg_path.is_file():
             parser.exit(2, f"error: {args.from_run}: not a run folder (needs {rf.TRAJECTORIES} and {rf.CONFIG_JSON})\n")
         cfg_d = json.loads(cfg_path.read_text())
-        scenario, seed, net = cfg_d["name"], int(cfg_d["seed"]), cfg_d["net"]
-        run_dir, metrics = args.from_run, json.loads((args.from_run / rf.METRICS_JSON).read_text())
+        scenario, seed, net, source = cfg_d["name"], int(cfg_d["seed"]), cfg_d["net"], str(cfg_d.get("source", ""))
     else:
         try:
             cfg = config_from_args(args)
         except ScenarioError as exc:
             parser.exit(2, f"error: {exc}\n")
-        scenario, seed, net = cfg.name, cfg.seed, cfg.net
+        scenario, seed, net, source = cfg.name, cfg.seed, cfg.net, cfg.source
+    try:
+        net_file = resolve_net(net)
+    except SimulationError as exc:       # no network to build (or the run's net file is gone): nothing recorded
+        print(f"error: {exc}", file=sys.stderr)
+        return 1
+    refused = other_network_error(out_dir, scenario, seed, net_file, by_net=source.startswith("--net "))
+    if refused:
+        parser.exit(2, f"error: {refused}\n")
+    if args.from_run:
+        run_dir, metrics = args.from_run, json.loads((args.from_run / rf.METRICS_JSON).read_text())
+    else:
         run_dir = out_dir / f"{scenario}_seed{seed}_run"
+        if args.skip_if_current:
+            current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir, net_file)
+            for p in current:
+                print(f"up to date: {p}")
+            if current:
+                return 0
         try:
-            if args.skip_if_current:
-                current = current_recording(run_dir, rf.jsonable(config_dict(cfg)), args.format, out_dir,
-                                            resolve_net(net))
-                for p in current:
-                    print(f"up to date: {p}")
-                if current:
-                    return 0
             metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
-        except SimulationError as exc:   # no network to build, or SUMO refused to start: nothing recorded
+        except SimulationError as exc:   # SUMO refused to start: nothing recorded
             print(f"error: {exc}", file=sys.stderr)
             return 1
     traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)
-    lane_map = load_lane_map(resolve_net(net))
+    lane_map = load_lane_map(net_file)
     paths = recording_files(traj, lane_map, scenario, seed, args.format, out_dir)
     for p in paths:
         print(f"wrote {p}")

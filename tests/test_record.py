@@ -202,3 +202,30 @@ def test_from_run_of_a_relative_user_net_works_from_another_directory(tmp_path: 
     assert record_main(["--from-run", str(tmp_path / "rec" / "two_seed1_run"), "--format", "ute",
                         "--out", str(tmp_path / "rec")]) == 0
     assert (tmp_path / "rec" / "two_seed1.csv").is_file()
+
+
+@pytest.mark.parametrize("skip", [[], ["--skip-if-current"]])
+def test_a_second_net_of_the_same_stem_is_refused_naming_both(tmp_path: Path, capsys: pytest.CaptureFixture,
+                                                              skip: list[str]) -> None:
+    """Two ``drop.net.xml`` of different folders recorded into one --out: both are named ``drop_seed1`` (the file's
+    stem), and the second replaced the first's recording and run silently. Now it is refused, naming both nets;
+    the same net (edited in place: test_skip_if_current_records_again_after_an_input_was_edited) records again."""
+    from loop_nets import build_lane_drop_net, write_flow_routes
+    first, second = build_lane_drop_net(tmp_path / "a"), build_lane_drop_net(tmp_path / "b", length_2lane=250.0)
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=30.0)
+    out = tmp_path / "rec"
+    args = ["--routes", str(routes), "--format", "ute", "--duration", "5", "--warmup", "5", "--no-progress", *skip]
+    assert record_main(["--net", str(first), "--out", str(out), *args]) == 0
+    kept = (out / "drop_seed1.csv").read_bytes()
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        record_main(["--net", str(second), "--out", str(out), *args])
+    err = capsys.readouterr().err.strip()
+    assert exc.value.code == 2 and len(err.splitlines()) == 1
+    assert f"recorded from {first.resolve()}, another network than {second.resolve()}" in err
+    assert "the --net file's stem" in err and "another --out" in err
+    assert (out / "drop_seed1.csv").read_bytes() == kept
+    assert record_main(["--net", str(second), "--out", str(tmp_path / "rec_b"), *args]) == 0   # its own --out
+    with pytest.raises(SystemExit):                        # nor does --from-run of it overwrite the first
+        record_main(["--from-run", str(tmp_path / "rec_b" / "drop_seed1_run"), "--format", "ute", "--out", str(out)])
+    assert (out / "drop_seed1.csv").read_bytes() == kept
