@@ -56,7 +56,7 @@ def time_space_predictors(names: Iterable[str]) -> list[str]:
 @dataclass(frozen=True)
 class ClosedLoopConfig:
     predict_every: int = 1          # steps between prediction ticks (1 = every 0.1 s)
-    conflict_every: int = 10        # score the conflicts of the first tick of every block of this many steps
+    conflict_every: int = 10        # score the first tick of every block of this many steps, from the first tick
     threads: int | None = None      # torch intra-op threads (default 1, see online.set_torch_threads)
     plots: bool = True
     plot_every: int = 50            # frames between time-space samples

@@ -304,14 +304,19 @@ class ConflictPredictionScorer:
         self.every_steps = max(1, int(every_steps))
         self._rows: list[np.ndarray] = []     # [k, 5]: tick index, horizon index, predictor index, a, b
         self.ticks: list[_TickNodes] = []
+        self._origin: int | None = None      # frame of the first tick offered: where the blocks start
         self._last: int | None = None
         self.pair_table = pd.DataFrame(columns=list(PAIR_COLUMNS))   # set by ``result`` (pair_count_rows)
         self.lead_table = pd.DataFrame(columns=list(LEAD_COLUMNS))   # set by ``result``: one row per detection
 
     def wants(self, frame: int) -> bool:
         """Whether the (completed, in order) tick of ``frame`` is scored: the first tick of each block of
-        ``every_steps`` frames (frame % every_steps == 0 when every step is predicted)."""
-        block = frame // self.every_steps
+        ``every_steps`` frames, the blocks counted from the first tick offered. Blocks on the frame number itself
+        cut the first one short wherever the first tick is not a multiple of ``every_steps`` (frame 630 on
+        sqm_w2, after 60 s of warm-up and 3 s of history: 630 and 640 with blocks of 20)."""
+        if self._origin is None:
+            self._origin = frame
+        block = (frame - self._origin) // self.every_steps
         if block == self._last:
             return False
         self._last = block

@@ -482,7 +482,8 @@ def test_conflict_tick_spacing_is_reported_when_it_is_not_the_block_length() -> 
     and blocks of 10 they are 9 or 12 steps apart; with ticks every 10 and blocks of 5, every tick, 10 apart."""
     from sim_bridge.conflict_prediction import ConflictPredictionScorer, tick_spacing_steps
     from sim_bridge.conflict_prediction import spacing_phrase
-    for pe, ce, want in ((1, 10, [10, 10]), (3, 10, [9, 12]), (10, 5, [10, 10]), (2, 10, [10, 10])):
+    for pe, ce, want in ((1, 10, [10, 10]), (3, 10, [9, 12]), (10, 5, [10, 10]), (2, 10, [10, 10]),
+                         (1, 20, [20, 20])):
         sc = ConflictPredictionScorer(["cv"], every_steps=ce)
         frames = [f for f in range(630, 1200, pe) if sc.wants(f)]
         assert tick_spacing_steps(np.array(frames) * 0.1, 0.1) == want, (pe, ce)
@@ -490,3 +491,15 @@ def test_conflict_tick_spacing_is_reported_when_it_is_not_the_block_length() -> 
     assert spacing_phrase({"every_steps": 5, "spacing_steps": [10, 10]}) == "the first tick of every 5 steps, 10 steps apart"
     assert spacing_phrase({"every_steps": 10}) == "every 10 steps"          # a section made before spacing_steps
     assert ConflictPredictionScorer(["cv"]).result(pd.DataFrame())["spacing_steps"] is None
+
+
+def test_conflict_ticks_are_evenly_spaced_from_the_first_tick(tmp_path: Path) -> None:
+    """The blocks of ``--conflict-every`` start at the first tick: after 6 s of warm-up and 3 s of history the
+    first tick is frame 90, in the middle of a block of 20 counted on the frame number (80–99), which made the
+    first two scored ticks 10 steps apart."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=12.0, warmup_s=6.0, seed=1)
+    loop = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], None)),
+                              ClosedLoopConfig(conflict_every=20, plots=False, ssm_agreement=False))
+    m = run(cfg, tmp_path, [loop], progress=False)
+    assert loop.conflicts.ticks[0].t == pytest.approx(9.0)           # the run's first tick is scored
+    assert m["conflict_prediction"]["ticks"] >= 3 and m["conflict_prediction"]["spacing_steps"] == [20, 20]
