@@ -174,12 +174,13 @@ class LaneMap:
         return f"_{self.carriageways[cw_index].name}" if self.two_way else ""
 
 
-def _lane_direction(shape: np.ndarray) -> tuple[np.ndarray, float]:
-    seg = np.diff(shape, axis=0)
-    length = float(np.linalg.norm(seg, axis=1).sum())
-    total = seg.sum(axis=0)
+def _chord(shape: np.ndarray, degenerate: tuple[float, float]) -> np.ndarray:
+    """Unit vector from the first to the last point of a centre line [P, 2] (its segments summed), or
+    ``degenerate`` where the two coincide: the caller's choice, +x for the frame's axis (where such a lane also
+    weighs nothing), zero in ``_through_edge`` (an edge without a course votes for no alignment)."""
+    total = np.diff(shape, axis=0).sum(axis=0)
     norm = np.linalg.norm(total)
-    return (total / norm if norm > 0 else np.array([1.0, 0.0])), length
+    return total / norm if norm > 0 else np.array(degenerate, dtype=float)
 
 
 def _lane_offset(ends: np.ndarray, road_width: float) -> float:
@@ -253,23 +254,16 @@ def _components(edges: list, edge_index: dict[str, int]) -> list[int]:
     return [find(i) for i in range(len(edges))]
 
 
-def _chord(edge) -> np.ndarray:
-    """Unit vector from the first to the last point of an edge's centre line (zero for a degenerate one)."""
-    shape = np.asarray(edge.getShape(), dtype=float)[:, :2]
-    d = shape[-1] - shape[0]
-    n = float(np.linalg.norm(d))
-    return d / n if n > 0 else d
-
-
 def _through_edge(group: list, other_side: list):
     """The road among edges that join (or split) at a node: the one with the most lanes; among equally wide ones,
     the one most nearly in line with the edges on the node's other side (a ramp meets the road at an angle),
     then the longest. By lanes and length alone, a 2-lane on-ramp longer than the road's 2-lane edge upstream
     of the node was taken for the road, and the road's lanes became 'onramp' (is_merge_lane on the main road)."""
     most = max(e.getLaneNumber() for e in group)
-    ref = sum((_chord(e) * e.getLaneNumber() for e in other_side), np.zeros(2))
+    chord = {e: _chord(np.asarray(e.getShape(), dtype=float)[:, :2], (0.0, 0.0)) for e in (*group, *other_side)}
+    ref = sum((chord[e] * e.getLaneNumber() for e in other_side), np.zeros(2))
     return max((e for e in group if e.getLaneNumber() == most),
-               key=lambda e: (round(float(_chord(e) @ ref), 6), e.getLength()))
+               key=lambda e: (round(float(chord[e] @ ref), 6), e.getLength()))
 
 
 def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
@@ -376,8 +370,8 @@ def load_lane_map(net_file: str | Path) -> LaneMap:
         ref_lanes = [ln for ln in cw_lanes if rec[ln.getEdge().getID()]] or cw_lanes
         # the frame follows the main road: a ramp joining at an angle must not tilt it or move its left edge
         road = [ln for ln in ref_lanes if role_of[ln.getID()] == "main"] or ref_lanes
-        dirs = [_lane_direction(shapes[ln.getID()]) for ln in road]
-        mean_dir = sum(d * length for d, length in dirs)
+        mean_dir = sum(_chord(s, (1.0, 0.0)) * float(np.linalg.norm(np.diff(s, axis=0), axis=1).sum())
+                       for s in (shapes[ln.getID()] for ln in road))   # weighted by each lane's length
         along = mean_dir / np.linalg.norm(mean_dir)
         left = np.array([-along[1], along[0]])
         pts = np.vstack([shapes[ln.getID()] for ln in ref_lanes])

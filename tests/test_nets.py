@@ -104,6 +104,16 @@ def test_ngsim_lane_ids_from_metadata() -> None:
     assert i80.lanes["i_m2_6"].lane == 1 and i80.carriageways[0].lane_count == 7
 
 
+def test_a_centre_line_without_a_course_takes_the_callers_direction() -> None:
+    """One chord for both uses: a zero-length (or closed) centre line has no direction, so the frame's axis
+    takes +x (such a lane weighs nothing there) and ``_through_edge`` zero (it votes for no alignment)."""
+    from sim_bridge.network import _chord
+    for shape in ([[3.0, 4.0], [3.0, 4.0]], [[0.0, 0.0], [5.0, 1.0], [0.0, 0.0]]):
+        assert _chord(np.array(shape), (1.0, 0.0)).tolist() == [1.0, 0.0]
+        assert _chord(np.array(shape), (0.0, 0.0)).tolist() == [0.0, 0.0]
+    assert _chord(np.array([[1.0, 1.0], [4.0, 3.0], [4.0, 5.0]]), (0.0, 0.0)) == pytest.approx([0.6, 0.8])
+
+
 def _strip_annotations(src: Path, dst: Path, site: str) -> Path:
     dst.mkdir(parents=True)
     for f in (src / site).iterdir():
