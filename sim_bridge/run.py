@@ -324,9 +324,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
     predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
     SUMO starts; a bad one raises ``CheckpointError`` / ``FileNotFoundError`` / ``ValueError``."""
-    if getattr(args, "no_predict", False):
-        if getattr(args, "drive_share", 0.0):
-            raise ValueError("--drive-share needs a predictor (drop --no-predict)")
+    if getattr(args, "no_predict", False):   # main refused every PREDICTION_FLAGS flag given with it
         return []
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.online import load_predictors, resolve_predictors
@@ -362,7 +360,25 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     return observers
 
 
-def main(argv: list[str] | None = None) -> int:
+#: flags (argparse dests) that only act on prediction: ``build_observers`` reads none of them with --no-predict
+PREDICTION_FLAGS = ("checkpoint", "predictors", "predict_every", "conflict_every", "threads", "no_plots",
+                    "pipeline", "compile", "drive_share", "drive_predictor")
+
+
+def parse_args_noting_given(parser: argparse.ArgumentParser, argv: list[str] | None,
+                            dests: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+    """``parser.parse_args(argv)`` and which of ``dests`` the command line gave — also one typed out with its
+    default value (``--conflict-every 10``), which comparing with the default would miss; argparse leaves
+    an attribute already in the namespace alone, so a placeholder there survives exactly when not given."""
+    unset = object()
+    args = parser.parse_args(argv, argparse.Namespace(**dict.fromkeys(dests, unset)))
+    given = [d for d in dests if getattr(args, d) is not unset]
+    for dest in set(dests) - set(given):
+        setattr(args, dest, parser.get_default(dest))
+    return args, given
+
+
+def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.run", description=__doc__.splitlines()[0])
     add_run_arguments(parser)
     parser.add_argument("--no-predict", action="store_true", help="run SUMO and the SSM device only")
@@ -388,7 +404,15 @@ def main(argv: list[str] | None = None) -> int:
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")
-    args = parser.parse_args(argv)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args, given = parse_args_noting_given(parser, argv, PREDICTION_FLAGS)
+    if args.no_predict and given:    # were silently ignored: the run has no prediction for them to set
+        flags = ", ".join(f"--{d.replace('_', '-')}" for d in given)
+        parser.error(f"{flags} {'acts' if len(given) == 1 else 'act'} only with prediction on; not with --no-predict")
     try:
         cfg = config_from_args(args)
     except ScenarioError as exc:

@@ -388,6 +388,29 @@ def test_cli_refuses_a_seed_sumo_cannot_take(value: str, capsys) -> None:
         capsys.readouterr().err
 
 
+PREDICTION_ONLY = [["--checkpoint", "results/reference/lagat_finetuned.pt"], ["--predictors", "cv"],
+                   ["--predict-every", "2"], ["--conflict-every", "20"], ["--threads", "2"], ["--no-plots"],
+                   ["--pipeline"], ["--compile"], ["--drive-share", "0"], ["--drive-predictor", "cv"]]
+
+
+@pytest.mark.parametrize("flags", [*PREDICTION_ONLY, ["--conflict-every", "10"]], ids=lambda f: " ".join(f))
+def test_cli_refuses_a_prediction_flag_with_no_predict(tmp_path: Path, flags: list[str], capsys) -> None:
+    """Each flag only acts on prediction; with --no-predict it was silently ignored (one typed out with its
+    default value too). Refused before SUMO starts (the short run keeps the unfixed code's run brief)."""
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", "--no-predict", *flags, "--duration", "1", "--warmup", "0", "--no-progress",
+              "--out", str(out)])
+    err = capsys.readouterr().err
+    assert stop.value.code == 2 and f"error: {flags[0]} acts only with prediction on; not with --no-predict" in err
+    assert not out.exists()
+
+
+def test_every_prediction_only_flag_is_tested() -> None:
+    from sim_bridge.run import PREDICTION_FLAGS
+    assert sorted(f[0] for f in PREDICTION_ONLY) == sorted(f"--{d.replace('_', '-')}" for d in PREDICTION_FLAGS)
+
+
 # ------------------------------------------------------------------ calibration targets (full runs, slow)
 @pytest.mark.slow
 def test_sqm_w2_calibration_targets(tmp_path: Path) -> None:
