@@ -95,6 +95,13 @@ def default_location(path: Path) -> str:
     return re.sub(r"_seed\d+(_.*)?$", "", path.stem)
 
 
+def option_hint(name: str, value: str | None = None) -> str:
+    """A reader option as both kinds of caller write it, ``format='ute' (--format ute)``: the messages reach
+    users of the Python API and of the CLIs (``lagat.data``, ``lagat.train``, ``lagat.evaluate``) alike."""
+    flag = f"--{name.replace('_', '-')}"
+    return f"{name}= ({flag})" if value is None else f"{name}={value!r} ({flag} {value})"
+
+
 def detect_format(path: str | Path) -> str:
     """Format from the content: header names (CSV) or 18 numeric whitespace fields (NGSIM .txt)."""
     path = Path(path)
@@ -114,7 +121,7 @@ def detect_format(path: str | Path) -> str:
         if _ute_field_of(cols, "vehicle_id") and ute_hits >= 4:
             return "ute"
         raise DataError(f"{path}: cannot detect the format from the header {sorted(cols)[:8]}...; "
-                        f"pass format= one of {FORMATS}")
+                        f"pass {option_hint('format')} one of {FORMATS}")
     tokens = first.split()
     if len(tokens) == len(NGSIM_TXT_COLUMNS) and all(_is_number(t) for t in tokens):
         return "ngsim_txt"
@@ -342,7 +349,7 @@ def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> t
     missing = [c for c in need if c.lower() not in lower]
     if missing:
         looks_ute = _ute_field_of(set(lower), "vehicle_id") and _ute_field_of(set(lower), "x")
-        hint = "; the header looks like a UTE file: use format='ute'" if looks_ute else ""
+        hint = f"; the header looks like a UTE file: use {option_hint('format', 'ute')}" if looks_ute else ""
         raise DataError(f"{path}: NGSIM CSV column(s) {missing} missing (columns found: "
                         f"{list(raw.columns)[:10]}...){hint}")
     raw = raw.rename(columns={lower[c.lower()]: c for c in need})
@@ -479,7 +486,8 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         missing.append("time|frame")
     if missing:
         lower = {c.lower() for c in raw.columns}
-        hint = "; the header looks like NGSIM: use format='ngsim_csv'" if {"local_x", "local_y"} <= lower else ""
+        hint = f"; the header looks like NGSIM: use {option_hint('format', 'ngsim_csv')}" \
+            if {"local_x", "local_y"} <= lower else ""
         tried = {m: aliases.get(m, aliases.get("time", [])) for m in missing}
         raise DataError(f"{path}: UTE column(s) missing for {missing} (aliases tried: {tried}; columns found: "
                         f"{list(raw.columns)[:12]}); pass aliases={{...}}{hint}")
@@ -516,7 +524,8 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
                      f"{options.default_width_m} m used")
     if "length" in col and options.units == "m" and np.median(length) > 9.0:
         raise DataError(f"{path}: column {col['length']!r}: median vehicle length {np.median(length):.2f} m "
-                        f"is not plausible (cars are ~4.5 m): the data look like feet; pass units='ft' (--units ft)")
+                        f"is not plausible (cars are ~4.5 m): the data look like feet; "
+                        f"pass {option_hint('units', 'ft')}")
     location = options.location or default_location(path)
     recording = np.full(n, options.recording or path.stem, dtype=object)
     if "direction" in col:

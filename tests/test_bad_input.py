@@ -65,12 +65,13 @@ CASES = [
     ("empty file", text(""), None, {}, r"empty file"),
     ("empty file, explicit format", text(""), "ngsim_txt", {}, r"empty file"),
     ("header only", text(",".join(BASE.columns) + "\n"), None, {}, r"no data rows"),
-    ("UTE read as NGSIM CSV", ute(), "ngsim_csv", {}, r"looks like a UTE file: use format='ute'"),
+    ("UTE read as NGSIM CSV", ute(), "ngsim_csv", {}, r"looks like a UTE file: use format='ute' \(--format ute\)"),
     ("UTE read as NGSIM txt", ute(), "ngsim_txt", {}, r"not an NGSIM \.txt file"),
-    ("NGSIM read as UTE", ngsim(None), "ute", {}, r"use format='ngsim_csv'"),
+    ("NGSIM read as UTE", ngsim(None), "ute", {}, r"use format='ngsim_csv' \(--format ngsim_csv\)"),
     ("txt with 17 columns", text("1 2 3 4 5 6 7 8 9 10 11 12 13 14 15 16 17\n"), "ngsim_txt", {},
      r"needs 18 whitespace columns, found 17"),
     ("undetectable", text("hello world\n"), None, {}, r"cannot detect the format"),
+    ("undetectable header", text("a,b,c\n1,2,3\n"), None, {}, r"cannot detect.*pass format= \(--format\) one of"),
     ("UTE renamed x", ute(lambda d: d.rename(columns={"x-axis position(m)": "xpos"})), None, {},
      r"missing for \['x'\].*aliases"),
     ("UTE NaN y", ute(setval("y-axis position(m)", 20, np.nan)), None, {},
@@ -79,7 +80,8 @@ CASES = [
     ("UTE negative time step", ute(setval("Time(s)", 10, 0.1)), None, {},
      r"line 12: non-positive time step within vehicle 1"),
     ("UTE feet declared as metres", ute(lambda d: d.assign(**{
-        "VehicleLength(meter)": 15.0, "VehicleWidth(meter)": 6.0})), None, {}, r"look like feet; pass units='ft'"),
+        "VehicleLength(meter)": 15.0, "VehicleWidth(meter)": 6.0})), None, {},
+     r"look like feet; pass units='ft' \(--units ft\)"),
     ("UTE feet positions, m/s speeds", ute(lambda d: d.assign(**{
         "x-axis position(m)": d["x-axis position(m)"] / 0.3048})), None, {}, r"mixed units"),
 ]
@@ -167,6 +169,15 @@ def test_clis_report_bad_data_in_one_line(tmp_path, capsys):
             err = capsys.readouterr().err
             assert re.search(pattern, err) and "Traceback" not in err, err
     assert not (tmp_path / "t").exists()                 # nothing written for a refused run
+
+
+def test_a_format_hint_names_the_cli_flag(tmp_path, capsys):
+    """The readers' hint read format='ute', the Python API's spelling; a CLI user needs the flag too."""
+    from lagat.data import main as data
+    path = ute()(tmp_path / "ute.csv")
+    assert data(["inspect", str(path), "--format", "ngsim_csv"]) == 2
+    err = capsys.readouterr().err
+    assert "use format='ute' (--format ute)" in err and err.count("\n") == 1, err
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "two"])
