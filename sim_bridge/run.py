@@ -320,6 +320,20 @@ def _parse_assignment(text: str) -> tuple[str, float | str]:
         return key.strip(), value.strip()
 
 
+def predictor_spec(predictors: str | None, checkpoint: str | Path | None) -> tuple[list[tuple[str, Path | None]], Path]:
+    """A ``--predictors`` list as ``(name, checkpoint or None)`` pairs, resolved against ``checkpoint`` (the
+    reference one when None), and that LA-GAT checkpoint. Names and files are checked but nothing is loaded, so
+    a CLI that starts runs (this one, sweep_bench) refuses a bad value before any; raises ``ValueError`` /
+    ``FileNotFoundError`` with the message to print."""
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    from sim_bridge.online import resolve_predictors
+    ckpt = Path(checkpoint) if checkpoint else REFERENCE_CHECKPOINT
+    if checkpoint and not ckpt.is_file():
+        raise FileNotFoundError(f"--checkpoint {ckpt}: file not found")
+    names = [n for n in predictors.split(",") if n.strip()] if predictors else None
+    return resolve_predictors(names, ckpt), ckpt
+
+
 def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:
     """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
     predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
@@ -327,16 +341,11 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
     if getattr(args, "no_predict", False):   # main refused every PREDICTION_FLAGS flag given with it
         return []
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
-    from sim_bridge.online import load_predictors, resolve_predictors
+    from sim_bridge.online import load_predictors
     from sim_bridge.predict_worker import resolve_pipeline
-    from lagat.predictors import REFERENCE_CHECKPOINT
-    explicit = getattr(args, "checkpoint", None) or config.checkpoint
-    ckpt = Path(explicit) if explicit else REFERENCE_CHECKPOINT
-    if explicit and not ckpt.is_file():
-        raise FileNotFoundError(f"--checkpoint {ckpt}: file not found")
-    names = [n for n in args.predictors.split(",") if n.strip()] if getattr(args, "predictors", None) else None
-    spec = resolve_predictors(names, ckpt)
-    if names is None and not any(path is not None for _, path in spec):
+    listed = getattr(args, "predictors", None)
+    spec, ckpt = predictor_spec(listed, getattr(args, "checkpoint", None) or config.checkpoint)
+    if not listed and not any(path is not None for _, path in spec):
         print(f"warning: no checkpoint at {ckpt}; predicting with the baselines only (cv, ca)", file=sys.stderr)
     predictors = load_predictors(spec)
     cl = ClosedLoopConfig(predict_every=getattr(args, "predict_every", 1),

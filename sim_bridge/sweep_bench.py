@@ -13,6 +13,7 @@ import time
 from pathlib import Path
 
 from lagat.cli_checks import refuse_below_one
+from sim_bridge.run import predictor_spec
 from sim_bridge.scenario import ScenarioError, load_scenario
 from sim_bridge.sweep import RunSpec, run_local
 
@@ -39,14 +40,19 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     # refused before any run: --runs 0 printed a meaningless speed-up, --workers 0 was a ProcessPool traceback,
-    # a bad duration or scenario surfaced only as the first run's failure (exit 1)
+    # a bad duration, scenario or predictor surfaced only as the first run's failure (exit 1)
     refuse_below_one(parser, args, "runs", "workers")
     if not (math.isfinite(args.duration) and args.duration > 0):
         parser.error(f"--duration {args.duration}: must be a finite number > 0")
     try:
-        load_scenario(args.scenario)
+        cfg = load_scenario(args.scenario)
     except ScenarioError as exc:
         parser.error(str(exc))
+    if args.predictor != "none":       # the runs' own check (sim_bridge.run), against the scenario's checkpoint
+        try:
+            predictor_spec(args.predictor, cfg.checkpoint)
+        except (ValueError, FileNotFoundError) as exc:
+            parser.error(f"--predictor: {exc}")
     specs = [RunSpec(scenario=args.scenario, seed=seed, duration=args.duration, predictor=args.predictor,
                      extra_args=("--no-progress",)) for seed in range(1, args.runs + 1)]
     serial = timed_pass(specs, 1)

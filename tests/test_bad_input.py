@@ -219,6 +219,8 @@ BENCH_CLI_CASES = [
     ("sim_bridge.sweep_bench", ["--workers", "0"], r"--workers 0: must be >= 1"),
     ("sim_bridge.sweep_bench", ["--duration", "-1"], r"--duration -1.0: must be a finite number > 0"),
     ("sim_bridge.sweep_bench", ["--scenario", "nope"], r"unknown scenario 'nope'"),
+    ("sim_bridge.sweep_bench", ["--predictor", "bogus", "--runs", "1", "--workers", "1", "--duration", "1"],
+     r"--predictor: unknown predictor 'bogus'; choose from lagat"),
 ]
 
 
