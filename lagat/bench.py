@@ -163,16 +163,24 @@ def main(argv: list[str] | None = None) -> int:
     sub.add_parser("train", help="training benchmark: python -m lagat.bench train --help (lagat.train_bench)")
     args = parser.parse_args(argv)
     refuse_below_one(parser, args, "vehicles", "repeats", "rows")   # were a numpy traceback or an unbound variable
-    graph = bench_scene_graph(args.vehicles, args.repeats)
-    if not args.json:
-        print(f"scene graph, {graph['vehicles']} vehicles, {graph['edges']} edges, 1 thread: "
-              f"build_scene median {graph['build_scene_median_ms']:.3f} ms (p90 {graph['build_scene_p90_ms']:.3f}"
-              f" ms; target <= 1 ms), build_edges median {graph['build_edges_median_ms']:.3f} ms", flush=True)
+    printed = False
     try:
+        graph = bench_scene_graph(args.vehicles, args.repeats)
+        if not args.json:
+            print(f"scene graph, {graph['vehicles']} vehicles, {graph['edges']} edges, 1 thread: "
+                  f"build_scene median {graph['build_scene_median_ms']:.3f} ms (p90 "
+                  f"{graph['build_scene_p90_ms']:.3f} ms; target <= 1 ms), build_edges median "
+                  f"{graph['build_edges_median_ms']:.3f} ms", flush=True)
+            printed = True
         data = bench_dataset(args.rows)
     except DataError as exc:        # too few rows for one leader gap in the training part
         print(f"error: --rows {args.rows}: too few rows to build a dataset ({exc})", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:       # was a traceback; the temporary NGSIM file goes with its folder either way
+        done = "the scene-graph line above is complete, the dataset build not measured" if printed else \
+            "no figures printed"
+        print(f"interrupted (Ctrl-C): {done}", file=sys.stderr)
+        return 130
     if args.json:
         print(json.dumps({"scene_graph": graph, "dataset": data}, indent=2))
     else:

@@ -205,3 +205,30 @@ def test_bench_functions_measure_something():
     assert g["vehicles"] == 30 and g["edges"] > 0 and g["build_scene_median_ms"] > 0
     d = bench_dataset(n_rows=20_000)
     assert d["rows"] > 10_000 and d["scenes"] > 0 and d["read_harmonise_rows_per_s"] > 0
+
+
+def test_bench_graphs_stops_on_ctrl_c_in_one_line(tmp_path):
+    """Ctrl-C during the dataset build was a KeyboardInterrupt traceback; now one line, exit 130, the complete
+    scene-graph line kept and the temporary NGSIM file gone."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    temp = tmp_path / "tmp"
+    temp.mkdir()
+    proc = subprocess.Popen([sys.executable, "-m", "lagat.bench", "graphs", "--vehicles", "20", "--repeats", "5"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            env={**os.environ, "TMPDIR": str(temp)})
+    try:
+        first = proc.stdout.readline()          # the scene-graph figures: the 1M-row dataset build has begun
+        time.sleep(0.5)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert first.startswith("scene graph, 20 vehicles") and out == "", (first, out)
+    assert proc.returncode == 130 and "Traceback" not in err, err
+    assert err.strip().splitlines() == ["interrupted (Ctrl-C): the scene-graph line above is complete, the dataset "
+                                        "build not measured"], err
+    assert [p.name for p in temp.iterdir() if not p.name.startswith("torchinductor")] == []   # torch's own cache
