@@ -374,21 +374,32 @@ PREDICTION_FLAGS = ("checkpoint", "predictors", "predict_every", "conflict_every
                     "pipeline", "compile", "drive_share", "drive_predictor")
 
 
-def parse_args_noting_given(parser: argparse.ArgumentParser, argv: list[str] | None,
-                            dests: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
-    """``parser.parse_args(argv)`` and which of ``dests`` the command line gave — also one typed out with its
-    default value (``--conflict-every 10``), which comparing with the default would miss; argparse leaves
-    an attribute already in the namespace alone, so a placeholder there survives exactly when not given."""
+def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
+                            dests: Sequence[str], known: bool = False) -> tuple[argparse.Namespace, list[str]]:
+    """``parser.parse_args(argv)`` (``parse_known_args`` with ``known``) and which of ``dests`` the command line
+    gave — also one typed out with its default value (``--conflict-every 10``), which comparing with the default
+    would miss; argparse leaves an attribute already in the namespace alone, so a placeholder there survives
+    exactly when not given."""
     unset = object()
-    args = parser.parse_args(argv, argparse.Namespace(**dict.fromkeys(dests, unset)))
+    start = argparse.Namespace(**dict.fromkeys(dests, unset))
+    args = parser.parse_known_args(argv, start)[0] if known else parser.parse_args(argv, start)
     given = [d for d in dests if getattr(args, d) is not unset]
     for dest in set(dests) - set(given):
         setattr(args, dest, parser.get_default(dest))
     return args, given
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="python -m sim_bridge.run", description=__doc__.splitlines()[0])
+def prediction_flags_in(argv: Sequence[str]) -> list[str]:
+    """The ``PREDICTION_FLAGS`` that a (partial) command line such as a sweep's ``extra_args`` gives, as ``--flag``
+    names; read by this CLI's own parser, so abbreviations and ``--flag=value`` count as the run would take them.
+    Raises ``argparse.ArgumentError`` for a value the run would refuse (``--predict-every abc``)."""
+    given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), PREDICTION_FLAGS, known=True)[1]
+    return [f"--{d.replace('_', '-')}" for d in given]
+
+
+def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="python -m sim_bridge.run", description=__doc__.splitlines()[0],
+                                     exit_on_error=exit_on_error)
     add_run_arguments(parser)
     parser.add_argument("--no-predict", action="store_true", help="run SUMO and the SSM device only")
     parser.add_argument("--checkpoint", help="LA-GAT checkpoint (default results/reference/lagat_finetuned.pt; "

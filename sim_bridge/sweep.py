@@ -123,6 +123,21 @@ def _as_list(value: object, path: Path, key: str, kind: type) -> list:
     return [kind(v) for v in values]
 
 
+def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path) -> None:
+    """Refuse ``extra_args`` that the ``predictor = "none"`` points (run with ``--no-predict``) would refuse: a
+    flag that acts only on prediction, which ``sim_bridge.run`` refuses with ``--no-predict``; found at load, not
+    as failed rows after the other points ran."""
+    from sim_bridge.run import prediction_flags_in
+    try:
+        flags = prediction_flags_in(extra)
+    except argparse.ArgumentError as exc:
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': {exc}") from None
+    if flags and "none" in predictors:
+        verb = "act" if len(flags) > 1 else "acts"
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': {', '.join(flags)} {verb} only with prediction on, "
+                             "and grid.predictor holds \"none\" (run with --no-predict); drop it or the \"none\" point")
+
+
 def load_spec(path: Path) -> SweepSpec:
     """Parse and validate a sweep TOML file into the list of runs of its grid."""
     try:
@@ -161,6 +176,7 @@ def load_spec(path: Path) -> SweepSpec:
                                  "(every run of a sweep has the same duration)")
         duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
+    _check_extra_args(extra, predictors, path)
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]

@@ -54,10 +54,22 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[grid]\nscenario = []', "grid.scenario' is an empty list"),                     # was a KeyError 'run_id'
     ('[grid]\nscenario = ["sqm_w2"]\nseed = []', "grid.seed' is an empty list"),
     ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = []', "grid.driver.car_normal.tau' is an empty"),
+    # the "none" point runs with --no-predict, which refuses these: were failed rows after the other points ran
+    ('[sweep]\nextra_args = ["--predict-every", "10"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["none", "cv"]',
+     "sweep.extra_args': --predict-every acts only with prediction on"),
+    ('[sweep]\nextra_args = ["--conflict=5"]\n[grid]\nscenario = ["sqm_w2"]', "--conflict-every acts"),   # abbreviated
+    ('[sweep]\nextra_args = ["--predict-every", "abc"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
+     "sweep.extra_args': argument --predict-every: invalid int value"),
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
         load_spec(_write(tmp_path, text))
+
+
+def test_prediction_flags_in_extra_args_are_kept_where_every_point_predicts(tmp_path: Path) -> None:
+    spec = load_spec(_write(tmp_path, '[sweep]\nextra_args = ["--warmup", "5", "--predict-every", "3"]\n'
+                                      '[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]'))
+    assert spec.runs[0].command(tmp_path)[-4:] == ["--warmup", "5", "--predict-every", "3"]
 
 
 def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
