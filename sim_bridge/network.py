@@ -14,7 +14,7 @@ Unannotated networks (a user's own ``--net``) are inferred:
 - a lane is a ``merge`` lane when it ends without a successor while its edge continues (a lane drop), or
   when all its successors are merge lanes; a lane netconvert flags ``acceleration`` is ``acceleration``;
   where two edges of one carriageway join, the lanes of the narrower one are ``onramp``; where one splits,
-  the narrower outgoing edge's lanes are ``offramp``.
+  the narrower outgoing edge's lanes are ``offramp`` (a slip road that leaves and joins again: ``onramp``).
 - lane numbers are geometric: the lane's lateral offset from the carriageway's left edge divided by the
   median lane width, taken at the lane's end nearer the road (a ramp at an angle is numbered where it joins
   or leaves, next to the lane it meets).
@@ -289,6 +289,16 @@ def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
                     changed = True
         if not changed:
             break
+    for lane_id, role in _ramp_roles(edges, cw_of_edge).items():
+        roles.setdefault(lane_id, role)
+    return roles
+
+
+def _ramp_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
+    """``onramp`` / ``offramp`` lanes: the narrower edges joining / leaving a carriageway at a node. A slip road
+    that leaves the road and joins it again is both; it is an on-ramp, since it ends in a merge (taking the
+    first node visited made it follow the node set's memory-address order: another role in each process)."""
+    found: dict[str, dict[str, str]] = {"onramp": {}, "offramp": {}}
     nodes = {e.getToNode() for e in edges} | {e.getFromNode() for e in edges}
     for node, cw in ((n, c) for n in nodes for c in set(cw_of_edge.values())):
         # per carriageway: at a node both directions of a road pass, the other direction is no ramp
@@ -298,11 +308,8 @@ def _infer_roles(edges: list, cw_of_edge: dict[str, int]) -> dict[str, str]:
             if len(group) < 2:
                 continue
             widest = _through_edge(group, out if role == "onramp" else inc)
-            for e in group:
-                if e is not widest:
-                    for lane in e.getLanes():
-                        roles.setdefault(lane.getID(), role)
-    return roles
+            found[role].update((lane.getID(), role) for e in group if e is not widest for lane in e.getLanes())
+    return {**found["offramp"], **found["onramp"]}
 
 
 def load_lane_map(net_file: str | Path) -> LaneMap:

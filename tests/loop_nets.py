@@ -138,6 +138,22 @@ def build_angled_ramps_net(folder: Path) -> Path:
     return _netconvert(folder, "ramps")
 
 
+def build_slip_road_net(folder: Path) -> Path:
+    """A straight 3-lane road a→b→c→d with a 1-lane slip road ``s`` that leaves it at b and joins it again at
+    c (bowed 20 m off the road): at b the narrower outgoing edge, at c the narrower incoming one."""
+    folder.mkdir(parents=True, exist_ok=True)
+    (folder / "slip.nod.xml").write_text(
+        '<nodes>\n  <node id="a" x="0" y="0"/> <node id="b" x="300" y="0"/> <node id="c" x="600" y="0"/>'
+        ' <node id="d" x="900" y="0"/>\n</nodes>\n')
+    (folder / "slip.edg.xml").write_text(
+        '<edges>\n'
+        '  <edge id="e1" from="a" to="b" numLanes="3" speed="27"/> <edge id="e2" from="b" to="c" numLanes="3" speed="27"/>\n'
+        '  <edge id="s" from="b" to="c" numLanes="1" speed="20" shape="300,0 350,-20 550,-20 600,0"/>\n'
+        '  <edge id="e3" from="c" to="d" numLanes="3" speed="27"/>\n'
+        '</edges>\n')
+    return _netconvert(folder, "slip")
+
+
 def build_added_lane_net(folder: Path) -> Path:
     """A straight 2-lane edge e1 into a 3-lane edge e2 whose new lane is on the right: e1's right lane continues
     straight into e2_1 and also drifts over into the added lane e2_0 (3.2 m across the junction), which leads

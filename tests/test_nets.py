@@ -199,6 +199,15 @@ def test_two_way_user_net_with_netconverts_u_turns_is_two_carriageways(tmp_path:
     assert x[1] - x[0] == pytest.approx(400.0)     # along the westbound travel
 
 
+def test_a_slip_road_leaving_and_joining_the_road_is_an_on_ramp_in_every_read(tmp_path: Path) -> None:
+    """A slip road is a narrower outgoing edge at one node and a narrower incoming one at the next: it took the
+    role of whichever node a set of node objects gave first (memory-address order), so reads of one network
+    gave 'onramp' or 'offramp' at random (the gym env starts an ego only on an on-ramp). It ends in a merge."""
+    from loop_nets import build_slip_road_net
+    net = build_slip_road_net(tmp_path)
+    assert {load_lane_map(net).lanes["s_0"].role for _ in range(12)} == {"onramp"}
+
+
 @pytest.mark.parametrize("turnarounds", [False, True])
 def test_the_other_direction_at_a_shared_node_is_no_ramp(tmp_path: Path, turnarounds: bool) -> None:
     """Both directions of a two-way road pass node b: an edge of the other carriageway there is neither an
