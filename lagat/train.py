@@ -6,7 +6,8 @@ its projection) frozen — only the GATv2 layers and heads train — lr 3e-4, 8 
 Outputs in ``--out``: ``best.pt`` (lowest validation loss), ``last.pt`` (every epoch, atomic, with
 optimizer/scheduler state so ``--resume`` continues), ``metrics.jsonl`` + ``metrics.csv`` (one row per
 epoch), ``status.json`` (``partial`` true until the run finishes; an interrupted run says so).
-Deterministic: same seed, data and thread count → same numbers (seeded init, epoch-seeded scene order).
+Deterministic: same seed, data and thread count → same numbers (seeded init, epoch-seeded scene order); the
+torch thread count changes the float sums, so each epoch's row records the ``threads`` it trained with.
 """
 from __future__ import annotations
 
@@ -144,7 +145,7 @@ class TrainResult:
     wall_s: float
 
 
-VOLATILE_CONFIG = ("threads", "progress")         # do not change the numbers a run produces
+VOLATILE_CONFIG = ("threads", "progress")         # not what is trained (threads: only its float rounding)
 RESUME_FREE = (*VOLATILE_CONFIG, "epochs")        # may differ on --resume: the epochs trained stay what they were
 
 
@@ -210,7 +211,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         raise ValueError(f"{source}no validation scenes: the split gave the validation part no samples")
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    set_threads(cfg.threads)
+    threads = set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model, _ = build_model(cfg, train_scenes)
     if cfg.stage == "finetune":
@@ -286,7 +287,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             val = evaluate_loss(model, val_scenes, cfg.batch_size, loss_cfg)
             lr = opt.param_groups[0]["lr"]          # the rate this epoch trained at, before the plateau step
             sched.step(val["total"])
-            row = {"epoch": epoch, "lr": lr,
+            row = {"epoch": epoch, "lr": lr, "threads": threads,
                    **{f"train_{k}": v / max(n_sc, 1) for k, v in sums.items() if k != "ttc" or cfg.lambda_ttc},
                    **{f"val_{k}": v for k, v in val.items()},
                    "train_s": train_s, "scenes_per_s": n_sc / train_s, "vehicles_per_s": n_veh / train_s}

@@ -50,10 +50,23 @@ def test_same_seed_same_numbers_and_resume_matches(tmp_path):
     resumed = train(_cfg(), tr, va, 60.0, tmp_path / "c", resume=True)
     assert len(resumed.history) == 3
     assert resumed.wall_s > first.wall_s      # the kept epochs' time counts: a resumed run reports all of it
-    assert resumed.history[-1]["val_total"] == pytest.approx(full.history[-1]["val_total"], rel=1e-6)
+    assert resumed.history[-1]["val_total"] == full.history[-1]["val_total"]     # bit for bit, same threads
     a, _ = load_checkpoint(full.last_path)
     c, _ = load_checkpoint(resumed.last_path)
-    assert all(torch.allclose(a.state_dict()[k], v, atol=1e-6) for k, v in c.state_dict().items())
+    assert all(torch.equal(a.state_dict()[k], v) for k, v in c.state_dict().items())
+
+
+def test_each_epoch_records_the_torch_threads_it_trained_with(tmp_path):
+    """The thread count changes a run's float sums (another --threads gives other weights) and --resume may
+    take another one, which the config does not keep (None for the default, $LAGAT_THREADS or all cores): the
+    log and the checkpoint say which epochs trained with how many threads."""
+    tr, va = _data()
+    train(_cfg(epochs=2, threads=1), tr, va, 60.0, tmp_path)
+    res = train(_cfg(threads=2), tr, va, 60.0, tmp_path, resume=True)
+    assert [r["threads"] for r in res.history] == [1, 1, 2]
+    _, ck = load_checkpoint(res.last_path)
+    assert [r["threads"] for r in ck["training"]["history"]] == [1, 1, 2]
+    assert (tmp_path / "metrics.csv").read_text().splitlines()[0].split(",")[:3] == ["epoch", "lr", "threads"]
 
 
 def test_finetune_freezes_encoder_and_keeps_normalisation(tmp_path):
