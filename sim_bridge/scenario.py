@@ -486,13 +486,21 @@ def scenario_path(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> Path:
     raise ScenarioError(f"unknown scenario {name_or_path!r}; valid scenarios: {', '.join(list_scenarios(scenario_dir))}")
 
 
+def read_toml(path: Path, error: type[ValueError] = ScenarioError) -> dict:
+    """A TOML file's table; ``error`` naming the file for one that is no TOML or no UTF-8 text (TOML is UTF-8 by
+    definition: a binary file or one saved as Latin-1 ended in a UnicodeDecodeError traceback)."""
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except UnicodeDecodeError as exc:
+        raise error(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset {exc.start}; a TOML file "
+                    f"is UTF-8 text)") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise error(f"{path}: malformed TOML: {exc}") from exc
+
+
 def load_scenario(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> ScenarioConfig:
     path = scenario_path(name_or_path, scenario_dir)
-    try:
-        data = tomllib.loads(path.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as exc:
-        raise ScenarioError(f"{path}: malformed TOML: {exc}") from exc
-    return parse_scenario(data, str(path), path.stem)
+    return parse_scenario(read_toml(path), str(path), path.stem)
 
 
 def user_scenario(net: str, routes: str, duration_s: float = 400.0, warmup_s: float = 0.0,

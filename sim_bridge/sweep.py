@@ -19,7 +19,6 @@ import subprocess
 import sys
 import tempfile
 import time
-import tomllib
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -31,7 +30,7 @@ from lagat.cli_checks import refuse_below_one
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
-from sim_bridge.scenario import ScenarioError, load_scenario, scenario_path
+from sim_bridge.scenario import ScenarioError, load_scenario, read_toml, scenario_path
 
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
@@ -141,8 +140,8 @@ def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path)
 def load_spec(path: Path) -> SweepSpec:
     """Parse and validate a sweep TOML file into the list of runs of its grid."""
     try:
-        raw = tomllib.loads(path.read_text())
-    except (OSError, tomllib.TOMLDecodeError) as exc:
+        raw = read_toml(path, SweepSpecError)
+    except OSError as exc:
         raise SweepSpecError(f"{path}: cannot read sweep spec: {exc}") from exc
     for section, allowed in (("", SPEC_KEYS), ("sweep", SWEEP_KEYS), ("grid", GRID_KEYS)):
         table = raw if not section else raw.get(section, {})

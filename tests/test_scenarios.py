@@ -226,6 +226,21 @@ def test_malformed_toml_names_file(tmp_path: Path) -> None:
         _load(tmp_path, GOOD + "\n[[flows]\n")
 
 
+@pytest.mark.parametrize("cli", ["sim_bridge.run", "sim_bridge.sweep"])
+def test_a_toml_file_that_is_no_utf8_text_is_an_error_line_naming_it(tmp_path: Path, capsys, cli: str) -> None:
+    """A scenario or sweep spec saved as Latin-1 (or a binary file) ended in a UnicodeDecodeError traceback."""
+    import importlib
+    path = tmp_path / "latin.toml"
+    path.write_bytes("# café\n".encode("latin-1") + GOOD.encode())
+    main = importlib.import_module(cli).main
+    argv = ["--scenario", str(path)] if cli == "sim_bridge.run" else [str(path)]
+    with pytest.raises(SystemExit) as exc:
+        raise SystemExit(main(argv))
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert f"{path}: not UTF-8 text (byte 0xe9 at offset 5" in err and "Traceback" not in err
+
+
 def test_good_text_loads(tmp_path: Path) -> None:
     cfg, _ = _load(tmp_path, GOOD)
     assert cfg.name == "tiny" and cfg.vtypes[0].params["tau"] == 0.9 and cfg.warmup_s == 60.0
