@@ -1,9 +1,11 @@
-"""Atomic writes for lagat: temp file in the target folder, then ``os.replace`` — never a half-written file.
+"""Atomic writes for lagat: temp file in the target folder, then ``os.replace`` — never a half-written file;
+and ``read_json``, which reads such a JSON file back with an error naming it when it was damaged since.
 
 Files are made group/world-readable (mkstemp creates 0600) because checkpoints, caches and logs are shared.
 """
 from __future__ import annotations
 
+import json
 import os
 import tempfile
 from collections.abc import Callable
@@ -45,3 +47,19 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Text atomically (training logs)."""
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+def read_json(path: str | Path, error: type[ValueError] = ValueError) -> dict:
+    """A JSON object a command wrote (results, status, a run's metrics / config / provenance), read back; missing,
+    damaged (truncated, not UTF-8) or not an object is ``error`` naming the file — a bare JSONDecodeError said
+    "Expecting value: line 183 column 8" and no file."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: missing")
+    try:
+        data = json.loads(path.read_text(encoding="utf-8"))
+    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
+        raise error(f"{path}: not valid JSON ({exc})") from None
+    if not isinstance(data, dict):
+        raise error(f"{path}: not a JSON object (a {type(data).__name__})")
+    return data

@@ -8,11 +8,10 @@ predictor's) paired ADE difference to each other predictor per run, with its int
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 from pathlib import Path
 
-from lagat.atomic import atomic_write_text
+from lagat.atomic import atomic_write_text, read_json
 from lagat.bootstrap import format_interval
 from lagat.evaluate import PRETTY
 
@@ -31,7 +30,7 @@ def load_results(dirs: list[str | Path]) -> dict[str, dict]:
         path = d / "results.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no results.json (an output of lagat.evaluate / lagat.reproduce)")
-        data = json.loads(path.read_text())
+        data = read_json(path)
         if data.get("partial"):
             raise ValueError(f"{path}: partial results (interrupted run) cannot be compared")
         seed = data.get("summary", {}).get("seed")

@@ -26,7 +26,7 @@ import torch
 from torch_geometric.data import Batch
 from tqdm import tqdm
 
-from lagat.atomic import atomic_write_text
+from lagat.atomic import atomic_write_text, read_json
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
 from lagat.losses import LossConfig, lagat_loss
 from lagat.metrics import MetricAccumulator
@@ -242,7 +242,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         start_epoch = int(st["epoch"]) + 1
         # the kept epochs' wall time, so that a resumed run reports its whole training time
         if (out / "status.json").is_file():
-            earlier_s = float(json.loads((out / "status.json").read_text()).get("wall_s", 0.0))
+            earlier_s = float(read_json(out / "status.json").get("wall_s", 0.0))
     else:   # a fresh start: an earlier run's checkpoints must not be taken for this run's (resume, reuse)
         for stale in (last_path, best_path):
             stale.unlink(missing_ok=True)

@@ -36,7 +36,7 @@ from pathlib import Path
 import pandas as pd
 import pyarrow as pa
 
-from lagat.atomic import atomic_write_text
+from lagat.atomic import atomic_write_text, read_json
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -91,7 +91,7 @@ def run_folders(paths: list[Path]) -> list[Path]:
 
 
 def load_run(path: Path) -> ScoredRun:
-    metrics = _read_json(path / rf.METRICS_JSON)
+    metrics = read_json(path / rf.METRICS_JSON, PoolError)
     section = metrics.get("conflict_prediction")
     if not section:
         raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction: {_unscored_reason(path, metrics)}")
@@ -103,7 +103,7 @@ def load_run(path: Path) -> ScoredRun:
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
-    traffic = {k: v for k, v in _read_json(path / rf.CONFIG_JSON).items()
+    traffic = {k: v for k, v in read_json(path / rf.CONFIG_JSON, PoolError).items()
                if k not in ("duration_s", *rf.NON_SIMULATION_KEYS)}
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
@@ -136,16 +136,6 @@ def _unscored_reason(path: Path, metrics: dict) -> str:
     if not (path / rf.SSM_XML).is_file():
         return f"the SSM device wrote no {rf.SSM_XML}"
     return "its closed loop did not score conflicts"
-
-
-def _read_json(file: Path) -> dict:
-    """A run's JSON file; missing or corrupt is a PoolError naming it (every JSON file pooling reads)."""
-    if not file.is_file():
-        raise PoolError(f"{file}: missing")
-    try:
-        return json.loads(file.read_text())
-    except json.JSONDecodeError as exc:
-        raise PoolError(f"{file}: not valid JSON ({exc})") from exc
 
 
 def _csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
@@ -370,7 +360,7 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
     own = {}
     for r in runs:
         f = r.path / rf.PROVENANCE_JSON
-        rec = _read_json(f) if f.is_file() else {}
+        rec = read_json(f, PoolError) if f.is_file() else {}
         own[str(r.path)] = {k: rec.get(k) for k in ("command", "git", "inputs")}
         files[f"{r.path}/{rf.PROVENANCE_JSON}"] = f if f.is_file() else None
     return provenance(files, runs=own)

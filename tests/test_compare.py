@@ -66,3 +66,16 @@ def test_a_folder_whose_name_holds_an_equals_sign_is_read_bare_or_labelled(tmp_p
     assert "`lr=0.1 (seed 1)`" in capsys.readouterr().out
     assert main([f"A={tmp_path / 'lr=0.1'}", f"B={tmp_path / 'lr=0.2'}"]) == 0
     assert "Runs: `A`, `B`" in capsys.readouterr().out
+
+
+def test_a_damaged_results_json_is_refused_naming_it(tmp_path, capsys):
+    """A truncated or binary results.json read "error: Expecting value: line …" without the file."""
+    _run(tmp_path, "a", 1, 0.3)
+    _run(tmp_path, "b", 2, 0.6)
+    path = tmp_path / "b" / "results.json"
+    text = path.read_bytes()
+    for damaged in (text[: len(text) // 2], b"", b"\xb5\x00PK"):
+        path.write_bytes(damaged)
+        assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: {path}: not valid JSON (") and err.count("\n") == 1, err

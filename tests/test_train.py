@@ -112,6 +112,19 @@ def test_resume_with_other_settings_or_data_is_refused(tmp_path):
     assert len(res.history) == 2                             # more epochs and other threads: allowed
 
 
+def test_resume_with_a_damaged_status_json_names_it(tmp_path):
+    """status.json (the kept epochs' wall time) cut short: the resume said "Expecting value: line 1 column 1"
+    and no file; the checkpoints stay as they were."""
+    tr, va = _data()
+    train(_cfg(epochs=1), tr, va, 60.0, tmp_path)
+    status = tmp_path / "status.json"
+    status.write_text(status.read_text()[:40])
+    last = (tmp_path / "last.pt").read_bytes()
+    with pytest.raises(ValueError, match=f"{re.escape(str(status))}: not valid JSON"):
+        train(_cfg(epochs=2), tr, va, 60.0, tmp_path, resume=True)
+    assert (tmp_path / "last.pt").read_bytes() == last
+
+
 def test_cli_errors_are_one_line_and_zero_is_not_the_default(tmp_path, capsys):
     """Errors raised while training (a short file, a missing resume state) and a zero epoch count are
     ``error:`` lines with exit status 2, not tracebacks or the default silently used."""
