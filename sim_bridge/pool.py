@@ -34,7 +34,6 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import pandas as pd
-import pyarrow as pa
 
 from lagat.atomic import atomic_write_text, read_json
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
@@ -158,10 +157,7 @@ def _table(file: Path, columns: tuple[str, ...], ids: tuple[str, ...]) -> pd.Dat
     if not file.is_file():
         raise PoolError(f"{file}: missing (the run predates this file; run it again with the command in its "
                         f"provenance.json)")
-    try:
-        df = pd.read_parquet(file)
-    except pa.ArrowException as exc:
-        raise PoolError(f"{file}: not a readable parquet file ({exc})") from exc
+    df = rf.read_parquet(file, PoolError)
     missing = [c for c in columns if c not in df.columns]
     if missing:
         raise PoolError(f"{file}: missing column(s) {', '.join(missing)}")

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lagat.atomic import atomic_write
+from lagat.atomic import atomic_write, read_json
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
@@ -257,7 +257,11 @@ def main(argv: list[str] | None = None) -> int:
         cfg_path = args.from_run / rf.CONFIG_JSON
         if not (args.from_run / rf.TRAJECTORIES).is_file() or not cfg_path.is_file():
             parser.exit(2, f"error: {args.from_run}: not a run folder (needs {rf.TRAJECTORIES} and {rf.CONFIG_JSON})\n")
-        cfg_d = json.loads(cfg_path.read_text())
+        try:        # a damaged config.json / metrics.json was a JSONDecodeError traceback
+            cfg_d = read_json(cfg_path, RecordError)
+            metrics = read_json(args.from_run / rf.METRICS_JSON, RecordError)
+        except RecordError as exc:
+            parser.exit(2, f"error: {exc}\n")
         scenario, seed, net, source = cfg_d["name"], int(cfg_d["seed"]), cfg_d["net"], str(cfg_d.get("source", ""))
     else:
         try:
@@ -274,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
     if refused:
         parser.exit(2, f"error: {refused}\n")
     if args.from_run:
-        run_dir, metrics = args.from_run, json.loads((args.from_run / rf.METRICS_JSON).read_text())
+        run_dir = args.from_run
     else:
         run_dir = out_dir / f"{scenario}_seed{seed}_run"
         if args.skip_if_current:
@@ -288,7 +292,10 @@ def main(argv: list[str] | None = None) -> int:
         except SimulationError as exc:   # SUMO refused to start: nothing recorded
             print(f"error: {exc}", file=sys.stderr)
             return 1
-    traj = pd.read_parquet(run_dir / rf.TRAJECTORIES)
+    try:
+        traj = rf.read_parquet(run_dir / rf.TRAJECTORIES, RecordError)
+    except RecordError as exc:
+        parser.exit(2, f"error: {exc}\n")
     lane_map = load_lane_map(net_file)
     paths = recording_files(traj, lane_map, scenario, seed, args.format, out_dir)
     for p in paths:

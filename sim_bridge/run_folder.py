@@ -108,6 +108,15 @@ def clear_run_outputs(folder: Path, keep: Iterable[Path | str | None] = ()) -> l
     return removed
 
 
+def read_parquet(file: Path, error: type[ValueError] = ValueError) -> pd.DataFrame:
+    """A run's parquet table; one that cannot be read (cut short: no footer; not parquet) is ``error`` naming it
+    (pyarrow's ArrowInvalid was a traceback)."""
+    try:
+        return pd.read_parquet(file)
+    except pa.ArrowException as exc:
+        raise error(f"{file}: not a readable parquet file ({exc})") from exc
+
+
 def atomic_write_df(path: Path, df: pd.DataFrame) -> None:
     """Parquet or CSV by suffix, atomically."""
     if Path(path).suffix == ".parquet":

@@ -128,6 +128,30 @@ def test_record_cli_end_to_end(tmp_path: Path) -> None:
     assert rc == 0 and (tmp_path / "i80_seed4.csv").is_file()
 
 
+def test_from_run_of_a_damaged_run_folder_is_an_error_line_naming_the_file(tmp_path: Path,
+                                                                           capsys: pytest.CaptureFixture) -> None:
+    """A run folder copied incompletely: its trajectories.parquet, config.json or metrics.json cut short, or
+    metrics.json missing, were ArrowInvalid / JSONDecodeError / FileNotFoundError tracebacks."""
+    import shutil
+    run(load_scenario("sqm_w2").with_overrides(duration_s=3.0, warmup_s=3.0), tmp_path / "run", progress=False,
+        ssm=False)
+    for name, cut in ((rf.TRAJECTORIES, True), (rf.CONFIG_JSON, True), (rf.METRICS_JSON, True),
+                      (rf.METRICS_JSON, False)):
+        damaged = tmp_path / "damaged"
+        shutil.rmtree(damaged, ignore_errors=True)
+        shutil.copytree(tmp_path / "run", damaged)
+        data = (damaged / name).read_bytes()
+        if cut:
+            (damaged / name).write_bytes(data[: len(data) // 2])
+        else:
+            (damaged / name).unlink()
+        with pytest.raises(SystemExit) as exc:
+            record_main(["--from-run", str(damaged), "--format", "ute", "--out", str(tmp_path / "rec")])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and err.startswith(f"error: {damaged / name}: ") and err.count("\n") == 1, err
+        assert not (tmp_path / "rec").exists()
+
+
 def test_skip_if_current_records_only_what_changed(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """Re-recording is skipped while the run's settings are the scenario's; an edited scenario is recorded again."""
     scenario = tmp_path / "site.toml"
