@@ -114,11 +114,12 @@ def load_run(path: Path) -> ScoredRun:
 
 def _checkpoint_digests(path: Path) -> dict[str, str | None] | None:
     """Each predictor's checkpoint sha256 as the run's provenance.json recorded it (None: a baseline); None
-    when the file is missing or unreadable."""
-    try:
-        inputs = json.loads((path / rf.PROVENANCE_JSON).read_text()).get("inputs") or {}
-    except (OSError, ValueError):
+    when the run has none. A damaged one is refused: read as none, it would skip the check that a predictor name
+    is one checkpoint in every run."""
+    file = path / rf.PROVENANCE_JSON
+    if not file.is_file():
         return None
+    inputs = read_json(file, PoolError).get("inputs") or {}
     return {k.split(".", 1)[1]: (v or {}).get("sha256") for k, v in inputs.items() if k.startswith("checkpoint.")}
 
 

@@ -340,6 +340,25 @@ def test_a_run_pooled_alone_gives_its_own_figures_and_a_copy_is_refused(w2_run: 
         load_run(copy)
 
 
+def _pool_a_damaged_copy(run: Path, tmp_path: Path, name: str, capsys) -> tuple[int, str]:
+    """``sim_bridge.pool`` (no --out) on a copy of ``run`` whose file ``name`` lost its last 5 bytes (a cut copy)."""
+    from sim_bridge.pool import main as pool_main
+    copy = tmp_path / "copy"
+    shutil.copytree(run, copy)
+    data = (copy / name).read_bytes()
+    (copy / name).write_bytes(data[:-5])
+    capsys.readouterr()
+    rc = pool_main([str(copy)])
+    return rc, capsys.readouterr().err
+
+
+def test_a_damaged_provenance_json_is_refused_by_the_pool_with_or_without_out(w2_run: Path, tmp_path: Path,
+                                                                              capsys) -> None:
+    """Read as absent, it skipped the check that one predictor name is one checkpoint (only --out refused it)."""
+    rc, err = _pool_a_damaged_copy(w2_run, tmp_path, rf.PROVENANCE_JSON, capsys)
+    assert rc == 2 and err.startswith(f"error: {tmp_path / 'copy' / rf.PROVENANCE_JSON}: not valid JSON"), err
+
+
 def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_path: Path, ckpt_dir) -> None:
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", end=60)
