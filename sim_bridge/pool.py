@@ -28,6 +28,7 @@ a run's by-horizon and lead-time figures (``--no-plots``: none).
 from __future__ import annotations
 
 import argparse
+import io
 import json
 import sys
 from dataclasses import dataclass
@@ -139,9 +140,15 @@ def _unscored_reason(path: Path, metrics: dict) -> str:
 
 
 def _csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:
-    """One of a run's SSM pair tables (``ssm_agreement.agreement`` reads ``columns``); empty when no pair."""
+    """One of a run's SSM pair tables (``ssm_agreement.agreement`` reads ``columns``); empty when no pair. A run
+    writes whole lines, so one that does not end in a line break was cut short: its last row would be pooled with
+    cells lost (NaN, or a number cut to fewer digits)."""
+    data = file.read_bytes()
+    if not data.endswith(b"\n"):
+        raise PoolError(f"{file}: cut short ({'empty' if not data else 'no line break at its end'}; a run writes "
+                        f"whole lines)")
     try:
-        df = pd.read_csv(file)
+        df = pd.read_csv(io.BytesIO(data))
     except (pd.errors.ParserError, UnicodeDecodeError) as exc:
         raise PoolError(f"{file}: not a readable CSV file ({exc})") from exc
     except pd.errors.EmptyDataError:

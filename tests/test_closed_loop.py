@@ -359,6 +359,15 @@ def test_a_damaged_provenance_json_is_refused_by_the_pool_with_or_without_out(w2
     assert rc == 2 and err.startswith(f"error: {tmp_path / 'copy' / rf.PROVENANCE_JSON}: not valid JSON"), err
 
 
+@pytest.mark.parametrize("name", [rf.SSM_PAIRS_OURS, rf.SSM_PAIRS_DEVICE])
+def test_an_ssm_pair_table_cut_short_is_refused_by_the_pool(w2_run: Path, tmp_path: Path, capsys, name: str) -> None:
+    """Pooled as it was (exit 0): here cut within its header (this short run has no pair), read as no pair; cut
+    within a row, that row lost cells and was pooled as a pair with NaN / shortened values."""
+    rc, err = _pool_a_damaged_copy(w2_run, tmp_path, name, capsys)
+    assert rc == 2 and err == f"error: {tmp_path / 'copy' / name}: cut short (no line break at its end; a run " \
+                              f"writes whole lines)\n", err
+
+
 def test_user_network_built_in_the_test_runs_with_cv_and_an_untrained_lagat(tmp_path: Path, ckpt_dir) -> None:
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", end=60)
