@@ -17,7 +17,7 @@ import pandas as pd
 from . import harmonise
 from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS
 from .quality import QualityConfig, clear_absent_leaders, quality_filter
-from .report import DataError, DataReport, require_file
+from .report import DataError, DataReport, require_file, require_text
 from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
 
 FORMATS = ("ngsim_txt", "ngsim_csv", "ute")
@@ -147,6 +147,7 @@ def read_trajectories(path: str | Path, format: str | None = None, **opts) -> tu
     path = Path(path)
     options = opts.pop("options", None) or ReaderOptions(**opts)
     require_file(path)
+    require_text(path)
     fmt = format or detect_format(path)
     if fmt not in FORMATS:
         raise ValueError(f"format must be one of {FORMATS}, not {fmt!r}")

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import re
+from pathlib import Path
 
 import numpy as np
 import pandas as pd
@@ -41,6 +42,19 @@ def text(s):
     return make
 
 
+def binary(source=Path(__file__).parents[1] / "results" / "reference" / "lagat_finetuned.pt"):
+    def make(path):      # a real binary file given as data: a checkpoint renamed .csv
+        path.write_bytes(source.read_bytes())
+        return path
+    return make
+
+
+def utf16(path):         # a spreadsheet's "Unicode text" export
+    ute()(path)
+    path.write_text(path.read_text(), encoding="utf-16")
+    return path
+
+
 def setval(col, row, value):
     def edit(df):
         df = df.astype({col: object})
@@ -72,6 +86,10 @@ CASES = [
      r"needs 18 whitespace columns, found 17"),
     ("undetectable", text("hello world\n"), None, {}, r"cannot detect the format"),
     ("undetectable header", text("a,b,c\n1,2,3\n"), None, {}, r"cannot detect.*pass format= \(--format\) one of"),
+    # a garbage header; with ngsim_txt "looks like a UTE or NGSIM CSV file"; with ute a codec message
+    *((f"binary file, format {f}", binary(), f, {}, r"not a text file \(a NUL byte at offset 4: binary")
+      for f in (None, "ngsim_txt", "ute")),
+    ("UTF-16 text", utf16, None, {}, r"not a text file \(a NUL byte at offset 3: binary, or UTF-16 text\)"),
     ("UTE renamed x", ute(lambda d: d.rename(columns={"x-axis position(m)": "xpos"})), None, {},
      r"missing for \['x'\].*aliases"),
     ("UTE NaN y", ute(setval("y-axis position(m)", 20, np.nan)), None, {},
