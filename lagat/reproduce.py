@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import functools
-import json
 import math
 import multiprocessing
 import os
@@ -39,7 +38,7 @@ from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, mar
 from lagat.model import count_trainable
 from lagat.predictors import ModelPredictor
 from lagat.provenance import start_record
-from lagat.atomic import atomic_write_text
+from lagat.atomic import atomic_write_text, read_json
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train
 
 KINDS = ("lagat", "nolane", "lstm")
@@ -107,28 +106,32 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
     return files
 
 
-def _same_run(out: Path, cfg: TrainConfig, provenance: dict) -> bool:
-    """A stored run may be reused or resumed only if it was trained with this config (threads and progress
-    aside) on this data (the dataset cache key covers source files, settings and data-layer code), from the same
-    --init checkpoint (its sha256: the path stays when the pre-training is redone)."""
+def _why_not_reused(out: Path, cfg: TrainConfig, provenance: dict) -> str | None:
+    """None if the stored run may be reused or resumed: trained with this config (threads and progress aside) on
+    this data (the dataset cache key covers source files, settings and data-layer code), from the same --init
+    checkpoint (its sha256: the path stays when the pre-training is redone); else why not, a damaged status.json
+    or last.pt by name (it read as "other settings")."""
     try:
-        status = json.loads((out / "status.json").read_text())
+        status = read_json(out / "status.json")
         stored = read_checkpoint(out / "last.pt")
-    except (OSError, ValueError, CheckpointError):
-        return False
-    return (not config_changes(status.get("config", {}), cfg)
-            and stored.get("provenance", {}).get("cache_key") == provenance.get("cache_key")
-            and status.get("init_sha256") == init_digest(cfg))
+    except (OSError, ValueError) as exc:           # CheckpointError is a ValueError
+        return str(exc)
+    if config_changes(status.get("config", {}), cfg):
+        return "other settings"
+    if stored.get("provenance", {}).get("cache_key") != provenance.get("cache_key"):
+        return "other data"
+    return None if status.get("init_sha256") == init_digest(cfg) else "another --init checkpoint"
 
 
 def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, provenance,
                     may_reuse: bool = True) -> dict:
     """Reuse a finished run, resume an interrupted one, or train; a stored run of other settings or data
     (or a fine-tune whose pre-training was redone: ``may_reuse=False``) is trained again from scratch."""
-    same = may_reuse and _same_run(out, cfg, provenance)
+    why = _why_not_reused(out, cfg, provenance) if may_reuse else "its pre-training was redone"
+    same = why is None
     if (out / "last.pt").is_file() and not same:
-        print(f"{out}: stored run has other settings, data or initialisation; training it again", file=sys.stderr)
-    status = json.loads((out / "status.json").read_text()) if same else {}
+        print(f"{out}: stored run not reused ({why}); training it again", file=sys.stderr)
+    status = read_json(out / "status.json") if same else {}
     if same and not status.get("partial", True) and (out / "best.pt").is_file():
         print(f"reusing finished run {out}", file=sys.stderr)
         ck = read_checkpoint(out / "last.pt")          # last.pt holds the full per-epoch log

@@ -58,6 +58,24 @@ def test_stored_run_is_reused_only_with_the_same_settings_and_data(tmp_path):
                                may_reuse=False)["reused"]
 
 
+def test_a_damaged_stored_run_is_trained_again_saying_what_is_damaged(tmp_path, capsys):
+    """A status.json cut short read as "stored run has other settings, data or initialisation"."""
+    from lagat.reproduce import _train_or_reuse
+    from lagat.synthetic import synthetic_scenes
+    from lagat.train import TrainConfig
+
+    tr, va = synthetic_scenes(16, seed=1, n=6), synthetic_scenes(4, seed=2, n=6)
+    cfg = TrainConfig(epochs=1, batch_size=8, seed=0, threads=1, progress=False)
+    run, data = tmp_path / "run", {"cache_key": "A"}
+    _train_or_reuse(cfg, tr, va, 60.0, run, data)
+    status = run / "status.json"
+    status.write_text(status.read_text()[:30])
+    capsys.readouterr()
+    assert not _train_or_reuse(cfg, tr, va, 60.0, run, data)["reused"]
+    assert f"{run}: stored run not reused ({status}: not valid JSON (" in capsys.readouterr().err
+    assert _train_or_reuse(cfg, tr, va, 60.0, run, data)["reused"]       # trained again: whole files
+
+
 def _sample_recordings(data) -> None:
     """The shared sample as every recording; the pre-training pair must be two different recordings, so the
     i80 copy's clock is shifted by one hour."""
