@@ -15,8 +15,10 @@ import os
 import re
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
+from xml.etree import ElementTree
 
 SOURCE_DIR = Path(__file__).resolve().parent
 BUILD_DIR = SOURCE_DIR / "_build"
@@ -81,6 +83,17 @@ def _cache_key(sources: dict[str, Path], exe: str) -> str:
     return h.hexdigest()[:16]
 
 
+def _damage(net: Path) -> str | None:
+    """Why a cached build is no well-formed XML (cut short by a copy, edited), or None: such a build is made again
+    (read as it was, it stopped the run with "--net / the scenario's net must be a SUMO .net.xml", for a site's
+    net the user never gave; a few ms to parse)."""
+    try:
+        ElementTree.parse(net)
+    except ElementTree.ParseError as exc:
+        return str(exc)
+    return None
+
+
 def user_build_dir() -> Path:
     """Where built nets go when ``sumo_nets/_build/`` cannot be written (a read-only checkout or install):
     ``$XDG_CACHE_HOME/lagat-merge-testbed/_build`` (default ``~/.cache/...``)."""
@@ -97,8 +110,13 @@ def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path | None =
     dirs = [build_dir] if build_dir is not None else [BUILD_DIR, user_build_dir()]
     if not force:
         for folder in dirs:
-            if (folder / name).is_file():
-                return folder / name
+            cached = folder / name
+            if cached.is_file():
+                damage = _damage(cached)
+                if damage is None:
+                    return cached
+                print(f"warning: {cached}: damaged built net ({damage}); building it again", file=sys.stderr)
+                break
     refused = []
     for folder in dirs:
         try:

@@ -46,6 +46,21 @@ def test_build_is_cached_and_rebuilt_on_source_change(tmp_path: Path) -> None:
     assert other.is_file()
 
 
+def test_a_damaged_cached_build_is_built_again(tmp_path: Path, capsys) -> None:
+    """A cached net cut short (a copy of the checkout) was served as it was: every run of the site stopped with
+    "cannot read network … --net / the scenario's net must be a SUMO .net.xml"."""
+    from xml.etree import ElementTree
+    out = tmp_path / "build"
+    net = build_net("sqm_w2", build_dir=out)
+    whole = net.read_bytes()
+    net.write_bytes(whole[: len(whole) // 2])
+    capsys.readouterr()
+    assert build_net("sqm_w2", build_dir=out) == net
+    assert f"warning: {net}: damaged built net (" in capsys.readouterr().err
+    ElementTree.parse(net)                                  # whole again
+    assert len(net.read_bytes()) == len(whole) and load_lane_map(net).carriageways
+
+
 def test_unknown_site_lists_valid_ones() -> None:
     with pytest.raises(NetBuildError, match="valid sites: .*sqm_w2"):
         build_net("no_such_site")
