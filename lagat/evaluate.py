@@ -1,8 +1,9 @@
 """Evaluation CLI: ``python -m lagat.evaluate --checkpoint CKPT [CKPT ...] --data PATH... [--split test|all]
 [--out DIR]``.
 
-Every predictor — each given checkpoint (LA-GAT, no-lane-bias, LSTM-only; named by its kind or NAME=PATH)
-plus constant velocity and constant acceleration — is scored on the SAME samples: ADE/FDE/NLL/miss rate per
+Every predictor — each given checkpoint (LA-GAT, no-lane-bias, LSTM-only; named by its kind or NAME=PATH), each
+predictor of one's own (NAME=module.path:attribute, lagat.predictors.import_predictor) plus constant velocity and
+constant acceleration — is scored on the SAME samples: ADE/FDE/NLL/miss rate per
 horizon, RMSE at 1..5 s, and SSM rates on its predictions, with the ground-truth SSM rates beside them
 (lagat.metrics). Writes ``results.json``, ``results.md`` and plots (loss curves from the checkpoints' logs,
 ADE/FDE by horizon, SSM rates). ``--split test`` uses the checkpoint's own split seed on the 70/15/15 split
@@ -31,7 +32,7 @@ from lagat.bootstrap import cluster_keys, paired_markdown
 from lagat.checkpoint import CheckpointError
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
 from lagat.reader_args import add_reader_arguments, reader_options
-from lagat.predictors import ModelPredictor, Predictor, load_predictor, predictor_r_max
+from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max
 from lagat.provenance import provenance, start_record
 from lagat.report import DataError
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -214,15 +215,16 @@ def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list
     return files
 
 
-def _checkpoint_predictors(specs: list[str]) -> list[ModelPredictor]:
+def _checkpoint_predictors(specs: list[str]) -> list[Predictor]:
+    """The ``--checkpoint`` list's predictors, in its order (the first is paired with every other one): each
+    ``[NAME=]PATH`` a checkpoint, each ``[NAME=]module.path:attribute`` a predictor of one's own."""
     out, names = [], set()
     for spec in specs:
         # the label ends at the first "=", so the path may hold one (lr=0.1/best.pt); so may a bare existing file
         name, _, path = spec.partition("=") if "=" in spec and not Path(spec).is_file() else ("", "", spec)
-        if name in BASELINE_NAMES:
-            raise CheckpointError(f"--checkpoint {spec}: {name!r} is a baseline's name; label the checkpoint "
-                                  "otherwise")
         p = load_predictor(path, name=name or None)
+        if p.name in BASELINE_NAMES:     # a label, or the name a predictor of one's own gives itself
+            raise CheckpointError(f"--checkpoint {spec}: {p.name!r} is a baseline's name; label it otherwise")
         base = p.name
         k = 2
         while p.name in names:
@@ -258,7 +260,8 @@ def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_se
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lagat.evaluate", description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", nargs="+", required=True, help="checkpoint(s), optionally NAME=PATH")
+    ap.add_argument("--checkpoint", nargs="+", required=True,
+                    help="checkpoint(s), optionally NAME=PATH, and predictors of one's own, NAME=module.path:attribute")
     ap.add_argument("--data", nargs="+", required=True)
     ap.add_argument("--format", default=None)
     ap.add_argument("--split", choices=["test", "all"], default="test")
@@ -278,15 +281,20 @@ def main(argv: list[str] | None = None) -> int:
     set_threads(a.threads)
     try:
         models = _checkpoint_predictors(a.checkpoint)
-    except CheckpointError as exc:
+    except (CheckpointError, PredictorError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
-    first = models[0].checkpoint
+    checkpoints = [m for m in models if isinstance(m, ModelPredictor)]
+    if not checkpoints:
+        print("error: --checkpoint: name at least one checkpoint; its R_max and split seed define the samples",
+              file=sys.stderr)
+        return 2
+    first = checkpoints[0]
     split_seed = a.split_seed if a.split_seed is not None else int(
-        first.get("provenance", {}).get("settings", {}).get("split_seed", 0))
-    other_radii = sorted({graph_radius(m) for m in models} - {graph_radius(models[0])})
+        first.checkpoint.get("provenance", {}).get("settings", {}).get("split_seed", 0))
+    other_radii = sorted({graph_radius(m) for m in models} - {graph_radius(first), None})
     try:
-        scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, models[0].r_max, split_seed,
+        scenes, groups, ds = load_eval_scenes(a.data, a.format, a.split, a.stride, first.r_max, split_seed,
                                               a.cache_dir, opts)
         for line in ds.report.note_lines():
             print(line, file=sys.stderr)
@@ -311,7 +319,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     res["data_provenance"] = ds.provenance
-    histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in models}
+    histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in checkpoints}
     inputs = {**{f"checkpoint.{m.name}": m.path for m in models},
               **{f"data.{Path(d).name}": d for d in a.data if Path(d).is_file()}}
     files = write_outputs({setting: res}, Path(a.out), histories, inputs=inputs, start=start)

@@ -1,10 +1,16 @@
 """The Predictor protocol (docs/ARCHITECTURE.md) and ``load_predictor(name_or_checkpoint)``.
 
 ``predict(batch) -> {T_H: [N, T_H, 5]}`` (μx, μy, log σx, log σy, ρ_raw) of displacement from ``last_pos``
-in metres, for T_H in (10, 30, 50). Used identically offline (evaluate) and online (sim_bridge).
+in metres, for T_H in (10, 30, 50). Used identically offline (evaluate) and online (sim_bridge). A predictor of
+one's own is named ``module.path:attribute`` (``import_predictor``).
 """
 from __future__ import annotations
 
+import importlib
+import math
+import os
+import re
+import sys
 import time
 from pathlib import Path
 from typing import Protocol, runtime_checkable
@@ -15,10 +21,12 @@ from torch import Tensor
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import load_checkpoint
 from lagat.model import LAGAT
+from lagat.schema import HORIZON_STEPS
 
 REFERENCE_CHECKPOINT = Path(__file__).resolve().parent.parent / "results" / "reference" / "lagat_finetuned.pt"
 BASELINE_NAMES = {"cv": ConstantVelocity, "constant_velocity": ConstantVelocity,
                   "ca": ConstantAcceleration, "constant_acceleration": ConstantAcceleration}
+IMPORT_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")   # module.path:attribute
 
 
 @runtime_checkable
@@ -78,9 +86,106 @@ def predictor_r_max(predictor: Predictor) -> float | None:
     return None if r is None else float(r)
 
 
+class PredictorError(ValueError):
+    """A predictor of one's own that cannot be imported or built, or whose output breaks the protocol."""
+
+
+class ImportedPredictor:
+    """A predictor of one's own, as built by its ``module.path:attribute``; the user's object is left as it is:
+    the name is the label it was given, ``probabilistic`` and ``r_max`` (a graph radius for its scenes) are read
+    from it when it has them (default False / None), and ``path`` is its module's file (provenance)."""
+
+    def __init__(self, spec: str, inner: object, name: str, path: Path | None) -> None:
+        self.spec, self.inner, self.name, self.path = spec, inner, name, path
+        self.probabilistic = bool(getattr(inner, "probabilistic", False))
+        self.r_max = getattr(inner, "r_max", None)
+
+    def predict(self, batch) -> dict[int, Tensor]:
+        return self.inner.predict(batch)
+
+
+def is_import_spec(value: str | Path) -> bool:
+    """``module.path:attribute`` (dotted Python names) that is no existing file or folder. A checkpoint path may
+    hold ':' too: one with a '/' (``runs/lr:0.1/best.pt``) never matches, an existing file is always a file, and
+    a missing ``a:b.pt`` is refused as a module that cannot be imported, saying there is no such file either."""
+    return bool(IMPORT_SPEC.fullmatch(str(value))) and not Path(value).exists()
+
+
+def import_predictor(spec: str, name: str | None = None) -> ImportedPredictor:
+    """Build ``module.path:attribute`` (a zero-argument class or function returning an object with
+    ``predict(batch)``) and check it on a synthetic scene, so a wrong one is refused before a run starts.
+
+    The module is looked up on ``sys.path``, to which the working directory is appended when absent (as ``python
+    -m`` puts it first): a module beside the user's command then imports in-process, as from a gym env script,
+    and in the closed loop's spawned worker process, which inherits ``sys.path`` and the working directory."""
+    what = f"predictor {name!r} ({spec})" if name else f"predictor {spec}"
+    module_name, _, attr = spec.partition(":")
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
+    try:
+        module = importlib.import_module(module_name)
+    except Exception as exc:          # a missing module, or one that fails on import
+        raise PredictorError(f"{what}: cannot import {module_name}: {_reason(exc)} (and no file {spec} "
+                             "exists)") from exc
+    factory = module
+    for part in attr.split("."):
+        if not hasattr(factory, part):
+            raise PredictorError(f"{what}: {module_name} has no attribute {attr}")
+        factory = getattr(factory, part)
+    if not callable(factory):
+        raise PredictorError(f"{what}: {attr} is not callable; give a class or a function of no arguments")
+    try:
+        inner = factory()
+    except Exception as exc:
+        raise PredictorError(f"{what}: {attr}() failed: {_reason(exc)}") from exc
+    if not callable(getattr(inner, "predict", None)):
+        raise PredictorError(f"{what}: {attr}() gave a {type(inner).__name__}, which has no predict(batch) method")
+    label = name or getattr(inner, "name", None)
+    if not isinstance(label, str) or not label:
+        raise PredictorError(f"{what}: it has no name; give it a label, LABEL={spec}")
+    file = getattr(module, "__file__", None)
+    predictor = ImportedPredictor(spec, inner, label, Path(file) if file else None)
+    check_predictor(predictor, what)
+    return predictor
+
+
+def _reason(exc: BaseException) -> str:
+    """An exception as one line of an error message (torch's are often several)."""
+    return f"{type(exc).__name__}: {' '.join(str(exc).split())}"
+
+
+def check_predictor(predictor: Predictor, what: str, n: int = 5) -> None:
+    """One forward pass on a synthetic ``n``-vehicle scene: every horizon's output present, a ``[n, T_H, 5]``
+    tensor, finite; a usable ``r_max``. Raises ``PredictorError`` (one line, naming ``what``)."""
+    from lagat.synthetic import synthetic_scene
+    r = getattr(predictor, "r_max", None)
+    if r is not None and not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
+        raise PredictorError(f"{what}: r_max {r!r} is not a graph radius in metres > 0 (or None)")
+    try:
+        with torch.inference_mode():
+            out = predictor.predict(synthetic_scene(n=n, seed=0))
+    except Exception as exc:
+        raise PredictorError(f"{what}: predict() failed on a synthetic {n}-vehicle scene: {_reason(exc)}") from exc
+    if not isinstance(out, dict) or any(t not in out for t in HORIZON_STEPS):
+        keys = sorted(map(str, out)) if isinstance(out, dict) else type(out).__name__
+        raise PredictorError(f"{what}: predict() must return {{10: …, 30: …, 50: …}} (a tensor per horizon "
+                             f"step), got {keys}")
+    for t in HORIZON_STEPS:
+        v = out[t]
+        shape = list(v.shape) if isinstance(v, Tensor) else type(v).__name__
+        if shape != [n, t, 5]:
+            raise PredictorError(f"{what}: output {t} is {shape} on a {n}-vehicle scene, expected [{n}, {t}, 5] "
+                                 "(vehicle, step, μx μy log σx log σy ρ_raw)")
+        if not bool(torch.isfinite(v).all()):
+            raise PredictorError(f"{what}: output {t} holds NaN or inf on a synthetic {n}-vehicle scene")
+
+
 def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> Predictor:
-    """``"cv"``/``"ca"`` → baseline; ``"lagat"`` → the shipped reference checkpoint; a path → that checkpoint."""
+    """``"cv"``/``"ca"`` → baseline; ``"lagat"`` → the shipped reference checkpoint; ``module.path:attribute``
+    → a predictor of one's own (``import_predictor``); a path → that checkpoint."""
     key = str(name_or_checkpoint)
+    if is_import_spec(key):
+        return import_predictor(key, name)
     if key.lower() in BASELINE_NAMES:
         return BASELINE_NAMES[key.lower()]()
     path = REFERENCE_CHECKPOINT if key.lower() == "lagat" else Path(key)

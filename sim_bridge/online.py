@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch_geometric.data import Batch, Data
 
-from lagat.predictors import predictor_r_max
+from lagat.predictors import PredictorError, is_import_spec, predictor_r_max
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
 from lagat.schema import HORIZON_STEPS, T_OBS
 
@@ -239,14 +239,17 @@ def sibling_checkpoint(reference: Path, kind: str) -> Path | None:
     return None
 
 
-def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tuple[str, Path | None]]:
-    """``[(name, checkpoint or None for a baseline)]``.
+def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tuple[str, Path | str | None]]:
+    """``[(name, checkpoint, or a predictor of one's own as its "module.path:attribute", or None for a
+    baseline)]``.
 
     ``names=None`` (the CLI default) = every model whose checkpoint exists (LA-GAT from ``checkpoint``,
     the ablations beside it) plus cv and ca. ``"lstm=FILE"`` names a model's checkpoint explicitly, and
     ``"LABEL=FILE"`` adds a checkpoint under a name of one's own (its model kind is read from the file), so
     two checkpoints of one model — say the reference and a λ₂ variant — are scored on the same ticks and
-    paired in one run. Naming a model whose checkpoint is missing, or one name twice, is an error.
+    paired in one run; ``"LABEL=module.path:attribute"`` (no existing file: ``lagat.predictors.is_import_spec``)
+    adds a predictor of one's own, imported and checked by ``load_predictors``. Naming a model whose checkpoint
+    is missing, or one name twice, is an error.
     """
     if names is None:
         out: list[tuple[str, Path | None]] = []
@@ -259,7 +262,13 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
     for raw in names:
         name, _, path = raw.strip().partition("=")
         name = name.strip().lower()
-        if path:                       # "kind=FILE" or "LABEL=FILE": an explicit checkpoint
+        if path and is_import_spec(path.strip()):    # "LABEL=module.path:attribute": a predictor of one's own
+            if name in (*MODEL_FILES, *BASELINES, GROUND_TRUTH) or not LABEL.fullmatch(name):
+                raise PredictorError(f"predictor {raw!r}: a predictor of one's own takes a label of its own: a "
+                                     f"letter, then letters, digits, '_' or '-', no built-in predictor's name "
+                                     f"(e.g. mine={path.strip()})")
+            out.append((name, path.strip()))
+        elif path:                     # "kind=FILE" or "LABEL=FILE": an explicit checkpoint
             if name in BASELINES or not LABEL.fullmatch(name) or name == GROUND_TRUTH:
                 raise ValueError(f"predictor {raw!r}: a checkpoint takes a model name ({', '.join(MODEL_FILES)}) or "
                                  f"a label: a letter, then letters, digits, '_' or '-' "
@@ -277,17 +286,19 @@ def resolve_predictors(names: Sequence[str] | None, checkpoint: Path) -> list[tu
             out.append((name, p))
         else:
             raise ValueError(f"unknown predictor {raw!r}; choose from {', '.join((*MODEL_FILES, *BASELINES))} "
-                             f"or give LABEL=CHECKPOINT")
+                             f"or give LABEL=CHECKPOINT or LABEL=module.path:attribute")
     twice = sorted({n for n, _ in out if [m for m, _ in out].count(n) > 1})
     if twice:
         raise ValueError(f"predictor name(s) {', '.join(twice)} given twice; give each checkpoint its own label")
     return out
 
 
-def load_predictors(spec: list[tuple[str, Path | None]]) -> list:
+def load_predictors(spec: list[tuple[str, Path | str | None]]) -> list:
     """Load each predictor (checkpoints are validated by lagat.checkpoint: a feature-layout mismatch raises
-    ``CheckpointError`` here, before any simulation starts). A model's name promises its kind: ``lstm=FILE``
-    holding an LA-GAT would put LA-GAT's figures in the LSTM-only row, so it is refused (a label is the way)."""
+    ``CheckpointError`` here, before any simulation starts; a predictor of one's own is imported and checked on
+    a synthetic scene by ``lagat.predictors.import_predictor``, which raises ``PredictorError``). A model's name
+    promises its kind: ``lstm=FILE`` holding an LA-GAT would put LA-GAT's figures in the LSTM-only row, so it is
+    refused (a label is the way)."""
     from lagat.checkpoint import CheckpointError
     from lagat.predictors import load_predictor
     out = []

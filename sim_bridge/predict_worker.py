@@ -200,6 +200,7 @@ class PredictionWorker:
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
             self.start_s = 0.0
         else:
+            refuse_unpicklable(online.predictors)
             ctx = multiprocessing.get_context("spawn")
             self.conn, child = ctx.Pipe()
             self.process = ctx.Process(target=_serve, args=(child, online.predictors, threads, compile),
@@ -276,6 +277,17 @@ class PredictionWorker:
         if self.process.is_alive():
             self.process.kill()
         self.conn.close()
+
+
+def refuse_unpicklable(predictors: Sequence) -> None:
+    """A worker process receives the predictors pickled: one that cannot be (a predictor of one's own whose
+    class is local to a function, or that holds a lambda) is a ``ValueError`` naming it, not a traceback."""
+    for p in predictors:
+        try:
+            _dumps(p)
+        except Exception as exc:    # PicklingError, or AttributeError / TypeError for local classes and locks
+            raise ValueError(f"predictor {p.name!r} cannot be sent to the worker process ({type(exc).__name__}: "
+                             f"{exc}); define its class at module level, or run with --pipeline off") from exc
 
 
 def _peak_rss_mib(pid: int) -> float | None:
