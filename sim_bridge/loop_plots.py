@@ -12,7 +12,6 @@ Every plotted value comes from this run's measurements.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Iterable
 
 import matplotlib
 
@@ -21,21 +20,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
 
-from lagat.plots import save_figure  # noqa: E402
+from lagat.plots import HORIZONS, palette, save_figure  # noqa: E402
 from sim_bridge.conflict_prediction import scored_predictors  # noqa: E402
-
-HORIZONS = ("1s", "3s", "5s")
-COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
-           "ca": "tab:green", "ground_truth": "black"}
-LABEL_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")   # checkpoints named LABEL=FILE
-
-
-def palette(names: Iterable[str]) -> dict[str, str]:
-    """Colour per predictor: fixed for the built-in names, the next free one for each labelled checkpoint
-    (matplotlib's own cycle starts with constant velocity's blue)."""
-    labelled = [n for n in names if n not in COLOURS]
-    return {**{n: COLOURS[n] for n in names if n in COLOURS},
-            **{n: LABEL_COLOURS[i % len(LABEL_COLOURS)] for i, n in enumerate(labelled)}}
 
 
 def _num(v) -> float:

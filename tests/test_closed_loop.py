@@ -219,7 +219,7 @@ def test_a_slow_worker_never_delays_a_tick_past_its_future(tmp_path: Path) -> No
 
 
 def test_time_space_diagram_shows_labelled_checkpoints_in_colours_of_their_own() -> None:
-    from sim_bridge.loop_plots import COLOURS, palette
+    from lagat.plots import COLOURS, palette
     names = ["ttc10", "lagat", "nolane", "lstm", "cv", "ca", "mine"]
     assert time_space_predictors(names) == ["ttc10", "lagat", "cv", "mine"]
     assert time_space_predictors(["lstm", "ca"]) == ["lstm"]

@@ -1,6 +1,7 @@
 """Evaluation: all predictors on the same samples, JSON/Markdown/plots written, ground truth SSM beside."""
 import hashlib
 import json
+from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.evaluate import evaluate_predictors, markdown_table, write_outputs
@@ -8,6 +9,8 @@ from lagat.model import LAGAT
 from lagat.normalisation import fit_normaliser
 from lagat.predictors import ModelPredictor
 from lagat.synthetic import synthetic_scenes
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_evaluate_writes_table_and_plots(tmp_path):
@@ -143,6 +146,14 @@ def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, 
     assert not (tmp_path / "out" / "results.json").exists()
 
 
+def _captured_figures(monkeypatch, module) -> list:
+    """The figures ``module`` saves (still written: the plot runs whole, only kept for the asserts)."""
+    from lagat import plots
+    figs, save = [], plots.save_figure
+    monkeypatch.setattr(module, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    return figs
+
+
 def test_a_horizon_without_samples_is_drawn_as_n_a_not_as_a_zero_bar(tmp_path, monkeypatch):
     import math
 
@@ -151,9 +162,7 @@ def test_a_horizon_without_samples_is_drawn_as_n_a_not_as_a_zero_bar(tmp_path, m
     empty = MetricAccumulator(probabilistic=False).result()["5s"]     # no sample with a full 5 s future
     assert empty["n"] == 0 and math.isnan(empty["ade"])
     metrics = {"1s": {"ade": 0.3, "fde": 0.6, "n": 4}, "3s": {"ade": 1.0, "fde": 2.0, "n": 4}, "5s": empty}
-    figs = []
-    save = plots.save_figure
-    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    figs = _captured_figures(monkeypatch, plots)
     plots.ade_fde_by_horizon({"short": {"predictors": {"cv": {"metrics": metrics}}}}, tmp_path / "a.png")
     for ax in figs[0].axes:
         heights = [p.get_height() for p in ax.patches]
@@ -164,9 +173,7 @@ def test_a_horizon_without_samples_is_drawn_as_n_a_not_as_a_zero_bar(tmp_path, m
 
 def test_loss_curves_of_a_run_with_the_ttc_penalty_name_it_in_the_axis(tmp_path, monkeypatch):
     from lagat import plots
-    figs = []
-    save = plots.save_figure
-    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    figs = _captured_figures(monkeypatch, plots)
     plain = [{"epoch": e, "train_total": 1.0 / e, "val_total": 1.2 / e} for e in (1, 2)]
     ttc = [{**r, "train_ttc": 0.01, "val_ttc": 0.02} for r in plain]    # train.py keeps *_ttc only when λ₂ > 0
     plots.loss_curves({"paper loss": plain, "lambda_ttc": ttc}, tmp_path / "loss.png")
@@ -185,3 +192,41 @@ def test_a_checkpoint_path_holding_an_equals_sign_is_read_labelled_or_bare(tmp_p
     shutil.copy("results/reference/lagat_finetuned.pt", ck)
     labelled, bare = _checkpoint_predictors([f"mine={ck}", str(ck)])
     assert labelled.name == "mine" and bare.name != "mine"
+
+
+def test_offline_bars_give_a_predictor_its_closed_loop_colour_in_every_setting(tmp_path, monkeypatch):
+    """The committed table's three settings × five predictors are 15 bar series: matplotlib's 10-colour cycle
+    gave setting 3's LA-GAT setting 1's blue (and its CV and CA setting 1's), and LA-GAT was blue here but red
+    in the closed loop's figures. Now a predictor's colour is the closed loop's, the setting's hatch tells them
+    apart, and ground truth is black as in the closed loop's precision / recall. The SSM figure's y labels
+    were drawn over the panel to their left, its title over the panels' titles."""
+    from matplotlib.colors import to_rgba
+
+    from lagat import plots
+    from sim_bridge.loop_plots import palette as loop_palette
+    results = json.loads((REPO / "results" / "reference" / "results.json").read_text())["settings"]
+    figs = _captured_figures(monkeypatch, plots)
+    plots.ade_fde_by_horizon(results, tmp_path / "ade.png")
+    setting = next(iter(results))
+    plots.ssm_rates(results[setting], tmp_path / "ssm.png", setting)
+    names = list(results[setting]["predictors"])
+    closed_loop = loop_palette([*names, "ground_truth"])
+    for ax in figs[0].axes:
+        handles, labels = ax.get_legend_handles_labels()
+        if not labels:
+            continue
+        assert len(labels) == 15
+        styles = [(h.patches[0].get_facecolor(), h.patches[0].get_hatch()) for h in handles]
+        assert len(set(styles)) == 15, labels            # every series told apart
+        for label, (colour, _) in zip(labels, styles):
+            assert colour == to_rgba(closed_loop[label.rsplit(": ", 1)[1]]), label
+        assert {h.patches[0].get_hatch() for h in handles} == {"", "//", "xx"}   # one per setting
+    handles, labels = figs[1].axes[-1].get_legend_handles_labels()
+    assert labels == ["ground truth", *names]
+    assert [h.patches[0].get_facecolor() for h in handles] == [to_rgba(closed_loop[n])
+                                                               for n in ["ground_truth", *names]]
+    ssm = figs[1]     # its four panels side by side: no axis label over a neighbour, the title over them all
+    ssm.canvas.draw()
+    for left, right in zip(ssm.axes, ssm.axes[1:]):
+        assert right.get_tightbbox().x0 >= left.get_window_extent().x1
+    assert ssm._suptitle.get_window_extent().y0 >= max(ax.title.get_window_extent().y1 for ax in ssm.axes)
