@@ -306,16 +306,18 @@ class ClosedLoopObserver:
     def _plots(self, metrics: dict, traj: pd.DataFrame) -> list[str]:
         from sim_bridge import loop_plots
         out = self.meta.out_dir
+        run = f"{self.meta.scenario} seed {self.meta.seed}" + (" (partial)" if self.meta.partial else "")
         written = []
         try:
             if self.scorer.ticks_scored:
-                written.append(loop_plots.prediction_by_horizon(metrics["prediction"], out / "prediction_by_horizon.png"))
+                written.append(loop_plots.prediction_by_horizon(metrics["prediction"], out / "prediction_by_horizon.png",
+                                                                run))
             if "conflict_prediction" in metrics:
                 written.append(loop_plots.conflict_pr_by_horizon(metrics["conflict_prediction"],
-                                                                 out / "conflict_pr_by_horizon.png"))
+                                                                 out / "conflict_pr_by_horizon.png", run))
                 written.append(loop_plots.conflict_leads(self.conflicts.lead_table, self.conflicts.names,
-                                                         out / "conflict_leads.png"))
-            ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space")
+                                                         out / "conflict_leads.png", run))
+            ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space", run=run)
             if ts is not None:
                 written.append(ts)
         except Exception as exc:   # a plot must never cost the metrics

@@ -7,7 +7,8 @@
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
   made at sampled ticks (coloured, one colour per predictor; which predictors:
   ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks.
-Every plotted value comes from this run's measurements.
+Every plotted value comes from this run's measurements. Titles begin with the run (``run``: scenario and seed,
+or the runs pooled); a value a series lacks at a horizon is named in its legend entry, never dropped silently.
 """
 from __future__ import annotations
 
@@ -28,58 +29,71 @@ def _num(v) -> float:
     return float(v) if v is not None else np.nan
 
 
-def prediction_by_horizon(prediction: dict, path: Path) -> Path:
+def _label(name: str, values: list[float]) -> str:
+    """A line's legend entry, naming the horizons it has no value at (no sample; precision of no warning, recall
+    of no device conflict), which the line would otherwise leave out without a trace."""
+    missing = [h for h, v in zip(HORIZONS, values) if np.isnan(v)]
+    return f"{name} (n/a at {', '.join(missing)})" if missing else name
+
+
+def _title(run: str, text: str) -> str:
+    """A figure's title, led by the run(s) it shows (a figure copied into a paper keeps where it came from)."""
+    return f"{run} — {text}" if run else text
+
+
+def prediction_by_horizon(prediction: dict, path: Path, run: str = "") -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     x = np.arange(len(HORIZONS))
     colours = palette(prediction)
     for name, sec in prediction.items():
         for ax, key in zip(axes, ("ade", "fde")):
-            ax.plot(x, [_num(sec[h][key]) for h in HORIZONS], marker="o", label=name, color=colours[name])
+            y = [_num(sec[h][key]) for h in HORIZONS]
+            ax.plot(x, y, marker="o", label=_label(name, y), color=colours[name])
     for ax, key in zip(axes, ("ADE (m)", "FDE (m)")):
         ax.set_xticks(x, HORIZONS)
         ax.set_xlabel("horizon")
         ax.set_ylabel(key)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
+    axes[0].legend(fontsize=8)    # ADE and FDE are n/a at the same horizons: no sample
     n = next(iter(prediction.values()))["5s"]["n"] if prediction else 0
-    fig.suptitle(f"Closed-loop displacement error vs simulated futures (n at 5 s = {n})", fontsize=10)
+    fig.suptitle(_title(run, f"Closed-loop displacement error vs simulated futures (n at 5 s = {n})"), fontsize=10)
     return save_figure(fig, path)
 
 
-def conflict_pr_by_horizon(conflicts: dict, path: Path) -> Path:
+def conflict_pr_by_horizon(conflicts: dict, path: Path, run: str = "") -> Path:
     fig, axes = plt.subplots(1, 2, figsize=(9, 3.6))
     x = np.arange(len(HORIZONS))
     names = scored_predictors(conflicts)
     colours = palette(names)
     for name in names:
         for ax, key in zip(axes, ("precision", "recall")):
-            ax.plot(x, [_num(conflicts[name][h][key]) for h in HORIZONS], marker="o", label=name,
-                    color=colours[name], linestyle="--" if name == "ground_truth" else "-")
+            y = [_num(conflicts[name][h][key]) for h in HORIZONS]
+            ax.plot(x, y, marker="o", label=_label(name, y), color=colours[name],
+                    linestyle="--" if name == "ground_truth" else "-")
     for ax, key in zip(axes, ("precision", "recall")):
         ax.set_xticks(x, HORIZONS)
         ax.set_ylim(-0.02, 1.02)
         ax.set_xlabel("horizon")
         ax.set_ylabel(key)
         ax.grid(alpha=0.3)
-    axes[0].legend(fontsize=8)
-    fig.suptitle(f"Predicted TTC/DRAC conflicts vs SUMO's SSM device "
-                 f"({conflicts.get('device_conflicts', 0)} device conflicts)", fontsize=10)
+        ax.legend(fontsize=8)     # one per panel: precision and recall are n/a at different horizons
+    fig.suptitle(_title(run, f"Predicted TTC/DRAC conflicts vs SUMO's SSM device "
+                             f"({conflicts.get('device_conflicts', 0)} device conflicts)"), fontsize=10)
     return save_figure(fig, path)
 
 
-def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
+def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path, run: str = "") -> Path:
     """Survival curve of lead times per predictor (of ``names``, in that order) and horizon: the share of its
-    detections with lead ≥ L."""
+    detections with lead ≥ L; a predictor without detection at a horizon is in its legend with (0)."""
     fig, axes = plt.subplots(1, len(HORIZONS), figsize=(12, 3.6), sharey=True)
     colours = palette(names)
     for ax, h in zip(axes, HORIZONS):
         drawn = False
         for name in names:
             v = np.sort(leads.loc[(leads["horizon"] == h) & (leads["predictor"] == name), "lead_s"].to_numpy(float))
-            if len(v):
-                drawn = True
-                ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
-                        label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
+            drawn = drawn or bool(len(v))
+            ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
+                    label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
         ax.set_title(f"horizon {h}", fontsize=9)
         ax.axvline(0.0, color="grey", linewidth=0.8)
         ax.set_xlabel("lead time L = onset − first warning (s)")
@@ -90,13 +104,14 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path) -> Path:
         else:
             ax.text(0.5, 0.5, "no detection", ha="center", va="center", transform=ax.transAxes)
     axes[0].set_ylabel("share of detections with lead ≥ L")
-    fig.suptitle("How long before its onset each detected device conflict was first flagged (detections per "
-                 "predictor in brackets; < 0: first flagged once under way)",
+    fig.suptitle(_title(run, "How long before its onset each detected device conflict was first flagged "
+                             "(detections per predictor in brackets; < 0: first flagged once under way)"),
                  fontsize=10)
     return save_figure(fig, path)
 
 
-def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 6) -> Path | None:
+def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 6,
+               run: str = "") -> Path | None:
     """One lane's time–space diagram; ``samples`` from ``ClosedLoopObserver`` (t, ids, lane, recording,
     x0, true future x + presence, predicted x per predictor). Picks the recording/lane with most samples."""
     if not samples or len(traj) == 0:
@@ -133,8 +148,8 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
                         ls="--", zorder=4, label=lab)
     ax.set_xlabel("simulation time (s)")
     ax.set_ylabel("x along travel (m)")
-    ax.set_title(f"Time–space, {rec} lane {lane}: simulated (grey/black) vs 5 s predictions (dashed) "
-                 f"from {min(max_ticks, len(samples))} ticks", fontsize=10)
+    ax.set_title(_title(run, f"Time–space, {rec} lane {lane}: simulated (grey/black) vs 5 s predictions (dashed) "
+                             f"from {min(max_ticks, len(samples))} ticks"), fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     return save_figure(fig, Path(f"{path_stem}_lane{lane}.png"))

@@ -370,15 +370,30 @@ def pool_provenance(runs: list[ScoredRun]) -> dict:
     return provenance(files, runs=own)
 
 
+def runs_label(runs: list[ScoredRun], partial: bool = False) -> str:
+    """Which runs pooled figures show, for their titles: ``sqm_w2 seeds 1, 2, 3 pooled`` (a sweep's runs of one
+    seed at several demands: ``sqm_w2 seed 1 (2 runs) pooled``)."""
+    seeds: dict[str, list[int]] = {}
+    for r in runs:
+        seeds.setdefault(r.scenario, []).append(r.seed)
+    parts = []
+    for scenario, s in seeds.items():
+        u = sorted(set(s))
+        parts.append(f"{scenario} seed{'s' if len(u) > 1 else ''} {', '.join(map(str, u))}"
+                     + (f" ({len(s)} runs)" if len(s) > len(u) else ""))
+    return "; ".join(parts) + " pooled" + (" (partial)" if partial else "")
+
+
 def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
     """A run's by-horizon and lead-time figures, of the pooled runs; a failed plot is reported, never fatal."""
     from sim_bridge import loop_plots
     try:
         cp = pooled["conflict_prediction"]
         leads = pd.concat([_pair_keys(r.leads, i) for i, r in enumerate(runs)], ignore_index=True)
-        return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png"),
-                loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png"),
-                loop_plots.conflict_leads(leads, scored_predictors(cp), out / "conflict_leads.png")]
+        run = runs_label(runs, pooled["partial"])
+        return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png", run),
+                loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png", run),
+                loop_plots.conflict_leads(leads, scored_predictors(cp), out / "conflict_leads.png", run)]
     except Exception as exc:   # a plot must never cost the pooled figures
         print(f"warning: pooled plots failed: {exc}", file=sys.stderr)
         return []
