@@ -399,30 +399,44 @@ def write_table(rows: list[dict], out_root: Path) -> pd.DataFrame:
     return table
 
 
+SWEEP_METRICS = {"sumo_ssm.ttc_below_threshold": "device conflicts with TTC below threshold",
+                 "sim.mean_speed_mps": "mean speed (m/s)", "sim.collisions": "collisions",
+                 "ade_5s": "ADE at 5 s, the run's first predictor (m)"}
+
+
 def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> Path | None:
-    """Main metrics against the first swept parameter (the one with more than one value), ``note`` over them
-    (an interrupted sweep's); none to plot removes an earlier call's figure, which would show other runs."""
+    """Main metrics against the first swept parameter (the one with more than one value): one line per
+    scenario, predictor and value of every other swept parameter but the seed, each point the mean over the
+    seeds (said in the title, with ``note``: an interrupted sweep's); none to plot removes an earlier call's
+    figure, which would show other runs."""
     from lagat.plots import plt, save_figure   # lagat.plots selects the Agg backend first
 
     ok = table[table["status"].isin(["ok", "skipped"])]
     axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
                  if c in ok and ok[c].nunique() > 1]
-    metrics = [m for m in ["sumo_ssm.ttc_below_threshold", "sim.mean_speed_mps", "sim.collisions", "ade_5s"]
-               if m in ok and ok[m].notna().any()]
+    metrics = [m for m in SWEEP_METRICS if m in ok and ok[m].notna().any()]
     if ok.empty or not axes_cols or not metrics:
         (out_root / "sweep.png").unlink(missing_ok=True)
         return None
     x = axes_cols[0]
+    by = ["scenario", "predictor", *[c for c in axes_cols[1:] if c != "seed"]]
     fig, axs = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
     for ax, metric in zip(axs[0], metrics):
-        for (scenario, predictor), grp in ok.groupby(["scenario", "predictor"]):
+        for key, grp in ok.groupby(by):
             means = grp.groupby(x)[metric].mean()
-            ax.plot(means.index, means.values, marker="o", label=f"{scenario} / {predictor}")
+            label = f"{key[0]} / {key[1]}" + "".join(f", {c.removeprefix('driver.')} = {v}"
+                                                      for c, v in zip(by[2:], key[2:]))
+            ax.plot(means.index, means.values, marker="o", label=label)
         ax.set_xlabel(x)
+        ax.set_ylabel(SWEEP_METRICS[metric], fontsize=8)
         ax.set_title(metric, fontsize=9)
     axs[0][0].legend(fontsize=7)
-    if note:
-        fig.suptitle(note, fontsize=9, color="darkred")
+    seeds = sorted(ok["seed"].unique()) if x != "seed" and "seed" in ok else []
+    title = [note] if note else []
+    if len(seeds) > 1:
+        title.append(f"each point: the mean over seeds {', '.join(map(str, seeds))}")
+    if title:
+        fig.suptitle("; ".join(title), fontsize=9, color="darkred" if note else "black")
     fig.tight_layout()
     return save_figure(fig, out_root / "sweep.png", dpi=120)
 

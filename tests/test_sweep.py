@@ -10,7 +10,10 @@ import pytest
 
 from sim_bridge import pool
 from sim_bridge.scenario import SCENARIO_DIR
-from sim_bridge.sweep import RunSpec, SweepSpecError, load_spec, main, predictor_tag, scenario_tag
+from sim_bridge.sweep import (RunSpec, SweepSpecError, _base_row, load_spec, main, plot_table, predictor_tag,
+                              scenario_tag)
+
+REPO = Path(__file__).resolve().parent.parent
 
 SPEC = """
 [sweep]
@@ -144,6 +147,34 @@ def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
     written = {f.name for f in (tmp_path / "pooled").iterdir()}
     assert {"pooled.json", "pooled.md", "provenance.json", "prediction_by_horizon.png",
             "conflict_pr_by_horizon.png", "conflict_leads.png"} == written
+
+
+def test_sweep_png_draws_each_swept_parameter_and_says_what_a_point_averages(tmp_path: Path, monkeypatch) -> None:
+    """The demo grid (demand × assertive tau × seed): each point against demand was the mean of its four runs,
+    both taus and both seeds, under one line labelled 'sqm_w2 / cv', so the tau effect the sweep is for was
+    averaged away without a word. Now one line per tau, each point the mean over the seeds (said in the title),
+    and the axes say what they measure and in which unit."""
+    from lagat import plots
+    figs, save = [], plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    rows = []
+    for spec in load_spec(REPO / "scenarios" / "sweeps" / "demo.toml").runs:    # a run's table row, its metrics
+        row = _base_row(spec)                                                  # a made-up function of its point
+        speed = 20.0 - 5.0 * row["demand_scale"] - 4.0 * row["driver.car_assertive.tau"] + 0.1 * row["seed"]
+        rows.append({**row, "status": "ok", "sim.mean_speed_mps": speed, "ade_5s": 2.0 + row["seed"] / 10})
+    table = pd.DataFrame(rows)
+    assert plot_table(table, tmp_path) == tmp_path / "sweep.png"
+    speed_ax, ade_ax = figs[0].axes
+    lines = {ln.get_label(): ln for ln in speed_ax.get_lines()}
+    assert set(lines) == {"sqm_w2 / cv, car_assertive.tau = 0.5", "sqm_w2 / cv, car_assertive.tau = 0.8"}
+    for label, ln in lines.items():
+        tau = float(label.rsplit("= ", 1)[1])
+        assert list(ln.get_xdata()) == [0.8, 1.0]
+        want = [table[(table.demand_scale == d) & (table["driver.car_assertive.tau"] == tau)]["sim.mean_speed_mps"]
+                .mean() for d in (0.8, 1.0)]
+        assert list(ln.get_ydata()) == pytest.approx(want)
+    assert figs[0]._suptitle.get_text() == "each point: the mean over seeds 1, 2"
+    assert speed_ax.get_ylabel() == "mean speed (m/s)" and ade_ax.get_ylabel().endswith("(m)")
 
 
 def test_predictor_tags_are_folder_names() -> None:
