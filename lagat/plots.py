@@ -12,6 +12,7 @@ import matplotlib
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
+from matplotlib.ticker import MaxNLocator  # noqa: E402
 
 from lagat.atomic import atomic_write  # noqa: E402
 
@@ -51,6 +52,7 @@ def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
         ax.plot(ep, [r["val_total"] for r in h], "s-", label="validation")
         ax.set_title(name)
         ax.set_xlabel("epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))   # no "epoch 0.98" ticks on a one-epoch run
         ttc = any("train_ttc" in r or "val_ttc" in r for r in h)   # trained with --lambda-ttc > 0
         ax.set_ylabel("loss (NLL + 0.5·ADE + λ₂·TTC penalty)" if ttc else "loss (NLL + 0.5·ADE)")
         ax.grid(alpha=0.3)

@@ -181,6 +181,17 @@ def test_loss_curves_of_a_run_with_the_ttc_penalty_name_it_in_the_axis(tmp_path,
                                                        "loss (NLL + 0.5·ADE + λ₂·TTC penalty)"]
 
 
+def test_loss_curves_of_one_epoch_have_whole_epoch_ticks(tmp_path, monkeypatch):
+    """``lagat.reproduce --quick`` trains one epoch: its loss panels were ticked 0.96, 0.98, … 1.04."""
+    from lagat import plots
+    figs = _captured_figures(monkeypatch, plots)
+    plots.loss_curves({"pre-train": [{"epoch": 1, "train_total": 18.8, "val_total": 12.5}]}, tmp_path / "loss.png")
+    ax = figs[0].axes[0]
+    lo, hi = ax.get_xlim()
+    ticks = [t for t in ax.get_xticks() if lo <= t <= hi]
+    assert ticks == [1.0]
+
+
 def test_a_checkpoint_path_holding_an_equals_sign_is_read_labelled_or_bare(tmp_path):
     """``--checkpoint LABEL=PATH``: the label ends at the first '=' (a folder named ``lr=0.1`` is common); a
     bare existing file whose path holds '=' is taken whole."""
