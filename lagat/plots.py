@@ -52,7 +52,7 @@ def loss_curves(histories: dict[str, list[dict]], path: str | Path) -> Path:
         ax.plot(ep, [r["val_total"] for r in h], "s-", label="validation")
         ax.set_title(name)
         ax.set_xlabel("epoch")
-        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))   # no "epoch 0.98" ticks on a one-epoch run
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True, min_n_ticks=1))   # one epoch: no 0.98 tick
         ttc = any("train_ttc" in r or "val_ttc" in r for r in h)   # trained with --lambda-ttc > 0
         ax.set_ylabel("loss (NLL + 0.5·ADE + λ₂·TTC penalty)" if ttc else "loss (NLL + 0.5·ADE)")
         ax.grid(alpha=0.3)
@@ -100,7 +100,8 @@ def ade_fde_by_horizon(results: dict[str, dict], path: str | Path) -> Path:
 def ssm_rates(result: dict, path: str | Path, title: str = "") -> Path:
     """Per SSM kind: rate per horizon for every predictor and the ground truth (one setting)."""
     kinds = list(SSM_LABELS)
-    fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 3.6), layout="constrained")   # no label over a neighbour
+    # constrained: no y label over the panel to its left, no title over the panels' titles
+    fig, axes = plt.subplots(1, len(kinds), figsize=(4.2 * len(kinds), 3.6), layout="constrained")
     colours = palette(["ground_truth", *result["predictors"]])
     styles = {"ground truth": (colours["ground_truth"], ""), **{n: (colours[n], "") for n in result["predictors"]}}
     for ax, kind in zip(axes, kinds):

@@ -310,8 +310,8 @@ class ClosedLoopObserver:
         written = []
         try:
             if self.scorer.ticks_scored:
-                written.append(loop_plots.prediction_by_horizon(metrics["prediction"], out / "prediction_by_horizon.png",
-                                                                run))
+                written.append(loop_plots.prediction_by_horizon(metrics["prediction"],
+                                                                out / "prediction_by_horizon.png", run))
             if "conflict_prediction" in metrics:
                 written.append(loop_plots.conflict_pr_by_horizon(metrics["conflict_prediction"],
                                                                  out / "conflict_pr_by_horizon.png", run))
