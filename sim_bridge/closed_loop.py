@@ -30,7 +30,7 @@ import numpy as np
 import pandas as pd
 
 from lagat.bootstrap import paired_markdown
-from lagat.schema import DT, HORIZON_NAMES, HORIZON_STEPS, T_OBS
+from lagat.schema import CANONICAL_COLUMNS, DT, HORIZON_NAMES, HORIZON_STEPS, T_OBS
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import ConflictPredictionScorer, conflict_table_lines, spacing_phrase
 from sim_bridge.conflict_prediction import fmt_cell as _f   # one cell format for every summary table
@@ -39,7 +39,7 @@ from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePred
                                set_torch_threads)
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
 from sim_bridge.scoring import FutureScorer, PendingTick
-from sim_bridge.ssm_agreement import agreement_lines, ssm_agreement
+from sim_bridge.ssm_agreement import AGREEMENT_COLUMNS, agreement_lines, ssm_agreement
 
 log = logging.getLogger(__name__)
 TIME_SPACE_DEFAULT = ("lagat", "cv")   # of the built-in predictors, the two one lane's diagram shows legibly
@@ -51,6 +51,17 @@ def time_space_predictors(names: Iterable[str]) -> list[str]:
     names = list(names)
     builtin = (*MODEL_FILES, *BASELINES)
     return [n for n in names if n in TIME_SPACE_DEFAULT or n not in builtin] or names[:1]
+
+
+def trajectory_columns(ssm_agreement: bool, plots: bool) -> list[str]:
+    """The columns of trajectories.parquet that ``on_end`` reads: those of the SSM agreement and of the
+    time–space diagram, where they run (none: the file is not read). All 18 made the end of a long run its
+    memory peak."""
+    need = set(AGREEMENT_COLUMNS) if ssm_agreement else set()
+    if plots:
+        from sim_bridge.loop_plots import TIME_SPACE_COLUMNS   # matplotlib: only when plotting
+        need |= set(TIME_SPACE_COLUMNS)
+    return [c for c in CANONICAL_COLUMNS if c in need]
 
 
 @dataclass(frozen=True)
@@ -246,9 +257,10 @@ class ClosedLoopObserver:
         conflicts = pd.read_parquet(conflicts_path) if conflicts_path.is_file() else None
         steps_path = out / rf.CONFLICT_STEPS
         steps = pd.read_parquet(steps_path) if steps_path.is_file() else None
-        traj_path = out / rf.TRAJECTORIES
-        traj = pd.read_parquet(traj_path) if traj_path.is_file() else pd.DataFrame()
         device_on = conflicts is not None and (out / rf.SSM_XML).is_file()   # this run's: cleared at its start
+        traj_path = out / rf.TRAJECTORIES
+        columns = trajectory_columns(device_on and self.config.ssm_agreement, self.config.plots)
+        traj = rf.read_trajectories(traj_path, columns) if columns and traj_path.is_file() else pd.DataFrame()
         metrics: dict = {"prediction": self.scorer.result(), "prediction_paired": self.scorer.paired()}
         rf.atomic_write_df(out / rf.PREDICTION_VEHICLES, self.scorer.vehicle_table())
         if device_on:

@@ -24,6 +24,8 @@ import pandas as pd  # noqa: E402
 from lagat.plots import HORIZONS, palette, save_figure  # noqa: E402
 from sim_bridge.conflict_prediction import scored_predictors  # noqa: E402
 
+TIME_SPACE_COLUMNS = ("recording", "vehicle_id", "frame", "t", "x", "lane")   # the trajectories ``time_space`` reads
+
 
 def _num(v) -> float:
     return float(v) if v is not None else np.nan

@@ -38,6 +38,15 @@ _NGSIM_FMT = ["%d", "%d", "%d", "%d", "%.3f", "%.3f", "%.3f", "%.3f", "%.1f", "%
               "%d", "%d", "%d", "%.2f", "%.2f"]
 
 
+# the trajectories.parquet columns each format's writer reads (``recording_files``; not location, lane_count)
+RECORD_COLUMNS = {
+    "ngsim": ("recording", "vehicle_id", "frame", "x", "y", "v", "a", "lane", "length", "width", "leader_id",
+              "follower_id", "leader_gap", "vclass"),
+    "ute": ("recording", "vehicle_id", "t", "x", "y", "v", "a", "lane", "length", "width", "leader_id",
+            "follower_id", "leader_gap", "vclass", "is_merge_lane"),
+}
+
+
 class RecordError(ValueError):
     """Bad recording input (message names the file / column)."""
 
@@ -293,7 +302,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"error: {exc}", file=sys.stderr)
             return 1
     try:
-        traj = rf.read_parquet(run_dir / rf.TRAJECTORIES, RecordError)
+        traj = rf.read_trajectories(run_dir / rf.TRAJECTORIES, RECORD_COLUMNS[args.format], RecordError)
     except RecordError as exc:
         parser.exit(2, f"error: {exc}\n")
     lane_map = load_lane_map(net_file)

@@ -377,11 +377,11 @@ class RolloutObserver:
 
     def _contacts(self, folder: Path) -> pd.DataFrame:
         """Pairs in physical contact (bounding boxes overlap) on a run's trajectories (``lagat.ssm``)."""
-        from sim_bridge.ssm_agreement import bbox_contacts
+        from sim_bridge.ssm_agreement import CONTACT_COLUMNS, bbox_contacts
         path = folder / rf.TRAJECTORIES
         if not path.is_file():
             return pd.DataFrame({"a": [], "b": [], "time": []})
-        return bbox_contacts(pd.read_parquet(path), self.meta.dt)
+        return bbox_contacts(rf.read_trajectories(path, CONTACT_COLUMNS), self.meta.dt)
 
     def _reference_run(self, folder: Path) -> dict:
         """The same scenario, seed, duration, warm-up, demand and driver settings with SUMO's driver models only

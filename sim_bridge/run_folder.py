@@ -19,7 +19,7 @@ import pyarrow.parquet as pq
 
 from lagat.atomic import atomic_write, atomic_write_text, temp_path
 from lagat.provenance import file_digest
-from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES
+from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES, SchemaError
 
 METRICS_JSON = "metrics.json"
 SUMMARY_MD = "summary.md"
@@ -108,13 +108,23 @@ def clear_run_outputs(folder: Path, keep: Iterable[Path | str | None] = ()) -> l
     return removed
 
 
-def read_parquet(file: Path, error: type[ValueError] = ValueError) -> pd.DataFrame:
-    """A run's parquet table; one that cannot be read (cut short: no footer; not parquet) is ``error`` naming it
-    (pyarrow's ArrowInvalid was a traceback)."""
+def read_parquet(file: Path, error: type[ValueError] = ValueError, columns: Iterable[str] | None = None) -> pd.DataFrame:
+    """A run's parquet table, or only its ``columns``; one that cannot be read (cut short: no footer; not parquet;
+    pyarrow's ArrowInvalid was a traceback) or lacks one of ``columns`` is ``error`` naming the file.
+
+    Arrow's memory pool keeps the pages of the decoded file (about as much again as the table) after the
+    conversion; they are handed back to the system, where the analysis that follows can use them."""
     try:
-        return pd.read_parquet(file)
+        if columns is not None:
+            columns, names = list(columns), pq.read_schema(file).names
+            missing = [c for c in columns if c not in names]
+            if missing:
+                raise error(f"{file}: missing column(s) {missing} (has {names})")
+        table = pd.read_parquet(file, columns=columns)
     except pa.ArrowException as exc:
         raise error(f"{file}: not a readable parquet file ({exc})") from exc
+    pa.default_memory_pool().release_unused()
+    return table
 
 
 def atomic_write_df(path: Path, df: pd.DataFrame) -> None:
@@ -160,6 +170,13 @@ def merge_sections(base: dict, extra: dict) -> dict:
 
 _ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
 TRAJ_SCHEMA = pa.schema([(c, _ARROW_TYPES[CANONICAL_DTYPES[c]]) for c in CANONICAL_COLUMNS])
+
+
+def read_trajectories(path: Path, columns: Iterable[str], error: type[ValueError] = SchemaError) -> pd.DataFrame:
+    """Only ``columns`` of a run's trajectories parquet, in file order (``read_parquet``): the readers at the end
+    of a run (SSM agreement, plots, contacts; ``record``) need 7 to 15 of the 18 canonical columns, and the whole
+    table read back was the memory peak of a long run."""
+    return read_parquet(path, error, columns)
 
 
 class TrajectoryWriter:

@@ -34,6 +34,9 @@ FOLLOWING_TYPES = {1, 2, 3}
 MERGING_TYPES = {5, 6, 7, 8}
 COLLISION_TYPE = 111
 PIECE_BITS = 16        # row key = vehicle id << PIECE_BITS | track piece (ids < 2**32: fits in int64)
+# the trajectories.parquet columns ``ssm_agreement`` / ``bbox_contacts`` read (``run_folder.read_trajectories``)
+AGREEMENT_COLUMNS = ("recording", "vehicle_id", "frame", "t", "x", "y", "lane", "length", "width")
+CONTACT_COLUMNS = ("recording", "vehicle_id", "frame", "x", "y", "length", "width")
 
 
 def device_type_class(code: float) -> str:

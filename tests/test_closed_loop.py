@@ -531,3 +531,38 @@ def test_conflict_ticks_are_evenly_spaced_from_the_first_tick(tmp_path: Path) ->
     m = run(cfg, tmp_path, [loop], progress=False)
     assert loop.conflicts.ticks[0].t == pytest.approx(9.0)           # the run's first tick is scored
     assert m["conflict_prediction"]["ticks"] >= 3 and m["conflict_prediction"]["spacing_steps"] == [20, 20]
+
+
+def test_the_end_of_run_columns_are_all_that_its_readers_need(tmp_path: Path) -> None:
+    """The end of a run reads only ``trajectory_columns`` of trajectories.parquet (was: all 18 columns, ~670 MiB
+    per simulated hour of sqm_w1): the SSM agreement, the time–space diagram and the rollout's contacts give on
+    those columns alone what they give on the whole file, and the run's own results are those of the whole file."""
+    from sim_bridge import loop_plots
+    from sim_bridge.closed_loop import trajectory_columns
+    from sim_bridge.ssm_agreement import CONTACT_COLUMNS, bbox_contacts, ssm_agreement
+    net = build_single_lane_net(tmp_path / "net")
+    cfg = user_scenario(str(net), str(write_rear_end_routes(tmp_path / "r.rou.xml")), duration_s=45)
+    obs = ClosedLoopObserver([ConstantVelocity()], ClosedLoopConfig())
+    out = tmp_path / "run"
+    m = run(cfg, out, [obs], progress=False)
+    path = out / rf.TRAJECTORIES
+    full = pd.read_parquet(path)
+    cols = trajectory_columns(ssm_agreement=True, plots=True)
+    assert len(cols) <= len(full.columns) // 2 and trajectory_columns(False, False) == []
+    part = rf.read_trajectories(path, cols)
+    assert list(part.columns) == cols and len(part) == len(full)
+    conflicts = pd.read_parquet(out / rf.CONFLICTS)
+    whole, alone = (ssm_agreement(t, conflicts, breaks=obs.teleport_frames) for t in (full, part))
+    assert whole[0] == alone[0] and whole[0]["pairs_ours"] == whole[0]["pairs_device"] == 1
+    for a, b in zip(whole[1:], alone[1:]):
+        pd.testing.assert_frame_equal(a, b)
+    assert {k: v for k, v in m["ssm_agreement"].items() if k not in ("wall_s", "partial")} == whole[0]
+    assert obs.plot_samples
+    drawn = []
+    for name, table in (("full", full), ("part", part)):
+        (tmp_path / name).mkdir()
+        drawn.append(loop_plots.time_space(table, obs.plot_samples, tmp_path / name / "time_space").read_bytes())
+    assert drawn[0] == drawn[1] == next(out.glob(rf.TIME_SPACE_PLOTS)).read_bytes()   # and the run's own one
+    pd.testing.assert_frame_equal(bbox_contacts(full), bbox_contacts(rf.read_trajectories(path, CONTACT_COLUMNS)))
+    with pytest.raises(ValueError, match=r"trajectories\.parquet: missing column\(s\) \['flux'\]"):
+        rf.read_trajectories(path, ["x", "flux"])

@@ -253,3 +253,41 @@ def test_a_second_net_of_the_same_stem_is_refused_naming_both(tmp_path: Path, ca
     with pytest.raises(SystemExit):                        # nor does --from-run of it overwrite the first
         record_main(["--from-run", str(tmp_path / "rec_b" / "drop_seed1_run"), "--format", "ute", "--out", str(out)])
     assert (out / "drop_seed1.csv").read_bytes() == kept
+
+
+def test_each_format_needs_only_its_columns_of_the_trajectories(recorded, tmp_path: Path) -> None:
+    """``record`` reads only ``RECORD_COLUMNS[format]`` of trajectories.parquet (was: all 18): the files written
+    from those columns alone are the bytes of those written from the whole table, on a one-way and a two-way site."""
+    from sim_bridge.record import RECORD_COLUMNS
+    for name in ("sqm_w2", "sqm_w1"):
+        traj, ngsim, ute = recorded[name]
+        path = tmp_path / f"{name}.parquet"
+        traj.to_parquet(path, index=False)
+        lm = load_lane_map(resolve_net(load_scenario(name).net))
+        for fmt, files in (("ngsim", ngsim), ("ute", ute)):
+            cols = RECORD_COLUMNS[fmt]
+            assert len(cols) < len(traj.columns) and "location" not in cols
+            again = recording_files(rf.read_trajectories(path, cols), lm, name, 5, fmt, tmp_path / fmt)
+            assert [p.name for p in again] == [p.name for p in files]
+            assert all(a.read_bytes() == b.read_bytes() for a, b in zip(again, files)), (name, fmt)
+
+
+def test_from_run_whose_trajectories_lack_a_column_names_file_and_column(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture) -> None:
+    """A run folder whose trajectories.parquet lacks a column the format needs: one line naming the file and the
+    column, exit 2 (was: a KeyError traceback from deep in the NGSIM table)."""
+    import pyarrow.parquet as pq
+    from loop_nets import build_lane_drop_net, write_flow_routes
+    net = build_lane_drop_net(tmp_path / "net")
+    routes = write_flow_routes(tmp_path / "r.rou.xml", end=10.0)
+    assert record_main(["--net", str(net), "--routes", str(routes), "--duration", "5", "--format", "ngsim",
+                        "--out", str(tmp_path / "rec"), "--no-progress"]) == 0
+    run_dir = tmp_path / "rec" / f"{net.name.split('.')[0]}_seed1_run"
+    path = run_dir / rf.TRAJECTORIES
+    pq.write_table(pq.read_table(path).drop_columns(["vclass"]), path)
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as exc:
+        record_main(["--from-run", str(run_dir), "--format", "ngsim", "--out", str(tmp_path / "again")])
+    err = capsys.readouterr().err
+    assert exc.value.code == 2 and err.startswith(f"error: {path}: missing column(s) ['vclass']")
+    assert len(err.strip().splitlines()) == 1
