@@ -57,31 +57,37 @@ def device_type_class(code: float) -> str:
 def _dense_chunks(traj: pd.DataFrame, chunk_steps: int, overlap: int, breaks: dict[int, list[int]] | None = None):
     """Per recording, consecutive windows of ``chunk_steps + overlap`` frames (starting every ``chunk_steps``)
     as dense arrays for ``ssm_events``: (start frame, ids, xy [n, T, 2], lane [n, T], present [n, T], length,
-    width; lanes stay 0 without a ``lane`` column); windows with fewer than two vehicles are skipped.
+    width; lanes stay 0 without a ``lane`` column); windows with fewer than two vehicles are skipped. A window
+    takes its rows from the table by position: the copy of each recording's rows that ``groupby`` made was, with
+    the table itself, the memory peak at the end of a long two-way run.
 
     ``breaks`` {vehicle id: frames}: a teleport at that frame (SUMO may put the vehicle back further on within
     the step, without a gap) starts a new row of the same id, so no speed is fitted across the jump."""
     t = chunk_steps + overlap
-    for _, g in traj.groupby("recording", sort=True, observed=True):
-        fr = g["frame"].to_numpy(np.int64)
-        track = _track_pieces(g["vehicle_id"].to_numpy(np.int64), fr, breaks or {})
-        for start in range(int(fr.min()), int(fr.max()) + 1 - overlap, chunk_steps):
-            sel = (fr >= start) & (fr < start + t)
-            c = g[sel]
-            rows, inv = np.unique(track[sel], return_inverse=True)
-            ids = rows >> PIECE_BITS
+    col = {c: traj[c].to_numpy() for c in ("x", "y", "lane", "length", "width") if c in traj}
+    frame = traj["frame"].to_numpy(np.int64)
+    track = _track_pieces(traj["vehicle_id"].to_numpy(np.int64), frame, breaks or {})
+    codes, names = pd.factorize(traj["recording"], sort=True)    # the recordings in groupby(sort=True)'s order
+    in_recording = [codes == k for k in range(len(names))]
+    del codes                                                     # 8 bytes a row; a mask is 1
+    for mine in in_recording:
+        first, last = int(frame[mine].min()), int(frame[mine].max())
+        for start in range(first, last + 1 - overlap, chunk_steps):
+            r = np.flatnonzero(mine & (frame >= start) & (frame < start + t))
+            pieces, inv = np.unique(track[r], return_inverse=True)
+            ids = pieces >> PIECE_BITS
             if len(ids) < 2:
                 continue
-            n, col = len(ids), c["frame"].to_numpy(np.int64) - start
+            n, step = len(ids), frame[r] - start
             xy = np.zeros((n, t, 2))
             lane = np.zeros((n, t), dtype=np.int64)
             present = np.zeros((n, t), dtype=bool)
-            xy[inv, col, 0], xy[inv, col, 1] = c["x"].to_numpy(float), c["y"].to_numpy(float)
-            if "lane" in c:                  # only ground_truth_pairs needs lanes
-                lane[inv, col] = c["lane"].to_numpy(np.int64)
-            present[inv, col] = True
+            xy[inv, step, 0], xy[inv, step, 1] = col["x"][r].astype(float), col["y"][r].astype(float)
+            if "lane" in col:                  # only ground_truth_pairs needs lanes
+                lane[inv, step] = col["lane"][r].astype(np.int64)
+            present[inv, step] = True
             length, width = np.zeros(n), np.zeros(n)
-            length[inv], width[inv] = c["length"].to_numpy(float), c["width"].to_numpy(float)
+            length[inv], width[inv] = col["length"][r].astype(float), col["width"][r].astype(float)
             yield start, ids, xy, lane, present, length, width
 
 

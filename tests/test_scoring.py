@@ -348,6 +348,27 @@ def test_a_vehicle_put_back_further_on_by_a_teleport_makes_no_conflict_of_our_ss
     assert len(ours) == 0 and sec["tracks_broken_at_teleports"] == 1
 
 
+def test_our_ssm_on_a_two_way_run_holds_no_copy_of_its_recordings() -> None:
+    """``ground_truth_pairs`` cut its 10 s windows from a copy of each recording's rows (``groupby``): with the
+    table, the memory peak at the end of a long two-way run (900 s of sqm_w1: 1.7 × the table's numeric columns
+    traced); the windows now take their rows by position. 5 vehicles each way for 1,000 s, 100,000 rows."""
+    import tracemalloc
+    frames = np.repeat(np.arange(10_000), 10)
+    vid = np.tile(np.arange(1, 11), 10_000)
+    traj = pd.DataFrame({"recording": np.where(vid <= 5, "seed1_eb", "seed1_wb"), "vehicle_id": vid,
+                         "frame": frames, "t": frames * 0.1, "x": 40.0 * vid + 2.0 * frames, "y": 1.75, "lane": 1,
+                         "length": 4.5, "width": 1.8})
+    table = traj.drop(columns="recording").memory_usage(index=False).sum()
+    tracemalloc.start()
+    try:
+        pairs = ground_truth_pairs(traj)
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    assert len(pairs) == 0                     # 40 m apart at the same speed
+    assert peak < 0.75 * table, f"{peak / table:.2f} x the table"     # was 1.7 x, now 0.4 x
+
+
 def test_frame_ring_gather_reads_only_the_asked_vehicles():
     """A long run inserts ever more vehicles, so the dense ring grows with the largest id; resolving a tick
     must copy only its vehicles' cells, not every id's column (that made each step slower over hours: 120 ms
