@@ -139,6 +139,7 @@ def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path | None =
     if proc.returncode != 0:
         Path(tmp).unlink(missing_ok=True)
         raise NetBuildError(f"netconvert failed for site {site!r} (exit {proc.returncode}):\n{proc.stderr}{proc.stdout}")
+    os.chmod(tmp, 0o644)      # mkstemp's 0600 kept the cache from the other users of a shared checkout
     os.replace(tmp, target)
     for stale in build_dir.glob(f"{site}-*.net.xml"):      # this site's older builds, not site "<site>-x"'s
         if stale != target and re.fullmatch(rf"{re.escape(site)}-[0-9a-f]+\.net\.xml", stale.name):

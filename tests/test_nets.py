@@ -61,6 +61,12 @@ def test_a_damaged_cached_build_is_built_again(tmp_path: Path, capsys) -> None:
     assert len(net.read_bytes()) == len(whole) and load_lane_map(net).carriageways
 
 
+def test_a_built_net_is_readable_by_every_user(tmp_path: Path) -> None:
+    """Built nets are written through mkstemp, whose 0600 kept a shared checkout's cache from its other users
+    (the other files of a run are 0644, ``lagat.atomic``)."""
+    assert build_net("sqm_w2", build_dir=tmp_path).stat().st_mode & 0o777 == 0o644
+
+
 def test_unknown_site_lists_valid_ones() -> None:
     with pytest.raises(NetBuildError, match="valid sites: .*sqm_w2"):
         build_net("no_such_site")
