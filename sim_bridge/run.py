@@ -334,6 +334,16 @@ def predictor_spec(predictors: str | None, checkpoint: str | Path | None) -> tup
     return resolve_predictors(names, ckpt), ckpt
 
 
+def passive_omp_wait(threads: int | None) -> None:
+    """With more than one torch thread, let OpenMP's idle pool threads sleep rather than spin (libgomp's
+    default spins ~300,000 turns at every wait): on shared cores, and with the worker process's pool beside the
+    main one, the spinning threads took the cores the others needed (``--threads 2``: 206 s for a 32 s run).
+    libgomp reads it once, when torch loads, so this runs before; the worker process inherits it; an
+    ``OMP_WAIT_POLICY`` already set is kept. One thread has no pool: nothing changes."""
+    if threads is not None and threads > 1:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
 def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:
     """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
     predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
@@ -440,6 +450,7 @@ def main(argv: list[str] | None = None) -> int:
     refuse_below_one(parser, args, "predict_every", "conflict_every")
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
+    passive_omp_wait(args.threads)
     try:
         observers = build_observers(args, cfg)
     except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts

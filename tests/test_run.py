@@ -538,3 +538,17 @@ def test_a_user_net_read_without_any_merge_or_ramp_lane_says_so(tmp_path: Path, 
     assert main(["--net", str(ramps), "--routes", str(write_ramps_routes(tmp_path / "r.rou.xml")),
                  "--out", str(tmp_path / "b"), *args]) == 0
     assert "no merge" not in capsys.readouterr().err
+
+
+def test_cli_with_more_threads_lets_idle_openmp_threads_sleep(tmp_path: Path) -> None:
+    """--threads 2: torch's libgomp pool spun at every wait (GOMP_SPINCOUNT 300000), and the spinning threads took
+    the cores SUMO and the other pool needed (206 s for a 32 s run). Each libgomp prints its settings as it loads:
+    libsumo's own copy at import (no pool of ours), torch's last."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMP_", "GOMP_"))}
+    proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--predictors", "cv",
+                           "--threads", "2", "--warmup", "0", "--duration", "1", "--no-plots", "--no-progress",
+                           "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True,
+                          env={**env, "OMP_DISPLAY_ENV": "VERBOSE"}, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    spins = [line.split("=")[1].strip() for line in proc.stderr.splitlines() if "GOMP_SPINCOUNT" in line]
+    assert len(spins) == 2 and spins[-1] == "'0'", spins
