@@ -1,7 +1,8 @@
 """``python -m sim_bridge.env_bench``: agent steps per second of ``lagat/MergeZone-v0`` per predictor.
 
-For each predictor (default ``lagat,cv,none``) the env runs seeded random-policy episodes until
-``--steps`` agent steps are done; variants alternate ``--repeats`` times (median kept), all in this process
+For each predictor (default ``lagat,cv,none``; any value of the env's ``predictor`` key, so also
+``LABEL=CHECKPOINT`` and ``LABEL=module.path:attribute`` as in ``sim_bridge.run``) the env runs seeded
+random-policy episodes until ``--steps`` agent steps are done; variants alternate ``--repeats`` times (median kept), all in this process
 and on the same seeds, so every variant drives the same SUMO episodes (the reward and the simulation do not
 depend on the predictor; only the observation's forecasts do). Before them, one short untimed pass of each
 variant (the process's first imports and libsumo start, each model's first forward pass: ~0.6 s that the
@@ -80,15 +81,13 @@ def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace, names: list[str]) -> None:
     """Refuse (exit 2, naming the flag) what ended in a traceback: ``--steps 0`` divided by zero, ``--repeats 0``
-    took the median of nothing, an unknown predictor or scenario was the env's exception after the imports."""
-    from sim_bridge.envs.merge_zone import PREDICTOR_NAMES
+    took the median of nothing, an unknown scenario was the env's exception after the imports."""
     from sim_bridge.scenario import ScenarioError, load_scenario
     refuse_below_one(parser, args, "steps", "repeats", "frames_per_action", "torch_threads")
     if not (math.isfinite(args.warmup) and args.warmup >= 0):
         parser.error(f"--warmup {args.warmup}: must be a finite number >= 0")
-    bad = [n for n in names if n not in PREDICTOR_NAMES]
-    if bad or not names:
-        parser.error(f"--predictors {args.predictors!r}: give a comma list of {', '.join(PREDICTOR_NAMES)}")
+    if not names:
+        parser.error(f"--predictors {args.predictors!r}: give a comma list of predictors")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         parser.error(f"--checkpoint {args.checkpoint}: checkpoint file not found")
     try:
@@ -97,10 +96,27 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace, names:
         parser.error(str(exc))
 
 
+def predictor_labels(parser: argparse.ArgumentParser, args: argparse.Namespace, names: list[str],
+                     checkpoint: Path | None) -> dict[str, str]:
+    """Each ``--predictors`` value's label (the table's row), resolved as the env and ``sim_bridge.run``
+    resolve it (``resolve_predictors``: built-in names, ``LABEL=CHECKPOINT``, ``LABEL=module.path:attribute``),
+    so a wrong one is refused (exit 2, naming the flag) before any env starts."""
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    from sim_bridge.online import resolve_predictors
+    models = [n for n in names if n.lower() != "none"]
+    try:
+        spec = resolve_predictors(models, checkpoint or REFERENCE_CHECKPOINT)
+    except (ValueError, FileNotFoundError) as exc:
+        parser.error(f"--predictors {args.predictors!r}: {exc}")
+    return {**dict(zip(models, (label for label, _ in spec))), **{n: "none" for n in names if n not in models}}
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.env_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="sqm_w2")
-    parser.add_argument("--predictors", default="lagat,cv,none", help="comma list of lagat,nolane,lstm,cv,ca,none")
+    parser.add_argument("--predictors", default="lagat,cv,none",
+                        help="comma list of lagat,nolane,lstm,cv,ca,none, LABEL=CHECKPOINT or "
+                             "LABEL=module.path:attribute (as in sim_bridge.run)")
     parser.add_argument("--checkpoint", type=Path, help="LA-GAT checkpoint (default: the reference one)")
     parser.add_argument("--steps", type=int, default=600, help="agent steps per measurement")
     parser.add_argument("--repeats", type=int, default=2)
@@ -125,6 +141,7 @@ def main(argv: list[str] | None = None) -> int:
         ckpt = save_checkpoint(Path(tmp.name) / "lagat_finetuned.pt", LAGAT(ModelConfig(kind="lagat")), r_max=30.0)
         print(f"no checkpoint at {REFERENCE_CHECKPOINT}: LA-GAT is an UNTRAINED model of the same architecture "
               "(same compute per step)")
+    labels = predictor_labels(parser, args, names, ckpt)
     options = {"scenario": args.scenario, "warmup_s": args.warmup, "frames_per_action": args.frames_per_action,
                "torch_threads": args.torch_threads}
     try:
@@ -143,12 +160,12 @@ def main(argv: list[str] | None = None) -> int:
           f"{'reset s':>7} | {'episodes':>8} | forecast share")
     med = lambda rs, k: statistics.median(r[k] for r in rs)  # noqa: E731
     for name, rs in runs.items():
-        print(f"{name:>9} | {med(rs, 'steps_per_s_wall'):12.1f} | {med(rs, 'steps_per_s_cpu'):11.1f} | "
+        print(f"{labels[name]:>9} | {med(rs, 'steps_per_s_wall'):12.1f} | {med(rs, 'steps_per_s_cpu'):11.1f} | "
               f"{med(rs, 'steps_per_s_with_resets'):12.1f} | {med(rs, 'reset_s'):7.2f} | {rs[0]['episodes']:8d} | "
               f"{np.mean([r['forecast_share'] for r in rs]):.2f}")
     for name, rs in runs.items():
         r = rs[0]
-        print(f"{name:>9}: {len(r['returns'])} complete random-policy episodes (seeds {args.seed}..), returns "
+        print(f"{labels[name]:>9}: {len(r['returns'])} complete random-policy episodes (seeds {args.seed}..), returns "
               f"{', '.join(f'{x:.2f}' for x in r['returns'])}; outcomes {r['outcomes']}")
     if tmp is not None:
         tmp.cleanup()

@@ -34,3 +34,25 @@ def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys
     rows = {line.split("|")[0].strip(): line.split("|") for line in out.splitlines() if line.count("|") == 6}
     for name in ("cv", "none"):
         assert float(rows[name][1]) == 100.0 and float(rows[name][4]) == 0.02
+
+
+def test_env_benchmark_takes_the_predictor_values_of_the_env_and_run(monkeypatch, capsys) -> None:
+    """``LABEL=CHECKPOINT`` and ``LABEL=module.path:attribute`` (as sim_bridge.run takes them) are benchmarked
+    under their labels with forecasts; the env takes a labelled checkpoint too (both were refused)."""
+    from pathlib import Path
+
+    from sim_bridge import env_bench
+    from sim_bridge.envs.merge_zone import MergeZoneEnv
+    repo = Path(__file__).resolve().parent.parent
+    monkeypatch.chdir(repo)                       # examples.damped_cv is imported from the working directory
+    ref = "results/reference/lagat_finetuned.pt"
+    env = MergeZoneEnv(predictor=f"ttc={ref}")    # loads the predictor; SUMO starts only on reset
+    assert [p.name for p in env.predictors] == ["ttc"] and env.predictors[0].model.config.kind == "lagat"
+    env.close()
+    argv = ["--predictors", f"damped=examples.damped_cv:DampedCV,ttc={ref}", "--steps", "3", "--repeats", "1",
+            "--warmup", "5"]
+    assert env_bench.main(argv) == 0
+    out = capsys.readouterr().out
+    rows = {line.split("|")[0].strip(): line.split("|") for line in out.splitlines() if line.count("|") == 6}
+    assert set(rows) == {"predictor", "damped", "ttc"}
+    assert all(float(rows[name][6]) > 0 for name in ("damped", "ttc"))     # forecasts were made

@@ -79,7 +79,7 @@ class MergeZoneEnv(gym.Env):
         """Every config key with its default (HighwayEnv style: user options are merged into this)."""
         return {
             "scenario": "sqm_w2",          # scenario name in scenarios/ or a .toml path
-            "predictor": "lagat",          # lagat | nolane | lstm | cv | ca | none | LABEL=module.path:attribute
+            "predictor": "lagat",          # lagat|nolane|lstm|cv|ca|none, LABEL=CHECKPOINT, LABEL=module.path:attribute
             "checkpoint": None,            # LA-GAT checkpoint (default results/reference/lagat_finetuned.pt)
             "warmup_s": 30.0,              # SUMO time before the ego is inserted
             "duration_s": 40.0,            # episode length (truncation) after the ego's insertion
@@ -679,12 +679,11 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
         if not isinstance(cfg[key], bool):
             raise EnvConfigError(f"config key {key!r}: expected True or False, got {cfg[key]!r}")
     pred = cfg["predictor"]
-    from lagat.predictors import is_import_spec      # here: importing this module stays free of torch
-    own = isinstance(pred, str) and "=" in pred and is_import_spec(pred.partition("=")[2].strip())
-    if not own and (not isinstance(pred, str) or pred.lower() not in PREDICTOR_NAMES):
-        raise EnvConfigError(f"config key 'predictor': {pred!r} is not one of {', '.join(PREDICTOR_NAMES)} or "
-                             "LABEL=module.path:attribute (a predictor of one's own)")
-    cfg["predictor"] = pred if own else pred.lower()      # a module path keeps its case
+    labelled = isinstance(pred, str) and "=" in pred     # checked on load by sim_bridge.online.resolve_predictors
+    if not labelled and (not isinstance(pred, str) or pred.lower() not in PREDICTOR_NAMES):
+        raise EnvConfigError(f"config key 'predictor': {pred!r} is not one of {', '.join(PREDICTOR_NAMES)}, "
+                             "LABEL=CHECKPOINT or LABEL=module.path:attribute (a predictor of one's own)")
+    cfg["predictor"] = pred if labelled else pred.lower()      # a path or module path keeps its case
     size = cfg["render_size"]
     if not (isinstance(size, (tuple, list)) and len(size) == 2 and all(isinstance(s, int) and s >= 16 for s in size)):
         raise EnvConfigError(f"config key 'render_size': expected (width, height) in pixels >= 16, got {size!r}")
@@ -727,10 +726,14 @@ def load_env_predictors(name: str, checkpoint: str | Path | None) -> list:
     if checkpoint is not None and not path.is_file():
         raise EnvConfigError(f"config key 'checkpoint': {path} not found")
     try:
-        return load_predictors(resolve_predictors([name], path))
+        spec = resolve_predictors([name], path)
     except FileNotFoundError as exc:
-        raise EnvConfigError(f"config key 'predictor'={name!r}: {exc}; pass checkpoint=PATH, or "
-                             "predictor='cv' / 'none'") from exc
+        hint = "" if "=" in name else "; pass checkpoint=PATH, or predictor='cv' / 'none'"
+        raise EnvConfigError(f"config key 'predictor'={name!r}: {exc}{hint}") from exc
+    except ValueError as exc:                  # a label resolve_predictors refuses (PredictorError included)
+        raise EnvConfigError(f"config key 'predictor': {exc}") from exc
+    try:
+        return load_predictors(spec)
     except PredictorError as exc:
         raise EnvConfigError(f"config key 'predictor': {exc}") from exc
 
