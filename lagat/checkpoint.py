@@ -7,6 +7,7 @@ so a model is never silently fed features in another order.
 from __future__ import annotations
 
 import math
+import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -79,8 +80,7 @@ def read_checkpoint(path: str | Path) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
     except Exception as exc:  # corrupt / not a torch file / unsafe pickle
-        raise CheckpointError(f"{path}: not a checkpoint this code can read ({type(exc).__name__} from torch.load "
-                              "with weights_only=True)") from exc
+        raise CheckpointError(unreadable_message(path, exc)) from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != CHECKPOINT_FORMAT:
         raise CheckpointError(f"{path}: not a {CHECKPOINT_FORMAT} file")
     if ckpt.get("version") != CHECKPOINT_VERSION:
@@ -98,6 +98,41 @@ def read_checkpoint(path: str | Path) -> dict:
     if isinstance(r_max, bool) or not isinstance(r_max, (int, float)) or not math.isfinite(r_max):
         raise CheckpointError(f"{path}: r_max must be a finite number, got {r_max!r}")
     return ckpt
+
+
+def unreadable_message(path: Path, exc: Exception) -> str:
+    """The one line for a file ``torch.load`` refused: what is likely wrong, in words read off the file itself
+    (torch's messages name its internals: ``EOFError``, ``KeyError: 101``, a miniz error), then torch's first
+    sentence (not its advice to load the file unsafely)."""
+    try:
+        with path.open("rb") as f:
+            head, size = f.read(4096), path.stat().st_size
+    except OSError as err:                          # unreadable (permissions): the reason is the OS's
+        head, size, why = b"", -1, f"cannot be read ({err.strerror})"
+    if size == 0:
+        why = "empty file"
+    elif head.startswith(b"PK\x03\x04"):           # torch's zip format
+        why = ("a complete archive that torch will not load as tensors and plain values (a whole pickled model, "
+               "other objects, or a zip file that is no torch checkpoint)" if zipfile.is_zipfile(path)
+               else f"cut short or damaged (a torch archive without its end, {size} bytes)")
+    elif size > 0 and _looks_like_text(head):
+        why = "a text file, not a torch checkpoint"
+    elif size > 0:
+        why = f"cut short or not a torch checkpoint ({size} bytes)"
+    first = str(exc).strip().split("\n", 1)[0].split(". ", 1)[0][:120]
+    detail = type(exc).__name__ + (f": {first}" if first else "")
+    return f"{path}: not a checkpoint this code can read: {why} ({detail}; torch.load with weights_only=True)"
+
+
+def _looks_like_text(head: bytes) -> bool:
+    """UTF-8 without NUL bytes (a character cut by the end of ``head`` still counts as text)."""
+    if b"\0" in head:
+        return False
+    try:
+        head.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        return exc.start >= len(head) - 3
+    return True
 
 
 def model_from_checkpoint(ckpt: dict) -> LAGAT:

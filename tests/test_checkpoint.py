@@ -1,4 +1,6 @@
 """Checkpoint round-trip with weights_only=True, and clear errors on mismatch."""
+import re
+
 import pytest
 import torch
 from torch_geometric.data import Batch
@@ -47,9 +49,33 @@ def test_layout_and_version_mismatch_are_clear_errors(tmp_path):
     with pytest.raises(CheckpointError, match="not found"):
         read_checkpoint(tmp_path / "missing.pt")
     (tmp_path / "junk.pt").write_bytes(b"not a checkpoint")
-    with pytest.raises(CheckpointError, match="junk.pt: not a checkpoint this code can read .*weights_only") as err:
+    with pytest.raises(CheckpointError, match="junk.pt: not a checkpoint this code can read: a text file.*weights_only") as err:
         read_checkpoint(tmp_path / "junk.pt")
     assert "likely succeed" not in str(err.value)          # torch's advice to load it unsafely is not passed on
+
+
+DAMAGE = {  # how a checkpoint gets damaged -> what the message says is likely wrong, and torch's detail after it
+    "empty": (lambda ref: b"", r"empty file \(EOFError; torch.load"),
+    "half": (lambda ref: ref[:len(ref) // 2], r"cut short or damaged \(a torch archive without its end, \d+ bytes\) "
+             r"\(RuntimeError: PytorchStreamReader failed reading zip archive"),
+    "text": (lambda ref: b"hello world\n", r"a text file, not a torch checkpoint \(KeyError: 101; torch.load"),
+}
+
+
+@pytest.mark.parametrize("damage", list(DAMAGE))
+def test_a_damaged_checkpoint_says_what_is_likely_wrong(tmp_path, capsys, damage):
+    """Empty, cut in half, a text file renamed .pt: the one line says which in words (was: only torch's
+    exception name, 'EOFError' / 'KeyError from torch.load'), torch's detail at the end; a CLI prints it."""
+    from lagat.evaluate import main
+    cut, words = DAMAGE[damage]
+    ref = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0).read_bytes()
+    bad = tmp_path / f"{damage}.pt"
+    bad.write_bytes(cut(ref))
+    with pytest.raises(CheckpointError, match=rf"{damage}\.pt: not a checkpoint this code can read: {words}"):
+        load_checkpoint(bad)
+    assert main(["--checkpoint", str(bad), "--data", str(tmp_path / "unused.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(words, err) and "Traceback" not in err, err
 
 
 def test_wrong_kind_weights_are_refused(tmp_path):
