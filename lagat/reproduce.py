@@ -278,7 +278,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
         "datasets": {"pretrain us101+i80": pre.summary(), "sqm_w1": w1.summary(), "sqm_w2": w2.summary()},
         "training": {k: {"wall_s": v["wall_s"], "reused": v["reused"], "epochs": len(v["history"]),
                          "best_val": min(r["val_total"] for r in v["history"]),
-                         "scenes_per_s": sum(r["scenes_per_s"] for r in v["history"]) / len(v["history"])}
+                         "scenes_per_s": sum(r["scenes_per_s"] for r in v["history"]) / len(v["history"]),
+                         "threads": trained_threads(v["history"])}
                      for k, v in runs.items()},
         "timing_s": {"data": data_s, "evaluation": eval_s, "total": time.perf_counter() - t_start},
     }
@@ -298,18 +299,18 @@ def header(s: dict) -> str:
              f"- seed {s['seed']}, stride {s['plan']['pretrain_stride']} frames (us101+i80) / {s['plan']['stride']} "
              f"(sqm), epochs {s['plan']['pretrain_epochs']} "
              f"pre-train / {s['plan']['finetune_epochs']} fine-tune, batch {s['plan']['batch_size']} scenes, "
-             f"{s.get('jobs', 1)} training process(es) × {s['threads']} thread(s); "
+             f"{s.get('jobs', 1)} training process(es) × {s['threads']} thread(s){_threads_note(s)}; "
              f"cv_residual = {s['cv_residual']}, λ₂ = {s['lambda_ttc']}",
              f"- R_max = {s['r_max_m']:.1f} m; {PRETTY[s.get('parameters_of', 'lagat')]} trainable parameters: "
              f"{s['trainable_parameters']:,}",
              f"- wall time: total {s['timing_s']['total'] / 60:.1f} min (data {s['timing_s']['data']:.0f} s, "
              f"evaluation {s['timing_s']['evaluation']:.0f} s)" + _reuse_note(s["training"]), "",
-             "| Training run | epochs | wall (s) | "
-             "scenes/s | best val loss |", "|---|---|---|---|---|"]
+             "| Training run | epochs | threads | wall (s) | "
+             "scenes/s | best val loss |", "|---|---|---|---|---|---|"]
     for k, v in s["training"].items():
         w = "—" if v["wall_s"] is None else f"{v['wall_s']:.0f}"
-        lines.append(f"| {k} | {v['epochs']} | {w}{' (reused)' if v['reused'] else ''} | "
-                     f"{v['scenes_per_s']:.1f} | {v['best_val']:.3f} |")
+        lines.append(f"| {k} | {v['epochs']} | {_threads_text(v.get('threads'))} | "
+                     f"{w}{' (reused)' if v['reused'] else ''} | {v['scenes_per_s']:.1f} | {v['best_val']:.3f} |")
     lines += ["", "| Dataset | part | vehicles | scenes | target nodes |", "|---|---|---|---|---|"]
     for name, d in s["datasets"].items():
         for part, v in d.items():
@@ -317,6 +318,27 @@ def header(s: dict) -> str:
                 lines.append(f"| {name} | {part} | {v['vehicles']} | {v['scenes']} | {v['target_nodes']} |")
     lines += ["", "(sqm_w2 is evaluated with every vehicle as a target; its split table above is unused.)", ""]
     return "\n".join(lines) + "\n"
+
+
+def trained_threads(history: list[dict]) -> list[int] | None:
+    """The torch thread counts a run's epochs trained with (several when it was resumed with another
+    ``--threads``); None when its rows predate the per-epoch ``threads`` field."""
+    counts = {r.get("threads") for r in history}
+    return None if None in counts else sorted(counts)
+
+
+def _threads_text(threads: list[int] | None) -> str:
+    return "?" if threads is None else ", ".join(map(str, threads))
+
+
+def _threads_note(s: dict) -> str:
+    """A reused or resumed run trained with its own thread count, not this call's: say so where they differ."""
+    per_run = [v.get("threads") for v in s["training"].values()]
+    if all(t == [s["threads"]] for t in per_run):
+        return ""
+    counts = [str(n) for n in sorted({n for t in per_run if t for n in t})] + ["?"] * (None in per_run)
+    return (f" in this call; its training runs' epochs trained with {', '.join(counts)} "
+            "(per run: the threads column, ? = not recorded)")
 
 
 def _reuse_note(training: dict) -> str:

@@ -106,6 +106,34 @@ def test_ablations_alone_need_their_own_out_dir(tmp_path):
 
 
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
+def test_the_header_gives_the_threads_the_reused_runs_trained_with(tmp_path):
+    """A call with --threads 1 that reused runs trained with 2 threads said '× 1 thread(s)' of them: results.md
+    and results.json now give each run's own thread counts (its metrics rows), and the header says they differ."""
+    import torch
+
+    data, out = tmp_path / "data", tmp_path / "ref"
+    _sample_recordings(data)
+    argv = ["--quick", "--models", "lstm", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"),
+            "--out", str(out), "--stride", "60", "--pretrain-stride", "60", "--cache-dir", str(tmp_path / "cache"),
+            "--threads"]
+    before = torch.get_num_threads()
+    try:
+        assert main(argv + ["2"]) == 0
+        md = (out / "results.md").read_text()
+        assert "× 2 thread(s); cv_residual" in md and "| Training run | epochs | threads | wall (s) |" in md
+        assert "| finetune/lstm | 1 | 2 |" in md
+        assert main(argv + ["1"]) == 0
+    finally:
+        torch.set_num_threads(before)          # reproduce sets this process's threads
+    md = (out / "results.md").read_text()
+    assert "× 1 thread(s) in this call; its training runs' epochs trained with 2 (per run" in md, md[:900]
+    assert "| pretrain/lstm | 1 | 2 |" in md and "| finetune/lstm | 1 | 2 |" in md and "(reused)" in md
+    summary = json.loads((out / "results.json").read_text())["summary"]
+    assert summary["threads"] == 1 and {k: v["threads"] for k, v in summary["training"].items()} == {
+        "pretrain/lstm": [2], "finetune/lstm": [2]}
+
+
+@pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
 def test_parallel_chains_train_the_same_models_as_one_process(tmp_path):
     """``--jobs 2`` trains each kind's pre-train + fine-tune chain in its own process, loading the data
     there; the checkpoints equal those of the same chains trained one after another in this process."""
