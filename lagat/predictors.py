@@ -7,6 +7,7 @@ one's own is named ``module.path:attribute`` (``import_predictor``).
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import math
 import os
 import re
@@ -118,15 +119,13 @@ def import_predictor(spec: str, name: str | None = None) -> ImportedPredictor:
     The module is looked up on ``sys.path``, to which the working directory is appended when absent (as ``python
     -m`` puts it first): a module beside the user's command then imports in-process, as from a gym env script,
     and in the closed loop's spawned worker process, which inherits ``sys.path`` and the working directory."""
-    what = f"predictor {name!r} ({spec})" if name else f"predictor {spec}"
+    what = _what(spec, name)
     module_name, _, attr = spec.partition(":")
-    if os.getcwd() not in sys.path and "" not in sys.path:
-        sys.path.append(os.getcwd())
+    _cwd_on_path()
     try:
         module = importlib.import_module(module_name)
     except Exception as exc:          # a missing module, or one that fails on import
-        raise PredictorError(f"{what}: cannot import {module_name}: {_reason(exc)} (and no file {spec} "
-                             "exists)") from exc
+        raise _cannot_import(what, spec, exc) from exc
     factory = module
     for part in attr.split("."):
         if not hasattr(factory, part):
@@ -147,6 +146,36 @@ def import_predictor(spec: str, name: str | None = None) -> ImportedPredictor:
     predictor = ImportedPredictor(spec, inner, label, Path(file) if file else None)
     check_predictor(predictor, what)
     return predictor
+
+
+def find_predictor_module(spec: str, name: str | None = None) -> None:
+    """Refuse a ``module.path:attribute`` whose module is not on ``sys.path`` (as ``import_predictor`` looks it
+    up), without running the module: a sweep checks its grid up front, and a user's module may load weights or
+    data when imported. Only its packages' ``__init__`` run (Python imports them to find a submodule); a missing
+    attribute or a module that fails when run is left to ``import_predictor``."""
+    module_name = spec.partition(":")[0]
+    _cwd_on_path()
+    try:
+        found = importlib.util.find_spec(module_name)
+    except Exception as exc:          # a missing package, or a package whose __init__ fails
+        raise _cannot_import(_what(spec, name), spec, exc) from exc
+    if found is None:
+        raise _cannot_import(_what(spec, name), spec, ModuleNotFoundError(f"No module named {module_name!r}"))
+
+
+def _what(spec: str, name: str | None) -> str:
+    return f"predictor {name!r} ({spec})" if name else f"predictor {spec}"
+
+
+def _cwd_on_path() -> None:
+    """The working directory on ``sys.path`` when absent (``python -m`` puts it first; a script run may not)."""
+    if os.getcwd() not in sys.path and "" not in sys.path:
+        sys.path.append(os.getcwd())
+
+
+def _cannot_import(what: str, spec: str, exc: BaseException) -> PredictorError:
+    return PredictorError(f"{what}: cannot import {spec.partition(':')[0]}: {_reason(exc)} (and no file {spec} "
+                          "exists)")
 
 
 def _reason(exc: BaseException) -> str:

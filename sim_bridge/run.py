@@ -320,18 +320,24 @@ def _parse_assignment(text: str) -> tuple[str, float | str]:
         return key.strip(), value.strip()
 
 
-def predictor_spec(predictors: str | None, checkpoint: str | Path | None) -> tuple[list[tuple[str, Path | None]], Path]:
-    """A ``--predictors`` list as ``(name, checkpoint or None)`` pairs, resolved against ``checkpoint`` (the
-    reference one when None), and that LA-GAT checkpoint. Names and files are checked but nothing is loaded, so
-    a CLI that starts runs (this one, sweep_bench) refuses a bad value before any; raises ``ValueError`` /
+def predictor_spec(predictors: str | None, checkpoint: str | Path | None,
+                   find_modules: bool = True) -> tuple[list[tuple[str, Path | str | None]], Path]:
+    """A ``--predictors`` list as ``(name, checkpoint, "module.path:attribute" or None)`` pairs, resolved against
+    ``checkpoint`` (the reference one when None), and that LA-GAT checkpoint. Names and files are checked, and
+    (``find_modules``) a predictor of one's own's module is found, but nothing is loaded or run, so a CLI that
+    starts runs (this one, sweep, sweep_bench) refuses a bad value before any; raises ``ValueError`` /
     ``FileNotFoundError`` with the message to print."""
-    from lagat.predictors import REFERENCE_CHECKPOINT
+    from lagat.predictors import REFERENCE_CHECKPOINT, find_predictor_module
     from sim_bridge.online import resolve_predictors
     ckpt = Path(checkpoint) if checkpoint else REFERENCE_CHECKPOINT
     if checkpoint and not ckpt.is_file():
         raise FileNotFoundError(f"--checkpoint {ckpt}: file not found")
     names = [n for n in predictors.split(",") if n.strip()] if predictors else None
-    return resolve_predictors(names, ckpt), ckpt
+    spec = resolve_predictors(names, ckpt)
+    for name, source in spec:
+        if find_modules and isinstance(source, str):
+            find_predictor_module(source, name)
+    return spec, ckpt
 
 
 def passive_omp_wait(threads: int | None) -> None:

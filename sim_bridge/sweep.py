@@ -137,8 +137,35 @@ def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path)
                              "and grid.predictor holds \"none\" (run with --no-predict); drop it or the \"none\" point")
 
 
-def load_spec(path: Path) -> SweepSpec:
-    """Parse and validate a sweep TOML file into the list of runs of its grid."""
+def _check_predictors(predictors: list[str], scenarios: list[str], extra: tuple[str, ...], path: Path,
+                      find_modules: bool) -> None:
+    """Refuse a ``grid.predictor`` value that its runs would refuse (an unknown name, a missing checkpoint, a
+    predictor of one's own whose module is not found) by the runs' own check (``sim_bridge.run.predictor_spec``,
+    against ``--checkpoint`` of ``extra_args`` or else each scenario's checkpoint): found at load, not as failed
+    rows after the other points ran. Nothing is loaded; ``find_modules`` False skips finding the modules (a Ray
+    cluster's workers may have modules this machine lacks)."""
+    from sim_bridge.run import build_parser, predictor_spec
+    given = build_parser(exit_on_error=False).parse_known_args(list(extra))[0].checkpoint
+    if given and not Path(given).is_file():
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': --checkpoint {given}: file not found")
+    for scenario in scenarios:
+        try:
+            checkpoint = given or load_scenario(scenario).checkpoint
+        except ScenarioError:
+            checkpoint = None         # an unknown scenario: its run fails with the runner's message
+        for predictor in predictors:
+            if predictor == "none":
+                continue
+            try:
+                predictor_spec(predictor, checkpoint, find_modules)
+            except (ValueError, FileNotFoundError) as exc:
+                where = f" (scenario {scenario!r})" if len(scenarios) > 1 else ""
+                raise SweepSpecError(f"{path}: key 'grid.predictor': value {predictor!r}{where}: {exc}") from None
+
+
+def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
+    """Parse and validate a sweep TOML file into the list of runs of its grid (``find_modules``: see
+    ``_check_predictors``)."""
     try:
         raw = read_toml(path, SweepSpecError)
     except OSError as exc:
@@ -176,6 +203,7 @@ def load_spec(path: Path) -> SweepSpec:
         duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
     _check_extra_args(extra, predictors, path)
+    _check_predictors(predictors, scenarios, extra, path, find_modules)
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]
@@ -451,7 +479,7 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     refuse_below_one(parser, args, "workers")     # Ray would start with no CPU and never schedule a run
     try:
-        spec = load_spec(args.spec)
+        spec = load_spec(args.spec, find_modules=not (args.backend == "ray" and args.address))
     except SweepSpecError as exc:
         parser.error(str(exc))
     out_root = args.out or Path("results") / "sweeps" / spec.name

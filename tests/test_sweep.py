@@ -63,10 +63,29 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nextra_args = ["--conflict=5"]\n[grid]\nscenario = ["sqm_w2"]', "--conflict-every acts"),   # abbreviated
     ('[sweep]\nextra_args = ["--predict-every", "abc"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
      "sweep.extra_args': argument --predict-every: invalid int value"),
+    # the runs' own predictor check (sim_bridge.run.predictor_spec): were failed rows after the other points ran
+    ('[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv", "nosuch"]', "grid.predictor': value 'nosuch': unknown"),
+    ('[grid]\nscenario = ["sqm_w2"]\npredictor = ["lagat=no/such.pt,cv"]',
+     "grid.predictor': value 'lagat=no/such.pt,cv': predictor 'lagat': checkpoint no/such.pt not found"),
+    ('[grid]\nscenario = ["sqm_w2"]\npredictor = ["mine=no_such_module_q:P"]',
+     "grid.predictor': value 'mine=no_such_module_q:P': predictor 'mine' [(]no_such_module_q:P[)]: cannot import no_such_module_q"),
+    ('[sweep]\nextra_args = ["--checkpoint", "no/such.pt"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
+     "sweep.extra_args': --checkpoint no/such.pt: file not found"),
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
         load_spec(_write(tmp_path, text))
+
+
+def test_own_predictor_module_is_found_not_run_at_load(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """Loading stays cheap: the module is located, not imported (a user's may load weights); "none" stays valid;
+    a remote Ray cluster's workers may hold a module this machine lacks (``find_modules=False``)."""
+    (tmp_path / "heavy_pred_q.py").write_text("raise RuntimeError('imported at load')\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    spec = load_spec(_write(tmp_path, '[grid]\nscenario = ["sqm_w2"]\npredictor = ["none", "mine=heavy_pred_q:P,cv"]'))
+    assert [r.predictor for r in spec.runs] == ["none", "mine=heavy_pred_q:P,cv"]
+    assert load_spec(_write(tmp_path, '[grid]\nscenario = ["sqm_w2"]\npredictor = ["mine=absent_q:P"]'),
+                     find_modules=False).runs
 
 
 def test_prediction_flags_in_extra_args_are_kept_where_every_point_predicts(tmp_path: Path) -> None:
