@@ -329,7 +329,8 @@ class ClosedLoopObserver:
                                                                  out / "conflict_pr_by_horizon.png", run))
                 written.append(loop_plots.conflict_leads(self.conflicts.lead_table, self.conflicts.names,
                                                          out / "conflict_leads.png", run))
-            ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space", run=run)
+            ts = loop_plots.time_space(traj, self.plot_samples, out / "time_space", run=run,
+                                       lane_map=self.meta.lane_map)
             if ts is not None:
                 written.append(ts)
         except Exception as exc:   # a plot must never cost the metrics

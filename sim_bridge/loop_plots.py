@@ -6,7 +6,8 @@
   their onset (from ``conflict_leads.parquet``: how early each predictor warned, not only its median);
 - ``time_space_lane<L>.png``: x over t on one lane — simulated trajectories (grey) with the 5 s predictions
   made at sampled ticks (coloured, one colour per predictor; which predictors:
-  ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks.
+  ``closed_loop.time_space_predictors``) and the simulated futures of the same ticks; the part of the plane
+  beyond the recorded road's end is shaded (vehicles leave the stream there, predictions run on, uncut).
 Every plotted value comes from this run's measurements. Titles begin with the run (``run``: scenario and seed,
 or the runs pooled); a value a series lacks at a horizon is named in its legend entry, never dropped silently.
 """
@@ -23,6 +24,7 @@ import pandas as pd  # noqa: E402
 
 from lagat.plots import HORIZONS, palette, save_figure  # noqa: E402
 from sim_bridge.conflict_prediction import scored_predictors  # noqa: E402
+from sim_bridge.network import LaneMap  # noqa: E402
 
 TIME_SPACE_COLUMNS = ("recording", "vehicle_id", "frame", "t", "x", "lane")   # the trajectories ``time_space`` reads
 
@@ -113,9 +115,10 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path, run: str =
 
 
 def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_ticks: int = 6,
-               run: str = "") -> Path | None:
+               run: str = "", lane_map: LaneMap | None = None) -> Path | None:
     """One lane's time–space diagram; ``samples`` from ``ClosedLoopObserver`` (t, ids, lane, recording,
-    x0, true future x + presence, predicted x per predictor). Picks the recording/lane with most samples."""
+    x0, true future x + presence, predicted x per predictor). Picks the recording/lane with most samples. With
+    ``lane_map``, the end of the recorded road is marked (``_mark_road_end``)."""
     if not samples or len(traj) == 0:
         return None
     count: dict[tuple[str, int], int] = {}
@@ -148,6 +151,8 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
                 seen.add(name)
                 ax.plot(np.r_[s["t"], steps], np.r_[s["x0"][r], px[r]], color=colours[name], lw=1.0,
                         ls="--", zorder=4, label=lab)
+    if lane_map is not None:
+        _mark_road_end(ax, lane_map.carriageway_of(str(rec)).length)
     ax.set_xlabel("simulation time (s)")
     ax.set_ylabel("x along travel (m)")
     ax.set_title(_title(run, f"Time–space, {rec} lane {lane}: simulated (grey/black) vs 5 s predictions (dashed) "
@@ -155,3 +160,14 @@ def time_space(traj: pd.DataFrame, samples: list[dict], path_stem: Path, max_tic
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8, loc="upper left")
     return save_figure(fig, Path(f"{path_stem}_lane{lane}.png"))
+
+
+def _mark_road_end(ax, road_end: float) -> None:
+    """A line at the recorded road's end and the plane beyond it shaded: a vehicle leaves the trajectories there,
+    while a prediction made shortly before runs on past it (drawn whole), which without the mark reads as a
+    vehicle still on the road."""
+    ax.axhline(road_end, color="dimgrey", lw=1.0, zorder=2, label=f"end of the recorded road (x = {road_end:.0f} m)")
+    top = ax.get_ylim()[1]
+    if top > road_end:
+        ax.axhspan(road_end, top, color="0.9", zorder=0, label="beyond the road: predictions only")
+        ax.set_ylim(top=top)

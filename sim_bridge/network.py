@@ -173,6 +173,14 @@ class LaneMap:
         """'' on a one-way site, '_<carriageway name>' on a two-way one (scenes never mix directions)."""
         return f"_{self.carriageways[cw_index].name}" if self.two_way else ""
 
+    def carriageway_of(self, recording: str) -> Carriageway:
+        """The carriageway whose frames a recording (``seed<N>`` + ``recording_suffix``) holds: the one of the
+        longest suffix it ends with (a one-way site's only one)."""
+        ends = [c for c in self.carriageways if recording.endswith(self.recording_suffix(c.index))]
+        if not ends:
+            raise KeyError(f"recording {recording!r} names no carriageway of {self.net_file}")
+        return max(ends, key=lambda c: len(self.recording_suffix(c.index)))
+
 
 def _chord(shape: np.ndarray, degenerate: tuple[float, float]) -> np.ndarray:
     """Unit vector from the first to the last point of a centre line [P, 2] (its segments summed), or

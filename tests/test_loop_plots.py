@@ -14,10 +14,12 @@ from lagat.metrics import MetricAccumulator
 from sim_bridge import loop_plots
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+from sim_bridge.network import load_lane_map
 from sim_bridge.online import load_predictors, resolve_predictors
 from sim_bridge.pool import load_run, pool, pool_plots
 from sim_bridge.run import run
 from sim_bridge.scenario import load_scenario
+from sim_bridge.simulation import resolve_net
 
 
 def _capture(mp: pytest.MonkeyPatch) -> dict[str, object]:
@@ -134,3 +136,22 @@ def test_pooled_figures_name_the_runs_pooled(short_run, tmp_path: Path) -> None:
     assert len(figs) == 3
     for name, fig in figs.items():
         assert _suptitle(fig).startswith("sqm_w2 seed 2 pooled — "), name
+
+
+def test_time_space_marks_where_the_recorded_road_ends(short_run) -> None:
+    """A prediction made near the road's end runs on past it (x > 386 m on sqm_w2) after its vehicle has left
+    the trajectories, which read as a vehicle still on the road: the end (the network's recorded extent) is now
+    a line, the plane beyond it shaded, both in the legend, and the predictions stay whole."""
+    _, figs = short_run
+    (name,) = [n for n in figs if n.startswith("time_space_lane")]
+    ax = figs[name].axes[0]
+    end = load_lane_map(resolve_net(load_scenario("sqm_w2").net)).carriageways[0].length
+    (line,) = [ln for ln in ax.get_lines() if ln.get_label().startswith("end of the recorded road")]
+    assert set(line.get_ydata()) == {end} and line.get_label() == f"end of the recorded road (x = {end:.0f} m)"
+    (band,) = [p for p in ax.patches if p.get_label() == "beyond the road: predictions only"]
+    ys = band.get_patch_transform().transform(band.get_path().vertices)[:, 1]
+    assert ys.min() == pytest.approx(end) and ys.max() == pytest.approx(ax.get_ylim()[1])
+    legend = [t.get_text() for t in ax.get_legend().get_texts()]
+    assert {line.get_label(), band.get_label()} <= set(legend)
+    dashed = [ln for ln in ax.get_lines() if ln.get_linestyle() == "--"]
+    assert max(ln.get_ydata().max() for ln in dashed) > end          # the run has the case this test is about

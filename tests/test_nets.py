@@ -115,6 +115,15 @@ def test_sqm_w1_two_carriageways_with_own_frames() -> None:
     assert lm.recording_suffix(1) == "_wb"
 
 
+def test_a_recording_names_its_carriageway() -> None:
+    """The time–space figure marks the end of its recording's road: each direction's own (one-way: the only)."""
+    two_way, one_way = load_lane_map(build_net("sqm_w1")), load_lane_map(build_net("sqm_w2"))
+    assert [two_way.carriageway_of(f"seed3{s}").name for s in ("_eb", "_wb")] == ["eb", "wb"]
+    assert one_way.carriageway_of("seed3") is one_way.carriageways[0]
+    with pytest.raises(KeyError, match="recording 'seed3'"):
+        two_way.carriageway_of("seed3")
+
+
 def test_ngsim_lane_ids_from_metadata() -> None:
     us = load_lane_map(build_net("us101"))
     assert us.lanes["u_m2_0"].lane == 6 and us.lanes["u_m2_0"].role == "auxiliary"
