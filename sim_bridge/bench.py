@@ -39,6 +39,7 @@ import time
 from pathlib import Path
 
 from lagat.cli_checks import refuse_below_one
+from lagat.omp import passive_omp_wait
 from sim_bridge.run import quiet_console
 from sim_bridge.scenario import ScenarioError, load_scenario
 from sim_bridge.simulation import Simulation
@@ -166,6 +167,7 @@ def main(argv: list[str] | None = None) -> int:
     except ScenarioError as exc:
         p.error(str(exc))
     duration, warmup = check_args(p, args, cfg.duration_s, cfg.warmup_s)
+    passive_omp_wait(max(args.threads or 1, args.threads_variant or 1))   # before torch loads (loop_predictors)
     variants = [("sumo", None, True), ("stream", "frames", True), ("subscribe", "results", True)]
     if not args.no_ssm_variant:
         variants.append(("sumo_no_ssm", None, False))

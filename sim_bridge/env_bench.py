@@ -25,6 +25,7 @@ from pathlib import Path
 import numpy as np
 
 from lagat.cli_checks import refuse_below_one
+from lagat.omp import passive_omp_wait
 
 WARMUP_STEPS = 5   # agent steps of the untimed pass of each variant before the measured ones
 
@@ -125,6 +126,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames-per-action", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=1)
     args = parser.parse_args(argv)
+    passive_omp_wait(args.torch_threads)     # before torch loads (check_args resolves the predictors)
     from lagat.predictors import REFERENCE_CHECKPOINT
     names = [n.strip() for n in args.predictors.split(",") if n.strip()]
     check_args(parser, args, names)

@@ -316,7 +316,7 @@ def load_predictors(spec: list[tuple[str, Path | str | None]]) -> list:
 def set_torch_threads(threads: int | None) -> int:
     """Intra-op threads for the online forward passes; 1 by default because SUMO shares the process and
     a second thread only pays off for scenes much larger than a merge zone's (measured in the bench); with
-    more, ``sim_bridge.run.passive_omp_wait`` keeps the idle pool threads from spinning."""
+    more, ``lagat.omp.passive_omp_wait`` (the CLIs call it before torch loads) keeps idle pool threads from spinning."""
     n = 1 if threads is None else max(1, int(threads))
     torch.set_num_threads(n)
     return n

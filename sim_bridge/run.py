@@ -25,6 +25,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from lagat.cli_checks import refuse_below_one
+from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
 from sim_bridge.network import role_notes
@@ -338,16 +339,6 @@ def predictor_spec(predictors: str | None, checkpoint: str | Path | None,
         if find_modules and isinstance(source, str):
             find_predictor_module(source, name)
     return spec, ckpt
-
-
-def passive_omp_wait(threads: int | None) -> None:
-    """With more than one torch thread, let OpenMP's idle pool threads sleep rather than spin (libgomp's
-    default spins ~300,000 turns at every wait): on shared cores, and with the worker process's pool beside the
-    main one, the spinning threads took the cores the others needed (``--threads 2``: 206 s for a 32 s run).
-    libgomp reads it once, when torch loads, so this runs before; the worker process inherits it; an
-    ``OMP_WAIT_POLICY`` already set is kept. One thread has no pool: nothing changes."""
-    if threads is not None and threads > 1:
-        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:

@@ -1,7 +1,16 @@
 """The SUMO benchmark runs end to end on a short sqm_w2 run and prints its ratios (figures, not asserted)."""
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
 from sim_bridge.bench import main
+
+REPO = Path(__file__).resolve().parent.parent
 
 
 def test_streaming_benchmark_prints_every_ratio(capsys) -> None:
@@ -56,3 +65,35 @@ def test_env_benchmark_takes_the_predictor_values_of_the_env_and_run(monkeypatch
     rows = {line.split("|")[0].strip(): line.split("|") for line in out.splitlines() if line.count("|") == 6}
     assert set(rows) == {"predictor", "damped", "ttc"}
     assert all(float(rows[name][6]) > 0 for name in ("damped", "ttc"))     # forecasts were made
+
+
+# Run a CLI and stop it when torch is first imported, writing what libgomp (loaded with torch) will read.
+TORCH_IMPORT_PROBE = """
+import os, runpy, sys
+class Probe:
+    def find_spec(self, name, path=None, target=None):
+        if name == "torch":
+            with open(os.environ["PROBE_OUT"], "w") as f:
+                f.write(os.environ.get("OMP_WAIT_POLICY", "unset"))
+            raise SystemExit(0)
+sys.meta_path.insert(0, Probe())
+sys.argv = sys.argv[1:]
+runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
+"""
+
+
+@pytest.mark.parametrize("cli, args", [
+    ("sim_bridge.bench", ["--threads-variant", "2"]),
+    ("sim_bridge.bench", ["--threads", "2"]),
+    ("sim_bridge.env_bench", ["--torch-threads", "2", "--predictors", "cv"]),
+])
+def test_benchmarks_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cli: str, args: list[str]) -> None:
+    """libgomp spins ~300,000 turns at every wait unless OMP_WAIT_POLICY=PASSIVE is set when torch loads (it reads
+    it once): the benchmarks set their threads after torch had loaded, so their > 1 thread variants spun (on two
+    shared cores, 6-9x slower in sim_bridge.run). Each CLI must set it before its first torch import."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMP_", "GOMP_"))}
+    out = tmp_path / "policy"
+    proc = subprocess.run([sys.executable, "-c", TORCH_IMPORT_PROBE, cli, *args], cwd=REPO, capture_output=True,
+                          text=True, env={**env, "PROBE_OUT": str(out)}, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert out.read_text() == "PASSIVE"

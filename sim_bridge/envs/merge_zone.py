@@ -107,7 +107,8 @@ class MergeZoneEnv(gym.Env):
             "lane_end_reward": -5.0,
             "teleport_reward": -5.0,       # SUMO teleported the stuck ego (it stood for time_to_teleport_s)
             "merge_reward": 2.0,
-            "torch_threads": 1,
+            "torch_threads": 1,            # > 1: start Python with OMP_WAIT_POLICY=PASSIVE set, or idle OpenMP
+                                           # threads spin at every wait (libgomp reads it when torch loads)
             "sumo_warnings": False,        # SUMO's console warnings (emergency braking etc.)
             "render_size": (960, 240),     # rgb_array width, height in pixels
             "render_view_m": 120.0,        # length of road shown around the ego

@@ -1,0 +1,15 @@
+"""OpenMP settings a command line makes before torch loads; imports neither torch nor SUMO, so every CLI can
+call it first (libgomp reads its environment once, when torch's copy is loaded)."""
+from __future__ import annotations
+
+import os
+
+
+def passive_omp_wait(threads: int | None) -> None:
+    """With more than one torch thread, let OpenMP's idle pool threads sleep rather than spin (libgomp's
+    default spins ~300,000 turns at every wait): on shared cores, and with the worker process's pool beside the
+    main one, the spinning threads took the cores the others needed (``sim_bridge.run --threads 2``: 206 s for
+    a 32 s run). Call it before torch is imported; child processes inherit it; an ``OMP_WAIT_POLICY`` already
+    set is kept. One thread has no pool: nothing changes."""
+    if threads is not None and threads > 1:
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
