@@ -154,8 +154,10 @@ class ClosedLoopObserver:
         self.ticks = 0
         self.failed_ticks = 0
         self.failures: dict[str, int] = {}
+        # seconds; "score" / "wait" inside the steps, the "*_at_end" ones after the last step (its last
+        # ticks' collection, the scoring of the futures it cut short), so no per-step stage carries them
         self.timing = {"predict": [], "observe": [], "step": [], "conflicts": 0.0, "score": 0.0, "buffer": 0.0,
-                       "wait": 0.0}
+                       "wait": 0.0, "wait_at_end": 0.0, "score_at_end": 0.0}
         self.nodes = 0
         self.teleport_frames: dict[int, list[int]] = {}
         self.plot_samples: list[dict] = []
@@ -196,7 +198,7 @@ class ClosedLoopObserver:
                 self._fail(job[0], {"worker": lost})
             else:
                 self._register(job, tick, seconds)
-        self.timing["wait"] += time.perf_counter() - t
+        self.timing["wait_at_end" if final else "wait"] += time.perf_counter() - t
 
     def _register(self, job: tuple, tick: TickPrediction | None, t_pred: float) -> None:
         fidx, t, first, t_windows = job
@@ -221,7 +223,7 @@ class ClosedLoopObserver:
     def _complete(self, p: PendingTick, at_end: bool = False) -> None:
         t = time.perf_counter()
         self.scorer.score(p, at_end=at_end)
-        self.timing["score"] += time.perf_counter() - t
+        self.timing["score_at_end" if at_end else "score"] += time.perf_counter() - t
         if at_end:
             return
         if self.conflicts.wants(p.pred.frame):
@@ -290,6 +292,8 @@ class ClosedLoopObserver:
             "observer_step_ms": {"p50": _ms(_pct(steps, 50)), "p99": _ms(_pct(steps, 99))},
             "observer_wall_s": float(sum(steps)), "conflict_scoring_wall_s": self.timing["conflicts"],
             "stage_ms_per_step": self._stage_ms(len(steps)), **measured,
+            "after_last_step_s": {"wait_for_prediction": self.timing["wait_at_end"],
+                                  "scoring": self.timing["score_at_end"]},
             "partial": meta.partial,
         }
         metrics["closed_loop"]["notes"] = coverage_notes(len(steps), self.config.predict_every)
@@ -304,14 +308,23 @@ class ClosedLoopObserver:
                 "worker_peak_rss_mib": w.peak_rss_mib if w is not None else None}
 
     def _stage_ms(self, n_steps: int) -> dict[str, float]:
-        """Wall time of each stage of the observer, in ms per measured step (all ticks, all predictors)."""
+        """Wall time of each stage of the observer's steps, in ms per measured step (all ticks, all predictors).
+
+        Every stage is a span inside the steps, and the spans do not overlap: ``future_ring_and_resolve`` is the
+        observe span less the scoring and conflict spans nested in it, ``hand_over_and_other`` the steps less
+        every other stage of this process (handing ticks to a worker, bookkeeping). So none is negative and
+        those of this process sum to ``observer_wall_s``; the work after the last step is ``after_last_step_s``
+        (it was counted here, so scoring exceeded the observe span it was subtracted from). ``forward_*`` are
+        wherever they ran: a worker's beside the steps, not in them."""
         n = max(n_steps, 1)
-        obs = float(sum(self.timing["observe"]))
-        out = {"wait_for_prediction": 1e3 * self.timing["wait"] / n,
-               "future_ring_and_resolve": 1e3 * (obs - self.timing["score"] - self.timing["conflicts"]) / n,
-               "scoring": 1e3 * self.timing["score"] / n, "conflict_ssm": 1e3 * self.timing["conflicts"] / n,
-               "history_buffer": 1e3 * self.timing["buffer"] / n,
-               "scene_graphs": 1e3 * self.online.timing["scenes"] / n}
+        inside = {"wait_for_prediction": self.timing["wait"],
+                  "future_ring_and_resolve": sum(self.timing["observe"]) - self.timing["score"]
+                  - self.timing["conflicts"],
+                  "scoring": self.timing["score"], "conflict_ssm": self.timing["conflicts"],
+                  "history_buffer": self.timing["buffer"], "scene_graphs": self.online.timing["scenes"]}
+        here = sum(inside.values()) + sum(v for k, v in self.online.timing.items() if k != "scenes")
+        inside["hand_over_and_other"] = sum(self.timing["step"]) - here
+        out = {k: 1e3 * v / n for k, v in inside.items()}
         out.update({f"forward_{k}": 1e3 * v / n for k, v in self.pipeline.forward_timing().items() if k != "scenes"})
         return out
 

@@ -567,3 +567,16 @@ def test_the_end_of_run_columns_are_all_that_its_readers_need(tmp_path: Path) ->
     pd.testing.assert_frame_equal(bbox_contacts(full), bbox_contacts(rf.read_trajectories(path, CONTACT_COLUMNS)))
     with pytest.raises(ValueError, match=r"trajectories\.parquet: missing column\(s\) \['flux'\]"):
         rf.read_trajectories(path, ["x", "flux"])
+
+
+def test_stage_costs_are_spans_inside_the_steps_and_sum_to_the_observers_wall(tmp_path: Path) -> None:
+    """future_ring_and_resolve was the observe span less every scoring, but the futures cut short by the run's
+    end are scored after the last step (and the last ticks collected then): negative (−0.25 ms per step here,
+    every tick's future cut short; −2.98 ms in a --threads 2 run). Now every stage is a span inside the steps."""
+    obs = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], None)), ClosedLoopConfig(plots=False))
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=8.0, warmup_s=0.0, seed=1)
+    cl = run(cfg, tmp_path / "run", [obs], progress=False)["closed_loop"]
+    stages, n = cl["stage_ms_per_step"], len(obs.timing["step"])
+    assert cl["ticks"] > 0 and all(v >= 0 for v in stages.values()), stages
+    assert sum(stages.values()) == pytest.approx(1e3 * cl["observer_wall_s"] / n, rel=1e-9)   # inline: all here
+    assert cl["after_last_step_s"]["scoring"] > 0         # the futures cut short, scored after the last step
