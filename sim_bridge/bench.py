@@ -271,7 +271,11 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
     cl = m["closed_loop"]
     print(f"\nclosed loop: predictors {','.join(cl['predictors'])} ({source}), every {cl['predict_every_steps']} "
           f"step(s), conflicts every {cl['conflict_every_steps']}, {cl['torch_threads']} torch thread(s); "
-          f"{cl['ticks']} ticks, {cl['mean_nodes_per_tick']:.1f} vehicles per tick")
+          f"{cl['ticks']} ticks" + (f", {cl['mean_nodes_per_tick']:.1f} vehicles per tick" if cl["ticks"] else ""))
+    if not cl["ticks"]:      # no latency, no stage cost: the figures below would compare SUMO with itself
+        print("  no prediction tick in the measured steps, so no closed-loop figure: "
+              + "; ".join(cl.get("notes") or ["the run is shorter than a vehicle's 3 s history"]))
+        return
     print(f"  loop         cpu {med['loop']:6.2f} s (real-time factor {simulated / med['loop']:7.1f})   "
           f"wall {medw['loop']:6.2f} s (real-time factor {simulated / medw['loop']:7.1f})  (target >= 20x)")
     print(f"  closed loop / SUMO alone (both with SSM device): {med['loop'] / med['sumo']:.2f}x cpu, "

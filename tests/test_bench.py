@@ -23,6 +23,14 @@ def test_streaming_benchmark_prints_every_ratio(capsys) -> None:
     assert rows > 0
 
 
+def test_closed_loop_benchmark_without_a_prediction_tick_says_so(capsys) -> None:
+    """A run shorter than a vehicle's 3 s history predicts no tick: its figures were a TypeError (no latency)."""
+    assert main(["--duration", "1", "--warmup", "0", "--repeats", "1", "--no-ssm-variant",
+                 "--loop-predictors", "cv"]) == 0
+    out = capsys.readouterr().out
+    assert "0 ticks" in out and "no prediction tick in the measured steps, so no closed-loop figure" in out
+
+
 def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys) -> None:
     """The first env of a process pays its imports and libsumo's first start (~0.6 s in its first reset):
     an untimed pass goes first, so no variant's figures carry it (a fake bench_variant: the first call is slow)."""
