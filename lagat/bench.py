@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from .cli_checks import refuse_below_one
+from .cli_checks import interrupted, refuse_below_one
 from .formats import FEET, NGSIM_TXT_COLUMNS
 from .report import DataError
 from .schema import DT, T_OBS
@@ -177,10 +177,8 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: --rows {args.rows}: too few rows to build a dataset ({exc})", file=sys.stderr)
         return 2
     except KeyboardInterrupt:       # was a traceback; the temporary NGSIM file goes with its folder either way
-        done = "the scene-graph line above is complete, the dataset build not measured" if printed else \
-            "no figures printed"
-        print(f"interrupted (Ctrl-C): {done}", file=sys.stderr)
-        return 130
+        return interrupted("the scene-graph line above is complete, the dataset build not measured" if printed
+                           else "no figures printed")
     if args.json:
         print(json.dumps({"scene_graph": graph, "dataset": data}, indent=2))
     else:

@@ -1,10 +1,12 @@
-"""Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work.
+"""Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work;
+Ctrl-C is one line saying what was done, exit 130.
 
 Each CLI had its own copy of this loop; a count of 0 or less otherwise ends in a traceback far from the flag (an
 empty median, a division by zero, ``range`` of nothing) or is silently replaced (``max(1, K)``)."""
 from __future__ import annotations
 
 import argparse
+import sys
 
 
 def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, *flags: str) -> None:
@@ -13,3 +15,10 @@ def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, 
         value = getattr(args, flag)
         if value is not None and value < 1:
             parser.error(f"--{flag.replace('_', '-')} {value}: must be >= 1")
+
+
+def interrupted(done: str) -> int:
+    """Print Ctrl-C's one line (``done``: what was measured or written, and what not) and return 130, the shell's
+    code for SIGINT: the benchmarks' Ctrl-C was a KeyboardInterrupt traceback that said neither."""
+    print(f"interrupted (Ctrl-C): {done}", file=sys.stderr)
+    return 130

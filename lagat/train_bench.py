@@ -17,7 +17,7 @@ import time
 import torch
 from torch_geometric.data import Batch
 
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import interrupted, refuse_below_one
 from lagat.losses import LossConfig, lagat_loss
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
 from lagat.normalisation import fit_normaliser
@@ -106,6 +106,8 @@ def main(argv: list[str] | None = None) -> int:
     except DataError as exc:        # a missing / unreadable --data file: named by the data layer
         print(f"error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:       # was a traceback; a dataset cache file is written whole or not at all
+        return interrupted("nothing measured (the figures are printed once every round is done)")
     if a.json:
         print(json.dumps(r, indent=1))
         return 0

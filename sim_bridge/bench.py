@@ -38,9 +38,9 @@ import tempfile
 import time
 from pathlib import Path
 
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import interrupted, refuse_below_one
 from lagat.omp import passive_omp_wait
-from sim_bridge.run import quiet_console
+from sim_bridge.run import quiet_console, was_interrupted
 from sim_bridge.scenario import ScenarioError, load_scenario
 from sim_bridge.simulation import Simulation
 
@@ -113,6 +113,8 @@ def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, p
                                                           threads=threads, compile=compile))
     t0 = time.perf_counter()
     metrics = run(cfg, out_dir, [obs], progress=False)
+    if was_interrupted(metrics):    # run() keeps a Ctrl-C as a partial run: its figures would pass for a measurement
+        raise KeyboardInterrupt
     cl = metrics["closed_loop"]
     return cl["measured_cpu_s"], cl["measured_wall_s"], time.perf_counter() - t0, metrics
 
@@ -188,53 +190,57 @@ def main(argv: list[str] | None = None) -> int:
     loop_metrics: list[dict] = []
     shared: dict[str, list[dict]] = {}       # per variant: its closed_loop metrics in each repeat
     rss_before = None
-    with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
-        if loop:
-            names = [n for n in args.loop_predictors.split(",") if n]
-            try:        # the usage error is printed after quiet_console, whose /dev/null would swallow it
+    timed = 0          # variant runs whose line is printed, for the line of a Ctrl-C
+    try:
+        with tempfile.TemporaryDirectory(prefix="lagat-bench-") as tmp:
+            if loop:
+                names = [n for n in args.loop_predictors.split(",") if n]
+                try:        # the usage error is printed after quiet_console, whose /dev/null would swallow it
+                    with quiet_console():
+                        preds, source = loop_predictors(names, args.checkpoint, Path(tmp))
+                except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError
+                    p.error(f"--loop-predictors / --checkpoint: {exc}")
                 with quiet_console():
-                    preds, source = loop_predictors(names, args.checkpoint, Path(tmp))
-            except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError
-                p.error(f"--loop-predictors / --checkpoint: {exc}")
-            with quiet_console():
-                # compiled copies are separate objects, compiled here so no timed run pays for compiling (after
-                # the thread count is set: inductor's CPU kernels take it when they are generated)
-                from sim_bridge.online import set_torch_threads
-                from sim_bridge.predict_worker import resolve_pipeline
-                set_torch_threads(args.threads)
-                compiled = loop_predictors(names, args.checkpoint, Path(tmp))[0] if args.compile_variant else []
-                compile_s = {p.name: p.compile() for p in (preds if args.compile else []) + compiled
-                             if hasattr(p, "compile")}
-            # what sim_bridge.run would use for these predictors ("auto": a process where two cores are free)
-            pipeline = resolve_pipeline(args.pipeline_variant, preds)
-            if pipeline is None and "loop_pipelined" in walls:
-                variants.remove(("loop_pipelined", None, True))
-                del walls["loop_pipelined"], cpus["loop_pipelined"]
-        for r in range(args.repeats):
-            for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
-                if name.startswith("loop"):
-                    rss_before = rss_before or _max_rss_mib()
-                    cpu, wall, wall_all, m = time_closed_loop(args.scenario, duration, warmup, args.seed,
-                                                    compiled if name == "loop_compiled" else preds,
-                                                    args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                                                    pipeline=pipeline if name == "loop_pipelined"
-                                                    else None,
-                                                    threads=args.threads_variant if name.startswith("loop_threads")
-                                                    else args.threads,
-                                                    compile=args.compile or name == "loop_compiled")
-                    if name == "loop":
-                        loop_metrics.append(m)
-                    shared.setdefault(name, []).append(m["closed_loop"])
-                else:
-                    cpu, wall, wall_all, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
-                                                          Path(tmp) / f"{name}{r}")
-                    rows = max(rows, n)
-                walls[name].append(wall)
-                cpus[name].append(cpu)
-                whole.setdefault(name, []).append(wall_all)
-                print(f"  repeat {r + 1}/{args.repeats} {name:12s} cpu {cpu:6.2f} s  wall {wall:6.2f} s "
-                      f"(with warm-up{' and end of run' if name.startswith('loop') else ''} {wall_all:6.2f} s)",
-                      flush=True)
+                    # compiled copies are separate objects, compiled here so no timed run pays for compiling (after
+                    # the thread count is set: inductor's CPU kernels take it when they are generated)
+                    from sim_bridge.online import set_torch_threads
+                    from sim_bridge.predict_worker import resolve_pipeline
+                    set_torch_threads(args.threads)
+                    compiled = loop_predictors(names, args.checkpoint, Path(tmp))[0] if args.compile_variant else []
+                    compile_s = {p.name: p.compile() for p in (preds if args.compile else []) + compiled
+                                 if hasattr(p, "compile")}
+                # what sim_bridge.run would use for these predictors ("auto": a process where two cores are free)
+                pipeline = resolve_pipeline(args.pipeline_variant, preds)
+                if pipeline is None and "loop_pipelined" in walls:
+                    variants.remove(("loop_pipelined", None, True))
+                    del walls["loop_pipelined"], cpus["loop_pipelined"]
+            for r in range(args.repeats):
+                for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
+                    if name.startswith("loop"):
+                        rss_before = rss_before or _max_rss_mib()
+                        cpu, wall, wall_all, m = time_closed_loop(
+                            args.scenario, duration, warmup, args.seed, compiled if name == "loop_compiled" else preds,
+                            args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
+                            pipeline=pipeline if name == "loop_pipelined" else None,
+                            threads=args.threads_variant if name.startswith("loop_threads") else args.threads,
+                            compile=args.compile or name == "loop_compiled")
+                        if name == "loop":
+                            loop_metrics.append(m)
+                        shared.setdefault(name, []).append(m["closed_loop"])
+                    else:
+                        cpu, wall, wall_all, n = time_variant(args.scenario, duration, warmup, args.seed, stream, ssm,
+                                                              Path(tmp) / f"{name}{r}")
+                        rows = max(rows, n)
+                    walls[name].append(wall)
+                    cpus[name].append(cpu)
+                    whole.setdefault(name, []).append(wall_all)
+                    print(f"  repeat {r + 1}/{args.repeats} {name:12s} cpu {cpu:6.2f} s  wall {wall:6.2f} s "
+                          f"(with warm-up{' and end of run' if name.startswith('loop') else ''} {wall_all:6.2f} s)",
+                          flush=True)
+                    timed += 1
+    except KeyboardInterrupt:   # was a traceback; in a loop variant, a partial run reported as measured (exit 0)
+        return interrupted(f"the {timed} timed run(s) above are complete; no medians or ratios computed" if timed
+                           else "nothing measured")
     simulated = duration
     med = {k: statistics.median(v) for k, v in cpus.items()}
     medw = {k: statistics.median(v) for k, v in walls.items()}

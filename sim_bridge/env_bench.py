@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import interrupted, refuse_below_one
 from lagat.omp import passive_omp_wait
 
 WARMUP_STEPS = 5   # agent steps of the untimed pass of each variant before the measured ones
@@ -146,15 +146,21 @@ def main(argv: list[str] | None = None) -> int:
     labels = predictor_labels(parser, args, names, ckpt)
     options = {"scenario": args.scenario, "warmup_s": args.warmup, "frames_per_action": args.frames_per_action,
                "torch_threads": args.torch_threads}
+    runs: dict[str, list[dict]] = {n: [] for n in names}
     try:
         for name in names:      # untimed: imports, libsumo's first start and each model's first forward pass
             bench_variant(name, ckpt, WARMUP_STEPS, args.seed, options)
+        for _ in range(args.repeats):
+            for name in names:
+                runs[name].append(bench_variant(name, ckpt, args.steps, args.seed, options))
     except (EnvConfigError, CheckpointError) as exc:   # a bad checkpoint or env option, named by the env: before any timing
         parser.exit(2, f"error: {exc}\n")
-    runs: dict[str, list[dict]] = {n: [] for n in names}
-    for _ in range(args.repeats):
-        for name in names:
-            runs[name].append(bench_variant(name, ckpt, args.steps, args.seed, options))
+    except KeyboardInterrupt:   # was a traceback; each env closes its SUMO on the way out
+        done = sum(map(len, runs.values()))
+        return interrupted(f"{done} of {args.repeats * len(names)} measurements done, no table printed")
+    finally:
+        if tmp is not None:     # the untrained model's checkpoint
+            tmp.cleanup()
     print(f"lagat/MergeZone-v0 on {args.scenario}: {args.steps} agent steps x {args.repeats} repeats "
           f"(median), frames_per_action {args.frames_per_action} ({0.1 * args.frames_per_action:g} s per step), "
           f"warm-up {args.warmup:g} s, torch threads {args.torch_threads}, checkpoint {ckpt if 'lagat' in names else '-'}")
@@ -169,8 +175,6 @@ def main(argv: list[str] | None = None) -> int:
         r = rs[0]
         print(f"{labels[name]:>9}: {len(r['returns'])} complete random-policy episodes (seeds {args.seed}..), returns "
               f"{', '.join(f'{x:.2f}' for x in r['returns'])}; outcomes {r['outcomes']}")
-    if tmp is not None:
-        tmp.cleanup()
     return 0
 
 

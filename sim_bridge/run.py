@@ -203,6 +203,11 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     return metrics
 
 
+def was_interrupted(metrics: dict) -> bool:
+    """Whether ``run`` came back partial because of Ctrl-C (it keeps the partial folder and returns)."""
+    return bool(metrics.get("partial")) and "interrupted" in str(metrics.get("partial_reason"))
+
+
 def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
             wall: float, partial_reason: str | None, observers: Sequence[StepObserver], ssm: bool = True) -> dict:
     out = meta.out_dir
@@ -462,7 +467,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"run folder: {out}")
     if metrics["partial"]:
         print(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)
-        return 130 if "interrupted" in str(metrics.get("partial_reason")) else 1
+        return 130 if was_interrupted(metrics) else 1
     return 0
 
 

@@ -12,10 +12,10 @@ import tempfile
 import time
 from pathlib import Path
 
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import interrupted, refuse_below_one
 from sim_bridge.run import predictor_spec
 from sim_bridge.scenario import ScenarioError, load_scenario
-from sim_bridge.sweep import RunSpec, run_local
+from sim_bridge.sweep import RunSpec, SweepInterrupted, run_local
 
 
 def timed_pass(specs: list[RunSpec], workers: int) -> float:
@@ -55,8 +55,13 @@ def main(argv: list[str] | None = None) -> int:
             parser.error(f"--predictor: {exc}")
     specs = [RunSpec(scenario=args.scenario, seed=seed, duration=args.duration, predictor=args.predictor,
                      extra_args=("--no-progress",)) for seed in range(1, args.runs + 1)]
-    serial = timed_pass(specs, 1)
-    parallel = timed_pass(specs, args.workers)
+    serial = None
+    try:
+        serial = timed_pass(specs, 1)
+        parallel = timed_pass(specs, args.workers)
+    except SweepInterrupted:    # was its traceback; the runs under way stopped with the terminal's Ctrl-C
+        return interrupted("nothing measured" if serial is None else
+                           f"1 worker {serial:.1f} s, the {args.workers}-worker pass not measured")
     result = {"scenario": args.scenario, "runs": args.runs, "workers": args.workers, "predictor": args.predictor,
               "serial_wall_s": round(serial, 2), "parallel_wall_s": round(parallel, 2),
               "speedup": round(serial / parallel, 3),

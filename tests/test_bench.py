@@ -105,3 +105,52 @@ def test_benchmarks_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Pa
                           text=True, env={**env, "PROBE_OUT": str(out)}, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert out.read_text() == "PASSIVE"
+
+
+def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tuple[int, str, str]:
+    """Run ``python -m ARGV`` in its own process group, send the group SIGINT (as a terminal's Ctrl-C does)
+    ``delay_s`` after a line containing ``after`` (stdout and stderr together), and return (exit code, the
+    output read after the signal, the group's state: "gone" when no process of it is left)."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
+                            text=True, start_new_session=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+    try:
+        while after not in (line := proc.stdout.readline()):
+            assert line, f"ended before {after!r}"
+        time.sleep(delay_s)
+        os.killpg(proc.pid, signal.SIGINT)
+        out, _ = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    try:
+        os.killpg(proc.pid, 0)
+        group = "alive"
+    except ProcessLookupError:
+        group = "gone"
+    return proc.returncode, out, group
+
+
+def test_bench_stops_on_ctrl_c_in_one_line_also_in_the_closed_loop(tmp_path) -> None:
+    """Ctrl-C in the closed-loop variant was kept by ``run`` as a partial run and timed as a whole one (the
+    medians printed, exit 0); elsewhere it was a traceback. Now one line, exit 130, no temporary folder left (the
+    stopped run's own notes may come before it)."""
+    rc, out, group = _ctrl_c(["sim_bridge.bench", "--duration", "100", "--warmup", "5", "--repeats", "1",
+                              "--no-ssm-variant", "--pipeline-variant", "off"], " subscribe ", tmp_path)
+    assert rc == 130 and "Traceback" not in out and "real-time factor" not in out, out
+    assert out.strip().splitlines()[-1] == \
+        "interrupted (Ctrl-C): the 3 timed run(s) above are complete; no medians or ratios computed", out
+    assert group == "gone" and not list(tmp_path.glob("lagat-bench-*"))
+
+
+def test_sweep_bench_stops_on_ctrl_c_in_one_line(tmp_path) -> None:
+    """Ctrl-C was ``SweepInterrupted``'s traceback (exit 1); now one line, exit 130, the run under way stopped
+    and the temporary sweep folder removed."""
+    rc, out, group = _ctrl_c(["sim_bridge.sweep_bench", "--runs", "2", "--workers", "1", "--duration", "60"],
+                             "sweep:", tmp_path, delay_s=1.0)
+    assert rc == 130 and "Traceback" not in out, out
+    assert out.strip().splitlines()[-1] == "interrupted (Ctrl-C): nothing measured", out
+    assert group == "gone" and not list(tmp_path.glob("sweep_bench_*"))
