@@ -103,7 +103,12 @@ def predictor_labels(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     resolve it (``resolve_predictors``: built-in names, ``LABEL=CHECKPOINT``, ``LABEL=module.path:attribute``),
     so a wrong one is refused (exit 2, naming the flag) before any env starts."""
     from lagat.predictors import REFERENCE_CHECKPOINT
+    from sim_bridge.envs.merge_zone import PREDICTOR_NAMES
     from sim_bridge.online import resolve_predictors
+    unknown = [n for n in names if "=" not in n and n.lower() not in PREDICTOR_NAMES]
+    if unknown:     # the env's names (with none): resolve_predictors' message, of sim_bridge.run's, left none out
+        parser.error(f"--predictors {args.predictors!r}: unknown predictor {unknown[0]!r}; choose from "
+                     f"{', '.join(PREDICTOR_NAMES)} or give LABEL=CHECKPOINT or LABEL=module.path:attribute")
     models = [n for n in names if n.lower() != "none"]
     try:
         spec = resolve_predictors(models, checkpoint or REFERENCE_CHECKPOINT)

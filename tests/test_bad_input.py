@@ -231,6 +231,8 @@ BENCH_CLI_CASES = [
     ("sim_bridge.env_bench", ["--steps", "0"], r"--steps 0: must be >= 1"),
     ("sim_bridge.env_bench", ["--repeats", "0"], r"--repeats 0: must be >= 1"),
     ("sim_bridge.env_bench", ["--predictors", "bogus"], r"--predictors 'bogus'"),
+    ("sim_bridge.env_bench", ["--predictors", "cv,bogus"],      # listed lagat..ca, not the accepted none
+     r"--predictors 'cv,bogus': unknown predictor 'bogus'; choose from lagat, nolane, lstm, cv, ca, none or give"),
     ("sim_bridge.env_bench", ["--predictors", "mine={tmp}/missing.pt"], r"--predictors .*missing\.pt not found"),
     ("sim_bridge.env_bench", ["--predictors", "cv=examples.damped_cv:DampedCV"], r"takes a label of its own"),
     ("sim_bridge.env_bench", ["--scenario", "nope"], r"unknown scenario 'nope'"),
