@@ -562,7 +562,8 @@ def test_the_end_of_run_columns_are_all_that_its_readers_need(tmp_path: Path) ->
     for name, table in (("full", full), ("part", part)):
         (tmp_path / name).mkdir()
         drawn.append(loop_plots.time_space(table, obs.plot_samples, tmp_path / name / "time_space",
-                                           run=f"{obs.meta.scenario} seed {obs.meta.seed}").read_bytes())
+                                           run=f"{obs.meta.scenario} seed {obs.meta.seed}",
+                                           lane_map=obs.meta.lane_map).read_bytes())
     assert drawn[0] == drawn[1] == next(out.glob(rf.TIME_SPACE_PLOTS)).read_bytes()   # and the run's own one
     pd.testing.assert_frame_equal(bbox_contacts(full), bbox_contacts(rf.read_trajectories(path, CONTACT_COLUMNS)))
     with pytest.raises(ValueError, match=r"trajectories\.parquet: missing column\(s\) \['flux'\]"):
