@@ -401,12 +401,12 @@ def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str]
     return args, given
 
 
-def prediction_flags_in(argv: Sequence[str]) -> list[str]:
-    """The ``PREDICTION_FLAGS`` that a (partial) command line such as a sweep's ``extra_args`` gives, as ``--flag``
-    names; read by this CLI's own parser, so abbreviations and ``--flag=value`` count as the run would take them.
+def read_partial_command(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+    """A (partial) command line such as a sweep's ``extra_args``, read by this CLI's own parser (abbreviations
+    and ``--flag=value`` as the run would take them), and the ``PREDICTION_FLAGS`` it gives, as ``--flag`` names.
     Raises ``argparse.ArgumentError`` for a value the run would refuse (``--predict-every abc``)."""
-    given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), PREDICTION_FLAGS, known=True)[1]
-    return [f"--{d.replace('_', '-')}" for d in given]
+    args, given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), PREDICTION_FLAGS, known=True)
+    return args, [f"--{d.replace('_', '-')}" for d in given]
 
 
 def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:

@@ -122,30 +122,30 @@ def _as_list(value: object, path: Path, key: str, kind: type) -> list:
     return [kind(v) for v in values]
 
 
-def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path) -> None:
-    """Refuse ``extra_args`` that the ``predictor = "none"`` points (run with ``--no-predict``) would refuse: a
-    flag that acts only on prediction, which ``sim_bridge.run`` refuses with ``--no-predict``; found at load, not
-    as failed rows after the other points ran."""
-    from sim_bridge.run import prediction_flags_in
+def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path) -> argparse.Namespace:
+    """``extra_args`` as the runs read them; refused where a run would refuse them: a value the run refuses, or
+    beside a ``predictor = "none"`` point (run with ``--no-predict``) a flag that acts only on prediction; found at
+    load, not as failed rows after the other points ran."""
+    from sim_bridge.run import read_partial_command
     try:
-        flags = prediction_flags_in(extra)
+        args, flags = read_partial_command(extra)
     except argparse.ArgumentError as exc:
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {exc}") from None
     if flags and "none" in predictors:
         verb = "act" if len(flags) > 1 else "acts"
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {', '.join(flags)} {verb} only with prediction on, "
                              "and grid.predictor holds \"none\" (run with --no-predict); drop it or the \"none\" point")
+    return args
 
 
-def _check_predictors(predictors: list[str], scenarios: list[str], extra: tuple[str, ...], path: Path,
+def _check_predictors(predictors: list[str], scenarios: list[str], given: str | None, path: Path,
                       find_modules: bool) -> None:
     """Refuse a ``grid.predictor`` value that its runs would refuse (an unknown name, a missing checkpoint, a
     predictor of one's own whose module is not found) by the runs' own check (``sim_bridge.run.predictor_spec``,
-    against ``--checkpoint`` of ``extra_args`` or else each scenario's checkpoint): found at load, not as failed
-    rows after the other points ran. Nothing is loaded; ``find_modules`` False skips finding the modules (a Ray
-    cluster's workers may have modules this machine lacks)."""
-    from sim_bridge.run import build_parser, predictor_spec
-    given = build_parser(exit_on_error=False).parse_known_args(list(extra))[0].checkpoint
+    against ``given``, the ``--checkpoint`` of ``extra_args``, or else each scenario's checkpoint): found at load,
+    not as failed rows after the other points ran. Nothing is loaded; ``find_modules`` False skips finding the
+    modules (a Ray cluster's workers may have modules this machine lacks)."""
+    from sim_bridge.run import predictor_spec
     if given and not Path(given).is_file():
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': --checkpoint {given}: file not found")
     for scenario in scenarios:
@@ -202,8 +202,8 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
                                  "(every run of a sweep has the same duration)")
         duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
-    _check_extra_args(extra, predictors, path)
-    _check_predictors(predictors, scenarios, extra, path, find_modules)
+    extra_parsed = _check_extra_args(extra, predictors, path)
+    _check_predictors(predictors, scenarios, extra_parsed.checkpoint, path, find_modules)
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]
