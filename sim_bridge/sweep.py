@@ -30,7 +30,7 @@ from lagat.cli_checks import refuse_below_one
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
-from sim_bridge.scenario import ScenarioError, load_scenario, read_toml, scenario_path
+from sim_bridge.scenario import ScenarioConfig, ScenarioError, load_scenario, read_toml, scenario_path
 
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
@@ -138,7 +138,20 @@ def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path)
     return args
 
 
-def _check_predictors(predictors: list[str], scenarios: list[str], given: str | None, path: Path,
+def _check_scenarios(scenarios: list[str], path: Path) -> dict[str, ScenarioConfig]:
+    """Each ``grid.scenario`` value loaded as its runs load it (an unknown name lists the valid ones, as
+    ``--scenario`` does; a malformed file names its key): found at load, not as failed rows after the other
+    points ran."""
+    configs = {}
+    for scenario in scenarios:
+        try:
+            configs[scenario] = load_scenario(scenario)
+        except ScenarioError as exc:
+            raise SweepSpecError(f"{path}: key 'grid.scenario': {exc}") from None
+    return configs
+
+
+def _check_predictors(predictors: list[str], scenarios: dict[str, ScenarioConfig], given: str | None, path: Path,
                       find_modules: bool) -> None:
     """Refuse a ``grid.predictor`` value that its runs would refuse (an unknown name, a missing checkpoint, a
     predictor of one's own whose module is not found) by the runs' own check (``sim_bridge.run.predictor_spec``,
@@ -148,11 +161,8 @@ def _check_predictors(predictors: list[str], scenarios: list[str], given: str | 
     from sim_bridge.run import predictor_spec
     if given and not Path(given).is_file():
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': --checkpoint {given}: file not found")
-    for scenario in scenarios:
-        try:
-            checkpoint = given or load_scenario(scenario).checkpoint
-        except ScenarioError:
-            checkpoint = None         # an unknown scenario: its run fails with the runner's message
+    for scenario, config in scenarios.items():
+        checkpoint = given or config.checkpoint
         for predictor in predictors:
             if predictor == "none":
                 continue
@@ -203,7 +213,7 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
         duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
     extra_parsed = _check_extra_args(extra, predictors, path)
-    _check_predictors(predictors, scenarios, extra_parsed.checkpoint, path, find_modules)
+    _check_predictors(predictors, _check_scenarios(scenarios, path), extra_parsed.checkpoint, path, find_modules)
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]
@@ -302,7 +312,7 @@ def _scenario_file(name: str) -> Path | None:
     try:
         return scenario_path(name)
     except ScenarioError:
-        return None                       # an unknown scenario: its run fails with the runner's message
+        return None      # refused on load; a RunSpec made in code or a file gone since fails with the runner's message
 
 
 def _metrics_row(run_dir: Path, spec: RunSpec) -> dict:

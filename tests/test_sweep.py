@@ -21,7 +21,7 @@ name = "t"
 duration = 4
 extra_args = ["--warmup", "4", "--no-progress"]
 [grid]
-scenario = ["sqm_w2", "no_such_site"]
+scenario = ["sqm_w2"]
 seed = [1, 2]
 predictor = ["none"]
 """
@@ -33,9 +33,21 @@ def _write(tmp_path: Path, text: str) -> Path:
     return path
 
 
+def _failing_scenario(tmp_path: Path) -> Path:
+    """A scenario file that loads but whose run fails: SUMO refuses its routes file (a vType with tau -1)."""
+    from loop_nets import build_single_lane_net
+    (tmp_path / "bad.rou.xml").write_text('<routes><vType id="car" tau="-1"/>'
+                                          '<vehicle id="v" type="car" depart="0"><route edges="e"/></vehicle></routes>')
+    scenario = tmp_path / "bad.toml"
+    scenario.write_text(f'net = "{build_single_lane_net(tmp_path)}"\nduration_s = 10.0\n'
+                        f'routes_file = "{tmp_path / "bad.rou.xml"}"\n')
+    return scenario
+
+
 def test_grid_expansion_and_names(tmp_path: Path) -> None:
-    spec = load_spec(_write(tmp_path, SPEC.replace('predictor = ["none"]', 'predictor = ["none", "cv"]\n'
-                                                   '[grid.driver]\n"car_assertive.tau" = [0.5, 0.8]')))
+    spec = load_spec(_write(tmp_path, SPEC.replace('"sqm_w2"', '"sqm_w2", "sqm_w1"')
+                            .replace('predictor = ["none"]', 'predictor = ["none", "cv"]\n'
+                                     '[grid.driver]\n"car_assertive.tau" = [0.5, 0.8]')))
     assert len(spec.runs) == 2 * 2 * 2 * 2
     assert len({r.run_id for r in spec.runs}) == len(spec.runs)
     cv = next(r for r in spec.runs if r.predictor == "cv")
@@ -55,6 +67,10 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('grid = "x"', "'grid' must be a table"),                                         # was "unknown key 'x'"
     ('[grid]\nscenario = ["sqm_w2"]\ndriver = 3', "grid.driver' must be a table"),     # was an AttributeError
     ('[grid]\nscenario = []', "grid.scenario' is an empty list"),                     # was a KeyError 'run_id'
+    # the runs' own scenario check, listing the valid names as --scenario does: were failed rows after the others ran
+    ('[grid]\nscenario = ["sqm_w2", "no_such_site"]',
+     "grid.scenario': unknown scenario 'no_such_site'; valid scenarios: i80, sqm_w1, sqm_w2, us101"),
+    ('[grid]\nscenario = ["no/such.toml"]', "grid.scenario': unknown scenario 'no/such.toml'"),
     ('[grid]\nscenario = ["sqm_w2"]\nseed = []', "grid.seed' is an empty list"),
     ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = []', "grid.driver.car_normal.tau' is an empty"),
     # the "none" point runs with --no-predict, which refuses these: were failed rows after the other points ran
@@ -77,6 +93,12 @@ def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
         load_spec(_write(tmp_path, text))
 
 
+def test_a_malformed_scenario_file_is_refused_at_load(tmp_path: Path) -> None:
+    (tmp_path / "mine.toml").write_text("duration_s = 10.0\nwarmup = 3\n")
+    with pytest.raises(SweepSpecError, match=r"grid\.scenario': .*mine\.toml.*'warmup'"):
+        load_spec(_write(tmp_path, f'[grid]\nscenario = ["sqm_w2", "{tmp_path / "mine.toml"}"]'))
+
+
 def test_own_predictor_module_is_found_not_run_at_load(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     """Loading stays cheap: the module is located, not imported (a user's may load weights); "none" stays valid;
     a remote Ray cluster's workers may hold a module this machine lacks (``find_modules=False``)."""
@@ -95,12 +117,13 @@ def test_prediction_flags_in_extra_args_are_kept_where_every_point_predicts(tmp_
 
 
 def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
-    spec, out = _write(tmp_path, SPEC), tmp_path / "out"
+    bad = _failing_scenario(tmp_path)
+    spec, out = _write(tmp_path, SPEC.replace('"sqm_w2"', f'"sqm_w2", "{bad}"')), tmp_path / "out"
     assert main([str(spec), "--workers", "2", "--out", str(out)]) == 1   # failures make the exit code 1
     table = pd.read_csv(out / "sweep.csv")
     assert len(table) == 4
     failed = table[table.status == "failed"]
-    assert set(failed.scenario) == {"no_such_site"} and failed.error.str.contains("unknown scenario").all()
+    assert set(failed.scenario) == {str(bad)} and failed.error.str.startswith("error: SUMO failed to start").all()
     ok = table[table.status == "ok"]
     assert len(ok) == 2 and (ok["sim.vehicles_inserted"] > 0).all()
     # a 4 s run cannot log the 10 device conflicts sqm_w2's calibration targets ask of a full run
@@ -130,8 +153,7 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
     import subprocess
     import sys
     import time
-    spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"').replace("seed = [1, 2]",
-                                                                                       "seed = [1, 2, 3, 4]")
+    spec = _write(tmp_path, SPEC.replace("seed = [1, 2]", "seed = [1, 2, 3, 4]")
                   .replace("duration = 4", "duration = 300"))
     out = tmp_path / "out"
     out.mkdir()
@@ -155,7 +177,7 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
 
 def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
     """A ``--predictors`` list in the run folder's name once made SUMO split its file options at the comma."""
-    text = SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"').replace('["none"]', '["cv,ca"]')
+    text = SPEC.replace('["none"]', '["cv,ca"]')
     text = text.replace("duration = 4", "duration = 12").replace('"--warmup", "4"', '"--warmup", "30"')
     out = tmp_path / "out"
     assert main([str(_write(tmp_path, text)), "--workers", "2", "--out", str(out)]) == 0
@@ -203,14 +225,8 @@ def test_predictor_tags_are_folder_names() -> None:
 
 
 def test_a_run_sumo_refuses_to_start_has_the_cause_first_in_the_error_column(tmp_path: Path) -> None:
-    from loop_nets import build_single_lane_net
     from sim_bridge.sweep import execute
-    (tmp_path / "bad.rou.xml").write_text('<routes><vType id="car" tau="-1"/>'
-                                          '<vehicle id="v" type="car" depart="0"><route edges="e"/></vehicle></routes>')
-    scenario = tmp_path / "bad.toml"
-    scenario.write_text(f'net = "{build_single_lane_net(tmp_path)}"\nduration_s = 10.0\n'
-                        f'routes_file = "{tmp_path / "bad.rou.xml"}"\n')
-    row = execute(RunSpec(scenario=str(scenario), seed=1), str(tmp_path / "out"))
+    row = execute(RunSpec(scenario=str(_failing_scenario(tmp_path)), seed=1), str(tmp_path / "out"))
     assert row["status"] == "failed" and row["returncode"] == 1
     assert (tmp_path / "out" / row["run_id"] / "sweep_stdout.log").is_file()
     assert row["error"].startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
@@ -218,7 +234,7 @@ def test_a_run_sumo_refuses_to_start_has_the_cause_first_in_the_error_column(tmp
 
 def test_a_scenario_given_as_a_path_runs_inside_the_sweep_folder_and_pools(tmp_path: Path) -> None:
     """The path once went into the folder name: an absolute one put the run outside the sweep folder."""
-    text = SPEC.replace('"sqm_w2", "no_such_site"', f'"{SCENARIO_DIR / "sqm_w2.toml"}"').replace('["none"]', '["cv"]')
+    text = SPEC.replace('"sqm_w2"', f'"{SCENARIO_DIR / "sqm_w2.toml"}"').replace('["none"]', '["cv"]')
     text = text.replace("seed = [1, 2]", "seed = [1]").replace("duration = 4", "duration = 12")
     out = tmp_path / "out"
     assert main([str(_write(tmp_path, text.replace('"--warmup", "4"', '"--warmup", "30"'))), "--workers", "1",
@@ -300,7 +316,7 @@ def test_a_run_made_by_another_command_is_not_finished(tmp_path: Path) -> None:
 
 @pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
 def test_ray_backend_local(tmp_path: Path) -> None:
-    spec = _write(tmp_path, SPEC.replace('"sqm_w2", "no_such_site"', '"sqm_w2"'))
+    spec = _write(tmp_path, SPEC)
     out = tmp_path / "ray"
     try:
         assert main([str(spec), "--backend", "ray", "--workers", "2", "--out", str(out)]) == 0
