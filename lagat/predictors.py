@@ -9,6 +9,7 @@ from __future__ import annotations
 import importlib
 import importlib.util
 import math
+import numbers
 import os
 import re
 import sys
@@ -187,9 +188,7 @@ def check_predictor(predictor: Predictor, what: str, n: int = 5) -> None:
     """One forward pass on a synthetic ``n``-vehicle scene: every horizon's output present, a ``[n, T_H, 5]``
     tensor, finite; a usable ``r_max``. Raises ``PredictorError`` (one line, naming ``what``)."""
     from lagat.synthetic import synthetic_scene
-    r = getattr(predictor, "r_max", None)
-    if r is not None and not (isinstance(r, (int, float)) and math.isfinite(r) and r > 0):
-        raise PredictorError(f"{what}: r_max {r!r} is not a graph radius in metres > 0 (or None)")
+    _check_r_max(getattr(predictor, "r_max", None), what)
     try:
         with torch.inference_mode():
             out = predictor.predict(synthetic_scene(n=n, seed=0))
@@ -207,6 +206,18 @@ def check_predictor(predictor: Predictor, what: str, n: int = 5) -> None:
                                  "(vehicle, step, μx μy log σx log σy ρ_raw)")
         if not bool(torch.isfinite(v).all()):
             raise PredictorError(f"{what}: output {t} holds NaN or inf on a synthetic {n}-vehicle scene")
+
+
+def _check_r_max(r: object, what: str) -> None:
+    """A predictor's ``r_max``: None or a finite real number > 0. Any real number (a numpy float from the
+    user's own arithmetic too; it is read with ``float``), not a bool (True would be a 1 m radius)."""
+    if r is None:
+        return
+    if isinstance(r, bool) or not isinstance(r, numbers.Real):
+        raise PredictorError(f"{what}: r_max {r!r} is a {type(r).__name__}, not a number; give a graph radius in "
+                             "metres > 0 (or None)")
+    if not (math.isfinite(r) and r > 0):
+        raise PredictorError(f"{what}: r_max {r!r} is not a graph radius in metres > 0 (or None)")
 
 
 def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> Predictor:

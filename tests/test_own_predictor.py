@@ -19,6 +19,8 @@ from sim_bridge.online import OnlinePredictor, load_predictors, resolve_predicto
 REPO = Path(__file__).resolve().parent.parent
 MODULE = "own_predictors_h24"          # written into the test's working directory, which is not on sys.path
 OWN = '''
+import numpy as np
+
 from lagat.baselines import ConstantVelocity
 
 
@@ -56,6 +58,18 @@ class NaN:
 class Raises:
     def predict(self, batch):
         raise RuntimeError("no weights\\n  loaded")          # several lines, as torch's errors often are
+
+
+class RadiusF32(CVCopy):
+    r_max = np.float32(30.0)           # a radius from numpy arithmetic
+
+
+class RadiusFlag(CVCopy):
+    r_max = True
+
+
+class RadiusText(CVCopy):
+    r_max = "30"
 
 
 def local():
@@ -136,11 +150,22 @@ def test_the_worker_process_builds_a_predictor_from_the_working_directory(own_cw
     (f"{MODULE}:MissingHorizon", r"must return \{10: …, 30: …, 50: …\}.*got \['10', '30'\]"),
     (f"{MODULE}:NaN", r"output 30 holds NaN or inf"),
     (f"{MODULE}:Raises", r"predict\(\) failed on a synthetic 5-vehicle scene: RuntimeError: no weights loaded"),
+    (f"{MODULE}:RadiusFlag", r"r_max True is a bool, not a number; give a graph radius in metres > 0"),   # was 1 m
+    (f"{MODULE}:RadiusText", r"r_max '30' is a str, not a number"),
 ])
 def test_a_wrong_predictor_is_refused_in_one_line_naming_it(own_cwd: Path, attribute: str, message: str) -> None:
     with pytest.raises(PredictorError, match=rf"^predictor 'mine' \({attribute}\): .*{message}") as exc:
         load_predictors(resolve_predictors([f"mine={attribute}"], REPO / "none.pt"))
     assert "\n" not in str(exc.value)
+
+
+def test_a_radius_of_any_real_number_type_is_taken(own_cwd: Path) -> None:
+    """An ``r_max`` from numpy arithmetic (np.float32, no Python float) was refused as no graph radius."""
+    (own,) = load_predictors(resolve_predictors([f"mine={MODULE}:RadiusF32"], REPO / "none.pt"))
+    online = OnlinePredictor([own])
+    assert online.r_max_of(own) == 30.0 and type(online.r_max_of(own)) is float
+    raw, failed = online.forward({30.0: synthetic_scene(n=4, seed=1)})
+    assert failed == {} and raw["mine"][50].shape == (4, 50, 5)
 
 
 def test_the_run_refuses_a_wrong_predictor_before_sumo_starts(own_cwd: Path, capsys) -> None:
