@@ -6,6 +6,7 @@ SI centre positions, then runs the shared harmonisation (``lagat.harmonise``).
 """
 from __future__ import annotations
 
+import csv
 import math
 import re
 from dataclasses import dataclass, field
@@ -255,8 +256,9 @@ def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, options: ReaderO
             if mask.any():
                 if options.on_bad == "error":
                     r = int(np.flatnonzero(mask)[0])
+                    cut = _cut_short(path) if kind == "missing/NaN" and r == len(raw) - 1 else ""
                     raise DataError(f"{path}: column {col!r}, row {r + 1} (line {int(raw['_line'].iloc[r])}): "
-                                    f"{kind} value {_shown(s.iloc[r])}")
+                                    f"{kind} value {_shown(s.iloc[r])}{cut}")
                 report.reject(f"{kind} {col}", int((mask & ~bad_rows).sum()))
                 bad_rows |= mask
         raw[col] = num
@@ -278,6 +280,29 @@ def _check_values(raw: pd.DataFrame, rules: list[tuple[str, np.ndarray, str]], p
             report.reject(f"{col}: {why}", int((mask & ~bad_rows).sum()))
             bad_rows |= mask
     return raw.loc[~bad_rows].reset_index(drop=True) if bad_rows.any() else raw
+
+
+def _cut_short(path: Path, tail_bytes: int = 1 << 16) -> str:
+    """A note for a file whose last line holds fewer fields than its first (the header, or an NGSIM .txt row):
+    a copy or download stopped mid-row, whose missing cells read as NaN; else "". Fields are split as the first
+    line is (commas, or whitespace); only the file's two ends are read."""
+    with open(path, "rb") as fh:
+        first = b""
+        while not first.strip() and (line := fh.readline()):
+            first = line
+        fh.seek(max(0, path.stat().st_size - tail_bytes))
+        last = next((x for x in reversed(fh.read().split(b"\n")) if x.strip()), b"")
+    head, end = (x.decode("utf-8-sig", errors="replace").strip() for x in (first, last))   # "\r" of CRLF too
+    comma = "," in head
+    fields, wanted = _field_count(end, comma), _field_count(head, comma)
+    if fields >= wanted:
+        return ""
+    return (f"; the file's last line has {fields} fields, its {'header' if comma else 'first line'} {wanted}: it "
+            "looks cut short (a truncated file)")
+
+
+def _field_count(line: str, comma: bool) -> int:
+    return len(next(csv.reader([line]))) if comma else len(line.split())
 
 
 def _line_numbers(path: Path, n_rows: int, header_lines: int) -> np.ndarray:

@@ -157,6 +157,44 @@ def test_line_numbers_count_the_blank_lines_pandas_skips(tmp_path):
         read_trajectories(path)
 
 
+def _cut_last_line(path: Path, keep: int, newline: str) -> Path:
+    """The file as a copy stopped mid-row leaves it: its last line holds only its first ``keep`` fields."""
+    lines = path.read_text().splitlines()
+    sep = "," if "," in lines[0] else " "
+    lines[-1] = sep.join(lines[-1].split(sep if sep == "," else None)[:keep])
+    path.write_bytes(newline.join(lines).encode())
+    return path
+
+
+def _ngsim_txt(path: Path) -> Path:
+    from lagat.bench import synthetic_traffic, write_ngsim_txt
+    write_ngsim_txt(synthetic_traffic(3, frames=60, seed=3), path)
+    return path
+
+
+@pytest.mark.parametrize("make, keep, newline, pattern", [
+    (ngsim(None), 7, "\n", r"column 'v_length', row 60 \(line 61\): missing/NaN value nan; the file's last line "
+                           r"has 7 fields, its header 25: it looks cut short \(a truncated file\)$"),
+    (ngsim(None), 7, "\r\n", r"row 60 \(line 61\): missing/NaN value nan; the file's last line has 7 fields, its "
+                              r"header 25"),
+    (ute(), 5, "\n", r"column 'Speed\(m/s\)', row 96 \(line 97\): missing/NaN value nan; the file's last line has "
+                     r"5 fields, its header 12: it looks cut short"),
+    (_ngsim_txt, 9, "\n", r"column 'v_Width', row \d+ \(line \d+\): missing/NaN value nan; the file's last line "
+                          r"has 9 fields, its first line 18: it looks cut short"),
+], ids=["NGSIM CSV", "NGSIM CSV, CRLF", "UTE", "NGSIM txt"])
+def test_a_file_cut_short_in_its_last_row_says_so(tmp_path, make, keep, newline, pattern):
+    """Its missing cells read as NaN: the message was a missing/NaN value alone, with no hint at the cause."""
+    path = _cut_last_line(make(tmp_path / "cut.txt"), keep, newline)
+    with pytest.raises(DataError, match=pattern):
+        read_trajectories(path)
+
+
+def test_a_nan_in_a_whole_last_row_is_no_cut(tmp_path):
+    path = ngsim(setval("Local_Y", len(BASE) - 1, np.nan))(tmp_path / "nan.csv")
+    with pytest.raises(DataError, match=r"column 'Local_Y', row 60 \(line 61\): missing/NaN value nan$"):
+        read_trajectories(path)
+
+
 def test_a_byte_order_mark_does_not_hide_the_format(tmp_path):
     from lagat.readers import detect_format
     path = ute()(tmp_path / "excel.csv")
