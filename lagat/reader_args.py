@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import argparse
 
+from .formats import UTE_ALIASES
+
 
 def lane_number(text: str) -> int:
     """A ``--merge-lanes`` value: lane numbers count from 1 (leftmost), so 0 or a negative one names no lane."""
@@ -17,6 +19,17 @@ def lane_number(text: str) -> int:
     return value
 
 
+def ute_alias(text: str) -> tuple[str, str]:
+    """A ``--ute-alias FIELD=COLUMN`` value: a UTE field (a key of ``formats.UTE_ALIASES``) and the file's name
+    for it, as ``aliases={FIELD: [COLUMN]}`` gives from Python."""
+    field, sep, column = text.partition("=")
+    if not sep or not column.strip():
+        raise argparse.ArgumentTypeError(f"expected FIELD=COLUMN (e.g. x=PosX), got {text!r}")
+    if field not in UTE_ALIASES:
+        raise argparse.ArgumentTypeError(f"unknown UTE field {field!r} in {text!r}; fields: {', '.join(UTE_ALIASES)}")
+    return field, column
+
+
 def add_reader_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags for ``ReaderOptions`` fields (defaults as there)."""
     g = parser.add_argument_group("reader options")
@@ -27,6 +40,8 @@ def add_reader_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--resample", choices=("linear", "nearest"), default="linear",
                    help="24 fps -> 10 Hz: interpolate to exact grid times (default) or paper eq. 5")
     g.add_argument("--quality", action="store_true", help="run the optional quality filter")
+    g.add_argument("--ute-alias", type=ute_alias, action="append", default=None, metavar="FIELD=COLUMN",
+                   help="UTE: the file's column for a field (e.g. x=PosX), tried first; repeatable")
 
 
 def reader_options(args: argparse.Namespace) -> dict:
@@ -37,6 +52,11 @@ def reader_options(args: argparse.Namespace) -> dict:
     for k in ("location", "recording"):
         if getattr(args, k, None) is not None:
             opts[k] = getattr(args, k)
+    if args.ute_alias:
+        aliases: dict[str, list[str]] = {}
+        for field, column in args.ute_alias:
+            aliases.setdefault(field, []).append(column)
+        opts["aliases"] = aliases
     if args.quality:
         from .quality import QualityConfig        # the data layer, imported only when asked for
         opts["quality"] = QualityConfig()

@@ -48,7 +48,7 @@ class ReaderOptions:
 
     location / recording: override the tags (default: from the data or the file name).
     merge_lanes: lane numbers that are merge/acceleration/ramp lanes (overrides the site table).
-    aliases: UTE column aliases, canonical name -> spellings, merged in front of ``formats.UTE_ALIASES``.
+    aliases: UTE column aliases, canonical name -> spellings, merged in front of ``formats.UTE_ALIASES`` (--ute-alias).
     units: UTE only, "m" (default) or "ft" (feet data are converted; feet declared as metres is detected).
     fps: UTE source frame rate when the file has no time column.
     on_bad: "error" (default) stops at the first bad value; "drop" rejects bad rows, counted by reason.
@@ -515,8 +515,11 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         hint = f"; the header looks like NGSIM: use {option_hint('format', 'ngsim_csv')}" \
             if {"local_x", "local_y"} <= lower else ""
         tried = {m: aliases.get(m, aliases.get("time", [])) for m in missing}
+        fields = [m.split("|")[0] for m in missing]       # time|frame: either one names the time
+        flags = " ".join(f"--ute-alias {f}=COLUMN" for f in fields)
+        given = ", ".join(f"{f!r}: ['COLUMN']" for f in fields)
         raise DataError(f"{path}: UTE column(s) missing for {missing} (aliases tried: {tried}; columns found: "
-                        f"{list(raw.columns)[:12]}); pass aliases={{...}}{hint}")
+                        f"{list(raw.columns)[:12]}); name the file's column: aliases={{{given}}} ({flags}){hint}")
     raw["_line"] = _line_numbers(path, len(raw), 1)
     report.rows_read += len(raw)
     numeric = [col[k] for k in ("vehicle_id", "frame", "time", "x", "y", "speed", "accel", "lane", "length",

@@ -1,6 +1,7 @@
 """Bad input: a clear error naming file, column and first bad row — or, with on_bad="drop", counted rows."""
 from __future__ import annotations
 
+import argparse
 import re
 from pathlib import Path
 
@@ -234,6 +235,39 @@ def test_a_format_hint_names_the_cli_flag(tmp_path, capsys):
     assert data(["inspect", str(path), "--format", "ngsim_csv"]) == 2
     err = capsys.readouterr().err
     assert "use format='ute' (--format ute)" in err and err.count("\n") == 1, err
+
+
+def test_the_ute_alias_flag_reaches_the_reader_of_every_data_cli(tmp_path, capsys):
+    """The missing-column message said ``pass aliases={...}``, a Python argument no CLI could pass. Read with the
+    flags, the 2 s file gets past the reader (to "no ... scenes", too short for a window)."""
+    from lagat.data import main as data
+    from lagat.evaluate import main as evaluate
+    from lagat.train import main as train
+    path = ute(lambda d: d.rename(columns={"x-axis position(m)": "PosX", "VehicleID": "Track"}))(tmp_path / "rel2.csv")
+    common = ["--data", str(path), "--format", "ute", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
+    clis = ((data, ["inspect", str(path), "--format", "ute"], "recordings:"),
+            (train, ["pretrain", *common, "--out", str(tmp_path / "t"), "--no-progress"], "no training scenes"),
+            (evaluate, ["--checkpoint", "results/reference/lagat_finetuned.pt", *common, "--out", str(tmp_path / "e")],
+             "no evaluation scenes"))
+    for cli, args, read in clis:
+        assert cli(args) == 2
+        err = capsys.readouterr().err
+        assert "aliases={'vehicle_id': ['COLUMN'], 'x': ['COLUMN']} (--ute-alias vehicle_id=COLUMN --ute-alias " \
+               "x=COLUMN)" in err and err.count("\n") == 1, err
+        cli([*args, "--ute-alias", "x=PosX", "--ute-alias", "vehicle_id=Track"])
+        assert read in "".join(capsys.readouterr()), cli
+    with pytest.raises(SystemExit) as stop:
+        data(["inspect", str(path), "--ute-alias", "xpos=PosX"])
+    assert stop.value.code == 2 and "--ute-alias: unknown UTE field 'xpos'" in capsys.readouterr().err
+
+
+def test_repeated_ute_aliases_of_one_field_are_all_tried_in_order():
+    from lagat.reader_args import add_reader_arguments, reader_options
+    parser = argparse.ArgumentParser()
+    add_reader_arguments(parser)
+    args = parser.parse_args(["--ute-alias", "x=PosX", "--ute-alias", "y=PosY", "--ute-alias", "x=Long"])
+    assert reader_options(args) == {"aliases": {"x": ["PosX", "Long"], "y": ["PosY"]}}
+    assert reader_options(parser.parse_args([])) == {}                   # no flag: the cache key stays as it was
 
 
 @pytest.mark.parametrize("value", ["0", "-1", "two"])
