@@ -81,8 +81,9 @@ def _bars(ax, groups: list[str], series: dict[str, list[float]], ylabel: str,
 
 def ade_fde_by_horizon(results: dict[str, dict], path: str | Path) -> Path:
     """``results[setting]["predictors"][name]["metrics"][h]`` → ADE and FDE bars per horizon;
-    one bar per (setting, predictor): the predictor's colour, the setting's hatch."""
-    fig, axes = plt.subplots(1, 2, figsize=(12, 4))
+    one bar per (setting, predictor): the predictor's colour, the setting's hatch. The title names each
+    setting (its data and split) and its sample count, as the closed loop's figures name their run."""
+    fig, axes = plt.subplots(1, 2, figsize=(12, 4), layout="constrained")   # the title clears the panels'
     colours = palette(name for res in results.values() for name in res["predictors"])
     styles = {f"{setting}: {name}": (colours[name], HATCHES[i % len(HATCHES)])
               for i, (setting, res) in enumerate(results.items()) for name in res["predictors"]}
@@ -94,7 +95,20 @@ def ade_fde_by_horizon(results: dict[str, dict], path: str | Path) -> Path:
         _bars(ax, list(HORIZONS), series, f"{metric.upper()} (m)", styles)
         ax.set_title(metric.upper())
     axes[1].legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.0, 1.0))
+    counts = [f"{setting}: {_samples(res)}" for setting, res in results.items()]
+    fig.suptitle("Offline displacement error by horizon" + (f" — {counts[0]}" if len(counts) == 1 else
+                                                            "\n" + "\n".join(counts)), fontsize=10)
     return save_figure(fig, path)
+
+
+def _samples(res: dict) -> str:
+    """A setting's sample count: its samples with a full 5 s future (every predictor is scored on the same
+    samples) and its scenes; a partial evaluation says so."""
+    first = next(iter(res["predictors"].values()), None)
+    parts = [f"n at 5 s = {first['metrics']['5s']['n'] if first else 0}"]
+    if "n_scenes" in res:
+        parts.append(f"{res['n_scenes']} scenes")
+    return ", ".join(parts) + (" (PARTIAL)" if res.get("partial") else "")
 
 
 def ssm_rates(result: dict, path: str | Path, title: str = "") -> Path:

@@ -442,12 +442,18 @@ SWEEP_METRICS = {"sumo_ssm.ttc_below_threshold": "device conflicts with TTC belo
                  "ade_5s": "ADE at 5 s, the run's first predictor (m)"}
 
 
+LINESTYLES = ("-", "--", ":", "-.")
+MARKERS = ("o", "s", "^", "D", "v")
+
+
 def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> Path | None:
     """Main metrics against the first swept parameter (the one with more than one value): one line per
     scenario, predictor and value of every other swept parameter but the seed, each point the mean over the
     seeds (said in the title, with ``note``: an interrupted sweep's); none to plot removes an earlier call's
-    figure, which would show other runs."""
-    from lagat.plots import plt, save_figure   # lagat.plots selects the Agg backend first
+    figure, which would show other runs. A line has its predictor's colour of every figure (``lagat.plots.palette``;
+    a ``predictor`` value that lists several is a colour of its own) and a line style and marker per scenario and
+    value of the other parameters."""
+    from lagat.plots import palette, plt, save_figure   # lagat.plots selects the Agg backend first
 
     ok = table[table["status"].isin(["ok", "skipped"])]
     axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
@@ -458,13 +464,18 @@ def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> 
         return None
     x = axes_cols[0]
     by = ["scenario", "predictor", *[c for c in axes_cols[1:] if c != "seed"]]
+    groups = list(ok.groupby(by))
+    colours = palette(key[1] for key, _ in groups)
+    others = list(dict.fromkeys((key[0], *key[2:]) for key, _ in groups))   # scenario and other parameters
     fig, axs = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
     for ax, metric in zip(axs[0], metrics):
-        for key, grp in ok.groupby(by):
+        for key, grp in groups:
             means = grp.groupby(x)[metric].mean()
             label = f"{key[0]} / {key[1]}" + "".join(f", {c.removeprefix('driver.')} = {v}"
                                                       for c, v in zip(by[2:], key[2:]))
-            ax.plot(means.index, means.values, marker="o", label=label)
+            k = others.index((key[0], *key[2:]))
+            ax.plot(means.index, means.values, label=label, color=colours[key[1]],
+                    linestyle=LINESTYLES[k % len(LINESTYLES)], marker=MARKERS[k % len(MARKERS)])
         ax.set_xlabel(x)
         ax.set_ylabel(SWEEP_METRICS[metric], fontsize=8)
         ax.set_title(metric, fontsize=9)

@@ -241,3 +241,24 @@ def test_offline_bars_give_a_predictor_its_closed_loop_colour_in_every_setting(t
     for left, right in zip(ssm.axes, ssm.axes[1:]):
         assert right.get_tightbbox().x0 >= left.get_window_extent().x1
     assert ssm._suptitle.get_window_extent().y0 >= max(ax.title.get_window_extent().y1 for ax in ssm.axes)
+
+
+def test_the_offline_ade_fde_figure_names_each_setting_and_its_sample_count(tmp_path, monkeypatch):
+    """It had no title, where the closed loop's figures name their run: a copied figure said neither which data
+    nor how many samples its bars stand for."""
+    from lagat import plots
+    results = json.loads((REPO / "results" / "reference" / "results.json").read_text())["settings"]
+    figs = _captured_figures(monkeypatch, plots)
+    plots.ade_fde_by_horizon(results, tmp_path / "all.png")
+    one, res = next(iter(results.items()))
+    plots.ade_fde_by_horizon({one: {**res, "partial": True}}, tmp_path / "one.png")
+    title = figs[0]._suptitle.get_text().splitlines()
+    assert title[0] == "Offline displacement error by horizon" and len(title) == 1 + len(results)
+    for line, (setting, r) in zip(title[1:], results.items()):
+        assert line == f"{setting}: n at 5 s = {r['predictors']['lagat']['metrics']['5s']['n']}, {r['n_scenes']} scenes"
+    assert title[1] == "1 NGSIM-layout us101+i80 (pre-train test split): n at 5 s = 25718, 3588 scenes"
+    assert figs[1]._suptitle.get_text() == (f"Offline displacement error by horizon — {one}: n at 5 s = 25718, "
+                                            "3588 scenes (PARTIAL)")
+    fig = figs[0]
+    fig.canvas.draw()                                       # the title clears the panels' own titles
+    assert fig._suptitle.get_window_extent().y0 >= max(ax.title.get_window_extent().y1 for ax in fig.axes)

@@ -218,6 +218,31 @@ def test_sweep_png_draws_each_swept_parameter_and_says_what_a_point_averages(tmp
     assert speed_ax.get_ylabel() == "mean speed (m/s)" and ade_ax.get_ylabel().endswith("(m)")
 
 
+def test_sweep_png_gives_each_predictor_its_colour_of_every_figure(tmp_path: Path, monkeypatch) -> None:
+    """Its lines took matplotlib's colour cycle: LA-GAT was green or red, constant velocity blue or orange, by the
+    line's place in the figure. Now the palette's colour per predictor, a line style and marker per other value."""
+    from matplotlib.colors import to_rgba
+
+    from lagat import plots
+    figs, save = [], plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    rows = []
+    for spec in load_spec(REPO / "scenarios" / "sweeps" / "demo.toml").runs:
+        for predictor in ("lagat", "cv", "mine=my_pred:P"):
+            row = {**_base_row(spec), "predictor": predictor}
+            speed = 20.0 - 5.0 * row["demand_scale"] - 4.0 * row["driver.car_assertive.tau"]
+            rows.append({**row, "run_id": f"{row['run_id']}-{predictor}", "status": "ok", "sim.mean_speed_mps": speed})
+    assert plot_table(pd.DataFrame(rows), tmp_path) == tmp_path / "sweep.png"
+    lines = figs[0].axes[0].get_lines()
+    colours = plots.palette(["lagat", "cv", "mine=my_pred:P"])
+    assert colours["lagat"] == "tab:red" and colours["cv"] == "tab:blue"
+    for ln in lines:
+        predictor = ln.get_label().split(" / ")[1].split(",")[0]
+        assert to_rgba(ln.get_color()) == to_rgba(colours[predictor]), ln.get_label()
+    styles = {(ln.get_label().rsplit("= ", 1)[1], ln.get_linestyle(), ln.get_marker()) for ln in lines}
+    assert len(lines) == 6 and len(styles) == 2 and len({s[1:] for s in styles}) == 2   # a style per tau
+
+
 def test_predictor_tags_are_folder_names() -> None:
     assert predictor_tag("cv") == "cv" and predictor_tag("lagat,cv") == "lagat+cv"
     a, b = predictor_tag("ttc10=results/a/lagat.pt,cv"), predictor_tag("ttc10=results/b/lagat.pt,cv")
