@@ -28,6 +28,7 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 import pandas as pd
+import torch
 
 from lagat.bootstrap import paired_markdown
 from lagat.schema import CANONICAL_COLUMNS, DT, HORIZON_NAMES, HORIZON_STEPS, T_OBS
@@ -68,7 +69,7 @@ def trajectory_columns(ssm_agreement: bool, plots: bool) -> list[str]:
 class ClosedLoopConfig:
     predict_every: int = 1          # steps between prediction ticks (1 = every 0.1 s)
     conflict_every: int = 10        # score the first tick of every block of this many steps, from the first tick
-    threads: int | None = None      # torch intra-op threads (default 1, see online.set_torch_threads)
+    threads: int | None = None      # torch intra-op threads during the run (default 1, online.set_torch_threads)
     plots: bool = True
     plot_every: int = 50            # frames between time-space samples
     max_plot_samples: int = 40
@@ -132,6 +133,9 @@ class ClosedLoopObserver:
     # ------------------------------------------------------------------------------------ StepObserver
     def on_start(self, meta: RunMeta) -> None:
         self.meta = meta
+        # the process's torch thread count, put back by on_end: a run started from Python (a notebook, a
+        # script that trains afterwards) must not leave torch on the loop's one thread for the rest of the process
+        self._threads_before = torch.get_num_threads()
         self.threads = set_torch_threads(self.config.threads)
         # compiled before the simulation's first step (and after the thread count is set: inductor reads it);
         # any tick may be predicted here, so every model is; a worker process compiles its own copies
@@ -241,6 +245,12 @@ class ClosedLoopObserver:
                                       "present": p.present.copy(), "pred_x": means})
 
     def on_end(self) -> dict:
+        try:
+            return self._end()
+        finally:      # after every figure is computed, so none of them depends on the caller's thread count
+            torch.set_num_threads(self._threads_before)
+
+    def _end(self) -> dict:
         meta = self.meta
         w0, c0 = time.perf_counter(), time.process_time()
         try:

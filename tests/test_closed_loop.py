@@ -581,3 +581,17 @@ def test_stage_costs_are_spans_inside_the_steps_and_sum_to_the_observers_wall(tm
     assert cl["ticks"] > 0 and all(v >= 0 for v in stages.values()), stages
     assert sum(stages.values()) == pytest.approx(1e3 * cl["observer_wall_s"] / n, rel=1e-9)   # inline: all here
     assert cl["after_last_step_s"]["scoring"] > 0         # the futures cut short, scored after the last step
+
+
+def test_a_run_from_python_gives_torch_its_thread_count_back(tmp_path: Path) -> None:
+    """The loop predicts on one torch thread (``ClosedLoopConfig.threads``), and set it for the whole process: a
+    notebook that trained or evaluated after a run did so on one thread. The count is now put back at the end."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        obs = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], None)), ClosedLoopConfig(plots=False))
+        cl = run(load_scenario("sqm_w2").with_overrides(duration_s=4.0, warmup_s=0.0, seed=1), tmp_path / "run",
+                 [obs], progress=False)["closed_loop"]
+        assert cl["torch_threads"] == 1 and torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)

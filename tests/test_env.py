@@ -304,6 +304,21 @@ def test_step_and_render_after_close_say_the_env_was_closed() -> None:
         env.render()
 
 
+def test_close_gives_torch_the_thread_count_it_had_before_the_env() -> None:
+    """``torch_threads`` (1) holds while the env is open; it was left set for the rest of the process."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        env = gym.make(ENV_ID, predictor="cv", **FAST)
+        env.reset(seed=1)
+        assert torch.get_num_threads() == 1
+        env.close()
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_an_action_of_the_wrong_size_is_refused_naming_the_action_space() -> None:
     env = gym.make(ENV_ID, predictor="none", **FAST)
     try:

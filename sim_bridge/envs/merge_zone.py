@@ -147,6 +147,7 @@ class MergeZoneEnv(gym.Env):
         self._ego_lanes: list[str] | None = None
         self._routes: dict[str, str] = {}
         self._hops: dict[tuple[str, str], float] = {}
+        self._threads_before: int | None = None   # torch's thread count before the first reset, put back by close()
 
     # ---------------------------------------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -242,6 +243,10 @@ class MergeZoneEnv(gym.Env):
     def close(self) -> None:
         self._stop_sumo()
         self._closed = True
+        if self._threads_before is not None:      # ``torch_threads`` holds while the env is open, not after
+            import torch
+            torch.set_num_threads(self._threads_before)
+            self._threads_before = None
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -286,7 +291,10 @@ class MergeZoneEnv(gym.Env):
         self._frame = None
         self._ssm_prev = None
         if self.predictors:
+            import torch
             from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
+            if self._threads_before is None:
+                self._threads_before = torch.get_num_threads()
             set_torch_threads(self.config["torch_threads"])
             self._buffer = HistoryBuffer()
             self._online = OnlinePredictor(self.predictors)
