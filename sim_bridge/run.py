@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import math
 import os
 import signal
 import sys
@@ -30,8 +29,7 @@ from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
 from sim_bridge.network import role_notes
 from sim_bridge.observers import RunMeta, StepObserver
-from sim_bridge.scenario import (SEED_MAX, ScenarioConfig, ScenarioError, config_dict, load_scenario,
-                                 user_scenario)
+from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
@@ -306,12 +304,6 @@ def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
         cfg = cfg.with_demand_scale(args.demand_scale)
     if getattr(args, "set", None):
         cfg = cfg.with_vtype_params(dict(_parse_assignment(a) for a in args.set))
-    if not (math.isfinite(cfg.duration_s) and cfg.duration_s > 0):
-        raise ScenarioError(f"--duration {cfg.duration_s}: must be a finite number > 0")
-    if not (math.isfinite(cfg.warmup_s) and cfg.warmup_s >= 0):
-        raise ScenarioError(f"--warmup {cfg.warmup_s}: must be a finite number >= 0")
-    if not 0 <= cfg.seed <= SEED_MAX:     # SUMO's --seed is a 32-bit int; a scenario file's seed is held to the same
-        raise ScenarioError(f"--seed {cfg.seed}: must be an integer within [0, {SEED_MAX}]")
     return cfg
 
 

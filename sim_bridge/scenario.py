@@ -8,6 +8,7 @@ so that a typo never silently falls back to a SUMO default: an unknown key or a 
 from __future__ import annotations
 
 import math
+import numbers
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -190,8 +191,13 @@ class ScenarioConfig:
         return self.warmup_s + self.duration_s
 
     def with_overrides(self, **kw: Any) -> "ScenarioConfig":
-        """A copy with the non-None keyword values replaced (CLI flags)."""
-        return replace(self, **{k: v for k, v in kw.items() if v is not None})
+        """A copy with the non-None keyword values replaced (CLI flags, or a script's keywords). ``duration_s``,
+        ``warmup_s`` and ``seed`` are held to the scenario file's ranges (``OVERRIDE_RULES``) before SUMO starts,
+        for a script as for the CLI: unchecked, a NaN duration ended in a traceback and a negative seed ran."""
+        given = {k: v for k, v in kw.items() if v is not None}
+        for key in OVERRIDE_RULES.keys() & given.keys():
+            given[key] = _override(key, given[key])
+        return replace(self, **given)
 
     def with_demand_scale(self, factor: float) -> "ScenarioConfig":
         """A copy with every flow's rate multiplied by ``factor`` (sweeps over demand). A routes file is
@@ -227,6 +233,28 @@ class ScenarioConfig:
                 raise ScenarioError(f"{where}: {flag}: vtype {vt_id!r}, parameter {param!r}: {problem}")
             vtypes[vt_id] = replace(vt, params={**vt.params, param: value})
         return replace(self, vtypes=tuple(vtypes[vt.id] for vt in self.vtypes))
+
+
+# run settings a caller overrides (ScenarioConfig.with_overrides): the flag that sets each, its range as a scenario
+# file's key has it, and whether it is an integer
+OVERRIDE_RULES: dict[str, tuple[str, Bounds, bool]] = {
+    "duration_s": ("--duration", POSITIVE, False), "warmup_s": ("--warmup", NON_NEGATIVE, False),
+    "seed": ("--seed", Bounds(0, SEED_MAX), True)}
+
+
+def _override(key: str, value: Any) -> float | int:
+    """An override's value as a plain float (int for ``seed``; numpy numbers taken), or ``ScenarioError`` naming
+    the keyword and its flag."""
+    flag, bounds, integer = OVERRIDE_RULES[key]
+    if isinstance(value, numbers.Number) and not isinstance(value, bool):
+        if isinstance(value, numbers.Integral):
+            value = int(value)
+        elif isinstance(value, numbers.Real):
+            value = float(value)
+    why = _number_problem(value, bounds, integer)
+    if why is not None:
+        raise ScenarioError(f"{key} ({flag}): {why}")
+    return value if integer else float(value)
 
 
 def vtype_param_problem(param: str, value: Any, car_follow_model: str | None = None) -> str | None:
@@ -510,9 +538,10 @@ def user_scenario(net: str, routes: str, duration_s: float = 400.0, warmup_s: fl
         if not Path(p).is_file():
             raise ScenarioError(f"{label} {p}: file not found")
     # absolute: the run folder's config.json must name the files from any directory (record --from-run)
-    return ScenarioConfig(name=Path(net).name.split(".")[0], net=str(Path(net).resolve()),
-                          routes_file=str(Path(routes).resolve()),
-                          duration_s=duration_s, warmup_s=warmup_s, seed=seed, source=f"--net {net} --routes {routes}")
+    cfg = ScenarioConfig(name=Path(net).name.split(".")[0], net=str(Path(net).resolve()),
+                         routes_file=str(Path(routes).resolve()), duration_s=400.0, warmup_s=0.0,
+                         source=f"--net {net} --routes {routes}")
+    return cfg.with_overrides(duration_s=duration_s, warmup_s=warmup_s, seed=seed)   # checked as a file's keys
 
 
 # ------------------------------------------------------------------------------------------------- routes

@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import signal
 import subprocess
@@ -18,7 +19,7 @@ from lagat.schema import CANONICAL_COLUMNS, to_canonical
 from sim_bridge import run_folder as rf
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run import main, run
-from sim_bridge.scenario import load_scenario
+from sim_bridge.scenario import ScenarioError, load_scenario
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -375,7 +376,8 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
 def test_cli_refuses_a_duration_or_warmup_that_is_not_a_finite_number(flag: str, value: str, capsys) -> None:
     with pytest.raises(SystemExit) as stop:
         main(["--scenario", "sqm_w2", flag, value, "--no-predict"])
-    assert stop.value.code == 2 and f"error: {flag} {float(value)}: must be a finite number" in capsys.readouterr().err
+    key = {"--duration": "duration_s", "--warmup": "warmup_s"}[flag]
+    assert stop.value.code == 2 and f"error: {key} ({flag}): bad value {float(value)} (must be" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("value", ["-1", "2147483648"])
@@ -384,8 +386,23 @@ def test_cli_refuses_a_seed_sumo_cannot_take(value: str, capsys) -> None:
     was made) and a negative one ran where the file would have refused it."""
     with pytest.raises(SystemExit) as stop:
         main(["--scenario", "sqm_w2", "--seed", value, "--no-predict"])
-    assert stop.value.code == 2 and f"error: --seed {value}: must be an integer within [0, 2147483647]" in \
+    assert stop.value.code == 2 and f"error: seed (--seed): bad value {value} (must be within [0, 2147483647])" in \
         capsys.readouterr().err
+
+
+@pytest.mark.parametrize("overrides, message", [
+    ({"duration_s": math.nan}, r"duration_s \(--duration\): bad value nan \(must be finite\)"),
+    ({"duration_s": 0.0}, r"duration_s \(--duration\): bad value 0.0 \(must be > 0\)"),
+    ({"warmup_s": -3.0}, r"warmup_s \(--warmup\): bad value -3.0 \(must be >= 0\)"),
+    ({"seed": -1}, r"seed \(--seed\): bad value -1 \(must be within \[0, 2147483647\]\)"),
+    ({"seed": 1.5}, r"seed \(--seed\): expected an integer, got 1.5")])
+def test_overrides_from_python_get_the_checks_of_the_cli(overrides: dict, message: str) -> None:
+    """The checks were the CLI's alone: from a script a NaN duration ended in a traceback, a negative seed or
+    warm-up ran. numpy numbers (a seed from np.arange) are taken as plain ones."""
+    with pytest.raises(ScenarioError, match=message):
+        load_scenario("sqm_w2").with_overrides(**overrides)
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=np.float32(2.5), seed=np.int64(3))
+    assert (cfg.duration_s, cfg.seed) == (2.5, 3) and type(cfg.seed) is int and type(cfg.duration_s) is float
 
 
 PREDICTION_ONLY = [["--checkpoint", "results/reference/lagat_finetuned.pt"], ["--predictors", "cv"],
