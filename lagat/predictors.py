@@ -21,11 +21,13 @@ import torch
 from torch import Tensor
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.checkpoint import load_checkpoint
+from lagat.checkpoint import CheckpointError, load_checkpoint
 from lagat.model import LAGAT
 from lagat.schema import HORIZON_STEPS
 
-REFERENCE_CHECKPOINT = Path(__file__).resolve().parent.parent / "results" / "reference" / "lagat_finetuned.pt"
+# the shipped checkpoints (results/reference/), by model name: load_predictor("nolane"), --predictors nolane
+MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
+REFERENCE_CHECKPOINT = Path(__file__).resolve().parent.parent / "results" / "reference" / MODEL_FILES["lagat"]
 BASELINE_NAMES = {"cv": ConstantVelocity, "constant_velocity": ConstantVelocity,
                   "ca": ConstantAcceleration, "constant_acceleration": ConstantAcceleration}
 IMPORT_SPEC = re.compile(r"[A-Za-z_]\w*(\.[A-Za-z_]\w*)*:[A-Za-z_]\w*(\.[A-Za-z_]\w*)*")   # module.path:attribute
@@ -221,13 +223,18 @@ def _check_r_max(r: object, what: str) -> None:
 
 
 def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> Predictor:
-    """``"cv"``/``"ca"`` → baseline; ``"lagat"`` → the shipped reference checkpoint; ``module.path:attribute``
+    """``"cv"``/``"ca"`` → baseline; ``"lagat"`` / ``"nolane"`` / ``"lstm"`` → the shipped checkpoint of that
+    model (``MODEL_FILES`` beside ``REFERENCE_CHECKPOINT``, as ``--predictors`` names them); ``module.path:attribute``
     → a predictor of one's own (``import_predictor``); a path → that checkpoint."""
     key = str(name_or_checkpoint)
     if is_import_spec(key):
         return import_predictor(key, name)
     if key.lower() in BASELINE_NAMES:
         return BASELINE_NAMES[key.lower()]()
-    path = REFERENCE_CHECKPOINT if key.lower() == "lagat" else Path(key)
+    named = key.lower() in MODEL_FILES
+    path = REFERENCE_CHECKPOINT.parent / MODEL_FILES[key.lower()] if named else Path(key)
+    if not named and not path.exists():
+        raise CheckpointError(f"{key}: checkpoint file not found (a predictor is a checkpoint file, one of "
+                              f"{', '.join([*MODEL_FILES, 'cv', 'ca'])}, or module.path:attribute)")
     model, ckpt = load_checkpoint(path)
     return ModelPredictor(model, name=name, r_max=ckpt["r_max"], checkpoint=ckpt, path=path)

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 from torch_geometric.data import Batch, Data
 
-from lagat.predictors import PredictorError, is_import_spec, predictor_r_max
+from lagat.predictors import MODEL_FILES, PredictorError, is_import_spec, predictor_r_max
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
 from lagat.schema import HORIZON_STEPS, T_OBS
 
@@ -222,7 +222,6 @@ class OnlinePredictor:
 
 # ------------------------------------------------------------------------------------- predictor loading
 BASELINES = ("cv", "ca")
-MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
 LABEL = re.compile(r"[a-z][a-z0-9_-]*")   # a predictor's name: a key of metrics.json and a table row
 GROUND_TRUTH = "ground_truth"             # the conflict tables' row of the simulated futures: no predictor's name
 

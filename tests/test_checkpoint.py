@@ -116,3 +116,16 @@ def test_a_model_built_for_other_inputs_or_horizons_is_refused_at_load(tmp_path,
     with pytest.raises(CheckpointError, match=rf"m\.pt: model_config does not fit the feature layout.*"
                                               rf"{next(iter(change))}"):
         load_predictor(path)
+
+
+def test_load_predictor_takes_every_shipped_model_by_its_name(tmp_path, monkeypatch):
+    """``--predictors``, the env and ``sim_bridge.online`` name the shipped models lagat / nolane / lstm, but
+    ``load_predictor`` knew only "lagat": "nolane" was looked up as a file ("nolane: checkpoint file not found")."""
+    from lagat.predictors import REFERENCE_CHECKPOINT
+    for kind in ("lagat", "nolane", "lstm"):
+        p = load_predictor(kind.upper() if kind == "lstm" else kind)
+        assert p.name == kind == p.model.config.kind and p.path == REFERENCE_CHECKPOINT.parent / f"{kind}_finetuned.pt"
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(CheckpointError, match=r"^nolan: checkpoint file not found \(a predictor is a checkpoint file, "
+                                              r"one of lagat, nolane, lstm, cv, ca, or module.path:attribute\)$"):
+        load_predictor("nolan")
