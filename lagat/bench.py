@@ -18,6 +18,7 @@ import numpy as np
 import pandas as pd
 
 from .cli_checks import interrupted, refuse_below_one
+from .omp import passive_omp_wait_for
 from .formats import FEET, NGSIM_TXT_COLUMNS
 from .report import DataError
 from .schema import DT, T_OBS
@@ -150,6 +151,7 @@ def bench_dataset(n_rows: int = 1_000_000, seed: int = 0) -> dict:
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:
+        passive_omp_wait_for(argv[1:])     # before torch loads, with train_bench
         from . import train_bench  # lazily: the model part owns it
 
         return int(train_bench.main(argv[1:]) or 0)

@@ -22,23 +22,28 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-import torch
-from torch_geometric.data import Batch
-from tqdm import tqdm
+from lagat.omp import passive_omp_wait_for
 
-from lagat import plots
-from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.bootstrap import cluster_keys, paired_markdown
-from lagat.checkpoint import CheckpointError
-from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons
-from lagat.reader_args import add_reader_arguments, reader_options
-from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max
-from lagat.provenance import provenance, start_record
-from lagat.report import DataError
-from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
-from lagat.ssm import SSM_KINDS
-from lagat.atomic import atomic_write_text
-from lagat.train import set_threads
+if __name__ == "__main__":      # python -m lagat.evaluate: before torch loads (libgomp reads it then)
+    passive_omp_wait_for(sys.argv[1:])
+
+import torch  # noqa: E402
+from torch_geometric.data import Batch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from lagat import plots  # noqa: E402
+from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
+from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
+from lagat.checkpoint import CheckpointError  # noqa: E402
+from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
+from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
+from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
+from lagat.provenance import provenance, start_record  # noqa: E402
+from lagat.report import DataError  # noqa: E402
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS  # noqa: E402
+from lagat.ssm import SSM_KINDS  # noqa: E402
+from lagat.atomic import atomic_write_text  # noqa: E402
+from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
 PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",

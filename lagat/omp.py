@@ -13,3 +13,21 @@ def passive_omp_wait(threads: int | None) -> None:
     set is kept. One thread has no pool: nothing changes."""
     if threads is not None and threads > 1:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
+
+
+def passive_omp_wait_for(argv: list[str], flag: str = "--threads") -> None:
+    """``passive_omp_wait`` for a command line that imports torch at its top (``lagat.train``, ``evaluate``,
+    ``reproduce``, ``train_bench``), called there before that import, so before its parser has run: the thread
+    count is ``flag``'s last value in ``argv``, else all cores (those CLIs' default, or a share of them per
+    training process). A value that is no integer counts as not given; the parser refuses it."""
+    value = None
+    for k, arg in enumerate(argv):
+        if arg == flag and k + 1 < len(argv):
+            value = argv[k + 1]
+        elif arg.startswith(flag + "="):
+            value = arg.partition("=")[2]
+    try:
+        threads = int(value) if value is not None else os.cpu_count()
+    except ValueError:
+        threads = os.cpu_count()
+    passive_omp_wait(threads)

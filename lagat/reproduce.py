@@ -30,16 +30,21 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint
-from lagat.cli_checks import refuse_below_one
-from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,
+from lagat.omp import passive_omp_wait_for
+
+if __name__ == "__main__":      # python -m lagat.reproduce: before torch loads (its training processes inherit it)
+    passive_omp_wait_for(sys.argv[1:])
+
+from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
+from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint  # noqa: E402
+from lagat.cli_checks import refuse_below_one  # noqa: E402
+from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402
                             write_outputs)
-from lagat.model import count_trainable
-from lagat.predictors import ModelPredictor
-from lagat.provenance import start_record
-from lagat.atomic import atomic_write_text, read_json
-from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train
+from lagat.model import count_trainable  # noqa: E402
+from lagat.predictors import ModelPredictor  # noqa: E402
+from lagat.provenance import start_record  # noqa: E402
+from lagat.atomic import atomic_write_text, read_json  # noqa: E402
+from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
 KINDS = ("lagat", "nolane", "lstm")
 PRETRAIN_SCENARIOS = ("us101", "i80")

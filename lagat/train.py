@@ -22,19 +22,24 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-import torch
-from torch_geometric.data import Batch
-from tqdm import tqdm
+from lagat.omp import passive_omp_wait_for
 
-from lagat.atomic import atomic_write_text, read_json
-from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint
-from lagat.losses import LossConfig, lagat_loss
-from lagat.metrics import MetricAccumulator
-from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
-from lagat.normalisation import fit_normaliser
-from lagat.provenance import file_digest
-from lagat.reader_args import add_reader_arguments, reader_options
-from lagat.schema import DT, HORIZON_STEPS, T_OBS
+if __name__ == "__main__":      # python -m lagat.train: before torch loads (libgomp reads it then)
+    passive_omp_wait_for(sys.argv[1:])
+
+import torch  # noqa: E402
+from torch_geometric.data import Batch  # noqa: E402
+from tqdm import tqdm  # noqa: E402
+
+from lagat.atomic import atomic_write_text, read_json  # noqa: E402
+from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
+from lagat.losses import LossConfig, lagat_loss  # noqa: E402
+from lagat.metrics import MetricAccumulator  # noqa: E402
+from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
+from lagat.normalisation import fit_normaliser  # noqa: E402
+from lagat.provenance import file_digest  # noqa: E402
+from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
+from lagat.schema import DT, HORIZON_STEPS, T_OBS  # noqa: E402
 
 STAGES = {
     "pretrain": dict(lr=1e-3, epochs=10, split="70/15/15"),

@@ -14,17 +14,22 @@ import statistics
 import sys
 import time
 
-import torch
-from torch_geometric.data import Batch
+from lagat.omp import passive_omp_wait_for
 
-from lagat.cli_checks import interrupted, refuse_below_one
-from lagat.losses import LossConfig, lagat_loss
-from lagat.model import LAGAT, MODEL_KINDS, ModelConfig
-from lagat.normalisation import fit_normaliser
-from lagat.readers import FORMATS
-from lagat.report import DataError
-from lagat.synthetic import synthetic_scenes
-from lagat.train import set_threads
+if __name__ == "__main__":      # python -m lagat.train_bench: before torch loads (libgomp reads it then)
+    passive_omp_wait_for(sys.argv[1:])
+
+import torch  # noqa: E402
+from torch_geometric.data import Batch  # noqa: E402
+
+from lagat.cli_checks import interrupted, refuse_below_one  # noqa: E402
+from lagat.losses import LossConfig, lagat_loss  # noqa: E402
+from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
+from lagat.normalisation import fit_normaliser  # noqa: E402
+from lagat.readers import FORMATS  # noqa: E402
+from lagat.report import DataError  # noqa: E402
+from lagat.synthetic import synthetic_scenes  # noqa: E402
+from lagat.train import set_threads  # noqa: E402
 
 
 def _scenes(a) -> tuple[list, str]:

@@ -90,21 +90,30 @@ runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
 """
 
 
-@pytest.mark.parametrize("cli, args", [
-    ("sim_bridge.bench", ["--threads-variant", "2"]),
-    ("sim_bridge.bench", ["--threads", "2"]),
-    ("sim_bridge.env_bench", ["--torch-threads", "2", "--predictors", "cv"]),
+@pytest.mark.parametrize("cli, args, policy", [
+    ("sim_bridge.bench", ["--threads-variant", "2"], "PASSIVE"),
+    ("sim_bridge.bench", ["--threads", "2"], "PASSIVE"),
+    ("sim_bridge.env_bench", ["--torch-threads", "2", "--predictors", "cv"], "PASSIVE"),
+    ("lagat.train", ["pretrain", "--data", "x.csv", "--threads", "2"], "PASSIVE"),
+    ("lagat.train", ["pretrain", "--data", "x.csv", "--threads=1"], "unset"),
+    ("lagat.evaluate", ["--checkpoint", "x.pt", "--data", "x.csv", "--threads", "2"], "PASSIVE"),
+    ("lagat.reproduce", ["--quick", "--threads", "2"], "PASSIVE"),
+    ("lagat.bench", ["train", "--threads", "2"], "PASSIVE"),
+    ("lagat.train_bench", ["--threads", "2"], "PASSIVE"),
 ])
-def test_benchmarks_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cli: str, args: list[str]) -> None:
+def test_clis_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cli: str, args: list[str],
+                                                              policy: str) -> None:
     """libgomp spins ~300,000 turns at every wait unless OMP_WAIT_POLICY=PASSIVE is set when torch loads (it reads
     it once): the benchmarks set their threads after torch had loaded, so their > 1 thread variants spun (on two
-    shared cores, 6-9x slower in sim_bridge.run). Each CLI must set it before its first torch import."""
+    shared cores, 6-9x slower in sim_bridge.run), and lagat.train / evaluate / reproduce / train_bench load torch
+    at their top (lagat.train --threads 2 on the NGSIM sample: 3.8-36 s per epoch, 0.2-1.3 s with it set, the same
+    losses). Each CLI must set it before its first torch import; one thread has no pool to set it for."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("OMP_", "GOMP_"))}
     out = tmp_path / "policy"
     proc = subprocess.run([sys.executable, "-c", TORCH_IMPORT_PROBE, cli, *args], cwd=REPO, capture_output=True,
                           text=True, env={**env, "PROBE_OUT": str(out)}, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert out.read_text() == "PASSIVE"
+    assert out.read_text() == policy
 
 
 def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tuple[int, str, str]:
