@@ -10,6 +10,8 @@ ADE/FDE by horizon, SSM rates). ``--split test`` uses the checkpoint's own split
 (the test part of its training recordings); ``all`` makes every vehicle a target (a held-out recording).
 Checkpoints trained with different R_max each predict on the scene graphs of their own R_max (as in the
 closed loop), on the same samples. An interrupted evaluation writes what it has, marked ``"partial": true``.
+results.json keeps the loss histories the loss-curve figure draws, so ``--redraw RESULTS.json --out DIR`` draws
+every figure again from it alone.
 """
 from __future__ import annotations
 
@@ -42,7 +44,7 @@ from lagat.provenance import provenance, start_record  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS  # noqa: E402
 from lagat.ssm import SSM_KINDS  # noqa: E402
-from lagat.atomic import atomic_write_text  # noqa: E402
+from lagat.atomic import atomic_write_text, read_json  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
@@ -193,20 +195,37 @@ def markdown_table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+LOSS_KEYS = ("epoch", *(f"{part}_{term}" for part in ("train", "val") for term in ("total", "nll", "ade", "ttc")))
+
+
+def loss_histories(histories: dict[str, list] | None) -> dict[str, list[dict]]:
+    """Per training run, the per-epoch losses of its log (``LOSS_KEYS``: what ``plots.loss_curves`` draws, with
+    the loss parts), kept in results.json: without them the figure could be drawn only from the checkpoints or
+    training runs, which a results folder does not keep."""
+    return {name: [{k: row[k] for k in LOSS_KEYS if k in row} for row in rows]
+            for name, rows in (histories or {}).items() if rows}
+
+
 def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list] | None = None,
                   extra: dict | None = None, inputs: dict[str, str | Path] | None = None,
                   start: dict | None = None) -> dict[str, str]:
-    """results.json, results.md, the figures and provenance.json (software, git commit, digests of the
-    ``inputs`` files: kept apart from results.json so that a regenerated table compares equal to the old
-    one); returns the written paths."""
+    """results.json (with the ``loss_histories`` of ``histories``), results.md, the figures and provenance.json
+    (software, git commit, digests of the ``inputs`` files: kept apart from results.json so that a regenerated
+    table compares equal to the old one); returns the written paths."""
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs, start=start), indent=1) + "\n")
-    payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results, **(extra or {})}
+    payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results,
+               "loss_histories": loss_histories(histories), **(extra or {})}
     atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
     atomic_write_text(out / "results.md", markdown_table(results))
     files = {"json": str(out / "results.json"), "markdown": str(out / "results.md"),
              "provenance": str(out / "provenance.json")}
-    files["ade_fde"] = str(plots.ade_fde_by_horizon(results, out / "ade_fde_by_horizon.png"))
+    return {**files, **write_figures(results, out, payload["loss_histories"])}
+
+
+def write_figures(results: dict[str, dict], out: Path, histories: dict[str, list] | None) -> dict[str, str]:
+    """The figures of ``results`` (and of the training runs' ``histories``) in ``out``; returns their paths."""
+    files = {"ade_fde": str(plots.ade_fde_by_horizon(results, out / "ade_fde_by_horizon.png"))}
     for setting, res in results.items():
         if res.get("ground_truth_ssm"):
             slug = "".join(c if c.isalnum() else "_" for c in setting).strip("_")
@@ -218,6 +237,24 @@ def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list
         if old.is_file() and str(old) not in files.values():
             old.unlink()
     return files
+
+
+def redraw(results_json: str | Path, out: str | Path) -> dict[str, str]:
+    """The figures of an evaluation or ``lagat.reproduce`` drawn again from its results.json alone (no
+    checkpoint, data or training run) into ``out``; one written before results.json kept ``loss_histories``
+    has no loss curves to draw (a note says so)."""
+    payload = read_json(results_json, DataError)
+    settings = payload.get("settings")
+    if not isinstance(settings, dict) or not all(isinstance(r, dict) and "predictors" in r
+                                                 for r in settings.values()):
+        raise DataError(f"{results_json}: no 'settings' of evaluated predictors (not a results.json of "
+                        "lagat.evaluate / lagat.reproduce)")
+    if "loss_histories" not in payload:
+        print(f"note: {results_json} holds no loss_histories (written before they were kept): no loss curves",
+              file=sys.stderr)
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    return write_figures(settings, out, payload.get("loss_histories"))
 
 
 def _checkpoint_predictors(specs: list[str]) -> list[Predictor]:
@@ -265,9 +302,11 @@ def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_se
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lagat.evaluate", description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", nargs="+", required=True,
+    ap.add_argument("--checkpoint", nargs="+",
                     help="checkpoint(s), optionally NAME=PATH, and predictors of one's own, NAME=module.path:attribute")
-    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--data", nargs="+")
+    ap.add_argument("--redraw", metavar="RESULTS.json", default=None,
+                    help="only draw the figures of this results.json again, into --out (no --checkpoint / --data)")
     ap.add_argument("--format", default=None)
     ap.add_argument("--split", choices=["test", "all"], default="test")
     ap.add_argument("--split-seed", type=int, default=None, help="default: the checkpoint's own")
@@ -281,6 +320,17 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-dir", default=".cache/lagat")
     add_reader_arguments(ap)
     a = ap.parse_args(argv)
+    if a.redraw is not None:
+        if a.checkpoint or a.data:
+            ap.error("--redraw draws from the results.json alone: not with --checkpoint / --data")
+        try:
+            print(json.dumps(redraw(a.redraw, a.out), indent=1))
+        except DataError as exc:                    # missing, damaged or no evaluation output: names the file
+            print(f"error: {exc}", file=sys.stderr)
+            return 2
+        return 0
+    if not (a.checkpoint and a.data):
+        ap.error("the following arguments are required: --checkpoint, --data (or --redraw RESULTS.json)")
     opts = reader_options(a)
     start = start_record()
     set_threads(a.threads)

@@ -262,3 +262,46 @@ def test_the_offline_ade_fde_figure_names_each_setting_and_its_sample_count(tmp_
     fig = figs[0]
     fig.canvas.draw()                                       # the title clears the panels' own titles
     assert fig._suptitle.get_window_extent().y0 >= max(ax.title.get_window_extent().y1 for ax in fig.axes)
+
+
+def test_the_figures_are_redrawn_from_results_json_alone(tmp_path, capsys):
+    """The loss histories were only in the checkpoints / training runs, not in results.json, so a results folder's
+    loss curves could not be drawn again without them. Now results.json keeps them and ``--redraw`` draws every
+    figure from it alone: the same files, the loss curves byte for byte, with the checkpoint and its run deleted."""
+    import shutil
+
+    from fixtures_data import ute_frame, write_csv
+    from lagat.evaluate import main
+    from lagat.train import TrainConfig, train
+    run = train(TrainConfig(epochs=2, batch_size=8, seed=0, threads=1, progress=False),
+                synthetic_scenes(16, seed=1, n=6), synthetic_scenes(4, seed=2, n=6), 60.0, tmp_path / "run",
+                provenance={"files": ["synthetic"]})
+    tracks = [{"id": 1 + 4 * lane + k, "x0": 25.0 * k + 7 * lane, "v": 20.0 + lane + 0.5 * k, "lane": lane + 1,
+               "y": 1.75 + 3.5 * lane, "n": 240} for lane in range(2) for k in range(3)]
+    data = write_csv(ute_frame(tracks), tmp_path / "dense.csv")
+    assert main(["--checkpoint", str(run.best_path), "--data", str(data), "--split", "all", "--no-baselines",
+                 "--no-ssm", "--threads", "1", "--cache-dir", str(tmp_path / "cache"), "--out", str(tmp_path / "eval")]) == 0
+    payload = json.loads((tmp_path / "eval" / "results.json").read_text())
+    losses = ("epoch", "train_total", "train_nll", "train_ade", "val_total", "val_nll", "val_ade")   # λ₂ = 0: no ttc
+    assert payload["loss_histories"] == {"lagat": [{k: r[k] for k in losses} for r in run.history]}
+    shutil.rmtree(tmp_path / "run")
+    capsys.readouterr()
+    assert main(["--redraw", str(tmp_path / "eval" / "results.json"), "--out", str(tmp_path / "again")]) == 0
+    drawn = json.loads(capsys.readouterr().out)
+    figures = sorted(p.name for p in (tmp_path / "eval").glob("*.png"))
+    assert figures == sorted(p.name for p in (tmp_path / "again").glob("*.png")) == sorted(
+        Path(f).name for f in drawn.values())
+    assert figures == ["ade_fde_by_horizon.png", "loss_curves.png"]
+    assert (tmp_path / "again" / "loss_curves.png").read_bytes() == (tmp_path / "eval" / "loss_curves.png").read_bytes()
+    # an older results.json (no loss histories) draws the rest and says so; no evaluation output is an error line
+    del payload["loss_histories"]
+    (tmp_path / "old.json").write_text(json.dumps(payload))
+    assert main(["--redraw", str(tmp_path / "old.json"), "--out", str(tmp_path / "old")]) == 0
+    assert "holds no loss_histories" in capsys.readouterr().err
+    assert not (tmp_path / "old" / "loss_curves.png").exists() and (tmp_path / "old" / "ade_fde_by_horizon.png").is_file()
+    (tmp_path / "other.json").write_text('{"partial": false}')
+    for bad, pattern in (("other.json", "other.json: no 'settings' of evaluated predictors"),
+                         ("missing.json", "missing.json: missing")):
+        assert main(["--redraw", str(tmp_path / bad), "--out", str(tmp_path / "x")]) == 2
+        err = capsys.readouterr().err
+        assert pattern in err and "Traceback" not in err, err

@@ -103,6 +103,11 @@ def test_ablations_alone_need_their_own_out_dir(tmp_path):
         assert set(setting["predictors"]) == {"lstm", "cv", "ca"}
     assert sorted(p.name for p in out.glob("*.pt")) == ["lstm_finetuned.pt"]
     assert "LSTM-only trainable parameters:" in (out / "results.md").read_text()
+    # results.json keeps the loss curves' histories: the figure is drawn again from it alone, byte for byte
+    from lagat.plots import loss_curves
+    assert list(res["loss_histories"]) == ["pre-train (LSTM-only)", "fine-tune (LSTM-only)"]
+    again = loss_curves(res["loss_histories"], tmp_path / "loss_curves.png")
+    assert again.read_bytes() == (out / "loss_curves.png").read_bytes()
 
 
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
