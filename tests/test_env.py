@@ -497,17 +497,18 @@ def test_an_env_dropped_without_close_does_not_block_the_next_and_reset_after_cl
 
 
 LEAVES_NOTHING = """
-import os, tempfile
+import os, sys, tempfile
 import gymnasium as gym
 import numpy as np
 import sim_bridge.envs
 KW = dict(predictor="none", warmup_s=2.0, duration_s=1.0)
+MODE = dict(vectorization_mode=sys.argv[1]) if len(sys.argv) > 1 else {}
 
 def left() -> list[str]:
     return sorted(n for n in os.listdir(tempfile.gettempdir()) if n.startswith("lagat_"))
 
 def vector_env():
-    vec = gym.make_vec("lagat/MergeZone-v0", num_envs=1, **KW)
+    vec = gym.make_vec("lagat/MergeZone-v0", num_envs=1, **MODE, **KW)
     vec.reset(seed=1)
     vec.step(np.zeros((1, 1), np.float32))
     assert left(), "no SUMO folder while the vector env runs"
@@ -529,14 +530,17 @@ env.step(np.zeros(1, np.float32))
 """
 
 
-def test_vector_and_single_envs_leave_no_folder_after_close_or_at_exit(tmp_path: Path) -> None:
+@pytest.mark.parametrize("mode", [[], ["async"]], ids=["vector_entry_point", "async"])
+def test_vector_and_single_envs_leave_no_folder_after_close_or_at_exit(tmp_path: Path, mode: list[str]) -> None:
     """gymnasium kills an AsyncVectorEnv's workers (close(terminate=True), collection without close, daemons at
     exit) before their envs' clean-up runs: each sub-env left its SUMO folder in the temp dir. Now the vector
-    env's main process removes them. In a subprocess, to see what is left after it exits."""
+    env's main process removes them (make_vec's default, the env's vector entry point), and with
+    vectorization_mode="async" (gymnasium's own AsyncVectorEnv, which left them) each worker removes its own when
+    SIGTERM ends it. In a subprocess, to see what is left after it exits."""
     import os
     import subprocess
     import sys
-    proc = subprocess.run([sys.executable, "-c", LEAVES_NOTHING], env={**os.environ, "TMPDIR": str(tmp_path)},
+    proc = subprocess.run([sys.executable, "-c", LEAVES_NOTHING, *mode], env={**os.environ, "TMPDIR": str(tmp_path)},
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert not [p.name for p in tmp_path.glob("lagat_*")], "left after exit without close"

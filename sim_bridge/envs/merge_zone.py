@@ -36,9 +36,13 @@ process, so one env instance at a time may be open per process (use ``AsyncVecto
 from __future__ import annotations
 
 import dataclasses
+import multiprocessing
 import numbers
+import os
 import shutil
+import signal
 import tempfile
+import threading
 import weakref
 from pathlib import Path
 from typing import Any
@@ -63,6 +67,8 @@ REWARD_KEYS = {"progress": "progress_reward", "ttc": "ttc_reward", "drac": "drac
                "teleport": "teleport_reward"}
 
 _OWNER: "weakref.ref[MergeZoneEnv] | None" = None   # the env that holds this process's libsumo
+_SIGTERM_PID: int | None = None                    # the process whose SIGTERM removes its envs' folders
+_SIGTERM_CLEANUPS: list[weakref.finalize] = []     # those folders' removals
 
 
 class EnvConfigError(ValueError):
@@ -301,11 +307,12 @@ class MergeZoneEnv(gym.Env):
 
     def _make_folder(self) -> None:
         """A folder for SUMO's files (routes, collision output, log), removed on close(), when the env is
-        collected and at exit. Made at reset, not in ``__init__``: the env an ``AsyncVectorEnv`` makes in the main
+        collected, at exit and, in a worker process, when SIGTERM ends it (``remove_at_sigterm``). Made at reset, not in ``__init__``: the env an ``AsyncVectorEnv`` makes in the main
         process only to read the spaces never resets. Under ``temp_dir`` where set (``make_vector_env`` sets a
         folder of the main process, which removes it: gymnasium kills its workers before this clean-up runs)."""
         self._tmp = Path(tempfile.mkdtemp(prefix="lagat_env_", dir=self.config["temp_dir"]))
         self._cleanup = weakref.finalize(self, shutil.rmtree, self._tmp, True)
+        remove_at_sigterm(self._cleanup)
 
     def _drop_superseded(self) -> None:
         """Let go of a simulation that another one of this process replaced (a ``sim_bridge.run`` or any
@@ -613,6 +620,31 @@ class MergeZoneEnv(gym.Env):
 
 
 # ---------------------------------------------------------------------------------------------- helpers
+def remove_at_sigterm(cleanup: weakref.finalize) -> None:
+    """Run ``cleanup`` (an env folder's removal) also when this process is ended by SIGTERM, as gymnasium's own
+    ``AsyncVectorEnv`` (``make_vec(..., vectorization_mode="async")``) ends its workers — ``close(terminate=True)``,
+    a vector env collected or left open at exit — before their envs' clean-up can run (each left its folder in the
+    temp dir). Only in a child process whose SIGTERM nobody handles, from its main thread: a main process, or a
+    handler of one's own, is left as it is. A SIGKILL'd worker still leaves its folder (nothing runs then)."""
+    global _SIGTERM_PID
+    if _SIGTERM_PID != os.getpid():
+        if (multiprocessing.parent_process() is None or threading.current_thread() is not threading.main_thread()
+                or signal.getsignal(signal.SIGTERM) is not signal.SIG_DFL):
+            return
+        signal.signal(signal.SIGTERM, _remove_and_terminate)
+        _SIGTERM_PID = os.getpid()
+    _SIGTERM_CLEANUPS[:] = [c for c in _SIGTERM_CLEANUPS if c.alive] + [cleanup]
+
+
+def _remove_and_terminate(signum: int, frame: object) -> None:
+    """SIGTERM: remove this process's env folders, then end as SIGTERM ends a process (its exit status says so)."""
+    if os.getpid() == _SIGTERM_PID:          # not a child forked from this process, which inherited the handler
+        for cleanup in _SIGTERM_CLEANUPS:
+            cleanup()
+    signal.signal(signal.SIGTERM, signal.SIG_DFL)
+    os.kill(os.getpid(), signal.SIGTERM)
+
+
 def make_vector_env(num_envs: int = 1, **kwargs: Any) -> "MergeZoneVectorEnv":
     """``num_envs`` MergeZone envs, each in a process of its own (``MergeZoneVectorEnv``, an ``AsyncVectorEnv``);
     ``kwargs`` go to ``gymnasium.make`` (config keys, ``render_mode``, ``max_episode_steps``).
@@ -621,7 +653,7 @@ def make_vector_env(num_envs: int = 1, **kwargs: Any) -> "MergeZoneVectorEnv":
     make_vec defaults to ``SyncVectorEnv``, all envs in one process, where libsumo runs one simulation, so each
     sub-env's reset took it from the one before and the first ``step`` raised. Pass
     ``vectorization_mode="async"`` to make_vec for its ``wrappers`` / ``vector_kwargs`` (this mode refuses
-    them; its workers' folders are then removed only by ``close()``)."""
+    them; its workers remove their folders on ``close()`` and when terminated, ``remove_at_sigterm``)."""
     if not isinstance(num_envs, numbers.Integral) or num_envs < 1:
         raise EnvConfigError(f"num_envs: expected an integer >= 1, got {num_envs!r}")
     return MergeZoneVectorEnv(int(num_envs), kwargs)
