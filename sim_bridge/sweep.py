@@ -18,10 +18,12 @@ import signal
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import pandas as pd
 from tqdm import tqdm
@@ -266,8 +268,38 @@ def _base_row(spec: RunSpec) -> dict:
     return row
 
 
-def execute(spec: RunSpec, out_root: str) -> dict:
-    """Run one grid point in its own process and return its sweep-table row (never raises)."""
+class LocalRuns:
+    """The run processes a local sweep started, each in a process group of its own, so that a SIGINT reaches it
+    once, passed on by the sweep (``interrupt``): a terminal's Ctrl-C reaches the sweep's group only, and a SIGINT
+    sent to the sweep's process alone (``kill -INT PID``) had left the runs going while the sweep waited for
+    them to finish. Once interrupted, no further run starts."""
+
+    def __init__(self) -> None:
+        self._lock = threading.Lock()
+        self._procs: list[subprocess.Popen] = []
+        self._stopped = False
+
+    def start(self, command: list[str], **popen: Any) -> subprocess.Popen | None:
+        """``subprocess.Popen(command, **popen)`` in its own process group; None once interrupted."""
+        with self._lock:
+            if self._stopped:
+                return None
+            proc = subprocess.Popen(command, process_group=0, **popen)
+            self._procs.append(proc)
+            return proc
+
+    def interrupt(self) -> None:
+        """SIGINT to every run under way (each stops as a partial run; a second SIGINT stops it at once); no run
+        starts after it."""
+        with self._lock:
+            self._stopped = True
+            for proc in self._procs:
+                proc.send_signal(signal.SIGINT)      # a finished run's no-op: Popen polls first
+
+
+def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict:
+    """Run one grid point in its own process (started by ``runs`` in a local sweep) and return its sweep-table
+    row (never raises)."""
     run_dir = Path(out_root) / spec.run_id
     row = _base_row(spec)
     if is_finished(run_dir, _scenario_file(spec.scenario), spec.command(run_dir)):
@@ -275,8 +307,11 @@ def execute(spec: RunSpec, out_root: str) -> dict:
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
-        proc = subprocess.Popen(spec.command(run_dir), stdout=out, stderr=err, text=True,
-                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        launch = subprocess.Popen if runs is None else runs.start
+        proc = launch(spec.command(run_dir), stdout=out, stderr=err, text=True,
+                      env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        if proc is None:                 # the sweep was interrupted before this run started
+            return {**row, "status": "not run (interrupted)"}
         returncode = _wait(proc)
         out.seek(0), err.seek(0)
         stdout, stderr = out.read(), err.read()
@@ -360,17 +395,25 @@ def _interrupted(rows: list[dict], specs: list[RunSpec]) -> SweepInterrupted:
 
 
 def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
-    """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo. On Ctrl-C (which
-    the runs under way get too, from the terminal: they stop and keep partial folders) no further run starts,
-    and ``SweepInterrupted`` carries the rows so far."""
+    """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo. On Ctrl-C (or any
+    SIGINT to the sweep) the runs under way get it from the sweep (``LocalRuns``: they stop and keep partial
+    folders; a second Ctrl-C is passed on too), no further run starts, and ``SweepInterrupted`` carries the rows
+    so far."""
     rows: list[dict] = []
+    runs = LocalRuns()
     pool = ThreadPoolExecutor(max_workers=workers)
-    futures = [pool.submit(execute, s, str(out_root)) for s in specs]
+    futures = [pool.submit(execute, s, str(out_root), runs) for s in specs]
     try:
         for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
             rows.append(fut.result())
     except KeyboardInterrupt:
-        pool.shutdown(wait=True, cancel_futures=True)     # the runs under way end; every finished one has its row
+        runs.interrupt()
+        while True:
+            try:
+                pool.shutdown(wait=True, cancel_futures=True)   # the runs under way end; each finished one has its row
+                break
+            except KeyboardInterrupt:
+                runs.interrupt()
         raise _interrupted([f.result() for f in futures if f.done() and not f.cancelled()], specs) from None
     pool.shutdown()
     return rows

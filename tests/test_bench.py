@@ -116,10 +116,21 @@ def test_clis_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cl
     assert out.read_text() == policy
 
 
+def _session_state(sid: int) -> str:
+    """"gone" when no process of session ``sid`` is left (a sweep's runs have process groups of their own)."""
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and os.getsid(int(entry.name)) == sid:
+                return "alive"
+        except OSError:                 # ended meanwhile
+            pass
+    return "gone"
+
+
 def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tuple[int, str, str]:
-    """Run ``python -m ARGV`` in its own process group, send the group SIGINT (as a terminal's Ctrl-C does)
-    ``delay_s`` after a line containing ``after`` (stdout and stderr together), and return (exit code, the
-    output read after the signal, the group's state: "gone" when no process of it is left)."""
+    """Run ``python -m ARGV`` in its own session and process group, send the group SIGINT (as a terminal's Ctrl-C
+    does) ``delay_s`` after a line containing ``after`` (stdout and stderr together), and return (exit code, the
+    output read after the signal, the session's state: "gone" when no process of it is left)."""
     import os
     import signal
     import subprocess
@@ -135,12 +146,7 @@ def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tupl
         out, _ = proc.communicate(timeout=60)
     finally:
         proc.kill()
-    try:
-        os.killpg(proc.pid, 0)
-        group = "alive"
-    except ProcessLookupError:
-        group = "gone"
-    return proc.returncode, out, group
+    return proc.returncode, out, _session_state(proc.pid)
 
 
 def test_bench_stops_on_ctrl_c_in_one_line_also_in_the_closed_loop(tmp_path) -> None:
@@ -163,3 +169,30 @@ def test_sweep_bench_stops_on_ctrl_c_in_one_line(tmp_path) -> None:
     assert rc == 130 and "Traceback" not in out, out
     assert out.strip().splitlines()[-1] == "interrupted (Ctrl-C): nothing measured", out
     assert group == "gone" and not list(tmp_path.glob("sweep_bench_*"))
+
+
+def test_sweep_bench_stops_on_a_sigint_to_its_process_alone(tmp_path) -> None:
+    """``kill -INT PID`` (not the group): the run under way never got it, so the sweep waited for it to finish
+    before its one line (15.6 s after the SIGINT with a 300 s run, 2.8 s now). Now the sweep passes it on: the run
+    stops as a partial run within seconds, one line, exit 130, no process of the benchmark left and no temporary
+    folder. A 900 s run: about a minute of wall to wait for (63 s measured)."""
+    import signal
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep_bench", "--runs", "2", "--workers", "1",
+                             "--duration", "900"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
+                            start_new_session=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+    try:
+        deadline = time.time() + 120
+        while not list(tmp_path.glob("sweep_bench_*/*/provenance.json")) and time.time() < deadline:
+            time.sleep(0.1)                            # the first run is starting SUMO
+        time.sleep(2.0)
+        os.kill(proc.pid, signal.SIGINT)
+        t = time.perf_counter()
+        out, _ = proc.communicate(timeout=180)
+        waited = time.perf_counter() - t
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "Traceback" not in out, out
+    assert out.strip().splitlines()[-1] == "interrupted (Ctrl-C): nothing measured", out
+    assert waited < 12, f"{waited:.0f} s after the SIGINT: the run under way was not stopped"
+    assert _session_state(proc.pid) == "gone" and not list(tmp_path.glob("sweep_bench_*"))

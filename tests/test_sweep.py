@@ -146,8 +146,9 @@ def test_a_value_the_folder_name_rounds_reaches_the_run_exactly() -> None:
 
 
 def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -> None:
-    """Ctrl-C from a terminal reaches the sweep and its runs (one process group): no further run starts, the run
-    under way keeps a partial folder, and sweep.csv says which ran, which was interrupted and which did not run."""
+    """Ctrl-C from a terminal reaches the sweep's process group; the sweep passes it on to its runs (each in a group
+    of its own, so they get it once): no further run starts, the run under way keeps a partial folder, and
+    sweep.csv says which ran, which was interrupted and which did not run."""
     import os
     import signal
     import subprocess
