@@ -9,6 +9,7 @@ duration, argument or checkpoint is run again).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import hashlib
 import itertools
 import json
@@ -23,7 +24,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Iterator
 
 import pandas as pd
 from tqdm import tqdm
@@ -268,11 +269,49 @@ def _base_row(spec: RunSpec) -> dict:
     return row
 
 
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)     # a ``kill PID``, a batch scheduler, a closed terminal
+
+
+class Stopped(KeyboardInterrupt):
+    """SIGTERM or SIGHUP to a local sweep: takes Ctrl-C's path through ``run_local`` with its own signal."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def _signum(exc: KeyboardInterrupt) -> int:
+    return exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt() -> Iterator[None]:
+    """Meanwhile SIGTERM and SIGHUP raise ``Stopped``: the runs, in process groups of their own, get none of the
+    sweep's signals unless it passes them on, and had run on to their end, orphaned, without a sweep table. Only in
+    the main thread (the only one handlers can be set from), and only for a signal nobody handles or ignores
+    (``nohup``'s ignored SIGHUP stays ignored)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        raise Stopped(signum)
+
+    replaced = [s for s in STOP_SIGNALS if signal.getsignal(s) is signal.SIG_DFL]
+    for s in replaced:
+        signal.signal(s, stop)
+    try:
+        yield
+    finally:
+        for s in replaced:
+            signal.signal(s, signal.SIG_DFL)
+
+
 class LocalRuns:
-    """The run processes a local sweep started, each in a process group of its own, so that a SIGINT reaches it
-    once, passed on by the sweep (``interrupt``): a terminal's Ctrl-C reaches the sweep's group only, and a SIGINT
-    sent to the sweep's process alone (``kill -INT PID``) had left the runs going while the sweep waited for
-    them to finish. Once interrupted, no further run starts."""
+    """The run processes a local sweep started, each in a process group of its own, so that a signal reaches it
+    once, passed on by the sweep (``stop``): a terminal's Ctrl-C reaches the sweep's group only, and a SIGINT,
+    SIGTERM or SIGHUP sent to the sweep's process alone (``kill PID``) had left the runs going. Once stopped, no
+    further run starts."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
@@ -280,7 +319,7 @@ class LocalRuns:
         self._stopped = False
 
     def start(self, command: list[str], **popen: Any) -> subprocess.Popen | None:
-        """``subprocess.Popen(command, **popen)`` in its own process group; None once interrupted."""
+        """``subprocess.Popen(command, **popen)`` in its own process group; None once stopped."""
         with self._lock:
             if self._stopped:
                 return None
@@ -288,13 +327,16 @@ class LocalRuns:
             self._procs.append(proc)
             return proc
 
-    def interrupt(self) -> None:
-        """SIGINT to every run under way (each stops as a partial run; a second SIGINT stops it at once); no run
-        starts after it."""
+    def stop(self, signum: int = signal.SIGINT) -> None:
+        """``signum`` to the process group of every run under way, as a terminal sends it (SIGINT: the run stops as
+        a partial run, a second one at once; SIGTERM / SIGHUP end it at once, as they end a lone run, with any
+        prediction worker it started); no run starts after it."""
         with self._lock:
             self._stopped = True
             for proc in self._procs:
-                proc.send_signal(signal.SIGINT)      # a finished run's no-op: Popen polls first
+                if proc.poll() is None:              # a finished run's pid may be another process's by now
+                    with contextlib.suppress(ProcessLookupError):
+                        os.killpg(proc.pid, signum)
 
 
 def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict:
@@ -310,7 +352,7 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
         launch = subprocess.Popen if runs is None else runs.start
         proc = launch(spec.command(run_dir), stdout=out, stderr=err, text=True,
                       env={**os.environ, "PYTHONUNBUFFERED": "1"})
-        if proc is None:                 # the sweep was interrupted before this run started
+        if proc is None:                 # the sweep was stopped before this run started
             return {**row, "status": "not run (interrupted)"}
         returncode = _wait(proc)
         out.seek(0), err.seek(0)
@@ -319,9 +361,18 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
     row["wall_s"] = round(time.perf_counter() - start, 3)
     if returncode != 0 or not is_finished(run_dir):
         tail = (stderr or stdout).strip().splitlines()[-1:] or ["no output"]
-        status = "interrupted" if returncode in (130, -signal.SIGINT) else "failed"    # Ctrl-C
-        return {**row, "status": status, "returncode": returncode, "error": tail[0][:500]}
+        return {**row, "status": _ended_status(returncode), "returncode": returncode, "error": tail[0][:500]}
     return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
+
+
+def _ended_status(returncode: int) -> str:
+    """A run that did not finish: ``interrupted`` by SIGINT (it kept a partial folder), ``terminated (SIGTERM)`` or
+    ``(SIGHUP)`` (it ended at once, without metrics), else ``failed``."""
+    if returncode in (130, -signal.SIGINT):
+        return "interrupted"
+    if -returncode in STOP_SIGNALS:
+        return f"terminated ({signal.Signals(-returncode).name})"
+    return "failed"
 
 
 def _wait(proc: subprocess.Popen, grace_s: float = 120.0) -> int:
@@ -381,40 +432,47 @@ def _flatten(metrics: dict, prefix: str = "") -> dict:
 
 
 class SweepInterrupted(Exception):
-    """Ctrl-C during a sweep: ``rows`` holds the finished runs' rows and one per run not run."""
+    """Ctrl-C (or SIGTERM / SIGHUP, ``signum``) during a sweep: ``rows`` holds the finished runs' rows and one per
+    run not run."""
 
-    def __init__(self, rows: list[dict]) -> None:
-        super().__init__("sweep interrupted")
+    def __init__(self, rows: list[dict], signum: int = signal.SIGINT) -> None:
+        super().__init__(f"sweep interrupted ({signal.Signals(signum).name})")
         self.rows = rows
+        self.signum = signum
 
 
-def _interrupted(rows: list[dict], specs: list[RunSpec]) -> SweepInterrupted:
+def _interrupted(rows: list[dict], specs: list[RunSpec], signum: int = signal.SIGINT) -> SweepInterrupted:
     done = {r["run_id"] for r in rows}
     return SweepInterrupted(rows + [{**_base_row(s), "status": "not run (interrupted)"} for s in specs
-                                    if s.run_id not in done])
+                                    if s.run_id not in done], signum)
 
 
 def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
     """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo. On Ctrl-C (or any
     SIGINT to the sweep) the runs under way get it from the sweep (``LocalRuns``: they stop and keep partial
-    folders; a second Ctrl-C is passed on too), no further run starts, and ``SweepInterrupted`` carries the rows
-    so far."""
+    folders; a second Ctrl-C is passed on too); a SIGTERM or SIGHUP to the sweep is passed on likewise and ends
+    them at once (``stop_signals_interrupt``). No further run starts, and ``SweepInterrupted`` carries the rows so
+    far and the signal."""
     rows: list[dict] = []
     runs = LocalRuns()
     pool = ThreadPoolExecutor(max_workers=workers)
-    futures = [pool.submit(execute, s, str(out_root), runs) for s in specs]
-    try:
-        for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
-            rows.append(fut.result())
-    except KeyboardInterrupt:
-        runs.interrupt()
-        while True:
-            try:
-                pool.shutdown(wait=True, cancel_futures=True)   # the runs under way end; each finished one has its row
-                break
-            except KeyboardInterrupt:
-                runs.interrupt()
-        raise _interrupted([f.result() for f in futures if f.done() and not f.cancelled()], specs) from None
+    with stop_signals_interrupt():
+        futures = [pool.submit(execute, s, str(out_root), runs) for s in specs]
+        try:
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
+                rows.append(fut.result())
+        except KeyboardInterrupt as exc:
+            signum = _signum(exc)
+            runs.stop(signum)
+            while True:
+                try:
+                    pool.shutdown(wait=True, cancel_futures=True)  # the runs under way end, each with its row
+                    break
+                except KeyboardInterrupt as again:                 # a second signal is passed on too
+                    signum = _signum(again)
+                    runs.stop(signum)
+            raise _interrupted([f.result() for f in futures if f.done() and not f.cancelled()], specs,
+                               signum) from None
     pool.shutdown()
     return rows
 
@@ -558,9 +616,11 @@ def main(argv: list[str] | None = None) -> int:
         table = write_table(exc.rows, out_root)
         finished = int(table["status"].isin(["ok", "skipped"]).sum())
         plot_table(table, out_root, note=f"INTERRUPTED: {finished} of {len(table)} runs finished")
-        print(f"sweep {spec.name} INTERRUPTED: {table['status'].value_counts().to_dict()} → {out_root}/sweep.csv "
-              "(run the same command again to resume)", file=sys.stderr)
-        return 130
+        with contextlib.suppress(OSError):      # a closed terminal (its SIGHUP) refuses the line
+            print(f"sweep {spec.name} INTERRUPTED ({signal.Signals(exc.signum).name}): "
+                  f"{table['status'].value_counts().to_dict()} → {out_root}/sweep.csv (run the same command again "
+                  "to resume)", file=sys.stderr)
+        return 128 + exc.signum       # the shell's code for a process a signal ended (130: Ctrl-C)
     table = write_table(rows, out_root)
     plot_table(table, out_root)
     counts = table["status"].value_counts().to_dict()
@@ -569,7 +629,7 @@ def main(argv: list[str] | None = None) -> int:
                         "sumo_ssm.ttc_below_threshold", "sim.collisions", "ade_5s", "targets_met", "error"]
             if c in table]
     print(table[cols].to_string(index=False))
-    return 0 if "failed" not in counts else 1
+    return 0 if set(counts) <= {"ok", "skipped"} else 1
 
 
 if __name__ == "__main__":

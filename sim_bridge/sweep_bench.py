@@ -59,9 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     try:
         serial = timed_pass(specs, 1)
         parallel = timed_pass(specs, args.workers)
-    except SweepInterrupted:    # was its traceback; the runs under way stopped with the terminal's Ctrl-C
+    except SweepInterrupted as exc:    # was its traceback; the sweep stopped its runs (Ctrl-C, SIGTERM, SIGHUP)
         return interrupted("nothing measured" if serial is None else
-                           f"1 worker {serial:.1f} s, the {args.workers}-worker pass not measured")
+                           f"1 worker {serial:.1f} s, the {args.workers}-worker pass not measured", exc.signum)
     result = {"scenario": args.scenario, "runs": args.runs, "workers": args.workers, "predictor": args.predictor,
               "serial_wall_s": round(serial, 2), "parallel_wall_s": round(parallel, 2),
               "speedup": round(serial / parallel, 3),

@@ -2,12 +2,14 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
+from processes import session_state
 from sim_bridge.bench import main
 
 REPO = Path(__file__).resolve().parent.parent
@@ -116,17 +118,6 @@ def test_clis_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cl
     assert out.read_text() == policy
 
 
-def _session_state(sid: int) -> str:
-    """"gone" when no process of session ``sid`` is left (a sweep's runs have process groups of their own)."""
-    for entry in Path("/proc").iterdir():
-        try:
-            if entry.name.isdigit() and os.getsid(int(entry.name)) == sid:
-                return "alive"
-        except OSError:                 # ended meanwhile
-            pass
-    return "gone"
-
-
 def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tuple[int, str, str]:
     """Run ``python -m ARGV`` in its own session and process group, send the group SIGINT (as a terminal's Ctrl-C
     does) ``delay_s`` after a line containing ``after`` (stdout and stderr together), and return (exit code, the
@@ -146,7 +137,7 @@ def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tupl
         out, _ = proc.communicate(timeout=60)
     finally:
         proc.kill()
-    return proc.returncode, out, _session_state(proc.pid)
+    return proc.returncode, out, session_state(proc.pid)
 
 
 def test_bench_stops_on_ctrl_c_in_one_line_also_in_the_closed_loop(tmp_path) -> None:
@@ -171,12 +162,14 @@ def test_sweep_bench_stops_on_ctrl_c_in_one_line(tmp_path) -> None:
     assert group == "gone" and not list(tmp_path.glob("sweep_bench_*"))
 
 
-def test_sweep_bench_stops_on_a_sigint_to_its_process_alone(tmp_path) -> None:
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_sweep_bench_stops_on_a_signal_to_its_process_alone(tmp_path, signum: int) -> None:
     """``kill -INT PID`` (not the group): the run under way never got it, so the sweep waited for it to finish
     before its one line (15.6 s after the SIGINT with a 300 s run, 2.8 s now). Now the sweep passes it on: the run
     stops as a partial run within seconds, one line, exit 130, no process of the benchmark left and no temporary
-    folder. A 900 s run: about a minute of wall to wait for (63 s measured)."""
-    import signal
+    folder. A 900 s run: about a minute of wall to wait for (63 s measured). ``kill PID`` (SIGTERM) ended the
+    benchmark alone, at once, and its run went on to its end, orphaned: now it is passed on too (the run ends at
+    once), one line naming it, exit 143 (128 + 15, as the shell reports a CLI that SIGTERM ends)."""
     import time
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep_bench", "--runs", "2", "--workers", "1",
                              "--duration", "900"], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
@@ -186,13 +179,14 @@ def test_sweep_bench_stops_on_a_sigint_to_its_process_alone(tmp_path) -> None:
         while not list(tmp_path.glob("sweep_bench_*/*/provenance.json")) and time.time() < deadline:
             time.sleep(0.1)                            # the first run is starting SUMO
         time.sleep(2.0)
-        os.kill(proc.pid, signal.SIGINT)
+        os.kill(proc.pid, signum)
         t = time.perf_counter()
         out, _ = proc.communicate(timeout=180)
         waited = time.perf_counter() - t
     finally:
         proc.kill()
-    assert proc.returncode == 130 and "Traceback" not in out, out
-    assert out.strip().splitlines()[-1] == "interrupted (Ctrl-C): nothing measured", out
-    assert waited < 12, f"{waited:.0f} s after the SIGINT: the run under way was not stopped"
-    assert _session_state(proc.pid) == "gone" and not list(tmp_path.glob("sweep_bench_*"))
+    name = "Ctrl-C" if signum == signal.SIGINT else "SIGTERM"
+    assert proc.returncode == 128 + signum and "Traceback" not in out, (proc.returncode, out)
+    assert out.strip().splitlines()[-1] == f"interrupted ({name}): nothing measured", out
+    assert waited < 12, f"{waited:.0f} s after the signal: the run under way was not stopped"
+    assert session_state(proc.pid) == "gone" and not list(tmp_path.glob("sweep_bench_*"))

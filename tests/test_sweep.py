@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import signal
 from pathlib import Path
 
 import pandas as pd
@@ -174,6 +175,41 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
     cut = json.loads((out / table.index[table.status == "interrupted"][0] / "metrics.json").read_text())
     assert cut["partial"] is True and "interrupted" in cut["partial_reason"]
     assert not (out / "sweep.png").exists()                # no finished run to plot
+
+
+@pytest.mark.parametrize("signum", [signal.SIGTERM, signal.SIGHUP], ids=["SIGTERM", "SIGHUP"])
+def test_sigterm_or_sighup_to_the_sweep_stops_its_runs_and_leaves_a_table(tmp_path: Path, signum: int) -> None:
+    """``kill PID``, a batch scheduler's SIGTERM or a closed terminal's SIGHUP to the sweep ended it at once, and
+    the run under way (in a process group of its own) went on to its end, orphaned, with no sweep table. Now the
+    sweep passes the signal on (the run ends at once, as a lone run does), starts no further run, writes the table
+    (the run ``terminated (SIG...)``, the others ``not run (interrupted)``) and exits 128 + the signal's number,
+    nothing of it left running."""
+    import os
+    import subprocess
+    import sys
+    import time
+    from processes import session_state
+    spec = _write(tmp_path, SPEC.replace("seed = [1, 2]", "seed = [1, 2, 3]")
+                  .replace("duration = 4", "duration = 300"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep", str(spec), "--workers", "1", "--out", str(out)],
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 120
+        while not any(out.glob("*/provenance.json")) and time.time() < deadline:   # a run is starting SUMO
+            time.sleep(0.1)
+        time.sleep(1.5)                                    # inside its 300 s (~5 s of wall) of steps
+        os.kill(proc.pid, signum)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    name = signal.Signals(signum).name
+    assert proc.returncode == 128 + signum and f"INTERRUPTED ({name})" in err and "Traceback" not in err, \
+        (proc.returncode, err)
+    time.sleep(0.5)                                        # a run still going would show now
+    assert session_state(proc.pid) == "gone"
+    table = pd.read_csv(out / "sweep.csv")
+    assert sorted(table.status) == ["not run (interrupted)"] * 2 + [f"terminated ({name})"], table.status
 
 
 def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
