@@ -31,7 +31,6 @@ checkpoint an untrained LA-GAT of the same architecture is used (same compute; s
 from __future__ import annotations
 
 import argparse
-import math
 import resource
 import statistics
 import tempfile
@@ -41,7 +40,7 @@ from pathlib import Path
 from lagat.cli_checks import interrupted, refuse_below_one
 from lagat.omp import passive_omp_wait
 from sim_bridge.run import quiet_console, was_interrupted
-from sim_bridge.scenario import ScenarioError, load_scenario
+from sim_bridge.scenario import ScenarioConfig, ScenarioError, load_scenario
 from sim_bridge.simulation import Simulation
 
 
@@ -119,20 +118,20 @@ def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, p
     return cl["measured_cpu_s"], cl["measured_wall_s"], time.perf_counter() - t0, metrics
 
 
-def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace, default_duration: float,
-               default_warmup: float) -> tuple[float, float]:
-    """(duration, warm-up) of the runs, or a usage error (exit 2) naming the flag: refused before SUMO starts.
+def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> ScenarioConfig:
+    """The runs' scenario with ``--duration`` / ``--warmup`` / ``--seed``, checked by ``with_overrides`` as
+    ``sim_bridge.run`` checks them, or a usage error (exit 2) naming the flag: refused before SUMO starts.
 
     A zero / negative / NaN duration was SUMO's start error as a traceback (``--duration 0`` silently meant the
-    scenario's), a negative warm-up was taken as none, ``--repeats 0`` ended in a statistics traceback."""
-    duration = default_duration if args.duration is None else args.duration
-    warmup = default_warmup if args.warmup is None else args.warmup
-    if not (math.isfinite(duration) and duration > 0):
-        parser.error(f"--duration {duration}: must be a finite number > 0")
-    if not (math.isfinite(warmup) and warmup >= 0):
-        parser.error(f"--warmup {warmup}: must be a finite number >= 0")
+    scenario's), a negative warm-up was taken as none, a seed out of range was the first timed run's traceback,
+    ``--repeats 0`` ended in a statistics traceback."""
+    try:
+        cfg = load_scenario(args.scenario).with_overrides(duration_s=args.duration, warmup_s=args.warmup,
+                                                          seed=args.seed)
+    except ScenarioError as exc:
+        parser.error(str(exc))
     refuse_below_one(parser, args, "repeats", "predict_every", "conflict_every", "threads", "threads_variant")
-    return duration, warmup
+    return cfg
 
 
 def _max_rss_mib() -> float:
@@ -164,11 +163,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
-    try:
-        cfg = load_scenario(args.scenario)
-    except ScenarioError as exc:
-        p.error(str(exc))
-    duration, warmup = check_args(p, args, cfg.duration_s, cfg.warmup_s)
+    cfg = check_args(p, args)
+    duration, warmup = cfg.duration_s, cfg.warmup_s
     passive_omp_wait(max(args.threads or 1, args.threads_variant or 1))   # before torch loads (loop_predictors)
     variants = [("sumo", None, True), ("stream", "frames", True), ("subscribe", "results", True)]
     if not args.no_ssm_variant:

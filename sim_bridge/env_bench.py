@@ -16,7 +16,6 @@ architecture is used: the same compute, said in the output. Figures only, no ass
 from __future__ import annotations
 
 import argparse
-import math
 import statistics
 import tempfile
 import time
@@ -82,17 +81,16 @@ def bench_variant(predictor: str, checkpoint: Path | None, steps: int, seed: int
 
 def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace, names: list[str]) -> None:
     """Refuse (exit 2, naming the flag) what ended in a traceback: ``--steps 0`` divided by zero, ``--repeats 0``
-    took the median of nothing, an unknown scenario was the env's exception after the imports."""
+    took the median of nothing, an unknown scenario was the env's exception after the imports, ``--seed -1``
+    gymnasium's. ``--warmup`` and ``--seed`` are held to ``sim_bridge.run``'s rules (``with_overrides``)."""
     from sim_bridge.scenario import ScenarioError, load_scenario
     refuse_below_one(parser, args, "steps", "repeats", "frames_per_action", "torch_threads")
-    if not (math.isfinite(args.warmup) and args.warmup >= 0):
-        parser.error(f"--warmup {args.warmup}: must be a finite number >= 0")
     if not names:
         parser.error(f"--predictors {args.predictors!r}: give a comma list of predictors")
     if args.checkpoint is not None and not args.checkpoint.is_file():
         parser.error(f"--checkpoint {args.checkpoint}: checkpoint file not found")
     try:
-        load_scenario(args.scenario)
+        load_scenario(args.scenario).with_overrides(warmup_s=args.warmup, seed=args.seed)
     except ScenarioError as exc:
         parser.error(str(exc))
 

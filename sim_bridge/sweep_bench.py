@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import tempfile
 import time
 from pathlib import Path
@@ -40,12 +39,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--json", action="store_true")
     args = parser.parse_args(argv)
     # refused before any run: --runs 0 printed a meaningless speed-up, --workers 0 was a ProcessPool traceback,
-    # a bad duration, scenario or predictor surfaced only as the first run's failure (exit 1)
+    # a bad duration, scenario or predictor surfaced only as the first run's failure (exit 1); the duration by the
+    # runs' own check (sim_bridge.run's with_overrides)
     refuse_below_one(parser, args, "runs", "workers")
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        parser.error(f"--duration {args.duration}: must be a finite number > 0")
     try:
-        cfg = load_scenario(args.scenario)
+        cfg = load_scenario(args.scenario).with_overrides(duration_s=args.duration)
     except ScenarioError as exc:
         parser.error(str(exc))
     if args.predictor != "none":       # the runs' own check (sim_bridge.run), against the scenario's checkpoint
