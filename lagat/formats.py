@@ -46,6 +46,14 @@ UTE_ALIASES: dict[str, list[str]] = {
     "is_merge_lane": ["IsMergeLane", "is_merge_lane"],
 }
 UTE_FPS = 24.0
+
+
+def ute_field_problem(field: object) -> str | None:
+    """Why ``field`` names no UTE field (a key of ``UTE_ALIASES``), listing those; None: it names one. The
+    reader's ``aliases=`` and the ``--ute-alias`` flag share this check: the reader ignored an unknown one."""
+    if field in UTE_ALIASES:
+        return None
+    return f"unknown UTE field {field!r} (fields: {', '.join(UTE_ALIASES)})"
 # What the recorder writes, in order: the first alias of each entry.
 UTE_WRITE_COLUMNS: list[str] = [names[0] for names in UTE_ALIASES.values()]
 # Conventions of our UTE-style files: positions of the vehicle centre; x along travel; y from the left road

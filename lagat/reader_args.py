@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import argparse
 
-from .formats import UTE_ALIASES
+from .formats import ute_field_problem
 
 
 def lane_number(text: str) -> int:
@@ -25,8 +25,9 @@ def ute_alias(text: str) -> tuple[str, str]:
     field, sep, column = text.partition("=")
     if not sep or not column.strip():
         raise argparse.ArgumentTypeError(f"expected FIELD=COLUMN (e.g. x=PosX), got {text!r}")
-    if field not in UTE_ALIASES:
-        raise argparse.ArgumentTypeError(f"unknown UTE field {field!r} in {text!r}; fields: {', '.join(UTE_ALIASES)}")
+    problem = ute_field_problem(field)          # the reader's own check
+    if problem is not None:
+        raise argparse.ArgumentTypeError(problem)
     return field, column
 
 

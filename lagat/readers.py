@@ -16,7 +16,7 @@ import numpy as np
 import pandas as pd
 
 from . import harmonise
-from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS
+from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS, ute_field_problem
 from .quality import QualityConfig, clear_absent_leaders, quality_filter
 from .report import DataError, DataReport, require_file, require_text
 from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
@@ -80,6 +80,12 @@ class ReaderOptions:
             raise ValueError(f"units must be 'm' or 'ft', not {self.units!r}")
         if isinstance(self.quality, dict):
             self.quality = QualityConfig(**self.quality)
+        for name, spellings in (self.aliases or {}).items():
+            problem = ute_field_problem(name)
+            if problem is not None:
+                raise ValueError(f"aliases (--ute-alias): {problem}")
+            if not isinstance(spellings, (list, tuple)) or not all(isinstance(c, str) for c in spellings):
+                raise ValueError(f"aliases[{name!r}]: expected a list of column names, got {spellings!r}")
 
 
 def site_key(location: str) -> str:

@@ -171,6 +171,19 @@ def test_ute_alias_map(tmp_path):
     assert set(df.vehicle_id) == {1}
 
 
+@pytest.mark.parametrize("aliases, message", [
+    ({"xpos": ["PosLong"]}, r"aliases \(--ute-alias\): unknown UTE field 'xpos' \(fields: vehicle_id, frame, time, "),
+    ({"X": ["PosLong"]}, r"unknown UTE field 'X'"),
+    ({"x": "PosLong"}, r"aliases\['x'\]: expected a list of column names, got 'PosLong'")])
+def test_ute_aliases_of_no_field_are_refused_naming_the_fields(tmp_path, aliases, message):
+    """An unknown field (a typo, another case) was ignored without a word and the file read as if no alias were
+    given (only the --ute-alias flag checked the name); a string for the list was tried letter by letter."""
+    f = ute_frame([{"id": 1, "x0": 0.0, "v": 10.0, "lane": 1, "n": 48}])
+    p = write_csv(f.rename(columns={"x-axis position(m)": "PosLong"}), tmp_path / "rel2.csv")
+    with pytest.raises(ValueError, match=message):
+        read_trajectories(p, format="ute", aliases=aliases)
+
+
 def test_inspect_cli_json(capsys):
     assert data_cli.main(["inspect", str(NGSIM_SAMPLE), "--json"]) == 0
     out = json.loads(capsys.readouterr().out)
