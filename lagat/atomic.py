@@ -63,3 +63,23 @@ def read_json(path: str | Path, error: type[ValueError] = ValueError) -> dict:
     if not isinstance(data, dict):
         raise error(f"{path}: not a JSON object (a {type(data).__name__})")
     return data
+
+
+class OutputFolderError(ValueError):
+    """An output folder that cannot be made or written; the message names the flag and the path."""
+
+
+def writable_folder(path: str | Path, flag: str = "--out") -> Path:
+    """``path``, made with its parents and shown writable by a temp file in it, or ``OutputFolderError`` naming
+    ``flag``: a file at that path, a file above it, no permission or a read-only disk were a FileExistsError /
+    PermissionError traceback, some only after the work whose results it was to hold (an evaluation)."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=path).close()
+    except OSError as exc:
+        reason = f"({exc.strerror or exc})"
+        what = (f"cannot write into this folder {reason}" if path.is_dir() else
+                "a file, not a folder" if path.exists() else f"cannot make this folder {reason}")
+        raise OutputFolderError(f"{flag} {path}: {what}") from None
+    return path

@@ -44,7 +44,7 @@ from lagat.provenance import provenance, start_record  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS  # noqa: E402
 from lagat.ssm import SSM_KINDS  # noqa: E402
-from lagat.atomic import atomic_write_text, read_json  # noqa: E402
+from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
@@ -320,11 +320,16 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-dir", default=".cache/lagat")
     add_reader_arguments(ap)
     a = ap.parse_args(argv)
+    try:
+        out = writable_folder(a.out)                # before the evaluation (or redraw), whose results it is to hold
+    except OutputFolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
     if a.redraw is not None:
         if a.checkpoint or a.data:
             ap.error("--redraw draws from the results.json alone: not with --checkpoint / --data")
         try:
-            print(json.dumps(redraw(a.redraw, a.out), indent=1))
+            print(json.dumps(redraw(a.redraw, out), indent=1))
         except DataError as exc:                    # missing, damaged or no evaluation output: names the file
             print(f"error: {exc}", file=sys.stderr)
             return 2
@@ -377,7 +382,7 @@ def main(argv: list[str] | None = None) -> int:
     histories = {m.name: m.checkpoint.get("training", {}).get("history", []) for m in checkpoints}
     inputs = {**{f"checkpoint.{m.name}": m.path for m in models},
               **{f"data.{Path(d).name}": d for d in a.data if Path(d).is_file()}}
-    files = write_outputs({setting: res}, Path(a.out), histories, inputs=inputs, start=start)
+    files = write_outputs({setting: res}, out, histories, inputs=inputs, start=start)
     print(markdown_table({setting: res}))
     print(json.dumps(files, indent=1))
     return 130 if res["partial"] else 0

@@ -43,7 +43,7 @@ from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, mar
 from lagat.model import count_trainable  # noqa: E402
 from lagat.predictors import ModelPredictor  # noqa: E402
 from lagat.provenance import start_record  # noqa: E402
-from lagat.atomic import atomic_write_text, read_json  # noqa: E402
+from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
 KINDS = ("lagat", "nolane", "lstm")
@@ -410,9 +410,14 @@ def main(argv: list[str] | None = None) -> int:
     plan = plan_from_args(a)
     kinds = tuple(k for k in KINDS if k in a.models)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
-    out = Path(a.out) if a.out else (base / "reference" if a.quick else Path("results/reference"))
     try:
-        res = run(plan, Path(a.data_dir or base / "data"), Path(a.work_dir or base / "runs"), out, a.seed,
+        out = writable_folder(a.out or (base / "reference" if a.quick else Path("results/reference")))
+        data_dir = writable_folder(a.data_dir or base / "data", "--data-dir")
+        work_dir = writable_folder(a.work_dir or base / "runs", "--work-dir")
+    except OutputFolderError as exc:
+        ap.exit(2, f"error: {exc}\n")
+    try:
+        res = run(plan, data_dir, work_dir, out, a.seed,
                   a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
                   kinds=kinds, jobs=a.jobs)
     except KeyboardInterrupt:

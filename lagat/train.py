@@ -31,7 +31,7 @@ import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lagat.atomic import atomic_write_text, read_json  # noqa: E402
+from lagat.atomic import atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.metrics import MetricAccumulator  # noqa: E402
@@ -361,12 +361,12 @@ def main(argv: list[str] | None = None) -> int:
         init_r_max = init["r_max"] if init else None
         if init and a.cv_residual != bool(init["model_config"].get("cv_residual")):
             cfg = replace(cfg, cv_residual=bool(init["model_config"].get("cv_residual")))
+        out = writable_folder(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
         from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
         for line in ds.report.note_lines():
             print(line, file=sys.stderr)
-        out = Path(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
         res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out, provenance=ds.provenance,
                     resume=a.resume)
     except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row

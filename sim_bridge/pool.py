@@ -36,7 +36,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from lagat.atomic import atomic_write_text, read_json
+from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -414,15 +414,16 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
     try:
+        if args.out:                        # before the pooling, whose results it is to hold
+            writable_folder(args.out)
         runs = [load_run(p) for p in run_folders(args.runs)]
         pooled = pool(runs, args.allow_partial, args.reference)
         prov = pool_provenance(runs) if args.out else None     # read before anything is written
-    except (PoolError, OSError) as exc:
+    except (PoolError, OutputFolderError, OSError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     text = pooled_markdown(pooled)
     if args.out:
-        args.out.mkdir(parents=True, exist_ok=True)
         rf.write_json(args.out / "pooled.json", pooled)
         atomic_write_text(args.out / "pooled.md", text)
         rf.write_json(args.out / rf.PROVENANCE_JSON, prov)

@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lagat.atomic import atomic_write, read_json
+from lagat.atomic import OutputFolderError, atomic_write, read_json, writable_folder
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
@@ -261,7 +261,6 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.out is None:
         parser.error("--out DIR is required")
-    out_dir: Path = args.out
     if args.from_run:
         cfg_path = args.from_run / rf.CONFIG_JSON
         if not (args.from_run / rf.TRAJECTORIES).is_file() or not cfg_path.is_file():
@@ -283,6 +282,10 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as exc:       # no network to build (or the run's net file is gone): nothing recorded
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    try:
+        out_dir = writable_folder(args.out)
+    except OutputFolderError as exc:
+        parser.exit(2, f"error: {exc}\n")
     refused = other_network_error(out_dir, scenario, seed, net_file, by_net=source.startswith("--net "))
     if refused:
         parser.exit(2, f"error: {refused}\n")

@@ -23,6 +23,7 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
+from lagat.atomic import OutputFolderError, writable_folder
 from lagat.cli_checks import refuse_below_one
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
@@ -449,7 +450,10 @@ def main(argv: list[str] | None = None) -> int:
         observers = build_observers(args, cfg)
     except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
         parser.exit(2, f"error: {exc}\n")
-    out = args.out or rf.default_run_dir(cfg.name, cfg.seed)
+    try:
+        out = writable_folder(args.out or rf.default_run_dir(cfg.name, cfg.seed))
+    except OutputFolderError as exc:
+        parser.exit(2, f"error: {exc}\n")
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)

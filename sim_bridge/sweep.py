@@ -29,6 +29,7 @@ from typing import Any, Iterator
 import pandas as pd
 from tqdm import tqdm
 
+from lagat.atomic import OutputFolderError, writable_folder
 from lagat.cli_checks import refuse_below_one
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
@@ -604,8 +605,10 @@ def main(argv: list[str] | None = None) -> int:
         spec = load_spec(args.spec, find_modules=not (args.backend == "ray" and args.address))
     except SweepSpecError as exc:
         parser.error(str(exc))
-    out_root = args.out or Path("results") / "sweeps" / spec.name
-    out_root.mkdir(parents=True, exist_ok=True)
+    try:
+        out_root = writable_folder(args.out or Path("results") / "sweeps" / spec.name)
+    except OutputFolderError as exc:
+        parser.exit(2, f"error: {exc}\n")
     start = time.perf_counter()
     try:
         if args.backend == "ray":

@@ -1,0 +1,47 @@
+"""Output folders a user gets wrong: every CLI's ``--out`` (and reproduce's ``--data-dir``) at a file, or under one,
+is one ``error:`` line naming the flag and the path, exit 2, before any work — each was a FileExistsError /
+NotADirectoryError traceback, evaluate's and pool's only after the evaluation or pooling it was to hold."""
+from __future__ import annotations
+
+import importlib
+from pathlib import Path
+
+import pytest
+
+from fixtures_data import NGSIM_SAMPLE
+
+REPO = Path(__file__).resolve().parent.parent
+CHECKPOINT = str(REPO / "results" / "reference" / "lagat_finetuned.pt")
+
+# module, its command line before the output flag, the flag
+COMMANDS = [
+    ("sim_bridge.run", ["--scenario", "sqm_w2", "--no-predict", "--duration", "5"], "--out"),
+    ("sim_bridge.record", ["--scenario", "sqm_w2", "--format", "ute", "--duration", "5"], "--out"),
+    ("sim_bridge.sweep", [str(REPO / "scenarios" / "sweeps" / "demo.toml")], "--out"),
+    ("sim_bridge.pool", ["no-such-run"], "--out"),
+    ("lagat.train", ["pretrain", "--data", str(NGSIM_SAMPLE), "--epochs", "1"], "--out"),
+    ("lagat.evaluate", ["--checkpoint", CHECKPOINT, "--data", str(NGSIM_SAMPLE)], "--out"),
+    ("lagat.reproduce", ["--quick"], "--data-dir"),
+]
+
+
+def _exit_code(module: str, argv: list[str]) -> int:
+    """The exit status of ``python -m module argv`` run in this process (parser errors raise SystemExit)."""
+    try:
+        return importlib.import_module(module).main(argv)
+    except SystemExit as stop:
+        return stop.code
+
+
+@pytest.mark.parametrize("under", [False, True], ids=["a file", "under a file"])
+@pytest.mark.parametrize("module, argv, flag", COMMANDS, ids=[c[0] for c in COMMANDS])
+def test_an_output_folder_that_cannot_be_made_is_one_error_line(tmp_path: Path, monkeypatch, capsys, module: str,
+                                                                 argv: list[str], flag: str, under: bool) -> None:
+    monkeypatch.chdir(tmp_path)         # the default folders of the other flags (reproduce's) land here
+    blocker = tmp_path / "notes.txt"
+    blocker.write_text("the user's")
+    target = blocker / "run" if under else blocker
+    assert _exit_code(module, [*argv, flag, str(target)]) == 2
+    reason = "cannot make this folder (Not a directory)" if under else "a file, not a folder"
+    assert capsys.readouterr().err.splitlines()[-1] == f"error: {flag} {target}: {reason}"
+    assert blocker.read_text() == "the user's"
