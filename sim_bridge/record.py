@@ -304,6 +304,8 @@ def main(argv: list[str] | None = None) -> int:
         except SimulationError as exc:   # SUMO refused to start: nothing recorded
             print(f"error: {exc}", file=sys.stderr)
             return 1
+        except rf.RunFolderBusy as exc:  # another record into the same --out at the same time
+            parser.exit(2, f"error: {exc}\n")
     try:
         traj = rf.read_trajectories(run_dir / rf.TRAJECTORIES, RECORD_COLUMNS[args.format], RecordError)
     except RecordError as exc:

@@ -128,10 +128,18 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
 
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
     null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
-    recorded in provenance.json (default: this process's command line).
+    recorded in provenance.json (default: this process's command line). Another run writing into ``out_dir`` at
+    the same time is ``RunFolderBusy``, before anything there is touched.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
+    with rf.held_run_folder(out):
+        return _run_in(config, out, observers, progress, quiet, ssm, command)
+
+
+def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver], progress: bool, quiet: bool,
+            ssm: bool, command: list[str] | None) -> dict:
+    """``run``'s body, in a run folder this process holds."""
     rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
     sim = Simulation(config, out, ssm=ssm)
@@ -460,6 +468,8 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as exc:   # SUMO did not even start (a bad network, routes or vType)
         print(f"error: {exc}", file=sys.stderr)
         return 1
+    except rf.RunFolderBusy as exc:
+        parser.exit(2, f"error: {exc}\n")
     print(f"run folder: {out}")
     if metrics["partial"]:
         print(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)

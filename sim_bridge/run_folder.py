@@ -6,11 +6,13 @@ run still leaves a readable parquet of everything up to that point.
 """
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any, Iterable, Iterator
 
 import numpy as np
 import pandas as pd
@@ -83,6 +85,28 @@ def changed_inputs(inputs: dict[str, dict | None], names: Iterable[str] | None =
 def default_run_dir(scenario: str, seed: int, root: Path = Path("results")) -> Path:
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S")
     return root / scenario / f"{stamp}-seed{seed}"
+
+
+class RunFolderBusy(ValueError):
+    """Another run is writing into the run folder."""
+
+
+@contextlib.contextmanager
+def held_run_folder(folder: Path) -> Iterator[Path]:
+    """Hold ``folder`` for one run: an exclusive ``flock`` on the folder itself, which the system releases when the
+    process ends however it ends, so no lock file is left behind. A second run into the same folder at the same
+    time is ``RunFolderBusy``: it cleared the first one's files while that one's SUMO was writing them, and both
+    exited 0 naming the folder, which held a mix of the two runs."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        try:
+            fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            raise RunFolderBusy(f"{folder}: another run is writing into this folder now; give this one another "
+                                "--out, or wait until that one has finished") from None
+        yield folder
+    finally:
+        os.close(fd)
 
 
 def clear_run_outputs(folder: Path, keep: Iterable[Path | str | None] = ()) -> list[Path]:

@@ -509,6 +509,38 @@ def test_real_sigint_leaves_partial_folder(tmp_path: Path, blocked: bool) -> Non
     assert "PARTIAL RUN" in (out / rf.SUMMARY_MD).read_text()
 
 
+def _start_long_run(out: Path, seed: int = 2) -> subprocess.Popen:
+    """A CLI run of an hour's measured window into ``out``, returned once SUMO has started (its routes written)."""
+    import time
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
+                             "--warmup", "5", "--duration", "3600", "--seed", str(seed), "--out", str(out)], cwd=REPO,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    deadline = time.time() + 60
+    while not (out / "routes.rou.xml").is_file() and time.time() < deadline:
+        time.sleep(0.2)
+    return proc
+
+
+def test_a_second_run_into_the_folder_a_run_is_writing_is_refused(tmp_path: Path, capsys) -> None:
+    """Two runs into one --out at once: the second cleared the first one's files while its SUMO wrote them, and
+    both exited 0 naming the folder, which held a mix of the two. Now the second is refused, touching nothing."""
+    out = tmp_path / "run"
+    proc = _start_long_run(out, seed=1)
+    try:
+        with pytest.raises(SystemExit) as stop:
+            main(["--scenario", "sqm_w2", "--no-predict", "--duration", "5", "--seed", "2", "--out", str(out)])
+        assert stop.value.code == 2
+        assert capsys.readouterr().err == (f"error: {out}: another run is writing into this folder now; give this "
+                                           "one another --out, or wait until that one has finished\n")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130, err.decode()[-2000:]
+    assert json.loads((out / rf.METRICS_JSON).read_text())["seed"] == 1
+    assert json.loads((out / rf.CONFIG_JSON).read_text())["seed"] == 1
+
+
 def test_a_junction_lane_into_an_added_lane_keeps_the_number_of_the_lane_it_comes_from(tmp_path: Path) -> None:
     """A 2-lane edge into a 3-lane one, e1's right lane (2) drifting 3.2 m over into the added lane (3) across the
     junction: on the junction lane the frame reads 2, then 3 on e2_0, one jump of one lane. That is the nearer
