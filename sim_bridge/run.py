@@ -35,14 +35,20 @@ from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation,
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
 
+#: the signals that stop a run between two steps, as partial_reason names them: Ctrl-C, and the SIGTERM of `kill`,
+#: `timeout` or a batch scheduler (its default action ended the process at once, leaving no metrics and the
+#: trajectories in an unreadable temp file)
+STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+
+
 @contextlib.contextmanager
-def ctrl_c_between_steps() -> Iterator[list[bool]]:
-    """Ctrl-C takes effect between two steps: it sets the yielded flag, which the loop turns into
-    KeyboardInterrupt before the next step, so a partial folder's trajectories, counters and observers agree
-    (a second Ctrl-C interrupts at once). Handlers can only be set in the main thread; elsewhere this is inert.
-    SIGINT is unblocked meanwhile: a process started by one that blocks it (a Ray worker does, so a Ray sweep's
-    runs inherit the mask) would otherwise never see the SIGINT that stops it."""
-    flag = [False]
+def ctrl_c_between_steps() -> Iterator[list[str | bool]]:
+    """Ctrl-C or SIGTERM takes effect between two steps: it sets the yielded flag to its ``STOP_SIGNALS`` name,
+    which the loop turns into KeyboardInterrupt before the next step, so a partial folder's trajectories,
+    counters and observers agree (a second signal interrupts at once). Handlers can only be set in the main
+    thread; elsewhere this is inert. SIGINT is unblocked meanwhile: a process started by one that blocks it (a
+    Ray worker does, so a Ray sweep's runs inherit the mask) would otherwise never see the SIGINT that stops it."""
+    flag: list[str | bool] = [False]
     if threading.current_thread() is not threading.main_thread():
         yield flag
         return
@@ -50,15 +56,16 @@ def ctrl_c_between_steps() -> Iterator[list[bool]]:
     def handler(signum: int, frame: object) -> None:
         if flag[0]:
             raise KeyboardInterrupt
-        flag[0] = True
+        flag[0] = STOP_SIGNALS[signum]
 
-    previous = signal.signal(signal.SIGINT, handler)
+    previous = {signum: signal.signal(signum, handler) for signum in STOP_SIGNALS}
     mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     try:
         yield flag
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        signal.signal(signal.SIGINT, previous if previous is not None else signal.default_int_handler)
+        for signum, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
+            signal.signal(signum, previous[signum] if previous[signum] is not None else default)
 
 
 @contextlib.contextmanager
@@ -185,7 +192,7 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
                 steps_done = step + 1
                 bar.update()
         except KeyboardInterrupt:
-            partial_reason = f"interrupted (Ctrl-C) at measured step {steps_done}"
+            partial_reason = f"interrupted ({interrupted[0] or 'Ctrl-C'}) at measured step {steps_done}"
         except SimulationError as exc:
             partial_reason = f"SUMO error at measured step {steps_done}: {exc}"
         except BaseException as exc:  # an observer bug: still leave a readable partial folder, then re-raise
@@ -211,8 +218,13 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
 
 
 def was_interrupted(metrics: dict) -> bool:
-    """Whether ``run`` came back partial because of Ctrl-C (it keeps the partial folder and returns)."""
+    """Whether ``run`` came back partial because of Ctrl-C or SIGTERM (it keeps the partial folder and returns)."""
     return bool(metrics.get("partial")) and "interrupted" in str(metrics.get("partial_reason"))
+
+
+def interrupted_exit_code(metrics: dict) -> int:
+    """The shell's code for the signal that stopped an interrupted run: 143 for SIGTERM, 130 for Ctrl-C."""
+    return 128 + (signal.SIGTERM if "(SIGTERM)" in str(metrics.get("partial_reason")) else signal.SIGINT)
 
 
 def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
@@ -473,7 +485,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"run folder: {out}")
     if metrics["partial"]:
         print(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)
-        return 130 if was_interrupted(metrics) else 1
+        return interrupted_exit_code(metrics) if was_interrupted(metrics) else 1
     return 0
 
 

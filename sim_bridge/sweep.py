@@ -330,8 +330,8 @@ class LocalRuns:
 
     def stop(self, signum: int = signal.SIGINT) -> None:
         """``signum`` to the process group of every run under way, as a terminal sends it (SIGINT: the run stops as
-        a partial run, a second one at once; SIGTERM / SIGHUP end it at once, as they end a lone run, with any
-        prediction worker it started); no run starts after it."""
+        a partial run, a second one at once; SIGTERM likewise, exit 143; SIGHUP ends it at once, as it ends a lone run,
+        with any prediction worker it started); no run starts after it."""
         with self._lock:
             self._stopped = True
             for proc in self._procs:
@@ -367,12 +367,13 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
 
 
 def _ended_status(returncode: int) -> str:
-    """A run that did not finish: ``interrupted`` by SIGINT (it kept a partial folder), ``terminated (SIGTERM)`` or
-    ``(SIGHUP)`` (it ended at once, without metrics), else ``failed``."""
+    """A run that did not finish: ``interrupted`` by SIGINT, ``terminated (SIGTERM)`` (both kept a partial folder:
+    exit 130 / 143) or ``terminated (SIGHUP)`` (it ended at once, without metrics), else ``failed``."""
     if returncode in (130, -signal.SIGINT):
         return "interrupted"
-    if -returncode in STOP_SIGNALS:
-        return f"terminated ({signal.Signals(-returncode).name})"
+    signum = -returncode if returncode < 0 else returncode - 128     # killed by it, or exited 128 + it
+    if signum in STOP_SIGNALS:
+        return f"terminated ({signal.Signals(signum).name})"
     return "failed"
 
 

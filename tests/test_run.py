@@ -541,6 +541,25 @@ def test_a_second_run_into_the_folder_a_run_is_writing_is_refused(tmp_path: Path
     assert json.loads((out / rf.CONFIG_JSON).read_text())["seed"] == 1
 
 
+def test_sigterm_leaves_a_partial_folder_as_ctrl_c_does(tmp_path: Path) -> None:
+    """The SIGTERM of `kill`, `timeout` or a batch scheduler mid-run: exit 143, a partial folder with readable files.
+    Its default action ended the process at once: no metrics.json, the trajectories in an unreadable temp file."""
+    import time
+    out = tmp_path / "run"
+    proc = _start_long_run(out)
+    time.sleep(2.0)                       # well inside the 3600 s measured window
+    proc.send_signal(signal.SIGTERM)
+    try:
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err.decode()[-2000:]
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["partial"] is True and m["partial_reason"].startswith("interrupted (SIGTERM) at measured step ")
+    assert pd.read_parquet(out / rf.TRAJECTORIES)["frame"].nunique() == m["sim"]["steps"] > 0
+    assert f"PARTIAL: {m['partial_reason']}" in err.decode()
+
+
 def test_a_junction_lane_into_an_added_lane_keeps_the_number_of_the_lane_it_comes_from(tmp_path: Path) -> None:
     """A 2-lane edge into a 3-lane one, e1's right lane (2) drifting 3.2 m over into the added lane (3) across the
     junction: on the junction lane the frame reads 2, then 3 on e2_0, one jump of one lane. That is the nearer

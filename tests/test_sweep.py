@@ -181,7 +181,8 @@ def test_ctrl_c_stops_the_sweep_and_leaves_a_table_of_what_ran(tmp_path: Path) -
 def test_sigterm_or_sighup_to_the_sweep_stops_its_runs_and_leaves_a_table(tmp_path: Path, signum: int) -> None:
     """``kill PID``, a batch scheduler's SIGTERM or a closed terminal's SIGHUP to the sweep ended it at once, and
     the run under way (in a process group of its own) went on to its end, orphaned, with no sweep table. Now the
-    sweep passes the signal on (the run ends at once, as a lone run does), starts no further run, writes the table
+    sweep passes the signal on (the run stops as a lone run does: SIGTERM with a partial folder, SIGHUP at
+    once), starts no further run, writes the table
     (the run ``terminated (SIG...)``, the others ``not run (interrupted)``) and exits 128 + the signal's number,
     nothing of it left running."""
     import os
