@@ -197,6 +197,10 @@ class ScenarioConfig:
         given = {k: v for k, v in kw.items() if v is not None}
         for key in OVERRIDE_RULES.keys() & given.keys():
             given[key] = _override(key, given[key])
+        step = given.get("step_s", self.step_s)
+        if "duration_s" in given and round(given["duration_s"] / step) < 1:   # Simulation.n_steps: none measured
+            raise ScenarioError(f"duration_s (--duration): {given['duration_s']:g} is shorter than one {step:g} s step: "
+                                "nothing would be measured")
         return replace(self, **given)
 
     def with_demand_scale(self, factor: float) -> "ScenarioConfig":

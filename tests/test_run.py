@@ -380,6 +380,16 @@ def test_cli_refuses_a_duration_or_warmup_that_is_not_a_finite_number(flag: str,
     assert stop.value.code == 2 and f"error: {key} ({flag}): bad value {float(value)} (must be" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("value", ["0.01", "0.05"])
+def test_cli_refuses_a_duration_shorter_than_one_step(value: str, capsys) -> None:
+    """It rounded to 0 measured steps: a run that measured nothing, exit 0, without a word."""
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", "--duration", value, "--no-predict"])
+    assert stop.value.code == 2
+    assert capsys.readouterr().err == (f"error: duration_s (--duration): {value} is shorter than one 0.1 s step: "
+                                       "nothing would be measured\n")
+
+
 @pytest.mark.parametrize("value", ["-1", "2147483648"])
 def test_cli_refuses_a_seed_sumo_cannot_take(value: str, capsys) -> None:
     """Held to the scenario file's range: SUMO's --seed is a 32-bit int (it refused 2147483648 after the run folder
