@@ -471,7 +471,7 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
         parser.exit(2, f"error: {exc}\n")
     try:
-        out = writable_folder(args.out or rf.default_run_dir(cfg.name, cfg.seed))
+        out = writable_folder(args.out) if args.out else rf.default_run_dir(cfg.name, cfg.seed)
     except OutputFolderError as exc:
         parser.exit(2, f"error: {exc}\n")
     try:

@@ -19,7 +19,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lagat.atomic import atomic_write, atomic_write_text, temp_path
+from lagat.atomic import atomic_write, atomic_write_text, temp_path, writable_folder
 from lagat.provenance import file_digest
 from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES, SchemaError
 
@@ -83,8 +83,19 @@ def changed_inputs(inputs: dict[str, dict | None], names: Iterable[str] | None =
 
 
 def default_run_dir(scenario: str, seed: int, root: Path = Path("results")) -> Path:
+    """A new folder ``<root>/<scenario>/<UTC time>-seed<seed>``, made for this run, with ``-2``, ``-3``, … where a run
+    started in the same second has the name: two runs of one scenario and seed started together (one per
+    predictor, from a script) were given one folder. ``OutputFolderError`` where it cannot be made."""
     stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S")
-    return root / scenario / f"{stamp}-seed{seed}"
+    parent = writable_folder(root / scenario, "--out (default)")
+    k = 1
+    while True:
+        path = parent / (f"{stamp}-seed{seed}" if k == 1 else f"{stamp}-seed{seed}-{k}")
+        try:
+            path.mkdir()
+            return path
+        except FileExistsError:
+            k += 1
 
 
 class RunFolderBusy(ValueError):

@@ -264,6 +264,13 @@ def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -
     assert not (tmp_path / rf.SUMO_DRIVEN_DIR).exists() and (tmp_path / "notes.txt").read_text() == "the user's"
 
 
+def test_runs_started_in_the_same_second_get_a_default_folder_each(tmp_path: Path) -> None:
+    """The default folder was named to the second: two runs of one scenario and seed started together (one per
+    predictor, from a script) got the same folder."""
+    first, second = (rf.default_run_dir("sqm_w2", 1, root=tmp_path) for _ in range(2))
+    assert first != second and first.is_dir() and second.is_dir()   # made, so a third run cannot take them either
+
+
 def test_clearing_a_run_folder_keeps_the_runs_inputs_and_unknown_files(tmp_path: Path) -> None:
     for name in (rf.ROUTES_XML, rf.METRICS_JSON, f".{rf.METRICS_JSON}.abc.tmp", "my.net.xml", "notes.md"):
         (tmp_path / name).write_text("x")
