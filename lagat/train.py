@@ -249,6 +249,9 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         if (out / "status.json").is_file():
             earlier_s = float(read_json(out / "status.json").get("wall_s", 0.0))
     else:   # a fresh start: an earlier run's checkpoints must not be taken for this run's (resume, reuse)
+        if last_path.is_file() or best_path.is_file():
+            print(f"note: {out} held an earlier training run; its checkpoints are replaced by this run's "
+                  "(--resume continues one)", file=sys.stderr)
         for stale in (last_path, best_path):
             stale.unlink(missing_ok=True)
     check_full_futures(train_scenes, "training", source)

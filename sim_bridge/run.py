@@ -147,7 +147,9 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
 def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver], progress: bool, quiet: bool,
             ssm: bool, command: list[str] | None) -> dict:
     """``run``'s body, in a run folder this process holds."""
-    rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
+    removed = rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
+    if any(p.name == rf.CONFIG_JSON for p in removed):   # an earlier run's folder: say that it is replaced
+        print(f"note: {out} held an earlier run; its files are replaced by this run's", file=sys.stderr)
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
     sim = Simulation(config, out, ssm=ssm)
     inputs = {"scenario": config.source if Path(config.source).is_file() else None, "network": sim.net_file,

@@ -248,10 +248,11 @@ def test_a_scenario_naming_an_unknown_site_is_an_error_line_not_a_traceback(tmp_
         assert "error: unknown site 'sqm_w9'" in capsys.readouterr().err
 
 
-def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -> None:
-    """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts."""
+def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path, capsys) -> None:
+    """With no vehicle SUMO writes no ssm.xml: the old run's must not be read as this run's conflicts. That the
+    earlier run is replaced is said (it went without a word)."""
     run(_short("sqm_w2", 20.0, 10.0), tmp_path, progress=False)
-    assert (tmp_path / rf.SSM_XML).is_file()
+    assert (tmp_path / rf.SSM_XML).is_file() and "earlier run" not in capsys.readouterr().err
     stale = [tmp_path / "time_space_lane1.png", tmp_path / "conflict_leads.png", tmp_path / rf.CONFLICT_PAIRS,
              tmp_path / rf.SUMO_DRIVEN_DIR / rf.METRICS_JSON]
     for p in stale:
@@ -260,6 +261,7 @@ def test_a_reused_out_folder_keeps_no_output_of_the_run_before(tmp_path: Path) -
     (tmp_path / "notes.txt").write_text("the user's")
     m = run(_short("sqm_w2", 20.0, 10.0).with_demand_scale(0.0), tmp_path, progress=False)
     assert m["sim"]["vehicles_inserted"] == 0 and m["sumo_ssm"]["conflicts"] == 0
+    assert f"note: {tmp_path} held an earlier run; its files are replaced by this run's\n" in capsys.readouterr().err
     assert not (tmp_path / rf.SSM_XML).exists() and not any(p.exists() for p in stale)
     assert not (tmp_path / rf.SUMO_DRIVEN_DIR).exists() and (tmp_path / "notes.txt").read_text() == "the user's"
 

@@ -165,15 +165,19 @@ def test_each_epoch_logs_the_learning_rate_it_trained_at(tmp_path):
     assert lr < 3e-3, "the rate was cut at least once, so the check above is not vacuous"
 
 
-def test_a_fresh_start_leaves_no_earlier_checkpoint_to_be_resumed(tmp_path):
+def test_a_fresh_start_leaves_no_earlier_checkpoint_to_be_resumed(tmp_path, capsys):
     """Training again into a folder (no --resume) that fails in its first epoch must not leave the earlier run's
-    last.pt / best.pt there: a later --resume (or lagat.reproduce's reuse) would take them for this run's."""
+    last.pt / best.pt there: a later --resume (or lagat.reproduce's reuse) would take them for this run's. That
+    they are replaced is said (they went without a word)."""
     tr, va = _data()
     train(_cfg(epochs=1), tr, va, 60.0, tmp_path)
     assert (tmp_path / "last.pt").is_file() and (tmp_path / "best.pt").is_file()
+    assert "earlier training run" not in capsys.readouterr().err
     with pytest.raises(Exception):
         train(_cfg(epochs=1), tr, [object()], 60.0, tmp_path)       # fails at its first validation
     assert not (tmp_path / "last.pt").exists() and not (tmp_path / "best.pt").exists()
+    assert capsys.readouterr().err == (f"note: {tmp_path} held an earlier training run; its checkpoints are replaced "
+                                       "by this run's (--resume continues one)\n")
 
 
 def test_resume_from_another_init_checkpoint_at_the_same_path_is_refused(tmp_path):
