@@ -212,6 +212,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     source = f"{', '.join(files)}: " if files else ""            # errors name the data they are about
     if not train_scenes:
         raise ValueError(f"{source}no training scenes (is the data too short for a 30-frame history + future?)")
+    check_full_futures(train_scenes, "training", source)   # first: too short a recording also leaves val empty
     if not val_scenes:
         raise ValueError(f"{source}no validation scenes: the split gave the validation part no samples")
     out = Path(out_dir)
@@ -254,7 +255,6 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                   "(--resume continues one)", file=sys.stderr)
         for stale in (last_path, best_path):
             stale.unlink(missing_ok=True)
-    check_full_futures(train_scenes, "training", source)
     check_full_futures(val_scenes, "validation", source)
     meta = {"stage": cfg.stage, "config": asdict(cfg), "init_sha256": init_digest(cfg),
             "n_train_scenes": len(train_scenes),

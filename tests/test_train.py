@@ -202,6 +202,20 @@ def test_the_cli_says_what_the_data_report_notes(tmp_path, capsys):
     assert "note: no merge-lane information for mysite" in capsys.readouterr().err
 
 
+def test_a_recording_too_short_for_a_window_is_refused_for_that_even_with_no_validation_part(tmp_path, capsys):
+    """A 6 s recording of four vehicles (sim_bridge.record --duration 6 of a quiet road) gave the validation part
+    no vehicle with a scene; the error blamed the split ("the split gave the validation part no samples")
+    instead of the recording's length."""
+    from fixtures_data import ute_frame, write_csv
+    short = [dict(id=i + 1, x0=10.0 + 25.0 * i, v=20.0, lane=1 + i % 2, y=1.8 + 3.6 * (i % 2), n=144)
+             for i in range(4)]
+    data = write_csv(ute_frame(short), tmp_path / "short6s.csv")
+    rc = main(["pretrain", "--data", str(data), "--epochs", "1", "--out", str(tmp_path / "t"),
+               "--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"])
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert rc == 2 and "short6s.csv: no training target has a full 5 s future (the longest has 2.9 s)" in last, last
+
+
 def test_data_without_a_full_5s_future_is_refused_with_the_reason(tmp_path, capsys):
     """A recording shorter than one window (3 s of history + 5 s of future) used to train without a word: the
     masked futures gave the 5 s head no target and the log an ``ADE@5s nan``. It is an ``error:`` line that
