@@ -63,7 +63,9 @@ def compute_r_max(df: pd.DataFrame, in_train: np.ndarray) -> float:
     gap = df["leader_gap"].to_numpy(dtype=float)
     ok = in_train & (df["leader_id"].to_numpy() != 0) & (gap > 0) & np.isfinite(gap)
     if not ok.any():
-        raise DataError("cannot compute R_max: no leader gaps in the training part; pass r_max=")
+        raise DataError("cannot compute R_max (the 95th percentile of the training vehicles' leader gaps): no "
+                        "training vehicle follows another; record more traffic, or fine-tune from a checkpoint "
+                        "(--init), whose R_max is kept (in the API: r_max=)")
     return float(np.percentile(gap[ok], R_MAX_PERCENTILE))
 
 

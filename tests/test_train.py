@@ -216,6 +216,19 @@ def test_a_recording_too_short_for_a_window_is_refused_for_that_even_with_no_val
     assert rc == 2 and "short6s.csv: no training target has a full 5 s future (the longest has 2.9 s)" in last, last
 
 
+def test_a_recording_without_any_leader_says_so_in_the_clis_terms(tmp_path, capsys):
+    """Two vehicles side by side (a quiet road): the error ended "pass r_max=", an argument of the API that the
+    CLI has no flag for."""
+    from fixtures_data import ute_frame, write_csv
+    alone = [dict(id=i + 1, x0=10.0, v=20.0, lane=1 + i, y=1.8 + 3.6 * i, n=240) for i in range(2)]
+    data = write_csv(ute_frame(alone), tmp_path / "quiet.csv")
+    rc = main(["pretrain", "--data", str(data), "--epochs", "1", "--out", str(tmp_path / "t"),
+               "--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"])
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert rc == 2 and last.startswith(f"error: {data}: cannot compute R_max") and "no training vehicle follows " \
+        "another; record more traffic, or fine-tune from a checkpoint (--init)" in last, last
+
+
 def test_data_without_a_full_5s_future_is_refused_with_the_reason(tmp_path, capsys):
     """A recording shorter than one window (3 s of history + 5 s of future) used to train without a word: the
     masked futures gave the 5 s head no target and the log an ``ADE@5s nan``. It is an ``error:`` line that
