@@ -243,6 +243,14 @@ def other_network_error(out_dir: Path, name: str, seed: int, net_file: Path, by_
             f"{net_file} (the name {name!r} is {named}); record into another --out, or {rename}")
 
 
+def writable_out(parser: argparse.ArgumentParser, out_dir: Path) -> None:
+    """``--out`` made and writable, or a usage error naming it (``writable_folder``)."""
+    try:
+        writable_folder(out_dir)
+    except OutputFolderError as exc:
+        parser.exit(2, f"error: {exc}\n")
+
+
 def main(argv: list[str] | None = None) -> int:
     from sim_bridge.run import add_run_arguments, config_from_args, run
     from sim_bridge.scenario import ScenarioError, config_dict
@@ -282,10 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     except SimulationError as exc:       # no network to build (or the run's net file is gone): nothing recorded
         print(f"error: {exc}", file=sys.stderr)
         return 1
-    try:
-        out_dir = writable_folder(args.out)
-    except OutputFolderError as exc:
-        parser.exit(2, f"error: {exc}\n")
+    out_dir: Path = args.out
     refused = other_network_error(out_dir, scenario, seed, net_file, by_net=source.startswith("--net "))
     if refused:
         parser.exit(2, f"error: {refused}\n")
@@ -299,6 +304,7 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"up to date: {p}")
             if current:
                 return 0
+        writable_out(parser, out_dir)     # before the run whose recording it is to hold
         try:
             metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
         except SimulationError as exc:   # SUMO refused to start: nothing recorded
@@ -310,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
         traj = rf.read_trajectories(run_dir / rf.TRAJECTORIES, RECORD_COLUMNS[args.format], RecordError)
     except RecordError as exc:
         parser.exit(2, f"error: {exc}\n")
+    if args.from_run:                     # a damaged run folder is refused first, leaving no empty --out
+        writable_out(parser, out_dir)
     lane_map = load_lane_map(net_file)
     paths = recording_files(traj, lane_map, scenario, seed, args.format, out_dir)
     for p in paths:
