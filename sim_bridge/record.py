@@ -258,7 +258,7 @@ def main(argv: list[str] | None = None) -> int:
     from sim_bridge.network import load_lane_map
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
-    add_run_arguments(parser)
+    add_run_arguments(parser, recording=True)
     parser.add_argument("--format", choices=["ngsim", "ute"], required=True)
     parser.add_argument("--ssm", action="store_true", help="keep the SSM device on (slower)")
     parser.add_argument("--from-run", type=Path, help="convert an existing run folder instead of simulating")
@@ -267,8 +267,6 @@ def main(argv: list[str] | None = None) -> int:
                              "scenario settings, network and routes file (an edited scenario, --net or --routes "
                              "file is recorded again)")
     args = parser.parse_args(argv)
-    if args.out is None:
-        parser.error("--out DIR is required")
     if args.from_run:
         cfg_path = args.from_run / rf.CONFIG_JSON
         if not (args.from_run / rf.TRAJECTORIES).is_file() or not cfg_path.is_file():

@@ -294,8 +294,9 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
 
 
 # ------------------------------------------------------------------------------------------------------ CLI
-def add_run_arguments(parser: argparse.ArgumentParser) -> None:
-    """The common flags of DESIGN §8 (shared with sim_bridge.record)."""
+def add_run_arguments(parser: argparse.ArgumentParser, recording: bool = False) -> None:
+    """The common flags of DESIGN §8 (shared with sim_bridge.record). ``recording``: ``--out`` is the folder a
+    recording is written to (required there), not the run folder with its default under ``results/``."""
     src = parser.add_argument_group("scenario (give --scenario, or --net and --routes)")
     src.add_argument("--scenario", help="scenario name in scenarios/ (or a path to a .toml)")
     src.add_argument("--net", help="a SUMO .net.xml of your own")
@@ -303,7 +304,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--duration", type=float, help="measured seconds after the warm-up (default: scenario's)")
     parser.add_argument("--warmup", type=float, help="warm-up seconds, not measured (default: scenario's)")
     parser.add_argument("--seed", type=int, help="random seed, passed to SUMO --seed (default: scenario's)")
-    parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
+    if recording:
+        parser.add_argument("--out", type=Path, required=True,
+                            help="folder of the recording <scenario>_seed<seed>.txt|.csv and (unless --from-run) of "
+                                 "the run it is made from, <scenario>_seed<seed>_run/")
+    else:
+        parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
     parser.add_argument("--demand-scale", type=float,
                         help="multiply every flow's rate (sweeps over demand; a scenario's [[flows]], not --routes)")

@@ -128,6 +128,16 @@ def test_record_cli_end_to_end(tmp_path: Path) -> None:
     assert rc == 0 and (tmp_path / "i80_seed4.csv").is_file()
 
 
+def test_help_names_out_as_the_recordings_required_folder(capsys: pytest.CaptureFixture) -> None:
+    """--out is required (a recording has no default folder) and names where the recording goes; --help said
+    "run folder (default results/<scenario>/<time>-seed<seed>/)", sim_bridge.run's text."""
+    with pytest.raises(SystemExit) as stop:
+        record_main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert stop.value.code == 0 and "[--out OUT]" not in text and "--out OUT" in text
+    assert "default results/" not in text and "recording" in text.split("--out OUT", 2)[2]
+
+
 def test_from_run_of_a_damaged_run_folder_is_an_error_line_naming_the_file(tmp_path: Path,
                                                                            capsys: pytest.CaptureFixture) -> None:
     """A run folder copied incompletely: its trajectories.parquet, config.json or metrics.json cut short, or
