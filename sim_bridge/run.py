@@ -439,8 +439,10 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
                                              "ablation checkpoints are looked up beside it)")
     loop = parser.add_argument_group("closed loop (sim_bridge.closed_loop)")
     loop.add_argument("--predictors", help="comma list of lagat,nolane,lstm,cv,ca; a model may name its checkpoint, "
-                                           "e.g. lstm=runs/finetune-lstm/best.pt (default: every model with a "
-                                           "checkpoint beside --checkpoint, plus cv and ca)")
+                                           "e.g. lstm=runs/finetune-lstm/best.pt, LABEL=CHECKPOINT scores any "
+                                           "checkpoint under a label, LABEL=module.path:attribute a predictor of "
+                                           "one's own; the first is paired with every other one (default: every "
+                                           "model with a checkpoint beside --checkpoint, plus cv and ca)")
     loop.add_argument("--predict-every", type=int, default=1, help="steps between prediction ticks (1 = 0.1 s)")
     loop.add_argument("--conflict-every", type=int, default=10,
                       help="score the predicted conflicts of one tick every N steps (default 10 = 1 s)")

@@ -380,6 +380,15 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
     assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr
 
 
+def test_cli_help_names_every_kind_of_predictors_value(capsys) -> None:
+    """The README's --predictors takes LABEL=CHECKPOINT and LABEL=module.path:attribute too (env_bench's help
+    says "as in sim_bridge.run"); the run's own --help named only model names and model=checkpoint."""
+    with pytest.raises(SystemExit) as stop:
+        main(["--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert stop.value.code == 0 and "LABEL=CHECKPOINT" in text and "LABEL=module.path:attribute" in text
+
+
 @pytest.mark.parametrize("flag, value", [("--duration", "nan"), ("--duration", "inf"), ("--duration", "0"),
                                          ("--warmup", "nan"), ("--warmup", "-1")])
 def test_cli_refuses_a_duration_or_warmup_that_is_not_a_finite_number(flag: str, value: str, capsys) -> None:
