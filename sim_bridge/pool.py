@@ -14,7 +14,8 @@ Input: run folders (``metrics.json`` and the files ``prediction_vehicles.parquet
 and ``conflict_leads.parquet`` the closed loop writes; with ``ssm_pairs_ours.csv`` / ``ssm_pairs_device.csv``
 in every run, the SSM agreement is pooled too), or folders holding run folders one level down (a
 sweep's).
-Refused, with the folder named: a folder that is not such a run, a partial run (unless ``--allow-partial``),
+Refused, with the folder named: a folder that is not such a run, a run that scored no prediction (too short for a
+tick with a full history and its future), a partial run (unless ``--allow-partial``),
 runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same traffic (``config.json``
 equal but for its duration and the scenario file's path: a copy, a command run twice, or a shorter run of the
 same seed — its vehicles would count twice). Predictors compared: those of the first run present in
@@ -101,6 +102,9 @@ def load_run(path: Path) -> ScoredRun:
     ssm_pairs = ((_csv(ours, SSM_COLUMNS), _csv(device, (*SSM_COLUMNS, "type_cls")))
                  if ours.is_file() and device.is_file() else None)
     vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
+    if vehicles.empty:          # else refused below as a run without its reference predictor
+        raise PoolError(f"{path}: no prediction was scored ({rf.PREDICTION_VEHICLES} holds no sample): "
+                        f"{_unsampled_reason(metrics)}")
     # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
     # wherever the scenario file lies (its path differs between checkouts)
     traffic = {k: v for k, v in read_json(path / rf.CONFIG_JSON, PoolError).items()
@@ -137,6 +141,13 @@ def _unscored_reason(path: Path, metrics: dict) -> str:
     if not (path / rf.SSM_XML).is_file():
         return f"the SSM device wrote no {rf.SSM_XML}"
     return "its closed loop did not score conflicts"
+
+
+def _unsampled_reason(metrics: dict) -> str:
+    """Why a run scored no sample, from its closed loop's counts and coverage notes (a run too short)."""
+    cl = metrics.get("closed_loop") or {}
+    counts = f"{cl.get('ticks', 0)} prediction tick(s), {cl.get('ticks_scored', 0)} scored"
+    return "; ".join([counts, *(cl.get("notes") or ())])
 
 
 def _csv(file: Path, columns: tuple[str, ...]) -> pd.DataFrame:

@@ -163,6 +163,20 @@ def test_a_run_without_vehicles_is_refused_for_what_it_lacks(tmp_path: Path, cap
     assert "no vehicle was inserted, so the SSM device logged nothing" in capsys.readouterr().err
 
 
+def test_a_run_without_a_scored_tick_is_refused_for_what_it_lacks(tmp_path: Path, capsys) -> None:
+    """3 s from the first step: no tick has a full history and its future, so prediction_vehicles.parquet is
+    empty; the pool said "the reference predictor 'cv' is not in RUN", though cv was one of its predictors."""
+    from sim_bridge.run import main as run_main
+    out = tmp_path / "short"
+    assert run_main(["--scenario", "sqm_w2", "--duration", "3", "--warmup", "0", "--predictors", "cv,ca",
+                     "--pipeline", "off", "--no-plots", "--no-progress", "--out", str(out)]) == 0
+    capsys.readouterr()
+    assert main([str(out)]) == 2
+    err = capsys.readouterr().err
+    assert f"{out}: no prediction was scored (prediction_vehicles.parquet holds no sample): 0 prediction tick(s)" in err
+    assert "no sample at 1s, 3s, 5s" in err and "reference predictor" not in err
+
+
 def test_cli_names_a_folder_that_is_not_a_run(tmp_path: Path, capsys) -> None:
     assert main([str(tmp_path)]) == 2
     assert f"{tmp_path}: not a run folder" in capsys.readouterr().err
