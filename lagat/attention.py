@@ -1,4 +1,5 @@
-"""How much of a graph model's attention stays on the vehicle itself:
+"""How much of a graph model's attention stays on the vehicle itself (its self-loop's weight, per GAT layer).
+
 ``python -m lagat.attention --checkpoint CKPT --data PATH... [--split all|test] [--every K] [--json OUT]``.
 
 The paper's GAT layers have no skip connection: a vehicle's own history embedding reaches the heads only

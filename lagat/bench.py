@@ -164,7 +164,7 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--json", action="store_true")
     sub.add_parser("train", help="training benchmark: python -m lagat.bench train --help (lagat.train_bench)")
     args = parser.parse_args(argv)
-    refuse_below_one(parser, args, "vehicles", "repeats", "rows")   # were a numpy traceback or an unbound variable
+    refuse_below_one(g, args, "vehicles", "repeats", "rows")   # were a numpy traceback or an unbound variable
     printed = False
     try:
         graph = bench_scene_graph(args.vehicles, args.repeats)

@@ -1,5 +1,6 @@
-"""Evaluation CLI: ``python -m lagat.evaluate --checkpoint CKPT [CKPT ...] --data PATH... [--split test|all]
-[--out DIR]``.
+"""Evaluation CLI: every predictor scored on the same samples, its errors and SSM rates per horizon.
+
+``python -m lagat.evaluate --checkpoint CKPT [CKPT ...] --data PATH... [--split test|all] [--out DIR]``.
 
 Every predictor — each given checkpoint (LA-GAT, no-lane-bias, LSTM-only; named by its kind or NAME=PATH), each
 predictor of one's own (NAME=module.path:attribute, lagat.predictors.import_predictor) plus constant velocity and

@@ -281,9 +281,9 @@ def test_merge_lanes_must_be_lane_numbers(value, capsys):
 
 BENCH_CLI_CASES = [
     # module, argv, regex the one-line error must match; every case is refused before any work is done
-    ("lagat.bench", ["graphs", "--vehicles", "0"], r"--vehicles 0: must be >= 1"),
-    ("lagat.bench", ["graphs", "--repeats", "0"], r"--repeats 0: must be >= 1"),
-    ("lagat.bench", ["graphs", "--rows", "-5"], r"--rows -5: must be >= 1"),
+    ("lagat.bench", ["graphs", "--vehicles", "0"], r"python -m lagat\.bench graphs: error: --vehicles 0: must be >= 1"),
+    ("lagat.bench", ["graphs", "--repeats", "0"], r"python -m lagat\.bench graphs: error: --repeats 0: must be >= 1"),
+    ("lagat.bench", ["graphs", "--rows", "-5"], r"python -m lagat\.bench graphs: error: --rows -5: must be >= 1"),
     ("lagat.train_bench", ["--rounds", "0"], r"--rounds 0: must be >= 1"),
     ("lagat.train_bench", ["--batch-size", "0"], r"--batch-size 0: must be >= 1"),
     ("lagat.train_bench", ["--vehicles", "0"], r"--vehicles 0: must be >= 1"),
@@ -338,6 +338,22 @@ def test_benchmark_clis_refuse_bad_flags_in_one_line(tmp_path, capsys, module, a
         rc = exc.code
     err = capsys.readouterr().err
     assert rc == 2 and re.search(pattern, err) and "Traceback" not in err, (rc, err)
+
+
+CLI_MODULES = ["lagat.attention", "lagat.bench", "lagat.compare", "lagat.data", "lagat.evaluate", "lagat.reproduce",
+               "lagat.train", "lagat.train_bench", "sim_bridge.bench", "sim_bridge.env_bench", "sim_bridge.pool",
+               "sim_bridge.record", "sim_bridge.run", "sim_bridge.sweep", "sim_bridge.sweep_bench"]
+
+
+@pytest.mark.parametrize("module", CLI_MODULES)
+def test_every_cli_help_describes_itself_in_whole_sentences(capsys, module):
+    """The description under the usage is the module docstring's first line: lagat.evaluate's and
+    lagat.attention's ended mid-sentence ("… [--split test|all]", "… stays on the vehicle itself:")."""
+    import importlib
+    with pytest.raises(SystemExit) as stop:
+        importlib.import_module(module).main(["--help"])
+    description = capsys.readouterr().out.split("\n\n")[1]      # after the usage
+    assert stop.value.code == 0 and description.rstrip().endswith("."), description
 
 
 def test_attention_json_that_cannot_be_written_is_one_line(tmp_path, capsys):
