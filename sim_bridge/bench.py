@@ -20,7 +20,9 @@ ratio to ``sumo`` (target <= 5x), per-tick latency p50/p99 (prediction of one ti
 graphs, every predictor's forward pass), the cost of each stage per step, and peak memory (max RSS of this
 process before and after the loop runs). ``loop`` runs inline; ``--pipeline-variant`` (default ``auto``: the
 worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
-worker (and the share of ticks the worker predicted, with how long it took to start); ``--compile-variant`` and
+worker (and the share of ticks the worker predicted, with how long it took to start; its saving over the inline
+wall only where it predicted at least half the ticks of every repeat: a short run can end before the worker is
+ready, and then times the inline loop plus its start-up); ``--compile-variant`` and
 ``--threads-variant N`` add the loop with ``torch.compile``'d models (compiled once before the timed runs) / with
 N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's, and
 the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:
@@ -42,6 +44,8 @@ from lagat.omp import passive_omp_wait
 from sim_bridge.run import quiet_console, was_interrupted
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, load_scenario
 from sim_bridge.simulation import Simulation
+
+MIN_WORKER_SHARE = 0.5     # of the ticks, in every repeat, for the pipelined wall to be compared with the inline
 
 
 def time_variant(scenario: str, duration: float, warmup: float, seed: int, stream: str | None, ssm: bool,
@@ -263,6 +267,25 @@ def main(argv: list[str] | None = None) -> int:
     return 0
 
 
+def worker_share(cl: dict) -> float:
+    """The share of a pipelined run's ticks (``closed_loop`` metrics) whose forward passes the worker ran."""
+    return cl["ticks_in_worker"] / max(cl["ticks"] + cl["ticks_failed"], 1)
+
+
+def pipelining_saving(medw: dict, worker_runs: list[dict]) -> str:
+    """``pipelining saves X % wall``, or why there is no such figure: in a repeat whose worker predicted under
+    ``MIN_WORKER_SHARE`` of the ticks (none when a short run ended before it was ready), the main process did
+    most of the predicting, so the walls compare the inline loop with itself plus the worker's start-up (``--duration
+    20`` printed negative savings)."""
+    shares = [worker_share(cl) for cl in worker_runs]
+    few = [x for x in shares if x < MIN_WORKER_SHARE]
+    if few:
+        took = "no tick" if max(few) == 0 else f"under {100 * MIN_WORKER_SHARE:.0f} % of the ticks"
+        return (f"pipelining not compared: the worker took {took} in {len(few)} of {len(shares)} repeat(s) (a "
+                f"longer --duration gives it time to start)")
+    return f"pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall"
+
+
 def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
                       rss_before: float | None, rss_after: float, pipeline: str | None = None,
                       worker_runs: list[dict] | None = None, whole: dict | None = None) -> None:
@@ -294,9 +317,9 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
         print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): "
               f"wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
-              f"alone; pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall")
+              f"alone; {pipelining_saving(medw, worker_runs or [])}")
         for cl_w in worker_runs or []:
-            share = cl_w["ticks_in_worker"] / max(cl_w["ticks"] + cl_w["ticks_failed"], 1)
+            share = worker_share(cl_w)
             start, rss = cl_w["worker_start_s"], cl_w.get("worker_peak_rss_mib")
             print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
                   f"ready after {start:.1f} s; its peak RSS {rss if rss is None else round(rss)} MiB)"

@@ -33,6 +33,24 @@ def test_closed_loop_benchmark_without_a_prediction_tick_says_so(capsys) -> None
     assert "0 ticks" in out and "no prediction tick in the measured steps, so no closed-loop figure" in out
 
 
+def test_pipelining_is_not_compared_when_the_worker_took_no_tick(capsys) -> None:
+    """6 s of constant velocity end before the worker process is ready: the pipelined loop is the inline one
+    plus the worker's start-up, and the bench printed that as a negative "pipelining saves … % wall"."""
+    assert main(["--duration", "6", "--warmup", "5", "--repeats", "1", "--no-ssm-variant", "--loop-predictors", "cv",
+                 "--pipeline-variant", "process"]) == 0
+    out = capsys.readouterr().out
+    assert "pipelining not compared: the worker took no tick in 1 of 1 repeat(s)" in out
+    assert "the worker never started" in out and "pipelining saves" not in out
+    from sim_bridge.bench import pipelining_saving
+    walls = {"loop": 10.0, "loop_pipelined": 6.0}
+    runs = [{"ticks_in_worker": 75, "ticks": 100, "ticks_failed": 0}, {"ticks_in_worker": 70, "ticks": 100,
+                                                                       "ticks_failed": 0}]
+    assert pipelining_saving(walls, runs) == "pipelining saves 40 % wall"
+    runs[1]["ticks_in_worker"] = 20                  # a repeat mostly predicted inline
+    assert pipelining_saving(walls, runs).startswith("pipelining not compared: the worker took under 50 % of the "
+                                                     "ticks in 1 of 2 repeat(s)")
+
+
 def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys) -> None:
     """The first env of a process pays its imports and libsumo's first start (~0.6 s in its first reset):
     an untimed pass goes first, so no variant's figures carry it (a fake bench_variant: the first call is slow)."""
