@@ -88,14 +88,13 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path, run: str = "") -> Path:
 
 def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path, run: str = "") -> Path:
     """Survival curve of lead times per predictor (of ``names``, in that order) and horizon: the share of its
-    detections with lead ≥ L; a predictor without detection at a horizon is in its legend with (0)."""
+    detections with lead ≥ L; a predictor without detection at a horizon is in its legend with (0), also in a
+    panel where no predictor detected any."""
     fig, axes = plt.subplots(1, len(HORIZONS), figsize=(12, 3.6), sharey=True)
     colours = palette(names)
     for ax, h in zip(axes, HORIZONS):
-        drawn = False
         for name in names:
             v = np.sort(leads.loc[(leads["horizon"] == h) & (leads["predictor"] == name), "lead_s"].to_numpy(float))
-            drawn = drawn or bool(len(v))
             ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
                     label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
         ax.set_title(f"horizon {h}", fontsize=9)
@@ -103,10 +102,7 @@ def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path, run: str =
         ax.set_xlabel("lead time L = onset − first warning (s)")
         ax.set_ylim(-0.02, 1.02)
         ax.grid(alpha=0.3)
-        if drawn:
-            ax.legend(fontsize=7)
-        else:
-            ax.text(0.5, 0.5, "no detection", ha="center", va="center", transform=ax.transAxes)
+        ax.legend(fontsize=7)     # every predictor, also where none detected anything (as the other figures)
     axes[0].set_ylabel("share of detections with lead ≥ L")
     fig.suptitle(_title(run, "How long before its onset each detected device conflict was first flagged "
                              "(detections per predictor in brackets; < 0: first flagged once under way)"),

@@ -92,7 +92,8 @@ def test_a_horizon_without_samples_is_named_in_the_legend(tmp_path: Path) -> Non
 
 def test_a_predictor_without_detection_at_a_horizon_stays_in_its_legend(tmp_path: Path) -> None:
     """The lead-time panel of a horizon listed only the predictors with a detection there: one without was
-    missing from it without a word. Now it is there with its count, (0)."""
+    missing from it without a word. Now it is there with its count, (0); a panel without any detection said
+    "no detection" and had no legend, unlike the other figures: it lists each predictor with (0) too."""
     leads = pd.DataFrame({"horizon": ["1s", "3s", "3s"], "predictor": ["lagat", "lagat", "cv"],
                           "lead_s": [0.4, 1.2, 0.8]})
     with pytest.MonkeyPatch.context() as mp:
@@ -101,7 +102,8 @@ def test_a_predictor_without_detection_at_a_horizon_stays_in_its_legend(tmp_path
     axes = figs["l.png"].axes
     assert [t.get_text() for t in axes[0].get_legend().get_texts()] == ["lagat (1)", "cv (0)"]
     assert [t.get_text() for t in axes[1].get_legend().get_texts()] == ["lagat (1)", "cv (1)"]
-    assert axes[2].get_legend() is None and [t.get_text() for t in axes[2].texts] == ["no detection"]
+    assert [t.get_text() for t in axes[2].get_legend().get_texts()] == ["lagat (0)", "cv (0)"]
+    assert not axes[2].texts
 
 
 def test_time_space_predictions_start_at_the_vehicle_at_its_tick_and_run_forward(short_run) -> None:
