@@ -11,6 +11,7 @@ from torch import Tensor
 
 from lagat.model import ModelConfig
 from lagat.normalisation import cv_displacement
+from lagat.scene import require_batch
 from lagat.schema import DT, HORIZON_STEPS
 
 
@@ -40,6 +41,7 @@ class ConstantVelocity:
     probabilistic = False
 
     def predict(self, batch) -> dict[int, Tensor]:
+        require_batch(batch)
         return {t: _pack(cv_displacement(batch.last_vel, t, DT)) for t in HORIZON_STEPS}
 
 
@@ -53,6 +55,7 @@ class ConstantAcceleration:
     probabilistic = False
 
     def predict(self, batch) -> dict[int, Tensor]:
+        require_batch(batch)
         return {t: _pack(constant_acceleration_displacement(batch.last_vel, batch.last_acc, t, DT))
                 for t in HORIZON_STEPS}
 

@@ -23,6 +23,7 @@ from torch import Tensor
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import CheckpointError, load_checkpoint
 from lagat.model import LAGAT
+from lagat.scene import require_batch
 from lagat.schema import HORIZON_STEPS
 
 # the shipped checkpoints (results/reference/), by model name: load_predictor("nolane"), --predictors nolane
@@ -81,6 +82,7 @@ class ModelPredictor:
 
     @torch.no_grad()
     def predict(self, batch) -> dict[int, Tensor]:
+        require_batch(batch)
         return self._forward(batch)
 
 
@@ -105,6 +107,7 @@ class ImportedPredictor:
         self.r_max = getattr(inner, "r_max", None)
 
     def predict(self, batch) -> dict[int, Tensor]:
+        require_batch(batch)        # as every predictor here: the user's own need not check it
         return self.inner.predict(batch)
 
 

@@ -21,6 +21,14 @@ T_FUT = max(HORIZON_STEPS)
 _F = {name: k for k, name in enumerate(HIST_FIELDS)}
 
 
+def require_batch(batch: object) -> None:
+    """Refuse a list (or tuple) of scenes given to a predictor's ``predict``: it takes one scene or a ``Batch``,
+    whose outputs are per node of that batch; a list was an AttributeError ('list' object has no attribute …)."""
+    if isinstance(batch, (list, tuple)):
+        raise TypeError(f"predict() takes one scene or a Batch, got a {type(batch).__name__} of {len(batch)} "
+                        "scenes; batch them with torch_geometric.data.Batch.from_data_list(scenes)")
+
+
 @dataclass
 class SceneWindow:
     """Inputs of `build_scene`; row order = node order.

@@ -1,4 +1,5 @@
 """Baselines: constant velocity exact on constant-velocity tracks, constant acceleration, protocol."""
+import pytest
 import torch
 from torch_geometric.data import Batch
 
@@ -53,3 +54,16 @@ def test_model_predictor_follows_protocol():
     assert isinstance(p, Predictor) and p.probabilistic and p.name == "lagat"
     out = p.predict(Batch.from_data_list(synthetic_scenes(2)))
     assert not out[10].requires_grad
+
+
+def test_every_kind_of_predictor_refuses_a_list_of_scenes_naming_the_batching():
+    """``predict`` takes one scene or a Batch; a plain list was an AttributeError ('list' object has no attribute
+    'hist' / 'last_vel'), now a TypeError saying how to batch it, alike for the baselines, the shipped models and
+    a predictor of one's own."""
+    scenes = synthetic_scenes(2, seed=3)
+    for name in ("cv", "ca", "lagat", "lstm", "examples.damped_cv:DampedCV"):
+        p = load_predictor(name, "damped" if ":" in name else None)
+        with pytest.raises(TypeError, match=r"predict\(\) takes one scene or a Batch, got a list of 2 scenes; batch "
+                                            r"them with torch_geometric.data.Batch.from_data_list\(scenes\)"):
+            p.predict(scenes)
+        assert p.predict(Batch.from_data_list(scenes))[50].shape[0] == sum(s.num_nodes for s in scenes)
