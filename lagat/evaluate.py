@@ -88,6 +88,7 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     so that the paired bootstrap (``paired``: the first predictor against each other one) resamples vehicles.
     ``graphs``: the same scenes with the graphs of another R_max, by ``graph_radius``: a model trained with
     that R_max predicts on them (a graph is part of a model's input), every predictor is scored on ``scenes``.
+    ``progress``: a bar on stderr where it is a terminal (off one, e.g. in a log, none); False: never.
     """
     acc = {p.name: MetricAccumulator(probabilistic=p.probabilistic) for p in predictors}
     group = np.zeros(len(scenes), dtype=np.int64) if groups is None else np.asarray(groups, dtype=np.int64)
@@ -99,7 +100,9 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     t0 = time.perf_counter()
     done = 0
     try:
-        for k in tqdm(range(0, len(scenes), batch_size), disable=not progress, desc=desc, file=sys.stderr):
+        # a bar on a terminal only (None: tqdm asks stderr), as load_dataset's, the command's other long step
+        for k in tqdm(range(0, len(scenes), batch_size), disable=None if progress else True, desc=desc,
+                      file=sys.stderr):
             b = Batch.from_data_list(scenes[k:k + batch_size])
             own = {r: same_samples(Batch.from_data_list(sc[k:k + batch_size]), b, r)
                    for r, sc in (graphs or {}).items()}

@@ -1,6 +1,9 @@
 """Evaluation: all predictors on the same samples, JSON/Markdown/plots written, ground truth SSM beside."""
 import hashlib
+import io
 import json
+import os
+import termios
 from pathlib import Path
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
@@ -63,6 +66,24 @@ class _InterruptedAt:
         if self.n == 0:
             raise KeyboardInterrupt
         return self.cv.predict(batch)
+
+
+def test_the_progress_bar_is_drawn_on_a_terminal_only(monkeypatch, capsys):
+    """By default the bar was written wherever stderr went (a log, a pipe), unlike load_dataset's, the other
+    long step of the command: now only to a terminal (here a pseudo-terminal), as load_dataset's."""
+    scenes = synthetic_scenes(4, seed=1)
+    evaluate_predictors([ConstantVelocity()], scenes, batch_size=2)
+    assert "evaluate" not in capsys.readouterr().err                 # pytest's capture: not a terminal
+    leader, follower = os.openpty()
+    termios.tcsetwinsize(follower, (24, 80))                          # a new one is 0 columns wide: no bar fits
+    with io.open(follower, "w") as tty, monkeypatch.context() as mp:
+        mp.setattr("sys.stderr", tty)
+        evaluate_predictors([ConstantVelocity()], scenes, batch_size=2, desc="on a tty")
+        tty.flush()
+    try:
+        assert "on a tty: 100%" in os.read(leader, 65536).decode()
+    finally:
+        os.close(leader)
 
 
 def test_ctrl_c_in_a_batch_drops_the_whole_batch_for_every_predictor_and_the_truth():
