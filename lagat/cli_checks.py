@@ -1,5 +1,6 @@
 """Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work;
-Ctrl-C is one line saying what was done, exit 130 (another signal that stopped the work: 128 + its number).
+Ctrl-C is one line saying what was done, exit 130 (another signal that stopped the work: 128 + its number); a
+SIGTERM (``kill``, ``timeout``, a batch scheduler) takes Ctrl-C's path (``stop_signals_interrupt``).
 
 Each CLI had its own copy of this loop; a count of 0 or less otherwise ends in a traceback far from the flag (an
 empty median, a division by zero, ``range`` of nothing) or is silently replaced (``max(1, K)``)."""
@@ -7,8 +8,11 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import re
 import signal
 import sys
+import threading
+from collections.abc import Iterator
 
 
 def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, *flags: str) -> None:
@@ -19,12 +23,67 @@ def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, 
             parser.error(f"--{flag.replace('_', '-')} {value}: must be >= 1")
 
 
+def stop_name(signum: int) -> str:
+    """How a line or a ``partial_reason`` names the signal that stopped the work: ``Ctrl-C`` or ``SIGTERM``."""
+    return "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
+
+
+def named_signal(reason: str | None) -> int:
+    """The signal an ``interrupted (NAME)`` reason names (``stop_name``'s spelling); SIGINT for Ctrl-C or no name."""
+    match = re.search(r"interrupted \((SIG[A-Z]+)\)", reason or "")
+    return signal.Signals[match.group(1)] if match else signal.SIGINT
+
+
+def say(*args: object, **kwargs: object) -> None:
+    """``print``, dropped where a terminal that hung up (its SIGHUP) refuses it: the work's output is on disk by
+    then, and the OSError would have cost the exit code (a traceback, exit 1)."""
+    with contextlib.suppress(OSError):
+        print(*args, **kwargs)
+
+
 def interrupted(done: str, signum: int = signal.SIGINT) -> int:
     """Print Ctrl-C's one line (``done``: what was measured or written, and what not) and return 130, the shell's
     code for SIGINT: the benchmarks' Ctrl-C was a KeyboardInterrupt traceback that said neither. Another signal
-    ``signum`` that stopped the work (sweep_bench's SIGTERM / SIGHUP) is named instead, and its code 128 + signum
+    ``signum`` that stopped the work (a SIGTERM, sweep_bench's SIGHUP) is named instead, and its code 128 + signum
     returned (what the shell reports for a CLI that signal ends)."""
-    name = "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
-    with contextlib.suppress(OSError):      # a closed terminal (its SIGHUP) refuses the line
-        print(f"interrupted ({name}): {done}", file=sys.stderr)
+    say(f"interrupted ({stop_name(signum)}): {done}", file=sys.stderr)
     return 128 + signum
+
+
+class Stopped(KeyboardInterrupt):
+    """A stop signal (SIGTERM, SIGHUP) raised as Ctrl-C's KeyboardInterrupt, so that it takes Ctrl-C's path
+    (partial output kept and marked); it carries the signal for the line and the exit code. Also raised to pass on
+    an interrupt that was caught and turned into partial output, with its signal (SIGINT too)."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+def signal_of(exc: BaseException) -> int:
+    """The signal behind a KeyboardInterrupt: a ``Stopped``'s own, else SIGINT (Ctrl-C)."""
+    return exc.signum if isinstance(exc, Stopped) else signal.SIGINT
+
+
+@contextlib.contextmanager
+def stop_signals_interrupt(signals: tuple[int, ...] = (signal.SIGTERM,)) -> Iterator[None]:
+    """Meanwhile each of ``signals`` raises ``Stopped``, i.e. takes Ctrl-C's path: by their default action a
+    ``kill`` / ``timeout`` / batch scheduler's SIGTERM ended a command at once, a training run without its status
+    marked interrupted, an evaluation without its partial results, temp files left behind. Only in the main thread
+    (the only one handlers can be set from), and only for a signal nobody handles or ignores (``nohup``'s ignored
+    SIGHUP stays ignored)."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def stop(signum: int, frame: object) -> None:
+        raise Stopped(signum)
+
+    replaced = [s for s in signals if signal.getsignal(s) is signal.SIG_DFL]
+    for s in replaced:
+        signal.signal(s, stop)
+    try:
+        yield
+    finally:
+        for s in replaced:
+            signal.signal(s, signal.SIG_DFL)

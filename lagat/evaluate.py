@@ -38,6 +38,7 @@ from lagat import plots  # noqa: E402
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
+from lagat.cli_checks import interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt  # noqa: E402
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
 from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
 from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
@@ -97,6 +98,7 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
     rates = {p.name: SSMRateAccumulator() for p in predictors} if ssm else {}
     truth = SSMRateAccumulator(truth=True) if ssm else None
     partial = False
+    stopped = ""
     t0 = time.perf_counter()
     done = 0
     try:
@@ -119,10 +121,13 @@ def evaluate_predictors(predictors: list[Predictor], scenes: list, batch_size: i
             if ssm:
                 truth.update(None, b)
             done += b.num_graphs
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:    # Ctrl-C, or a SIGTERM the CLI takes as one (stop_signals_interrupt)
         partial = True
+        stopped = f"interrupted ({stop_name(signal_of(exc))}) after {done} of {len(scenes)} scenes"
     res = {"partial": partial, "n_scenes": done, "wall_s": time.perf_counter() - t0,
            "n_target_nodes": int(sum(int(s.target_mask.sum()) for s in scenes[:done])), "predictors": {}}
+    if stopped:
+        res["partial_reason"] = stopped
     for p in predictors:
         res["predictors"][p.name] = {"probabilistic": p.probabilistic, "metrics": acc[p.name].result(),
                                      "ssm": rates[p.name].result() if ssm else None}
@@ -324,6 +329,15 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--cache-dir", default=".cache/lagat")
     add_reader_arguments(ap)
     a = ap.parse_args(argv)
+    with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: the scenes scored so far written, partial
+        try:
+            return _main(ap, a)
+        except KeyboardInterrupt as exc:    # reading the data, or writing the results
+            return interrupted(f"no complete results in {a.out}", signal_of(exc))
+
+
+def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
+    """``main``'s body: check the inputs, evaluate, write; every refused input is an error line, exit 2."""
     try:
         out = writable_folder(a.out)                # before the evaluation (or redraw), whose results it is to hold
     except OutputFolderError as exc:
@@ -389,7 +403,7 @@ def main(argv: list[str] | None = None) -> int:
     files = write_outputs({setting: res}, out, histories, inputs=inputs, start=start)
     print(markdown_table({setting: res}))
     print(json.dumps(files, indent=1))
-    return 130 if res["partial"] else 0
+    return 128 + named_signal(res.get("partial_reason")) if res["partial"] else 0
 
 
 if __name__ == "__main__":

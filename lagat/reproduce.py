@@ -24,6 +24,7 @@ import math
 import multiprocessing
 import os
 import shutil
+import signal
 import subprocess
 import sys
 import time
@@ -37,7 +38,8 @@ if __name__ == "__main__":      # python -m lagat.reproduce: before torch loads 
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint  # noqa: E402
-from lagat.cli_checks import refuse_below_one  # noqa: E402
+from lagat.cli_checks import (Stopped, interrupted, named_signal, refuse_below_one, signal_of,  # noqa: E402
+                              stop_signals_interrupt)
 from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402
                             write_outputs)
 from lagat.model import count_trainable  # noqa: E402
@@ -143,8 +145,8 @@ def _train_or_reuse(cfg: TrainConfig, train_sc, val_sc, r_max, out: Path, proven
         return {"best": out / "best.pt", "history": ck["training"]["history"],
                 "wall_s": status.get("wall_s"), "reused": True}
     res = train(cfg, train_sc, val_sc, r_max, out, provenance, resume=same)
-    if res.partial:
-        raise KeyboardInterrupt
+    if res.partial:                 # its status is marked interrupted; passed on with its signal
+        raise Stopped(res.stopped_by)
     return {"best": res.best_path, "history": res.history, "wall_s": res.wall_s, "reused": False}
 
 
@@ -185,12 +187,20 @@ def train_chain(kind: str, pre: DataSpec, fine: DataSpec, plan: Plan, common: di
     return {f"pretrain/{kind}": first, f"finetune/{kind}": second}
 
 
+_WORKER_INTERRUPTED = False     # in a training process, after its first interrupt: it starts no further chain
+
+
 def _chain_in_worker(*args) -> dict[str, dict] | None:
     """``train_chain`` in a worker process, without progress bars (parallel bars garble a terminal; every
-    epoch still prints a line); None when it was interrupted (its runs are saved for resuming)."""
+    epoch still prints a line); None when it was interrupted (its runs are saved for resuming), then at once for
+    every chain still queued, so that the parent's wait for them ends."""
+    global _WORKER_INTERRUPTED
+    if _WORKER_INTERRUPTED:
+        return None
     try:
         return train_chain(*args, progress=False)
     except KeyboardInterrupt:
+        _WORKER_INTERRUPTED = True
         return None
 
 
@@ -200,6 +210,7 @@ def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
     if jobs <= 1 or len(kinds) == 1:
         return {k: v for kind in kinds for k, v in train_chain(kind, *args).items()}
     pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(kinds)))
+    pending: list = []
     try:
         pending = [pool.apply_async(_chain_in_worker, (kind, *args)) for kind in kinds]
         runs: dict[str, dict] = {}
@@ -210,6 +221,12 @@ def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
             runs.update(got)
         pool.close()
         return runs
+    except Stopped:     # a SIGTERM to this process alone: the workers stop as at Ctrl-C (saved, marked interrupted);
+        for worker in multiprocessing.active_children():     # terminate()'s SIGTERM would kill them mid-epoch
+            os.kill(worker.pid, signal.SIGINT)
+        for res in pending:
+            res.wait(timeout=60)
+        raise
     finally:
         pool.terminate()
         pool.join()
@@ -261,8 +278,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     for k, (name, (stage, scenes, groups)) in enumerate(cases.items(), 1):
         settings[name] = evaluate_predictors(predictors(stage), scenes, plan.batch_size, desc=f"setting {k}",
                                              groups=groups)
-        if settings[name]["partial"]:     # Ctrl-C: no table and no checkpoint copied over the reference's
-            raise KeyboardInterrupt
+        if settings[name]["partial"]:     # Ctrl-C / SIGTERM: no table and no checkpoint copied over the reference's
+            raise Stopped(named_signal(settings[name]["partial_reason"]))
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
     # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).
@@ -417,12 +434,12 @@ def main(argv: list[str] | None = None) -> int:
     except OutputFolderError as exc:
         ap.exit(2, f"error: {exc}\n")
     try:
-        res = run(plan, data_dir, work_dir, out, a.seed,
-                  a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
-                  kinds=kinds, jobs=a.jobs)
-    except KeyboardInterrupt:
-        print("interrupted: finished training runs are kept and reused on the next call", file=sys.stderr)
-        return 130
+        with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: runs saved and marked, exit 143
+            res = run(plan, data_dir, work_dir, out, a.seed,
+                      a.cv_residual, a.lambda_ttc, a.threads, a.cache_dir, argv=argv,
+                      kinds=kinds, jobs=a.jobs)
+    except KeyboardInterrupt as exc:
+        return interrupted("finished training runs are kept and reused on the next call", signal_of(exc))
     print(f"wrote {out}/results.md, results.json, {', '.join(f'{k}_finetuned.pt' for k in kinds)} "
           f"({res['summary']['timing_s']['total'] / 60:.1f} min)")
     return 0

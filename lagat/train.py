@@ -33,6 +33,7 @@ from tqdm import tqdm  # noqa: E402
 
 from lagat.atomic import atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.metrics import MetricAccumulator  # noqa: E402
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
@@ -148,6 +149,7 @@ class TrainResult:
     best_val: float
     partial: bool
     wall_s: float
+    stopped_by: int | None = None   # the signal that interrupted the run (SIGINT: Ctrl-C, SIGTERM); None: finished
 
 
 VOLATILE_CONFIG = ("threads", "progress")         # not what is trained (threads: only its float rounding)
@@ -316,12 +318,11 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
                        f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
                        f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
-    except KeyboardInterrupt:
+    except KeyboardInterrupt as exc:    # Ctrl-C, or a SIGTERM where the caller took it as one (stop_signals_interrupt)
         status.update(partial=True, interrupted=True)
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
-        print(f"interrupted: {status['epochs_done']} epoch(s) saved in {out} (resume with --resume)",
-              file=sys.stderr)
-        return TrainResult(out, best_path, last_path, history, best_val, True, wall_s())
+        interrupted(f"{status['epochs_done']} epoch(s) saved in {out} (resume with --resume)", signal_of(exc))
+        return TrainResult(out, best_path, last_path, history, best_val, True, wall_s(), signal_of(exc))
     status.update(partial=False, wall_s=wall_s())
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
     return TrainResult(out, best_path, last_path, history, best_val, False, status["wall_s"])
@@ -354,6 +355,15 @@ def parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     a = parser().parse_args(argv)
+    with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: epochs saved, status interrupted, exit 143
+        try:
+            return _main(a)
+        except KeyboardInterrupt as exc:    # before the first epoch began (reading the data, building scenes)
+            return interrupted("nothing trained", signal_of(exc))
+
+
+def _main(a: argparse.Namespace) -> int:
+    """``main``'s body: the data, then training; every refused input is an error line, exit 2."""
     d = STAGES[a.stage]
     try:
         cfg = TrainConfig(stage=a.stage, model=a.model, epochs=d["epochs"] if a.epochs is None else a.epochs,
@@ -377,7 +387,7 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     print(json.dumps({"out": str(res.out_dir), "best": str(res.best_path), "best_val": res.best_val,
                       "partial": res.partial, "wall_s": round(res.wall_s, 1)}))
-    return 130 if res.partial else 0
+    return 128 + res.stopped_by if res.stopped_by is not None else 0
 
 
 if __name__ == "__main__":

@@ -38,6 +38,7 @@ from pathlib import Path
 import pandas as pd
 
 from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -424,6 +425,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     args = build_parser().parse_args(argv)
+    with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: one line, exit 143, no temp file left
+        try:
+            return _main(args)
+        except KeyboardInterrupt as exc:
+            return interrupted("the pooling did not finish" + (f"; {args.out} may hold only some of its files"
+                                                               if args.out else ""), signal_of(exc))
+
+
+def _main(args: argparse.Namespace) -> int:
+    """``main``'s body: read and check the runs, pool, write."""
     try:
         if args.out:                        # before the pooling, whose results it is to hold
             writable_folder(args.out)

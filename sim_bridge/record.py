@@ -28,6 +28,7 @@ import numpy as np
 import pandas as pd
 
 from lagat.atomic import OutputFolderError, atomic_write, read_json, writable_folder
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
@@ -252,7 +253,16 @@ def writable_out(parser: argparse.ArgumentParser, out_dir: Path) -> None:
 
 
 def main(argv: list[str] | None = None) -> int:
-    from sim_bridge.run import add_run_arguments, config_from_args, run
+    with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path (the run keeps its partial folder; exit 143)
+        try:
+            return _main(argv)
+        except KeyboardInterrupt as exc:    # before the run, or converting it (the run folder is complete then)
+            return interrupted("the recording is not written to the end", signal_of(exc))
+
+
+def _main(argv: list[str] | None) -> int:
+    """``main``'s body: check, simulate (or read ``--from-run``), convert."""
+    from sim_bridge.run import add_run_arguments, config_from_args, interrupted_exit_code, run, was_interrupted
     from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import SimulationError, resolve_net
     from sim_bridge.network import load_lane_map
@@ -324,7 +334,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"PARTIAL recording ({metrics.get('partial_reason')}): files hold the steps done", file=sys.stderr)
         for p in paths:
             rf.atomic_write_text(p.with_suffix(p.suffix + ".PARTIAL"), f"{metrics.get('partial_reason')}\n")
-        return 1
+        return interrupted_exit_code(metrics) if was_interrupted(metrics) else 1
     return 0
 
 

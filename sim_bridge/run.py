@@ -17,14 +17,14 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Iterator, Sequence
+from typing import Iterator, Sequence, TextIO
 
 import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
 from lagat.atomic import OutputFolderError, writable_folder
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import named_signal, refuse_below_one, say
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
@@ -35,19 +35,20 @@ from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation,
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
 
-#: the signals that stop a run between two steps, as partial_reason names them: Ctrl-C, and the SIGTERM of `kill`,
-#: `timeout` or a batch scheduler (its default action ended the process at once, leaving no metrics and the
-#: trajectories in an unreadable temp file)
-STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM"}
+#: the signals that stop a run between two steps, as partial_reason names them: Ctrl-C, the SIGTERM of `kill`,
+#: `timeout` or a batch scheduler, and the SIGHUP of a closed terminal (their default action ended the process at
+#: once, leaving no metrics and the trajectories in an unreadable temp file)
+STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "SIGHUP"}
 
 
 @contextlib.contextmanager
 def ctrl_c_between_steps() -> Iterator[list[str | bool]]:
-    """Ctrl-C or SIGTERM takes effect between two steps: it sets the yielded flag to its ``STOP_SIGNALS`` name,
-    which the loop turns into KeyboardInterrupt before the next step, so a partial folder's trajectories,
+    """Ctrl-C, SIGTERM or SIGHUP takes effect between two steps: it sets the yielded flag to its ``STOP_SIGNALS``
+    name, which the loop turns into KeyboardInterrupt before the next step, so a partial folder's trajectories,
     counters and observers agree (a second signal interrupts at once). Handlers can only be set in the main
-    thread; elsewhere this is inert. SIGINT is unblocked meanwhile: a process started by one that blocks it (a
-    Ray worker does, so a Ray sweep's runs inherit the mask) would otherwise never see the SIGINT that stops it."""
+    thread; elsewhere this is inert. An ignored SIGHUP (``nohup``) stays ignored. SIGINT is unblocked meanwhile: a
+    process started by one that blocks it (a Ray worker does, so a Ray sweep's runs inherit the mask) would
+    otherwise never see the SIGINT that stops it."""
     flag: list[str | bool] = [False]
     if threading.current_thread() is not threading.main_thread():
         yield flag
@@ -58,14 +59,36 @@ def ctrl_c_between_steps() -> Iterator[list[str | bool]]:
             raise KeyboardInterrupt
         flag[0] = STOP_SIGNALS[signum]
 
-    previous = {signum: signal.signal(signum, handler) for signum in STOP_SIGNALS}
+    taken = [s for s in STOP_SIGNALS if s != signal.SIGHUP or signal.getsignal(s) is signal.SIG_DFL]
+    previous = {signum: signal.signal(signum, handler) for signum in taken}
     mask = signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
     try:
         yield flag
     finally:
         signal.pthread_sigmask(signal.SIG_SETMASK, mask)
-        for signum, default in ((signal.SIGINT, signal.default_int_handler), (signal.SIGTERM, signal.SIG_DFL)):
-            signal.signal(signum, previous[signum] if previous[signum] is not None else default)
+        for signum, before in previous.items():
+            default = signal.default_int_handler if signum == signal.SIGINT else signal.SIG_DFL
+            signal.signal(signum, before if before is not None else default)
+
+
+class _Terminal:
+    """A text stream whose writes are dropped where the terminal hung up (SIGHUP; writes to it fail with EIO):
+    the progress bar's next write, or its closing one after the step, ended the run without its folder."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+
+    def write(self, text: str) -> int:
+        with contextlib.suppress(OSError):
+            return self.stream.write(text)
+        return len(text)
+
+    def flush(self) -> None:
+        with contextlib.suppress(OSError):
+            self.stream.flush()
+
+    def __getattr__(self, name: str) -> object:      # encoding, isatty, ... as the stream's
+        return getattr(self.stream, name)
 
 
 @contextlib.contextmanager
@@ -77,7 +100,7 @@ def quiet_console(enabled: bool = True) -> Iterator[object]:
     every exit path; progress and the summary are written to a duplicate of the original stderr.
     """
     if not enabled:
-        yield sys.stderr
+        yield _Terminal(sys.stderr)
         return
     sys.stdout.flush()
     sys.stderr.flush()
@@ -87,7 +110,7 @@ def quiet_console(enabled: bool = True) -> Iterator[object]:
     try:
         os.dup2(devnull, 1)
         os.dup2(devnull, 2)
-        yield terminal
+        yield _Terminal(terminal)
     finally:
         sys.stdout.flush()
         sys.stderr.flush()
@@ -95,7 +118,8 @@ def quiet_console(enabled: bool = True) -> Iterator[object]:
         os.dup2(saved_err, 2)
         for fd in (saved_out, saved_err, devnull):
             os.close(fd)
-        terminal.close()
+        with contextlib.suppress(OSError):      # the bar's last line, unflushed, to a terminal that hung up
+            terminal.close()
 
 
 class _SpeedStats:
@@ -208,25 +232,28 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
     wall = time.perf_counter() - t0
     meta.partial = partial_reason is not None
     metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, started, ssm)
+    # from here on a terminal that hung up (SIGHUP) refuses the lines: ``say`` drops them, the folder is written
     for line in role_notes(sim.lane_map):        # a user's net read without any merge / ramp lane (after SUMO's
-        print(f"note: {line}", file=sys.stderr)  # console is back; a SUMO that refused to start says only that)
+        say(f"note: {line}", file=sys.stderr)    # console is back; a SUMO that refused to start says only that)
     for line in (metrics.get("closed_loop") or {}).get("notes") or ():   # a run too short to score a horizon
-        print(f"note: {line}", file=sys.stderr)
+        say(f"note: {line}", file=sys.stderr)
     if progress:
-        print((out / rf.SUMMARY_MD).read_text(encoding="utf-8"))
+        say((out / rf.SUMMARY_MD).read_text(encoding="utf-8"))
     if error is not None:
         raise error
     return metrics
 
 
 def was_interrupted(metrics: dict) -> bool:
-    """Whether ``run`` came back partial because of Ctrl-C or SIGTERM (it keeps the partial folder and returns)."""
+    """Whether ``run`` came back partial because of Ctrl-C, SIGTERM or SIGHUP (it keeps the partial folder and
+    returns)."""
     return bool(metrics.get("partial")) and "interrupted" in str(metrics.get("partial_reason"))
 
 
 def interrupted_exit_code(metrics: dict) -> int:
-    """The shell's code for the signal that stopped an interrupted run: 143 for SIGTERM, 130 for Ctrl-C."""
-    return 128 + (signal.SIGTERM if "(SIGTERM)" in str(metrics.get("partial_reason")) else signal.SIGINT)
+    """The shell's code for the signal that stopped an interrupted run: 143 for SIGTERM, 129 for SIGHUP, 130 for
+    Ctrl-C."""
+    return 128 + named_signal(metrics.get("partial_reason"))
 
 
 def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
@@ -492,9 +519,9 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except rf.RunFolderBusy as exc:
         parser.exit(2, f"error: {exc}\n")
-    print(f"run folder: {out}")
+    say(f"run folder: {out}")
     if metrics["partial"]:
-        print(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)
+        say(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)
         return interrupted_exit_code(metrics) if was_interrupted(metrics) else 1
     return 0
 

@@ -24,13 +24,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import pandas as pd
 from tqdm import tqdm
 
 from lagat.atomic import OutputFolderError, writable_folder
-from lagat.cli_checks import refuse_below_one
+from lagat.cli_checks import refuse_below_one, say, signal_of, stop_signals_interrupt
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
@@ -270,42 +270,9 @@ def _base_row(spec: RunSpec) -> dict:
     return row
 
 
-STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)     # a ``kill PID``, a batch scheduler, a closed terminal
-
-
-class Stopped(KeyboardInterrupt):
-    """SIGTERM or SIGHUP to a local sweep: takes Ctrl-C's path through ``run_local`` with its own signal."""
-
-    def __init__(self, signum: int) -> None:
-        super().__init__(signal.Signals(signum).name)
-        self.signum = signum
-
-
-def _signum(exc: KeyboardInterrupt) -> int:
-    return exc.signum if isinstance(exc, Stopped) else signal.SIGINT
-
-
-@contextlib.contextmanager
-def stop_signals_interrupt() -> Iterator[None]:
-    """Meanwhile SIGTERM and SIGHUP raise ``Stopped``: the runs, in process groups of their own, get none of the
-    sweep's signals unless it passes them on, and had run on to their end, orphaned, without a sweep table. Only in
-    the main thread (the only one handlers can be set from), and only for a signal nobody handles or ignores
-    (``nohup``'s ignored SIGHUP stays ignored)."""
-    if threading.current_thread() is not threading.main_thread():
-        yield
-        return
-
-    def stop(signum: int, frame: object) -> None:
-        raise Stopped(signum)
-
-    replaced = [s for s in STOP_SIGNALS if signal.getsignal(s) is signal.SIG_DFL]
-    for s in replaced:
-        signal.signal(s, stop)
-    try:
-        yield
-    finally:
-        for s in replaced:
-            signal.signal(s, signal.SIG_DFL)
+#: a ``kill PID``, a batch scheduler, a closed terminal: the runs, in process groups of their own, get none of the
+#: sweep's signals unless it passes them on, and had run on to their end, orphaned, without a sweep table
+STOP_SIGNALS = (signal.SIGTERM, signal.SIGHUP)
 
 
 class LocalRuns:
@@ -330,8 +297,8 @@ class LocalRuns:
 
     def stop(self, signum: int = signal.SIGINT) -> None:
         """``signum`` to the process group of every run under way, as a terminal sends it (SIGINT: the run stops as
-        a partial run, a second one at once; SIGTERM likewise, exit 143; SIGHUP ends it at once, as it ends a lone run,
-        with any prediction worker it started); no run starts after it."""
+        a partial run, a second one at once; SIGTERM and SIGHUP likewise, exit 143 / 129, as they stop a lone run);
+        no run starts after it."""
         with self._lock:
             self._stopped = True
             for proc in self._procs:
@@ -367,8 +334,8 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
 
 
 def _ended_status(returncode: int) -> str:
-    """A run that did not finish: ``interrupted`` by SIGINT, ``terminated (SIGTERM)`` (both kept a partial folder:
-    exit 130 / 143) or ``terminated (SIGHUP)`` (it ended at once, without metrics), else ``failed``."""
+    """A run that did not finish: ``interrupted`` by SIGINT, ``terminated (SIGTERM)`` / ``(SIGHUP)`` (each kept a
+    partial folder: exit 130 / 143 / 129; or the signal killed it), else ``failed``."""
     if returncode in (130, -signal.SIGINT):
         return "interrupted"
     signum = -returncode if returncode < 0 else returncode - 128     # killed by it, or exited 128 + it
@@ -452,26 +419,25 @@ def _interrupted(rows: list[dict], specs: list[RunSpec], signum: int = signal.SI
 def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
     """Each run is a subprocess; threads only wait on them, so the pool never shares libsumo. On Ctrl-C (or any
     SIGINT to the sweep) the runs under way get it from the sweep (``LocalRuns``: they stop and keep partial
-    folders; a second Ctrl-C is passed on too); a SIGTERM or SIGHUP to the sweep is passed on likewise and ends
-    them at once (``stop_signals_interrupt``). No further run starts, and ``SweepInterrupted`` carries the rows so
-    far and the signal."""
+    folders; a second Ctrl-C is passed on too); a SIGTERM or SIGHUP to the sweep (``stop_signals_interrupt``) is
+    passed on likewise. No further run starts, and ``SweepInterrupted`` carries the rows so far and the signal."""
     rows: list[dict] = []
     runs = LocalRuns()
     pool = ThreadPoolExecutor(max_workers=workers)
-    with stop_signals_interrupt():
+    with stop_signals_interrupt(STOP_SIGNALS):
         futures = [pool.submit(execute, s, str(out_root), runs) for s in specs]
         try:
             for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
                 rows.append(fut.result())
         except KeyboardInterrupt as exc:
-            signum = _signum(exc)
+            signum = signal_of(exc)
             runs.stop(signum)
             while True:
                 try:
                     pool.shutdown(wait=True, cancel_futures=True)  # the runs under way end, each with its row
                     break
                 except KeyboardInterrupt as again:                 # a second signal is passed on too
-                    signum = _signum(again)
+                    signum = signal_of(again)
                     runs.stop(signum)
             raise _interrupted([f.result() for f in futures if f.done() and not f.cancelled()], specs,
                                signum) from None
@@ -620,10 +586,9 @@ def main(argv: list[str] | None = None) -> int:
         table = write_table(exc.rows, out_root)
         finished = int(table["status"].isin(["ok", "skipped"]).sum())
         plot_table(table, out_root, note=f"INTERRUPTED: {finished} of {len(table)} runs finished")
-        with contextlib.suppress(OSError):      # a closed terminal (its SIGHUP) refuses the line
-            print(f"sweep {spec.name} INTERRUPTED ({signal.Signals(exc.signum).name}): "
-                  f"{table['status'].value_counts().to_dict()} → {out_root}/sweep.csv (run the same command again "
-                  "to resume)", file=sys.stderr)
+        say(f"sweep {spec.name} INTERRUPTED ({signal.Signals(exc.signum).name}): "       # a closed terminal: dropped
+            f"{table['status'].value_counts().to_dict()} → {out_root}/sweep.csv (run the same command again to "
+            "resume)", file=sys.stderr)
         return 128 + exc.signum       # the shell's code for a process a signal ended (130: Ctrl-C)
     table = write_table(rows, out_root)
     plot_table(table, out_root)

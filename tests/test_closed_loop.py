@@ -595,3 +595,26 @@ def test_a_run_from_python_gives_torch_its_thread_count_back(tmp_path: Path) -> 
         assert cl["torch_threads"] == 1 and torch.get_num_threads() == 3
     finally:
         torch.set_num_threads(before)
+
+
+def test_sigterm_to_the_pool_is_one_line_and_exit_143(w2_run: Path, tmp_path: Path) -> None:
+    """A SIGTERM ended sim_bridge.pool at once (returncode -15; a temp file of the one being written left in --out),
+    Ctrl-C with a KeyboardInterrupt traceback. Now both are one line saying the pooling did not finish, exit 143 /
+    130, no temp file left."""
+    import time
+    out = tmp_path / "pooled"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.pool", str(w2_run), "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 60
+        while not out.is_dir() and time.time() < deadline:      # made once the imports are done: seconds of work left
+            time.sleep(0.05)
+        time.sleep(0.3)
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err[-2000:]
+    assert err.splitlines() == [f"interrupted (SIGTERM): the pooling did not finish; {out} may hold only some of its "
+                                "files"], err[-2000:]
+    assert not list(out.glob(".*.tmp"))

@@ -326,3 +326,34 @@ def test_the_figures_are_redrawn_from_results_json_alone(tmp_path, capsys):
         assert main(["--redraw", str(tmp_path / bad), "--out", str(tmp_path / "x")]) == 2
         err = capsys.readouterr().err
         assert pattern in err and "Traceback" not in err, err
+
+
+def test_sigterm_mid_evaluation_writes_the_scenes_scored_so_far_marked_partial(tmp_path):
+    """The SIGTERM of `kill`, `timeout` or a batch scheduler ended lagat.evaluate at once (returncode -15, nothing
+    written); Ctrl-C writes what it has. Now a SIGTERM does the same: results.json / results.md partial, with the
+    reason, and exit 143."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from fixtures_data import NGSIM_SAMPLE
+    from processes import output_until
+    out = tmp_path / "eval"
+    proc = subprocess.Popen([sys.executable, "-m", "lagat.evaluate", "--checkpoint",
+                             str(REPO / "results" / "reference" / "lagat_finetuned.pt"), "--data", str(NGSIM_SAMPLE),
+                             "--split", "all", "--batch-size", "1", "--threads", "1", "--out", str(out),
+                             "--cache-dir", str(tmp_path / "cache")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        output_until(proc, "/253 [")                    # the scoring's bar: one scene a batch, ~5 s of them
+        time.sleep(1.0)
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143 and b"Traceback" not in err, (proc.returncode, err.decode()[-2000:])
+    res = json.loads((out / "results.json").read_text())
+    (setting,) = res["settings"].values()
+    assert res["partial"] is True and setting["partial_reason"].startswith("interrupted (SIGTERM) after ")
+    assert setting["partial_reason"].endswith(" of 253 scenes") and 0 < setting["n_scenes"] < 253
+    assert "**PARTIAL**" in (out / "results.md").read_text() and not list(out.glob(".*.tmp"))

@@ -301,3 +301,30 @@ def test_from_run_whose_trajectories_lack_a_column_names_file_and_column(tmp_pat
     err = capsys.readouterr().err
     assert exc.value.code == 2 and err.startswith(f"error: {path}: missing column(s) ['vclass']")
     assert len(err.strip().splitlines()) == 1
+
+
+def test_sigterm_mid_recording_keeps_the_partial_recording_and_exits_143(tmp_path: Path) -> None:
+    """A SIGTERM to record mid-run stopped the run as Ctrl-C does (its partial recording written and marked), but
+    record exited 1 for it, as for a SUMO error; now 143 (Ctrl-C: 130), as sim_bridge.run."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    out = tmp_path / "rec"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.record", "--scenario", "sqm_w2", "--format", "ute",
+                             "--warmup", "5", "--duration", "3600", "--no-progress", "--out", str(out)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while not (out / "sqm_w2_seed1_run" / rf.ROUTES_XML).is_file() and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(2.0)                                     # well inside the hour's measured window
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err.decode()[-2000:]
+    assert "PARTIAL recording (interrupted (SIGTERM) at measured step " in err.decode()
+    csv = out / "sqm_w2_seed1.csv"
+    assert len(pd.read_csv(csv)) > 0 and (out / "sqm_w2_seed1.csv.PARTIAL").read_text().startswith("interrupted")

@@ -185,3 +185,43 @@ def test_bad_numbers_are_refused_before_recording(monkeypatch, capsys, argv, pat
     with pytest.raises(SystemExit) as exc:
         rp.main(["--quick", *argv])
     assert exc.value.code == 2 and re.search(pattern, capsys.readouterr().err)
+
+
+@pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
+def test_sigterm_stops_the_training_processes_as_ctrl_c_does(tmp_path):
+    """A SIGTERM to lagat.reproduce ended it at once (returncode -15), and its pool's terminate() killed the training
+    processes mid-epoch, their status.json not marked interrupted. Now it is Ctrl-C's path: the processes are
+    stopped as at Ctrl-C (each run saved and marked interrupted; the queued chain not started), one line, exit 143,
+    no process of it left."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+    from processes import output_until, session_state
+    data, runs = tmp_path / "data", tmp_path / "runs"
+    _sample_recordings(data)
+    proc = subprocess.Popen([sys.executable, "-m", "lagat.reproduce", "--quick", "--jobs", "2", "--pretrain-epochs",
+                             "50", "--threads", "1", "--stride", "20", "--data-dir", str(data), "--work-dir", str(runs),
+                             "--out", str(tmp_path / "ref"), "--cache-dir", str(tmp_path / "cache")],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
+    try:
+        seen = output_until(proc, " epoch 1: ", timeout=180, count=2)    # both processes in their 50 epochs
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        proc.kill()
+    err = seen + err.decode()
+    assert proc.returncode == 143 and "Traceback" not in err, (proc.returncode, err[-3000:])
+    # (not the last line: the resource tracker may add a leaked-semaphore warning of the pool, as at Ctrl-C)
+    assert ("interrupted (SIGTERM): finished training runs are kept and reused on the next call"
+            in err.splitlines()), err[-3000:]
+    started = sorted(p.name for p in runs.iterdir())
+    assert started == ["pretrain-lagat", "pretrain-nolane"], started      # two processes; lstm's chain queued
+    for name in started:
+        assert json.loads((runs / name / "status.json").read_text())["interrupted"] is True, name
+    assert not list(runs.glob("*/.*.tmp"))
+    deadline = time.time() + 10                          # the pool's resource tracker ends just after it
+    while session_state(proc.pid) == "alive" and time.time() < deadline:
+        time.sleep(0.2)
+    assert session_state(proc.pid) == "gone"

@@ -648,3 +648,87 @@ def test_cli_with_more_threads_lets_idle_openmp_threads_sleep(tmp_path: Path) ->
     assert proc.returncode == 0, proc.stderr
     spins = [line.split("=")[1].strip() for line in proc.stderr.splitlines() if "GOMP_SPINCOUNT" in line]
     assert len(spins) == 2 and spins[-1] == "'0'", spins
+
+
+
+def _drain(terminal: int) -> None:
+    """Read what a run wrote to its pseudo-terminal so far: a full one would block its writes."""
+    import contextlib
+    import select
+    with contextlib.suppress(OSError):
+        while select.select([terminal], [], [], 0)[0] and os.read(terminal, 65536):
+            pass
+
+
+def _run_on_a_terminal(out: Path) -> tuple[subprocess.Popen, int]:
+    """A long CLI run (``_start_long_run``'s) with a pseudo-terminal as its controlling terminal and its stdin,
+    stdout and stderr, as from an interactive shell; returned with the terminal's master end once SUMO started."""
+    import fcntl
+    import pty
+    import termios
+    import time
+    master, slave = pty.openpty()
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
+                             "--warmup", "5", "--duration", "3600", "--seed", "2", "--out", str(out)], cwd=REPO,
+                            stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
+                            preexec_fn=lambda: fcntl.ioctl(0, termios.TIOCSCTTY, 0))
+    os.close(slave)
+    deadline = time.time() + 60
+    while not (out / "routes.rou.xml").is_file() and time.time() < deadline:
+        _drain(master)
+        time.sleep(0.2)
+    return proc, master
+
+
+@pytest.mark.parametrize("how", ["kill", "terminal closed"])
+def test_sighup_leaves_a_partial_folder_as_sigterm_does(tmp_path: Path, how: str) -> None:
+    """A SIGHUP (``kill -HUP``, or the terminal closing: its master end closed, so that the run's later writes to
+    it fail) ended a lone run at once: no metrics.json, the trajectories in an unreadable temp file. Now it stops
+    as for SIGTERM (a partial folder, exit 129), and the lines it can no longer print (its progress bar, summary,
+    'run folder:') do not fail it."""
+    import time
+    out = tmp_path / "run"
+    proc, master = _run_on_a_terminal(out)
+    try:
+        deadline = time.time() + 2.0                         # well inside the 3600 s measured window
+        while time.time() < deadline:
+            _drain(master)
+            time.sleep(0.1)
+        if how == "kill":
+            os.kill(proc.pid, signal.SIGHUP)
+            deadline = time.time() + 120
+            while proc.poll() is None and time.time() < deadline:
+                _drain(master)
+                time.sleep(0.1)
+        os.close(master)                                     # a hang-up of the terminal: SIGHUP to the run
+        proc.wait(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signal.SIGHUP
+    m = json.loads((out / rf.METRICS_JSON).read_text())
+    assert m["partial"] is True and m["partial_reason"].startswith("interrupted (SIGHUP) at measured step ")
+    assert pd.read_parquet(out / rf.TRAJECTORIES)["frame"].nunique() == m["sim"]["steps"] > 0
+    assert "PARTIAL RUN" in (out / rf.SUMMARY_MD).read_text()
+
+
+def test_a_sighup_ignored_by_nohup_stays_ignored(tmp_path: Path) -> None:
+    """Under ``nohup`` (SIGHUP ignored) a run goes on through a SIGHUP; a SIGTERM still stops it."""
+    import time
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
+                             "--warmup", "5", "--duration", "3600", "--out", str(out)], cwd=REPO,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            preexec_fn=lambda: signal.signal(signal.SIGHUP, signal.SIG_IGN))
+    try:
+        deadline = time.time() + 60
+        while not (out / "routes.rou.xml").is_file() and time.time() < deadline:
+            time.sleep(0.2)
+        time.sleep(1.0)
+        os.kill(proc.pid, signal.SIGHUP)
+        time.sleep(1.5)
+        assert proc.poll() is None
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143, err.decode()[-2000:]

@@ -246,3 +246,35 @@ def test_data_without_a_full_5s_future_is_refused_with_the_reason(tmp_path, caps
     tr, va = _data()
     with pytest.raises(ValueError, match="no validation target has a full 5 s future"):
         train(_cfg(epochs=1), tr, synthetic_scenes(4, seed=3, n=6, fut_valid=30), 60.0, tmp_path / "v")
+
+
+def test_sigterm_mid_training_takes_the_ctrl_c_path(tmp_path):
+    """The SIGTERM of `kill`, `timeout` or a batch scheduler ended lagat.train at once (returncode -15): no line,
+    status.json not marked interrupted. Now it is Ctrl-C's path: the epochs done saved, the status interrupted,
+    one line, exit 143, and the run resumes from its last.pt."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    from fixtures_data import NGSIM_SAMPLE
+    from processes import output_until
+    out = tmp_path / "t"
+    common = ["pretrain", "--data", str(NGSIM_SAMPLE), "--out", str(out), "--threads", "1", "--no-progress",
+              "--cache-dir", str(tmp_path / "cache")]
+    proc = subprocess.Popen([sys.executable, "-m", "lagat.train", *common, "--epochs", "50"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    try:
+        seen = output_until(proc, "epoch 1: ")           # 50 epochs of ~0.5 s: far from the end
+        os.kill(proc.pid, signal.SIGTERM)
+        stdout, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    err = seen + err.decode()
+    assert proc.returncode == 143 and "Traceback" not in err, (proc.returncode, err)
+    status = json.loads((out / "status.json").read_text())
+    assert status["partial"] is True and status["interrupted"] is True and 1 <= status["epochs_done"] < 50
+    assert err.strip().splitlines()[-1] == (f"interrupted (SIGTERM): {status['epochs_done']} epoch(s) saved in {out} "
+                                            "(resume with --resume)")
+    assert json.loads(stdout)["partial"] is True and not list(out.glob(".*.tmp"))
+    assert main([*common, "--epochs", str(status["epochs_done"] + 1), "--resume"]) == 0
+    assert json.loads((out / "status.json").read_text())["epochs_done"] == status["epochs_done"] + 1
