@@ -5,6 +5,7 @@ Files are made group/world-readable (mkstemp creates 0600) because checkpoints, 
 """
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import tempfile
@@ -73,7 +74,28 @@ def writable_folder(path: str | Path, flag: str = "--out") -> Path:
     """``path``, made with its parents and shown writable by a temp file in it, or ``OutputFolderError`` naming
     ``flag``: a file at that path, a file above it, no permission or a read-only disk were a FileExistsError /
     PermissionError traceback, some only after the work whose results it was to hold (an evaluation)."""
-    path = Path(path)
+    return writable_folders((path, flag))[0]
+
+
+def writable_folders(*folders: tuple[str | Path, str]) -> list[Path]:
+    """Each ``(path, flag)`` as ``writable_folder`` makes it, or ``OutputFolderError`` for the first that cannot be
+    made; the folders this call made before it are removed again, so that a command refused for its third folder
+    (``lagat.reproduce --work-dir``) leaves no empty first and second one behind."""
+    made: list[Path] = []
+    try:
+        for path, flag in folders:
+            path = Path(path)
+            made += reversed([p for p in (path, *path.parents) if not p.exists()])    # outermost first
+            _make_writable(path, flag)
+    except OutputFolderError:
+        for folder in reversed(made):
+            with contextlib.suppress(OSError):        # only empty folders: nothing of anyone's is removed
+                folder.rmdir()
+        raise
+    return [Path(path) for path, _ in folders]
+
+
+def _make_writable(path: Path, flag: str) -> None:
     try:
         path.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=path).close()
@@ -82,4 +104,3 @@ def writable_folder(path: str | Path, flag: str = "--out") -> Path:
         what = (f"cannot write into this folder {reason}" if path.is_dir() else
                 "a file, not a folder" if path.exists() else f"cannot make this folder {reason}")
         raise OutputFolderError(f"{flag} {path}: {what}") from None
-    return path

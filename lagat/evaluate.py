@@ -261,9 +261,7 @@ def redraw(results_json: str | Path, out: str | Path) -> dict[str, str]:
     if "loss_histories" not in payload:
         print(f"note: {results_json} holds no loss_histories (written before they were kept): no loss curves",
               file=sys.stderr)
-    out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    return write_figures(settings, out, payload.get("loss_histories"))
+    return write_figures(settings, writable_folder(out), payload.get("loss_histories"))
 
 
 def _checkpoint_predictors(specs: list[str]) -> list[Predictor]:
@@ -337,18 +335,14 @@ def main(argv: list[str] | None = None) -> int:
 
 
 def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
-    """``main``'s body: check the inputs, evaluate, write; every refused input is an error line, exit 2."""
-    try:
-        out = writable_folder(a.out)                # before the evaluation (or redraw), whose results it is to hold
-    except OutputFolderError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    """``main``'s body: check the inputs, evaluate, write; every refused input is an error line, exit 2, and
+    leaves no new --out (it is made after the inputs' checks, before the evaluation whose results it is to hold)."""
     if a.redraw is not None:
         if a.checkpoint or a.data:
             ap.error("--redraw draws from the results.json alone: not with --checkpoint / --data")
         try:
-            print(json.dumps(redraw(a.redraw, out), indent=1))
-        except DataError as exc:                    # missing, damaged or no evaluation output: names the file
+            print(json.dumps(redraw(a.redraw, a.out), indent=1))
+        except (DataError, OutputFolderError) as exc:   # missing, damaged or no evaluation output: names the file
             print(f"error: {exc}", file=sys.stderr)
             return 2
         return 0
@@ -387,6 +381,11 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
     if not scenes:
         print(f"error: {', '.join(map(str, a.data))}: no evaluation scenes with target vehicles in split "
               f"{a.split!r} (is the data too short for a 30-frame history + future?)", file=sys.stderr)
+        return 2
+    try:
+        out = writable_folder(a.out)
+    except OutputFolderError as exc:
+        print(f"error: {exc}", file=sys.stderr)
         return 2
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
     setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"

@@ -45,7 +45,7 @@ from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, mar
 from lagat.model import count_trainable  # noqa: E402
 from lagat.predictors import ModelPredictor  # noqa: E402
 from lagat.provenance import start_record  # noqa: E402
-from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder  # noqa: E402
+from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folders  # noqa: E402
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
 KINDS = ("lagat", "nolane", "lstm")
@@ -428,9 +428,9 @@ def main(argv: list[str] | None = None) -> int:
     kinds = tuple(k for k in KINDS if k in a.models)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
     try:
-        out = writable_folder(a.out or (base / "reference" if a.quick else Path("results/reference")))
-        data_dir = writable_folder(a.data_dir or base / "data", "--data-dir")
-        work_dir = writable_folder(a.work_dir or base / "runs", "--work-dir")
+        out, data_dir, work_dir = writable_folders(     # all or none: a refused one leaves no other made
+            (a.out or (base / "reference" if a.quick else Path("results/reference")), "--out"),
+            (a.data_dir or base / "data", "--data-dir"), (a.work_dir or base / "runs", "--work-dir"))
     except OutputFolderError as exc:
         ap.exit(2, f"error: {exc}\n")
     try:

@@ -218,7 +218,6 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     if not val_scenes:
         raise ValueError(f"{source}no validation scenes: the split gave the validation part no samples")
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
     threads = set_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     model, _ = build_model(cfg, train_scenes)
@@ -252,12 +251,13 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         if (out / "status.json").is_file():
             earlier_s = float(read_json(out / "status.json").get("wall_s", 0.0))
     else:   # a fresh start: an earlier run's checkpoints must not be taken for this run's (resume, reuse)
-        if last_path.is_file() or best_path.is_file():
+        if last_path.is_file() or best_path.is_file():   # (an --out under a file has none: its error comes below)
             print(f"note: {out} held an earlier training run; its checkpoints are replaced by this run's "
                   "(--resume continues one)", file=sys.stderr)
-        for stale in (last_path, best_path):
-            stale.unlink(missing_ok=True)
+            for stale in (last_path, best_path):
+                stale.unlink(missing_ok=True)
     check_full_futures(val_scenes, "validation", source)
+    writable_folder(out)        # once the checks passed: a refused training leaves no new --out (OutputFolderError)
     meta = {"stage": cfg.stage, "config": asdict(cfg), "init_sha256": init_digest(cfg),
             "n_train_scenes": len(train_scenes),
             "n_val_scenes": len(val_scenes),
@@ -374,15 +374,14 @@ def _main(a: argparse.Namespace) -> int:
         init_r_max = init["r_max"] if init else None
         if init and a.cv_residual != bool(init["model_config"].get("cv_residual")):
             cfg = replace(cfg, cv_residual=bool(init["model_config"].get("cv_residual")))
-        out = writable_folder(a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}")
         from lagat.samples import load_dataset     # the data layer, imported only by the CLI that needs it
         ds = load_dataset(a.data, format=a.format, stride=a.stride, split=d["split"], split_seed=a.split_seed,
                           r_max=init_r_max, cache_dir=a.cache_dir, reader_options=reader_options(a))
         for line in ds.report.note_lines():
             print(line, file=sys.stderr)
-        res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max, out, provenance=ds.provenance,
-                    resume=a.resume)
-    except (ValueError, CheckpointError) as exc:    # DataError is a ValueError: it names file, column, row
+        res = train(cfg, ds.scenes("train"), ds.scenes("val"), ds.r_max,      # train() makes --out, after its checks
+                    a.out or f"results/train/{a.stage}-{a.model}-s{a.seed}", provenance=ds.provenance, resume=a.resume)
+    except (ValueError, CheckpointError) as exc:    # DataError, OutputFolderError: ValueErrors naming what
         print(f"error: {exc}", file=sys.stderr)
         return 2
     print(json.dumps({"out": str(res.out_dir), "best": str(res.best_path), "best_val": res.best_val,

@@ -45,3 +45,33 @@ def test_an_output_folder_that_cannot_be_made_is_one_error_line(tmp_path: Path, 
     reason = "cannot make this folder (Not a directory)" if under else "a file, not a folder"
     assert capsys.readouterr().err.splitlines()[-1] == f"error: {flag} {target}: {reason}"
     assert blocker.read_text() == "the user's"
+
+
+# module, a command line refused for an input (not its output folder), which made its output folders first
+REFUSED = [
+    ("lagat.evaluate", ["--checkpoint", "no-such.pt", "--data", str(NGSIM_SAMPLE)]),   # default --out results/evaluate
+    ("lagat.evaluate", ["--redraw", "no-such.json", "--out", "figures"]),
+    ("lagat.reproduce", ["--quick", "--work-dir", "notes.txt/runs"]),                  # after --out and --data-dir
+    ("lagat.train", ["pretrain", "--data", "short.csv"]),                              # default --out results/train/…
+    ("lagat.train", ["pretrain", "--data", str(NGSIM_SAMPLE), "--resume", "--out", "t"]),
+]
+
+
+@pytest.mark.parametrize("module, argv", REFUSED, ids=["evaluate no checkpoint", "evaluate --redraw no file",
+                                                        "reproduce --work-dir under a file", "train too short data",
+                                                        "train --resume nothing"])
+def test_a_refused_command_leaves_no_new_folder(tmp_path: Path, monkeypatch, capsys, module: str,
+                                                argv: list[str]) -> None:
+    """lagat.evaluate made its (default) --out before the checkpoint or the --redraw file was checked, lagat.train
+    before its data was read (or --resume found no last.pt), lagat.reproduce --out and --data-dir before refusing
+    --work-dir: each refused command left empty folders behind. Now the inputs are checked first."""
+    cwd = tmp_path / "cwd"
+    cwd.mkdir()
+    monkeypatch.chdir(cwd)
+    (cwd / "notes.txt").write_text("the user's")
+    (cwd / "short.csv").write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))  # no window
+    before = sorted(cwd.rglob("*"))
+    extra = ["--cache-dir", str(tmp_path / "cache")] if module == "lagat.train" else []
+    assert _exit_code(module, [*argv, *extra]) == 2
+    assert capsys.readouterr().err.splitlines()[-1].startswith("error: ")
+    assert sorted(cwd.rglob("*")) == before
