@@ -24,7 +24,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor, as_completed
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import pandas as pd
 from tqdm import tqdm
@@ -155,6 +155,31 @@ def _check_scenarios(scenarios: list[str], path: Path) -> dict[str, ScenarioConf
     return configs
 
 
+def _check_settings(configs: dict[str, ScenarioConfig], duration: float | None, warmup: float | None,
+                    seeds: list[int], seed_key: str, scales: list[float], drivers: list[tuple[str, float]],
+                    path: Path) -> None:
+    """Refuse a duration, warm-up (``extra_args``), seed, demand scale or driver value that a run would refuse, by
+    the runs' own checks (``ScenarioConfig.with_overrides``, ``with_demand_scale``, ``with_vtype_params``) on each
+    scenario, naming the key: ``duration = -5`` or ``seed = [-1]`` loaded, and every run failed on its own."""
+    for config in configs.values():
+        _refuse_as(path, "sweep.duration", lambda: config.with_overrides(duration_s=duration))
+        _refuse_as(path, "sweep.extra_args", lambda: config.with_overrides(warmup_s=warmup))
+        for seed in seeds:
+            _refuse_as(path, seed_key, lambda: config.with_overrides(seed=seed))
+        for scale in scales:
+            _refuse_as(path, "grid.demand_scale", lambda: config.with_demand_scale(scale))
+        for key, value in drivers:
+            _refuse_as(path, f"grid.driver.{key}", lambda: config.with_vtype_params({key: value}))
+
+
+def _refuse_as(path: Path, key: str, check: Callable[[], object]) -> None:
+    """``check()``; its ScenarioError as the SweepSpecError of ``key``."""
+    try:
+        check()
+    except ScenarioError as exc:
+        raise SweepSpecError(f"{path}: key {key!r}: {exc}") from None
+
+
 def _check_predictors(predictors: list[str], scenarios: dict[str, ScenarioConfig], given: str | None, path: Path,
                       find_modules: bool) -> None:
     """Refuse a ``grid.predictor`` value that its runs would refuse (an unknown name, a missing checkpoint, a
@@ -217,7 +242,10 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
         duration = float(duration)
     extra = tuple(_as_list(sweep.get("extra_args", []), path, "sweep.extra_args", str))
     extra_parsed = _check_extra_args(extra, predictors, path)
-    _check_predictors(predictors, _check_scenarios(scenarios, path), extra_parsed.checkpoint, path, find_modules)
+    configs = _check_scenarios(scenarios, path)
+    _check_settings(configs, duration, extra_parsed.warmup, seeds, "grid.seed" if "seed" in grid else "sweep.base_seed",
+                    scales, [value for axis in driver_axes for value in axis], path)
+    _check_predictors(predictors, configs, extra_parsed.checkpoint, path, find_modules)
     runs = [RunSpec(scenario=s, seed=seed, demand_scale=ds, predictor=p, driver=tuple(drv),
                     duration=duration, extra_args=extra)
             for s, ds, seed, p, *drv in itertools.product(scenarios, scales, seeds, predictors, *driver_axes)]

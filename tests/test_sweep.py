@@ -88,6 +88,19 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
      "grid.predictor': value 'mine=no_such_module_q:P': predictor 'mine' [(]no_such_module_q:P[)]: cannot import no_such_module_q"),
     ('[sweep]\nextra_args = ["--checkpoint", "no/such.pt"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
      "sweep.extra_args': --checkpoint no/such.pt: file not found"),
+    # the runs' own checks of their settings (ScenarioConfig.with_overrides & co.): loaded, and every run failed
+    ('[sweep]\nduration = -5\n[grid]\nscenario = ["sqm_w2"]',
+     "spec.toml: key 'sweep.duration': duration_s [(]--duration[)]: bad value -5.0 [(]must be > 0[)]"),
+    ('[sweep]\nduration = 0.01\n[grid]\nscenario = ["sqm_w2"]', "'sweep.duration': duration_s [(]--duration[)]: 0.01 is shorter than one 0.1 s step"),
+    ('[grid]\nscenario = ["sqm_w2"]\nseed = [1, -1]',
+     "spec.toml: key 'grid.seed': seed [(]--seed[)]: bad value -1 [(]must be within [[]0, 2147483647[]][)]"),
+    ('[sweep]\nbase_seed = -3\n[grid]\nscenario = ["sqm_w2"]', "'sweep.base_seed': seed [(]--seed[)]: bad value -3"),
+    ('[sweep]\nextra_args = ["--warmup", "-3"]\n[grid]\nscenario = ["sqm_w2"]',
+     "'sweep.extra_args': warmup_s [(]--warmup[)]: bad value -3.0"),
+    ('[grid]\nscenario = ["sqm_w2"]\ndemand_scale = [1.0, -1.0]', "'grid.demand_scale': [^ ]*sqm_w2.toml: --demand-scale -1.0: must be"),
+    ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_assertive.tau" = [0.5, -1.0]',
+     "'grid.driver.car_assertive.tau': [^ ]*sqm_w2.toml: --set car_assertive.tau=-1: vtype 'car_assertive', "
+     "parameter 'tau': bad value -1.0 [(]must be > 0[)]"),
 ])
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
