@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import math
 import os
+import shlex
 import sys
 import tempfile
 import weakref
@@ -385,8 +386,9 @@ class Simulation:
                     f.write(text.rstrip("\n") + "\n" if text else "")
                     if str(exc) not in text:
                         f.write(f"Error: {exc}\n")
-                raise SimulationStartError(f"SUMO failed to start: {start_error(exc, text)} "
-                                           f"(command: {' '.join(args)}; SUMO's messages are in {log})") from exc
+                    f.write(f"command: {shlex.join(args)}\n")   # ~1,000 characters: it buried the cause in the line
+                raise SimulationStartError(f"SUMO failed to start: {start_error(exc, text)} (SUMO's messages and "
+                                           f"its command line are in {log})") from exc
             os.write(2, _read_back(captured).encode())   # its load-time warnings, where they would have gone
         self._running = True
         global _ACTIVE

@@ -297,6 +297,23 @@ def test_sumo_refusing_to_start_is_an_error_with_its_reason_and_no_metrics(tmp_p
     assert "Attribute tau" in (out / rf.SUMO_LOG).read_text() and (out / rf.CONFIG_JSON).is_file()
 
 
+def test_a_sumo_start_error_line_is_short_with_the_command_in_sumo_log(tmp_path: Path, capsys) -> None:
+    """A routes file with a typo'd edge: the error line held SUMO's whole command (~1,000 characters), burying the
+    cause; now the line is SUMO's message and where its messages and the command line are, the command in sumo.log."""
+    from loop_nets import build_single_lane_net
+    net, routes, out = build_single_lane_net(tmp_path / "net"), tmp_path / "typo.rou.xml", tmp_path / "run"
+    routes.write_text('<routes><vType id="car"/><route id="r" edges="e_typo"/>'
+                      '<flow id="f" type="car" route="r" begin="0" end="10" vehsPerHour="600"/></routes>')
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "10", "--out", str(out), "--no-predict"])
+    err = capsys.readouterr().err
+    assert rc == 1 and err == (f"error: SUMO failed to start: The edge 'e_typo' within the route 'r' is not known.; The "
+                               f"route can not be build. (SUMO's messages and its command line are in "
+                               f"{out / rf.SUMO_LOG})\n"), err
+    log = (out / rf.SUMO_LOG).read_text().splitlines()
+    assert log[0] == "Error: The edge 'e_typo' within the route 'r' is not known."
+    assert log[-1].startswith(f"command: sumo -n {net} -r {routes} --begin 0 --end 10 ")
+
+
 NODES = """<nodes><node id="a" x="0" y="0"/><node id="b" x="200" y="0"/><node id="c" x="400" y="0"/></nodes>"""
 EDGES = """<edges><edge id="A" from="a" to="b" numLanes="3" speed="25"/><edge id="B" from="b" to="c" numLanes="2" speed="25"/></edges>"""
 CONS = """<connections><connection from="A" to="B" fromLane="1" toLane="0"/><connection from="A" to="B" fromLane="2" toLane="1"/></connections>"""
