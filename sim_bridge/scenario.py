@@ -7,6 +7,7 @@ so that a typo never silently falls back to a SUMO default: an unknown key or a 
 """
 from __future__ import annotations
 
+import difflib
 import math
 import numbers
 import tomllib
@@ -504,8 +505,17 @@ def list_scenarios(scenario_dir: Path = SCENARIO_DIR) -> list[str]:
     return sorted(p.stem for p in scenario_dir.glob("*.toml"))
 
 
+def _did_you_mean(name: str, valid: list[str]) -> str:
+    """``; did you mean 'sqm_w2'?`` for a name close to one of ``valid`` (another case, ``-`` for ``_``, a
+    ``.toml`` suffix, a typo), else empty."""
+    key = Path(name).name.lower().removesuffix(".toml").replace("-", "_")
+    match = difflib.get_close_matches(key, valid, n=1)
+    return f"; did you mean {match[0]!r}?" if match else ""
+
+
 def scenario_path(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> Path:
-    """Resolve a scenario name (``sqm_w2``) or a path to a .toml; unknown names list the valid ones."""
+    """Resolve a scenario name (``sqm_w2``) or a path to a .toml; unknown names list the valid ones (and the one
+    meant, where one is close: ``SQM_W2``, ``sqm-w2``, ``sqm_w2.toml`` outside scenarios/)."""
     p = Path(name_or_path)
     if p.suffix == ".toml" and p.is_file():
         return p
@@ -515,7 +525,9 @@ def scenario_path(name_or_path: str, scenario_dir: Path = SCENARIO_DIR) -> Path:
     if not scenario_dir.is_dir():   # a non-editable install: scenarios/ and results/ stay in the checkout
         raise ScenarioError(f"unknown scenario {name_or_path!r}: no scenario folder {scenario_dir} (the package is "
                             f"used from its checkout: pip install -e . there; or give a path to a .toml)")
-    raise ScenarioError(f"unknown scenario {name_or_path!r}; valid scenarios: {', '.join(list_scenarios(scenario_dir))}")
+    valid = list_scenarios(scenario_dir)
+    raise ScenarioError(f"unknown scenario {name_or_path!r}; valid scenarios: {', '.join(valid)}"
+                        f"{_did_you_mean(name_or_path, valid)}")
 
 
 def read_toml(path: Path, error: type[ValueError] = ScenarioError) -> dict:

@@ -52,6 +52,23 @@ def test_unknown_scenario_lists_valid_names() -> None:
         load_scenario("nope")
 
 
+@pytest.mark.parametrize("name", ["SQM_W2", "sqm-w2", "sqm_w2.toml", "sqmw2"])
+def test_a_name_close_to_a_scenario_says_which_one_was_meant(name: str, tmp_path: Path, monkeypatch) -> None:
+    """Another case, a dash, a .toml suffix without a path (from another folder) or a typo: the valid names were
+    listed, the one meant not pointed at."""
+    monkeypatch.chdir(tmp_path)          # no sqm_w2.toml here: the name is looked up in scenarios/
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario(name)
+    assert str(exc.value) == (f"unknown scenario {name!r}; valid scenarios: i80, sqm_w1, sqm_w2, us101; "
+                              "did you mean 'sqm_w2'?")
+
+
+def test_a_name_close_to_none_gets_no_guess() -> None:
+    with pytest.raises(ScenarioError) as exc:
+        load_scenario("no_such_site")
+    assert str(exc.value) == "unknown scenario 'no_such_site'; valid scenarios: i80, sqm_w1, sqm_w2, us101"
+
+
 def test_a_missing_scenario_folder_says_the_package_is_used_from_its_checkout(tmp_path: Path) -> None:
     """A non-editable install has no scenarios/ beside the package: say so, not "valid scenarios: " (none)."""
     with pytest.raises(ScenarioError, match=r"no scenario folder .*missing.*pip install -e \."):
