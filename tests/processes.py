@@ -20,14 +20,32 @@ def session_state(sid: int) -> str:
     return "gone"
 
 
-def output_until(proc: subprocess.Popen, text: str, timeout: float = 120.0, count: int = 1) -> str:
-    """What ``proc`` wrote to its stderr (a binary pipe) until ``text`` appeared ``count`` times (the rest stays in
-    the pipe, for ``communicate``); an AssertionError with the output when it ended or ``timeout`` passed first."""
-    fd, seen, deadline = proc.stderr.fileno(), b"", time.time() + timeout
+def output_until(proc: subprocess.Popen, text: str, timeout: float = 120.0, count: int = 1, fd: int | None = None
+                 ) -> str:
+    """What ``proc`` wrote to its stderr (a binary pipe, or the pseudo-terminal ``fd`` it writes to) until ``text``
+    appeared ``count`` times (the rest stays unread, for ``communicate`` / ``read_rest``); an AssertionError with the
+    output when it ended or ``timeout`` passed first."""
+    fd = proc.stderr.fileno() if fd is None else fd
+    seen, deadline = b"", time.time() + timeout
     while seen.count(text.encode()) < count:
         ready, _, _ = select.select([fd], [], [], max(deadline - time.time(), 0.0))
-        chunk = os.read(fd, 65536) if ready else b""
+        chunk = _read(fd) if ready else b""
         if not chunk:
             raise AssertionError(f"no {text!r} in the output: {seen.decode(errors='replace')[-2000:]}")
         seen += chunk
     return seen.decode(errors="replace")
+
+
+def read_rest(fd: int) -> bytes:
+    """Everything left to read from ``fd`` once its writers have ended."""
+    rest = b""
+    while chunk := _read(fd):
+        rest += chunk
+    return rest
+
+
+def _read(fd: int) -> bytes:
+    try:
+        return os.read(fd, 65536)
+    except OSError:          # a pseudo-terminal whose other end closed reads EIO, not b""
+        return b""

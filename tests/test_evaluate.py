@@ -331,26 +331,31 @@ def test_the_figures_are_redrawn_from_results_json_alone(tmp_path, capsys):
 def test_sigterm_mid_evaluation_writes_the_scenes_scored_so_far_marked_partial(tmp_path):
     """The SIGTERM of `kill`, `timeout` or a batch scheduler ended lagat.evaluate at once (returncode -15, nothing
     written); Ctrl-C writes what it has. Now a SIGTERM does the same: results.json / results.md partial, with the
-    reason, and exit 143."""
+    reason, and exit 143. stderr is a pseudo-terminal: the scoring's bar, which says where it is, is drawn on one only."""
     import os
     import signal
     import subprocess
     import sys
     import time
     from fixtures_data import NGSIM_SAMPLE
-    from processes import output_until
+    from processes import output_until, read_rest
     out = tmp_path / "eval"
+    leader, follower = os.openpty()
+    termios.tcsetwinsize(follower, (24, 80))                          # a new one is 0 columns wide: no bar fits
     proc = subprocess.Popen([sys.executable, "-m", "lagat.evaluate", "--checkpoint",
                              str(REPO / "results" / "reference" / "lagat_finetuned.pt"), "--data", str(NGSIM_SAMPLE),
                              "--split", "all", "--batch-size", "1", "--threads", "1", "--out", str(out),
-                             "--cache-dir", str(tmp_path / "cache")], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+                             "--cache-dir", str(tmp_path / "cache")], stdout=subprocess.DEVNULL, stderr=follower)
+    os.close(follower)
     try:
-        output_until(proc, "/253 [")                    # the scoring's bar: one scene a batch, ~5 s of them
+        output_until(proc, "/253 [", fd=leader)         # the scoring's bar: one scene a batch, ~5 s of them
         time.sleep(1.0)
         os.kill(proc.pid, signal.SIGTERM)
-        _, err = proc.communicate(timeout=60)
+        proc.wait(timeout=60)
+        err = read_rest(leader)
     finally:
         proc.kill()
+        os.close(leader)
     assert proc.returncode == 143 and b"Traceback" not in err, (proc.returncode, err.decode()[-2000:])
     res = json.loads((out / "results.json").read_text())
     (setting,) = res["settings"].values()
