@@ -24,7 +24,7 @@ import pandas as pd
 from tqdm import tqdm
 
 from lagat.atomic import OutputFolderError, writable_folder
-from lagat.cli_checks import named_signal, refuse_below_one, say
+from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
@@ -38,17 +38,17 @@ from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read
 #: the signals that stop a run between two steps, as partial_reason names them: Ctrl-C, the SIGTERM of `kill`,
 #: `timeout` or a batch scheduler, and the SIGHUP of a closed terminal (their default action ended the process at
 #: once, leaving no metrics and the trajectories in an unreadable temp file)
-STOP_SIGNALS = {signal.SIGINT: "Ctrl-C", signal.SIGTERM: "SIGTERM", signal.SIGHUP: "SIGHUP"}
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM, signal.SIGHUP)
 
 
 @contextlib.contextmanager
-def ctrl_c_between_steps() -> Iterator[list[str | bool]]:
-    """Ctrl-C, SIGTERM or SIGHUP takes effect between two steps: it sets the yielded flag to its ``STOP_SIGNALS``
-    name, which the loop turns into KeyboardInterrupt before the next step, so a partial folder's trajectories,
-    counters and observers agree (a second signal interrupts at once). Handlers can only be set in the main
-    thread; elsewhere this is inert. An ignored SIGHUP (``nohup``) stays ignored. SIGINT is unblocked meanwhile: a
-    process started by one that blocks it (a Ray worker does, so a Ray sweep's runs inherit the mask) would
-    otherwise never see the SIGINT that stops it."""
+def stop_between_steps() -> Iterator[list[str | bool]]:
+    """Ctrl-C, SIGTERM or SIGHUP takes effect between two steps: it sets the yielded flag to its name
+    (``stop_name``), which the loop turns into KeyboardInterrupt before the next step, so a partial folder's
+    trajectories, counters and observers agree (a second signal interrupts at once). Handlers can only be set in
+    the main thread; elsewhere this is inert. An ignored SIGHUP (``nohup``) stays ignored. SIGINT is unblocked
+    meanwhile: a process started by one that blocks it (a Ray worker does, so a Ray sweep's runs inherit the mask)
+    would otherwise never see the SIGINT that stops it."""
     flag: list[str | bool] = [False]
     if threading.current_thread() is not threading.main_thread():
         yield flag
@@ -57,7 +57,7 @@ def ctrl_c_between_steps() -> Iterator[list[str | bool]]:
     def handler(signum: int, frame: object) -> None:
         if flag[0]:
             raise KeyboardInterrupt
-        flag[0] = STOP_SIGNALS[signum]
+        flag[0] = stop_name(signum)
 
     taken = [s for s in STOP_SIGNALS if s != signal.SIGHUP or signal.getsignal(s) is signal.SIG_DFL]
     previous = {signum: signal.signal(signum, handler) for signum in taken}
@@ -189,7 +189,7 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
     steps_done = 0
     started: list[StepObserver] = []   # only observers that saw on_start get on_end
     t0 = time.perf_counter()
-    with quiet_console(quiet) as term, ctrl_c_between_steps() as interrupted:
+    with quiet_console(quiet) as term, stop_between_steps() as interrupted:
         # SimulationStartError propagates: no step ran, so the folder keeps only config.json, provenance.json,
         # the generated routes and sumo.log (with SUMO's errors), no metrics a sweep could take for a run
         sim.start(config.seed)

@@ -63,7 +63,7 @@ def move_to_xy(sumo_id: str, x: float, y: float) -> None:
     stopped early with moves queued.
 
     The id is remembered BEFORE the call, so the set always covers libsumo's queue: an exception landing just
-    after libsumo queued the move (a second Ctrl-C, which ``ctrl_c_between_steps`` raises at once, between the
+    after libsumo queued the move (a second Ctrl-C, which ``stop_between_steps`` raises at once, between the
     two lines) left the move queued but unremembered, and the next simulation segfaulted. An id remembered for
     a call that then failed costs at most that one extra step at close."""
     _PENDING_MOVES.add(sumo_id)
