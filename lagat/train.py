@@ -147,9 +147,13 @@ class TrainResult:
     last_path: Path
     history: list[dict]
     best_val: float
-    partial: bool
     wall_s: float
     stopped_by: int | None = None   # the signal that interrupted the run (SIGINT: Ctrl-C, SIGTERM); None: finished
+
+    @property
+    def partial(self) -> bool:
+        """Interrupted: the epochs done are saved, the status marked, ``--resume`` continues it."""
+        return self.stopped_by is not None
 
 
 VOLATILE_CONFIG = ("threads", "progress")         # not what is trained (threads: only its float rounding)
@@ -322,10 +326,10 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
         status.update(partial=True, interrupted=True)
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
         interrupted(f"{status['epochs_done']} epoch(s) saved in {out} (resume with --resume)", signal_of(exc))
-        return TrainResult(out, best_path, last_path, history, best_val, True, wall_s(), signal_of(exc))
+        return TrainResult(out, best_path, last_path, history, best_val, wall_s(), signal_of(exc))
     status.update(partial=False, wall_s=wall_s())
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
-    return TrainResult(out, best_path, last_path, history, best_val, False, status["wall_s"])
+    return TrainResult(out, best_path, last_path, history, best_val, status["wall_s"])
 
 
 def parser() -> argparse.ArgumentParser:
