@@ -436,9 +436,10 @@ def main(argv: list[str] | None = None) -> int:
 def _main(args: argparse.Namespace) -> int:
     """``main``'s body: read and check the runs, pool, write."""
     try:
+        runs = [load_run(p) for p in run_folders(args.runs)]
+        check_poolable(runs, args.allow_partial, args.reference)  # first: a refused pool leaves no new --out
         if args.out:                        # before the pooling, whose results it is to hold
             writable_folder(args.out)
-        runs = [load_run(p) for p in run_folders(args.runs)]
         pooled = pool(runs, args.allow_partial, args.reference)
         prov = pool_provenance(runs) if args.out else None     # read before anything is written
     except (PoolError, OutputFolderError, OSError) as exc:

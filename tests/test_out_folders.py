@@ -18,11 +18,21 @@ COMMANDS = [
     ("sim_bridge.run", ["--scenario", "sqm_w2", "--no-predict", "--duration", "5"], "--out"),
     ("sim_bridge.record", ["--scenario", "sqm_w2", "--format", "ute", "--duration", "5"], "--out"),
     ("sim_bridge.sweep", [str(REPO / "scenarios" / "sweeps" / "demo.toml")], "--out"),
-    ("sim_bridge.pool", ["no-such-run"], "--out"),
+    ("sim_bridge.pool", ["{run}"], "--out"),              # a real run folder: the runs are checked first
     ("lagat.train", ["pretrain", "--data", str(NGSIM_SAMPLE), "--epochs", "1"], "--out"),
     ("lagat.evaluate", ["--checkpoint", CHECKPOINT, "--data", str(NGSIM_SAMPLE)], "--out"),
     ("lagat.reproduce", ["--quick"], "--data-dir"),
 ]
+
+
+@pytest.fixture(scope="module")
+def scored_run(tmp_path_factory) -> Path:
+    """A real closed-loop run folder with scored predictions (5 s measured after 5 s of warm-up), for the pool."""
+    from sim_bridge.run import main as run_main
+    out = tmp_path_factory.mktemp("pool") / "run"
+    assert run_main(["--scenario", "sqm_w2", "--duration", "5", "--warmup", "5", "--predictors", "cv",
+                     "--pipeline", "off", "--no-plots", "--no-progress", "--out", str(out)]) == 0
+    return out
 
 
 def _exit_code(module: str, argv: list[str]) -> int:
@@ -35,8 +45,11 @@ def _exit_code(module: str, argv: list[str]) -> int:
 
 @pytest.mark.parametrize("under", [False, True], ids=["a file", "under a file"])
 @pytest.mark.parametrize("module, argv, flag", COMMANDS, ids=[c[0] for c in COMMANDS])
-def test_an_output_folder_that_cannot_be_made_is_one_error_line(tmp_path: Path, monkeypatch, capsys, module: str,
-                                                                 argv: list[str], flag: str, under: bool) -> None:
+def test_an_output_folder_that_cannot_be_made_is_one_error_line(tmp_path: Path, monkeypatch, capsys, request,
+                                                                 module: str, argv: list[str], flag: str,
+                                                                 under: bool) -> None:
+    if "{run}" in argv:
+        argv = [str(request.getfixturevalue("scored_run")) if a == "{run}" else a for a in argv]
     monkeypatch.chdir(tmp_path)         # the default folders of the other flags (reproduce's) land here
     blocker = tmp_path / "notes.txt"
     blocker.write_text("the user's")
@@ -54,17 +67,19 @@ REFUSED = [
     ("lagat.reproduce", ["--quick", "--work-dir", "notes.txt/runs"]),                  # after --out and --data-dir
     ("lagat.train", ["pretrain", "--data", "short.csv"]),                              # default --out results/train/…
     ("lagat.train", ["pretrain", "--data", str(NGSIM_SAMPLE), "--resume", "--out", "t"]),
+    ("sim_bridge.pool", ["no-such-run", "--out", "pooled"]),
 ]
 
 
 @pytest.mark.parametrize("module, argv", REFUSED, ids=["evaluate no checkpoint", "evaluate --redraw no file",
                                                         "reproduce --work-dir under a file", "train too short data",
-                                                        "train --resume nothing"])
+                                                        "train --resume nothing", "pool no run folder"])
 def test_a_refused_command_leaves_no_new_folder(tmp_path: Path, monkeypatch, capsys, module: str,
                                                 argv: list[str]) -> None:
     """lagat.evaluate made its (default) --out before the checkpoint or the --redraw file was checked, lagat.train
     before its data was read (or --resume found no last.pt), lagat.reproduce --out and --data-dir before refusing
-    --work-dir: each refused command left empty folders behind. Now the inputs are checked first."""
+    --work-dir, sim_bridge.pool its --out before the run folders: each refused command left empty folders behind.
+    Now the inputs are checked first."""
     cwd = tmp_path / "cwd"
     cwd.mkdir()
     monkeypatch.chdir(cwd)
