@@ -282,7 +282,8 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             sums = {"total": 0.0, "nll": 0.0, "ade": 0.0, "ttc": 0.0}
             te = time.perf_counter()
             n_sc = n_veh = 0
-            bar = tqdm(batches(train_scenes, cfg.batch_size, g), total=n_b, disable=not cfg.progress,
+            # a bar on a terminal only (None: tqdm asks stderr); in a batch log it was carriage-return garbage
+            bar = tqdm(batches(train_scenes, cfg.batch_size, g), total=n_b, disable=None if cfg.progress else True,
                        desc=f"{cfg.stage} {cfg.model} epoch {epoch}/{cfg.epochs}", file=sys.stderr, leave=False,
                        mininterval=1.0)
             for b in bar:

@@ -197,8 +197,9 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
         bar = None
         try:
             meta.id_map = sim.stream.ids
+            # a bar where stderr is a terminal (None: tqdm asks it), not carriage returns in a batch log
             bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
-                       unit="step", file=term, disable=not progress, mininterval=0.5)
+                       unit="step", file=term, disable=None if progress else True, mininterval=0.5)
             for _ in range(sim.n_warmup_steps):
                 if interrupted[0]:
                     raise KeyboardInterrupt

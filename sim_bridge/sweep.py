@@ -455,7 +455,8 @@ def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
     with stop_signals_interrupt(STOP_SIGNALS):
         futures = [pool.submit(execute, s, str(out_root), runs) for s in specs]
         try:
-            for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run"):
+            # a bar on a terminal only (disable=None), not carriage returns in a batch log
+            for fut in tqdm(as_completed(futures), total=len(futures), desc="sweep", unit="run", disable=None):
                 rows.append(fut.result())
         except KeyboardInterrupt as exc:
             signum = signal_of(exc)
@@ -488,7 +489,7 @@ def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: 
     pending = list(spec_of)
     rows = []
     try:
-        with tqdm(total=len(pending), desc="sweep (ray)", unit="run") as bar:
+        with tqdm(total=len(pending), desc="sweep (ray)", unit="run", disable=None) as bar:   # terminal only
             while pending:
                 done, pending = ray.wait(pending, num_returns=1)
                 rows.extend(ray.get(done))

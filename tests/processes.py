@@ -1,12 +1,20 @@
 """Test helpers of the signal tests: whether a process of a session is left (they start the CLI in a session of
-its own), and a CLI's output up to a line that says where it is."""
+its own), and a CLI's output up to a line that says where it is; and of the progress-bar tests: stderr on a
+pseudo-terminal."""
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import select
 import subprocess
+import termios
 import time
+from collections.abc import Iterator
 from pathlib import Path
+from typing import TextIO
+
+import pytest
 
 
 def session_state(sid: int) -> str:
@@ -49,3 +57,25 @@ def _read(fd: int) -> bytes:
         return os.read(fd, 65536)
     except OSError:          # a pseudo-terminal whose other end closed reads EIO, not b""
         return b""
+
+
+@contextlib.contextmanager
+def terminal_stderr(monkeypatch: pytest.MonkeyPatch) -> Iterator[tuple[int, TextIO]]:
+    """Meanwhile ``sys.stderr`` is a pseudo-terminal 80 columns wide (a new one is 0 wide: no bar fits); yields its
+    leader end (read what was written with ``read_rest`` once the writer is done) and the stream."""
+    leader, follower = os.openpty()
+    termios.tcsetwinsize(follower, (24, 80))
+    try:
+        with io.open(follower, "w") as tty, monkeypatch.context() as mp:
+            mp.setattr("sys.stderr", tty)
+            yield leader, tty
+    finally:
+        os.close(leader)
+
+
+def written(leader: int) -> str:
+    """What was written to the pseudo-terminal of ``leader`` so far (its writer is still open: no EOF to wait for)."""
+    seen = b""
+    while select.select([leader], [], [], 0.2)[0] and (chunk := _read(leader)):
+        seen += chunk
+    return seen.decode(errors="replace")

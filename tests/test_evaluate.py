@@ -1,8 +1,6 @@
 """Evaluation: all predictors on the same samples, JSON/Markdown/plots written, ground truth SSM beside."""
 import hashlib
-import io
 import json
-import os
 import termios
 from pathlib import Path
 
@@ -12,6 +10,7 @@ from lagat.model import LAGAT
 from lagat.normalisation import fit_normaliser
 from lagat.predictors import ModelPredictor
 from lagat.synthetic import synthetic_scenes
+from processes import terminal_stderr, written
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -74,16 +73,10 @@ def test_the_progress_bar_is_drawn_on_a_terminal_only(monkeypatch, capsys):
     scenes = synthetic_scenes(4, seed=1)
     evaluate_predictors([ConstantVelocity()], scenes, batch_size=2)
     assert "evaluate" not in capsys.readouterr().err                 # pytest's capture: not a terminal
-    leader, follower = os.openpty()
-    termios.tcsetwinsize(follower, (24, 80))                          # a new one is 0 columns wide: no bar fits
-    with io.open(follower, "w") as tty, monkeypatch.context() as mp:
-        mp.setattr("sys.stderr", tty)
+    with terminal_stderr(monkeypatch) as (leader, tty):
         evaluate_predictors([ConstantVelocity()], scenes, batch_size=2, desc="on a tty")
         tty.flush()
-    try:
-        assert "on a tty: 100%" in os.read(leader, 65536).decode()
-    finally:
-        os.close(leader)
+        assert "on a tty: 100%" in written(leader)
 
 
 def test_ctrl_c_in_a_batch_drops_the_whole_batch_for_every_predictor_and_the_truth():

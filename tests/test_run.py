@@ -8,6 +8,7 @@ import os
 import signal
 import subprocess
 import sys
+import termios
 from pathlib import Path
 
 import numpy as np
@@ -148,6 +149,27 @@ def test_interrupted_run_leaves_partial_folder(tmp_path: Path) -> None:
     traj = pd.read_parquet(tmp_path / rf.TRAJECTORIES)
     assert traj["frame"].nunique() == 151    # the interrupted step's frame was recorded before the observer ran
     assert "PARTIAL RUN" in (tmp_path / rf.SUMMARY_MD).read_text()
+
+
+def test_the_bar_is_drawn_on_a_terminal_only_and_the_summary_always(tmp_path: Path, capfd) -> None:
+    """The step bar was written wherever stderr went (a batch log got carriage-return garbage), unlike
+    lagat.evaluate's; now on a terminal only (here the CLI's stderr a pseudo-terminal). The summary is printed
+    either way."""
+    from processes import read_rest
+    run(_short("sqm_w2", 2.0, 0.0), tmp_path / "log")
+    out, err = capfd.readouterr()                       # pytest's capture: files, not a terminal
+    assert "\r" not in err and "seed 3:" not in err and "sqm_w2" in out
+    leader, follower = os.openpty()
+    termios.tcsetwinsize(follower, (24, 80))            # a new one is 0 columns wide: no bar fits
+    try:
+        proc = subprocess.run([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
+                               "--duration", "2", "--warmup", "0", "--out", str(tmp_path / "tty")], cwd=REPO,
+                              stdout=subprocess.PIPE, stderr=follower, text=True, timeout=120)
+        os.close(follower)
+        seen = read_rest(leader).decode(errors="replace")
+    finally:
+        os.close(leader)
+    assert proc.returncode == 0 and "sqm_w2 seed 1: 100%" in seen and "run folder:" in proc.stdout
 
 
 def test_interrupt_during_warmup_skips_observer_end(tmp_path: Path) -> None:

@@ -154,6 +154,23 @@ def test_four_runs_one_failing_then_resume(tmp_path: Path) -> None:
     assert pd.read_parquet(out / "sweep.parquet").shape[0] == 4
 
 
+def test_the_bars_are_drawn_on_a_terminal_only(tmp_path: Path, capsys, monkeypatch) -> None:
+    """The sweep's bar was written wherever stderr went, and each run's into its sweep_stdout.log: a batch log got
+    carriage-return garbage. Now on a terminal only (here a pseudo-terminal); the run's summary stays in its log."""
+    from processes import terminal_stderr, written
+    spec = _write(tmp_path, SPEC.replace(', "--no-progress"', "").replace("seed = [1, 2]", "seed = [1]"))
+    out = tmp_path / "out"
+    assert main([str(spec), "--workers", "1", "--out", str(out)]) == 0
+    assert "\r" not in capsys.readouterr().err                       # pytest's capture: not a terminal
+    (run_id,) = pd.read_csv(out / "sweep.csv").run_id
+    log = (out / run_id / "sweep_stdout.log").read_text()
+    assert "\r" not in log and "run folder:" in log
+    with terminal_stderr(monkeypatch) as (leader, tty):
+        assert main([str(spec), "--workers", "1", "--out", str(out)]) == 0          # the run is skipped
+        tty.flush()
+        assert "sweep: 100%" in written(leader)
+
+
 def test_a_value_the_folder_name_rounds_reaches_the_run_exactly() -> None:
     cmd = RunSpec("sqm_w2", 1, demand_scale=1.0000004, driver=(("car_normal.tau", 0.5),)).command(Path("o"))
     assert cmd[cmd.index("--demand-scale") + 1] == "1.0000004" and "car_normal.tau=0.5" in cmd

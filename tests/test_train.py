@@ -23,6 +23,22 @@ def _cfg(**kw):
     return TrainConfig(**base)
 
 
+def test_the_epoch_bar_is_drawn_on_a_terminal_only_and_the_epoch_line_always(tmp_path, capsys, monkeypatch):
+    """The bar was written wherever stderr went: a batch log got carriage-return garbage (``\\r pretrain lagat epoch
+    1/1: 0%| ...``), unlike lagat.evaluate's and the dataset loader's; now on a terminal only (here a pseudo-terminal).
+    The plain line per epoch, which batch logs rely on, is written either way."""
+    from processes import terminal_stderr, written
+    tr, va = _data()
+    train(_cfg(epochs=1, progress=True), tr, va, 60.0, tmp_path / "log")
+    err = capsys.readouterr().err                                   # pytest's capture: not a terminal
+    assert "\r" not in err and "epoch 1/1" not in err and "[pretrain lagat] epoch 1: train" in err
+    with terminal_stderr(monkeypatch) as (leader, tty):
+        train(_cfg(epochs=1, progress=True), tr, va, 60.0, tmp_path / "tty")
+        tty.flush()
+        seen = written(leader)
+    assert "pretrain lagat epoch 1/1:" in seen and "[pretrain lagat] epoch 1: train" in seen
+
+
 def test_tiny_training_lowers_loss_and_writes_outputs(tmp_path):
     tr, va = _data()
     res = train(_cfg(epochs=4), tr, va, r_max=60.0, out_dir=tmp_path, provenance={"files": ["synthetic"]})
