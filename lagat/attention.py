@@ -20,6 +20,7 @@ from torch_geometric.data import Batch
 from torch_geometric.utils import scatter
 
 from lagat.atomic import atomic_write_text
+from lagat.cache import add_cache_dir_argument
 from lagat.checkpoint import CheckpointError, load_checkpoint
 from lagat.cli_checks import refuse_below_one
 from lagat.model import LAGAT
@@ -73,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--stride", type=int, default=5, help="frames between scenes")
     ap.add_argument("--every", type=int, default=25, help="use every K-th scene (they overlap in time)")
     ap.add_argument("--json", default=None, help="also write the statistics here")
-    ap.add_argument("--cache-dir", default=".cache/lagat")
+    add_cache_dir_argument(ap)
     a = ap.parse_args(argv)
     refuse_below_one(ap, a, "every")        # was max(1, K): --every 0 silently meant every scene
     if a.json and Path(a.json).is_dir():     # refused before the work, not an os.replace traceback after it

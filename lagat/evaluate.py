@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
 import sys
 import time
 from collections.abc import Sequence
@@ -37,6 +38,7 @@ from tqdm import tqdm  # noqa: E402
 from lagat import plots  # noqa: E402
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
+from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
 from lagat.cli_checks import interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt  # noqa: E402
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
@@ -296,8 +298,8 @@ def scene_groups(ds, indices: np.ndarray) -> np.ndarray:
     return ds.packed["scene_recording"].numpy()[indices]
 
 
-def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int, cache_dir: str,
-                     reader_options: dict | None = None):
+def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int,
+                     cache_dir: str | os.PathLike | None, reader_options: dict | None = None):
     """(scenes, their recording groups, dataset) of ``split`` (``test`` or ``all`` vehicles as targets)."""
     from lagat.samples import load_dataset
     ds = load_dataset(paths, format=fmt, stride=stride, split="70/15/15", split_seed=split_seed, r_max=r_max,
@@ -324,7 +326,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--no-ssm", action="store_true")
     ap.add_argument("--no-baselines", action="store_true")
     ap.add_argument("--threads", type=int, default=None)
-    ap.add_argument("--cache-dir", default=".cache/lagat")
+    add_cache_dir_argument(ap)
     add_reader_arguments(ap)
     a = ap.parse_args(argv)
     with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: the scenes scored so far written, partial

@@ -46,6 +46,7 @@ from lagat.model import count_trainable  # noqa: E402
 from lagat.predictors import ModelPredictor  # noqa: E402
 from lagat.provenance import start_record  # noqa: E402
 from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folders  # noqa: E402
+from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
 KINDS = ("lagat", "nolane", "lstm")
@@ -159,7 +160,7 @@ class DataSpec:
     split: str
     split_seed: int
     r_max: float | None
-    cache_dir: str | None
+    cache_dir: str | os.PathLike | None
 
     @functools.lru_cache(maxsize=None)
     def load(self):
@@ -233,7 +234,7 @@ def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
 
 
 def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
-        lambda_ttc: float, threads: int | None, cache_dir: str, argv: list[str] | None = None,
+        lambda_ttc: float, threads: int | None, cache_dir: str | os.PathLike, argv: list[str] | None = None,
         kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
     start = start_record()
@@ -408,7 +409,7 @@ def build_parser() -> argparse.ArgumentParser:
     ap.add_argument("--jobs", type=int, default=min(len(KINDS), os.cpu_count() or 1),
                     help="training processes: each trains one model kind's pre-train + fine-tune chain "
                          "(default: one per core, at most 3)")
-    ap.add_argument("--cache-dir", default=".cache/lagat")
+    add_cache_dir_argument(ap)
     return ap
 
 

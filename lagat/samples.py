@@ -16,6 +16,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import os
 import warnings
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from torch_geometric.data import Data
 from tqdm import tqdm
 
 from .atomic import atomic_torch_save
+from .cache import DATASET_CACHE
 from .features import N_NODE_FEATURES
 from .provenance import file_digest
 from . import harmonise
@@ -249,9 +251,11 @@ def _jsonable(obj):
 
 
 def load_dataset(paths, format: str | None = None, stride: int = 10, split: str = "70/15/15",
-                 split_seed: int = 0, r_max: float | None = None, cache_dir: str | Path | None = ".cache/lagat",
-                 reader_options: dict | None = None, progress: bool = True) -> SceneDataset:
-    """Read, harmonise, split and build scenes (docs/ARCHITECTURE.md), cached by source sha256 + settings."""
+                 split_seed: int = 0, r_max: float | None = None,
+                 cache_dir: str | os.PathLike | None = DATASET_CACHE, reader_options: dict | None = None,
+                 progress: bool = True) -> SceneDataset:
+    """Read, harmonise, split and build scenes (docs/ARCHITECTURE.md), cached by source sha256 + settings in
+    ``cache_dir`` (default the user's cache, ``lagat.cache.dataset_cache_dir``; None: no cache)."""
     paths = [Path(p) for p in ([paths] if isinstance(paths, (str, Path)) else paths)]
     if not paths:
         raise ValueError("load_dataset needs at least one path")
@@ -299,7 +303,11 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
                             "vehicle_id": torch.from_numpy(table["vehicle_id"].to_numpy(np.int64).copy()),
                             "part": torch.from_numpy(table["part"].to_numpy(np.int8).copy())}}
     if cache_file is not None:
-        atomic_torch_save(blob, cache_file)
+        try:
+            atomic_torch_save(blob, cache_file)
+        except OSError as exc:      # a cache is only a shortcut: one that cannot be written (read-only home) costs none
+            warnings.warn(f"{cache_file}: dataset cache not written ({exc.strerror or exc}); the scenes are "
+                          "built again next time (--cache-dir / $LAGAT_CACHE_DIR: a writable folder)")
     return _from_blob(blob, parts)
 
 

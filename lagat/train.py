@@ -32,6 +32,7 @@ from torch_geometric.data import Batch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from lagat.atomic import atomic_write_text, read_json, writable_folder  # noqa: E402
+from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
 from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
@@ -352,7 +353,7 @@ def parser() -> argparse.ArgumentParser:
                    help="mean = constant-velocity displacement + learned correction (not the paper's model)")
     p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
     p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
-    p.add_argument("--cache-dir", default=".cache/lagat")
+    add_cache_dir_argument(p)
     p.add_argument("--no-progress", action="store_true", help="no progress bars (a line per epoch remains)")
     add_reader_arguments(p)
     return p

@@ -22,6 +22,7 @@ if __name__ == "__main__":      # python -m lagat.train_bench: before torch load
 import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 
+from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.cli_checks import interrupted, refuse_below_one  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
@@ -91,7 +92,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--data", nargs="*", default=None)
     p.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
     p.add_argument("--stride", type=int, default=10)
-    p.add_argument("--cache-dir", default=".cache/lagat")
+    add_cache_dir_argument(p)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--batches", type=int, default=6)
     p.add_argument("--rounds", type=int, default=3)

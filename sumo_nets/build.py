@@ -20,6 +20,8 @@ import tempfile
 from pathlib import Path
 from xml.etree import ElementTree
 
+from lagat.cache import user_cache_dir
+
 SOURCE_DIR = Path(__file__).resolve().parent
 BUILD_DIR = SOURCE_DIR / "_build"
 SITES: tuple[str, ...] = ("sqm_w1", "sqm_w2", "us101", "i80")
@@ -96,8 +98,8 @@ def _damage(net: Path) -> str | None:
 
 def user_build_dir() -> Path:
     """Where built nets go when ``sumo_nets/_build/`` cannot be written (a read-only checkout or install):
-    ``$XDG_CACHE_HOME/lagat-merge-testbed/_build`` (default ``~/.cache/...``)."""
-    return Path(os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache") / "lagat-merge-testbed" / "_build"
+    ``$XDG_CACHE_HOME/lagat-merge-testbed/_build`` (default ``~/.cache/...``; ``lagat.cache.user_cache_dir``)."""
+    return user_cache_dir() / "_build"
 
 
 def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path | None = None, force: bool = False) -> Path:

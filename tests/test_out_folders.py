@@ -86,7 +86,6 @@ def test_a_refused_command_leaves_no_new_folder(tmp_path: Path, monkeypatch, cap
     (cwd / "notes.txt").write_text("the user's")
     (cwd / "short.csv").write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))  # no window
     before = sorted(cwd.rglob("*"))
-    extra = ["--cache-dir", str(tmp_path / "cache")] if module == "lagat.train" else []
-    assert _exit_code(module, [*argv, *extra]) == 2
+    assert _exit_code(module, argv) == 2            # the dataset cache: $LAGAT_CACHE_DIR (conftest.py), not cwd
     assert capsys.readouterr().err.splitlines()[-1].startswith("error: ")
     assert sorted(cwd.rglob("*")) == before

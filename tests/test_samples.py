@@ -172,6 +172,36 @@ def test_a_corrupt_cache_file_is_rebuilt_with_a_warning(ngsim_txt, tmp_path):
     assert torch.load(cache, weights_only=True)["key"]      # written again, whole
 
 
+def test_the_default_cache_is_the_users_not_the_working_directorys(ngsim_txt, tmp_path, monkeypatch):
+    """The default was .cache/lagat under the working directory: the same data loaded from two folders was built
+    twice, into a .cache/ left in each. Now it is $XDG_CACHE_HOME/lagat-merge-testbed (else
+    ~/.cache/lagat-merge-testbed), or $LAGAT_CACHE_DIR (the tests' own, see conftest.py), read when loading."""
+    monkeypatch.delenv("LAGAT_CACHE_DIR")
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xdg"))
+    for cwd in ("a", "b"):
+        (tmp_path / cwd).mkdir()
+        monkeypatch.chdir(tmp_path / cwd)
+        load_dataset(ngsim_txt, progress=False)
+        assert not list((tmp_path / cwd).iterdir())
+    (cache,) = (tmp_path / "xdg" / "lagat-merge-testbed").glob("scenes-*.pt")     # one, read by the second load
+    monkeypatch.delenv("XDG_CACHE_HOME")
+    monkeypatch.setenv("HOME", str(tmp_path / "home"))
+    load_dataset(ngsim_txt, progress=False)
+    assert (tmp_path / "home" / ".cache" / "lagat-merge-testbed" / cache.name).is_file()
+    monkeypatch.setenv("LAGAT_CACHE_DIR", str(tmp_path / "mine"))
+    load_dataset(ngsim_txt, progress=False)
+    assert (tmp_path / "mine" / cache.name).is_file()
+
+
+def test_a_cache_folder_that_cannot_be_written_is_a_warning_not_an_error(ngsim_txt, tmp_path):
+    """A cache is only a shortcut: a folder that cannot be made (here under a file; a read-only home) was a
+    NotADirectoryError / PermissionError traceback once the scenes were built."""
+    (tmp_path / "notes.txt").write_text("the user's")
+    with pytest.warns(UserWarning, match=r"notes\.txt/c/scenes-\w+\.pt: dataset cache not written"):
+        d = load_dataset(ngsim_txt, cache_dir=tmp_path / "notes.txt" / "c", progress=False)
+    assert len(d) and (tmp_path / "notes.txt").read_text() == "the user's"
+
+
 def test_70_30_split_parts(ngsim_txt, tmp_path):
     d = load_dataset(ngsim_txt, split="70/30", cache_dir=None, progress=False)
     assert d.parts == ("train", "val")

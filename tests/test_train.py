@@ -156,6 +156,21 @@ def test_cli_errors_are_one_line_and_zero_is_not_the_default(tmp_path, capsys):
         assert re.search(pattern, err) and "Traceback" not in err, err
 
 
+def test_the_cli_caches_its_dataset_in_the_users_cache_not_the_working_directory(tmp_path, monkeypatch):
+    """--cache-dir's default was .cache/lagat under the working directory: the same training started from two
+    folders built two caches and left a .cache/ in the user's folder. Now $LAGAT_CACHE_DIR, else the user's
+    cache folder (lagat.cache.dataset_cache_dir)."""
+    from fixtures_data import NGSIM_SAMPLE
+    monkeypatch.setenv("LAGAT_CACHE_DIR", str(tmp_path / "cache"))
+    for k, cwd in enumerate((tmp_path / "a", tmp_path / "b")):
+        cwd.mkdir()
+        monkeypatch.chdir(cwd)
+        assert main(["pretrain", "--data", str(NGSIM_SAMPLE), "--epochs", "1", "--out", str(tmp_path / f"t{k}"),
+                     "--threads", "1", "--no-progress"]) == 0
+        assert not list(cwd.iterdir())
+    assert len(list((tmp_path / "cache").glob("scenes-*.pt"))) == 1
+
+
 def test_reader_options_reach_the_dataset_and_its_provenance(tmp_path):
     """What ``lagat.data inspect`` can tell the readers (feet, drop bad rows, quality filter), training can too."""
     from fixtures_data import NGSIM_SAMPLE
