@@ -1,4 +1,5 @@
-"""Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work;
+"""Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work, and
+so is an output folder that cannot be made (``writable_out``);
 Ctrl-C is one line saying what was done, exit 130 (another signal that stopped the work: 128 + its number); a
 SIGTERM (``kill``, ``timeout``, a batch scheduler) takes Ctrl-C's path (``stop_signals_interrupt``).
 
@@ -13,6 +14,9 @@ import signal
 import sys
 import threading
 from collections.abc import Iterator
+from pathlib import Path
+
+from lagat.atomic import OutputFolderError, writable_folder
 
 
 def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, *flags: str) -> None:
@@ -21,6 +25,15 @@ def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, 
         value = getattr(args, flag)
         if value is not None and value < 1:
             parser.error(f"--{flag.replace('_', '-')} {value}: must be >= 1")
+
+
+def writable_out(parser: argparse.ArgumentParser, path: str | Path, flag: str = "--out") -> Path:
+    """``path`` made and writable (``lagat.atomic.writable_folder``), or its one ``error:`` line naming ``flag``,
+    exit 2: the try / except of each CLI that makes one."""
+    try:
+        return writable_folder(path, flag)
+    except OutputFolderError as exc:
+        parser.exit(2, f"error: {exc}\n")
 
 
 def stop_name(signum: int) -> str:

@@ -40,7 +40,8 @@ from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
 from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
-from lagat.cli_checks import interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt  # noqa: E402
+from lagat.cli_checks import (interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt,  # noqa: E402
+                              writable_out)
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
 from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
 from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
@@ -384,11 +385,7 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         print(f"error: {', '.join(map(str, a.data))}: no evaluation scenes with target vehicles in split "
               f"{a.split!r} (is the data too short for a 30-frame history + future?)", file=sys.stderr)
         return 2
-    try:
-        out = writable_folder(a.out)
-    except OutputFolderError as exc:
-        print(f"error: {exc}", file=sys.stderr)
-        return 2
+    out = writable_out(ap, a.out)
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])
     setting = a.setting or f"{', '.join(Path(p).name for p in a.data)} ({a.split})"
     try:

@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lagat.atomic import OutputFolderError, atomic_write, read_json, writable_folder
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt
+from lagat.atomic import atomic_write, read_json
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, writable_out
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
@@ -242,14 +242,6 @@ def other_network_error(out_dir: Path, name: str, seed: int, net_file: Path, by_
                      ("the scenario's name", "give one scenario another name"))
     return (f"--out {out_dir} already holds {name}_seed{seed} recorded from {net['path']}, another network than "
             f"{net_file} (the name {name!r} is {named}); record into another --out, or {rename}")
-
-
-def writable_out(parser: argparse.ArgumentParser, out_dir: Path) -> None:
-    """``--out`` made and writable, or a usage error naming it (``writable_folder``)."""
-    try:
-        writable_folder(out_dir)
-    except OutputFolderError as exc:
-        parser.exit(2, f"error: {exc}\n")
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -29,8 +29,7 @@ from typing import Any, Callable
 import pandas as pd
 from tqdm import tqdm
 
-from lagat.atomic import OutputFolderError, writable_folder
-from lagat.cli_checks import refuse_below_one, say, signal_of, stop_signals_interrupt
+from lagat.cli_checks import refuse_below_one, say, signal_of, stop_signals_interrupt, writable_out
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
@@ -601,10 +600,7 @@ def main(argv: list[str] | None = None) -> int:
         spec = load_spec(args.spec, find_modules=not (args.backend == "ray" and args.address))
     except SweepSpecError as exc:
         parser.error(str(exc))
-    try:
-        out_root = writable_folder(args.out or Path("results") / "sweeps" / spec.name)
-    except OutputFolderError as exc:
-        parser.exit(2, f"error: {exc}\n")
+    out_root = writable_out(parser, args.out or Path("results") / "sweeps" / spec.name)
     start = time.perf_counter()
     try:
         if args.backend == "ray":
