@@ -22,6 +22,9 @@ SSM_LABELS = {"collision_centre": "collision (<2 m)", "collision_bbox": "collisi
 COLOURS = {"lagat": "tab:red", "nolane": "tab:orange", "lstm": "tab:purple", "cv": "tab:blue",
            "ca": "tab:green", "ground_truth": "black"}
 LABEL_COLOURS = ("tab:brown", "tab:pink", "tab:olive", "tab:cyan", "tab:gray")   # checkpoints named LABEL=FILE
+#: lines of no single predictor (a sweep's ``predictor = "none"`` runs, a value listing several): colours the
+#: palette never gives, drawn with hollow markers, so that none is read as a labelled checkpoint's line
+GROUP_COLOURS = ("teal", "navy", "goldenrod", "lime", "magenta")
 HATCHES = ("", "//", "xx", "oo", "..", "\\\\")   # bars of one predictor in several settings: one hatch per setting
 
 

@@ -543,14 +543,27 @@ LINESTYLES = ("-", "--", ":", "-.")
 MARKERS = ("o", "s", "^", "D", "v")
 
 
+def _line_colours(predictors: list[str]) -> dict[str, tuple[str, str]]:
+    """(colour, marker face) per ``predictor`` value: one predictor its palette colour, markers filled; a
+    ``"none"`` point or a list of several (no one predictor's line) a colour the palette never gives, markers
+    hollow. They had taken the labelled checkpoints' colours, so a list read as a checkpoint of another figure."""
+    from lagat.plots import GROUP_COLOURS, palette
+
+    values = list(dict.fromkeys(predictors))
+    groups = [p for p in values if p == "none" or "," in p]
+    colours = palette(p for p in values if p not in groups)
+    return {**{p: (c, c) for p, c in colours.items()},
+            **{p: (GROUP_COLOURS[i % len(GROUP_COLOURS)], "white") for i, p in enumerate(groups)}}
+
+
 def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> Path | None:
     """Main metrics against the first swept parameter (the one with more than one value): one line per
     scenario, predictor and value of every other swept parameter but the seed, each point the mean over the
     seeds (said in the title, with ``note``: an interrupted sweep's); none to plot removes an earlier call's
     figure, which would show other runs. A line has its predictor's colour of every figure (``lagat.plots.palette``;
-    a ``predictor`` value that lists several is a colour of its own) and a line style and marker per scenario and
-    value of the other parameters."""
-    from lagat.plots import palette, plt, save_figure   # lagat.plots selects the Agg backend first
+    a ``predictor`` value that lists several, or ``"none"``, a colour no predictor has and hollow markers:
+    ``_line_colours``) and a line style and marker per scenario and value of the other parameters."""
+    from lagat.plots import plt, save_figure   # lagat.plots selects the Agg backend first
 
     ok = table[table["status"].isin(["ok", "skipped"])]
     axes_cols = [c for c in ["demand_scale", "seed", *[c for c in table if c.startswith("driver.")]]
@@ -562,7 +575,7 @@ def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> 
     x = axes_cols[0]
     by = ["scenario", "predictor", *[c for c in axes_cols[1:] if c != "seed"]]
     groups = list(ok.groupby(by))
-    colours = palette(key[1] for key, _ in groups)
+    colours = _line_colours([key[1] for key, _ in groups])
     others = list(dict.fromkeys((key[0], *key[2:]) for key, _ in groups))   # scenario and other parameters
     fig, axs = plt.subplots(1, len(metrics), figsize=(4 * len(metrics), 3.2), squeeze=False)
     for ax, metric in zip(axs[0], metrics):
@@ -571,7 +584,8 @@ def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> 
             label = f"{key[0]} / {key[1]}" + "".join(f", {c.removeprefix('driver.')} = {v}"
                                                       for c, v in zip(by[2:], key[2:]))
             k = others.index((key[0], *key[2:]))
-            ax.plot(means.index, means.values, label=label, color=colours[key[1]],
+            colour, face = colours[key[1]]
+            ax.plot(means.index, means.values, label=label, color=colour, markerfacecolor=face,
                     linestyle=LINESTYLES[k % len(LINESTYLES)], marker=MARKERS[k % len(MARKERS)])
         ax.set_xlabel(x)
         ax.set_ylabel(SWEEP_METRICS[metric], fontsize=8)

@@ -311,6 +311,30 @@ def test_sweep_png_gives_each_predictor_its_colour_of_every_figure(tmp_path: Pat
     assert len(lines) == 6 and len(styles) == 2 and len({s[1:] for s in styles}) == 2   # a style per tau
 
 
+def test_sweep_png_draws_none_and_predictor_lists_unlike_any_predictor(tmp_path: Path, monkeypatch) -> None:
+    """A ``predictor = "none"`` point and a value listing several took the palette's colours of labelled checkpoints
+    (``lagat,cv`` the brown a run gives its first ``LABEL=FILE``), so they read as a checkpoint's line. Now a colour
+    the palette never gives and hollow markers; a labelled checkpoint keeps its filled palette colour."""
+    from matplotlib.colors import to_rgba
+
+    from lagat import plots
+    figs, save = [], plots.save_figure
+    monkeypatch.setattr(plots, "save_figure", lambda fig, path, dpi=110: (figs.append(fig), save(fig, path, dpi))[1])
+    values = ("ttc10=ck.pt", "none", "lagat,cv", "cv")
+    rows = [{"run_id": f"{p}-{ds}", "scenario": "sqm_w2", "predictor": p, "demand_scale": ds, "seed": 1,
+             "status": "ok", "sim.mean_speed_mps": 10 * ds + k} for k, p in enumerate(values) for ds in (0.8, 1.0)]
+    assert plot_table(pd.DataFrame(rows), tmp_path) == tmp_path / "sweep.png"
+    lines = {ln.get_label().split(" / ")[1]: ln for ln in figs[0].axes[0].get_lines()}
+    taken = {to_rgba(c) for c in [*plots.COLOURS.values(), *plots.LABEL_COLOURS]}
+    for value in ("none", "lagat,cv"):
+        ln = lines[value]
+        assert to_rgba(ln.get_color()) not in taken and to_rgba(ln.get_markerfacecolor()) == to_rgba("white"), value
+    assert to_rgba(lines["none"].get_color()) != to_rgba(lines["lagat,cv"].get_color())
+    assert to_rgba(lines["ttc10=ck.pt"].get_color()) == to_rgba(plots.palette(["ttc10"])["ttc10"])
+    for value in ("ttc10=ck.pt", "cv"):
+        assert to_rgba(lines[value].get_markerfacecolor()) == to_rgba(lines[value].get_color()), value
+
+
 def test_predictor_tags_are_folder_names() -> None:
     assert predictor_tag("cv") == "cv" and predictor_tag("lagat,cv") == "lagat+cv"
     a, b = predictor_tag("ttc10=results/a/lagat.pt,cv"), predictor_tag("ttc10=results/b/lagat.pt,cv")
