@@ -89,14 +89,15 @@ def conflict_pr_by_horizon(conflicts: dict, path: Path, run: str = "") -> Path:
 def conflict_leads(leads: pd.DataFrame, names: list[str], path: Path, run: str = "") -> Path:
     """Survival curve of lead times per predictor (of ``names``, in that order) and horizon: the share of its
     detections with lead ≥ L; a predictor without detection at a horizon is in its legend with (0), also in a
-    panel where no predictor detected any."""
+    panel where no predictor detected any; a single detection is a marker (its step line has no length)."""
     fig, axes = plt.subplots(1, len(HORIZONS), figsize=(12, 3.6), sharey=True)
     colours = palette(names)
     for ax, h in zip(axes, HORIZONS):
         for name in names:
             v = np.sort(leads.loc[(leads["horizon"] == h) & (leads["predictor"] == name), "lead_s"].to_numpy(float))
             ax.step(v, 1.0 - np.arange(len(v)) / len(v), where="post", color=colours[name],
-                    label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-")
+                    label=f"{name} ({len(v)})", linestyle="--" if name == "ground_truth" else "-",
+                    marker="o" if len(v) == 1 else None)     # one point: a step line of no length, not drawn
         ax.set_title(f"horizon {h}", fontsize=9)
         ax.axvline(0.0, color="grey", linewidth=0.8)
         ax.set_xlabel("lead time L = onset − first warning (s)")

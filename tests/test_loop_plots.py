@@ -106,6 +106,20 @@ def test_a_predictor_without_detection_at_a_horizon_stays_in_its_legend(tmp_path
     assert not axes[2].texts
 
 
+def test_a_single_detection_is_drawn_as_a_marker(tmp_path: Path) -> None:
+    """A predictor with one detection at a horizon had a step line of one point: no length, nothing drawn, its
+    legend entry ``(1)`` beside an empty panel. Now that point is a marker; lines of more detections are as before."""
+    leads = pd.DataFrame({"horizon": ["1s", "1s", "1s", "3s"], "predictor": ["lagat", "cv", "cv", "cv"],
+                          "lead_s": [0.4, 0.2, 0.9, 1.5]})
+    with pytest.MonkeyPatch.context() as mp:
+        figs = _capture(mp)
+        loop_plots.conflict_leads(leads, ["lagat", "cv"], tmp_path / "l.png")
+    one_s, three_s = ({ln.get_label(): ln for ln in ax.get_lines()} for ax in figs["l.png"].axes[:2])
+    for ln in (one_s["lagat (1)"], three_s["cv (1)"]):
+        assert list(ln.get_xdata()) == [ln.get_xdata()[0]] and ln.get_marker() == "o" and ln.get_markersize() > 0
+    assert one_s["cv (2)"].get_marker() in ("None", "", None) and list(one_s["cv (2)"].get_xdata()) == [0.2, 0.9]
+
+
 def test_time_space_predictions_start_at_the_vehicle_at_its_tick_and_run_forward(short_run) -> None:
     """Each dashed prediction starts at a simulated vehicle's (t, x) on the drawn lane and runs 5 s forward;
     each black simulated future starts one step after its tick and lies on the simulated trajectories."""
