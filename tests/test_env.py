@@ -319,6 +319,26 @@ def test_close_gives_torch_the_thread_count_it_had_before_the_env() -> None:
         torch.set_num_threads(before)
 
 
+def test_two_envs_give_torch_its_own_thread_count_back_in_either_closing_order() -> None:
+    """Each env put back the count it saw at its reset: the first env closed before the second left the first's
+    ``torch_threads`` (1) for the process, not its own 3. Now the last env to close puts the process's count back."""
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        for order in ((0, 1), (1, 0)):
+            envs = [gym.make(ENV_ID, predictor="cv", warmup_s=2.0, duration_s=1.0, torch_threads=n) for n in (1, 2)]
+            for env in envs:
+                env.reset(seed=1)
+            assert torch.get_num_threads() == 2
+            envs[order[0]].close()
+            assert torch.get_num_threads() == 2, order      # an env is still open: its count holds
+            envs[order[1]].close()
+            assert torch.get_num_threads() == 3, order
+    finally:
+        torch.set_num_threads(before)
+
+
 def test_an_action_of_the_wrong_size_is_refused_naming_the_action_space() -> None:
     env = gym.make(ENV_ID, predictor="none", **FAST)
     try:

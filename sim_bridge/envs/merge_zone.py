@@ -71,6 +71,38 @@ _SIGTERM_PID: int | None = None                    # the process whose SIGTERM r
 _SIGTERM_CLEANUPS: list[weakref.finalize] = []     # those folders' removals
 
 
+class TorchThreads:
+    """Torch's thread count while envs of this process are open: the first env to set it records the process's
+    own count, the last one to close puts it back, in whatever order they close (each env had put back the count
+    it saw at its reset, so closing the first env before the second left the first one's ``torch_threads``)."""
+
+    def __init__(self) -> None:
+        self._holders: weakref.WeakSet = weakref.WeakSet()
+        self._original: int | None = None     # kept when its holders were collected unclosed, for the next close
+
+    def hold(self, env: object, threads: int) -> None:
+        """``threads`` for ``env`` (the latest reset's count holds while several envs are open)."""
+        import torch
+        from sim_bridge.online import set_torch_threads
+        if self._original is None:
+            self._original = torch.get_num_threads()
+        self._holders.add(env)
+        set_torch_threads(threads)
+
+    def release(self, env: object) -> None:
+        """``env`` closed: the last holder to go puts the process's own count back."""
+        if env not in self._holders:
+            return
+        self._holders.discard(env)
+        if not self._holders and self._original is not None:
+            import torch
+            torch.set_num_threads(self._original)
+            self._original = None
+
+
+_TORCH_THREADS = TorchThreads()
+
+
 class EnvConfigError(ValueError):
     """A bad MergeZone config value; the message names the key."""
 
@@ -153,7 +185,6 @@ class MergeZoneEnv(gym.Env):
         self._ego_lanes: list[str] | None = None
         self._routes: dict[str, str] = {}
         self._hops: dict[tuple[str, str], float] = {}
-        self._threads_before: int | None = None   # torch's thread count before the first reset, put back by close()
 
     # ---------------------------------------------------------------------------------------------- episode
     def reset(self, *, seed: int | None = None, options: dict | None = None) -> tuple[np.ndarray, dict]:
@@ -249,10 +280,7 @@ class MergeZoneEnv(gym.Env):
     def close(self) -> None:
         self._stop_sumo()
         self._closed = True
-        if self._threads_before is not None:      # ``torch_threads`` holds while the env is open, not after
-            import torch
-            torch.set_num_threads(self._threads_before)
-            self._threads_before = None
+        _TORCH_THREADS.release(self)              # ``torch_threads`` holds while the env is open, not after
         if self._renderer is not None:
             self._renderer.close()
             self._renderer = None
@@ -297,11 +325,8 @@ class MergeZoneEnv(gym.Env):
         self._frame = None
         self._ssm_prev = None
         if self.predictors:
-            import torch
-            from sim_bridge.online import HistoryBuffer, OnlinePredictor, set_torch_threads
-            if self._threads_before is None:
-                self._threads_before = torch.get_num_threads()
-            set_torch_threads(self.config["torch_threads"])
+            from sim_bridge.online import HistoryBuffer, OnlinePredictor
+            _TORCH_THREADS.hold(self, self.config["torch_threads"])
             self._buffer = HistoryBuffer()
             self._online = OnlinePredictor(self.predictors)
 
