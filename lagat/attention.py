@@ -1,6 +1,7 @@
 """How much of a graph model's attention stays on the vehicle itself (its self-loop's weight, per GAT layer).
 
-``python -m lagat.attention --checkpoint CKPT --data PATH... [--split all|test] [--every K] [--json OUT]``.
+``python -m lagat.attention --checkpoint CKPT --data PATH... [--split all|test] [--every K] [--json OUT]``, with
+``--format`` and the reader options of ``lagat.evaluate`` (``--ute-alias``, ``--units``, ...).
 
 The paper's GAT layers have no skip connection: a vehicle's own history embedding reaches the heads only
 through the attention weight of its self-loop (per layer), the rest is its neighbours'. This measures that
@@ -24,6 +25,8 @@ from lagat.cache import add_cache_dir_argument
 from lagat.checkpoint import CheckpointError, load_checkpoint
 from lagat.cli_checks import refuse_below_one
 from lagat.model import LAGAT
+from lagat.reader_args import add_reader_arguments, reader_options
+from lagat.readers import FORMATS
 from lagat.train import set_threads
 
 
@@ -70,11 +73,13 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m lagat.attention", description=__doc__.split("\n")[0])
     ap.add_argument("--checkpoint", required=True, help="an lagat or nolane checkpoint")
     ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
     ap.add_argument("--split", choices=["test", "all"], default="all")
     ap.add_argument("--stride", type=int, default=5, help="frames between scenes")
     ap.add_argument("--every", type=int, default=25, help="use every K-th scene (they overlap in time)")
     ap.add_argument("--json", default=None, help="also write the statistics here")
     add_cache_dir_argument(ap)
+    add_reader_arguments(ap)        # as lagat.evaluate: data a reader needs told about (feet, aliases, merge lanes)
     a = ap.parse_args(argv)
     refuse_below_one(ap, a, "every")        # was max(1, K): --every 0 silently meant every scene
     if a.json and Path(a.json).is_dir():     # refused before the work, not an os.replace traceback after it
@@ -90,7 +95,8 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     seed = int(ck.get("provenance", {}).get("settings", {}).get("split_seed", 0))
     try:
-        scenes, _, _ = load_eval_scenes(a.data, None, a.split, a.stride, ck["r_max"], seed, a.cache_dir)
+        scenes, _, _ = load_eval_scenes(a.data, a.format, a.split, a.stride, ck["r_max"], seed, a.cache_dir,
+                                        reader_options(a))
     except ValueError as exc:                       # DataError: names the file, column and row
         print(f"error: {exc}", file=sys.stderr)
         return 2

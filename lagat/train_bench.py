@@ -27,6 +27,7 @@ from lagat.cli_checks import interrupted, refuse_below_one  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
 from lagat.normalisation import fit_normaliser  # noqa: E402
+from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
 from lagat.readers import FORMATS  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.synthetic import synthetic_scenes  # noqa: E402
@@ -36,7 +37,8 @@ from lagat.train import set_threads  # noqa: E402
 def _scenes(a) -> tuple[list, str]:
     if a.data:
         from lagat.samples import load_dataset
-        ds = load_dataset(a.data, format=a.format, stride=a.stride, cache_dir=a.cache_dir)
+        ds = load_dataset(a.data, format=a.format, stride=a.stride, cache_dir=a.cache_dir,
+                          reader_options=reader_options(a))
         sc = ds.scenes("train")[: a.batches * a.batch_size]
         return sc, f"{len(sc)} training scenes of {', '.join(a.data)}"
     sc = synthetic_scenes(a.batches * a.batch_size, seed=a.seed, n=a.vehicles, lanes=4, accel_std=0.5,
@@ -101,6 +103,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--threads", type=int, default=None, help="torch threads (default: $LAGAT_THREADS or all cores)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true")
+    add_reader_arguments(p)         # for --data, as lagat.train reads it
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["--"]:      # `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)
         argv = argv[1:]

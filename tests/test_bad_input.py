@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import argparse
 import re
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -239,16 +240,31 @@ def test_a_format_hint_names_the_cli_flag(tmp_path, capsys):
 
 def test_the_ute_alias_flag_reaches_the_reader_of_every_data_cli(tmp_path, capsys):
     """The missing-column message said ``pass aliases={...}``, a Python argument no CLI could pass. Read with the
-    flags, the 2 s file gets past the reader (to "no ... scenes", too short for a window)."""
+    flags, the 2 s file gets past the reader (to "no ... scenes", too short for a window). ``lagat.attention`` and
+    ``lagat.bench train`` read --data too but took no reader options (attention no --format either)."""
+    from lagat.attention import main as attention
+    from lagat.bench import main as bench
     from lagat.data import main as data
     from lagat.evaluate import main as evaluate
     from lagat.train import main as train
+
+    def bench_train(args: list[str]) -> int:
+        """``lagat.bench train``, its ``SystemExit`` message (no scenes to time) printed as the other CLIs print."""
+        try:
+            return bench(["train", *args])
+        except SystemExit as stop:
+            print(stop.code, file=sys.stderr)
+            return 1
+
     path = ute(lambda d: d.rename(columns={"x-axis position(m)": "PosX", "VehicleID": "Track"}))(tmp_path / "rel2.csv")
-    common = ["--data", str(path), "--format", "ute", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
+    data_args = ["--data", str(path), "--format", "ute", "--cache-dir", str(tmp_path / "cache")]
+    common = [*data_args, "--threads", "1"]
+    ckpt = "results/reference/lagat_finetuned.pt"
     clis = ((data, ["inspect", str(path), "--format", "ute"], "recordings:"),
             (train, ["pretrain", *common, "--out", str(tmp_path / "t"), "--no-progress"], "no training scenes"),
-            (evaluate, ["--checkpoint", "results/reference/lagat_finetuned.pt", *common, "--out", str(tmp_path / "e")],
-             "no evaluation scenes"))
+            (evaluate, ["--checkpoint", ckpt, *common, "--out", str(tmp_path / "e")], "no evaluation scenes"),
+            (attention, ["--checkpoint", ckpt, *data_args], "error: no scenes"),
+            (bench_train, common, "no scenes to benchmark"))
     for cli, args, read in clis:
         assert cli(args) == 2
         err = capsys.readouterr().err
