@@ -79,24 +79,27 @@ def signal_of(exc: BaseException) -> int:
 
 
 @contextlib.contextmanager
-def stop_signals_interrupt(signals: tuple[int, ...] = (signal.SIGTERM,)) -> Iterator[None]:
+def stop_signals_interrupt(signals: tuple[int, ...] = (signal.SIGTERM,)) -> Iterator[list[int]]:
     """Meanwhile each of ``signals`` raises ``Stopped``, i.e. takes Ctrl-C's path: by their default action a
     ``kill`` / ``timeout`` / batch scheduler's SIGTERM ended a command at once, a training run without its status
     marked interrupted, an evaluation without its partial results, temp files left behind. Only in the main thread
     (the only one handlers can be set from), and only for a signal nobody handles or ignores (``nohup``'s ignored
-    SIGHUP stays ignored)."""
+    SIGHUP stays ignored). Yields the signals it raised, in order: a library that turns the exception into a
+    KeyboardInterrupt of its own (Ray's ``ray.wait``) loses the signal it carried."""
+    received: list[int] = []
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield received
         return
 
     def stop(signum: int, frame: object) -> None:
+        received.append(signum)
         raise Stopped(signum)
 
     replaced = [s for s in signals if signal.getsignal(s) is signal.SIG_DFL]
     for s in replaced:
         signal.signal(s, stop)
     try:
-        yield
+        yield received
     finally:
         for s in replaced:
             signal.signal(s, signal.SIG_DFL)

@@ -29,7 +29,7 @@ from typing import Any, Callable
 import pandas as pd
 from tqdm import tqdm
 
-from lagat.cli_checks import refuse_below_one, say, signal_of, stop_signals_interrupt, writable_out
+from lagat.cli_checks import Stopped, refuse_below_one, say, signal_of, stop_signals_interrupt, writable_out
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
@@ -474,31 +474,46 @@ def run_local(specs: list[RunSpec], out_root: Path, workers: int) -> list[dict]:
 
 
 def run_ray(specs: list[RunSpec], out_root: Path, address: str | None, workers: int) -> list[dict]:
-    """Same runs as Ray tasks (one CPU each); needs the optional ``ray`` extra."""
+    """Same runs as Ray tasks (one CPU each); needs the optional ``ray`` extra. Ctrl-C, and a SIGTERM or SIGHUP to
+    the sweep (``stop_signals_interrupt``), cancels the tasks: a queued run never starts, a running one gets SIGINT
+    from its task (``_wait``; Ray's cancel carries no signal) and ends partial, and ``SweepInterrupted`` carries
+    the rows and the signal."""
     try:
         import ray
     except ImportError as exc:
         raise SystemExit("the Ray backend needs the ray extra: pip install -e '.[ray]'") from exc
     if not ray.is_initialized():
-        ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
-                 log_to_driver=False, configure_logging=False)
+        _init_ray(ray, address, workers)
     remote = ray.remote(num_cpus=1)(execute)
     started = time.time()
     spec_of = {remote.remote(s, str(out_root)): s for s in specs}
     pending = list(spec_of)
     rows = []
-    try:
-        with tqdm(total=len(pending), desc="sweep (ray)", unit="run", disable=None) as bar:   # terminal only
-            while pending:
-                done, pending = ray.wait(pending, num_returns=1)
-                rows.extend(ray.get(done))
-                bar.update(len(done))
-    except KeyboardInterrupt:
-        for ref in pending:
-            ray.cancel(ref)    # a queued run never starts; a running one gets SIGINT (``_wait``) and ends partial
-        cancelled = _cancelled_rows(ray, pending, [spec_of[r] for r in pending], out_root, started)
-        raise _interrupted(rows + cancelled, specs) from None
+    with stop_signals_interrupt(STOP_SIGNALS) as received:
+        try:
+            with tqdm(total=len(pending), desc="sweep (ray)", unit="run", disable=None) as bar:   # terminal only
+                while pending:
+                    done, pending = ray.wait(pending, num_returns=1)
+                    rows.extend(ray.get(done))
+                    bar.update(len(done))
+        except KeyboardInterrupt as exc:      # ray.wait raises its own for the signal handler's Stopped
+            signum = received[0] if received and not isinstance(exc, Stopped) else signal_of(exc)
+            for ref in pending:
+                ray.cancel(ref)
+            cancelled = _cancelled_rows(ray, pending, [spec_of[r] for r in pending], out_root, started)
+            raise _interrupted(rows + cancelled, specs, signum) from None
     return rows
+
+
+def _init_ray(ray, address: str | None, workers: int) -> None:
+    """``ray.init``, leaving this process's SIGTERM handler as it was: Ray sets its own (a ``sys.exit`` in Python,
+    then its core worker's C handler, which aborts), so a SIGTERM to a Ray sweep ended it with exit -6, no table,
+    and the run under way killed, its trajectories left in a temp file."""
+    before = signal.getsignal(signal.SIGTERM)
+    ray.init(address=address, num_cpus=None if address else workers, include_dashboard=False,
+             log_to_driver=False, configure_logging=False)
+    if before is not None and threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, before)     # also puts Python's C handler back in place of Ray's
 
 
 def _cancelled_rows(ray, refs: list, specs: list[RunSpec], out_root: Path, since: float,

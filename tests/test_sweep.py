@@ -444,6 +444,37 @@ def test_ray_backend_local(tmp_path: Path) -> None:
     assert list(table.status) == ["ok", "ok"]
 
 
+@pytest.mark.skipif(importlib.util.find_spec("ray") is None, reason="ray extra not installed")
+def test_sigterm_to_a_ray_sweep_takes_its_ctrl_c_path(tmp_path: Path) -> None:
+    """``ray.init`` set Ray's own SIGTERM handlers (its core worker's aborts): a SIGTERM to a Ray sweep ended it with
+    exit -6, no table, and the run under way killed (no metrics.json, its trajectories in a temp file). Now it is the
+    Ray sweep's Ctrl-C path: the tasks cancelled (the running one's run stops partial), the table written, exit 143."""
+    import os
+    import subprocess
+    import sys
+    import time
+    spec = _write(tmp_path, SPEC.replace("seed = [1, 2]", "seed = [1, 2, 3]").replace("duration = 4", "duration = 300"))
+    out = tmp_path / "out"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep", str(spec), "--backend", "ray", "--workers", "1",
+                             "--out", str(out)], start_new_session=True, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.time() + 180
+        while not any(out.glob("*/provenance.json")) and time.time() < deadline:   # Ray up, a run starting SUMO
+            time.sleep(0.1)
+        time.sleep(1.5)                                    # inside its 300 s (~5 s of wall) of steps
+        os.kill(proc.pid, signal.SIGTERM)
+        _, err = proc.communicate(timeout=90)
+    finally:
+        proc.kill()
+    assert proc.returncode == 143 and "INTERRUPTED (SIGTERM)" in err and "Traceback" not in err, \
+        (proc.returncode, err[-2000:])
+    table = pd.read_csv(out / "sweep.csv").set_index("run_id")
+    assert sorted(table.status) == ["interrupted"] + ["not run (interrupted)"] * 2, table.status
+    cut = json.loads((out / table.index[table.status == "interrupted"][0] / "metrics.json").read_text())
+    assert cut["partial"] is True and "interrupted" in cut["partial_reason"]
+
+
 def test_workers_below_one_are_refused_before_anything_starts(tmp_path: Path) -> None:
     """Ray would start with no CPU and wait for ever; the local pool would fail after making the folder."""
     for backend in ("local", "ray"):
