@@ -205,12 +205,19 @@ def _chain_in_worker(*args) -> dict[str, dict] | None:
         return None
 
 
+def _own_process_group() -> None:
+    """A training process's first step: a process group of its own, so that a terminal's Ctrl-C reaches it once,
+    passed on by ``train_chains``. Reaching the whole group at once, it stopped the parent, whose ``terminate()``
+    then killed the training processes before they marked their runs interrupted."""
+    os.setpgid(0, 0)
+
+
 def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
     """Every kind's chain: in this process (``jobs`` 1) or in ``jobs`` spawned processes, longest chain first
     (``kinds`` order). Any failure or Ctrl-C stops all workers; finished epochs stay saved for resuming."""
     if jobs <= 1 or len(kinds) == 1:
         return {k: v for kind in kinds for k, v in train_chain(kind, *args).items()}
-    pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(kinds)))
+    pool = multiprocessing.get_context("spawn").Pool(min(jobs, len(kinds)), initializer=_own_process_group)
     pending: list = []
     try:
         pending = [pool.apply_async(_chain_in_worker, (kind, *args)) for kind in kinds]
@@ -220,16 +227,20 @@ def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
             if got is None:
                 raise KeyboardInterrupt
             runs.update(got)
-        pool.close()
         return runs
-    except Stopped:     # a SIGTERM to this process alone: the workers stop as at Ctrl-C (saved, marked interrupted);
-        for worker in multiprocessing.active_children():     # terminate()'s SIGTERM would kill them mid-epoch
-            os.kill(worker.pid, signal.SIGINT)
+    except KeyboardInterrupt:    # Ctrl-C or a SIGTERM (Stopped): the workers, in groups of their own, get SIGINT
+        for worker in multiprocessing.active_children():     # from here and stop as at Ctrl-C (saved, marked
+            os.kill(worker.pid, signal.SIGINT)               # interrupted); terminate()'s SIGTERM kills mid-epoch
         for res in pending:
             res.wait(timeout=60)
         raise
     finally:
-        pool.terminate()
+        # every chain answered: the workers exit on their own, running their clean-up (killed by terminate(), they
+        # left tqdm's lock, a semaphore the resource tracker then warned of as leaked); else they are killed
+        if all(res.ready() for res in pending):
+            pool.close()
+        else:
+            pool.terminate()
         pool.join()
 
 

@@ -188,17 +188,23 @@ def test_bad_numbers_are_refused_before_recording(monkeypatch, capsys, argv, pat
 
 
 @pytest.mark.skipif(not SAMPLE.is_file(), reason="shared NGSIM sample not available")
-def test_sigterm_stops_the_training_processes_as_ctrl_c_does(tmp_path):
+@pytest.mark.parametrize("how", ["SIGTERM", "Ctrl-C"])
+def test_sigterm_or_ctrl_c_stops_the_training_processes_with_their_runs_marked(tmp_path, how):
     """A SIGTERM to lagat.reproduce ended it at once (returncode -15), and its pool's terminate() killed the training
     processes mid-epoch, their status.json not marked interrupted. Now it is Ctrl-C's path: the processes are
     stopped as at Ctrl-C (each run saved and marked interrupted; the queued chain not started), one line, exit 143,
-    no process of it left."""
+    no process of it left. A terminal's Ctrl-C (SIGINT to the whole foreground group) reached the training
+    processes and the parent at once, and the parent's terminate() killed them before they marked their runs:
+    the training processes now have a process group of their own and get the SIGINT once, from the parent. Killed
+    by terminate(), a training process also left tqdm's lock to the resource tracker, whose leaked-semaphore
+    warning followed the last line (at Ctrl-C and at SIGTERM alike); they now exit on their own."""
     import os
     import signal
     import subprocess
     import sys
     import time
     from processes import output_until, session_state
+    signum = signal.SIGTERM if how == "SIGTERM" else signal.SIGINT
     data, runs = tmp_path / "data", tmp_path / "runs"
     _sample_recordings(data)
     proc = subprocess.Popen([sys.executable, "-m", "lagat.reproduce", "--quick", "--jobs", "2", "--pretrain-epochs",
@@ -207,15 +213,17 @@ def test_sigterm_stops_the_training_processes_as_ctrl_c_does(tmp_path):
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, start_new_session=True)
     try:
         seen = output_until(proc, " epoch 1: ", timeout=180, count=2)    # both processes in their 50 epochs
-        os.kill(proc.pid, signal.SIGTERM)
+        if how == "SIGTERM":
+            os.kill(proc.pid, signum)
+        else:                                               # a terminal's Ctrl-C: the whole foreground group
+            os.killpg(proc.pid, signum)
         _, err = proc.communicate(timeout=90)
     finally:
         proc.kill()
     err = seen + err.decode()
-    assert proc.returncode == 143 and "Traceback" not in err, (proc.returncode, err[-3000:])
-    # (not the last line: the resource tracker may add a leaked-semaphore warning of the pool, as at Ctrl-C)
-    assert ("interrupted (SIGTERM): finished training runs are kept and reused on the next call"
-            in err.splitlines()), err[-3000:]
+    assert proc.returncode == 128 + signum and "Traceback" not in err, (proc.returncode, err[-3000:])
+    assert err.splitlines()[-1] == f"interrupted ({how}): finished training runs are kept and reused on the next " \
+                                   "call", err[-3000:]               # the last line: no leaked-semaphore warning
     started = sorted(p.name for p in runs.iterdir())
     assert started == ["pretrain-lagat", "pretrain-nolane"], started      # two processes; lstm's chain queued
     for name in started:
