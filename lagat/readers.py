@@ -343,7 +343,8 @@ NGSIM_NUMERIC = ["Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", 
 
 
 def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
-    first = open(path, "r", errors="replace").readline()
+    with open(path, "r", errors="replace") as fh:
+        first = fh.readline()
     if "," in first:
         hint = " (it has a comma header: looks like a UTE or NGSIM CSV file)" if first.strip() else ""
         raise DataError(f"{path}: not an NGSIM .txt file: line 1 has commas{hint}")

@@ -294,3 +294,16 @@ def test_sample_directions_split_and_x_along_travel(sample, raw_sample):
     nb = df[df.recording.str.endswith("/dir2")]
     assert set(df.recording) == set(nb.recording) | set(df.loc[df.recording.str.endswith("/dir4"), "recording"])
     assert any("Direction" in n for n in rep.notes)
+
+
+def test_ngsim_txt_reader_closes_the_file_it_sniffs(tmp_path):
+    """The line-1 check opened the file without closing it (an "unclosed file" ResourceWarning per read)."""
+    import gc
+    import warnings
+    path = tmp_path / "run_seed4.txt"
+    write_ngsim_txt(synthetic_traffic(5, frames=300, seed=4), path)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", ResourceWarning)
+        read_trajectories(path, format="ngsim_txt")
+        gc.collect()
+    assert not [w for w in caught if issubclass(w.category, ResourceWarning)], [str(w.message) for w in caught]
