@@ -143,6 +143,23 @@ def test_unseeded_resets_follow_the_first_seed() -> None:
     assert seeds[0] == seeds[1] and seeds[0][0] == 5 and len(set(seeds[0])) == 3
 
 
+def test_any_seed_gymnasium_takes_seeds_an_episode() -> None:
+    """SB3's ``make_vec_env`` without a seed draws reset seeds up to 2**32 - 1 (``VecEnv.seed``): a seed at or above
+    SUMO's 2**31 limit was refused ("SUMO needs 0 <= seed < 2**31"), so about half of such runs failed at their
+    first reset. Now it seeds the env's generator, which draws the SUMO seed: same seed, same episode."""
+    from sim_bridge.scenario import SEED_MAX
+    env = gym.make(ENV_ID, predictor="none", warmup_s=2.0, duration_s=1.0)
+    try:
+        (obs_a, a), (obs_b, b) = env.reset(seed=2**32 - 1), env.reset(seed=2**32 - 1)
+        c = env.reset(seed=2**31)[1]
+        small = env.reset(seed=SEED_MAX)[1]
+    finally:
+        env.close()
+    np.testing.assert_array_equal(obs_a, obs_b)
+    assert a["sumo_seed"] == b["sumo_seed"] != c["sumo_seed"] and 0 <= a["sumo_seed"] <= SEED_MAX
+    assert small["sumo_seed"] == SEED_MAX          # a seed SUMO takes is still its seed
+
+
 def test_predictor_choice_changes_only_the_forecasts(checkpoint: Path) -> None:
     """Same seed and actions: SUMO's episode and the reward are the same; 'none' gives zero forecasts."""
     actions = np.zeros((1, 1), np.float32)

@@ -30,7 +30,7 @@ Collisions are SUMO's (``simulation.getCollidingVehiclesIDList``).
 Terminated: merged, collision, lane end, teleport, or the ego left the study area; truncated after
 ``duration_s``.
 ``reset(seed=s)`` restarts SUMO with ``--seed s`` (``reset()`` draws the next SUMO seed from the env's
-seeded generator): the same seed and actions give the same episode. libsumo runs one simulation per
+seeded generator, as does a seed above SUMO's 2**31 - 1): the same seed and actions give the same episode. libsumo runs one simulation per
 process, so one env instance at a time may be open per process (use ``AsyncVectorEnv`` for several).
 """
 from __future__ import annotations
@@ -53,7 +53,7 @@ from gymnasium import spaces
 
 from lagat.schema import HORIZON_STEPS
 from lagat.ssm import ssm_events
-from sim_bridge.scenario import ScenarioConfig, SSMSettings, load_scenario
+from sim_bridge.scenario import SEED_MAX, ScenarioConfig, SSMSettings, load_scenario
 
 EGO_ID = "lagat_ego"
 EGO_ROLES = frozenset({"merge", "acceleration", "onramp"})   # lanes an ego can start on and merge from
@@ -193,10 +193,7 @@ class MergeZoneEnv(gym.Env):
         if options:
             raise EnvConfigError(f"reset(options=...) is not used (got keys {sorted(options)}); "
                                  "give config keys when making the env")
-        sumo_seed = int(seed) if seed is not None else int(self.np_random.integers(0, 2**31 - 1))
-        if not 0 <= sumo_seed < 2**31:
-            raise EnvConfigError(f"seed {seed}: SUMO needs 0 <= seed < 2**31")
-        self._start_sumo(sumo_seed)
+        self._start_sumo(self._sumo_seed(seed))
         self._choose_ego_lane()
         self._warm_up()
         self._insert_ego()
@@ -207,6 +204,14 @@ class MergeZoneEnv(gym.Env):
         self._ssm_prev = self._frame
         self._done = False
         return self._observation(ego, self._lane_end_distance(ego)), info
+
+    def _sumo_seed(self, seed: int | None) -> int:
+        """SUMO's ``--seed`` for this reset: ``seed`` itself where SUMO takes it, else a draw of the generator
+        ``super().reset`` just seeded (or left running, for ``seed=None``). gymnasium takes any seed >= 0 and SB3's
+        ``make_vec_env`` without a seed draws them up to 2**32 - 1, past SUMO's 32-bit int (``SEED_MAX``)."""
+        if seed is not None and seed <= SEED_MAX:
+            return int(seed)
+        return int(self.np_random.integers(0, SEED_MAX))
 
     def step(self, action: np.ndarray) -> tuple[np.ndarray, float, bool, bool, dict]:
         self._drop_superseded()
