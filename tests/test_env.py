@@ -367,6 +367,20 @@ def test_an_action_of_the_wrong_size_is_refused_naming_the_action_space() -> Non
         env.close()
 
 
+def test_a_non_numeric_action_is_refused_naming_the_action_space() -> None:
+    """A string, None or a dict was numpy's "could not convert string to float: 'a'" (or a TypeError about
+    float()), and the string "0.5" was taken as 0.5: none said it was the action, nor what the space is."""
+    env = gym.make(ENV_ID, predictor="none", **FAST)
+    try:
+        env.reset(seed=1)
+        for bad in ("a", "0.5", None, {"accel": 1.0}, np.array([1 + 1j])):
+            with pytest.raises(ValueError, match=r"MergeZoneEnv.step: action .* is not numeric; the action space"):
+                env.step(bad)
+        env.step([np.float64(0.5)])                     # any real number type is an action
+    finally:
+        env.close()
+
+
 def test_a_step_that_sumo_fails_ends_the_episode() -> None:
     """A SUMO error inside step (here: its simulation closed behind the env's back) is raised, and the next step
     says the episode is over rather than driving the broken simulation again."""

@@ -219,7 +219,13 @@ class MergeZoneEnv(gym.Env):
             raise RuntimeError(f"MergeZoneEnv.step: no simulation ({self._no_simulation_reason()}); call reset()")
         if self._done:
             raise RuntimeError("MergeZoneEnv.step: no episode running (it ended, or reset() failed); call reset()")
-        action = np.asarray(action, dtype=np.float32)
+        raw = np.asarray(action)
+        if raw.dtype.kind not in "biuf":
+            # named here: numpy's "could not convert string to float" did not say it was the action (and took
+            # the string "0.5" as 0.5)
+            raise ValueError(f"MergeZoneEnv.step: action {action!r} is not numeric; the action space is "
+                             f"{self.action_space}")
+        action = raw.astype(np.float32)
         if action.size != self.action_space.shape[0]:
             # named here: numpy's "cannot reshape array of size 2 into shape (1,)" did not say which setting
             # decides the size (a policy made for the other lane_change_action setting is the usual cause)
