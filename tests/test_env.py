@@ -381,6 +381,24 @@ def test_a_non_numeric_action_is_refused_naming_the_action_space() -> None:
         env.close()
 
 
+def test_an_env_once_reset_refuses_pickle_and_copy_and_a_fresh_one_pickles() -> None:
+    """After reset, pickle / deepcopy failed with "cannot pickle 'module' object" (also what an AsyncVectorEnv's
+    ``get_attr("unwrapped")`` raised), and ``copy.copy`` made a second env on the same simulation: closing the copy
+    left the original's next step with SUMO's "A network was not yet constructed"."""
+    import copy
+    import pickle
+    env = MergeZoneEnv(predictor="none", **FAST)
+    try:
+        assert pickle.loads(pickle.dumps(env)).config == env.config      # not reset: config and spaces only
+        env.reset(seed=1)
+        for dup in (pickle.dumps, copy.copy, copy.deepcopy):
+            with pytest.raises(TypeError, match=r"MergeZoneEnv: cannot be pickled or copied once reset"):
+                dup(env)
+        env.step(np.zeros(1, np.float32))
+    finally:
+        env.close()
+
+
 def test_a_step_that_sumo_fails_ends_the_episode() -> None:
     """A SUMO error inside step (here: its simulation closed behind the env's back) is raised, and the next step
     says the episode is over rather than driving the broken simulation again."""

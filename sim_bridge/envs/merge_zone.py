@@ -298,6 +298,16 @@ class MergeZoneEnv(gym.Env):
         if self._cleanup is not None:
             self._cleanup()
 
+    def __getstate__(self) -> dict[str, Any]:
+        """Only an env not yet reset pickles or copies (config, predictors, spaces): from its first reset on it
+        holds this process's libsumo simulation, which does not pickle, and a shallow copy shared it (closing the
+        copy left the original's step with SUMO's "A network was not yet constructed")."""
+        if self._cleanup is not None:
+            raise TypeError("MergeZoneEnv: cannot be pickled or copied once reset (it holds this process's libsumo "
+                            "simulation); make another (gymnasium.make(env.spec), or the same config) and reset it "
+                            "with the same seed for the same episode")
+        return self.__dict__.copy()
+
     # ---------------------------------------------------------------------------------------------- SUMO
     def _start_sumo(self, sumo_seed: int) -> None:
         """Close this env's previous simulation and start a fresh one.
