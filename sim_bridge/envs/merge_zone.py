@@ -30,8 +30,9 @@ Collisions are SUMO's (``simulation.getCollidingVehiclesIDList``).
 Terminated: merged, collision, lane end, teleport, or the ego left the study area; truncated after
 ``duration_s``.
 ``reset(seed=s)`` restarts SUMO with ``--seed s`` (``reset()`` draws the next SUMO seed from the env's
-seeded generator, as does a seed above SUMO's 2**31 - 1): the same seed and actions give the same episode. libsumo runs one simulation per
-process, so one env instance at a time may be open per process (use ``AsyncVectorEnv`` for several).
+seeded generator, as does a seed above SUMO's 2**31 - 1): the same seed and actions give the same episode.
+libsumo runs one simulation per process, so one env instance at a time may be open per process (use
+``AsyncVectorEnv`` for several).
 """
 from __future__ import annotations
 
