@@ -283,12 +283,15 @@ def summary_markdown(metrics: dict, extra_lines: list[str] | None = None) -> str
         f"{sim.get('emergency_brakes')} |",
         f"| mean speed | {f(ms)} m/s{share}, limit {f(lim)} m/s |",
         f"| mean speed by thirds | {', '.join(f(v) for v in sim.get('mean_speed_by_third_mps', [])) or 'n/a'} m/s |",
-        f"| SSM conflicts (TTC < thr / DRAC > thr) | {ssm.get('conflicts')} ({ssm.get('ttc_below_threshold')} / "
-        f"{ssm.get('drac_above_threshold')}) |",
+        f"| SSM device conflicts: logged rows (TTC < thr / DRAC > thr) | {ssm.get('conflicts')} "
+        f"({ssm.get('ttc_below_threshold')} / {ssm.get('drac_above_threshold')}) |",
+        f"| SSM device conflict pairs (of them TTC < thr) | {ssm.get('pairs', 'n/a')} "
+        f"({ssm.get('pairs_ttc_below_threshold', 'n/a')}) |",
         f"| min TTC | {f(ssm.get('min_ttc_s'))} s |",
         f"| wall time | {f(sim.get('wall_s'), '{:.1f}')} s, real-time factor {f(sim.get('real_time_factor'), '{:.1f}')} |",
         "",
         "Counts of collisions, teleports, emergency brakes and insertions cover the whole simulation "
-        "(warm-up included); speeds, tracks and SSM conflicts cover the measured window after the warm-up.",
+        "(warm-up included); speeds, tracks and SSM conflicts cover the measured window after the warm-up. The device "
+        "logs each encounter from both vehicles' sides, so one encounter is two rows of one vehicle pair.",
     ]
     return "\n".join(lines + (extra_lines or [])) + "\n"
