@@ -1,7 +1,9 @@
 """Parse SUMO's SSM-device XML (and the collision output) into tables.
 
 The SSM device logs one ``<conflict>`` per (ego, foe) encounter with the extreme values of each measure
-(``minTTC``, ``maxDRAC``, ``PET``); "NA" means the measure was not defined in that encounter. The device
+(``minTTC``, ``maxDRAC``, ``PET``); "NA" means the measure was not defined in that encounter.
+``min_ttc_x`` / ``min_ttc_y`` are the device's conflict point at its min TTC as SUMO writes it, in the
+network's coordinates (m), not the canonical road frame of ``trajectories.parquet``. The device
 logs each encounter from both sides (ego/foe swapped), so ``conflicts`` counts logged rows and
 ``pairs`` the unordered vehicle pairs. With ``--device.ssm.trajectories`` (the runner sets it) each conflict
 also holds its per-step values (``timeSpan``, ``TTCSpan``, ``DRACSpan``): ``read_ssm`` returns them as a
