@@ -1,5 +1,7 @@
 """Atomic writes for lagat: temp file in the target folder, then ``os.replace`` — never a half-written file;
 and ``read_json``, which reads such a JSON file back with an error naming it when it was damaged since.
+A write that fails (a full disk, a quota) is a ``WriteError`` naming the file, its temp file removed and any
+earlier file at the path left as it was.
 
 Files are made group/world-readable (mkstemp creates 0600) because checkpoints, caches and logs are shared.
 """
@@ -14,6 +16,26 @@ from pathlib import Path
 from typing import Any
 
 
+class WriteError(OSError):
+    """A file that could not be written (a full disk, a quota, an I/O error); the message names it, so that a CLI
+    can print it as its one ``error:`` line (``OSError: [Errno 28] No space left on device`` named no file)."""
+
+
+def write_error(path: str | Path, exc: BaseException) -> WriteError | None:
+    """``exc`` as a ``WriteError`` naming ``path``, where an OSError is behind it (``exc`` itself, or what it was
+    raised from or during: torch.save turns the failed write of its file object into a RuntimeError); None
+    otherwise (not a failure of the write: a bug, Ctrl-C)."""
+    while exc is not None and not isinstance(exc, OSError):
+        exc = exc.__cause__ or exc.__context__
+    if exc is None:
+        return None
+    if isinstance(exc, WriteError):
+        return exc
+    failure = WriteError(f"{path}: cannot write ({os.strerror(exc.errno) if exc.errno else exc.strerror or exc})")
+    failure.errno = exc.errno
+    return failure
+
+
 def temp_path(path: str | Path) -> Path:
     """A fresh, readable (0644) temp file beside ``path`` — for writers that stream into it before the
     final ``os.replace`` (e.g. a parquet writer kept open during a run)."""
@@ -26,23 +48,34 @@ def temp_path(path: str | Path) -> Path:
 
 
 def atomic_write(path: str | Path, write: Callable[[str], None]) -> Path:
-    """Call ``write(tmp_path)`` and move the result onto ``path``; on any failure the temp file is removed."""
+    """Call ``write(tmp_path)`` and move the result onto ``path``; on any failure the temp file is removed (and
+    an OSError behind it raised as a ``WriteError`` naming ``path``)."""
     path = Path(path)
-    tmp = str(temp_path(path))
+    tmp: str | None = None
     try:
+        tmp = str(temp_path(path))
         write(tmp)
         os.chmod(tmp, 0o644)
         os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    except BaseException as exc:
+        if tmp is not None:
+            Path(tmp).unlink(missing_ok=True)
+        failure = write_error(path, exc)
+        if failure is None or failure is exc:
+            raise
+        raise failure from exc
     return path
 
 
 def atomic_torch_save(obj: Any, path: str | Path) -> Path:
-    """``torch.save`` atomically (checkpoints, dataset caches)."""
+    """``torch.save`` atomically (checkpoints, dataset caches), into a file object: given a path, a full disk was
+    a RuntimeError ("basic_ios::clear: iostream error") with no OSError behind it to say so."""
     import torch
-    return atomic_write(path, lambda tmp: torch.save(obj, tmp))
+
+    def save(tmp: str) -> None:
+        with open(tmp, "wb") as fh:
+            torch.save(obj, fh)
+    return atomic_write(path, save)
 
 
 def atomic_write_text(path: str | Path, text: str) -> Path:

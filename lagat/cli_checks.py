@@ -1,5 +1,6 @@
 """Checks the command lines share: a count flag below 1 is a usage error (exit 2) naming the flag, before any work, and
-so is an output folder that cannot be made (``writable_out``);
+so is an output folder that cannot be made (``writable_out``); a write that fails later (a full disk) is one
+``error:`` line naming the file, exit 1 (``write_failed``);
 Ctrl-C is one line saying what was done, exit 130 (another signal that stopped the work: 128 + its number); a
 SIGTERM (``kill``, ``timeout``, a batch scheduler) takes Ctrl-C's path (``stop_signals_interrupt``).
 
@@ -16,7 +17,7 @@ import threading
 from collections.abc import Iterator
 from pathlib import Path
 
-from lagat.atomic import OutputFolderError, writable_folder
+from lagat.atomic import OutputFolderError, WriteError, writable_folder
 
 
 def refuse_below_one(parser: argparse.ArgumentParser, args: argparse.Namespace, *flags: str) -> None:
@@ -34,6 +35,14 @@ def writable_out(parser: argparse.ArgumentParser, path: str | Path, flag: str = 
         return writable_folder(path, flag)
     except OutputFolderError as exc:
         parser.exit(2, f"error: {exc}\n")
+
+
+def write_failed(exc: WriteError) -> int:
+    """A file the command could not write (a full disk, a quota: ``WriteError``, naming the file) as its one
+    ``error:`` line, exit 1: it was an OSError traceback that named no file. The atomic writes left any earlier
+    file at that path as it was."""
+    say(f"error: {exc}", file=sys.stderr)
+    return 1
 
 
 def stop_name(signum: int) -> str:

@@ -41,7 +41,7 @@ from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
 from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
 from lagat.cli_checks import (interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt,  # noqa: E402
-                              writable_out)
+                              writable_out, write_failed)
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
 from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
 from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
@@ -49,7 +49,7 @@ from lagat.provenance import provenance, start_record  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS  # noqa: E402
 from lagat.ssm import SSM_KINDS  # noqa: E402
-from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder  # noqa: E402
+from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
@@ -335,6 +335,8 @@ def main(argv: list[str] | None = None) -> int:
             return _main(ap, a)
         except KeyboardInterrupt as exc:    # reading the data, or writing the results
             return interrupted(f"no complete results in {a.out}", signal_of(exc))
+        except WriteError as exc:           # a full disk: an earlier results.json there stays as it was
+            return write_failed(exc)
 
 
 def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:

@@ -31,10 +31,10 @@ import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
-from lagat.atomic import atomic_write_text, read_json, writable_folder  # noqa: E402
+from lagat.atomic import WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt  # noqa: E402
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, write_failed  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.metrics import MetricAccumulator  # noqa: E402
 from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
@@ -324,6 +324,10 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
                        f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
                        f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
+    except WriteError as exc:           # a full disk: the checkpoints of the epochs before are whole (atomic writes)
+        done = status["epochs_done"]
+        raise WriteError(f"{exc}; {done} epoch(s) saved in {out} (free some space, then --resume)" if done else
+                         f"{exc}; no epoch in {out} to --resume from") from exc
     except KeyboardInterrupt as exc:    # Ctrl-C, or a SIGTERM where the caller took it as one (stop_signals_interrupt)
         status.update(partial=True, interrupted=True)
         atomic_write_text(out / "status.json", json.dumps(status, indent=1))
@@ -366,6 +370,8 @@ def main(argv: list[str] | None = None) -> int:
             return _main(a)
         except KeyboardInterrupt as exc:    # before the first epoch began (reading the data, building scenes)
             return interrupted("nothing trained", signal_of(exc))
+        except WriteError as exc:           # a full disk: the epochs saved before stay (atomic writes)
+            return write_failed(exc)
 
 
 def _main(a: argparse.Namespace) -> int:

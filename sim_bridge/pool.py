@@ -37,8 +37,8 @@ from pathlib import Path
 
 import pandas as pd
 
-from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folder
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt
+from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, write_failed
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -431,6 +431,8 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt as exc:
             return interrupted("the pooling did not finish" + (f"; {args.out} may hold only some of its files"
                                                                if args.out else ""), signal_of(exc))
+        except WriteError as exc:           # a full disk: an earlier pooled.json there stays as it was
+            return write_failed(exc)
 
 
 def _main(args: argparse.Namespace) -> int:

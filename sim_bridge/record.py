@@ -27,8 +27,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from lagat.atomic import atomic_write, read_json
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, writable_out
+from lagat.atomic import WriteError, atomic_write, read_json
+from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, writable_out, write_failed
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
@@ -250,6 +250,8 @@ def main(argv: list[str] | None = None) -> int:
             return _main(argv)
         except KeyboardInterrupt as exc:    # before the run, or converting it (the run folder is complete then)
             return interrupted("the recording is not written to the end", signal_of(exc))
+        except WriteError as exc:           # a full disk: an earlier recording at that path stays as it was
+            return write_failed(exc)
 
 
 def _main(argv: list[str] | None) -> int:

@@ -23,15 +23,16 @@ import numpy as np
 import pandas as pd
 from tqdm import tqdm
 
-from lagat.atomic import OutputFolderError, writable_folder
-from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name
+from lagat.atomic import OutputFolderError, WriteError, writable_folder
+from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name, write_failed
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
 from sim_bridge import calibration, run_folder as rf
 from sim_bridge.network import role_notes
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
-from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError
+from sim_bridge.simulation import (COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError,
+                                   cut_short_outputs)
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
 
@@ -160,7 +161,9 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
     null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
     recorded in provenance.json (default: this process's command line). Another run writing into ``out_dir`` at
-    the same time is ``RunFolderBusy``, before anything there is touched.
+    the same time is ``RunFolderBusy``, before anything there is touched. A file that cannot be written (a full
+    disk; SUMO's outputs cut short) raises ``WriteError`` naming it, once the folder is written as partial where it
+    still fits.
     """
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -193,9 +196,9 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
         # SimulationStartError propagates: no step ran, so the folder keeps only config.json, provenance.json,
         # the generated routes and sumo.log (with SUMO's errors), no metrics a sweep could take for a run
         sim.start(config.seed)
-        writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
-        bar = None
+        writer = bar = None
         try:
+            writer = rf.TrajectoryWriter(out / rf.TRAJECTORIES)
             meta.id_map = sim.stream.ids
             # a bar where stderr is a terminal (None: tqdm asks it), not carriage returns in a batch log
             bar = tqdm(total=sim.n_warmup_steps + sim.n_steps, desc=f"{config.name} seed {config.seed}",
@@ -229,7 +232,9 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
             if bar is not None:
                 bar.close()
             sim.close()
-            writer.close()
+            failure = _close_outputs(writer, out)
+            if failure is not None:       # a full disk: the run is partial, its line names the files
+                partial_reason, error = partial_reason or str(failure), error or failure
     wall = time.perf_counter() - t0
     meta.partial = partial_reason is not None
     metrics = _finish(config, sim, meta, stats, steps_done, wall, partial_reason, started, ssm)
@@ -243,6 +248,20 @@ def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver]
     if error is not None:
         raise error
     return metrics
+
+
+def _close_outputs(writer: rf.TrajectoryWriter | None, out: Path) -> WriteError | None:
+    """Close the trajectory file (SUMO has closed its outputs) and check SUMO's: a ``WriteError`` naming each file
+    that could not be written to its end (a full disk), None when all were. A trajectory file that failed is
+    removed, which gives the run's last files (metrics.json) the room it took."""
+    failures = []
+    try:
+        if writer is not None:
+            writer.close()
+    except WriteError as exc:
+        failures.append(str(exc))
+    failures += [f"{path}: cut short (SUMO could not write it to its end)" for path in cut_short_outputs(out)]
+    return WriteError("; ".join(failures)) if failures else None
 
 
 def was_interrupted(metrics: dict) -> bool:
@@ -308,7 +327,6 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             metrics.setdefault("observer_errors", []).append(failure)
             metrics["partial"] = True
             metrics.setdefault("partial_reason", f"observer {failure} (its results are missing)")
-    rf.write_json(out / rf.METRICS_JSON, metrics)
     extra = calibration.summary_lines(metrics, config.targets)
     for obs in observers:   # observers may add tables to summary.md (closed loop, rollout)
         lines = getattr(obs, "summary_lines", None)
@@ -318,6 +336,7 @@ def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _Spee
             except Exception as exc:
                 extra += ["", f"(summary of {type(obs).__name__} failed: {exc})"]
     rf.atomic_write_text(out / rf.SUMMARY_MD, rf.summary_markdown(metrics, extra))
+    rf.write_json(out / rf.METRICS_JSON, metrics)   # last: a folder with a metrics.json holds the whole run
     return metrics
 
 
@@ -520,6 +539,8 @@ def main(argv: list[str] | None = None) -> int:
         return 1
     except rf.RunFolderBusy as exc:
         parser.exit(2, f"error: {exc}\n")
+    except WriteError as exc:        # a full disk: the folder is marked partial where metrics.json could be written
+        return write_failed(exc)
     say(f"run folder: {out}")
     if metrics["partial"]:
         say(f"PARTIAL: {metrics.get('partial_reason')}", file=sys.stderr)

@@ -12,14 +12,14 @@ import fcntl
 import json
 import os
 from pathlib import Path
-from typing import Any, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from lagat.atomic import atomic_write, atomic_write_text, temp_path, writable_folder
+from lagat.atomic import WriteError, atomic_write, atomic_write_text, temp_path, writable_folder, write_error
 from lagat.provenance import file_digest
 from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES, SchemaError
 
@@ -218,17 +218,32 @@ class TrajectoryWriter:
     """Buffers canonical frames and appends them to the parquet file in row groups (readable if interrupted).
 
     The file is written under a temp name and moved into place on ``close()``; ``close()`` runs on every
-    exit path of the run loop, so a Ctrl-C leaves a complete parquet of the steps done so far.
+    exit path of the run loop, so a Ctrl-C leaves a complete parquet of the steps done so far. A write that
+    fails (a full disk) is a ``WriteError`` naming the file, and the temp file is then removed, not moved into
+    place: a parquet whose row group was cut short has no readable footer (it was moved there all the same).
     """
 
     def __init__(self, path: Path, flush_rows: int = 200_000) -> None:
         self.path = Path(path)
         self.flush_rows = flush_rows
-        self._tmp = temp_path(self.path)
-        self._writer = pq.ParquetWriter(self._tmp, TRAJ_SCHEMA)
+        self._failed = False
+        self._tmp = self._guarded(lambda: temp_path(self.path))
+        try:
+            self._writer = self._guarded(lambda: pq.ParquetWriter(self._tmp, TRAJ_SCHEMA))
+        except WriteError:
+            self._tmp.unlink(missing_ok=True)
+            raise
         self._buf: list[dict[str, np.ndarray]] = []
         self._buf_rows = 0
         self.rows = 0
+
+    def _guarded(self, write: Callable[[], Any]) -> Any:
+        """``write()``; a failure of the file is a ``WriteError`` naming ``path``, and the writer failed for good."""
+        try:
+            return write()
+        except OSError as exc:
+            self._failed = True
+            raise write_error(self.path, exc) from exc
 
     def append(self, frame: dict[str, np.ndarray]) -> None:
         n = len(frame["vehicle_id"])
@@ -240,23 +255,31 @@ class TrajectoryWriter:
             self.flush()
 
     def flush(self) -> None:
-        if not self._buf:
+        if not self._buf or self._failed:
             return
         cols = {c: np.concatenate([f[c] for f in self._buf]) for c in CANONICAL_COLUMNS}
         table = pa.table({c: pa.array(cols[c], type=TRAJ_SCHEMA.field(c).type) for c in CANONICAL_COLUMNS},
                          schema=TRAJ_SCHEMA)
-        self._writer.write_table(table)
+        self._guarded(lambda: self._writer.write_table(table))
         self.rows += table.num_rows
         self._buf, self._buf_rows = [], 0
 
     def close(self) -> None:
+        """Write the rest and move the file into place; after a failed write (raised already, or here) only the
+        temp file is removed, which gives the run's last files the room it took."""
         if self._writer is None:
             return
         try:
-            self.flush()
+            if not self._failed:
+                self.flush()
+                self._guarded(self._writer.close)
         finally:
-            self._writer.close()
+            if self._failed:
+                with contextlib.suppress(Exception):   # its file handle; the footer it writes cannot be read
+                    self._writer.close()
+                self._tmp.unlink(missing_ok=True)
             self._writer = None
+        if not self._failed:
             os.replace(self._tmp, self.path)
 
 

@@ -461,5 +461,24 @@ class Simulation:
         self.close()
 
 
+#: SUMO's XML outputs in a run folder, each with the closing tag SUMO writes when it closes the file
+SUMO_OUTPUT_ENDS = {COLLISIONS_XML: b"</collisions>", SSM_XML: b"</SSMLog>"}
+
+
+def cut_short_outputs(out_dir: Path) -> list[Path]:
+    """SUMO's XML outputs in ``out_dir`` that do not end in their closing tag once SUMO has closed them. SUMO goes on
+    silently where a write of its outputs fails (a full disk), and a cut-short ssm.xml read as a whole one with
+    fewer conflicts."""
+    cut = []
+    for name, end in SUMO_OUTPUT_ENDS.items():
+        path = Path(out_dir) / name
+        if path.is_file():
+            with open(path, "rb") as f:
+                f.seek(max(0, path.stat().st_size - 256))
+                if not f.read().rstrip().endswith(end):
+                    cut.append(path)
+    return cut
+
+
 def speed_limit(lane_map: LaneMap) -> float:
     return float(lane_map.speed_limit) if math.isfinite(lane_map.speed_limit) else float("nan")

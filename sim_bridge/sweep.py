@@ -29,7 +29,9 @@ from typing import Any, Callable
 import pandas as pd
 from tqdm import tqdm
 
-from lagat.cli_checks import Stopped, refuse_below_one, say, signal_of, stop_signals_interrupt, writable_out
+from lagat.atomic import WriteError
+from lagat.cli_checks import (Stopped, refuse_below_one, say, signal_of, stop_signals_interrupt, writable_out,
+                              write_failed)
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
@@ -352,12 +354,16 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
         returncode = _wait(proc)
         out.seek(0), err.seek(0)
         stdout, stderr = out.read(), err.read()
-    (run_dir / "sweep_stdout.log").write_text(stdout + stderr)
+    try:
+        atomic_write_text(run_dir / "sweep_stdout.log", stdout + stderr)
+        log_error = {}
+    except WriteError as exc:            # a full disk: the row says so (it was a traceback that ended the sweep)
+        log_error = {"error": str(exc)}
     row["wall_s"] = round(time.perf_counter() - start, 3)
     if returncode != 0 or not is_finished(run_dir):
         tail = (stderr or stdout).strip().splitlines()[-1:] or ["no output"]
         return {**row, "status": _ended_status(returncode), "returncode": returncode, "error": tail[0][:500]}
-    return {**row, "status": "ok", **_metrics_row(run_dir, spec)}
+    return {**row, "status": "ok", **_metrics_row(run_dir, spec), **log_error}
 
 
 def _ended_status(returncode: int) -> str:
@@ -617,6 +623,14 @@ def plot_table(table: pd.DataFrame, out_root: Path, note: str | None = None) -> 
 
 
 def main(argv: list[str] | None = None) -> int:
+    try:
+        return _main(argv)
+    except WriteError as exc:       # a full disk under --out: the sweep table (or its figure) not written
+        return write_failed(exc)
+
+
+def _main(argv: list[str] | None) -> int:
+    """``main``'s body: load the spec, run the grid, write the table."""
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.sweep", description=__doc__)
     parser.add_argument("spec", type=Path, help="sweep TOML (see scenarios/sweeps/demo.toml)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)

@@ -1,0 +1,107 @@
+"""A disk that fills up under a command's output: one ``error:`` line naming the file that could not be written, exit
+1, earlier files whole and no temp file left — each was an OSError (or, from torch.save, a RuntimeError) traceback,
+and a run left a truncated trajectories.parquet under its final name.
+
+The tests that fill a real disk mount a 3 MiB tmpfs, which needs root: they are skipped elsewhere."""
+from __future__ import annotations
+
+import errno
+import os
+import shutil
+import subprocess
+from collections.abc import Callable, Iterator
+from pathlib import Path
+
+import pytest
+
+from fixtures_data import NGSIM_SAMPLE
+from lagat.atomic import atomic_write, read_json
+
+NO_SPACE = os.strerror(errno.ENOSPC)
+
+
+def _no_space(tmp: str) -> None:
+    Path(tmp).write_text("half a fi")
+    raise OSError(errno.ENOSPC, NO_SPACE)
+
+
+def _no_space_in_torch(tmp: str) -> None:
+    """As torch.save fails on a full disk: a RuntimeError raised while handling the OSError of its file object."""
+    try:
+        _no_space(tmp)
+    except OSError:
+        raise RuntimeError("[enforce fail at inline_container.cc:672] . unexpected pos 704 vs 598")
+
+
+@pytest.mark.parametrize("write", [_no_space, _no_space_in_torch], ids=["OSError", "torch's RuntimeError"])
+def test_a_write_that_fails_names_the_file_and_keeps_the_earlier_one(tmp_path: Path, write: Callable) -> None:
+    path = tmp_path / "metrics.json"
+    path.write_text("the earlier run's")
+    with pytest.raises(OSError) as failed:
+        atomic_write(path, write)
+    assert str(failed.value) == f"{path}: cannot write ({NO_SPACE})"
+    assert path.read_text() == "the earlier run's"
+    assert [p.name for p in tmp_path.iterdir()] == ["metrics.json"]     # the temp file removed
+
+
+@pytest.fixture
+def small_disk(tmp_path: Path) -> Iterator[Callable[[int], Path]]:
+    """A 3 MiB tmpfs for the test, and a function that fills it up to ``kib`` KiB left and returns its folder."""
+    if os.geteuid() != 0:
+        pytest.skip("mounting a small tmpfs needs root")
+    disk = tmp_path / "disk"
+    disk.mkdir()
+    if subprocess.run(["mount", "-t", "tmpfs", "-o", "size=3m", "tmpfs", str(disk)], capture_output=True).returncode:
+        pytest.skip("no tmpfs can be mounted here")
+
+    def leave(kib: int) -> Path:
+        (disk / "filler").write_bytes(bytes(shutil.disk_usage(disk).free - kib * 1024))
+        return disk
+    try:
+        yield leave
+    finally:
+        subprocess.run(["umount", "--lazy", str(disk)], check=False)
+
+
+def test_a_run_onto_a_full_disk_is_one_error_line_and_a_partial_folder(small_disk, capsys) -> None:
+    """The trajectories (the run's largest file, written at the end) do not fit: their temp file is removed, not
+    moved into place unreadable, and the room it took holds the rest of the folder, metrics.json marked partial."""
+    from sim_bridge.run import main
+    from sim_bridge.simulation import cut_short_outputs
+    out = small_disk(100) / "run"
+    assert main(["--scenario", "sqm_w2", "--warmup", "5", "--duration", "30", "--predictors", "cv", "--pipeline",
+                 "off", "--no-plots", "--no-progress", "--out", str(out)]) == 1
+    trajectories = out / "trajectories.parquet"
+    assert capsys.readouterr().err.splitlines()[-1] == f"error: {trajectories}: cannot write ({NO_SPACE})"
+    assert not trajectories.exists() and not list(out.glob(".*.tmp"))
+    metrics = read_json(out / "metrics.json")
+    assert metrics["partial"] and metrics["partial_reason"] == f"{trajectories}: cannot write ({NO_SPACE})"
+    # SUMO writes on silently where its outputs cannot be written: a file without its closing tag is named
+    assert cut_short_outputs(out) == []
+    ssm = out / "ssm.xml"
+    ssm.write_bytes(ssm.read_bytes()[:-12])
+    assert cut_short_outputs(out) == [ssm]
+
+
+def test_training_onto_a_full_disk_warns_for_the_cache_and_is_one_error_line(small_disk, capsys) -> None:
+    """The dataset cache that cannot be written is the documented warning (torch.save's RuntimeError was a
+    traceback), the checkpoint one error line."""
+    from lagat.train import main
+    disk = small_disk(100)
+    with pytest.warns(UserWarning, match="dataset cache not written"):
+        code = main(["pretrain", "--data", str(NGSIM_SAMPLE), "--epochs", "1", "--threads", "1", "--no-progress",
+                     "--cache-dir", str(disk / "cache"), "--out", str(disk / "train")])
+    assert code == 1
+    assert capsys.readouterr().err.splitlines()[-1] == (f"error: {disk / 'train' / 'best.pt'}: cannot write "
+                                                        f"({NO_SPACE}); no epoch in {disk / 'train'} to --resume from")
+    assert not list(disk.rglob(".*.tmp"))
+
+
+def test_a_sweep_run_onto_a_full_disk_is_a_failed_row(small_disk) -> None:
+    """The run's own error line is its row's error; writing the run's log into the full folder raised out of
+    ``execute`` (documented never to raise), and the sweep ended in a traceback without its table."""
+    from sim_bridge.sweep import RunSpec, execute
+    root = small_disk(0)
+    row = execute(RunSpec("sqm_w2", 1, duration=5.0), str(root))
+    config = root / row["run_id"] / "config.json"
+    assert row["status"] == "failed" and row["error"] == f"error: {config}: cannot write ({NO_SPACE})"
