@@ -256,7 +256,8 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv: list[str] | None) -> int:
     """``main``'s body: check, simulate (or read ``--from-run``), convert."""
-    from sim_bridge.run import add_run_arguments, config_from_args, interrupted_exit_code, run, was_interrupted
+    from sim_bridge.run import (add_run_arguments, check_room, config_from_args, interrupted_exit_code, run,
+                                was_interrupted)
     from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import SimulationError, resolve_net
     from sim_bridge.network import load_lane_map
@@ -306,6 +307,12 @@ def _main(argv: list[str] | None) -> int:
                 print(f"up to date: {p}")
             if current:
                 return 0
+        try:
+            note = check_room(cfg, out_dir)   # before --out is made: a refusal leaves no folder
+        except ScenarioError as exc:
+            parser.exit(2, f"error: {exc}\n")
+        if note:
+            print(f"note: {note}", file=sys.stderr)
         writable_out(parser, out_dir)     # before the run whose recording it is to hold
         try:
             metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
+import shutil
 import signal
 import sys
 import threading
@@ -262,6 +263,37 @@ def _close_outputs(writer: rf.TrajectoryWriter | None, out: Path) -> WriteError 
         failures.append(str(exc))
     failures += [f"{path}: cut short (SUMO could not write it to its end)" for path in cut_short_outputs(out)]
     return WriteError("; ".join(failures)) if failures else None
+
+
+#: bytes a run folder takes per simulated hour (README "Long runs"): free-flowing sqm_w2 (--no-predict, the least of
+#: the four sites) and congested sqm_w1 (the most; ssm.xml ~400 MB, trajectories.parquet ~170 MB)
+BYTES_PER_HOUR = (50e6, 600e6)
+
+
+def _size(n: float) -> str:
+    """Bytes as a person reads them: ``14 TB``, ``3.2 GB``, ``640 MB``."""
+    unit, scale = next((u, s) for u, s in (("TB", 1e12), ("GB", 1e9), ("MB", 1e6), ("kB", 1e3), ("B", 1))
+                       if n >= s or s == 1)
+    return f"{n / scale:.2g} {unit}" if n / scale < 10 else f"{n / scale:,.0f} {unit}"
+
+
+def check_room(config: ScenarioConfig, out: Path) -> str | None:
+    """Refuse (``ScenarioError``) a ``--duration`` whose run folder, even at the least a run writes, would not fit in
+    the free space of ``out``'s disk: ``--duration 1e9`` was taken and ran for ever (with ``--no-progress`` silently)
+    until the disk was full. A note to print where the most would not fit; None where it would."""
+    free = shutil.disk_usage(next(p for p in (out, *out.parents) if p.exists())).free
+    low, high = (config.duration_s / 3600.0 * rate for rate in BYTES_PER_HOUR)
+    rates = (f"{_size(BYTES_PER_HOUR[0])} per simulated hour, free-flowing sqm_w2; up to "
+             f"{_size(BYTES_PER_HOUR[1])}, congested sqm_w1")
+    if low > free:
+        raise ScenarioError(f"--duration {config.duration_s:g} s: the run folder would take at least {_size(low)} "
+                            f"({rates}), more than the {_size(free)} free for {out}: give a shorter --duration, or an "
+                            "--out on a disk with room")
+    if high > free:
+        return (f"--duration {config.duration_s:g} s: the run folder may take up to {_size(high)} ({rates}), more "
+                f"than the {_size(free)} free for {out}; should the disk fill up, the run stops with an error line "
+                "naming the file, its folder partial")
+    return None
 
 
 def was_interrupted(metrics: dict) -> bool:
@@ -528,9 +560,12 @@ def main(argv: list[str] | None = None) -> int:
     except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
         parser.exit(2, f"error: {exc}\n")
     try:
+        note = check_room(cfg, args.out or Path("results"))    # before the folder is made: a refusal leaves none
         out = writable_folder(args.out) if args.out else rf.default_run_dir(cfg.name, cfg.seed)
-    except OutputFolderError as exc:
+    except (ScenarioError, OutputFolderError) as exc:
         parser.exit(2, f"error: {exc}\n")
+    if note:
+        print(f"note: {note}", file=sys.stderr)
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)

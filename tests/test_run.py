@@ -5,6 +5,8 @@ import hashlib
 import json
 import math
 import os
+import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -445,6 +447,30 @@ def test_cli_refuses_a_duration_shorter_than_one_step(value: str, capsys) -> Non
     assert stop.value.code == 2
     assert capsys.readouterr().err == (f"error: duration_s (--duration): {value} is shorter than one 0.1 s step: "
                                        "nothing would be measured\n")
+
+
+def test_cli_refuses_a_duration_whose_run_folder_cannot_fit_on_the_disk(tmp_path: Path, capsys) -> None:
+    """--duration 1e12 (31,700 simulated years: ~14,000 TB at the least a run folder takes per hour) was taken and
+    ran for ever (with --no-progress without a word) until the disk was full; refused before --out is made."""
+    out = tmp_path / "new" / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", "--duration", "1e12", "--no-predict", "--no-progress", "--out", str(out)])
+    assert stop.value.code == 2 and re.fullmatch(
+        rf"error: --duration 1e\+12 s: the run folder would take at least [\d,]+ TB \(50 MB per simulated hour, "
+        rf"free-flowing sqm_w2; up to 600 MB, congested sqm_w1\), more than the .* free for {re.escape(str(out))}: "
+        r"give a shorter --duration, or an --out on a disk with room\n", capsys.readouterr().err)
+    assert not (tmp_path / "new").exists()
+
+
+def test_a_duration_the_disk_may_not_hold_is_a_note_and_one_it_holds_none(tmp_path: Path) -> None:
+    """Between the least and the most a run folder takes per simulated hour (free-flowing sqm_w2 to congested
+    sqm_w1) the run goes ahead with a note; a legitimate long study on a disk that holds it is not refused."""
+    from sim_bridge.run import BYTES_PER_HOUR, check_room
+    free = shutil.disk_usage(tmp_path).free
+    between = 3600.0 * free / (BYTES_PER_HOUR[0] + BYTES_PER_HOUR[1]) * 2
+    note = check_room(_short("sqm_w2", duration=between), tmp_path)
+    assert note.startswith(f"--duration {between:g} s: the run folder may take up to ") and str(tmp_path) in note
+    assert check_room(_short("sqm_w2", duration=0.5 * 3600.0 * free / BYTES_PER_HOUR[1]), tmp_path) is None
 
 
 @pytest.mark.parametrize("value", ["-1", "2147483648"])
