@@ -10,11 +10,11 @@ process has started (importing torch and PyG, ~3 s) every tick is predicted in t
 start-up costs no wall time.
 
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
-(spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. It
-receives the predictors once (pickled; compiled there with ``--compile``), then one tick's scene tensors per
-message as numpy arrays over a pipe, and returns the outputs the same way: multiprocessing's own pickler
-would move every tensor through a new shared-memory segment, and pickled PyG scenes cost milliseconds per
-tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
+(spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. Over
+a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``), then one tick's
+scene tensors per message as numpy arrays, and returns the outputs the same way: multiprocessing's own pickler
+would move every tensor through a new shared-memory segment (a file descriptor each), and pickled PyG scenes
+cost milliseconds per tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
 worker that dies costs the ticks it had not answered (at most ``capacity``); the rest run in the main thread.
 """
 from __future__ import annotations
@@ -85,13 +85,18 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
             for r, (fields, n) in wire.items()}
 
 
-def _serve(conn: Connection, predictors: Sequence, threads: int | None, compile: bool) -> None:
-    """The worker process: load, compile, report ready, then answer one tick per message until ``None``.
+def _serve(conn: Connection, threads: int | None, compile: bool) -> None:
+    """The worker process: receive the predictors (``pickled_predictors``, the pipe's first message), compile, report
+    ready, then answer one tick per message until ``None``.
 
     A reader thread takes ticks off the pipe as they come: the main process hands over several before it
     reads an answer, and with both sides blocked sending into a full pipe neither would ever read (a deadlock
     seen on sqm_w1, whose ticks are ~0.2 MB). Answers go out through ``_Outbox``."""
     signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        predictors = [pickle.loads(p) for p in pickle.loads(conn.recv_bytes())]
+    except (EOFError, OSError):      # the main process is gone (or stopped this worker before it had started)
+        os._exit(0)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
     threading.Thread(target=_read, args=(conn, inbox), name="lagat-inbox", daemon=True).start()
     outbox = _Outbox(conn)
@@ -200,13 +205,16 @@ class PredictionWorker:
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
             self.start_s = 0.0
         else:
-            refuse_unpicklable(online.predictors)
+            pickled = _dumps(pickled_predictors(online.predictors))
             ctx = multiprocessing.get_context("spawn")
             self.conn, child = ctx.Pipe()
-            self.process = ctx.Process(target=_serve, args=(child, online.predictors, threads, compile),
-                                       name="lagat-predict", daemon=True)
+            self.process = ctx.Process(target=_serve, args=(child, threads, compile), name="lagat-predict", daemon=True)
             self.process.start()
             child.close()
+            # from a thread: the worker reads them once it has imported torch (seconds, which this process spends
+            # predicting the ticks itself), and they are more than the pipe holds
+            threading.Thread(target=_send_quietly, args=(self.conn, pickled), name="lagat-predictors",
+                             daemon=True).start()
 
     @property
     def ready(self) -> bool:
@@ -279,15 +287,29 @@ class PredictionWorker:
         self.conn.close()
 
 
-def refuse_unpicklable(predictors: Sequence) -> None:
-    """A worker process receives the predictors pickled: one that cannot be (a predictor of one's own whose
-    class is local to a function, or that holds a lambda) is a ``ValueError`` naming it, not a traceback."""
+def _send_quietly(conn: Connection, data: bytes) -> None:
+    """``conn.send_bytes(data)``, where a worker that died or was stopped first just does not take it."""
+    try:
+        conn.send_bytes(data)
+    except OSError:
+        pass
+
+
+def pickled_predictors(predictors: Sequence) -> list[bytes]:
+    """Each predictor as the worker process receives it: pickled here, by value, and sent over the pipe. Handed to
+    the process as its arguments, multiprocessing's pickler moved every weight tensor through a shared-memory
+    segment, each with a file descriptor until the worker took it (~120 tensors for the main job's three models):
+    under a ``ulimit -n`` of 64 the run ended in a traceback before SUMO started ("Too many open files"). One that
+    cannot be pickled (a predictor of one's own whose class is local to a function, or that holds a lambda) is a
+    ``ValueError`` naming it, not a traceback."""
+    pickled = []
     for p in predictors:
         try:
-            _dumps(p)
+            pickled.append(_dumps(p))
         except Exception as exc:    # PicklingError, or AttributeError / TypeError for local classes and locks
             raise ValueError(f"predictor {p.name!r} cannot be sent to the worker process ({type(exc).__name__}: "
                              f"{exc}); define its class at module level, or run with --pipeline off") from exc
+    return pickled
 
 
 def _peak_rss_mib(pid: int) -> float | None:

@@ -67,3 +67,22 @@ def test_a_hung_worker_is_given_up_instead_of_waited_for_for_ever(monkeypatch) -
     finally:
         worker.process.kill()
         worker.shutdown()
+
+
+def test_the_worker_starts_under_a_low_open_file_limit() -> None:
+    """A model handed to the worker process: multiprocessing's pickler moved each of its 47 weight tensors through
+    a shared-memory segment with a file descriptor of its own (~120 for the main job's three models), so under a
+    ``ulimit -n`` of 64 the run ended in a "Too many open files" traceback before SUMO started. Now it crosses
+    pickled, by value."""
+    import os
+    import resource
+    from lagat.predictors import load_predictor
+    online = OnlinePredictor([load_predictor("lagat")])
+    soft, hard = resource.getrlimit(resource.RLIMIT_NOFILE)
+    resource.setrlimit(resource.RLIMIT_NOFILE, (len(os.listdir("/proc/self/fd")) + 32, hard))
+    try:
+        worker = PredictionWorker(online, "process")     # raised here; that the worker predicts: test_closed_loop
+    finally:
+        resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
+    worker.process.kill()                                # not waited for: its start-up (importing torch) takes seconds
+    worker.shutdown()
