@@ -63,20 +63,23 @@ def small_disk(tmp_path: Path) -> Iterator[Callable[[int], Path]]:
         subprocess.run(["umount", "--lazy", str(disk)], check=False)
 
 
-def test_a_run_onto_a_full_disk_is_one_error_line_and_a_partial_folder(small_disk, capsys) -> None:
+def test_a_run_onto_a_full_disk_is_a_write_error_and_a_partial_folder(small_disk) -> None:
     """The trajectories (the run's largest file, written at the end) do not fit: their temp file is removed, not
-    moved into place unreadable, and the room it took holds the rest of the folder, metrics.json marked partial."""
-    from sim_bridge.run import main
-    from sim_bridge.simulation import cut_short_outputs
+    moved into place unreadable, and the room it took holds the rest of the folder, metrics.json marked partial.
+    (``run`` itself: the CLI refuses a --duration this disk cannot hold before it starts, ``check_room``; its line is
+    ``write_failed``'s, as for training below.)"""
+    from sim_bridge.run import run
+    from sim_bridge.scenario import load_scenario
     out = small_disk(100) / "run"
-    assert main(["--scenario", "sqm_w2", "--warmup", "5", "--duration", "30", "--predictors", "cv", "--pipeline",
-                 "off", "--no-plots", "--no-progress", "--out", str(out)]) == 1
     trajectories = out / "trajectories.parquet"
-    assert capsys.readouterr().err.splitlines()[-1] == f"error: {trajectories}: cannot write ({NO_SPACE})"
+    with pytest.raises(OSError) as failed:                       # lagat.atomic.WriteError
+        run(load_scenario("sqm_w2").with_overrides(warmup_s=5.0, duration_s=30.0), out, progress=False)
+    assert str(failed.value) == f"{trajectories}: cannot write ({NO_SPACE})"
     assert not trajectories.exists() and not list(out.glob(".*.tmp"))
     metrics = read_json(out / "metrics.json")
-    assert metrics["partial"] and metrics["partial_reason"] == f"{trajectories}: cannot write ({NO_SPACE})"
+    assert metrics["partial"] and metrics["partial_reason"] == str(failed.value)
     # SUMO writes on silently where its outputs cannot be written: a file without its closing tag is named
+    from sim_bridge.simulation import cut_short_outputs
     assert cut_short_outputs(out) == []
     ssm = out / "ssm.xml"
     ssm.write_bytes(ssm.read_bytes()[:-12])
@@ -98,10 +101,11 @@ def test_training_onto_a_full_disk_warns_for_the_cache_and_is_one_error_line(sma
 
 
 def test_a_sweep_run_onto_a_full_disk_is_a_failed_row(small_disk) -> None:
-    """The run's own error line is its row's error; writing the run's log into the full folder raised out of
-    ``execute`` (documented never to raise), and the sweep ended in a traceback without its table."""
+    """The run's own error line (here its refusal of a --duration the disk cannot hold) is its row's error; writing
+    the run's log into the full folder raised out of ``execute`` (documented never to raise), and the sweep ended
+    in a traceback without its table."""
     from sim_bridge.sweep import RunSpec, execute
     root = small_disk(0)
     row = execute(RunSpec("sqm_w2", 1, duration=5.0), str(root))
-    config = root / row["run_id"] / "config.json"
-    assert row["status"] == "failed" and row["error"] == f"error: {config}: cannot write ({NO_SPACE})"
+    assert row["status"] == "failed" and row["error"].startswith("error: --duration 5 s: the run folder would take")
+    assert not list(root.rglob(".*.tmp"))
