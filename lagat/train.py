@@ -320,10 +320,11 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             write_log(out, history)
             status.update(epochs_done=epoch, best_val=best_val, wall_s=wall_s())
             atomic_write_text(out / "status.json", json.dumps(status, indent=1))
-            # one line per epoch, with or without bars (the log of a parallel job has no bars)
+            # one line per epoch, with or without bars (the log of a parallel job has no bars); its newline in the
+            # same write, so a Ctrl-C / SIGTERM landing between the two writes of end="\n" cannot glue the next line on
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
                        f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
-                       f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}", file=sys.stderr)
+                       f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}\n", file=sys.stderr, end="")
     except WriteError as exc:           # a full disk: the checkpoints of the epochs before are whole (atomic writes)
         done = status["epochs_done"]
         raise WriteError(f"{exc}; {done} epoch(s) saved in {out} (free some space, then --resume)" if done else
