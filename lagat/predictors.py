@@ -14,11 +14,13 @@ import os
 import re
 import sys
 import time
+import warnings
 from pathlib import Path
-from typing import Protocol, runtime_checkable
+from types import SimpleNamespace
+from typing import Protocol, Sequence, runtime_checkable
 
 import torch
-from torch import Tensor
+from torch import Tensor, nn
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.checkpoint import CheckpointError, load_checkpoint
@@ -54,7 +56,8 @@ class ModelPredictor:
         self.r_max = r_max
         self.checkpoint = checkpoint or {}
         self._forward = self.model
-        self.compile_s: float | None = None     # seconds spent compiling (None = eager)
+        self.compile_s: float | None = None     # seconds spent compiling (None = not compiled)
+        self.jit_s: float | None = None         # seconds spent tracing (None = not traced)
 
     def compile(self, warmup_sizes: tuple[int, ...] = (1, 8)) -> float:
         """Opt-in ``torch.compile`` (inductor, dynamic shapes: the vehicle count changes every tick); returns
@@ -64,6 +67,7 @@ class ModelPredictor:
         as the online loop calls it — no tick pays for it later. Idempotent."""
         if self.compile_s is not None:
             return self.compile_s
+        self._refuse_both("compile")
         from lagat.synthetic import synthetic_scene
         t0 = time.perf_counter()
         self._forward = torch.compile(self.model, dynamic=True)
@@ -73,17 +77,90 @@ class ModelPredictor:
         self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
+    def jit(self) -> float:
+        """Opt-in TorchScript (``--jit``): ``torch.jit.trace`` + ``freeze`` of the model as a function of the scene
+        tensors it reads (``TracedForward``); returns the seconds it took. The trace runs the same ATen ops as
+        eager without the Python around them (PyG's message passing, the module calls), so outputs are equal
+        bit for bit and the forward pass ~1.4x faster on sqm_w2's ticks (``python -m sim_bridge.forward_bench``).
+        Every size is traced symbolically (no specialising per vehicle count); the executor optimises the graph
+        on its first two calls, made here, so no tick pays for it. Trace after the weights are final (they are
+        frozen into the graph). Idempotent."""
+        if self.jit_s is not None:
+            return self.jit_s
+        self._refuse_both("jit")
+        from lagat.synthetic import synthetic_scene
+        t0 = time.perf_counter()
+        self._forward = TracedForward(self.model, synthetic_scene(n=8, seed=8))
+        with torch.inference_mode():
+            for n in (8, 1):
+                self.predict(synthetic_scene(n=n, seed=n))   # as the online loop calls it
+        self.jit_s = time.perf_counter() - t0
+        return self.jit_s
+
+    def _refuse_both(self, how: str) -> None:
+        if (self.compile_s if how == "jit" else self.jit_s) is not None:
+            raise ValueError(f"predictor {self.name!r}: --compile and --jit exclude each other (it is already "
+                             f"{'compiled' if how == 'jit' else 'traced'})")
+
     def __getstate__(self) -> dict:
-        """Pickled (for a worker process) without the compiled function, which does not pickle: the copy
-        runs eager until it is compiled itself."""
+        """Pickled (for a worker process) without the compiled or traced function, which does not pickle: the
+        copy runs eager until it is compiled or traced itself."""
         state = dict(self.__dict__)
-        state["_forward"], state["compile_s"] = state["model"], None
+        state["_forward"], state["compile_s"], state["jit_s"] = state["model"], None, None
         return state
 
     @torch.no_grad()
     def predict(self, batch) -> dict[int, Tensor]:
         require_batch(batch)
         return self._forward(batch)
+
+
+#: the scene fields LA-GAT's forward reads (``last_vel`` only with ``cv_residual``), the traced function's inputs
+TRACED_FIELDS = ("hist", "edge_index", "edge_attr", "last_vel")
+
+
+class _SceneTensors(nn.Module):
+    """The model as a function of tensors (what ``torch.jit.trace`` takes) rather than of a scene ``Data``."""
+
+    def __init__(self, model: LAGAT) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(self, *tensors: Tensor) -> tuple[Tensor, ...]:
+        out = self.model(SimpleNamespace(**dict(zip(TRACED_FIELDS, tensors))))
+        return tuple(out[t] for t in self.model.config.horizons)
+
+
+class TracedForward:
+    """``model(batch)`` run as a frozen TorchScript trace (``ModelPredictor.jit``). ``torch.jit`` is deprecated
+    in torch 2.x but works in the pinned 2.13: its DeprecationWarnings are silenced here, and so is the one
+    TracerWarning, about PyG's check that a layer's source and target nodes are equally many (the same tensor
+    here), which the trace does not repeat."""
+
+    def __init__(self, model: LAGAT, example) -> None:
+        self.horizons = tuple(model.config.horizons)
+        with torch.no_grad(), warnings.catch_warnings():
+            warnings.simplefilter("ignore", DeprecationWarning)
+            warnings.simplefilter("ignore", torch.jit.TracerWarning)
+            traced = torch.jit.trace(_SceneTensors(model).eval(), self._inputs(example))
+            self.traced = torch.jit.freeze(traced)
+
+    @staticmethod
+    def _inputs(batch) -> tuple[Tensor, ...]:
+        return tuple(getattr(batch, f) for f in TRACED_FIELDS)
+
+    def __call__(self, batch) -> dict[int, Tensor]:
+        return dict(zip(self.horizons, self.traced(*self._inputs(batch))))
+
+
+def prepare_models(predictors: Sequence, compile: bool = False, jit: bool = False) -> dict[str, float]:
+    """``compile()`` (``--compile``) or ``jit()`` (``--jit``) every trained model, before a run's first step so no
+    tick pays for it: ``{name: seconds}``, empty with neither (baselines and predictors of one's own are left
+    as they are). The two exclude each other (``ValueError``)."""
+    if compile and jit:
+        raise ValueError("--compile and --jit exclude each other; choose one")
+    how = "compile" if compile else "jit" if jit else None
+    return {p.name: getattr(p, how)() for p in predictors if how is not None and isinstance(p, ModelPredictor)}
 
 
 def predictor_r_max(predictor: Predictor) -> float | None:

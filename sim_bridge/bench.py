@@ -22,9 +22,10 @@ process before and after the loop runs). ``loop`` runs inline; ``--pipeline-vari
 worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
 worker (and the share of ticks the worker predicted, with how long it took to start; its saving over the inline
 wall only where it predicted at least half the ticks of every repeat: a short run can end before the worker is
-ready, and then times the inline loop plus its start-up); ``--compile-variant`` and
-``--threads-variant N`` add the loop with ``torch.compile``'d models (compiled once before the timed runs) / with
-N torch threads; ``--compile`` compiles the models of every loop variant. Peak memory is this process's, and
+ready, and then times the inline loop plus its start-up); ``--compile-variant``, ``--jit-variant`` and
+``--threads-variant N`` add the loop with ``torch.compile``'d / TorchScript-traced models (prepared once before
+the timed runs) / with N torch threads; ``--compile`` / ``--jit`` prepare the models of every other loop variant
+so. Peak memory is this process's, and
 the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:
 the warm-up runs SUMO alone in every variant (nothing is streamed or predicted), so including it would dilute
 every ratio towards 1 and flatter the real-time factors; the whole runs' walls are printed too. Without a
@@ -46,6 +47,7 @@ from sim_bridge.scenario import ScenarioConfig, ScenarioError, load_scenario
 from sim_bridge.simulation import Simulation
 
 MIN_WORKER_SHARE = 0.5     # of the ticks, in every repeat, for the pipelined wall to be compared with the inline
+SPEEDUP_VARIANTS = {"loop_compiled": (True, False), "loop_jit": (False, True)}   # (compile, jit) of their models
 
 
 def time_variant(scenario: str, duration: float, warmup: float, seed: int, stream: str | None, ssm: bool,
@@ -103,7 +105,7 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
                      pipeline: str | None = None, threads: int | None = None,
-                     compile: bool = False) -> tuple[float, float, dict]:
+                     compile: bool = False, jit: bool = False) -> tuple[float, float, dict]:
     """(cpu s, wall s of the measured steps, wall s of the whole ``run``, metrics) of one closed-loop run (run
     folder written into ``out_dir``); the measured span is ``closed_loop.measured_*_s``: the steps after the
     warm-up with their predictions and scoring, not the warm-up (no prediction) or the end-of-run analysis.
@@ -113,7 +115,7 @@ def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, p
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
                                                           plots=False, pipeline=pipeline,
-                                                          threads=threads, compile=compile))
+                                                          threads=threads, compile=compile, jit=jit))
     t0 = time.perf_counter()
     metrics = run(cfg, out_dir, [obs], progress=False)
     if was_interrupted(metrics):    # run() keeps a Ctrl-C as a partial run: its figures would pass for a measurement
@@ -160,10 +162,17 @@ def main(argv: list[str] | None = None) -> int:
                    help="also time the closed loop with the prediction worker process or thread (loop_pipelined); "
                         "auto (default): the process where two cores are free, as sim_bridge.run does; off: not")
     p.add_argument("--threads", type=int, default=None, help="torch threads of the closed-loop variant (default 1)")
-    p.add_argument("--compile", action="store_true", help="torch.compile the models of every closed-loop variant")
+    speed = p.add_mutually_exclusive_group()
+    speed.add_argument("--compile", action="store_true",
+                       help="torch.compile the models of every other closed-loop variant")
+    speed.add_argument("--jit", action="store_true",
+                       help="TorchScript-trace the models of every other closed-loop variant")
     p.add_argument("--compile-variant", action="store_true",
                    help="also time the closed loop with torch.compile'd models (loop_compiled; compiled once, "
                         "before the first repeat, the compile time printed apart)")
+    p.add_argument("--jit-variant", action="store_true",
+                   help="also time the closed loop with TorchScript-traced models (loop_jit; traced once, before "
+                        "the first repeat, the trace time printed apart)")
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
     args = p.parse_args(argv)
@@ -182,7 +191,7 @@ def main(argv: list[str] | None = None) -> int:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
         extra = (["loop_pipelined"] if args.pipeline_variant != "off" else []) + \
-            (["loop_compiled"] if args.compile_variant else []) + \
+            (["loop_compiled"] if args.compile_variant else []) + (["loop_jit"] if args.jit_variant else []) + \
             ([f"loop_threads{args.threads_variant}"] if args.threads_variant else [])
         for name in extra:
             variants.append((name, None, True))
@@ -201,14 +210,16 @@ def main(argv: list[str] | None = None) -> int:
                 except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError
                     p.error(f"--loop-predictors / --checkpoint: {exc}")
                 with quiet_console():
-                    # compiled copies are separate objects, compiled here so no timed run pays for compiling (after
-                    # the thread count is set: inductor's CPU kernels take it when they are generated)
+                    # the variants' compiled / traced copies are separate objects, prepared here so no timed run
+                    # pays for it (after the thread count is set: inductor's CPU kernels take it when generated)
+                    from lagat.predictors import prepare_models
                     from sim_bridge.online import set_torch_threads
                     from sim_bridge.predict_worker import resolve_pipeline
                     set_torch_threads(args.threads)
-                    compiled = loop_predictors(names, args.checkpoint, Path(tmp))[0] if args.compile_variant else []
-                    compile_s = {p.name: p.compile() for p in (preds if args.compile else []) + compiled
-                                 if hasattr(p, "compile")}
+                    own = {name: loop_predictors(names, args.checkpoint, Path(tmp))[0]
+                           for name in SPEEDUP_VARIANTS if name in walls}
+                    prepared = {name: prepare_models(own.get(name, preds), *speedup_of(name, args))
+                                for name in walls if name.startswith("loop")}
                 # what sim_bridge.run would use for these predictors ("auto": a process where two cores are free)
                 pipeline = resolve_pipeline(args.pipeline_variant, preds)
                 if pipeline is None and "loop_pipelined" in walls:
@@ -219,11 +230,11 @@ def main(argv: list[str] | None = None) -> int:
                     if name.startswith("loop"):
                         rss_before = rss_before or _max_rss_mib()
                         cpu, wall, wall_all, m = time_closed_loop(
-                            args.scenario, duration, warmup, args.seed, compiled if name == "loop_compiled" else preds,
+                            args.scenario, duration, warmup, args.seed, own.get(name, preds),
                             args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
                             pipeline=pipeline if name == "loop_pipelined" else None,
                             threads=args.threads_variant if name.startswith("loop_threads") else args.threads,
-                            compile=args.compile or name == "loop_compiled")
+                            compile=speedup_of(name, args)[0], jit=speedup_of(name, args)[1])
                         if name == "loop":
                             loop_metrics.append(m)
                         shared.setdefault(name, []).append(m["closed_loop"])
@@ -261,10 +272,26 @@ def main(argv: list[str] | None = None) -> int:
     if loop:
         print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
                           pipeline, shared.get("loop_pipelined", []), whole)
-        if compile_s:
-            print("  torch.compile time (once per process, before the timed runs): "
-                  + ", ".join(f"{k} {v:.1f} s" for k, v in compile_s.items()))
+        for what, seconds in prepared_times(prepared, args).items():
+            print(f"  {what} time (once per process, before the timed runs): "
+                  + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()))
     return 0
+
+
+def speedup_of(variant: str, args: argparse.Namespace) -> tuple[bool, bool]:
+    """``(compile, jit)`` of a closed-loop variant: ``loop_compiled`` / ``loop_jit`` their own, every other one
+    ``--compile`` / ``--jit``."""
+    return SPEEDUP_VARIANTS.get(variant, (args.compile, args.jit))
+
+
+def prepared_times(prepared: dict[str, dict[str, float]], args: argparse.Namespace) -> dict[str, dict[str, float]]:
+    """The seconds of compiling / tracing, by what was done (``torch.compile`` / ``TorchScript trace``)."""
+    out: dict[str, dict[str, float]] = {}
+    for variant, seconds in prepared.items():
+        compile, jit = speedup_of(variant, args)
+        if seconds:
+            out.setdefault("torch.compile" if compile else "TorchScript trace", {}).update(seconds)
+    return out
 
 
 def worker_share(cl: dict) -> float:
@@ -309,10 +336,11 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
         print(f"  with {name[len('loop_threads'):]} torch threads (--threads): wall {medw[name]:6.2f} s (real-time factor "
               f"{simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
               f"{medw[name] / medw['loop']:.2f}x the 1-thread loop's wall")
-    if "loop_compiled" in med:
-        print(f"  with torch.compile'd models (--compile): wall {medw['loop_compiled']:6.2f} s (real-time factor "
-              f"{simulated / medw['loop_compiled']:7.1f}), {medw['loop_compiled'] / medw['sumo']:.2f}x SUMO alone; "
-              f"{medw['loop_compiled'] / medw['loop']:.2f}x the eager loop's wall")
+    for name, what in (("loop_compiled", "torch.compile'd models (--compile)"),
+                       ("loop_jit", "TorchScript-traced models (--jit)")):
+        if name in med:
+            print(f"  with {what}: wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f}), "
+                  f"{medw[name] / medw['sumo']:.2f}x SUMO alone; {medw[name] / medw['loop']:.2f}x the loop variant's wall")
     if "loop_pipelined" in med:
         print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): "
               f"wall {medw['loop_pipelined']:6.2f} s (real-time "

@@ -31,6 +31,7 @@ import pandas as pd
 import torch
 
 from lagat.bootstrap import paired_markdown
+from lagat.predictors import prepare_models
 from lagat.schema import CANONICAL_COLUMNS, DT, HORIZON_NAMES, HORIZON_STEPS, T_OBS
 from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import ConflictPredictionScorer, conflict_table_lines, spacing_phrase
@@ -76,6 +77,7 @@ class ClosedLoopConfig:
     ssm_agreement: bool = True
     pipeline: str | None = None     # "process" / "thread": tick t's forward passes in a worker (None = inline)
     compile: bool = False           # torch.compile the models before the first step (ModelPredictor.compile)
+    jit: bool = False               # TorchScript-trace them instead (ModelPredictor.jit; same outputs bit for bit)
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:
@@ -84,6 +86,8 @@ class ClosedLoopConfig:
             raise ValueError(f"conflict_every must be >= 1, got {self.conflict_every}")
         if self.pipeline not in (None, *PIPELINE_MODES):
             raise ValueError(f"pipeline must be one of {PIPELINE_MODES} or None, got {self.pipeline!r}")
+        if self.compile and self.jit:
+            raise ValueError("compile (--compile) and jit (--jit) exclude each other; choose one")
 
 
 def coverage_notes(n_steps: int, predict_every: int) -> list[str]:
@@ -121,7 +125,7 @@ class ClosedLoopObserver:
         self.meta: RunMeta | None = None
         # A worker process is spawned now so that its start-up (importing torch and PyG, ~3 s) overlaps SUMO's
         # start and warm-up; it is shut down at the end of the run, or when this observer is collected.
-        self._spawned = (PredictionWorker(self.online, "process", config.threads, config.compile)
+        self._spawned = (PredictionWorker(self.online, "process", config.threads, config.compile, config.jit)
                          if config.pipeline == "process" else None)
         if self._spawned is not None:
             weakref.finalize(self, self._spawned.shutdown)
@@ -137,13 +141,13 @@ class ClosedLoopObserver:
         # script that trains afterwards) must not leave torch on the loop's one thread for the rest of the process
         self._threads_before = torch.get_num_threads()
         self.threads = set_torch_threads(self.config.threads)
-        # compiled before the simulation's first step (and after the thread count is set: inductor reads it);
-        # any tick may be predicted here, so every model is; a worker process compiles its own copies
-        self.compiled = {p.name: p.compile() for p in self.online.predictors
-                         if self.config.compile and hasattr(p, "compile")}
+        # compiled / traced before the simulation's first step (and after the thread count is set: inductor reads
+        # it); any tick may be predicted here, so every model is; a worker process prepares its own copies
+        self.compiled = prepare_models(self.online.predictors, self.config.compile, self.config.jit)
         worker, self._spawned = self._spawned, None
         if worker is None and self.config.pipeline is not None:
-            worker = PredictionWorker(self.online, self.config.pipeline, self.threads, self.config.compile)
+            worker = PredictionWorker(self.online, self.config.pipeline, self.threads, self.config.compile,
+                                      self.config.jit)
         self.pipeline = TickPipeline(self.online, worker)
         self._span = [time.perf_counter(), time.process_time(), 0.0, 0.0]   # start; its last step's end (wall, cpu)
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
@@ -293,7 +297,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
-            "pipeline": self.config.pipeline, "compile_s": self.compiled, **self._worker_metrics(),
+            "pipeline": self.config.pipeline, **self._prepared("", self.compiled), **self._worker_metrics(),
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,
             "ticks_scored": self.scorer.ticks_scored, "nodes_predicted": self.nodes,
@@ -314,8 +318,14 @@ class ClosedLoopObserver:
     def _worker_metrics(self) -> dict:
         w, pl = self.pipeline.worker, self.pipeline
         return {"worker_start_s": w.start_s if w is not None else None, "worker_failed": pl.worker_failed,
-                "worker_compile_s": w.compile_s if w is not None else {}, "ticks_in_worker": pl.in_worker,
+                **self._prepared("worker_", w.compile_s if w is not None else {}), "ticks_in_worker": pl.in_worker,
                 "worker_peak_rss_mib": w.peak_rss_mib if w is not None else None}
+
+    def _prepared(self, prefix: str, seconds: dict[str, float]) -> dict[str, dict[str, float]]:
+        """``{prefix}compile_s`` / ``{prefix}jit_s``: the seconds each model took to be compiled / traced (the one
+        not asked for is empty)."""
+        return {f"{prefix}compile_s": seconds if self.config.compile else {},
+                f"{prefix}jit_s": seconds if self.config.jit else {}}
 
     def _stage_ms(self, n_steps: int) -> dict[str, float]:
         """Wall time of each stage of the observer's steps, in ms per measured step (all ticks, all predictors).

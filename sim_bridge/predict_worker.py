@@ -11,7 +11,7 @@ start-up costs no wall time.
 
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
 (spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. Over
-a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``), then one tick's
+a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``, traced with ``--jit``), then one tick's
 scene tensors per message as numpy arrays, and returns the outputs the same way: multiprocessing's own pickler
 would move every tensor through a new shared-memory segment (a file descriptor each), and pickled PyG scenes
 cost milliseconds per tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
@@ -37,6 +37,7 @@ from typing import Sequence
 import torch
 from torch_geometric.data import Data
 
+from lagat.predictors import prepare_models
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 log = logging.getLogger(__name__)
@@ -85,9 +86,9 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
             for r, (fields, n) in wire.items()}
 
 
-def _serve(conn: Connection, threads: int | None, compile: bool) -> None:
-    """The worker process: receive the predictors (``pickled_predictors``, the pipe's first message), compile, report
-    ready, then answer one tick per message until ``None``.
+def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> None:
+    """The worker process: receive the predictors (``pickled_predictors``, the pipe's first message), compile or trace,
+    report ready, then answer one tick per message until ``None``.
 
     A reader thread takes ticks off the pipe as they come: the main process hands over several before it
     reads an answer, and with both sides blocked sending into a full pipe neither would ever read (a deadlock
@@ -102,7 +103,7 @@ def _serve(conn: Connection, threads: int | None, compile: bool) -> None:
     outbox = _Outbox(conn)
     set_torch_threads(threads)
     online = OnlinePredictor(predictors)
-    outbox.send(_dumps({p.name: p.compile() for p in predictors if compile and hasattr(p, "compile")}))
+    outbox.send(_dumps(prepare_models(predictors, compile, jit)))
     while True:
         wire = inbox.get()
         if wire is None:
@@ -187,12 +188,13 @@ class PredictionWorker:
     # than with three, 75 %).
     capacity = 3
 
-    def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False) -> None:
+    def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False,
+                 jit: bool = False) -> None:
         if mode not in PIPELINE_MODES:
             raise ValueError(f"pipeline mode {mode!r} not in {PIPELINE_MODES}")
         self.t_spawn = time.perf_counter()
         self.start_s: float | None = None        # spawn → ready (the main thread predicted meanwhile)
-        self.compile_s: dict[str, float] = {}     # the worker's own compile seconds (process)
+        self.compile_s: dict[str, float] = {}     # the worker's own compile / trace seconds (process)
         self.timing: dict[str, float] = {}        # the worker's cumulative forward seconds per predictor
         self.unanswered: deque[PendingPrediction] = deque()
         self.closed = False
@@ -208,7 +210,8 @@ class PredictionWorker:
             pickled = _dumps(pickled_predictors(online.predictors))
             ctx = multiprocessing.get_context("spawn")
             self.conn, child = ctx.Pipe()
-            self.process = ctx.Process(target=_serve, args=(child, threads, compile), name="lagat-predict", daemon=True)
+            self.process = ctx.Process(target=_serve, args=(child, threads, compile, jit), name="lagat-predict",
+                                       daemon=True)
             self.process.start()
             child.close()
             # from a thread: the worker reads them once it has imported torch (seconds, which this process spends

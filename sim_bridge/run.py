@@ -464,7 +464,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
                           conflict_every=getattr(args, "conflict_every", 10),
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
                           pipeline=resolve_pipeline(getattr(args, "pipeline", "off"), predictors),
-                          compile=getattr(args, "compile", False))
+                          compile=getattr(args, "compile", False), jit=getattr(args, "jit", False))
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -483,7 +483,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
 
 #: flags (argparse dests) that only act on prediction: ``build_observers`` reads none of them with --no-predict
 PREDICTION_FLAGS = ("checkpoint", "predictors", "predict_every", "conflict_every", "threads", "no_plots",
-                    "pipeline", "compile", "drive_share", "drive_predictor")
+                    "pipeline", "compile", "jit", "drive_share", "drive_predictor")
 
 
 def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
@@ -532,9 +532,13 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
                       help="run the forward passes in a worker process (or thread) while SUMO computes the next "
                            "step; same numbers. auto (default): a process when 2+ cores are free to this process "
                            "and a model predicts; off: inline")
-    loop.add_argument("--compile", action="store_true",
-                      help="torch.compile the models before the run (~10-15 s once; outputs equal to float "
-                           "rounding; measured no faster inside the loop on the 2-core development VM)")
+    speed = loop.add_mutually_exclusive_group()
+    speed.add_argument("--compile", action="store_true",
+                       help="torch.compile the models before the run (~10-15 s once; outputs equal to float "
+                            "rounding; measured no faster inside the loop on the 2-core development VM)")
+    speed.add_argument("--jit", action="store_true",
+                       help="TorchScript-trace the models before the run (~0.5 s once; outputs equal bit for bit; "
+                            "forward pass ~1.4x faster, see README Benchmarks)")
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")

@@ -51,6 +51,29 @@ def test_pipelining_is_not_compared_when_the_worker_took_no_tick(capsys) -> None
                                                      "ticks in 1 of 2 repeat(s)")
 
 
+def test_closed_loop_benchmark_times_the_jit_variant(capsys) -> None:
+    """``--jit-variant``: the loop with TorchScript-traced models, traced once before the timed runs."""
+    assert main(["--duration", "4", "--warmup", "2", "--repeats", "1", "--no-ssm-variant", "--pipeline-variant", "off",
+                 "--jit-variant"]) == 0
+    out = capsys.readouterr().out
+    assert "repeat 1/1 loop_jit" in out and "with TorchScript-traced models (--jit): wall" in out
+    assert "TorchScript trace time (once per process, before the timed runs): lagat" in out
+
+
+def test_forward_benchmark_times_the_variants_on_recorded_ticks(capsys) -> None:
+    """``sim_bridge.forward_bench``: ticks recorded from a short run by the loop's own scene code, then eager and
+    the traced model timed on them; the trace's outputs are eager's, exactly."""
+    from sim_bridge import forward_bench
+    assert forward_bench.main(["--ticks", "4", "--warmup", "5", "--repeats", "1", "--variants", "jit"]) == 0
+    out = capsys.readouterr().out
+    assert "sqm_w2 seed 1: 4 ticks after a 5 s warm-up" in out
+    lines = {line.split()[0]: line for line in out.splitlines() if line.startswith("  ")}
+    assert set(lines) == {"eager", "jit"} and "max |diff| means 0.0e+00 m, all parameters 0.0e+00" in lines["jit"]
+    with pytest.raises(SystemExit):
+        forward_bench.main(["--variants", "gpu"])
+    assert "--variants 'gpu': choose from eager, no_grad, jit, compile" in capsys.readouterr().err
+
+
 def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys) -> None:
     """The first env of a process pays its imports and libsumo's first start (~0.6 s in its first reset):
     an untimed pass goes first, so no variant's figures carry it (a fake bench_variant: the first call is slow)."""

@@ -255,6 +255,25 @@ def test_compiled_closed_loop_scores_as_the_eager_one(w2_run: Path, ckpt_dir: Pa
     assert a["prediction"]["cv"] == b["prediction"]["cv"]
 
 
+def test_jit_closed_loop_scores_exactly_as_the_eager_one(ckpt_dir: Path, tmp_path: Path) -> None:
+    """``--jit``: the models are traced before the first step (their seconds in ``closed_loop.jit_s``) and the
+    run's predictions are the eager run's, exactly; ``--compile`` with it is refused (they exclude each other)."""
+    args = ["--scenario", "sqm_w2", "--duration", "5", "--warmup", "10", "--seed", "2", "--checkpoint",
+            str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--no-plots", "--predictors", "lagat,lstm",
+            "--pipeline", "off"]
+    runs = {}
+    for name, extra in (("eager", []), ("jit", ["--jit"])):
+        assert main([*args, "--out", str(tmp_path / name), *extra]) == 0
+        runs[name] = json.loads((tmp_path / name / rf.METRICS_JSON).read_text())
+    a, b = runs["eager"], runs["jit"]
+    assert set(b["closed_loop"]["jit_s"]) == {"lagat", "lstm"} and b["closed_loop"]["compile_s"] == {}
+    assert a["closed_loop"]["jit_s"] == {} and b["closed_loop"]["ticks_failed"] == 0
+    assert a["closed_loop"]["ticks"] == b["closed_loop"]["ticks"] > 0
+    assert a["prediction"] == b["prediction"]
+    with pytest.raises(ValueError, match="exclude each other"):
+        ClosedLoopConfig(compile=True, jit=True)
+
+
 def test_known_rear_end_conflict_is_logged_by_the_device_and_predicted_by_cv(tmp_path: Path) -> None:
     net = build_single_lane_net(tmp_path / "net")
     routes = write_rear_end_routes(tmp_path / "r.rou.xml")

@@ -11,6 +11,7 @@ from lagat.checkpoint import save_checkpoint
 from lagat.model import LAGAT, ModelConfig
 from lagat.samples import scene_windows
 from lagat.scene import build_scene
+from lagat.schema import HORIZON_STEPS
 from sim_bridge import run_folder as rf
 from sim_bridge.online import HistoryBuffer, OnlinePredictor, load_predictors, resolve_predictors
 from sim_bridge.run import run
@@ -92,6 +93,43 @@ def test_online_scenes_and_predictions_equal_offline(recorded, models, site) -> 
     assert compared >= 10
     if site == "sqm_w1":
         assert max(len(v) for v in offline.values()) == 2   # both directions were predicted in one batch
+
+
+@pytest.mark.parametrize("site", ["sqm_w2", "sqm_w1"])
+def test_jit_models_predict_online_bit_for_bit_what_the_eager_models_predict_offline(recorded, models, site,
+                                                                                   tmp_path) -> None:
+    """``ModelPredictor.jit`` (opt-in ``--jit``, a frozen TorchScript trace): on the online scenes of real runs —
+    every vehicle count of the ticks, both carriageways of sqm_w1 in one batch, a single vehicle — each model
+    kind (and a constant-velocity-residual one: its trace reads ``last_vel``) predicts exactly what the eager
+    model predicts on the offline scenes."""
+    torch.manual_seed(1)
+    save_checkpoint(tmp_path / "cvres.pt", LAGAT(ModelConfig(cv_residual=True)), r_max=R_MAX)
+    spec = [*resolve_predictors(["lagat", "nolane", "lstm"], models / "lagat_finetuned.pt"), ("cvres", tmp_path / "cvres.pt")]
+    eager, traced = load_predictors(spec), load_predictors(spec)
+    assert all(p.jit() > 0 and p.jit() == p.jit_s for p in traced)     # idempotent
+    with pytest.raises(ValueError, match="--compile and --jit exclude each other"):
+        traced[0].compile()
+    online = OnlinePredictor(traced)
+    offline: dict[int, list] = {}
+    for _, frame, w, _ in scene_windows(_with_segments(recorded[site]), stride=15):
+        offline.setdefault(frame, []).append(w)
+    buf, counts = HistoryBuffer(), set()
+    for frame in _frames(recorded[site]):
+        buf.push(frame)
+        f = int(frame["frame"][0])
+        if f in offline:
+            tick = online.predict(buf.windows(), f)
+            ref = Batch.from_data_list([build_scene(w, R_MAX) for w in offline[f]])
+            counts.add(tick.n)
+            for p in eager:
+                with torch.inference_mode():
+                    want = p.predict(ref)
+                assert all(torch.equal(tick.raw[p.name][t], want[t]) for t in want), (site, f, p.name)
+    single = build_scene(offline[max(offline)][0], R_MAX).subgraph(torch.tensor([0]))
+    with torch.inference_mode():
+        for e, t in zip(eager, traced):
+            assert all(torch.equal(t.predict(single)[h], e.predict(single)[h]) for h in HORIZON_STEPS)
+    assert len(counts) >= 3
 
 
 @pytest.mark.slow

@@ -86,3 +86,26 @@ def test_the_worker_starts_under_a_low_open_file_limit() -> None:
         resource.setrlimit(resource.RLIMIT_NOFILE, (soft, hard))
     worker.process.kill()                                # not waited for: its start-up (importing torch) takes seconds
     worker.shutdown()
+
+
+def test_a_worker_process_traces_its_own_copies_with_jit_and_predicts_bit_for_bit() -> None:
+    """``--jit`` in the worker: the predictors arrive pickled (eager: a trace does not pickle) and are traced
+    there before it reports ready (its seconds in ``compile_s``); its answers equal the eager model's exactly."""
+    from lagat.model import LAGAT
+    from lagat.predictors import ModelPredictor
+    torch.manual_seed(0)
+    online = OnlinePredictor([ModelPredictor(LAGAT(), r_max=30.0)])
+    scene = synthetic_scene(n=12, seed=4)
+    worker = PredictionWorker(online, "process", jit=True)
+    try:
+        while not worker.ready:
+            worker.poll(block=True)
+        tick = PendingPrediction((0,), [], {30.0: scene}, 0, 0.0)
+        worker.submit(tick)
+        worker.poll(block=True)
+    finally:
+        worker.shutdown()
+    assert worker.compile_s["lagat"] > 0 and online.predictors[0].jit_s is None   # traced there, not here
+    raw, failed, _ = tick.answer
+    expected = online.forward({30.0: scene})[0]["lagat"]
+    assert not failed and all(torch.equal(raw["lagat"][t], expected[t]) for t in expected)

@@ -500,7 +500,17 @@ def test_overrides_from_python_get_the_checks_of_the_cli(overrides: dict, messag
 
 PREDICTION_ONLY = [["--checkpoint", "results/reference/lagat_finetuned.pt"], ["--predictors", "cv"],
                    ["--predict-every", "2"], ["--conflict-every", "20"], ["--threads", "2"], ["--no-plots"],
-                   ["--pipeline"], ["--compile"], ["--drive-share", "0"], ["--drive-predictor", "cv"]]
+                   ["--pipeline"], ["--compile"], ["--jit"], ["--drive-share", "0"], ["--drive-predictor", "cv"]]
+
+
+def test_cli_refuses_compile_with_jit(tmp_path: Path, capsys) -> None:
+    """``--compile`` and ``--jit`` prepare the models two ways that exclude each other: a usage error, before SUMO
+    starts."""
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as stop:
+        main(["--scenario", "sqm_w2", "--compile", "--jit", "--duration", "1", "--out", str(out)])
+    assert stop.value.code == 2 and "argument --jit: not allowed with argument --compile" in capsys.readouterr().err
+    assert not out.exists()
 
 
 @pytest.mark.parametrize("flags", [*PREDICTION_ONLY, ["--conflict-every", "10"]], ids=lambda f: " ".join(f))
