@@ -63,17 +63,19 @@ class ModelPredictor:
         """Opt-in ``torch.compile`` (inductor, dynamic shapes: the vehicle count changes every tick); returns
         the seconds it took. Outputs equal the eager model's to float rounding, not bit for bit (fused kernels
         round differently). Compiling happens on the first calls, so it is done here on synthetic scenes: one
-        of each size PyTorch specialises (a single vehicle) and one general size, under ``inference_mode``
-        as the online loop calls it — no tick pays for it later. Idempotent."""
+        of each size PyTorch specialises (a single vehicle) and one general size, in each layout the loop hands
+        over (``loop_layouts``), under ``inference_mode`` as the online loop calls it — no tick pays for it
+        later. Idempotent."""
         if self.compile_s is not None:
             return self.compile_s
         self._refuse_both("compile")
         from lagat.synthetic import synthetic_scene
         t0 = time.perf_counter()
         self._forward = torch.compile(self.model, dynamic=True)
+        scenes = [s for n in warmup_sizes for s in loop_layouts(synthetic_scene(n=n, seed=n))]
         with torch.inference_mode():
-            for n in warmup_sizes:
-                self.predict(synthetic_scene(n=n, seed=n))   # as the online loop calls it
+            for scene in scenes:
+                self.predict(scene)   # as the online loop calls it
         self.compile_s = time.perf_counter() - t0
         return self.compile_s
 
@@ -113,6 +115,18 @@ class ModelPredictor:
     def predict(self, batch) -> dict[int, Tensor]:
         require_batch(batch)
         return self._forward(batch)
+
+
+def loop_layouts(scene) -> list:
+    """``scene`` as the closed loop hands scenes to a model: ``hist`` time-major (``HistoryBuffer`` → ``build_scene``
+    in the main process: strides (6, 6N, 1)) and contiguous (a worker process's, unpickled; a batch of two
+    carriageways). ``torch.compile`` guards on strides and on a tensor being an inference tensor, so a warm-up
+    on contiguous scenes made under ``inference_mode`` recompiled at the first real tick (1.1–2.8 s); call this
+    outside ``inference_mode``, as the loop builds its scenes."""
+    n, t, f = scene.hist.shape
+    time_major = scene.clone()   # a tensor of its own, not a view: Dynamo guards on a view's base too
+    time_major.hist = torch.empty_strided((n, t, f), (f, n * f, 1)).copy_(scene.hist)
+    return [scene, time_major]
 
 
 #: the scene fields LA-GAT's forward reads (``last_vel`` only with ``cv_residual``), the traced function's inputs

@@ -151,6 +151,28 @@ def test_compiled_model_predicts_what_the_eager_model_predicts(recorded, models)
     assert len(counts) >= 5
 
 
+@pytest.mark.slow
+def test_compiled_model_does_not_recompile_on_the_loops_scenes(recorded, models) -> None:
+    """``compile()`` warms up on the layouts the loop hands over: the main process's online scenes (time-major
+    ``hist``, no inference tensors) and a worker's (contiguous, from numpy). Warmed up on contiguous scenes made
+    under ``inference_mode``, the first real tick recompiled (1.1–2.8 s on sqm_w2)."""
+    import torch._dynamo.config as dynamo_config
+    from sim_bridge.predict_worker import _numpy, _scenes
+    compiled = load_predictors(resolve_predictors(["lagat"], models / "lagat_finetuned.pt"))[0]
+    compiled.compile()
+    online = OnlinePredictor([compiled])
+    buf, ticks = HistoryBuffer(), []
+    for frame in _frames(recorded["sqm_w2"]):
+        buf.push(frame)
+        if buf.windows() and len(ticks) < 3:
+            ticks.append(online.scene_batches(buf.windows()))
+    assert ticks and ticks[0][R_MAX].hist.stride(0) != ticks[0][R_MAX].hist.shape[1] * 6   # time-major, as online
+    scenes = [s for batches in ticks for s in (batches[R_MAX], _scenes(_numpy(batches))[R_MAX])]   # main, worker
+    with dynamo_config.patch(error_on_recompile=True), torch.inference_mode():
+        for scene in scenes:
+            compiled.predict(scene)
+
+
 def _frame(ids, x, y=None, frame=0, rec="r"):
     n = len(ids)
     y = np.full(n, 1.8) if y is None else np.asarray(y, float)
