@@ -1,5 +1,6 @@
-"""Baselines behind the Predictor protocol (DESIGN §9): constant velocity, constant acceleration, and the
-trainable ablations LSTM-only (encoder + heads, no graph) and LA-GAT without lane bias (λ fixed at 0).
+"""Baselines behind the Predictor protocol (DESIGN §9): constant velocity and constant acceleration. The
+trainable ablations, LSTM-only (encoder + heads, no graph) and LA-GAT without lane bias (λ fixed at 0), are
+``lagat.model.ModelConfig(kind="lstm")`` / ``kind="nolane"`` (``load_predictor("lstm")`` / ``"nolane"``).
 
 The deterministic baselines return their mean with log σ = 0 and ρ_raw = 0 and set ``probabilistic =
 False`` (no NLL is reported for them).
@@ -9,7 +10,6 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from lagat.model import ModelConfig
 from lagat.normalisation import cv_displacement
 from lagat.scene import require_batch
 from lagat.schema import DT, HORIZON_STEPS
@@ -58,13 +58,3 @@ class ConstantAcceleration:
         require_batch(batch)
         return {t: _pack(constant_acceleration_displacement(batch.last_vel, batch.last_acc, t, DT))
                 for t in HORIZON_STEPS}
-
-
-def lstm_only_config(**kw) -> ModelConfig:
-    """LSTM-only ablation: BiLSTM encoder + the same three heads, no graph."""
-    return ModelConfig(kind="lstm", **kw)
-
-
-def no_lane_bias_config(**kw) -> ModelConfig:
-    """LA-GAT with λ fixed at 0 (not trainable)."""
-    return ModelConfig(kind="nolane", **kw)

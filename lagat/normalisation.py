@@ -63,9 +63,6 @@ class Normaliser(nn.Module):
     def to_dict(self) -> dict[str, list]:
         return {k: v.tolist() for k, v in self.state_dict().items()}
 
-    def load_dict(self, d: dict[str, list]) -> None:
-        self.load_state_dict({k: torch.tensor(v, dtype=torch.float32) for k, v in d.items()})
-
 
 def fit_normaliser(scenes: Iterable, cv_residual: bool = False, eps: float = 1e-3) -> Normaliser:
     """Fit statistics on training scenes (all nodes for inputs; target nodes with valid steps for targets)."""

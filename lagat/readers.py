@@ -244,7 +244,7 @@ def _shown(value) -> str:
 
 
 def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, options: ReaderOptions,
-             report: DataReport, nan_ok: tuple[str, ...] = ()) -> pd.DataFrame:
+             report: DataReport) -> pd.DataFrame:
     """Coerce ``columns`` to numbers; a non-numeric or NaN value is an error naming file, column and row.
 
     With ``on_bad="drop"`` the bad rows are removed instead, each counted under its reason.
@@ -256,8 +256,6 @@ def _numeric(raw: pd.DataFrame, columns: list[str], path: Path, options: ReaderO
         num = num.astype(float)
         non_numeric = (num.isna() & s.notna()).to_numpy()
         missing = ~np.isfinite(num.to_numpy()) & ~non_numeric
-        if col in nan_ok:
-            missing[:] = False
         for kind, mask in (("non-numeric", non_numeric), ("missing/NaN", missing)):
             if mask.any():
                 if options.on_bad == "error":

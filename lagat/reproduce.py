@@ -37,7 +37,7 @@ if __name__ == "__main__":      # python -m lagat.reproduce: before torch loads 
     passive_omp_wait_for(sys.argv[1:])
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
-from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint  # noqa: E402
+from lagat.checkpoint import load_checkpoint, read_checkpoint  # noqa: E402
 from lagat.cli_checks import (Stopped, interrupted, named_signal, refuse_below_one, signal_of,  # noqa: E402
                               stop_signals_interrupt)
 from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402

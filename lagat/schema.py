@@ -14,7 +14,6 @@ DT = 1.0 / FRAME_RATE_HZ
 T_OBS = 30                      # history frames (3 s)
 HORIZON_STEPS = (10, 30, 50)    # 1 s, 3 s, 5 s at 10 Hz
 HORIZON_NAMES = {10: "1s", 30: "3s", 50: "5s"}
-NO_VEHICLE = 0
 
 CANONICAL_DTYPES: dict[str, str] = {
     "location": "string",
@@ -42,11 +41,6 @@ TRACK_KEY = ["location", "recording", "vehicle_id"]
 
 class SchemaError(ValueError):
     """A table does not have the canonical shape; the message names the column and first bad row."""
-
-
-def empty_canonical() -> pd.DataFrame:
-    """An empty table with canonical columns and dtypes."""
-    return pd.DataFrame({c: pd.Series(dtype=d) for c, d in CANONICAL_DTYPES.items()})
 
 
 def to_canonical(df: pd.DataFrame, source: str = "<table>") -> pd.DataFrame:

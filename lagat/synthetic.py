@@ -33,7 +33,7 @@ def _edges(x: np.ndarray, y: np.ndarray, v: np.ndarray, lane: np.ndarray, r_max:
 
 
 def synthetic_scene(n: int = 12, lanes: int = 3, seed: int = 0, accel_std: float = 0.0, drift: float = 0.0,
-                    r_max: float = 60.0, target_frac: float = 1.0, fut_valid: int = T_FUT) -> Data:
+                    r_max: float = 60.0, fut_valid: int = T_FUT) -> Data:
     """One scene of ``n`` vehicles; ``fut_valid`` < 50 truncates the known future (masking tests)."""
     rng = np.random.default_rng(seed)
     lane = rng.integers(1, lanes + 1, size=n)
@@ -61,7 +61,7 @@ def synthetic_scene(n: int = 12, lanes: int = 3, seed: int = 0, accel_std: float
                 last_acc=f(accv), fut=f(fut), fut_mask=torch.tensor(fut_mask),
                 length=f(rng.uniform(4, 5, size=n)), width=f(np.full(n, 1.8)),
                 vehicle_id=torch.arange(1, n + 1, dtype=torch.long) + 1000 * seed,
-                target_mask=torch.tensor(rng.random(n) < target_frac), num_nodes=n)
+                target_mask=torch.ones(n, dtype=torch.bool), num_nodes=n)
 
 
 def synthetic_scenes(count: int, seed: int = 0, **kw) -> list[Data]:

@@ -119,11 +119,6 @@ class LaneMap:
         self.lane_table = np.vstack([table, np.zeros((1, table.shape[1]))])   # last row: unknown lane
         self.bent = {c.index: c.frame for c in cw if c.frame is not None}     # carriageway -> RoadFrame
 
-    def lane_rows(self, lane_ids: list[str]) -> np.ndarray:
-        """Row index per SUMO lane id (-1 for a lane the map does not know)."""
-        get = self._index.get
-        return np.fromiter((get(lid, -1) for lid in lane_ids), dtype=np.int64, count=len(lane_ids))
-
     def to_canonical(self, xy: np.ndarray, cw: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """SUMO (x, y) [N,2] on carriageways ``cw`` [N] → canonical (x along travel, y from the left edge)."""
         rel = xy - self.cw_origin[cw]

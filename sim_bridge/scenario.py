@@ -110,10 +110,6 @@ class VType:
     car_follow_model: str = "Krauss"
     params: dict[str, float | str] = field(default_factory=dict)
 
-    @property
-    def ngsim_class(self) -> int:
-        return VCLASS_TO_NGSIM[self.vclass]
-
 
 @dataclass(frozen=True)
 class Flow:

@@ -8,9 +8,6 @@ Tools that do load entry points call ``register_envs`` through the ``gymnasium.e
 """
 from __future__ import annotations
 
-ENV_IDS = ("lagat/MergeZone-v0",)
-
-
 def register_envs() -> None:
     """Register every env of this package under the ``lagat`` namespace (again = no-op)."""
     from gymnasium.envs.registration import register, registry
