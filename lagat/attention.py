@@ -15,19 +15,38 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-import torch
-from torch_geometric.data import Batch
-from torch_geometric.utils import scatter
-
-from lagat.atomic import atomic_write_text
 from lagat.cache import add_cache_dir_argument
-from lagat.checkpoint import CheckpointError, load_checkpoint
-from lagat.cli_checks import refuse_below_one
-from lagat.model import LAGAT
 from lagat.reader_args import add_reader_arguments, reader_options
 from lagat.readers import FORMATS
-from lagat.train import set_threads
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m lagat.attention", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", required=True, help="an lagat or nolane checkpoint")
+    ap.add_argument("--data", nargs="+", required=True)
+    ap.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
+    ap.add_argument("--split", choices=["test", "all"], default="all")
+    ap.add_argument("--stride", type=int, default=5, help="frames between scenes")
+    ap.add_argument("--every", type=int, default=25, help="use every K-th scene (they overlap in time)")
+    ap.add_argument("--json", default=None, help="also write the statistics here")
+    add_cache_dir_argument(ap)
+    add_reader_arguments(ap)        # as lagat.evaluate: data a reader needs told about (feet, aliases, merge lanes)
+    return ap
+
+
+if __name__ == "__main__":      # python -m lagat.attention: --help and usage errors before torch loads
+    build_parser().parse_args()
+
+import numpy as np  # noqa: E402
+import torch  # noqa: E402
+from torch_geometric.data import Batch  # noqa: E402
+from torch_geometric.utils import scatter  # noqa: E402
+
+from lagat.atomic import atomic_write_text  # noqa: E402
+from lagat.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
+from lagat.cli_checks import refuse_below_one  # noqa: E402
+from lagat.model import LAGAT  # noqa: E402
+from lagat.train import set_threads  # noqa: E402
 
 
 @torch.no_grad()
@@ -70,16 +89,7 @@ def summary_table(layers: list[dict]) -> str:
 def main(argv: list[str] | None = None) -> int:
     from lagat.evaluate import load_eval_scenes
 
-    ap = argparse.ArgumentParser(prog="python -m lagat.attention", description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", required=True, help="an lagat or nolane checkpoint")
-    ap.add_argument("--data", nargs="+", required=True)
-    ap.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
-    ap.add_argument("--split", choices=["test", "all"], default="all")
-    ap.add_argument("--stride", type=int, default=5, help="frames between scenes")
-    ap.add_argument("--every", type=int, default=25, help="use every K-th scene (they overlap in time)")
-    ap.add_argument("--json", default=None, help="also write the statistics here")
-    add_cache_dir_argument(ap)
-    add_reader_arguments(ap)        # as lagat.evaluate: data a reader needs told about (feet, aliases, merge lanes)
+    ap = build_parser()
     a = ap.parse_args(argv)
     refuse_below_one(ap, a, "every")        # was max(1, K): --every 0 silently meant every scene
     if a.json and Path(a.json).is_dir():     # refused before the work, not an os.replace traceback after it

@@ -13,7 +13,7 @@ from pathlib import Path
 
 from lagat.atomic import atomic_write_text, read_json
 from lagat.bootstrap import format_interval
-from lagat.evaluate import PRETTY
+from lagat.schema import PRETTY
 
 
 def load_results(dirs: list[str | Path]) -> dict[str, dict]:

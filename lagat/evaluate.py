@@ -26,10 +26,36 @@ from collections.abc import Sequence
 from pathlib import Path
 
 import numpy as np
-from lagat.omp import passive_omp_wait_for
 
-if __name__ == "__main__":      # python -m lagat.evaluate: before torch loads (libgomp reads it then)
-    passive_omp_wait_for(sys.argv[1:])
+from lagat.cache import add_cache_dir_argument
+from lagat.omp import parse_before_torch
+from lagat.reader_args import add_reader_arguments, reader_options
+
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m lagat.evaluate", description=__doc__.split("\n")[0])
+    ap.add_argument("--checkpoint", nargs="+",
+                    help="checkpoint(s), optionally NAME=PATH, and predictors of one's own, NAME=module.path:attribute")
+    ap.add_argument("--data", nargs="+")
+    ap.add_argument("--redraw", metavar="RESULTS.json", default=None,
+                    help="only draw the figures of this results.json again, into --out (no --checkpoint / --data)")
+    ap.add_argument("--format", default=None)
+    ap.add_argument("--split", choices=["test", "all"], default="test")
+    ap.add_argument("--split-seed", type=int, default=None, help="default: the checkpoint's own")
+    ap.add_argument("--stride", type=int, default=10)
+    ap.add_argument("--setting", default=None, help="name of this evaluation in the table")
+    ap.add_argument("--out", default="results/evaluate")
+    ap.add_argument("--batch-size", type=int, default=32)
+    ap.add_argument("--no-ssm", action="store_true")
+    ap.add_argument("--no-baselines", action="store_true")
+    ap.add_argument("--threads", type=int, default=None)
+    add_cache_dir_argument(ap)
+    add_reader_arguments(ap)
+    return ap
+
+
+if __name__ == "__main__":      # python -m lagat.evaluate: --help, usage errors and OMP_WAIT_POLICY before torch loads
+    parse_before_torch(build_parser(), sys.argv[1:])
 
 import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
@@ -38,23 +64,19 @@ from tqdm import tqdm  # noqa: E402
 from lagat import plots  # noqa: E402
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
-from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
 from lagat.cli_checks import (interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt,  # noqa: E402
                               writable_out, write_failed)
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
-from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
 from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
 from lagat.provenance import provenance, start_record  # noqa: E402
 from lagat.report import DataError  # noqa: E402
-from lagat.schema import HORIZON_NAMES, HORIZON_STEPS  # noqa: E402
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS, PRETTY  # noqa: E402
 from lagat.ssm import SSM_KINDS  # noqa: E402
 from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
-PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
-          "ca": "Constant acceleration"}
 
 
 def graph_radius(predictor: Predictor) -> float | None:
@@ -311,24 +333,7 @@ def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_se
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m lagat.evaluate", description=__doc__.split("\n")[0])
-    ap.add_argument("--checkpoint", nargs="+",
-                    help="checkpoint(s), optionally NAME=PATH, and predictors of one's own, NAME=module.path:attribute")
-    ap.add_argument("--data", nargs="+")
-    ap.add_argument("--redraw", metavar="RESULTS.json", default=None,
-                    help="only draw the figures of this results.json again, into --out (no --checkpoint / --data)")
-    ap.add_argument("--format", default=None)
-    ap.add_argument("--split", choices=["test", "all"], default="test")
-    ap.add_argument("--split-seed", type=int, default=None, help="default: the checkpoint's own")
-    ap.add_argument("--stride", type=int, default=10)
-    ap.add_argument("--setting", default=None, help="name of this evaluation in the table")
-    ap.add_argument("--out", default="results/evaluate")
-    ap.add_argument("--batch-size", type=int, default=32)
-    ap.add_argument("--no-ssm", action="store_true")
-    ap.add_argument("--no-baselines", action="store_true")
-    ap.add_argument("--threads", type=int, default=None)
-    add_cache_dir_argument(ap)
-    add_reader_arguments(ap)
+    ap = build_parser()
     a = ap.parse_args(argv)
     with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: the scenes scored so far written, partial
         try:

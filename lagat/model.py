@@ -19,9 +19,7 @@ from lagat.encoder import HistoryEncoder
 from lagat.heads import GaussianHeads
 from lagat.lane_gat import LaneAwareGATv2
 from lagat.normalisation import TTC_SENTINEL, Normaliser, cv_displacement, ttc_transform
-from lagat.schema import DT, HORIZON_STEPS
-
-MODEL_KINDS = ("lagat", "nolane", "lstm")
+from lagat.schema import DT, HORIZON_STEPS, MODEL_KINDS
 # log σ (metres) is clamped for numerical stability: σ ∈ [1 cm, ~150 m] covers every plausible 5 s error
 # while keeping exp() and 1/σ² finite; the clamp is part of the model output, so loss and metrics agree.
 LOG_SIGMA_MIN = math.log(0.01)

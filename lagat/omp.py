@@ -2,6 +2,7 @@
 call it first (libgomp reads its environment once, when torch's copy is loaded)."""
 from __future__ import annotations
 
+import argparse
 import os
 
 
@@ -15,11 +16,19 @@ def passive_omp_wait(threads: int | None) -> None:
         os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
+def parse_before_torch(parser: argparse.ArgumentParser, argv: list[str]) -> None:
+    """For a CLI that imports torch at its top (``lagat.train``, ``evaluate``, ``reproduce``, ``train_bench``), in
+    its ``__main__`` guard before that import: the command line is parsed there, so ``--help`` and a usage error
+    answer before torch loads (seconds), and ``passive_omp_wait`` gets its ``--threads``, else all cores (those
+    CLIs' default, or a share of them per training process). ``main`` parses it again (cheap, the same result)."""
+    threads = parser.parse_args(argv).threads
+    passive_omp_wait(os.cpu_count() if threads is None else threads)
+
+
 def passive_omp_wait_for(argv: list[str], flag: str = "--threads") -> None:
-    """``passive_omp_wait`` for a command line that imports torch at its top (``lagat.train``, ``evaluate``,
-    ``reproduce``, ``train_bench``), called there before that import, so before its parser has run: the thread
-    count is ``flag``'s last value in ``argv``, else all cores (those CLIs' default, or a share of them per
-    training process). A value that is no integer counts as not given; the parser refuses it."""
+    """``passive_omp_wait`` from a command line not parsed yet (``lagat.bench train``, before it imports
+    ``train_bench``): the thread count is ``flag``'s last value in ``argv``, else all cores. A value that is no
+    integer counts as not given; the parser refuses it."""
     value = None
     for k, arg in enumerate(argv):
         if arg == flag and k + 1 < len(argv):

@@ -31,25 +31,53 @@ import time
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from lagat.omp import passive_omp_wait_for
+from lagat.cache import add_cache_dir_argument
+from lagat.omp import parse_before_torch
+from lagat.schema import MODEL_KINDS, PRETTY
 
-if __name__ == "__main__":      # python -m lagat.reproduce: before torch loads (its training processes inherit it)
-    passive_omp_wait_for(sys.argv[1:])
+
+def build_parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(prog="python -m lagat.reproduce", description=__doc__.split("\n")[0])
+    ap.add_argument("--quick", action="store_true", help="short recordings, 1 epoch: a smoke test of the pipeline")
+    ap.add_argument("--data-dir", default=None, help="recordings (default results/reproduce[-quick]/data)")
+    ap.add_argument("--work-dir", default=None, help="training runs (default results/reproduce[-quick]/runs)")
+    ap.add_argument("--out", default=None, help="table + checkpoint (default results/reference, quick: "
+                                                "results/reproduce-quick/reference)")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--stride", type=int, default=None, help="frames between scenes of the sqm recordings")
+    ap.add_argument("--pretrain-stride", type=int, default=None, help="same for us101 + i80")
+    ap.add_argument("--pretrain-epochs", type=int, default=None)
+    ap.add_argument("--finetune-epochs", type=int, default=None)
+    ap.add_argument("--pretrain-duration", type=float, default=None,
+                    help="simulated seconds of each us101 / i80 recording (default 1800; quick: 60)")
+    ap.add_argument("--models", nargs="+", choices=MODEL_KINDS, default=list(MODEL_KINDS),
+                    help="trainable predictors to run (default all three)")
+    ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
+    ap.add_argument("--lambda-ttc", type=float, default=0.0)
+    ap.add_argument("--threads", type=int, default=None,
+                    help="torch threads per training process (default: the cores divided among the jobs)")
+    ap.add_argument("--jobs", type=int, default=min(len(MODEL_KINDS), os.cpu_count() or 1),
+                    help="training processes: each trains one model kind's pre-train + fine-tune chain "
+                         "(default: one per core, at most 3)")
+    add_cache_dir_argument(ap)
+    return ap
+
+
+if __name__ == "__main__":      # python -m lagat.reproduce: --help, usage errors and OMP_WAIT_POLICY before torch
+    parse_before_torch(build_parser(), sys.argv[1:])    # loads (its training processes inherit the policy)
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.checkpoint import load_checkpoint, read_checkpoint  # noqa: E402
 from lagat.cli_checks import (Stopped, interrupted, named_signal, refuse_below_one, signal_of,  # noqa: E402
                               stop_signals_interrupt)
-from lagat.evaluate import (PRETTY, eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402
+from lagat.evaluate import (eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402
                             write_outputs)
 from lagat.model import count_trainable  # noqa: E402
 from lagat.predictors import ModelPredictor  # noqa: E402
 from lagat.provenance import start_record  # noqa: E402
 from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folders  # noqa: E402
-from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
-KINDS = ("lagat", "nolane", "lstm")
 PRETRAIN_SCENARIOS = ("us101", "i80")
 
 
@@ -246,7 +274,7 @@ def train_chains(kinds: tuple[str, ...], jobs: int, *args) -> dict[str, dict]:
 
 def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv_residual: bool,
         lambda_ttc: float, threads: int | None, cache_dir: str | os.PathLike, argv: list[str] | None = None,
-        kinds: tuple[str, ...] = KINDS, jobs: int = 1) -> dict:
+        kinds: tuple[str, ...] = MODEL_KINDS, jobs: int = 1) -> dict:
     t_start = time.perf_counter()
     start = start_record()
     jobs = max(1, min(jobs, len(kinds)))
@@ -397,33 +425,6 @@ def plan_from_args(a: argparse.Namespace) -> Plan:
                    finetune_epochs=given(a.finetune_epochs, plan.finetune_epochs))
 
 
-def build_parser() -> argparse.ArgumentParser:
-    ap = argparse.ArgumentParser(prog="python -m lagat.reproduce", description=__doc__.split("\n")[0])
-    ap.add_argument("--quick", action="store_true", help="short recordings, 1 epoch: a smoke test of the pipeline")
-    ap.add_argument("--data-dir", default=None, help="recordings (default results/reproduce[-quick]/data)")
-    ap.add_argument("--work-dir", default=None, help="training runs (default results/reproduce[-quick]/runs)")
-    ap.add_argument("--out", default=None, help="table + checkpoint (default results/reference, quick: "
-                                                "results/reproduce-quick/reference)")
-    ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--stride", type=int, default=None, help="frames between scenes of the sqm recordings")
-    ap.add_argument("--pretrain-stride", type=int, default=None, help="same for us101 + i80")
-    ap.add_argument("--pretrain-epochs", type=int, default=None)
-    ap.add_argument("--finetune-epochs", type=int, default=None)
-    ap.add_argument("--pretrain-duration", type=float, default=None,
-                    help="simulated seconds of each us101 / i80 recording (default 1800; quick: 60)")
-    ap.add_argument("--models", nargs="+", choices=KINDS, default=list(KINDS),
-                    help="trainable predictors to run (default all three)")
-    ap.add_argument("--cv-residual", action="store_true", help="train the optional CV-residual variant")
-    ap.add_argument("--lambda-ttc", type=float, default=0.0)
-    ap.add_argument("--threads", type=int, default=None,
-                    help="torch threads per training process (default: the cores divided among the jobs)")
-    ap.add_argument("--jobs", type=int, default=min(len(KINDS), os.cpu_count() or 1),
-                    help="training processes: each trains one model kind's pre-train + fine-tune chain "
-                         "(default: one per core, at most 3)")
-    add_cache_dir_argument(ap)
-    return ap
-
-
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     argv = list(sys.argv[1:] if argv is None else argv)
@@ -437,7 +438,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error(f"--lambda-ttc must be a finite number >= 0, got {a.lambda_ttc:g}")
     refuse_below_one(ap, a, "stride", "pretrain_stride", "pretrain_epochs", "finetune_epochs", "threads", "jobs")
     plan = plan_from_args(a)
-    kinds = tuple(k for k in KINDS if k in a.models)
+    kinds = tuple(k for k in MODEL_KINDS if k in a.models)
     base = Path("results") / ("reproduce-quick" if a.quick else "reproduce")
     try:
         out, data_dir, work_dir = writable_folders(     # all or none: a refused one leaves no other made

@@ -3,6 +3,9 @@
 One row per vehicle per 0.1 s frame. ``x`` is longitudinal along travel, ``y`` lateral from the left road
 edge increasing to the right, both in metres of the vehicle centre. ``lane`` 1 = leftmost. Ids are ints and
 0 means "none" (never vehicle 0). ``location`` + ``recording`` + ``vehicle_id`` key a track.
+
+Also the names every part shares (horizons, model kinds, predictors' names in tables), here because this module
+imports neither torch nor SUMO: a CLI can offer them in its arguments before it loads either.
 """
 from __future__ import annotations
 
@@ -14,6 +17,9 @@ DT = 1.0 / FRAME_RATE_HZ
 T_OBS = 30                      # history frames (3 s)
 HORIZON_STEPS = (10, 30, 50)    # 1 s, 3 s, 5 s at 10 Hz
 HORIZON_NAMES = {10: "1s", 30: "3s", 50: "5s"}
+MODEL_KINDS = ("lagat", "nolane", "lstm")   # ``lagat.model.ModelConfig.kind``: LA-GAT and its two ablations
+PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
+          "ca": "Constant acceleration"}    # a predictor's name in tables and figures (another: its label)
 
 CANONICAL_DTYPES: dict[str, str] = {
     "location": "string",

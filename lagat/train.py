@@ -22,31 +22,57 @@ import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
-from lagat.omp import passive_omp_wait_for
+from lagat.cache import add_cache_dir_argument
+from lagat.omp import parse_before_torch
+from lagat.reader_args import add_reader_arguments, reader_options
+from lagat.schema import DT, HORIZON_STEPS, MODEL_KINDS, T_OBS
 
-if __name__ == "__main__":      # python -m lagat.train: before torch loads (libgomp reads it then)
-    passive_omp_wait_for(sys.argv[1:])
+STAGES = {
+    "pretrain": dict(lr=1e-3, epochs=10, split="70/15/15"),
+    "finetune": dict(lr=3e-4, epochs=8, split="70/30"),
+}
+
+
+def parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m lagat.train", description=__doc__.split("\n")[0])
+    p.add_argument("stage", choices=list(STAGES))
+    p.add_argument("--data", nargs="+", required=True, help="recording files (NGSIM .txt/.csv, UTE .csv)")
+    p.add_argument("--format", default=None, help="reader format (default: detect)")
+    p.add_argument("--out", default=None, help="output folder (default results/train/<stage>-<model>-s<seed>)")
+    p.add_argument("--epochs", type=int)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--lr", type=float)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--split-seed", type=int, default=0)
+    p.add_argument("--stride", type=int, default=10, help="frames between prediction times")
+    p.add_argument("--init", help="checkpoint to start from (required for finetune)")
+    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
+    p.add_argument("--lambda-ttc", type=float, default=0.0, help="λ₂ weight of the TTC penalty (paper: 0)")
+    p.add_argument("--cv-residual", action="store_true",
+                   help="mean = constant-velocity displacement + learned correction (not the paper's model)")
+    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
+    add_cache_dir_argument(p)
+    p.add_argument("--no-progress", action="store_true", help="no progress bars (a line per epoch remains)")
+    add_reader_arguments(p)
+    return p
+
+
+if __name__ == "__main__":      # python -m lagat.train: --help, usage errors and OMP_WAIT_POLICY before torch loads
+    parse_before_torch(parser(), sys.argv[1:])
 
 import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 from tqdm import tqdm  # noqa: E402
 
 from lagat.atomic import WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
-from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
 from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, write_failed  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.metrics import MetricAccumulator  # noqa: E402
-from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
+from lagat.model import LAGAT, ModelConfig  # noqa: E402
 from lagat.normalisation import fit_normaliser  # noqa: E402
 from lagat.provenance import file_digest  # noqa: E402
-from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
-from lagat.schema import DT, HORIZON_STEPS, T_OBS  # noqa: E402
-
-STAGES = {
-    "pretrain": dict(lr=1e-3, epochs=10, split="70/15/15"),
-    "finetune": dict(lr=3e-4, epochs=8, split="70/30"),
-}
 
 
 @dataclass
@@ -337,31 +363,6 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
     status.update(partial=False, wall_s=wall_s())
     atomic_write_text(out / "status.json", json.dumps(status, indent=1))
     return TrainResult(out, best_path, last_path, history, best_val, status["wall_s"])
-
-
-def parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m lagat.train", description=__doc__.split("\n")[0])
-    p.add_argument("stage", choices=list(STAGES))
-    p.add_argument("--data", nargs="+", required=True, help="recording files (NGSIM .txt/.csv, UTE .csv)")
-    p.add_argument("--format", default=None, help="reader format (default: detect)")
-    p.add_argument("--out", default=None, help="output folder (default results/train/<stage>-<model>-s<seed>)")
-    p.add_argument("--epochs", type=int)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--lr", type=float)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--split-seed", type=int, default=0)
-    p.add_argument("--stride", type=int, default=10, help="frames between prediction times")
-    p.add_argument("--init", help="checkpoint to start from (required for finetune)")
-    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
-    p.add_argument("--lambda-ttc", type=float, default=0.0, help="λ₂ weight of the TTC penalty (paper: 0)")
-    p.add_argument("--cv-residual", action="store_true",
-                   help="mean = constant-velocity displacement + learned correction (not the paper's model)")
-    p.add_argument("--resume", action="store_true", help="continue from <out>/last.pt")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default $LAGAT_THREADS or all cores)")
-    add_cache_dir_argument(p)
-    p.add_argument("--no-progress", action="store_true", help="no progress bars (a line per epoch remains)")
-    add_reader_arguments(p)
-    return p
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -14,21 +14,46 @@ import statistics
 import sys
 import time
 
-from lagat.omp import passive_omp_wait_for
+from lagat.cache import add_cache_dir_argument
+from lagat.omp import parse_before_torch
+from lagat.reader_args import add_reader_arguments, reader_options
+from lagat.readers import FORMATS
+from lagat.schema import MODEL_KINDS
 
-if __name__ == "__main__":      # python -m lagat.train_bench: before torch loads (libgomp reads it then)
-    passive_omp_wait_for(sys.argv[1:])
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m lagat.bench train", description=__doc__.split("\n")[0])
+    p.add_argument("--data", nargs="*", default=None)
+    p.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
+    p.add_argument("--stride", type=int, default=10)
+    add_cache_dir_argument(p)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batches", type=int, default=6)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--vehicles", type=int, default=40, help="vehicles per synthetic scene")
+    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: $LAGAT_THREADS or all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    add_reader_arguments(p)         # for --data, as lagat.train reads it
+    return p
+
+
+def without_separator(argv: list[str]) -> list[str]:
+    """``argv`` less a leading ``--``: `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)."""
+    return argv[1:] if argv[:1] == ["--"] else argv
+
+
+if __name__ == "__main__":      # python -m lagat.train_bench: --help, usage errors and OMP_WAIT_POLICY before torch
+    parse_before_torch(build_parser(), without_separator(sys.argv[1:]))    # loads
 
 import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 
-from lagat.cache import add_cache_dir_argument  # noqa: E402
 from lagat.cli_checks import interrupted, refuse_below_one  # noqa: E402
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
-from lagat.model import LAGAT, MODEL_KINDS, ModelConfig  # noqa: E402
+from lagat.model import LAGAT, ModelConfig  # noqa: E402
 from lagat.normalisation import fit_normaliser  # noqa: E402
-from lagat.reader_args import add_reader_arguments, reader_options  # noqa: E402
-from lagat.readers import FORMATS  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.synthetic import synthetic_scenes  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
@@ -90,24 +115,8 @@ def run(a) -> dict:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m lagat.bench train", description=__doc__.split("\n")[0])
-    p.add_argument("--data", nargs="*", default=None)
-    p.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
-    p.add_argument("--stride", type=int, default=10)
-    add_cache_dir_argument(p)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--batches", type=int, default=6)
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--vehicles", type=int, default=40, help="vehicles per synthetic scene")
-    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: $LAGAT_THREADS or all cores)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
-    add_reader_arguments(p)         # for --data, as lagat.train reads it
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if argv[:1] == ["--"]:      # `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)
-        argv = argv[1:]
-    a = p.parse_args(argv)
+    p = build_parser()
+    a = p.parse_args(without_separator(list(sys.argv[1:] if argv is None else argv)))
     # refused here, not as a statistics / normaliser / range() traceback after the scenes are built
     refuse_below_one(p, a, "stride", "batch_size", "batches", "rounds", "vehicles", "threads")
     try:

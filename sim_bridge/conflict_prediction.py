@@ -39,7 +39,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import pandas as pd
@@ -49,9 +49,10 @@ from lagat.bootstrap import (LEVEL, N_BOOT, format_interval, key_groups, percent
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 from lagat.ssm import ssm_events
 
-from sim_bridge.online import GROUND_TRUTH
-from sim_bridge.scoring import PendingTick
+if TYPE_CHECKING:       # only a type here: sim_bridge.pool reads these tables without loading torch
+    from sim_bridge.scoring import PendingTick
 
+GROUND_TRUTH = "ground_truth"   # the conflict tables' row of the simulated futures: no predictor's name
 _EPS = 1e-6
 
 

@@ -26,6 +26,7 @@ from torch_geometric.data import Batch, Data
 from lagat.predictors import MODEL_FILES, PredictorError, is_import_spec, predictor_r_max
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
 from lagat.schema import HORIZON_STEPS, T_OBS
+from sim_bridge.conflict_prediction import GROUND_TRUTH
 
 
 CURRENT_FIELDS = ("length", "width", "is_merge_lane", "leader_id", "follower_id", "leader_gap")
@@ -223,7 +224,6 @@ class OnlinePredictor:
 # ------------------------------------------------------------------------------------- predictor loading
 BASELINES = ("cv", "ca")
 LABEL = re.compile(r"[a-z][a-z0-9_-]*")   # a predictor's name: a key of metrics.json and a table row
-GROUND_TRUTH = "ground_truth"             # the conflict tables' row of the simulated futures: no predictor's name
 
 
 def sibling_checkpoint(reference: Path, kind: str) -> Path | None:

@@ -46,7 +46,6 @@ from sim_bridge import run_folder as rf
 from sim_bridge.conflict_prediction import (GROUND_TRUTH, LEAD_COLUMNS, PAIR_COLUMNS, conflict_table_lines,
                                             fmt_cell, median_lead, paired_from_pairs, paired_leads, paired_section,
                                             precision_recall_f1, scored_predictors, spacing_phrase)
-from sim_bridge.scoring import VEHICLE_COLUMNS
 from sim_bridge.ssm_agreement import agreement, agreement_lines
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
@@ -102,7 +101,7 @@ def load_run(path: Path) -> ScoredRun:
     ours, device = path / rf.SSM_PAIRS_OURS, path / rf.SSM_PAIRS_DEVICE
     ssm_pairs = ((_csv(ours, SSM_COLUMNS), _csv(device, (*SSM_COLUMNS, "type_cls")))
                  if ours.is_file() and device.is_file() else None)
-    vehicles = _table(path / rf.PREDICTION_VEHICLES, VEHICLE_COLUMNS, ("vehicle",))
+    vehicles = _table(path / rf.PREDICTION_VEHICLES, rf.VEHICLE_COLUMNS, ("vehicle",))
     if vehicles.empty:          # else refused below as a run without its reference predictor
         raise PoolError(f"{path}: no prediction was scored ({rf.PREDICTION_VEHICLES} holds no sample): "
                         f"{_unsampled_reason(metrics)}")

@@ -35,6 +35,7 @@ SSM_PAIRS_OURS = "ssm_pairs_ours.csv"        # our SSM's pairs on the simulated 
 SSM_PAIRS_DEVICE = "ssm_pairs_device.csv"    # the device's pairs, classed (ssm_agreement; pooled)
 CONFLICT_LEADS = "conflict_leads.parquet"   # lead time per detected device conflict (sim_bridge.pool reads it)
 PREDICTION_VEHICLES = "prediction_vehicles.parquet"   # ADE / FDE sums per vehicle (sim_bridge.pool reads it)
+VEHICLE_COLUMNS = ("predictor", "horizon", "metric", "vehicle", "n", "sum")     # its columns
 CONFIG_JSON = "config.json"
 # config.json keys that do not change what SUMO simulates (a recording made before they changed is still current;
 # two runs differing only in them are the same traffic)

@@ -30,8 +30,7 @@ from lagat.metrics import MetricAccumulator, horizon_samples, paired_horizons, s
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
 
 from sim_bridge.online import TickPrediction
-
-VEHICLE_COLUMNS = ("predictor", "horizon", "metric", "vehicle", "n", "sum")
+from sim_bridge.run_folder import VEHICLE_COLUMNS
 
 T_FUT = max(HORIZON_STEPS)
 TRUTH = "\0truth"          # key of the simulated futures' jitter sums (no predictor can be named so)

@@ -1,0 +1,40 @@
+"""A CLI's ``--help`` and usage errors answer before it loads torch (seconds of torch_geometric for nothing)."""
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parent.parent
+
+# Run a CLI as `python -m` would, then print which heavy packages it had imported when it exited.
+HEAVY_AT_EXIT = """
+import runpy, sys
+sys.argv = sys.argv[1:]
+try:
+    runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
+finally:
+    print("heavy:", sorted({m.partition(".")[0] for m in sys.modules} & {"torch", "torch_geometric", "matplotlib"}))
+"""
+
+
+@pytest.mark.parametrize("cli, args, rc", [
+    ("lagat.train", ["--help"], 0),
+    ("lagat.train", ["pretrain", "--data", "x.csv", "--model", "gat"], 2),
+    ("lagat.evaluate", ["--help"], 0),
+    ("lagat.reproduce", ["--help"], 0),
+    ("lagat.train_bench", ["--help"], 0),
+    ("lagat.attention", ["--help"], 0),
+    ("lagat.compare", ["--help"], 0),
+    ("sim_bridge.pool", ["--help"], 0),
+])
+def test_help_and_usage_errors_answer_before_torch_loads(cli: str, args: list[str], rc: int) -> None:
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OMP_", "GOMP_"))}
+    proc = subprocess.run([sys.executable, "-c", HEAVY_AT_EXIT, cli, *args], cwd=REPO, capture_output=True,
+                          text=True, env=env, timeout=120)
+    assert proc.returncode == rc, proc.stderr
+    assert "usage:" in proc.stdout + proc.stderr
+    assert proc.stdout.splitlines()[-1] == "heavy: []"
