@@ -1,11 +1,20 @@
-"""Settings every test shares."""
+"""Settings every test shares, made before any test module imports torch."""
 from __future__ import annotations
 
+import os
 from collections.abc import Iterator
 
 import pytest
 
 from lagat.cache import CACHE_DIR_ENV
+from lagat.omp import passive_omp_wait
+
+# The in-process tests train, evaluate and predict on torch's default pool (all cores). libgomp reads its wait
+# policy once, when torch loads, and by default spins ~300,000 turns at every wait: on two shared cores the
+# spinning threads took the cores the others needed, as in the CLIs, which set this before their torch import
+# (lagat.omp). tests/test_reproduce.py's --threads 2 test, in this process: 33 s spinning, 17 s passive. The tests
+# of that setting start their CLIs without any OMP_ variable.
+passive_omp_wait(os.cpu_count())
 
 
 @pytest.fixture(autouse=True, scope="session")
