@@ -60,19 +60,20 @@ def start_record() -> dict:
     return {"started_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()), "git": git_state()}
 
 
-def cpu_record() -> dict[str, str]:
+def cpu_record() -> dict[str, str | None]:
     """The CPU and the SIMD level torch dispatches to: the same seed gives the same weights on one machine
     (tested), but another CPU's kernels round differently and a training run then diverges (measured: the
     λ₂ = 10 variant retrained with the same command, code and data on another VM), so a reader of a result
-    needs to know where it was computed."""
-    import torch
+    needs to know where it was computed. The SIMD level is null in a process that never loaded torch (a run
+    without prediction computes nothing with it): importing torch only to ask cost every such run seconds."""
+    torch = sys.modules.get("torch")
     model = platform.processor()
     try:
         model = next((ln.split(":", 1)[1].strip() for ln in Path("/proc/cpuinfo").read_text().splitlines()
                       if ln.startswith("model name")), model)
     except OSError:
         pass
-    return {"model": model, "torch_capability": torch.backends.cpu.get_cpu_capability()}
+    return {"model": model, "torch_capability": torch.backends.cpu.get_cpu_capability() if torch else None}
 
 
 def provenance(inputs: dict[str, str | Path | None] | None = None, command: list[str] | None = None,

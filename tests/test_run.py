@@ -421,6 +421,20 @@ def test_cli_unknown_scenario_lists_valid_names() -> None:
     assert proc.returncode == 2 and "valid scenarios:" in proc.stderr and "sqm_w2" in proc.stderr
 
 
+def test_a_run_without_prediction_never_loads_torch(tmp_path: Path) -> None:
+    """Its provenance imported torch only to record torch's SIMD level: every ``--no-predict`` run (a sweep's, a
+    rollout's SUMO-driven reference, the signal tests') spent seconds loading a library it never used. There the
+    level is null now; the CPU is still recorded. In a subprocess: this one loaded torch long ago."""
+    out = tmp_path / "run"
+    code = ("import sys\nfrom sim_bridge.run import main\n"
+            f"rc = main(['--scenario', 'sqm_w2', '--no-predict', '--duration', '1', '--warmup', '0', '--no-progress', "
+            f"'--out', {str(out)!r}])\nprint('torch loaded:', 'torch' in sys.modules, 'exit', rc)")
+    proc = subprocess.run([sys.executable, "-c", code], cwd=REPO, capture_output=True, text=True, timeout=120)
+    assert proc.stdout.splitlines()[-1] == "torch loaded: False exit 0", (proc.stdout, proc.stderr[-2000:])
+    cpu = json.loads((out / rf.PROVENANCE_JSON).read_text())["cpu"]
+    assert cpu["model"] and cpu["torch_capability"] is None
+
+
 def test_cli_help_names_every_kind_of_predictors_value(capsys) -> None:
     """The README's --predictors takes LABEL=CHECKPOINT and LABEL=module.path:attribute too (env_bench's help
     says "as in sim_bridge.run"); the run's own --help named only model names and model=checkpoint."""
