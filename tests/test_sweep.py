@@ -243,12 +243,21 @@ def test_sigterm_or_sighup_to_the_sweep_stops_its_runs_and_leaves_a_table(tmp_pa
     assert sorted(table.status) == ["not run (interrupted)"] * 2 + [f"terminated ({name})"], table.status
 
 
-def test_runs_with_several_predictors_start_and_pool(tmp_path: Path) -> None:
+@pytest.fixture(scope="module")
+def predicting_sweep(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """One sweep folder for the tests of predicting runs: sqm_w2 given as a path, two seeds, a ``--predictors``
+    list (two sweeps of their own before, one per test). No run figures: the pool draws its own from the tables."""
+    tmp = tmp_path_factory.mktemp("predicting_sweep")
+    text = SPEC.replace('"sqm_w2"', f'"{SCENARIO_DIR / "sqm_w2.toml"}"').replace('["none"]', '["cv,ca"]')
+    text = text.replace("duration = 4", "duration = 12").replace('"--warmup", "4"', '"--warmup", "30", "--no-plots"')
+    out = tmp / "out"
+    assert main([str(_write(tmp, text)), "--workers", "2", "--out", str(out)]) == 0
+    return out
+
+
+def test_runs_with_several_predictors_start_and_pool(predicting_sweep: Path, tmp_path: Path) -> None:
     """A ``--predictors`` list in the run folder's name once made SUMO split its file options at the comma."""
-    text = SPEC.replace('["none"]', '["cv,ca"]')
-    text = text.replace("duration = 4", "duration = 12").replace('"--warmup", "4"', '"--warmup", "30"')
-    out = tmp_path / "out"
-    assert main([str(_write(tmp_path, text)), "--workers", "2", "--out", str(out)]) == 0
+    out = predicting_sweep
     table = pd.read_csv(out / "sweep.csv")
     assert list(table.run_id.str.endswith("p-cv+ca")) == [True, True]
     assert (table["ade_5s"] == table["prediction.cv.5s.ade"]).all() and table["ade_5s"].notna().all()
@@ -349,15 +358,12 @@ def test_a_run_sumo_refuses_to_start_has_the_cause_first_in_the_error_column(tmp
     assert row["error"].startswith("error: SUMO failed to start: Invalid Car-Following-Model Attribute tau")
 
 
-def test_a_scenario_given_as_a_path_runs_inside_the_sweep_folder_and_pools(tmp_path: Path) -> None:
+def test_a_scenario_given_as_a_path_runs_inside_the_sweep_folder_and_pools(predicting_sweep: Path,
+                                                                         tmp_path: Path) -> None:
     """The path once went into the folder name: an absolute one put the run outside the sweep folder."""
-    text = SPEC.replace('"sqm_w2"', f'"{SCENARIO_DIR / "sqm_w2.toml"}"').replace('["none"]', '["cv"]')
-    text = text.replace("seed = [1, 2]", "seed = [1]").replace("duration = 4", "duration = 12")
-    out = tmp_path / "out"
-    assert main([str(_write(tmp_path, text.replace('"--warmup", "4"', '"--warmup", "30"'))), "--workers", "1",
-                 "--out", str(out)]) == 0
+    out = predicting_sweep
     run_id = pd.read_csv(out / "sweep.csv").run_id.tolist()
-    assert len(run_id) == 1 and run_id[0].startswith("sqm_w2-") and (out / run_id[0] / "metrics.json").is_file()
+    assert len(run_id) == 2 and all(r.startswith("sqm_w2-") and (out / r / "metrics.json").is_file() for r in run_id)
     assert pool.main([str(out), "--out", str(tmp_path / "pooled"), "--no-plots"]) == 0
 
 
