@@ -11,15 +11,24 @@ import numpy as np
 import pandas as pd
 import pytest
 
+from lagat.predictors import load_predictor
 from sim_bridge import run_folder as rf
 from sim_bridge.network import load_lane_map
-from sim_bridge.rollout import chosen
+from sim_bridge.rollout import RolloutConfig, RolloutObserver, chosen
 from sim_bridge.ssm_agreement import bbox_contacts
-from sim_bridge.run import main
-from sim_bridge.scenario import config_dict, load_scenario
+from sim_bridge.run import main, run
+from sim_bridge.scenario import ScenarioConfig, config_dict, load_scenario, user_scenario
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop_nets import build_angled_ramps_net, build_lane_drop_net, write_flow_routes, write_ramps_routes  # noqa: E402
+
+
+def _drive_with_cv(cfg: ScenarioConfig, out: Path, share: float) -> dict:
+    """The rollout section of a run whose chosen vehicles constant velocity drives, as ``--predictors cv
+    --drive-predictor cv --drive-share SHARE`` gives it (the closed loop beside it only observes) but without the
+    SUMO-driven reference run (a subprocess), which the tests using this do not read."""
+    ro = RolloutObserver(load_predictor("cv"), RolloutConfig(share=share, seed=cfg.seed, compare=False))
+    return run(cfg, out, [ro], progress=False)["rollout"]
 
 
 def test_choice_is_seeded_and_close_to_the_share() -> None:
@@ -85,9 +94,7 @@ def test_cv_driven_vehicles_on_an_angled_ramp_neither_brake_nor_reverse(tmp_path
     net = build_angled_ramps_net(tmp_path / "net")
     routes = write_ramps_routes(tmp_path / "r.rou.xml", main_per_hour=0, ramp_per_hour=1200, end=20, lc_assertive=2)
     out = tmp_path / "run"
-    assert main(["--net", str(net), "--routes", str(routes), "--duration", "10", "--warmup", "0", "--out", str(out),
-                 "--predictors", "cv", "--drive-predictor", "cv", "--drive-share", "1", "--no-progress",
-                 "--no-plots", "--pipeline", "off"]) == 0
+    _drive_with_cv(user_scenario(str(net), str(routes), duration_s=10.0), out, share=1.0)
     lm = load_lane_map(net)
     ramp = np.asarray(sumolib.net.readNet(str(net)).getLane("on_0").getShape(), float)[:, :2]
     ramp_end = float(lm.to_canonical(ramp, np.zeros(len(ramp), dtype=np.int64))[0].max())
@@ -233,9 +240,7 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
 
 def test_driven_vehicles_are_handed_back_when_they_leave_and_counted_only_while_driven(tmp_path: Path) -> None:
     out = tmp_path / "run"        # sqm_w1's exit edges lie outside the study area (not in the frames)
-    assert main(["--scenario", "sqm_w1", "--duration", "30", "--warmup", "30", "--out", str(out), "--predictors",
-                 "cv", "--drive-predictor", "cv", "--drive-share", "0.5", "--no-progress", "--no-plots"]) == 0
-    ro = json.loads((out / rf.METRICS_JSON).read_text())["rollout"]
+    ro = _drive_with_cv(load_scenario("sqm_w1").with_overrides(duration_s=30.0, warmup_s=30.0), out, share=0.5)
     released = sum(ro[k] for k in ("released_after_collision", "released_stuck", "released_left_area"))
     assert ro["released_left_area"] > 0 and released <= ro["vehicles_driven"]
     assert ro["collisions_involving_driven"] <= len(pd.read_csv(out / "collisions.csv"))
