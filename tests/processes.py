@@ -6,13 +6,14 @@ from __future__ import annotations
 import contextlib
 import io
 import os
+import re
 import select
 import subprocess
 import termios
 import time
 from collections.abc import Iterator
 from pathlib import Path
-from typing import TextIO
+from typing import Callable, TextIO
 
 import pytest
 
@@ -33,13 +34,27 @@ def output_until(proc: subprocess.Popen, text: str, timeout: float = 120.0, coun
     """What ``proc`` wrote to its stderr (a binary pipe, or the pseudo-terminal ``fd`` it writes to) until ``text``
     appeared ``count`` times (the rest stays unread, for ``communicate`` / ``read_rest``); an AssertionError with the
     output when it ended or ``timeout`` passed first."""
+    return _output_while(proc, lambda seen: seen.count(text.encode()) < count, repr(text), timeout, fd)
+
+
+def output_until_bar_at(proc: subprocess.Popen, total: int, done: int, timeout: float = 120.0) -> str:
+    """What ``proc`` wrote to its stderr until its progress bar (tqdm's ``N/TOTAL [``) showed ``done`` or more of
+    ``total``: steps known done, where a fixed wait might find too few on a loaded machine or waste seconds."""
+    bar = re.compile(rf"(\d+)/{total} \[".encode())
+    return _output_while(proc, lambda seen: all(int(n) < done for n in bar.findall(seen)), f"bar at {done}/{total}",
+                         timeout, None)
+
+
+def _output_while(proc: subprocess.Popen, more: Callable[[bytes], bool], what: str, timeout: float,
+                  fd: int | None) -> str:
+    """``output_until``'s reading: ``proc``'s stderr (or ``fd``) while ``more(what was read so far)``."""
     fd = proc.stderr.fileno() if fd is None else fd
     seen, deadline = b"", time.time() + timeout
-    while seen.count(text.encode()) < count:
+    while more(seen):
         ready, _, _ = select.select([fd], [], [], max(deadline - time.time(), 0.0))
         chunk = _read(fd) if ready else b""
         if not chunk:
-            raise AssertionError(f"no {text!r} in the output: {seen.decode(errors='replace')[-2000:]}")
+            raise AssertionError(f"no {what} in the output: {seen.decode(errors='replace')[-2000:]}")
         seen += chunk
     return seen.decode(errors="replace")
 

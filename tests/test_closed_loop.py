@@ -32,6 +32,7 @@ from sim_bridge.scenario import SumoSettings, load_scenario, user_scenario
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop_nets import (build_lane_drop_net, build_single_lane_net, write_blocked_routes,  # noqa: E402
                        write_flow_routes, write_rear_end_routes)
+from processes import output_until_bar_at  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 ALL = ("lagat", "nolane", "lstm", "cv", "ca")
@@ -122,7 +123,10 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
            f"{in_scope[0]} / {in_scope[1]} / {in_scope[2]};" in md       # recall's denominator, beside the count
 
 
-@pytest.mark.parametrize("mode", ["off", "process"])
+# "process" is slow (a third worker-process run of w2_run's 45 s): test_ticks_shared_between_worker_and_main_process_
+# give_the_same_numbers[process] gives w2_run's numbers with ticks in a worker process, "off" here that the CLI's
+# --pipeline reaches the loop, test_auto_pipeline_needs_two_cores_and_a_model that a named mode is taken as given
+@pytest.mark.parametrize("mode", ["off", pytest.param("process", marks=pytest.mark.slow)])
 def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: Path, ckpt_dir: Path,
                                                                         tmp_path: Path, mode: str) -> None:
     rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
@@ -483,13 +487,11 @@ def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path, pipeline: lis
     out = tmp_path / "run"
     # the signal goes to the whole process group, as Ctrl-C in a terminal does (the worker must ignore it)
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--net", str(net), "--routes", str(routes),
-                             "--duration", "1500", "--out", str(out), "--predictors", "cv,ca", "--no-progress",
-                             "--no-plots", *pipeline], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                             "--duration", "1500", "--out", str(out), "--predictors", "cv,ca", "--no-plots",
+                             *pipeline], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             start_new_session=True)
-    deadline = time.time() + 60
-    while time.time() < deadline and not list(out.glob(".trajectories.parquet.*")):
-        time.sleep(0.2)
-    time.sleep(6.0)                                               # well into the measured run (ticks scored)
+    # well into the measured run: the first tick (step 29) has its 1 s future (step 39); was a 6 s wait
+    output_until_bar_at(proc, total=15000, done=100)
     os.killpg(proc.pid, signal.SIGINT)
     proc.communicate(timeout=120)
     assert proc.returncode == 130
