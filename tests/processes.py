@@ -37,12 +37,13 @@ def output_until(proc: subprocess.Popen, text: str, timeout: float = 120.0, coun
     return _output_while(proc, lambda seen: seen.count(text.encode()) < count, repr(text), timeout, fd)
 
 
-def output_until_bar_at(proc: subprocess.Popen, total: int, done: int, timeout: float = 120.0) -> str:
-    """What ``proc`` wrote to its stderr until its progress bar (tqdm's ``N/TOTAL [``) showed ``done`` or more of
-    ``total``: steps known done, where a fixed wait might find too few on a loaded machine or waste seconds."""
+def output_until_bar_at(proc: subprocess.Popen, total: int, done: int, fd: int, timeout: float = 120.0) -> str:
+    """What ``proc`` wrote to the pseudo-terminal ``fd`` (its bar is drawn on a terminal only) until its progress bar
+    (tqdm's ``N/TOTAL [``) showed ``done`` or more of ``total``: steps known done, where a fixed wait might find too
+    few on a loaded machine or waste seconds."""
     bar = re.compile(rf"(\d+)/{total} \[".encode())
     return _output_while(proc, lambda seen: all(int(n) < done for n in bar.findall(seen)), f"bar at {done}/{total}",
-                         timeout, None)
+                         timeout, fd)
 
 
 def _output_while(proc: subprocess.Popen, more: Callable[[bytes], bool], what: str, timeout: float,

@@ -9,6 +9,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import termios
 import threading
 import time
 from pathlib import Path
@@ -32,7 +33,7 @@ from sim_bridge.scenario import SumoSettings, load_scenario, user_scenario
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from loop_nets import (build_lane_drop_net, build_single_lane_net, write_blocked_routes,  # noqa: E402
                        write_flow_routes, write_rear_end_routes)
-from processes import output_until_bar_at  # noqa: E402
+from processes import output_until_bar_at, read_rest  # noqa: E402
 
 REPO = Path(__file__).resolve().parent.parent
 ALL = ("lagat", "nolane", "lstm", "cv", "ca")
@@ -485,15 +486,23 @@ def test_ctrl_c_leaves_partial_closed_loop_results(tmp_path: Path, pipeline: lis
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", end=2000)
     out = tmp_path / "run"
-    # the signal goes to the whole process group, as Ctrl-C in a terminal does (the worker must ignore it)
+    # the signal goes to the whole process group, as Ctrl-C in a terminal does (the worker must ignore it); stderr
+    # a pseudo-terminal, where the run draws its bar
+    leader, follower = os.openpty()
+    termios.tcsetwinsize(follower, (24, 80))            # a new one is 0 columns wide: no bar fits
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--net", str(net), "--routes", str(routes),
                              "--duration", "1500", "--out", str(out), "--predictors", "cv,ca", "--no-plots",
-                             *pipeline], cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                            start_new_session=True)
-    # well into the measured run: the first tick (step 29) has its 1 s future (step 39); was a 6 s wait
-    output_until_bar_at(proc, total=15000, done=100)
-    os.killpg(proc.pid, signal.SIGINT)
-    proc.communicate(timeout=120)
+                             *pipeline], cwd=REPO, stdout=subprocess.PIPE, stderr=follower, start_new_session=True)
+    os.close(follower)
+    try:
+        # well into the measured run: the first tick (step 29) has its 1 s future (step 39); was a 6 s wait
+        output_until_bar_at(proc, total=15000, done=100, fd=leader)
+        os.killpg(proc.pid, signal.SIGINT)
+        proc.communicate(timeout=120)
+        read_rest(leader)
+    finally:
+        proc.kill()
+        os.close(leader)
     assert proc.returncode == 130
     m = json.loads((out / rf.METRICS_JSON).read_text())
     assert m["partial"] is True and "interrupted" in m["partial_reason"]
