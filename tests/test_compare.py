@@ -1,6 +1,8 @@
 """lagat.compare: one table over several evaluation outputs (training seeds), with clear errors."""
 import json
+import shutil
 
+import pytest
 import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
@@ -18,9 +20,23 @@ def _run(tmp_path, name: str, seed: int, accel: float):
     return res
 
 
-def test_table_over_runs_has_every_value_mean_and_paired_differences(tmp_path, capsys):
-    a = _run(tmp_path, "a", 1, 0.3)
-    b = _run(tmp_path, "b", 2, 0.6)
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory) -> dict:
+    """The evaluation outputs ``a`` (seed 1) and ``b`` (seed 2) and their results, made once (each writes its
+    figures too); a test copies the folders it reads under the names it needs (``_copy``)."""
+    folder = tmp_path_factory.mktemp("runs")
+    return {"dir": folder, "a": _run(folder, "a", 1, 0.3), "b": _run(folder, "b", 2, 0.6)}
+
+
+def _copy(runs: dict, tmp_path, **names: str) -> None:
+    """The shared outputs as ``tmp_path / name``: ``_copy(runs, tmp_path, a="a")`` (a test may damage its copy)."""
+    for name, source in names.items():
+        shutil.copytree(runs["dir"] / source, tmp_path / name)
+
+
+def test_table_over_runs_has_every_value_mean_and_paired_differences(runs, tmp_path, capsys):
+    _copy(runs, tmp_path, a="a", b="b")
+    a, b = runs["a"], runs["b"]
     out = tmp_path / "cmp.md"
     assert main([str(tmp_path / "a"), str(tmp_path / "b"), "--out", str(out)]) == 0
     md = out.read_text()
@@ -38,8 +54,8 @@ def test_table_over_runs_has_every_value_mean_and_paired_differences(tmp_path, c
     assert "'s' is given twice" in capsys.readouterr().err
 
 
-def test_missing_partial_or_mismatched_runs_are_refused(tmp_path, capsys):
-    _run(tmp_path, "a", 1, 0.3)
+def test_missing_partial_or_mismatched_runs_are_refused(runs, tmp_path, capsys):
+    _copy(runs, tmp_path, a="a")
     assert main([str(tmp_path / "a"), str(tmp_path / "nope")]) == 2
     assert "nope/results.json" in capsys.readouterr().err
     data = json.loads((tmp_path / "a" / "results.json").read_text())
@@ -59,19 +75,17 @@ def test_missing_partial_or_mismatched_runs_are_refused(tmp_path, capsys):
     assert "other predictors" in capsys.readouterr().err
 
 
-def test_a_folder_whose_name_holds_an_equals_sign_is_read_bare_or_labelled(tmp_path, capsys):
-    _run(tmp_path, "lr=0.1", 1, 0.3)
-    _run(tmp_path, "lr=0.2", 2, 0.6)
+def test_a_folder_whose_name_holds_an_equals_sign_is_read_bare_or_labelled(runs, tmp_path, capsys):
+    _copy(runs, tmp_path, **{"lr=0.1": "a", "lr=0.2": "b"})
     assert main([str(tmp_path / "lr=0.1"), str(tmp_path / "lr=0.2")]) == 0
     assert "`lr=0.1 (seed 1)`" in capsys.readouterr().out
     assert main([f"A={tmp_path / 'lr=0.1'}", f"B={tmp_path / 'lr=0.2'}"]) == 0
     assert "Runs: `A`, `B`" in capsys.readouterr().out
 
 
-def test_a_damaged_results_json_is_refused_naming_it(tmp_path, capsys):
+def test_a_damaged_results_json_is_refused_naming_it(runs, tmp_path, capsys):
     """A truncated or binary results.json read "error: Expecting value: line …" without the file."""
-    _run(tmp_path, "a", 1, 0.3)
-    _run(tmp_path, "b", 2, 0.6)
+    _copy(runs, tmp_path, a="a", b="b")
     path = tmp_path / "b" / "results.json"
     text = path.read_bytes()
     for damaged in (text[: len(text) // 2], b"", b"\xb5\x00PK"):
