@@ -161,8 +161,9 @@ def test_clis_with_more_threads_let_idle_openmp_threads_sleep(tmp_path: Path, cl
 
 def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tuple[int, str, str]:
     """Run ``python -m ARGV`` in its own session and process group, send the group SIGINT (as a terminal's Ctrl-C
-    does) ``delay_s`` after a line containing ``after`` (stdout and stderr together), and return (exit code, the
-    output read after the signal, the session's state: "gone" when no process of it is left)."""
+    does) ``delay_s`` after a line containing ``after`` (stdout and stderr together) or, for ``after`` =
+    ``glob:PATTERN``, after a file matching PATTERN under ``tmp_path`` (its ``TMPDIR``) appeared, and return (exit
+    code, the output read after the signal, the session's state: "gone" when no process of it is left)."""
     import os
     import signal
     import subprocess
@@ -171,8 +172,14 @@ def _ctrl_c(argv: list[str], after: str, tmp_path, delay_s: float = 0.5) -> tupl
     proc = subprocess.Popen([sys.executable, "-m", *argv], stdout=subprocess.PIPE, stderr=subprocess.STDOUT,
                             text=True, start_new_session=True, env={**os.environ, "TMPDIR": str(tmp_path)})
     try:
-        while after not in (line := proc.stdout.readline()):
-            assert line, f"ended before {after!r}"
+        if after.startswith("glob:"):
+            deadline = time.time() + 120
+            while not list(tmp_path.glob(after.removeprefix("glob:"))):
+                assert proc.poll() is None and time.time() < deadline, f"no {after!r}: {proc.stdout.read()}"
+                time.sleep(0.1)
+        else:
+            while after not in (line := proc.stdout.readline()):
+                assert line, f"ended before {after!r}"
         time.sleep(delay_s)
         os.killpg(proc.pid, signal.SIGINT)
         out, _ = proc.communicate(timeout=60)
@@ -197,7 +204,7 @@ def test_sweep_bench_stops_on_ctrl_c_in_one_line(tmp_path) -> None:
     """Ctrl-C was ``SweepInterrupted``'s traceback (exit 1); now one line, exit 130, the run under way stopped
     and the temporary sweep folder removed."""
     rc, out, group = _ctrl_c(["sim_bridge.sweep_bench", "--runs", "2", "--workers", "1", "--duration", "60"],
-                             "sweep:", tmp_path, delay_s=1.0)
+                             "glob:sweep_bench_*/*/provenance.json", tmp_path, delay_s=1.0)   # a run started
     assert rc == 130 and "Traceback" not in out, out
     assert out.strip().splitlines()[-1] == "interrupted (Ctrl-C): nothing measured", out
     assert group == "gone" and not list(tmp_path.glob("sweep_bench_*"))
