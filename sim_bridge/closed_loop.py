@@ -395,7 +395,8 @@ def summary_lines(metrics: dict) -> list[str]:
                   + (f" The prediction worker failed ({cl['worker_failed']}); the run went on predicting inline."
                      if cl.get("worker_failed") else "")
                   + "".join(f" Note: {n}." for n in cl.get("notes") or ()), "",
-                  "| predictor | ADE 1s | FDE 1s | ADE 3s | FDE 3s | ADE 5s | FDE 5s | RMSE 1/2/3/4/5 s | NLL 5s | "
+                  "| predictor | ADE 1s (m) | FDE 1s (m) | ADE 3s (m) | FDE 3s (m) | ADE 5s (m) | FDE 5s (m) | "
+                  "RMSE 1/2/3/4/5 s (m) | NLL 5s | "
                   "in 50 / 95 % ellipse 5s | jitter 1s / 5s (m) | n 1s / 3s / 5s |",
                   "|---|---|---|---|---|---|---|---|---|---|---|---|"]
         for name, s in pred.items():

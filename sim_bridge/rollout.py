@@ -432,7 +432,7 @@ def summary_lines(ro: dict, metrics: dict | None = None) -> list[str]:
         lines.append(f"SUMO-driven reference run failed: {ref['error']}")
     elif ref:
         lines += ["| run (same seed) | SUMO collisions (gap < minGap) | contacts (boxes overlap) | teleports | "
-                  "emergency brakes | device conflicts (TTC < thr) | mean speed |",
+                  "emergency brakes | device conflicts: logged rows (TTC < thr) | mean speed (m/s) |",
                   "|---|---|---|---|---|---|---|",
                   f"| {ro['drive_share']:g} driven by {ro['predictor']} | {sim.get('collisions')} | "
                   f"{ro.get('contact_pairs_bbox')} ({ro.get('contact_pairs_bbox_involving_driven')} with a driven vehicle) | "

@@ -78,7 +78,8 @@ def test_short_sqm_w2_closed_loop_writes_every_new_key(w2_run: Path, ckpt_dir: P
     truth = {m["prediction"][name]["5s"]["truth_jitter_m"] for name in ALL}
     assert len(truth) == 1 and 0.0 < truth.pop() < 0.1
     assert m["prediction"]["cv"]["5s"]["jitter_m"] < 1e-3 < m["prediction"]["lagat"]["5s"]["jitter_m"]
-    assert "jitter 1s / 5s (m)" in (w2_run / rf.SUMMARY_MD).read_text()
+    md = (w2_run / rf.SUMMARY_MD).read_text()
+    assert "jitter 1s / 5s (m)" in md and "| ADE 1s (m) | FDE 1s (m) |" in md and "RMSE 1/2/3/4/5 s (m)" in md   # units
     paired = m["prediction_paired"]["5s"]["ade"]             # the first predictor against each other one
     ref = paired["reference"]
     assert paired["n"] == n[2] and set(paired["versus"]) == set(ALL) - {ref}

@@ -231,7 +231,9 @@ def test_cv_driven_rollout_feeds_errors_back_and_is_compared_with_sumo(tmp_path:
     traj = pd.read_parquet(out / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
     ids = pd.read_csv(out / rf.VEHICLE_IDS)
     driven = set(ids.loc[[chosen(s, 1, 0.5) for s in ids["sumo_id"]], "vehicle_id"])
-    assert driven and "## Predictor-driven rollout" in (out / rf.SUMMARY_MD).read_text()
+    md = (out / rf.SUMMARY_MD).read_text()
+    assert driven and "## Predictor-driven rollout" in md
+    assert "device conflicts: logged rows (TTC < thr) | mean speed (m/s) |" in md   # rows, not encounters; units
     assert ro["vehicles_chosen"] == len(driven & set(traj["vehicle_id"]))   # chosen among the measured vehicles
     acc = traj.groupby("vehicle_id")["x"].diff().diff().abs() / 0.01          # |second difference| / dt²
     is_driven = traj["vehicle_id"].isin(driven)
