@@ -538,7 +538,8 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
                             "rounding; measured no faster inside the loop on the 2-core development VM)")
     speed.add_argument("--jit", action="store_true",
                        help="TorchScript-trace the models before the run (~0.5 s once; outputs equal bit for bit; "
-                            "forward pass ~1.4x faster, see README Benchmarks)")
+                            "the forward pass alone 1.3-1.6x faster, the whole loop's wall 0.82-0.95x; see "
+                            "README Benchmarks)")
     loop.add_argument("--drive-share", type=float, default=0.0,
                       help="share of vehicles moved by the predictor instead of SUMO's driver model (0..1)")
     loop.add_argument("--drive-predictor", default="lagat", help="predictor that drives (default lagat)")
