@@ -88,7 +88,7 @@ def test_online_scenes_and_predictions_equal_offline(recorded, models, site) -> 
         for p in predictors:
             want = p.predict(ref)
             for t, got in tick.raw[p.name].items():
-                assert torch.allclose(got, want[t], atol=1e-5, rtol=0), (p.name, t)
+                assert torch.equal(got, want[t]), (p.name, t)          # identical, not merely close
         compared += 1
     assert compared >= 10
     if site == "sqm_w1":
