@@ -18,10 +18,13 @@ import numpy as np
 import pandas as pd
 
 from .cli_checks import interrupted, refuse_below_one
-from .omp import passive_omp_wait_for
+from .cache import add_cache_dir_argument
+from .omp import parse_before_torch
+from .reader_args import add_reader_arguments
+from .readers import FORMATS
 from .formats import FEET, NGSIM_TXT_COLUMNS
 from .report import DataError
-from .schema import DT, T_OBS
+from .schema import DT, MODEL_KINDS, T_OBS
 
 LANE_WIDTH_M = 3.7
 
@@ -148,10 +151,37 @@ def bench_dataset(n_rows: int = 1_000_000, seed: int = 0) -> dict:
             "build_scenes_s": round(t_scenes, 2), "total_rows_per_s": round(rows / (t_read + t_scenes))}
 
 
+def train_parser() -> argparse.ArgumentParser:
+    """``python -m lagat.bench train`` (``lagat.train_bench``): here, torch-free, so that ``--help``, a usage error
+    and the OpenMP wait policy (``lagat.omp.parse_before_torch``) come before torch loads."""
+    p = argparse.ArgumentParser(prog="python -m lagat.bench train",
+                                description="Training benchmark (``python -m lagat.bench train``; also "
+                                            "``python -m lagat.train_bench``).")
+    p.add_argument("--data", nargs="*", default=None)
+    p.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
+    p.add_argument("--stride", type=int, default=10)
+    add_cache_dir_argument(p)
+    p.add_argument("--batch-size", type=int, default=32)
+    p.add_argument("--batches", type=int, default=6)
+    p.add_argument("--rounds", type=int, default=3)
+    p.add_argument("--vehicles", type=int, default=40, help="vehicles per synthetic scene")
+    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
+    p.add_argument("--threads", type=int, default=None, help="torch threads (default: $LAGAT_THREADS or all cores)")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--json", action="store_true")
+    add_reader_arguments(p)         # for --data, as lagat.train reads it
+    return p
+
+
+def without_separator(argv: list[str]) -> list[str]:
+    """``argv`` less a leading ``--``: `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)."""
+    return argv[1:] if argv[:1] == ["--"] else argv
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv[1:] if argv is None else list(argv)
     if argv[:1] == ["train"]:
-        passive_omp_wait_for(argv[1:])     # before torch loads, with train_bench
+        parse_before_torch(train_parser(), without_separator(argv[1:]))     # before torch loads, with train_bench
         from . import train_bench  # lazily: the model part owns it
 
         return int(train_bench.main(argv[1:]) or 0)

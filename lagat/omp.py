@@ -23,20 +23,3 @@ def parse_before_torch(parser: argparse.ArgumentParser, argv: list[str]) -> None
     CLIs' default, or a share of them per training process). ``main`` parses it again (cheap, the same result)."""
     threads = parser.parse_args(argv).threads
     passive_omp_wait(os.cpu_count() if threads is None else threads)
-
-
-def passive_omp_wait_for(argv: list[str], flag: str = "--threads") -> None:
-    """``passive_omp_wait`` from a command line not parsed yet (``lagat.bench train``, before it imports
-    ``train_bench``): the thread count is ``flag``'s last value in ``argv``, else all cores. A value that is no
-    integer counts as not given; the parser refuses it."""
-    value = None
-    for k, arg in enumerate(argv):
-        if arg == flag and k + 1 < len(argv):
-            value = argv[k + 1]
-        elif arg.startswith(flag + "="):
-            value = arg.partition("=")[2]
-    try:
-        threads = int(value) if value is not None else os.cpu_count()
-    except ValueError:
-        threads = os.cpu_count()
-    passive_omp_wait(threads)

@@ -8,40 +8,14 @@ batches and the median per-step time is reported, so machine noise affects both 
 """
 from __future__ import annotations
 
-import argparse
 import json
 import statistics
 import sys
 import time
 
-from lagat.cache import add_cache_dir_argument
+from lagat.bench import train_parser as build_parser, without_separator
 from lagat.omp import parse_before_torch
-from lagat.reader_args import add_reader_arguments, reader_options
-from lagat.readers import FORMATS
-from lagat.schema import MODEL_KINDS
-
-
-def build_parser() -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog="python -m lagat.bench train", description=__doc__.split("\n")[0])
-    p.add_argument("--data", nargs="*", default=None)
-    p.add_argument("--format", choices=FORMATS, default=None, help="of --data (default: detected from the content)")
-    p.add_argument("--stride", type=int, default=10)
-    add_cache_dir_argument(p)
-    p.add_argument("--batch-size", type=int, default=32)
-    p.add_argument("--batches", type=int, default=6)
-    p.add_argument("--rounds", type=int, default=3)
-    p.add_argument("--vehicles", type=int, default=40, help="vehicles per synthetic scene")
-    p.add_argument("--model", choices=MODEL_KINDS, default="lagat")
-    p.add_argument("--threads", type=int, default=None, help="torch threads (default: $LAGAT_THREADS or all cores)")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--json", action="store_true")
-    add_reader_arguments(p)         # for --data, as lagat.train reads it
-    return p
-
-
-def without_separator(argv: list[str]) -> list[str]:
-    """``argv`` less a leading ``--``: `python -m lagat.bench train -- --data ...` (argparse REMAINDER quirk)."""
-    return argv[1:] if argv[:1] == ["--"] else argv
+from lagat.reader_args import reader_options
 
 
 if __name__ == "__main__":      # python -m lagat.train_bench: --help, usage errors and OMP_WAIT_POLICY before torch

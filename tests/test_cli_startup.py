@@ -27,6 +27,8 @@ finally:
     ("lagat.evaluate", ["--help"], 0),
     ("lagat.reproduce", ["--help"], 0),
     ("lagat.train_bench", ["--help"], 0),
+    ("lagat.bench", ["train", "--help"], 0),
+    ("lagat.bench", ["train", "--model", "gat"], 2),
     ("lagat.attention", ["--help"], 0),
     ("lagat.compare", ["--help"], 0),
     ("sim_bridge.pool", ["--help"], 0),
