@@ -242,19 +242,28 @@ def loss_histories(histories: dict[str, list] | None) -> dict[str, list[dict]]:
 
 def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list] | None = None,
                   extra: dict | None = None, inputs: dict[str, str | Path] | None = None,
-                  start: dict | None = None) -> dict[str, str]:
-    """results.json (with the ``loss_histories`` of ``histories``), results.md, the figures and provenance.json
-    (software, git commit, digests of the ``inputs`` files: kept apart from results.json so that a regenerated
-    table compares equal to the old one); returns the written paths."""
+                  start: dict | None = None, markdown: str | None = None) -> dict[str, str]:
+    """results.md (``markdown``, default ``markdown_table(results)``), the figures, provenance.json (software, git
+    commit, digests of the ``inputs`` files: kept apart from results.json so that a regenerated table compares equal
+    to the old one) and last results.json (with the ``loss_histories`` of ``histories``); returns the written paths.
+
+    results.json marks a whole evaluation, as metrics.json a run folder: an earlier one is removed first and the new
+    one written last, so that a write that fails (a full disk) or an interrupt leaves no results.json beside files of
+    another evaluation (it left new provenance beside old results); the ``WriteError`` says so."""
     out.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs, start=start), indent=1) + "\n")
+    (out / "results.json").unlink(missing_ok=True)
     payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results,
                "loss_histories": loss_histories(histories), **(extra or {})}
-    atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
-    atomic_write_text(out / "results.md", markdown_table(results))
+    try:
+        atomic_write_text(out / "results.md", markdown_table(results) if markdown is None else markdown)
+        figures = write_figures(results, out, payload["loss_histories"])
+        atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs, start=start), indent=1) + "\n")
+        atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
+    except WriteError as exc:
+        raise WriteError(f"{exc}; {out} holds no results.json: its other files are incomplete") from exc
     files = {"json": str(out / "results.json"), "markdown": str(out / "results.md"),
              "provenance": str(out / "provenance.json")}
-    return {**files, **write_figures(results, out, payload["loss_histories"])}
+    return {**files, **figures}
 
 
 def write_figures(results: dict[str, dict], out: Path, histories: dict[str, list] | None) -> dict[str, str]:
@@ -340,7 +349,7 @@ def main(argv: list[str] | None = None) -> int:
             return _main(ap, a)
         except KeyboardInterrupt as exc:    # reading the data, or writing the results
             return interrupted(f"no complete results in {a.out}", signal_of(exc))
-        except WriteError as exc:           # a full disk: an earlier results.json there stays as it was
+        except WriteError as exc:           # a full disk: no results.json is left there (write_outputs)
             return write_failed(exc)
 
 

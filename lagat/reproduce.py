@@ -349,8 +349,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
                  f"fine-tune ({PRETTY[first]})": runs[f"finetune/{first}"]["history"]}
     inputs = {**{f"checkpoint.{k}": out_dir / f"{k}_finetuned.pt" for k in kinds},
               **{f"recording.{p.name}": p for paths in files.values() for p in paths}}
-    write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs, start=start)
-    atomic_write_text(out_dir / "results.md", header(summary) + markdown_table(settings))
+    write_outputs(settings, out_dir, histories, extra={"summary": summary}, inputs=inputs, start=start,
+                  markdown=header(summary) + markdown_table(settings))
     return {"settings": settings, "summary": summary}
 
 
