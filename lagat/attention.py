@@ -42,9 +42,9 @@ import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
 from torch_geometric.utils import scatter  # noqa: E402
 
-from lagat.atomic import atomic_write_text  # noqa: E402
+from lagat.atomic import WriteError, atomic_write_text  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint  # noqa: E402
-from lagat.cli_checks import refuse_below_one  # noqa: E402
+from lagat.cli_checks import refuse_below_one, write_failed  # noqa: E402
 from lagat.model import LAGAT  # noqa: E402
 from lagat.train import set_threads  # noqa: E402
 
@@ -121,9 +121,8 @@ def main(argv: list[str] | None = None) -> int:
         try:
             atomic_write_text(Path(a.json), json.dumps({"checkpoint": a.checkpoint, "data": a.data,
                                                          "scenes": len(scenes), "layers": rows}, indent=1))
-        except OSError as exc:      # a folder that is a file, not writable, a full disk: one line, exit 1
-            print(f"error: --json {a.json}: cannot write it ({exc.strerror or exc})", file=sys.stderr)
-            return 1
+        except WriteError as exc:   # a folder that is a file, not writable, a full disk: one line, exit 1
+            return write_failed(exc)
     return 0
 
 

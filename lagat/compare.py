@@ -11,8 +11,9 @@ import argparse
 import sys
 from pathlib import Path
 
-from lagat.atomic import atomic_write_text, read_json
+from lagat.atomic import WriteError, atomic_write_text, read_json
 from lagat.bootstrap import format_interval
+from lagat.cli_checks import write_failed
 from lagat.schema import PRETTY
 
 
@@ -92,7 +93,10 @@ def main(argv: list[str] | None = None) -> int:
         print(f"error: {exc}", file=sys.stderr)
         return 2
     if a.out:
-        atomic_write_text(a.out, md + "\n")
+        try:
+            atomic_write_text(a.out, md + "\n")
+        except WriteError as exc:       # a full disk, an --out under a file: one line naming it, not a traceback
+            return write_failed(exc)
     print(md)
     return 0
 

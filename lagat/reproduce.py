@@ -69,13 +69,13 @@ if __name__ == "__main__":      # python -m lagat.reproduce: --help, usage error
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.checkpoint import load_checkpoint, read_checkpoint  # noqa: E402
 from lagat.cli_checks import (Stopped, interrupted, named_signal, refuse_below_one, signal_of,  # noqa: E402
-                              stop_signals_interrupt)
+                              stop_signals_interrupt, write_failed)
 from lagat.evaluate import (eval_scene_indices, evaluate_predictors, markdown_table, scene_groups,  # noqa: E402
                             write_outputs)
 from lagat.model import count_trainable  # noqa: E402
 from lagat.predictors import ModelPredictor  # noqa: E402
 from lagat.provenance import start_record  # noqa: E402
-from lagat.atomic import OutputFolderError, atomic_write_text, read_json, writable_folders  # noqa: E402
+from lagat.atomic import OutputFolderError, WriteError, atomic_write, read_json, writable_folders  # noqa: E402
 from lagat.train import TrainConfig, config_changes, init_digest, set_threads, train  # noqa: E402
 
 PRETRAIN_SCENARIOS = ("us101", "i80")
@@ -324,9 +324,8 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
     out_dir.mkdir(parents=True, exist_ok=True)
     # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).
     for kind in kinds:
-        target = out_dir / f"{kind}_finetuned.pt"
-        shutil.copyfile(runs[f"finetune/{kind}"]["best"], target.with_suffix(".pt.tmp"))
-        target.with_suffix(".pt.tmp").replace(target)
+        copy = functools.partial(shutil.copyfile, runs[f"finetune/{kind}"]["best"])
+        atomic_write(out_dir / f"{kind}_finetuned.pt", copy)     # a full disk: a WriteError, no temp file left
     first = kinds[0]       # LA-GAT when trained; otherwise the first ablation stands in for the header's figures
     first_model = load_checkpoint(out_dir / f"{first}_finetuned.pt")[0]
     summary = {
@@ -453,6 +452,8 @@ def main(argv: list[str] | None = None) -> int:
                       kinds=kinds, jobs=a.jobs)
     except KeyboardInterrupt as exc:
         return interrupted("finished training runs are kept and reused on the next call", signal_of(exc))
+    except WriteError as exc:       # a full disk: finished training runs are kept and reused on the next call
+        return write_failed(exc)
     print(f"wrote {out}/results.md, results.json, {', '.join(f'{k}_finetuned.pt' for k in kinds)} "
           f"({res['summary']['timing_s']['total'] / 60:.1f} min)")
     return 0

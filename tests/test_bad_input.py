@@ -373,11 +373,11 @@ def test_every_cli_help_describes_itself_in_whole_sentences(capsys, module):
 
 
 def test_attention_json_that_cannot_be_written_is_one_line(tmp_path, capsys):
-    """--json under a path that is a file: one line naming --json, exit 1, not an OSError traceback."""
+    """--json under a path that is a file: one line naming the file, exit 1, as every CLI's (``write_failed``): not an
+    OSError traceback, nor the message twice (``cannot write it (PATH: cannot write (…))``)."""
     from lagat.attention import main
     blocker = tmp_path / "file"
     blocker.write_text("x")
     rc = main(["--checkpoint", "results/reference/lagat_finetuned.pt", "--data", str(NGSIM_SAMPLE),
                "--cache-dir", str(tmp_path / "cache"), "--every", "50", "--json", str(blocker / "out.json")])
-    err = capsys.readouterr().err
-    assert rc == 1 and "--json" in err and "out.json" in err, err
+    assert rc == 1 and capsys.readouterr().err == f"error: {blocker / 'out.json'}: cannot write (File exists)\n"

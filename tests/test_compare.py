@@ -93,3 +93,13 @@ def test_a_damaged_results_json_is_refused_naming_it(runs, tmp_path, capsys):
         assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 2
         err = capsys.readouterr().err
         assert err.startswith(f"error: {path}: not valid JSON (") and err.count("\n") == 1, err
+
+
+def test_an_out_that_cannot_be_written_is_one_error_line(runs, tmp_path, capsys):
+    """--out under a file (as a full disk or a read-only folder: the write fails) is one line naming it, exit 1,
+    as in every other CLI; it was a WriteError traceback. (A full disk: test_full_disk.)"""
+    _copy(runs, tmp_path, a="a")
+    (tmp_path / "file").write_text("x")
+    out = tmp_path / "file" / "cmp.md"
+    assert main([str(tmp_path / "a"), "--out", str(out)]) == 1
+    assert capsys.readouterr().err == f"error: {out}: cannot write (File exists)\n"

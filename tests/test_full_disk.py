@@ -109,3 +109,16 @@ def test_a_sweep_run_onto_a_full_disk_is_a_failed_row(small_disk) -> None:
     row = execute(RunSpec("sqm_w2", 1, duration=5.0), str(root))
     assert row["status"] == "failed" and row["error"].startswith("error: --duration 5 s: the run folder would take")
     assert not list(root.rglob(".*.tmp"))
+
+
+def test_reproduce_onto_a_full_disk_is_one_error_line(small_disk, tmp_path, capsys) -> None:
+    """The fine-tuned checkpoint that does not fit in --out: one line naming it, exit 1, no temp file (it was an
+    OSError traceback from its copy, a ``.pt.tmp`` left behind); the training runs stay for the next call."""
+    from lagat.reproduce import main
+    from test_reproduce import _sample_recordings
+    data, out = tmp_path / "data", small_disk(0) / "ref"
+    _sample_recordings(data)
+    assert main(["--quick", "--models", "lstm", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"),
+                 "--out", str(out), "--stride", "20", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 1
+    assert capsys.readouterr().err.splitlines()[-1] == f"error: {out / 'lstm_finetuned.pt'}: cannot write ({NO_SPACE})"
+    assert list(out.iterdir()) == [] and (tmp_path / "runs" / "finetune-lstm" / "best.pt").is_file()
