@@ -461,21 +461,22 @@ class Simulation:
         self.close()
 
 
-#: SUMO's XML outputs in a run folder, each with the closing tag SUMO writes when it closes the file
-SUMO_OUTPUT_ENDS = {COLLISIONS_XML: b"</collisions>", SSM_XML: b"</SSMLog>"}
+#: SUMO's outputs in a run folder, each with what SUMO writes last, when it closes the file: the XML outputs' closing
+#: tag, and the message log's (``--log``) end-of-simulation line
+SUMO_OUTPUT_ENDS = {COLLISIONS_XML: b"</collisions>", SSM_XML: b"</SSMLog>", SUMO_LOG: b"Simulation ended at time: "}
 
 
-def cut_short_outputs(out_dir: Path) -> list[Path]:
-    """SUMO's XML outputs in ``out_dir`` that do not end in their closing tag once SUMO has closed them. SUMO goes on
-    silently where a write of its outputs fails (a full disk), and a cut-short ssm.xml read as a whole one with
-    fewer conflicts."""
+def cut_short_outputs(out_dir: Path, tail_bytes: int = 4096) -> list[Path]:
+    """SUMO's outputs in ``out_dir`` without their last words (``SUMO_OUTPUT_ENDS``) among their last ``tail_bytes``
+    once SUMO has closed them. SUMO goes on silently where a write of its outputs fails (a full disk): a cut-short
+    ssm.xml read as a whole one with fewer conflicts, a cut-short sumo.log as fewer emergency brakes."""
     cut = []
     for name, end in SUMO_OUTPUT_ENDS.items():
         path = Path(out_dir) / name
         if path.is_file():
             with open(path, "rb") as f:
-                f.seek(max(0, path.stat().st_size - 256))
-                if not f.read().rstrip().endswith(end):
+                f.seek(max(0, path.stat().st_size - tail_bytes))
+                if end not in f.read():
                     cut.append(path)
     return cut
 

@@ -232,6 +232,19 @@ def test_sumo_error_mid_run_leaves_partial_folder(tmp_path: Path) -> None:
     assert saved["partial"] is True and saved["sim"]["steps"] == 30
 
 
+def test_a_cut_short_sumo_log_is_named_as_other_cut_short_outputs(tmp_path: Path) -> None:
+    """sumo.log (the emergency brakes are counted from it) without the end-of-simulation line SUMO writes when it
+    closes it (a full disk, SUMO killed) is cut short, as an ssm.xml without its closing tag; it was counted
+    silently, the count low. A run's whole log (also after a SUMO error mid-run, test below) has that line."""
+    from sim_bridge.simulation import SUMO_LOG, cut_short_outputs
+    m = run(_short("sqm_w2", 5.0, 5.0), tmp_path, progress=False)
+    assert m["partial"] is False and cut_short_outputs(tmp_path) == []
+    log = tmp_path / SUMO_LOG
+    whole = log.read_bytes()
+    log.write_bytes(whole[:whole.rindex(b"Simulation ended at time: ")])
+    assert cut_short_outputs(tmp_path) == [log]
+
+
 def test_a_fatal_sumo_error_mid_run_is_a_sumo_error_of_a_partial_run(tmp_path: Path) -> None:
     """A route whose edges do not connect fails only when its first vehicle is due, as libsumo's
     FatalTraCIError (not a TraCIException): a SUMO error of a partial run, not an observer's traceback."""
@@ -243,6 +256,8 @@ def test_a_fatal_sumo_error_mid_run_is_a_sumo_error_of_a_partial_run(tmp_path: P
     assert m["partial"] is True and m["partial_reason"].startswith("SUMO error at measured step ")
     assert ": SUMO error at t=" in m["partial_reason"]
     assert "No connection between edge 'w2_a' and edge 'w2_c'" in m["partial_reason"]
+    from sim_bridge.simulation import cut_short_outputs
+    assert cut_short_outputs(tmp_path) == []          # SUMO closed its outputs, sumo.log with its last line
 
 
 def test_a_file_that_is_no_sumo_network_is_an_error_line_not_a_traceback(tmp_path: Path, capsys) -> None:
