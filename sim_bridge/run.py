@@ -281,18 +281,23 @@ def check_room(config: ScenarioConfig, out: Path) -> str | None:
     """Refuse (``ScenarioError``) a ``--duration`` whose run folder, even at the least a run writes, would not fit in
     the free space of ``out``'s disk: ``--duration 1e9`` was taken and ran for ever (with ``--no-progress`` silently)
     until the disk was full. A note to print where the most would not fit; None where it would."""
+    return check_room_for(config.duration_s, out, f"--duration {config.duration_s:g} s: the run folder",
+                          "give a shorter --duration")
+
+
+def check_room_for(seconds: float, out: Path, what: str, remedy: str) -> str | None:
+    """``check_room`` for ``seconds`` simulated in all (one run's, or a sweep's runs' together) into ``out``, at the
+    rates of ``BYTES_PER_HOUR``; ``what`` names the folders in the line, ``remedy`` what to give instead."""
     free = shutil.disk_usage(next(p for p in (out, *out.parents) if p.exists())).free
-    low, high = (config.duration_s / 3600.0 * rate for rate in BYTES_PER_HOUR)
+    low, high = (seconds / 3600.0 * rate for rate in BYTES_PER_HOUR)
     rates = (f"{_size(BYTES_PER_HOUR[0])} per simulated hour, free-flowing sqm_w2; up to "
              f"{_size(BYTES_PER_HOUR[1])}, congested sqm_w1")
     if low > free:
-        raise ScenarioError(f"--duration {config.duration_s:g} s: the run folder would take at least {_size(low)} "
-                            f"({rates}), more than the {_size(free)} free for {out}: give a shorter --duration, or an "
-                            "--out on a disk with room")
+        raise ScenarioError(f"{what} would take at least {_size(low)} ({rates}), more than the {_size(free)} free "
+                            f"for {out}: {remedy}, or an --out on a disk with room")
     if high > free:
-        return (f"--duration {config.duration_s:g} s: the run folder may take up to {_size(high)} ({rates}), more "
-                f"than the {_size(free)} free for {out}; should the disk fill up, the run stops with an error line "
-                "naming the file, its folder partial")
+        return (f"{what} may take up to {_size(high)} ({rates}), more than the {_size(free)} free for {out}; "
+                "should the disk fill up, the run stops with an error line naming the file, its folder partial")
     return None
 
 

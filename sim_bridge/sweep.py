@@ -119,7 +119,7 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
     row (never raises)."""
     run_dir = Path(out_root) / spec.run_id
     row = _base_row(spec)
-    if is_finished(run_dir, _scenario_file(spec.scenario), spec.command(run_dir)):
+    if _done_before(spec, out_root):
         return {**row, "status": "skipped", **_metrics_row(run_dir, spec)}
     run_dir.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
@@ -142,6 +142,28 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
         tail = (stderr or stdout).strip().splitlines()[-1:] or ["no output"]
         return {**row, "status": _ended_status(returncode), "returncode": returncode, "error": tail[0][:500]}
     return {**row, "status": "ok", **_metrics_row(run_dir, spec), **log_error}
+
+
+def _done_before(spec: RunSpec, out_root: str | Path) -> bool:
+    """Whether the grid point's run folder under ``out_root`` holds its finished run (``is_finished``): skipped."""
+    run_dir = Path(out_root) / spec.run_id
+    return is_finished(run_dir, _scenario_file(spec.scenario), spec.command(run_dir))
+
+
+def check_sweep_room(specs: list[RunSpec], out_root: Path) -> str | None:
+    """``sim_bridge.run.check_room`` for the runs still to run (not ``_done_before``), together, before any starts:
+    each run checked only its own ``--duration`` as it started, so a 200-run sweep started and filled the disk at
+    run 150. Refused (``ScenarioError``) where even the least they write would not fit; a note where the most
+    would not; None where it would."""
+    from sim_bridge.run import check_room_for        # imports libsumo: not at the sweep's start-up
+    durations: dict[str, float] = {}
+    todo = [s for s in specs if not _done_before(s, out_root)]
+    for s in todo:
+        if s.duration is None and s.scenario not in durations:
+            durations[s.scenario] = load_scenario(s.scenario).duration_s
+    seconds = sum(durations[s.scenario] if s.duration is None else s.duration for s in todo)
+    return check_room_for(seconds, out_root, f"{len(todo)} runs to run, {seconds:,.0f} simulated seconds in all: "
+                          "their run folders", "give fewer or shorter runs")
 
 
 def _ended_status(returncode: int) -> str:
@@ -421,7 +443,14 @@ def _main(argv: list[str] | None) -> int:
         spec = load_spec(args.spec, find_modules=not (args.backend == "ray" and args.address))
     except SweepSpecError as exc:
         parser.error(str(exc))
-    out_root = writable_out(parser, args.out or Path("results") / "sweeps" / spec.name)
+    out_root = args.out or Path("results") / "sweeps" / spec.name
+    try:
+        note = check_sweep_room(spec.runs, out_root)     # before --out is made: a refusal leaves none
+    except ScenarioError as exc:
+        parser.exit(2, f"error: {exc}\n")
+    if note:
+        say(f"note: {note}", file=sys.stderr)
+    out_root = writable_out(parser, out_root)
     start = time.perf_counter()
     try:
         if args.backend == "ray":

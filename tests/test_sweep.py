@@ -513,3 +513,25 @@ def test_a_cancelled_task_passes_the_interrupt_on_to_its_run() -> None:
     finally:
         signal.signal(signal.SIGALRM, previous)
         child.kill()
+
+
+def test_runs_whose_folders_together_cannot_fit_on_the_disk_are_refused_before_any_starts(tmp_path: Path,
+                                                                                       capsys) -> None:
+    """Each run checked only its own --duration as it started (``check_room``), so a sweep of runs that fit one by
+    one, not together, started and filled the disk partway; now refused before the first, its --out not made. Each
+    of the two runs here would take 0.6 of the disk's free space at the least a run folder takes (50 MB per
+    simulated hour). (Their scenario's SUMO refuses to start: unrefused, they end at once, not in days.)"""
+    import re
+    import shutil
+    seconds = round(0.6 * shutil.disk_usage(tmp_path).free / 50e6 * 3600)
+    spec = _write(tmp_path, SPEC.replace("duration = 4", f"duration = {seconds}")
+                  .replace('"sqm_w2"', f'"{_failing_scenario(tmp_path)}"'))
+    out = tmp_path / "new" / "o"
+    with pytest.raises(SystemExit) as stop:
+        main([str(spec), "--workers", "1", "--out", str(out)])
+    assert stop.value.code == 2 and re.fullmatch(
+        rf"error: 2 runs to run, {2 * seconds:,} simulated seconds in all: their run folders would take at least "
+        rf"[\d.,]+ [GT]B \(50 MB per simulated hour, free-flowing sqm_w2; up to 600 MB, congested sqm_w1\), more than "
+        rf"the .* free for {re.escape(str(out))}: give fewer or shorter runs, or an --out on a disk with room\n",
+        capsys.readouterr().err)
+    assert not (tmp_path / "new").exists()
