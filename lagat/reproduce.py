@@ -322,6 +322,7 @@ def run(plan: Plan, data_dir: Path, work_dir: Path, out_dir: Path, seed: int, cv
             raise Stopped(named_signal(settings[name]["partial_reason"]))
     eval_s = time.perf_counter() - t_eval
     out_dir.mkdir(parents=True, exist_ok=True)
+    (out_dir / "results.json").unlink(missing_ok=True)    # the table of other checkpoints: write_outputs' last file
     # The fine-tuned checkpoints sim_bridge.run picks up by default (ablations beside the LA-GAT one).
     for kind in kinds:
         copy = functools.partial(shutil.copyfile, runs[f"finetune/{kind}"]["best"])

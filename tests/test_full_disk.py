@@ -113,10 +113,14 @@ def test_a_sweep_run_onto_a_full_disk_is_a_failed_row(small_disk) -> None:
 
 def test_reproduce_onto_a_full_disk_is_one_error_line(small_disk, tmp_path, capsys) -> None:
     """The fine-tuned checkpoint that does not fit in --out: one line naming it, exit 1, no temp file (it was an
-    OSError traceback from its copy, a ``.pt.tmp`` left behind); the training runs stay for the next call."""
+    OSError traceback from its copy, a ``.pt.tmp`` left behind); the training runs stay for the next call. The
+    earlier results.json there, of the checkpoints being replaced, is removed first (write_outputs' last file)."""
     from lagat.reproduce import main
     from test_reproduce import _sample_recordings
-    data, out = tmp_path / "data", small_disk(0) / "ref"
+    data, out = tmp_path / "data", small_disk(16) / "ref"
+    out.mkdir()
+    (out / "results.json").write_text("{}")
+    (out.parent / "rest").write_bytes(bytes(shutil.disk_usage(out).free))
     _sample_recordings(data)
     assert main(["--quick", "--models", "lstm", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"),
                  "--out", str(out), "--stride", "20", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 1
