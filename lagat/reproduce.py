@@ -135,10 +135,12 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
            "--out", str(out), "--seed", str(rec.seed), "--duration", str(rec.duration_s), "--skip-if-current",
            "--no-progress"]
     print("recording (unless current):", " ".join(cmd), file=sys.stderr, flush=True)
-    subprocess.run(cmd, check=True)
+    code = subprocess.run(cmd).returncode
+    if code:        # its own error line is above (a full --data-dir: the room it refused); it was a traceback
+        raise SystemExit(f"error: sim_bridge.record failed (exit {code}) to record {rec.scenario} into {out}")
     files = recording_files(data_dir, rec)
     if not files:
-        raise SystemExit(f"sim_bridge.record wrote no {rec.format} files into {out}")
+        raise SystemExit(f"error: sim_bridge.record wrote no {rec.format} files into {out}")
     return files
 
 

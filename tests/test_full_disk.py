@@ -126,3 +126,15 @@ def test_reproduce_onto_a_full_disk_is_one_error_line(small_disk, tmp_path, caps
                  "--out", str(out), "--stride", "20", "--cache-dir", str(tmp_path / "cache"), "--threads", "1"]) == 1
     assert capsys.readouterr().err.splitlines()[-1] == f"error: {out / 'lstm_finetuned.pt'}: cannot write ({NO_SPACE})"
     assert list(out.iterdir()) == [] and (tmp_path / "runs" / "finetune-lstm" / "best.pt").is_file()
+
+
+def test_reproduce_with_a_full_data_dir_is_an_error_line_after_the_recorders(small_disk, tmp_path, capsys) -> None:
+    """sim_bridge.record refuses the recording its --data-dir has no room for (its own line); lagat.reproduce then
+    ended in a CalledProcessError traceback. Now one line naming the recording, exit 1."""
+    from lagat.reproduce import main
+    data = small_disk(0) / "data"
+    with pytest.raises(SystemExit) as stop:
+        main(["--quick", "--models", "lstm", "--data-dir", str(data), "--work-dir", str(tmp_path / "runs"),
+              "--out", str(tmp_path / "ref"), "--cache-dir", str(tmp_path / "cache")])
+    assert stop.value.code == (f"error: sim_bridge.record failed (exit 2) to record us101 into "
+                               f"{data / 'us101-s1-d60'}")
