@@ -260,6 +260,7 @@ def _main(argv: list[str] | None) -> int:
                                 was_interrupted)
     from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import SimulationError, resolve_net
+    from sim_bridge.sumo_backend import BackendError
     from sim_bridge.network import load_lane_map
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
@@ -285,7 +286,7 @@ def _main(argv: list[str] | None) -> int:
     else:
         try:
             cfg = config_from_args(args)
-        except ScenarioError as exc:
+        except (ScenarioError, BackendError) as exc:
             parser.exit(2, f"error: {exc}\n")
         scenario, seed, net, source = cfg.name, cfg.seed, cfg.net, cfg.source
     try:
@@ -315,7 +316,7 @@ def _main(argv: list[str] | None) -> int:
             print(f"note: {note}", file=sys.stderr)
         writable_out(parser, out_dir)     # before the run whose recording it is to hold
         try:
-            metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm)
+            metrics = run(cfg, run_dir, progress=not args.no_progress, ssm=args.ssm, backend=args.backend)
         except SimulationError as exc:   # SUMO refused to start: nothing recorded
             print(f"error: {exc}", file=sys.stderr)
             return 1

@@ -52,7 +52,7 @@ from sim_bridge.network import LaneMap
 from sim_bridge.observers import RunMeta
 from sim_bridge.online import HistoryBuffer, OnlinePredictor
 from sim_bridge.scenario import ScenarioConfig
-from sim_bridge.simulation import move_to_xy, starting_teleports
+from sim_bridge.simulation import move_to_xy, starting_teleports, sumo_api
 
 log = logging.getLogger(__name__)
 BASELINE_DIR = rf.SUMO_DRIVEN_DIR
@@ -178,8 +178,7 @@ class RolloutObserver:
         self.online = OnlinePredictor([predictor])
 
     def on_start(self, meta: RunMeta) -> None:
-        import libsumo
-        self.sumo = libsumo
+        self.sumo = sumo_api()                 # libsumo, or traci with --traci / --gui
         self.meta = meta
         self.lane_map = meta.lane_map
         self.geom = LaneGeometry(meta.lane_map)

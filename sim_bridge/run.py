@@ -34,6 +34,7 @@ from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.simulation import (COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError,
                                    cut_short_outputs)
+from sim_bridge.sumo_backend import BackendError, check_backend
 from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
 
 
@@ -154,32 +155,35 @@ class _SpeedStats:
 
 
 def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObserver] = (),
-        progress: bool = True, quiet: bool = True, ssm: bool = True, command: list[str] | None = None) -> dict:
+        progress: bool = True, quiet: bool = True, ssm: bool = True, command: list[str] | None = None,
+        backend: str = "libsumo") -> dict:
     """Run one scenario, write the run folder, return metrics (``partial`` True after Ctrl-C / SUMO error).
 
     A SUMO that refuses to start raises ``SimulationStartError`` (its reason in the message) and writes no metrics.
 
     ``ssm=False`` runs without the SSM device (recording at SUMO-alone speed); ``sumo_ssm`` values are then
     null. ``quiet`` keeps SUMO's console warnings out of the terminal (they stay in sumo.log). ``command`` is
-    recorded in provenance.json (default: this process's command line). Another run writing into ``out_dir`` at
+    recorded in provenance.json (default: this process's command line). ``backend``: libsumo, traci or gui
+    (``sim_bridge.sumo_backend``; the same numbers on each). Another run writing into ``out_dir`` at
     the same time is ``RunFolderBusy``, before anything there is touched. A file that cannot be written (a full
     disk; SUMO's outputs cut short) raises ``WriteError`` naming it, once the folder is written as partial where it
     still fits.
     """
+    check_backend(backend)                 # an unknown one, or gui without a display: before the folder is made
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     with rf.held_run_folder(out):
-        return _run_in(config, out, observers, progress, quiet, ssm, command)
+        return _run_in(config, out, observers, progress, quiet, ssm, command, backend)
 
 
 def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver], progress: bool, quiet: bool,
-            ssm: bool, command: list[str] | None) -> dict:
+            ssm: bool, command: list[str] | None, backend: str) -> dict:
     """``run``'s body, in a run folder this process holds."""
     removed = rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
     if any(p.name == rf.CONFIG_JSON for p in removed):   # an earlier run's folder: say that it is replaced
         print(f"note: {out} held an earlier run; its files are replaced by this run's", file=sys.stderr)
     rf.write_json(out / rf.CONFIG_JSON, config_dict(config))
-    sim = Simulation(config, out, ssm=ssm)
+    sim = Simulation(config, out, ssm=ssm, backend=backend)
     inputs = {"scenario": config.source if Path(config.source).is_file() else None, "network": sim.net_file,
               "routes": config.routes_file}
     for obs in observers:
@@ -395,6 +399,12 @@ def add_run_arguments(parser: argparse.ArgumentParser, recording: bool = False) 
     else:
         parser.add_argument("--out", type=Path, help="run folder (default results/<scenario>/<time>-seed<seed>/)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar / printed summary")
+    sumo = parser.add_mutually_exclusive_group()
+    sumo.add_argument("--traci", dest="backend", action="store_const", const="traci", default="libsumo",
+                      help="drive a sumo server over TraCI's socket instead of libsumo in-process (same numbers, "
+                           "slower; README \"SUMO backends\")")
+    sumo.add_argument("--gui", dest="backend", action="store_const", const="gui",
+                      help="watch the run in sumo-gui (TraCI; needs a display)")
     parser.add_argument("--demand-scale", type=float,
                         help="multiply every flow's rate (sweeps over demand; a scenario's [[flows]], not --routes)")
     parser.add_argument("--set", action="append", default=[], metavar="VTYPE.PARAM=VALUE",
@@ -403,6 +413,8 @@ def add_run_arguments(parser: argparse.ArgumentParser, recording: bool = False) 
 
 
 def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
+    """The scenario of the common flags; a ``--gui`` without a display is refused here, before anything starts."""
+    check_backend(getattr(args, "backend", "libsumo"))
     if args.scenario and (args.net or args.routes):
         raise ScenarioError("give either --scenario or --net/--routes, not both")
     if args.scenario:
@@ -559,7 +571,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{flags} {'acts' if len(given) == 1 else 'act'} only with prediction on; not with --no-predict")
     try:
         cfg = config_from_args(args)
-    except ScenarioError as exc:
+    except (ScenarioError, BackendError) as exc:
         parser.exit(2, f"error: {exc}\n")
     refuse_below_one(parser, args, "predict_every", "conflict_every")
     if not 0.0 <= args.drive_share <= 1.0:
@@ -578,7 +590,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"note: {note}", file=sys.stderr)
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
-        metrics = run(cfg, out, observers, progress=not args.no_progress, command=command)
+        metrics = run(cfg, out, observers, progress=not args.no_progress, command=command, backend=args.backend)
     except SimulationError as exc:   # SUMO did not even start (a bad network, routes or vType)
         print(f"error: {exc}", file=sys.stderr)
         return 1

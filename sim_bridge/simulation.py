@@ -1,8 +1,9 @@
-"""libsumo start/step/close and ``FrameStream``: subscriptions → one canonical frame per step.
+"""SUMO start/step/close and ``FrameStream``: subscriptions → one canonical frame per step.
 
-libsumo runs ONE simulation per process and is not thread-safe: create one ``Simulation`` per process and
-drive it from one thread. ``Simulation`` is steppable so that a gym env can call libsumo vehicle commands
-between ``step()`` calls; ``sim_bridge.run.run`` is the one loop built on it.
+libsumo (the default backend; TraCI or sumo-gui by ``sim_bridge.sumo_backend``) runs ONE simulation per process and
+is not thread-safe: create one ``Simulation`` per process and drive it from one thread. ``Simulation`` is steppable
+so that a gym env can call SUMO vehicle commands (``Simulation.sumo``) between ``step()`` calls;
+``sim_bridge.run.run`` is the one loop built on it.
 
 Per step the frame is built in one vectorised pass: every vehicle is subscribed on departure to the
 variables below, ``vehicle.getAllSubscriptionResults()`` returns them all at once, and the canonical
@@ -21,10 +22,12 @@ import tempfile
 import weakref
 from dataclasses import dataclass
 from pathlib import Path
+from types import ModuleType
 from typing import IO, Iterator
 
 import libsumo
 import numpy as np
+import traci
 from libsumo import constants as tc
 
 from lagat.schema import CANONICAL_COLUMNS
@@ -33,18 +36,23 @@ from sim_bridge.network import (LT_AX, LT_AY, LT_CW, LT_LANE, LT_LANE_COUNT, LT_
 # SSM_XML … ROUTES_XML: files a run writes into its folder (named in run_folder with the folder's other files)
 from sim_bridge.run_folder import COLLISIONS_XML, ROUTES_XML, SSM_XML, SUMO_LOG, atomic_write_text
 from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
+from sim_bridge.sumo_backend import api, command, start_sumo
 
 LEADER_LOOKAHEAD_M = 150.0
 
 
 # SUMO's errors: TraCIException, and FatalTraCIError (not a subclass of it) for e.g. a route whose edges do not
-# connect or an impossible departLane, found only when the vehicle is to be inserted
-SUMO_ERRORS = (libsumo.TraCIException, libsumo.FatalTraCIError)
+# connect or an impossible departLane, found only when the vehicle is to be inserted; libsumo's classes and the ones
+# TraCI raises (libsumo imports traci anyway), unrelated
+SUMO_ERRORS = (libsumo.TraCIException, libsumo.FatalTraCIError, traci.TraCIException, traci.FatalTraCIError)
 
 
 # the Simulation that started last in this process: libsumo runs one, and a start replaces the one loaded, so an
 # older Simulation object (a gym env's, when a run starts beside it) can tell that it no longer has libsumo
 _ACTIVE: "weakref.ref[Simulation] | None" = None
+
+# the SUMO API (libsumo or traci) of the simulation that started last in this process (``sumo_api``)
+_API: ModuleType = libsumo
 
 # SUMO ids with a moveToXY sent since the last simulationStep (``move_to_xy``); libsumo's own queue of them is
 # process-wide too
@@ -67,14 +75,20 @@ def move_to_xy(sumo_id: str, x: float, y: float) -> None:
     two lines) left the move queued but unremembered, and the next simulation segfaulted. An id remembered for
     a call that then failed costs at most that one extra step at close."""
     _PENDING_MOVES.add(sumo_id)
-    libsumo.vehicle.moveToXY(sumo_id, "", -1, x, y, tc.INVALID_DOUBLE_VALUE, keepRoute=1)
+    _API.vehicle.moveToXY(sumo_id, "", -1, x, y, tc.INVALID_DOUBLE_VALUE, keepRoute=1)
+
+
+def sumo_api() -> ModuleType:
+    """The SUMO API (libsumo or traci) of the simulation that started last in this process: where an observer's
+    commands go (one simulation per process)."""
+    return _API
 
 
 def starting_teleports(id_map: dict[str, int]) -> set[int]:
     """Int ids of the vehicles whose teleport began in the last step. SUMO may put a teleported vehicle back
     on a later edge within that step, so it need not miss a frame; its history and future break there all
     the same (``HistoryBuffer.push(restart=)``, ``FutureScorer.observe``)."""
-    return {id_map[v] for v in libsumo.simulation.getStartingTeleportIDList() if v in id_map}
+    return {id_map[v] for v in _API.simulation.getStartingTeleportIDList() if v in id_map}
 
 
 class SimulationError(RuntimeError):
@@ -161,12 +175,16 @@ class _TypeInfo:
 
 
 class FrameStream:
-    """Turns libsumo subscription results into canonical frames; keeps the SUMO-id → int-id mapping."""
+    """Turns SUMO subscription results into canonical frames; keeps the SUMO-id → int-id mapping."""
 
-    def __init__(self, lane_map: LaneMap, location: str, recording: str) -> None:
-        self._vehicle = libsumo.vehicle
-        self._vtype = libsumo.vehicletype
+    def __init__(self, lane_map: LaneMap, location: str, recording: str, sumo: ModuleType = libsumo) -> None:
+        self._sumo = sumo
+        self._vehicle = sumo.vehicle
+        self._vtype = sumo.vehicletype
         self._tc = tc
+        # libsumo hands the results sorted by SUMO id (a std::map), TraCI in subscription order: sorted for TraCI
+        # too, so that a frame's rows, and the float sums over them, are the same on both
+        self._sort = not sumo.isLibsumo()
         self.lane_map = lane_map
         self.location = location
         self.recordings = np.array([recording + lane_map.recording_suffix(i)
@@ -214,14 +232,15 @@ class FrameStream:
         for vid in queued:
             try:
                 self._vehicle.subscribe(vid, self._vars, parameters=params)
-            except libsumo.TraCIException:   # left between its departure and the next frame: never framed
+            except self._sumo.TraCIException:   # left between its departure and the next frame: never framed
                 pass
 
     def results(self) -> dict[str, dict]:
         """This step's raw subscription results (vehicles queued since the last call subscribed first)."""
         if self._unsubscribed or not self._framed:
             self._subscribe_queued()
-        return self._vehicle.getAllSubscriptionResults()
+        res = self._vehicle.getAllSubscriptionResults()
+        return dict(sorted(res.items())) if self._sort else res
 
     def frame(self, step_index: int, t: float) -> dict[str, np.ndarray]:
         """All vehicles in the study area at this step as canonical columns (one vectorised pass)."""
@@ -327,10 +346,13 @@ def empty_frame() -> dict[str, np.ndarray]:
 
 
 class Simulation:
-    """A steppable libsumo simulation of one scenario (one per process)."""
+    """A steppable SUMO simulation of one scenario (one per process) on ``backend`` (``sumo_backend.BACKENDS``)."""
 
-    def __init__(self, cfg: ScenarioConfig, out_dir: Path, stream: bool = True, ssm: bool = True) -> None:
+    def __init__(self, cfg: ScenarioConfig, out_dir: Path, stream: bool = True, ssm: bool = True,
+                 backend: str = "libsumo") -> None:
         self.cfg = cfg
+        self.backend = backend
+        self.sumo = api(backend)           # libsumo or traci: refuses a backend that cannot run here
         self.out_dir = Path(out_dir)
         self.stream_enabled = stream
         self.ssm = ssm
@@ -374,11 +396,13 @@ class Simulation:
         self.seed = self.cfg.seed if seed is None else int(seed)
         self.out_dir.mkdir(parents=True, exist_ok=True)
         self.routes_file = self._write_routes()
-        args = ["sumo", *sumo_args(self.cfg, self.net_file, self.routes_file, self.out_dir, self.seed, self.ssm)]
+        args = command(self.backend, sumo_args(self.cfg, self.net_file, self.routes_file, self.out_dir, self.seed,
+                                               self.ssm))
+        # a TraCI server inherits this fd 2 for its life: its later messages land here unread (they are in sumo.log)
         with tempfile.TemporaryFile() as captured:
             try:
                 with stderr_into(captured.fileno()):
-                    libsumo.start(args)
+                    start_sumo(self.backend, args)
             except SUMO_ERRORS as exc:
                 text = _read_back(captured)
                 log = self.out_dir / SUMO_LOG
@@ -391,19 +415,21 @@ class Simulation:
                                            f"its command line are in {log})") from exc
             os.write(2, _read_back(captured).encode())   # its load-time warnings, where they would have gone
         self._running = True
-        global _ACTIVE
-        _ACTIVE = weakref.ref(self)
-        self.stream = FrameStream(self.lane_map, self.location, f"seed{self.seed}")
+        global _ACTIVE, _API
+        _ACTIVE, _API = weakref.ref(self), self.sumo
+        self.stream = FrameStream(self.lane_map, self.location, f"seed{self.seed}", self.sumo)
         self.step_index = 0
 
     def advance(self) -> None:
         """One SUMO step without building a frame (warm-up, or SUMO-alone benchmarking)."""
         try:
-            libsumo.simulationStep()
+            self.sumo.simulationStep()
         except SUMO_ERRORS as exc:
-            raise SimulationError(f"SUMO error at t={self.time:.1f}s: {exc}") from exc
+            # the time from the step count: a TraCI server that failed is gone, and cannot be asked its clock
+            raise SimulationError(f"SUMO error at t={self.step_index * self.cfg.step_s:.1f}s: "
+                                  f"{self._reason(exc)}") from exc
         _PENDING_MOVES.clear()
-        sim = libsumo.simulation
+        sim = self.sumo.simulation
         departed = sim.getDepartedIDList()
         self.inserted += len(departed)
         if self.step_index >= self.n_warmup_steps:
@@ -414,18 +440,29 @@ class Simulation:
             self.stream.on_departed(departed)
         self.step_index += 1
 
+    def _reason(self, exc: Exception) -> str:
+        """``exc``'s text; where a TraCI server quit ("Connection closed by SUMO."), SUMO's reason from its log too,
+        which holds it alone."""
+        if not isinstance(exc, traci.FatalTraCIError):
+            return str(exc)
+        with open(self.out_dir / SUMO_LOG, "rb") as f:
+            f.seek(max(0, f.seek(0, os.SEEK_END) - 65536))
+            tail = f.read().decode("utf-8", errors="replace")
+        errors = [ln.removeprefix("Error:").strip() for ln in tail.splitlines() if ln.startswith("Error:")]
+        return f"{exc} {errors[-1]}" if errors else str(exc)
+
     @property
     def superseded(self) -> bool:
-        """True once another Simulation of this process started after this one (and so took libsumo over)."""
+        """True once another Simulation of this process started after this one (and so took SUMO over)."""
         return self._running and (_ACTIVE is None or _ACTIVE() is not self)
 
     def forget(self) -> None:
-        """Drop a superseded simulation without ``libsumo.close()``: libsumo runs the newer one now."""
+        """Drop a superseded simulation without closing SUMO: it runs the newer one now."""
         self._running = False
 
     @property
     def time(self) -> float:
-        return libsumo.simulation.getTime() if self._running else 0.0
+        return self.sumo.simulation.getTime() if self._running else 0.0
 
     def step(self) -> dict[str, np.ndarray]:
         """Advance one step and return the canonical frame of that step."""
@@ -438,7 +475,7 @@ class Simulation:
         if self._running:
             try:
                 self._apply_pending_moves()
-                libsumo.close()
+                self.sumo.close()
             finally:
                 self._running = False
 
@@ -449,7 +486,7 @@ class Simulation:
         if not _PENDING_MOVES:
             return
         try:
-            libsumo.simulationStep()
+            self.sumo.simulationStep()
         except SUMO_ERRORS:
             pass                            # failed mid-run already; nothing better can be done before close
         _PENDING_MOVES.clear()

@@ -1,0 +1,66 @@
+"""Which SUMO API a simulation drives — the one place that decides (``Simulation`` asks it at start).
+
+``libsumo`` (default): SUMO in this process, no socket, the fastest. ``traci``: a ``sumo`` server process driven
+over TraCI's socket (what sumo-rl's ``LIBSUMO_AS_TRACI`` unset gives); the same numbers, as TraCI sends doubles
+as doubles. ``gui``: TraCI to ``sumo-gui``, to watch a run; it needs a display. Both TraCI backends still run
+one simulation per process here (``traci``'s default connection), as the run loop and the env expect.
+"""
+from __future__ import annotations
+
+import os
+import sys
+from types import ModuleType
+
+BACKENDS = ("libsumo", "traci", "gui")
+
+#: sumo-gui options: start stepping at once and close when TraCI closes (sumo-rl passes the same)
+GUI_ARGS = ("--start", "--quit-on-end")
+
+
+class BackendError(RuntimeError):
+    """A backend that cannot run here (an unknown name, ``gui`` without a display); said before SUMO starts."""
+
+
+def check_backend(backend: str) -> None:
+    """Refuse a backend that cannot start, before anything is started or written."""
+    if backend not in BACKENDS:
+        raise BackendError(f"SUMO backend {backend!r}: expected one of {', '.join(BACKENDS)}")
+    if backend == "gui" and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
+        raise BackendError("--gui: no display (DISPLAY is unset) for sumo-gui; run without --gui (libsumo) or with "
+                           "--traci, or set DISPLAY (ssh -X, a desktop session, xvfb-run)")
+
+
+def api(backend: str) -> ModuleType:
+    """The module that drives SUMO for ``backend``: ``libsumo`` or ``traci``."""
+    check_backend(backend)
+    if backend == "libsumo":
+        import libsumo
+        return libsumo
+    import traci
+    traci.setLegacyGetLeader(False)   # no leader: ("", -1) as libsumo gives, not None
+    return traci
+
+
+def command(backend: str, args: list[str]) -> list[str]:
+    """SUMO's command line on ``backend``: its binary (``sumo``, ``sumo-gui``; libsumo takes the name only), then
+    ``args``."""
+    if backend == "libsumo":
+        return ["sumo", *args]
+    from sumolib import checkBinary
+    return [checkBinary("sumo-gui" if backend == "gui" else "sumo"), *args, *(GUI_ARGS if backend == "gui" else ())]
+
+
+def start_sumo(backend: str, cmd: list[str]) -> None:
+    """Start SUMO's command line ``cmd`` (``command``) on ``backend``'s API.
+
+    TraCI is given a free port of its own: on its own choice, a SUMO that quit before it listened (an option it
+    cannot parse) was started again on another port, 61 times (62 s, its reason 61 times in the error line).
+    TraCI's first connect comes before the server listens: ~1 s at each start (it waits 1 s to try again)."""
+    sumo = api(backend)
+    if backend == "libsumo":
+        sumo.start(cmd)
+        return
+    from sumolib.miscutils import getFreeSocketPort
+    if sumo.connection.has("default"):   # a superseded simulation's: a start replaces it, as libsumo's does
+        sumo.close()
+    sumo.start(cmd, port=getFreeSocketPort())

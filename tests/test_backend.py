@@ -1,0 +1,117 @@
+"""SUMO backends: a run through TraCI (a sumo server over a socket) gives libsumo's numbers; --gui needs a display."""
+from __future__ import annotations
+
+import dataclasses
+import json
+import re
+from pathlib import Path
+
+import pandas as pd
+import pytest
+
+from lagat.predictors import load_predictor
+from sim_bridge import run_folder as rf
+from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+from sim_bridge.rollout import RolloutConfig, RolloutObserver
+from sim_bridge.run import main, run
+from sim_bridge.scenario import load_scenario
+from sim_bridge.simulation import Simulation, SimulationStartError
+from sim_bridge.sumo_backend import BackendError
+
+#: metrics.json keys that time the run (they differ between any two runs)
+TIMING = re.compile(r"wall_s|cpu_s|_ms|real_time_factor|after_last_step_s")
+
+
+def _numbers(folder: Path) -> dict[str, object]:
+    """metrics.json flattened to ``a.b.c`` keys, less the timings."""
+    def flat(d: object, key: str) -> dict[str, object]:
+        if isinstance(d, dict):
+            return {k: v for name, sub in d.items() for k, v in flat(sub, f"{key}.{name}").items()}
+        return {key: d}
+    return {k: v for k, v in flat(json.loads((folder / rf.METRICS_JSON).read_text()), "").items()
+            if not TIMING.search(k)}
+
+
+def _assert_same_run(a: Path, b: Path) -> None:
+    """Every table of the two run folders equal (rows in the same order), and every number of metrics.json."""
+    tables = sorted(p.name for p in a.glob("*.parquet"))
+    assert tables and tables == sorted(p.name for p in b.glob("*.parquet"))
+    for name in tables:
+        pd.testing.assert_frame_equal(pd.read_parquet(a / name), pd.read_parquet(b / name), check_exact=True)
+    assert _numbers(a) == _numbers(b)
+
+
+def _short():
+    return load_scenario("sqm_w2").with_overrides(warmup_s=10.0, duration_s=9.0, seed=1)
+
+
+def test_traci_gives_the_frames_and_metrics_of_libsumo_with_predictions(tmp_path: Path) -> None:
+    """TraCI sends doubles as doubles, and its subscription results are put in libsumo's order (by SUMO id):
+    the same trajectories, predictions and metrics bit for bit."""
+    for backend in ("libsumo", "traci"):
+        observer = ClosedLoopObserver([load_predictor("cv")], ClosedLoopConfig(plots=False))
+        run(_short(), tmp_path / backend, [observer], progress=False, backend=backend)
+    _assert_same_run(tmp_path / "libsumo", tmp_path / "traci")
+    assert "started via libsumo" not in (tmp_path / "traci" / rf.SUMO_LOG).read_text()
+
+
+def test_the_traci_flag_runs_the_cli_with_the_numbers_of_libsumo(tmp_path: Path) -> None:
+    common = ["--scenario", "sqm_w2", "--warmup", "10", "--duration", "9", "--seed", "1", "--no-predict",
+              "--no-progress"]
+    assert main([*common, "--out", str(tmp_path / "libsumo")]) == 0
+    assert main([*common, "--traci", "--out", str(tmp_path / "traci")]) == 0
+    _assert_same_run(tmp_path / "libsumo", tmp_path / "traci")
+
+
+def test_vehicles_a_predictor_drives_move_alike_through_traci(tmp_path: Path) -> None:
+    """moveToXY and the other commands of a rollout go to the running simulation's API (``sumo_api``)."""
+    for backend in ("libsumo", "traci"):
+        ro = RolloutObserver(load_predictor("cv"), RolloutConfig(share=1.0, seed=1, compare=False))
+        section = run(_short(), tmp_path / backend, [ro], progress=False, backend=backend)["rollout"]
+        assert section["vehicle_steps_driven"] > 0
+    _assert_same_run(tmp_path / "libsumo", tmp_path / "traci")
+
+
+def test_sumo_quitting_mid_run_through_traci_is_a_partial_run_with_sumos_reason(tmp_path: Path) -> None:
+    """The TraCI server quits on a route whose edges do not connect: TraCI says only "Connection closed by SUMO."
+    (and the server can no longer be asked its clock); the reason is SUMO's, from its log."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=3.0, warmup_s=0.0, seed=3)
+    cfg = dataclasses.replace(cfg, flows=(dataclasses.replace(cfg.flows[0], route=("w2_a", "w2_c")), *cfg.flows[1:]))
+    m = run(cfg, tmp_path, progress=False, backend="traci")
+    assert m["partial"] is True and m["partial_reason"].startswith("SUMO error at measured step 4: SUMO error at "
+                                                                   "t=0.4s: Connection closed by SUMO.")
+    assert "No connection between edge 'w2_a' and edge 'w2_c'" in m["partial_reason"]
+
+
+def test_sumo_refusing_to_start_through_traci_is_started_once(tmp_path: Path) -> None:
+    """A SUMO that quits before it listens (an option it cannot parse) is SUMO's reason, once: on TraCI's default
+    port choice it was started 61 times, one port after another (62 s, its reason 61 times in the line)."""
+    cfg = load_scenario("sqm_w2")
+    cfg = dataclasses.replace(cfg, sumo=dataclasses.replace(cfg.sumo, extra_args=("--no-such-option", "1")))
+    with pytest.raises(SimulationStartError, match="^SUMO failed to start: On processing option '--no-such-option'") \
+            as exc:
+        Simulation(cfg, tmp_path, backend="traci").start()
+    assert str(exc.value).count("Could not parse commandline options") == 1
+
+
+def test_gui_without_a_display_is_refused_in_one_line_before_anything_starts(tmp_path: Path, monkeypatch,
+                                                                            capsys) -> None:
+    monkeypatch.delenv("DISPLAY", raising=False)
+    out = tmp_path / "run"
+    with pytest.raises(SystemExit) as exc:
+        main(["--scenario", "sqm_w2", "--gui", "--no-predict", "--out", str(out)])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "--gui" in err and "DISPLAY" in err
+    assert not out.exists()
+    with pytest.raises(BackendError, match="DISPLAY"):          # from Python too, before SUMO starts
+        Simulation(_short(), out, backend="gui")
+    with pytest.raises(BackendError, match="'trac'.*libsumo, traci, gui"):
+        run(_short(), out, backend="trac")
+    assert not out.exists()
+
+
+def test_traci_and_gui_flags_exclude_each_other(capsys) -> None:
+    with pytest.raises(SystemExit):
+        main(["--scenario", "sqm_w2", "--traci", "--gui"])
+    assert "not allowed with argument" in capsys.readouterr().err
