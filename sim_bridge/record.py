@@ -260,7 +260,6 @@ def _main(argv: list[str] | None) -> int:
                                 was_interrupted)
     from sim_bridge.scenario import ScenarioError, config_dict
     from sim_bridge.simulation import SimulationError, resolve_net
-    from sim_bridge.sumo_backend import BackendError
     from sim_bridge.network import load_lane_map
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
@@ -286,7 +285,7 @@ def _main(argv: list[str] | None) -> int:
     else:
         try:
             cfg = config_from_args(args)
-        except (ScenarioError, BackendError) as exc:
+        except ScenarioError as exc:
             parser.exit(2, f"error: {exc}\n")
         scenario, seed, net, source = cfg.name, cfg.seed, cfg.net, cfg.source
     try:

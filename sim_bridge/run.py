@@ -414,7 +414,10 @@ def add_run_arguments(parser: argparse.ArgumentParser, recording: bool = False) 
 
 def config_from_args(args: argparse.Namespace) -> ScenarioConfig:
     """The scenario of the common flags; a ``--gui`` without a display is refused here, before anything starts."""
-    check_backend(getattr(args, "backend", "libsumo"))
+    try:
+        check_backend(getattr(args, "backend", "libsumo"))
+    except BackendError as exc:
+        raise ScenarioError(f"--gui: {exc}") from None
     if args.scenario and (args.net or args.routes):
         raise ScenarioError("give either --scenario or --net/--routes, not both")
     if args.scenario:
@@ -571,7 +574,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"{flags} {'acts' if len(given) == 1 else 'act'} only with prediction on; not with --no-predict")
     try:
         cfg = config_from_args(args)
-    except (ScenarioError, BackendError) as exc:
+    except ScenarioError as exc:
         parser.exit(2, f"error: {exc}\n")
     refuse_below_one(parser, args, "predict_every", "conflict_every")
     if not 0.0 <= args.drive_share <= 1.0:

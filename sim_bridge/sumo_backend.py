@@ -17,7 +17,7 @@ BACKENDS = ("libsumo", "traci", "gui")
 GUI_ARGS = ("--start", "--quit-on-end")
 
 
-class BackendError(RuntimeError):
+class BackendError(ValueError):
     """A backend that cannot run here (an unknown name, ``gui`` without a display); said before SUMO starts."""
 
 
@@ -26,8 +26,8 @@ def check_backend(backend: str) -> None:
     if backend not in BACKENDS:
         raise BackendError(f"SUMO backend {backend!r}: expected one of {', '.join(BACKENDS)}")
     if backend == "gui" and sys.platform.startswith("linux") and not os.environ.get("DISPLAY"):
-        raise BackendError("--gui: no display (DISPLAY is unset) for sumo-gui; run without --gui (libsumo) or with "
-                           "--traci, or set DISPLAY (ssh -X, a desktop session, xvfb-run)")
+        raise BackendError("sumo-gui needs a display and DISPLAY is unset (ssh -X, a desktop session, xvfb-run); "
+                           "libsumo and TraCI run without one")
 
 
 def api(backend: str) -> ModuleType:

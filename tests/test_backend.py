@@ -6,12 +6,16 @@ import json
 import re
 from pathlib import Path
 
+import gymnasium as gym
+import numpy as np
 import pandas as pd
 import pytest
 
+import sim_bridge.envs  # noqa: F401  (registers lagat/MergeZone-v0)
 from lagat.predictors import load_predictor
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
+from sim_bridge.envs.merge_zone import EnvConfigError, MergeZoneEnv
 from sim_bridge.rollout import RolloutConfig, RolloutObserver
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
@@ -115,3 +119,36 @@ def test_traci_and_gui_flags_exclude_each_other(capsys) -> None:
     with pytest.raises(SystemExit):
         main(["--scenario", "sqm_w2", "--traci", "--gui"])
     assert "not allowed with argument" in capsys.readouterr().err
+
+
+def _episode(backend: str) -> tuple[list[np.ndarray], list[dict]]:
+    """Observations and infos of 40 agent steps of the env on ``backend`` (cv forecasts, fixed actions)."""
+    env = gym.make("lagat/MergeZone-v0", predictor="cv", warmup_s=10.0, duration_s=8.0, sumo_backend=backend)
+    try:
+        obs, info = env.reset(seed=4)
+        observations, infos = [obs], [info]
+        for k in range(40):
+            obs, reward, terminated, truncated, info = env.step(np.array([0.5 if k % 7 else -1.0], np.float32))
+            observations.append(obs)
+            infos.append({**info, "reward": reward})
+            if terminated or truncated:
+                break
+        return observations, infos
+    finally:
+        env.close()
+
+
+def test_the_env_on_traci_gives_libsumos_episode() -> None:
+    a, b = _episode("libsumo"), _episode("traci")
+    assert len(a[0]) == len(b[0]) > 1
+    for x, y in zip(a[0], b[0]):
+        np.testing.assert_array_equal(x, y)
+    assert a[1] == b[1]
+
+
+def test_the_env_refuses_a_bad_backend_naming_the_key(monkeypatch) -> None:
+    with pytest.raises(EnvConfigError, match="config key 'sumo_backend': SUMO backend 'TraCI'"):
+        MergeZoneEnv(sumo_backend="TraCI")
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(EnvConfigError, match="config key 'sumo_backend': sumo-gui needs a display"):
+        MergeZoneEnv(sumo_backend="gui")

@@ -55,6 +55,7 @@ from gymnasium import spaces
 from lagat.schema import HORIZON_STEPS
 from lagat.ssm import ssm_events
 from sim_bridge.scenario import SEED_MAX, ScenarioConfig, SSMSettings, load_scenario
+from sim_bridge.sumo_backend import BackendError, check_backend
 
 EGO_ID = "lagat_ego"
 EGO_ROLES = frozenset({"merge", "acceleration", "onramp"})   # lanes an ego can start on and merge from
@@ -149,6 +150,8 @@ class MergeZoneEnv(gym.Env):
             "torch_threads": 1,            # > 1: start Python with OMP_WAIT_POLICY=PASSIVE set, or idle OpenMP
                                            # threads spin at every wait (libgomp reads it when torch loads)
             "sumo_warnings": False,        # SUMO's console warnings (emergency braking etc.)
+            "sumo_backend": "libsumo",     # libsumo | traci (a sumo server over TraCI) | gui (sumo-gui, to watch;
+                                           # sumo-rl's use_gui=True; needs a display)
             "render_size": (960, 240),     # rgb_array width, height in pixels
             "render_view_m": 120.0,        # length of road shown around the ego
             "temp_dir": None,              # folder for the env's SUMO files folder; None = the system temp dir
@@ -321,25 +324,26 @@ class MergeZoneEnv(gym.Env):
         import libsumo
         from sim_bridge.simulation import Simulation
         self._stop_sumo()
+        backend = self.config["sumo_backend"]           # TraCI's start replaces a connection left open itself
         owner = _OWNER() if _OWNER is not None else None
         if owner is not None and owner is not self:
             owner._stop_sumo()
             owner._preempted = True
-        elif _OWNER is not None and owner is None and libsumo.simulation.isLoaded():
+        elif _OWNER is not None and owner is None and backend == "libsumo" and libsumo.simulation.isLoaded():
             libsumo.close()          # its env was dropped without close(): nobody can step that simulation
             _OWNER = None
         if self._cleanup is None or not self._cleanup.alive:   # the first reset, or a reset after close()
             self._make_folder()
-        if libsumo.simulation.isLoaded():
+        if backend == "libsumo" and libsumo.simulation.isLoaded():
             raise RuntimeError("libsumo already runs a simulation in this process (not a MergeZoneEnv's); "
                                "a MergeZoneEnv needs the process's libsumo to itself")
-        self._sim = Simulation(self.scenario, self._tmp, ssm=False)
+        self._sim = Simulation(self.scenario, self._tmp, ssm=False, backend=backend)
         self._sim.start(sumo_seed)
         _OWNER = weakref.ref(self)
         self._preempted = False
         self._superseded = False
         self._closed = False
-        self._sumo = libsumo
+        self._sumo = self._sim.sumo
         self.sumo_seed = sumo_seed
         self._ego_id = 0
         self._buffer = None
@@ -763,6 +767,10 @@ def merge_config(base: dict[str, Any], user: dict[str, Any]) -> dict[str, Any]:
                                  f", got {cfg[key]!r}")
     if cfg["temp_dir"] is not None and not Path(cfg["temp_dir"]).is_dir():
         raise EnvConfigError(f"config key 'temp_dir': {cfg['temp_dir']} is not a folder")
+    try:
+        check_backend(cfg["sumo_backend"])
+    except BackendError as exc:
+        raise EnvConfigError(f"config key 'sumo_backend': {exc}") from None
     for key in ("lane_change_action", "sumo_warnings"):
         if not isinstance(cfg[key], bool):
             raise EnvConfigError(f"config key {key!r}: expected True or False, got {cfg[key]!r}")
