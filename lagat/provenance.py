@@ -16,7 +16,7 @@ from pathlib import Path
 
 PROJECT = "lagat-merge-testbed"
 PACKAGES = (PROJECT, "torch", "torch_geometric", "numpy", "pandas", "pyarrow", "gymnasium", "eclipse-sumo",
-            "libsumo", "sumolib")
+            "libsumo", "sumolib", "traci")
 REPO = Path(__file__).resolve().parent.parent
 
 
