@@ -16,6 +16,7 @@ from lagat.predictors import load_predictor
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
 from sim_bridge.envs.merge_zone import EnvConfigError, MergeZoneEnv
+from sim_bridge.record import main as record_main
 from sim_bridge.rollout import RolloutConfig, RolloutObserver
 from sim_bridge.run import main, run
 from sim_bridge.scenario import load_scenario
@@ -65,6 +66,19 @@ def test_the_traci_flag_runs_the_cli_with_the_numbers_of_libsumo(tmp_path: Path)
     assert main([*common, "--out", str(tmp_path / "libsumo")]) == 0
     assert main([*common, "--traci", "--out", str(tmp_path / "traci")]) == 0
     _assert_same_run(tmp_path / "libsumo", tmp_path / "traci")
+
+
+def test_record_through_traci_writes_libsumos_recording(tmp_path: Path, monkeypatch, capsys) -> None:
+    args = ["--scenario", "sqm_w2", "--format", "ute", "--warmup", "5", "--duration", "5", "--no-progress"]
+    for backend, flag in (("libsumo", []), ("traci", ["--traci"])):
+        assert record_main([*args, *flag, "--out", str(tmp_path / backend)]) == 0
+    recorded = [(tmp_path / backend / "sqm_w2_seed1.csv").read_bytes() for backend in ("libsumo", "traci")]
+    assert recorded[0] == recorded[1] and recorded[0].count(b"\n") > 100
+    monkeypatch.delenv("DISPLAY", raising=False)
+    with pytest.raises(SystemExit) as exc:
+        record_main([*args, "--gui", "--out", str(tmp_path / "gui")])
+    assert exc.value.code == 2 and "--gui: sumo-gui needs a display" in capsys.readouterr().err
+    assert not (tmp_path / "gui").exists()
 
 
 def test_vehicles_a_predictor_drives_move_alike_through_traci(tmp_path: Path) -> None:
