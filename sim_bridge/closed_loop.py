@@ -78,6 +78,7 @@ class ClosedLoopConfig:
     pipeline: str | None = None     # "process" / "thread": tick t's forward passes in a worker (None = inline)
     compile: bool = False           # torch.compile the models before the first step (ModelPredictor.compile)
     jit: bool = False               # TorchScript-trace them instead (ModelPredictor.jit; same outputs bit for bit)
+    draw_paths: bool = False        # the first predictor's paths as SUMO polygons (gui_paths; --gui sets it)
 
     def __post_init__(self) -> None:
         if self.predict_every < 1:
@@ -153,6 +154,11 @@ class ClosedLoopObserver:
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
         self.buffer = HistoryBuffer()
+        self.paths = None
+        if self.config.draw_paths:
+            from sim_bridge.gui_paths import PathDrawer
+            from sim_bridge.simulation import sumo_api
+            self.paths = PathDrawer(sumo_api(), meta.lane_map, meta.id_map, self.online.names[0])
         self.scorer = FutureScorer(self.online.names, self.probabilistic)
         self.conflicts = ConflictPredictionScorer(self.online.names, self.ttc_thr, self.drac_thr, meta.dt,
                                                   self.config.conflict_every)
@@ -217,6 +223,8 @@ class ClosedLoopObserver:
             self._fail(fidx, tick.failed)
             return
         self.scorer.add(tick, t, first=first)
+        if self.paths is not None:
+            self.paths.draw(tick)
         self.ticks += 1
         self.nodes += tick.n
 

@@ -141,6 +141,12 @@ class TickPrediction:
     def means(self, name: str) -> dict[int, np.ndarray]:
         return {t: p[..., 0:2].numpy() for t, p in self.raw[name].items()}
 
+    def scenes(self) -> np.ndarray:
+        """[N] index of each node's scene (into ``recordings``)."""
+        ptr = getattr(self.batch, "ptr", None)
+        return (np.zeros(self.n, dtype=np.int64) if ptr is None
+                else np.repeat(np.arange(len(ptr) - 1), np.diff(ptr.numpy())))
+
     def absolute(self, name: str, horizon: int = 50) -> tuple[np.ndarray, np.ndarray]:
         """``(vehicle_id [N], mean positions [N, horizon, 2])`` in the canonical frame (last_pos + displacement)."""
         mu = self.raw[name][horizon][..., 0:2].numpy().astype(np.float64)

@@ -484,7 +484,8 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
                           conflict_every=getattr(args, "conflict_every", 10),
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
                           pipeline=resolve_pipeline(getattr(args, "pipeline", "off"), predictors),
-                          compile=getattr(args, "compile", False), jit=getattr(args, "jit", False))
+                          compile=getattr(args, "compile", False), jit=getattr(args, "jit", False),
+                          draw_paths=getattr(args, "backend", "libsumo") == "gui")
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver

@@ -135,9 +135,7 @@ class FutureScorer:
         (default: the next frame, i.e. the tick was made on the frame last observed)."""
         b = pred.batch
         n = pred.n
-        ptr = getattr(b, "ptr", None)
-        scene = (np.zeros(n, dtype=np.int64) if ptr is None
-                 else np.repeat(np.arange(len(ptr) - 1), np.diff(ptr.numpy())))
+        scene = pred.scenes()
         lane = pred.lane if pred.lane is not None else np.zeros(n, dtype=np.int64)
         self.pending.append(PendingTick(pred=pred, t=t, ids=b.vehicle_id.numpy().copy(), scene=scene,
                                         last_pos=b.last_pos.numpy().astype(np.float64), lane=lane,

@@ -16,6 +16,7 @@ from lagat.predictors import load_predictor
 from sim_bridge import run_folder as rf
 from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
 from sim_bridge.envs.merge_zone import EnvConfigError, MergeZoneEnv
+from sim_bridge.gui_paths import PATH_EVERY, PATH_PREFIX
 from sim_bridge.record import main as record_main
 from sim_bridge.rollout import RolloutConfig, RolloutObserver
 from sim_bridge.run import main, run
@@ -166,3 +167,52 @@ def test_the_env_refuses_a_bad_backend_naming_the_key(monkeypatch) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
     with pytest.raises(EnvConfigError, match="config key 'sumo_backend': sumo-gui needs a display"):
         MergeZoneEnv(sumo_backend="gui")
+
+
+class _PathProbe:
+    """At measured step ``at``: the polygons SUMO holds, and the centre of each vehicle they are drawn for."""
+
+    def __init__(self, loop: ClosedLoopObserver, at: int) -> None:
+        self.loop, self.at, self.seen = loop, at, None
+
+    def on_start(self, meta) -> None:
+        from sim_bridge.simulation import sumo_api
+        self.sumo = sumo_api()
+
+    def on_step(self, frame, step: int) -> None:
+        if step != self.at:
+            return
+        v, shapes = self.sumo.vehicle, {p: self.sumo.polygon.getShape(p) for p in self.sumo.polygon.getIDList()}
+        centres = {}
+        for pid in shapes:
+            sid = pid.removeprefix(PATH_PREFIX)
+            (x, y), ang, half = v.getPosition(sid), np.radians(v.getAngle(sid)), v.getLength(sid) / 2
+            centres[pid] = (x - np.sin(ang) * half, y - np.cos(ang) * half)
+        self.seen = (set(self.loop.paths.drawn), shapes, centres)
+
+    def on_end(self) -> dict:
+        return {}
+
+
+def test_gui_paths_are_polygons_from_each_vehicle_and_change_no_number(tmp_path: Path) -> None:
+    """What --gui draws, through TraCI without the GUI: one 5 s polyline per predicted vehicle, starting at its
+    centre; the run's numbers are those of a run that draws none."""
+    loop = ClosedLoopObserver([load_predictor("cv")], ClosedLoopConfig(plots=False, draw_paths=True))
+    probe = _PathProbe(loop, at=40)
+    run(_short(), tmp_path / "drawn", [loop, probe], progress=False, backend="traci")
+    drawn, shapes, centres = probe.seen
+    assert drawn and set(shapes) == drawn
+    for pid, shape in shapes.items():
+        assert len(shape) == 1 + 50 // PATH_EVERY
+        np.testing.assert_allclose(shape[0], centres[pid], atol=1e-6)
+        assert np.hypot(*np.subtract(shape[-1], shape[0])) > 10      # 5 s ahead at highway speed
+    plain = ClosedLoopObserver([load_predictor("cv")], ClosedLoopConfig(plots=False))
+    run(_short(), tmp_path / "plain", [plain], progress=False, backend="traci")
+    _assert_same_run(tmp_path / "plain", tmp_path / "drawn")
+
+
+def test_gui_draws_the_paths_and_the_other_backends_do_not() -> None:
+    from sim_bridge.run import build_observers, build_parser
+    for flag, drawn in (("--gui", True), ("--traci", False), (None, False)):
+        args = build_parser().parse_args(["--scenario", "sqm_w2", "--predictors", "cv", *([flag] if flag else [])])
+        assert build_observers(args, _short())[0].config.draw_paths is drawn
