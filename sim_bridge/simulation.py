@@ -499,8 +499,10 @@ class Simulation:
 
 
 #: SUMO's outputs in a run folder, each with what SUMO writes last, when it closes the file: the XML outputs' closing
-#: tag, and the message log's (``--log``) end-of-simulation line
-SUMO_OUTPUT_ENDS = {COLLISIONS_XML: b"</collisions>", SSM_XML: b"</SSMLog>", SUMO_LOG: b"Simulation ended at time: "}
+#: tag, and the message log's (``--log``) end-of-simulation line — or, for a sumo server (TraCI) that stopped on an
+#: error, its "Quitting (on error)." (libsumo writes the end line then too)
+SUMO_OUTPUT_ENDS = {COLLISIONS_XML: (b"</collisions>",), SSM_XML: (b"</SSMLog>",),
+                    SUMO_LOG: (b"Simulation ended at time: ", b"Quitting (on error).")}
 
 
 def cut_short_outputs(out_dir: Path, tail_bytes: int = 4096) -> list[Path]:
@@ -508,13 +510,14 @@ def cut_short_outputs(out_dir: Path, tail_bytes: int = 4096) -> list[Path]:
     once SUMO has closed them. SUMO goes on silently where a write of its outputs fails (a full disk): a cut-short
     ssm.xml read as a whole one with fewer conflicts, a cut-short sumo.log as fewer emergency brakes."""
     cut = []
-    for name, end in SUMO_OUTPUT_ENDS.items():
+    for name, ends in SUMO_OUTPUT_ENDS.items():
         path = Path(out_dir) / name
         if path.is_file():
             with open(path, "rb") as f:
                 f.seek(max(0, path.stat().st_size - tail_bytes))
-                if end not in f.read():
-                    cut.append(path)
+                tail = f.read()
+            if not any(end in tail for end in ends):
+                cut.append(path)
     return cut
 
 
