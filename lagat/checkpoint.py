@@ -53,8 +53,8 @@ def plain(obj: Any) -> Any:
 def save_checkpoint(path: str | Path, model: LAGAT, r_max: float, provenance: dict | None = None,
                     training: dict | None = None, extra_state: dict | None = None) -> Path:
     """Write a checkpoint atomically; ``extra_state`` (optimizer/scheduler state for resuming) is optional."""
-    if r_max is None or not math.isfinite(float(r_max)):
-        raise CheckpointError(f"r_max must be a finite number, got {r_max!r}")
+    if r_max is None or not (math.isfinite(float(r_max)) and float(r_max) > 0):
+        raise CheckpointError(f"r_max must be a graph radius in metres > 0, got {r_max!r}")
     ckpt = {
         "format": CHECKPOINT_FORMAT,
         "version": CHECKPOINT_VERSION,
@@ -95,8 +95,8 @@ def read_checkpoint(path: str | Path) -> dict:
     if missing:
         raise CheckpointError(f"{path}: checkpoint lacks {missing}")
     r_max = ckpt["r_max"]
-    if isinstance(r_max, bool) or not isinstance(r_max, (int, float)) or not math.isfinite(r_max):
-        raise CheckpointError(f"{path}: r_max must be a finite number, got {r_max!r}")
+    if isinstance(r_max, bool) or not isinstance(r_max, (int, float)) or not (math.isfinite(r_max) and r_max > 0):
+        raise CheckpointError(f"{path}: r_max must be a graph radius in metres > 0, got {r_max!r}")
     return ckpt
 
 
@@ -150,6 +150,9 @@ def model_from_checkpoint(ckpt: dict) -> LAGAT:
     if missing or unexpected:
         raise CheckpointError(f"checkpoint weights do not fit model kind {config.kind!r}: "
                               f"missing {missing[:5]}, unexpected {unexpected[:5]}")
+    broken = [k for k, v in model.state_dict().items() if v.is_floating_point() and not bool(torch.isfinite(v).all())]
+    if broken:      # a damaged file: every prediction would be NaN, found only after a whole run
+        raise CheckpointError(f"checkpoint weights hold NaN or inf: {broken[:5]}")
     model.eval()
     return model
 

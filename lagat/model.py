@@ -39,8 +39,18 @@ class ModelConfig:
     horizons: tuple[int, ...] = HORIZON_STEPS
 
     def __post_init__(self) -> None:
+        """Refuse what the layers would refuse with a traceback (a checkpoint's config is read from its file), and a
+        ``cv_residual`` that is no bool (the text "no" would be true: another model, silently)."""
         if self.kind not in MODEL_KINDS:
             raise ValueError(f"model kind {self.kind!r} not in {MODEL_KINDS}")
+        if not isinstance(self.cv_residual, bool):
+            raise ValueError(f"cv_residual {self.cv_residual!r} is not true or false")
+        for name in ("in_dim", "hidden", "dim", "heads", "edge_dim", "head_hidden"):
+            _require_positive_int(name, getattr(self, name))
+        for t in self.horizons:
+            _require_positive_int("horizons", t)
+        if self.kind != "lstm" and self.dim % self.heads:
+            raise ValueError(f"dim {self.dim} is not divisible by heads {self.heads}")
 
     def to_dict(self) -> dict:
         d = asdict(self)
@@ -52,6 +62,11 @@ class ModelConfig:
         d = dict(d)
         d["horizons"] = tuple(d.get("horizons", HORIZON_STEPS))
         return ModelConfig(**d)
+
+
+def _require_positive_int(name: str, value: object) -> None:
+    if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+        raise ValueError(f"{name} {value!r} is not a whole number >= 1")
 
 
 class LAGAT(nn.Module):

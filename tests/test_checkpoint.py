@@ -129,3 +129,46 @@ def test_load_predictor_takes_every_shipped_model_by_its_name(tmp_path, monkeypa
     with pytest.raises(CheckpointError, match=r"^nolan: checkpoint file not found \(a predictor is a checkpoint file, "
                                               r"one of lagat, nolane, lstm, cv, ca, or module.path:attribute\)$"):
         load_predictor("nolan")
+
+
+BAD_CONFIG = {  # a hand-edited or foreign model_config -> what the one line names (was: a traceback from torch's
+    "hidden0": ({"hidden": 0}, r"hidden 0 is not a whole number >= 1"),           # layers, or a silently other model)
+    "hidden_text": ({"hidden": "64"}, r"hidden '64' is not a whole number >= 1"),
+    "hidden_float": ({"hidden": 64.0}, r"hidden 64.0 is not a whole number >= 1"),
+    "heads3": ({"heads": 3}, r"dim 128 is not divisible by heads 3"),
+    "heads0": ({"heads": 0}, r"heads 0 is not a whole number >= 1"),
+    "cv_text": ({"cv_residual": "no"}, r"cv_residual 'no' is not true or false"),
+}
+
+
+@pytest.mark.parametrize("case", list(BAD_CONFIG))
+def test_a_model_config_the_layers_cannot_build_is_one_line_naming_the_file(tmp_path, capsys, case):
+    from lagat.evaluate import main
+    change, words = BAD_CONFIG[case]
+    ck = torch.load(save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0), weights_only=True)
+    ck["model_config"].update(change)
+    torch.save(ck, tmp_path / f"{case}.pt")
+    with pytest.raises(CheckpointError, match=rf"{case}\.pt: bad model_config in checkpoint: {words}$"):
+        load_predictor(tmp_path / f"{case}.pt")
+    assert main(["--checkpoint", str(tmp_path / f"{case}.pt"), "--data", str(tmp_path / "unused.csv")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and re.search(words, err) and "Traceback" not in err, err
+
+
+def test_a_radius_at_or_below_zero_and_nan_weights_are_refused(tmp_path):
+    """Were loaded: r_max -5 or 0 builds graphs without neighbours (a GAT that sees no one, silently), NaN
+    weights make every prediction NaN, found only after the whole run."""
+    path = save_checkpoint(tmp_path / "m.pt", LAGAT(), r_max=50.0)
+    for r in (-5.0, 0):
+        ck = torch.load(path, weights_only=True)
+        ck["r_max"] = r
+        torch.save(ck, tmp_path / "r.pt")
+        with pytest.raises(CheckpointError, match=rf"r\.pt: r_max must be a graph radius in metres > 0, got {r}$"):
+            load_predictor(tmp_path / "r.pt")
+    ck = torch.load(path, weights_only=True)
+    ck["state_dict"]["encoder.proj.bias"][3] = float("nan")
+    torch.save(ck, tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match=r"nan\.pt: checkpoint weights hold NaN or inf: \['encoder\.proj\.bias'\]$"):
+        load_predictor(tmp_path / "nan.pt")
+    with pytest.raises(CheckpointError, match="graph radius"):
+        save_checkpoint(tmp_path / "zero.pt", LAGAT(), r_max=0.0)
