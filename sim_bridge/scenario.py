@@ -315,6 +315,12 @@ def _id_problem(value: Any, path_part: bool = False) -> str | None:
     return why
 
 
+def folder_name_problem(value: Any) -> str | None:
+    """Why ``value`` cannot name a folder or file stem under an output folder (a scenario's, a sweep's, a run
+    folder's ``config.json`` name): a ``/`` or a leading ``.`` would point outside it; None: it can."""
+    return _id_problem(value, path_part=True)
+
+
 def _number_or_word_problem(value: Any, words: frozenset[str], what: str, integer: bool = False) -> str | None:
     """A SUMO depart value: a number >= 0 (an integer if ``integer``) or one of ``words``; ``what`` names the number."""
     if isinstance(value, str):
@@ -419,13 +425,20 @@ def _file_key(ctx: _Ctx, data: dict, key: str) -> str:
     value = ctx.string(data, key, "")
     if not value.endswith(".xml") and "/" not in value:
         return value                                      # a site of sumo_nets
+    found = beside(ctx.source, value)
+    if found is None:
+        raise ctx.fail(key, f"file {value!r} not found (relative paths are taken from the scenario file's folder)")
+    return found
+
+
+def beside(source: str | Path, value: str) -> str | None:
+    """``value``, a path that the file ``source`` names, as a user reads it: a relative one from ``source``'s folder
+    where that file is, else as given (from the working directory, as before); None where neither is a file."""
     path = Path(value)
-    here = Path(ctx.source).parent / path
+    here = Path(source).parent / path
     if not path.is_absolute() and here.is_file():
         return str(here)
-    if path.is_file():
-        return value
-    raise ctx.fail(key, f"file {value!r} not found (relative paths are taken from the scenario file's folder)")
+    return value if path.is_file() else None
 
 
 def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig:
@@ -482,7 +495,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     if abs(step - DT) > 1e-9:     # histories, horizons, baselines and the recorders' layouts are 10 Hz frames
         raise ctx.fail("step_s", f"must be {DT:g} s (the model and the NGSIM / UTE layouts are 10 Hz), got {step!r}")
     return ScenarioConfig(
-        name=ctx.value(data, "name", "", default_name, lambda v: _id_problem(v, path_part=True)), net=_file_key(ctx, data, "net"),
+        name=ctx.value(data, "name", "", default_name, folder_name_problem), net=_file_key(ctx, data, "net"),
         duration_s=float(ctx.number(data, "duration_s", "", bounds=POSITIVE)),
         warmup_s=float(ctx.number(data, "warmup_s", "", 60.0, NON_NEGATIVE)), step_s=float(step),
         seed=int(ctx.number(data, "seed", "", 1, Bounds(0, SEED_MAX), integer=True)),

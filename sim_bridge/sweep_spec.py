@@ -17,7 +17,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from sim_bridge.scenario import ScenarioConfig, ScenarioError, load_scenario, read_toml
+from sim_bridge.scenario import (ScenarioConfig, ScenarioError, beside, folder_name_problem, load_scenario,
+                                 read_toml)
 
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
@@ -125,6 +126,15 @@ def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path)
     return args
 
 
+def _scenario_beside(scenario: str, path: Path) -> str:
+    """A ``grid.scenario`` path taken from the sweep file's folder, as a scenario file's ``net`` / ``routes_file``
+    are from its own (it was taken from the working directory only: a spec and its scenario files unpacked
+    together were refused, or another file of that name was run); a name of ``scenarios/`` as it is."""
+    if scenario_tag(scenario) == scenario:          # a name, not a path
+        return scenario
+    return beside(path, scenario) or scenario       # not found: load_scenario names it
+
+
 def _check_scenarios(scenarios: list[str], path: Path) -> dict[str, ScenarioConfig]:
     """Each ``grid.scenario`` value loaded as its runs load it (an unknown name lists the valid ones, as
     ``--scenario`` does; a malformed file names its key): found at load, not as failed rows after the other
@@ -203,7 +213,7 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
     sweep, grid = raw.get("sweep", {}), raw.get("grid", {})
     if "scenario" not in grid:
         raise SweepSpecError(f"{path}: key 'grid.scenario' is required")
-    scenarios = _as_list(grid["scenario"], path, "grid.scenario", str)
+    scenarios = [_scenario_beside(s, path) for s in _as_list(grid["scenario"], path, "grid.scenario", str)]
     seeds = _as_list(grid.get("seed", [sweep.get("base_seed", 0)]), path, "grid.seed", int)
     scales = _as_list(grid.get("demand_scale", [1.0]), path, "grid.demand_scale", float)
     predictors = _as_list(grid.get("predictor", ["none"]), path, "grid.predictor", str)
@@ -238,4 +248,15 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
             raise SweepSpecError(f"{path}: two grid points share the run folder {r.run_id!r} ({first[r.run_id]} and "
                                  f"{r}): repeated values, or values that differ beyond 6 significant digits")
         first[r.run_id] = r
-    return SweepSpec(name=str(sweep.get("name", path.stem)), runs=runs)
+    return SweepSpec(name=_sweep_name(sweep, path), runs=runs)
+
+
+def _sweep_name(sweep: dict, path: Path) -> str:
+    """``sweep.name``, default the file's stem: the sweep folder ``results/sweeps/<name>``, so a folder name, as a
+    scenario's ``name`` (``"/tmp/x"`` or ``"../../x"`` put the runs outside ``results/sweeps``)."""
+    if "name" not in sweep:
+        return path.stem
+    why = folder_name_problem(sweep["name"])
+    if why:
+        raise SweepSpecError(f"{path}: key 'sweep.name': {why}")
+    return sweep["name"]

@@ -162,6 +162,29 @@ def test_from_run_of_a_damaged_run_folder_is_an_error_line_naming_the_file(tmp_p
         assert not (tmp_path / "rec").exists()
 
 
+def test_from_run_whose_config_names_a_path_is_refused_naming_file_and_key(tmp_path: Path,
+                                                                         capsys: pytest.CaptureFixture) -> None:
+    """A run folder from someone else: config.json's name builds the recording's file names, so "../x" wrote
+    ../x_seed1.csv outside --out; a missing name or a seed "1" were KeyError / no error."""
+    import json
+    import shutil
+    run(load_scenario("sqm_w2").with_overrides(duration_s=1.0, warmup_s=1.0), tmp_path / "run", progress=False,
+        ssm=False)
+    cfg = json.loads((tmp_path / "run" / rf.CONFIG_JSON).read_text())
+    for change, words in (({"name": "../x"}, "key 'name': bad value '../x' (must be a folder name"),
+                          ({"name": None}, "key 'name': expected a non-empty string, got None"),
+                          ({"seed": "1"}, "key 'seed': expected an integer, got '1'")):
+        shutil.rmtree(tmp_path / "copy", ignore_errors=True)
+        shutil.copytree(tmp_path / "run", tmp_path / "copy")
+        (tmp_path / "copy" / rf.CONFIG_JSON).write_text(json.dumps({**cfg, **change}))
+        with pytest.raises(SystemExit) as exc:
+            record_main(["--from-run", str(tmp_path / "copy"), "--format", "ute", "--out", str(tmp_path / "rec" / "o")])
+        err = capsys.readouterr().err
+        assert exc.value.code == 2 and err.startswith(f"error: {tmp_path / 'copy' / rf.CONFIG_JSON}: {words}"), err
+        assert err.count("\n") == 1, err
+        assert not (tmp_path / "rec").exists()
+
+
 def test_skip_if_current_records_only_what_changed(tmp_path: Path, capsys: pytest.CaptureFixture) -> None:
     """Re-recording is skipped while the run's settings are the scenario's; an edited scenario is recorded again."""
     scenario = tmp_path / "site.toml"

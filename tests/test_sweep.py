@@ -62,6 +62,10 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nname = "x"', "grid.scenario"),
     ('[grid]\nscenario = ["sqm_w2"]\n[grid.driver]\n"car_normal.tau" = ["fast"]', "grid.driver.car_normal.tau"),
     ('[sweep]\nduration = [20, 60]\n[grid]\nscenario = ["sqm_w2"]', "sweep.duration"),   # not cut to 20 s
+    # the sweep folder is results/sweeps/<name>: these put it elsewhere (an absolute path, above results/sweeps)
+    ('[sweep]\nname = "/tmp/x"\n[grid]\nscenario = ["sqm_w2"]', "spec.toml: key 'sweep.name': bad value '/tmp/x' [(]must be a folder name"),
+    ('[sweep]\nname = "../../x"\n[grid]\nscenario = ["sqm_w2"]', "key 'sweep.name': bad value '../../x' [(]must"),
+    ('[sweep]\nname = 5\n[grid]\nscenario = ["sqm_w2"]', "key 'sweep.name': expected a non-empty string, got 5"),
     ('[grid]\nscenario = ["sqm_w2"]\nseed = [1, 1]', "share the run folder"),              # one folder, two writers
     ('[grid]\nscenario = ["sqm_w2"]\ndemand_scale = [1.0, 1.0000004]', "share the run folder"),
     ('sweep = 3\n[grid]\nscenario = ["sqm_w2"]', "'sweep' must be a table"),          # was a TypeError
@@ -105,6 +109,20 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
 def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
     with pytest.raises(SweepSpecError, match=key.replace(".", r"\.")):
         load_spec(_write(tmp_path, text))
+
+
+def test_a_scenario_path_is_taken_from_the_sweep_files_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A spec and its scenario unpacked together, run from elsewhere: was 'unknown scenario mine.toml' (the path
+    was taken from the working directory only); the folder name stays that of the path as written."""
+    (tmp_path / "paper").mkdir()
+    (tmp_path / "paper" / "mine.toml").write_text((SCENARIO_DIR / "sqm_w2.toml").read_text())
+    spec = _write(tmp_path / "paper", '[grid]\nscenario = ["mine.toml"]')
+    monkeypatch.chdir(tmp_path)
+    run = load_spec(Path("paper/spec.toml")).runs[0]
+    assert run.scenario == "paper/mine.toml" and run.command(Path("o"))[4] == "paper/mine.toml"
+    monkeypatch.chdir(tmp_path / "paper")                 # from the spec's folder: the path and its folder as before
+    assert load_spec(Path("spec.toml")).runs[0].run_id == RunSpec("mine.toml", 0).run_id
+    assert spec.is_file()
 
 
 def test_a_malformed_scenario_file_is_refused_at_load(tmp_path: Path) -> None:
