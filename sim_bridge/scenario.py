@@ -179,7 +179,7 @@ class ScenarioConfig:
     ssm: SSMSettings = SSMSettings()
     lateral: LateralSettings = LateralSettings()
     sumo: SumoSettings = SumoSettings()
-    checkpoint: str | None = None         # predictor checkpoint (later issues); stored, unused here
+    checkpoint: str | None = None         # [predictor] checkpoint: the runs' LA-GAT checkpoint unless --checkpoint
     targets: CalibrationTargets = CalibrationTargets()
     source: str = ""                      # file the config came from
 
@@ -425,6 +425,11 @@ def _file_key(ctx: _Ctx, data: dict, key: str) -> str:
     value = ctx.string(data, key, "")
     if not value.endswith(".xml") and "/" not in value:
         return value                                      # a site of sumo_nets
+    return _existing_file(ctx, key, value)
+
+
+def _existing_file(ctx: _Ctx, key: str, value: str) -> str:
+    """A file path of the scenario file's ``key``, taken from its folder (``beside``), or the error naming both."""
     found = beside(ctx.source, value)
     if found is None:
         raise ctx.fail(key, f"file {value!r} not found (relative paths are taken from the scenario file's folder)")
@@ -490,6 +495,9 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
                                    frozenset({"warn", "none", "teleport", "remove"})),
                         ctx.number(sm, "time_to_teleport_s", "sumo", 300.0), tuple(extra))
     pred = ctx.table(data.get("predictor", {}), "predictor", {"checkpoint"})
+    checkpoint = ctx.string(pred, "checkpoint", "predictor", None)
+    if checkpoint is not None:      # was taken from the working directory, a missing one named "--checkpoint"
+        checkpoint = _existing_file(ctx, "predictor.checkpoint", checkpoint)
     targets = _targets(ctx, data.get("targets", {}))
     step = ctx.number(data, "step_s", "", DT, POSITIVE)
     if abs(step - DT) > 1e-9:     # histories, horizons, baselines and the recorders' layouts are 10 Hz frames
@@ -501,7 +509,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
         seed=int(ctx.number(data, "seed", "", 1, Bounds(0, SEED_MAX), integer=True)),
         description=ctx.string(data, "description", "", "", empty=True),
         vtypes=vtypes, flows=flows, routes_file=routes_file, ssm=ssm, lateral=lateral, sumo=sumo,
-        checkpoint=ctx.string(pred, "checkpoint", "predictor", None), targets=targets, source=source)
+        checkpoint=checkpoint, targets=targets, source=source)
 
 
 def _targets(ctx: _Ctx, raw: Any) -> CalibrationTargets:

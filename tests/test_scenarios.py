@@ -286,6 +286,22 @@ def test_a_network_file_named_in_a_scenario_is_found_beside_it(tmp_path: Path, m
         load_scenario(str(folder / "lost.toml"))
 
 
+def test_a_checkpoint_named_in_a_scenario_is_found_beside_it(tmp_path: Path, monkeypatch) -> None:
+    """``[predictor] checkpoint`` as ``net``: was taken from the working directory, and a run from elsewhere (and a
+    sweep of the scenario) stopped with "--checkpoint my.pt: file not found", naming a flag nobody gave."""
+    from sim_bridge.run import predictor_spec
+    folder = tmp_path / "study"
+    folder.mkdir()
+    (folder / "my.pt").write_bytes(b"")
+    (folder / "mine.toml").write_text(GOOD + '\n[predictor]\ncheckpoint = "my.pt"\n')
+    monkeypatch.chdir(tmp_path)
+    cfg = load_scenario("study/mine.toml")
+    assert cfg.checkpoint == str(Path("study") / "my.pt") and predictor_spec("cv", cfg.checkpoint)[1].is_file()
+    (folder / "lost.toml").write_text(GOOD + '\n[predictor]\ncheckpoint = "lost.pt"\n')
+    with pytest.raises(ScenarioError, match=r"lost\.toml: key 'predictor\.checkpoint': file 'lost\.pt' not found"):
+        load_scenario("study/lost.toml")
+
+
 @pytest.mark.parametrize("model", ["Rail", "CC"])
 def test_car_following_models_that_cannot_run_here_are_refused(tmp_path: Path, model: str) -> None:
     """Rail (trains: a passenger vType on it stopped SUMO mid-run with "Process Error") and CC (SUMO needs a
