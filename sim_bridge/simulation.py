@@ -20,6 +20,7 @@ import shlex
 import sys
 import tempfile
 import weakref
+import xml.etree.ElementTree as ET
 from dataclasses import dataclass
 from pathlib import Path
 from types import ModuleType
@@ -133,6 +134,30 @@ def resolve_net(net: str) -> Path:
         return build_net(net)
     except NetBuildError as exc:    # an unknown site, netconvert failing, no writable cache: an error line
         raise SimulationError(str(exc)) from exc
+
+
+def routes_ssm_params(path: Path) -> list[str]:
+    """Where a routes file sets the SSM device of its own (``<param key="has.ssm.device">`` or ``device.ssm.*`` in a
+    vType, vehicle or flow), e.g. ``"vType 'fast' param 'device.ssm.measures'"``. Such a param wins over the run's
+    options for its vehicles, silently: ``has.ssm.device`` false halved a run's conflicts, ``device.ssm.measures``
+    left TTC uncounted, and true in a recording (device off) wrote ``ssm_<vehicle>.xml`` into the working directory.
+    A file that does not parse is SUMO's to name."""
+    found: list[str] = []
+    stack: list[ET.Element] = []
+    try:
+        for event, el in ET.iterparse(path, events=("start", "end")):
+            if event == "start":
+                stack.append(el)
+                continue
+            stack.pop()
+            key = el.get("key", "") if el.tag == "param" else ""
+            if (key == "has.ssm.device" or key.startswith("device.ssm.")) and stack:
+                found.append(f"{stack[-1].tag} {stack[-1].get('id')!r} param {key!r}")
+            if el.tag != "param":
+                el.clear()
+    except (ET.ParseError, OSError):
+        return found
+    return found
 
 
 def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: Path, seed: int,
@@ -387,7 +412,14 @@ class Simulation:
     def _write_routes(self) -> Path:
         from sim_bridge.scenario import routes_xml
         if self.cfg.routes_file:
-            return Path(self.cfg.routes_file)
+            path = Path(self.cfg.routes_file)
+            own = routes_ssm_params(path)
+            if own:
+                raise SimulationStartError(
+                    f"{path}: {own[0]} sets SUMO's SSM device itself ({len(own)} such param(s)); the run's device "
+                    "(every vehicle, the scenario's [ssm] measures and thresholds, its ssm.xml) is what its conflicts "
+                    "count: remove them from the routes file")
+            return path
         path = self.out_dir / ROUTES_XML
         atomic_write_text(path, routes_xml(self.cfg))
         return path

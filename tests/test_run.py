@@ -336,6 +336,28 @@ def test_sumo_refusing_to_start_is_an_error_with_its_reason_and_no_metrics(tmp_p
     assert "Attribute tau" in (out / rf.SUMO_LOG).read_text() and (out / rf.CONFIG_JSON).is_file()
 
 
+@pytest.mark.parametrize("param", ['key="has.ssm.device" value="false"', 'key="device.ssm.measures" value="DRAC"'])
+def test_a_routes_file_setting_the_ssm_device_itself_is_refused(tmp_path: Path, capsys, monkeypatch, param) -> None:
+    """A routes file from elsewhere whose vType sets the SSM device: it won over the run's options for its vehicles,
+    silently (the rear-end run's 2 conflicts became 1; TTC went uncounted), and in a recording (device off)
+    has.ssm.device true wrote ssm_follower.xml into the working directory. Now refused, naming file, vType, key."""
+    from loop_nets import build_single_lane_net, write_rear_end_routes
+    from sim_bridge.record import main as record_main
+    net, routes = build_single_lane_net(tmp_path / "net"), write_rear_end_routes(tmp_path / "own.rou.xml")
+    routes.write_text(routes.read_text().replace('actionStepLength="1.0"/>', f'actionStepLength="1.0"><param {param}/></vType>'))
+    key = re.search(r'key="([^"]+)"', param)[1]
+    line = f"error: {routes}: vType 'fast' param '{key}' sets SUMO's SSM device itself (1 such param(s))"
+    assert main(["--net", str(net), "--routes", str(routes), "--duration", "40", "--out", str(tmp_path / "run"),
+                 "--no-predict", "--no-progress"]) == 1
+    err = capsys.readouterr().err
+    assert err.startswith(line) and err.count("\n") == 1, err
+    routes.write_text(routes.read_text().replace('value="false"', 'value="true"'))
+    monkeypatch.chdir(tmp_path)
+    assert record_main(["--net", str(net), "--routes", str(routes), "--duration", "40", "--format", "ute",
+                        "--out", str(tmp_path / "rec"), "--no-progress"]) == 1
+    assert capsys.readouterr().err.startswith(line) and not list(tmp_path.glob("ssm_*.xml"))
+
+
 def test_a_sumo_start_error_line_is_short_with_the_command_in_sumo_log(tmp_path: Path, capsys) -> None:
     """A routes file with a typo'd edge: the error line held SUMO's whole command (~1,000 characters), burying the
     cause; now the line is SUMO's message and where its messages and the command line are, the command in sumo.log."""
