@@ -10,6 +10,7 @@ from __future__ import annotations
 import difflib
 import math
 import numbers
+import re
 import tomllib
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -65,6 +66,13 @@ DEPART_LANE_WORDS = frozenset({"random", "free", "allowed", "best", "first"})
 DEPART_SPEED_WORDS = frozenset({"random", "max", "desired", "speedLimit", "last", "avg"})
 SSM_MEASURES = frozenset({"TTC", "DRAC", "PET", "PPET", "MDRAC", "BR", "SGAP", "TGAP"})
 SEED_MAX = 2**31 - 1     # SUMO's --seed is a 32-bit int: "'2147483648' is not a valid integer"
+# SUMO options of a scenario's [sumo] extra_args that write files where they say (SUMO 1.28's FILE options: every
+# *-output / *.output, *-dump, the logs, save-*, device.*.file, output-prefix/-suffix, which renames the run's own
+# files) or load a configuration (-c: its outputs write where it says, its step length and begin lose silently to
+# the run's options): a scenario file from elsewhere wrote /tmp/…/outside_fcd.xml, outside the run folder
+WRITING_SUMO_OPTION = re.compile(r"--(save-.*|output-(prefix|suffix)|.*[-.]output|.*-dump|(.*-)?log|.*\.file"
+                                 r"|configuration-file)")
+SHORT_SUMO_OPTIONS = {"-c": "--configuration-file", "-C": "--save-configuration", "-l": "--log"}
 
 
 @dataclass(frozen=True)
@@ -491,6 +499,10 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     extra = sm.get("extra_args", [])
     if not isinstance(extra, list) or not all(isinstance(a, str) for a in extra):
         raise ctx.fail("sumo.extra_args", f"expected a list of strings, got {extra!r}")
+    writing = [a for a in extra if WRITING_SUMO_OPTION.fullmatch(SHORT_SUMO_OPTIONS.get(a, a).split("=", 1)[0])]
+    if writing:
+        raise ctx.fail("sumo.extra_args", f"{writing[0]} writes files where it says, or loads a configuration that "
+                                          "may (a run writes only into its run folder, which names its own outputs)")
     sumo = SumoSettings(ctx.string(sm, "collision_action", "sumo", "warn",
                                    frozenset({"warn", "none", "teleport", "remove"})),
                         ctx.number(sm, "time_to_teleport_s", "sumo", 300.0), tuple(extra))

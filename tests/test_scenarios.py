@@ -159,6 +159,15 @@ LORRY = 'vclass = "truck"\n'         # the second vtype (no params): a model and
     (('id = "main"', 'id = "ma\\"in"'), "flows[0].id", "must be a SUMO id"),
     (('id = "car"', 'id = "car one"'), "vtypes[0].id", "must be a SUMO id"),
     (('route = ["w2_a", "w2_b", "w2_c"]', 'route = ["w2_a", "w2_b w2_c"]'), "flows[0].route", "edge ids"),
+    # SUMO options that write where they say (a scenario from elsewhere wrote /tmp/…/outside_fcd.xml), or load a
+    # configuration whose outputs may and whose step length / begin lost silently to the run's options
+    *((("range_m = 50.0", f"range_m = 50.0\n[sumo]\nextra_args = {args}"), "sumo.extra_args",
+       f"{option} writes files where it says")
+      for args, option in (('["--fcd-output", "/tmp/x.xml"]', "--fcd-output"),
+                           ('["--ignore-route-errors", "--tripinfo-output=t.xml"]', "--tripinfo-output=t.xml"),
+                           ('["-c", "x.sumocfg"]', "-c"), ('["--output-prefix", "../"]', "--output-prefix"),
+                           ('["--device.toc.file", "t"]', "--device.toc.file"), ('["-C", "s.sumocfg"]', "-C"),
+                           ('["--error-log", "e.txt"]', "--error-log"), ('["--netstate-dump", "d.xml"]', "--netstate-dump"))),
 ])
 def test_bad_value_names_file_key_and_value(tmp_path: Path, edit: tuple[str, str], key: str, problem: str) -> None:
     """Refused on load (before SUMO starts or a run folder is made), with the file, the key and what is wrong."""
@@ -284,6 +293,12 @@ def test_a_network_file_named_in_a_scenario_is_found_beside_it(tmp_path: Path, m
     (folder / "lost.toml").write_text(text.replace("my.net.xml", "nowhere.net.xml"))
     with pytest.raises(ScenarioError, match=r"lost\.toml: key 'net': file 'nowhere\.net\.xml' not found"):
         load_scenario(str(folder / "lost.toml"))
+
+
+def test_sumo_options_that_write_no_file_still_load(tmp_path: Path) -> None:
+    args = ["--ignore-route-errors", "true", "--fcd-output.geo", "--duration-log.statistics", "--log.timestamps"]
+    assert _load(tmp_path, GOOD.replace("range_m = 50.0", f"range_m = 50.0\n[sumo]\nextra_args = {args!r}"
+                                        .replace("'", '"'), 1))[0].sumo.extra_args == tuple(args)
 
 
 def test_a_checkpoint_named_in_a_scenario_is_found_beside_it(tmp_path: Path, monkeypatch) -> None:
