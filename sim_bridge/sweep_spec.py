@@ -135,6 +135,16 @@ def _scenario_beside(scenario: str, path: Path) -> str:
     return beside(path, scenario) or scenario       # not found: load_scenario names it
 
 
+def _checkpoints_beside(predictor: str, path: Path) -> str:
+    """A ``grid.predictor`` list with each ``LABEL=FILE`` checkpoint taken from the sweep file's folder first, as
+    ``grid.scenario`` (``extra_args`` is a command line: its ``--checkpoint`` is read as the run reads it)."""
+    items = []
+    for item in predictor.split(","):
+        label, given, value = item.partition("=")
+        items.append(f"{label}={beside(path, value) or value}" if given else item)
+    return ",".join(items)
+
+
 def _check_scenarios(scenarios: list[str], path: Path) -> dict[str, ScenarioConfig]:
     """Each ``grid.scenario`` value loaded as its runs load it (an unknown name lists the valid ones, as
     ``--scenario`` does; a malformed file names its key): found at load, not as failed rows after the other
@@ -216,7 +226,8 @@ def load_spec(path: Path, find_modules: bool = True) -> SweepSpec:
     scenarios = [_scenario_beside(s, path) for s in _as_list(grid["scenario"], path, "grid.scenario", str)]
     seeds = _as_list(grid.get("seed", [sweep.get("base_seed", 0)]), path, "grid.seed", int)
     scales = _as_list(grid.get("demand_scale", [1.0]), path, "grid.demand_scale", float)
-    predictors = _as_list(grid.get("predictor", ["none"]), path, "grid.predictor", str)
+    predictors = [_checkpoints_beside(p, path) for p in _as_list(grid.get("predictor", ["none"]), path,
+                                                                  "grid.predictor", str)]
     drivers = grid.get("driver", {})
     if not isinstance(drivers, dict):
         raise SweepSpecError(f"{path}: key 'grid.driver' must be a table ([grid.driver]), not {drivers!r}")

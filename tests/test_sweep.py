@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import shutil
 import signal
 from pathlib import Path
 
@@ -111,17 +112,21 @@ def test_bad_spec_names_the_key(tmp_path: Path, text: str, key: str) -> None:
         load_spec(_write(tmp_path, text))
 
 
-def test_a_scenario_path_is_taken_from_the_sweep_files_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    """A spec and its scenario unpacked together, run from elsewhere: was 'unknown scenario mine.toml' (the path
-    was taken from the working directory only); the folder name stays that of the path as written."""
+def test_a_scenario_or_checkpoint_path_is_taken_from_the_sweep_files_folder(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A spec and its scenario and checkpoint unpacked together, run from elsewhere: was 'unknown scenario mine.toml',
+    'checkpoint my.pt not found' (paths were taken from the working directory only); from the spec's own folder the
+    run folder's name is as before."""
     (tmp_path / "paper").mkdir()
     (tmp_path / "paper" / "mine.toml").write_text((SCENARIO_DIR / "sqm_w2.toml").read_text())
     spec = _write(tmp_path / "paper", '[grid]\nscenario = ["mine.toml"]')
     monkeypatch.chdir(tmp_path)
     run = load_spec(Path("paper/spec.toml")).runs[0]
     assert run.scenario == "paper/mine.toml" and run.command(Path("o"))[4] == "paper/mine.toml"
+    shutil.copy(REPO / "results" / "reference" / "lagat_finetuned.pt", tmp_path / "paper" / "my.pt")
+    _write(tmp_path / "paper", '[grid]\nscenario = ["mine.toml"]\npredictor = ["lagat=my.pt,cv", "cv"]')
+    assert [r.predictor for r in load_spec(Path("paper/spec.toml")).runs] == ["lagat=paper/my.pt,cv", "cv"]
     monkeypatch.chdir(tmp_path / "paper")                 # from the spec's folder: the path and its folder as before
-    assert load_spec(Path("spec.toml")).runs[0].run_id == RunSpec("mine.toml", 0).run_id
+    assert load_spec(Path("spec.toml")).runs[0].run_id == RunSpec("mine.toml", 0, predictor="lagat=my.pt,cv").run_id
     assert spec.is_file()
 
 
