@@ -136,28 +136,39 @@ def resolve_net(net: str) -> Path:
         raise SimulationError(str(exc)) from exc
 
 
-def routes_ssm_params(path: Path) -> list[str]:
-    """Where a routes file sets the SSM device of its own (``<param key="has.ssm.device">`` or ``device.ssm.*`` in a
-    vType, vehicle or flow), e.g. ``"vType 'fast' param 'device.ssm.measures'"``. Such a param wins over the run's
-    options for its vehicles, silently: ``has.ssm.device`` false halved a run's conflicts, ``device.ssm.measures``
-    left TTC uncounted, and true in a recording (device off) wrote ``ssm_<vehicle>.xml`` into the working directory.
-    A file that does not parse is SUMO's to name."""
-    found: list[str] = []
+# root elements of the files given as --routes by mistake: SUMO reads them as a routes file without a word and the
+# run measures an empty road (exit 0); a .sumocfg's step length, begin and outputs would be the run's own anyway
+NOT_ROUTES_ROOTS = {"configuration": "a SUMO configuration (.sumocfg)", "net": "a SUMO network (.net.xml)"}
+
+
+def routes_file_problem(path: Path) -> str | None:
+    """Why SUMO must not start on this routes file, None where it may: a ``.sumocfg`` or ``.net.xml`` given as one
+    (``NOT_ROUTES_ROOTS``), or the SSM device set in it (``<param key="has.ssm.device">`` or ``device.ssm.*`` in a
+    vType, vehicle or flow): such a param wins over the run's options for its vehicles, silently (``has.ssm.device``
+    false halved a run's conflicts, ``device.ssm.measures`` left TTC uncounted, and true in a recording, device off,
+    wrote ``ssm_<vehicle>.xml`` into the working directory). A file that does not parse is SUMO's to name."""
+    own: list[str] = []
     stack: list[ET.Element] = []
     try:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
+                if not stack and el.tag in NOT_ROUTES_ROOTS:
+                    return f"{path}: {NOT_ROUTES_ROOTS[el.tag]}, not a routes file (.rou.xml: <routes> of vehicles, flows)"
                 stack.append(el)
                 continue
             stack.pop()
             key = el.get("key", "") if el.tag == "param" else ""
             if (key == "has.ssm.device" or key.startswith("device.ssm.")) and stack:
-                found.append(f"{stack[-1].tag} {stack[-1].get('id')!r} param {key!r}")
+                own.append(f"{stack[-1].tag} {stack[-1].get('id')!r} param {key!r}")
             if el.tag != "param":
                 el.clear()
     except (ET.ParseError, OSError):
-        return found
-    return found
+        pass
+    if not own:
+        return None
+    return (f"{path}: {own[0]} sets SUMO's SSM device itself ({len(own)} such param(s)); the run's device (every "
+            "vehicle, the scenario's [ssm] measures and thresholds, its ssm.xml) is what its conflicts count: remove "
+            "them from the routes file")
 
 
 def sumo_args(cfg: ScenarioConfig, net_file: Path, routes_file: Path, out_dir: Path, seed: int,
@@ -413,12 +424,9 @@ class Simulation:
         from sim_bridge.scenario import routes_xml
         if self.cfg.routes_file:
             path = Path(self.cfg.routes_file)
-            own = routes_ssm_params(path)
-            if own:
-                raise SimulationStartError(
-                    f"{path}: {own[0]} sets SUMO's SSM device itself ({len(own)} such param(s)); the run's device "
-                    "(every vehicle, the scenario's [ssm] measures and thresholds, its ssm.xml) is what its conflicts "
-                    "count: remove them from the routes file")
+            problem = routes_file_problem(path)
+            if problem:
+                raise SimulationStartError(problem)
             return path
         path = self.out_dir / ROUTES_XML
         atomic_write_text(path, routes_xml(self.cfg))

@@ -358,6 +358,21 @@ def test_a_routes_file_setting_the_ssm_device_itself_is_refused(tmp_path: Path, 
     assert capsys.readouterr().err.startswith(line) and not list(tmp_path.glob("ssm_*.xml"))
 
 
+@pytest.mark.parametrize("what", ["sumocfg", "net"])
+def test_a_sumocfg_or_a_network_given_as_the_routes_file_is_refused(tmp_path: Path, capsys, what: str) -> None:
+    """SUMO read either as a routes file without a word: the run measured an empty road, exit 0."""
+    from loop_nets import build_single_lane_net
+    net = build_single_lane_net(tmp_path / "net")
+    routes = net if what == "net" else tmp_path / "x.sumocfg"
+    if what == "sumocfg":
+        routes.write_text('<configuration><time><begin value="10"/><step-length value="0.5"/></time></configuration>')
+    rc = main(["--net", str(net), "--routes", str(routes), "--duration", "5", "--out", str(tmp_path / "run"),
+               "--no-predict", "--no-progress"])
+    err = capsys.readouterr().err
+    words = "a SUMO configuration (.sumocfg)" if what == "sumocfg" else "a SUMO network (.net.xml)"
+    assert rc == 1 and err == f"error: {routes}: {words}, not a routes file (.rou.xml: <routes> of vehicles, flows)\n"
+
+
 def test_a_sumo_start_error_line_is_short_with_the_command_in_sumo_log(tmp_path: Path, capsys) -> None:
     """A routes file with a typo'd edge: the error line held SUMO's whole command (~1,000 characters), burying the
     cause; now the line is SUMO's message and where its messages and the command line are, the command in sumo.log."""
