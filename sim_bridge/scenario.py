@@ -474,6 +474,9 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
     routes_file = _file_key(ctx, data, "routes_file") if "routes_file" in data else None
     if routes_file is None and not flows:
         raise ctx.fail("flows", "a scenario needs [[flows]] (or routes_file)")
+    if routes_file is not None and vtypes:      # (flows need vtypes) were kept and never run: the routes file is
+        raise ctx.fail("vtypes", "given with routes_file, whose vTypes and demand are what runs: the [[vtypes]] "
+                                 "and [[flows]] would be ignored; give one or the other")
     if flows and not vtypes:
         raise ctx.fail("vtypes", "flows need at least one [[vtypes]] entry")
 

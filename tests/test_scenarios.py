@@ -235,6 +235,16 @@ def test_sigma_of_a_car_following_model_without_one_is_refused(tmp_path: Path) -
     assert _load(tmp_path, GOOD)[0].vtypes[0].params["sigma"] == 0.5
 
 
+def test_vtypes_or_flows_beside_a_routes_file_are_refused(tmp_path: Path) -> None:
+    """They were loaded and never run (the routes file is the demand), without a word."""
+    (tmp_path / "my.rou.xml").write_text("<routes/>")
+    with pytest.raises(ScenarioError, match=r"bad\.toml: key 'vtypes': given with routes_file, whose vTypes and "
+                                            r"demand are what runs: the \[\[vtypes\]\] and \[\[flows\]\] would be ignored"):
+        _load(tmp_path, 'routes_file = "my.rou.xml"\n' + GOOD)
+    with pytest.raises(ScenarioError, match=r"key 'vtypes': given with routes_file"):     # vtypes alone, no flows
+        _load(tmp_path, 'routes_file = "my.rou.xml"\n' + GOOD[:GOOD.index("[[flows]]")])
+
+
 def test_set_and_demand_scale_are_refused_with_a_routes_file(tmp_path: Path) -> None:
     for name in ("my.net.xml", "my.rou.xml"):
         (tmp_path / name).write_text("<x/>")
