@@ -522,11 +522,12 @@ def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str]
     return args, given
 
 
-def read_partial_command(argv: Sequence[str]) -> tuple[argparse.Namespace, list[str]]:
+def read_partial_command(argv: Sequence[str], dests: Sequence[str] = PREDICTION_FLAGS
+                         ) -> tuple[argparse.Namespace, list[str]]:
     """A (partial) command line such as a sweep's ``extra_args``, read by this CLI's own parser (abbreviations
-    and ``--flag=value`` as the run would take them), and the ``PREDICTION_FLAGS`` it gives, as ``--flag`` names.
+    and ``--flag=value`` as the run would take them), and which of ``dests`` it gives, as ``--flag`` names.
     Raises ``argparse.ArgumentError`` for a value the run would refuse (``--predict-every abc``)."""
-    args, given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), PREDICTION_FLAGS, known=True)
+    args, given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), dests, known=True)
     return args, [f"--{d.replace('_', '-')}" for d in given]
 
 

@@ -23,6 +23,12 @@ from sim_bridge.scenario import (ScenarioConfig, ScenarioError, beside, folder_n
 SPEC_KEYS = {"sweep", "grid"}
 SWEEP_KEYS = {"name", "duration", "base_seed", "extra_args"}
 GRID_KEYS = {"scenario", "demand_scale", "seed", "predictor", "driver"}
+# the run flags a sweep sets itself (and --set, grid.driver), and the key that sets each: in extra_args (added after
+# them) one won, silently: every run wrote into one --out outside the sweep folder, or ran --seed 9 in folders
+# named seed1, seed2
+SWEEP_FLAGS = {"out": "the sweep (--out)", "scenario": "grid.scenario", "net": "grid.scenario (a scenario TOML)",
+               "routes": "grid.scenario (a scenario TOML)", "seed": "grid.seed", "demand_scale": "grid.demand_scale",
+               "predictors": "grid.predictor", "no_predict": 'grid.predictor "none"', "duration": "sweep.duration"}
 
 
 class SweepSpecError(ValueError):
@@ -113,12 +119,18 @@ def _as_list(value: object, path: Path, key: str, kind: type) -> list:
 def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path) -> argparse.Namespace:
     """``extra_args`` as the runs read them; refused where a run would refuse them: a value the run refuses, or
     beside a ``predictor = "none"`` point (run with ``--no-predict``) a flag that acts only on prediction; found at
-    load, not as failed rows after the other points ran."""
+    load, not as failed rows after the other points ran. A flag the sweep sets itself (``SWEEP_FLAGS``) too."""
     from sim_bridge.run import read_partial_command
     try:
+        own = read_partial_command(extra, tuple(SWEEP_FLAGS))[1]
         args, flags = read_partial_command(extra)
     except argparse.ArgumentError as exc:
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {exc}") from None
+    if args.set:                    # an appending flag: given where its list is not empty
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': --set is set by grid.driver for each run; give it there")
+    if own:
+        key = SWEEP_FLAGS[own[0].removeprefix("--").replace("-", "_")]
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': {own[0]} is set by {key} for each run; give it there")
     if flags and "none" in predictors:
         verb = "act" if len(flags) > 1 else "acts"
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {', '.join(flags)} {verb} only with prediction on, "

@@ -83,6 +83,16 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nextra_args = ["--predict-every", "10"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["none", "cv"]',
      "sweep.extra_args': --predict-every acts only with prediction on"),
     ('[sweep]\nextra_args = ["--conflict=5"]\n[grid]\nscenario = ["sqm_w2"]', "--conflict-every acts"),   # abbreviated
+    # flags the sweep sets for each run: added after them, these won silently (one --out for every run, outside the
+    # sweep folder; --seed 9 run in folders named seed0)
+    ('[sweep]\nextra_args = ["--out", "/tmp/x"]\n[grid]\nscenario = ["sqm_w2"]',
+     "spec.toml: key 'sweep.extra_args': --out is set by the sweep [(]--out[)] for each run; give it there"),
+    ('[sweep]\nextra_args = ["--see=9"]\n[grid]\nscenario = ["sqm_w2"]', "'sweep.extra_args': --seed is set by grid.seed"),
+    ('[sweep]\nextra_args = ["--scenario", "sqm_w1"]\n[grid]\nscenario = ["sqm_w2"]', "--scenario is set by grid.scenario"),
+    ('[sweep]\nextra_args = ["--set", "car.tau=1"]\n[grid]\nscenario = ["sqm_w2"]', "--set is set by grid.driver"),
+    ('[sweep]\nextra_args = ["--duration", "5"]\n[grid]\nscenario = ["sqm_w2"]', "--duration is set by sweep.duration"),
+    ('[sweep]\nextra_args = ["--predictors", "ca"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
+     "--predictors is set by grid.predictor"),
     ('[sweep]\nextra_args = ["--predict-every", "abc"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
      "sweep.extra_args': argument --predict-every: invalid int value"),
     # the runs' own predictor check (sim_bridge.run.predictor_spec): were failed rows after the other points ran
