@@ -18,7 +18,7 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Iterator, Sequence, TextIO
+from typing import Iterator, NoReturn, Sequence, TextIO
 
 import numpy as np
 import pandas as pd
@@ -522,12 +522,20 @@ def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str]
     return args, given
 
 
+def _refuse(message: str) -> NoReturn:
+    raise argparse.ArgumentError(None, message)
+
+
 def read_partial_command(argv: Sequence[str], dests: Sequence[str] = PREDICTION_FLAGS
                          ) -> tuple[argparse.Namespace, list[str]]:
     """A (partial) command line such as a sweep's ``extra_args``, read by this CLI's own parser (abbreviations
     and ``--flag=value`` as the run would take them), and which of ``dests`` it gives, as ``--flag`` names.
-    Raises ``argparse.ArgumentError`` for a value the run would refuse (``--predict-every abc``)."""
-    args, given = parse_args_noting_given(build_parser(exit_on_error=False), list(argv), dests, known=True)
+    Raises ``argparse.ArgumentError`` for a value the run would refuse (``--predict-every abc``), and for an
+    ambiguous abbreviation (``--se``: seed or set?), which argparse's ``exit_on_error=False`` leaves to its usage
+    text and exit 2 (a sweep printed the run's usage, naming neither its file nor the key)."""
+    parser = build_parser(exit_on_error=False)
+    parser.error = _refuse                      # type: ignore[method-assign]
+    args, given = parse_args_noting_given(parser, list(argv), dests, known=True)
     return args, [f"--{d.replace('_', '-')}" for d in given]
 
 

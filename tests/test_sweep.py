@@ -88,6 +88,8 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nextra_args = ["--out", "/tmp/x"]\n[grid]\nscenario = ["sqm_w2"]',
      "spec.toml: key 'sweep.extra_args': --out is set by the sweep [(]--out[)] for each run; give it there"),
     ('[sweep]\nextra_args = ["--see=9"]\n[grid]\nscenario = ["sqm_w2"]', "'sweep.extra_args': --seed is set by grid.seed"),
+    ('[sweep]\nextra_args = ["--se=9"]\n[grid]\nscenario = ["sqm_w2"]',       # was the run's usage text, exit 2
+     "spec.toml: key 'sweep.extra_args': ambiguous option: --se=9 could match --seed, --set$"),
     ('[sweep]\nextra_args = ["--scenario", "sqm_w1"]\n[grid]\nscenario = ["sqm_w2"]', "--scenario is set by grid.scenario"),
     ('[sweep]\nextra_args = ["--set", "car.tau=1"]\n[grid]\nscenario = ["sqm_w2"]', "--set is set by grid.driver"),
     ('[sweep]\nextra_args = ["--duration", "5"]\n[grid]\nscenario = ["sqm_w2"]', "--duration is set by sweep.duration"),
