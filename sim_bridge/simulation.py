@@ -153,7 +153,8 @@ def routes_file_problem(path: Path) -> str | None:
         for event, el in ET.iterparse(path, events=("start", "end")):
             if event == "start":
                 if not stack and el.tag in NOT_ROUTES_ROOTS:
-                    return f"{path}: {NOT_ROUTES_ROOTS[el.tag]}, not a routes file (.rou.xml: <routes> of vehicles, flows)"
+                    return (f"{path}: {NOT_ROUTES_ROOTS[el.tag]}, not a routes file (.rou.xml: <routes> of "
+                            "vehicles, flows)")
                 stack.append(el)
                 continue
             stack.pop()
