@@ -18,8 +18,10 @@ import pandas as pd
 from . import harmonise
 from .formats import FEET, NGSIM_CSV_COLUMNS, NGSIM_TXT_COLUMNS, UTE_ALIASES, UTE_FPS, ute_field_problem
 from .quality import QualityConfig, clear_absent_leaders, quality_filter
-from .report import DataError, DataReport, require_file, require_text
+from .report import DataError, DataReport, require_file
 from .schema import CANONICAL_COLUMNS, FRAME_RATE_HZ, to_canonical
+from .textfile import (csv_dialect, delimiter, first_line, inner_name, line_count, nonblank_line_numbers,
+                       open_binary, require_text, tail_line)
 
 FORMATS = ("ngsim_txt", "ngsim_csv", "ute")
 MIN_SOURCE_HZ, MAX_SOURCE_HZ = 1.0, 100.0    # a source rate outside this is a unit error (ms taken as s)
@@ -99,7 +101,7 @@ def default_location(path: Path) -> str:
         for site in ("us101", "i80"):
             if site in key:
                 return {"us101": "us-101", "i80": "i-80"}[site]
-    return re.sub(r"_seed\d+(_.*)?$", "", path.stem)
+    return re.sub(r"_seed\d+(_.*)?$", "", inner_name(path).stem)
 
 
 def option_hint(name: str, value: str | None = None) -> str:
@@ -110,16 +112,18 @@ def option_hint(name: str, value: str | None = None) -> str:
 
 
 def detect_format(path: str | Path) -> str:
-    """Format from the content: header names (CSV) or 18 numeric whitespace fields (NGSIM .txt)."""
+    """Format from the content: 18 numeric whitespace fields (NGSIM .txt) or header names (CSV, delimited by
+    ``,`` ``;`` or tab)."""
     path = Path(path)
-    with open(path, "r", encoding="utf-8-sig", errors="replace") as fh:    # -sig: a BOM (Excel export)
-        first = fh.readline()
-        while first and not first.strip():
-            first = fh.readline()
+    first = first_line(path)
     if not first.strip():
         raise DataError(f"{path}: empty file")
-    if "," in first:
-        cols = {c.strip().strip('"').lower() for c in first.split(",")}
+    tokens = first.split()
+    if len(tokens) == len(NGSIM_TXT_COLUMNS) and all(_is_number(t) for t in tokens):
+        return "ngsim_txt"
+    sep = delimiter(first)
+    if sep in first:
+        cols = {c.strip().strip('"').lower() for c in first.split(sep)}
         # by majority, so that a file missing a column still reaches the reader that names the column
         ngsim = {c.lower() for c in NGSIM_CSV_COLUMNS}
         if len(cols & ngsim) >= 0.6 * len(ngsim):
@@ -129,11 +133,8 @@ def detect_format(path: str | Path) -> str:
             return "ute"
         raise DataError(f"{path}: cannot detect the format from the header {sorted(cols)[:8]}...; "
                         f"pass {option_hint('format')} one of {FORMATS}")
-    tokens = first.split()
-    if len(tokens) == len(NGSIM_TXT_COLUMNS) and all(_is_number(t) for t in tokens):
-        return "ngsim_txt"
     raise DataError(f"{path}: cannot detect the format: line 1 has {len(tokens)} whitespace fields "
-                    f"(NGSIM .txt has {len(NGSIM_TXT_COLUMNS)} numbers) and no comma header")
+                    f"(NGSIM .txt has {len(NGSIM_TXT_COLUMNS)} numbers) and no comma, semicolon or tab header")
 
 
 def _is_number(s: str) -> bool:
@@ -286,46 +287,40 @@ def _check_values(raw: pd.DataFrame, rules: list[tuple[str, np.ndarray, str]], p
     return raw.loc[~bad_rows].reset_index(drop=True) if bad_rows.any() else raw
 
 
-def _cut_short(path: Path, tail_bytes: int = 1 << 16) -> str:
+def _cut_short(path: Path) -> str:
     """A note for a file whose last line holds fewer fields than its first (the header, or an NGSIM .txt row):
     a copy or download stopped mid-row, whose missing cells read as NaN; else "". Fields are split as the first
-    line is (commas, or whitespace); only the file's two ends are read."""
-    with open(path, "rb") as fh:
-        first = b""
-        while not first.strip() and (line := fh.readline()):
-            first = line
-        fh.seek(max(0, path.stat().st_size - tail_bytes))
-        last = next((x for x in reversed(fh.read().split(b"\n")) if x.strip()), b"")
-    head, end = (x.decode("utf-8-sig", errors="replace").strip() for x in (first, last))   # "\r" of CRLF too
-    comma = "," in head
-    fields, wanted = _field_count(end, comma), _field_count(head, comma)
+    line is (its delimiter for a header, whitespace for a line of numbers); a plain file's two ends are read."""
+    head, end = first_line(path).strip(), tail_line(path)
+    sep = None if all(_is_number(t) for t in head.split()) else delimiter(head)
+    fields, wanted = _field_count(end, sep), _field_count(head, sep)
     if fields >= wanted:
         return ""
-    return (f"; the file's last line has {fields} fields, its {'header' if comma else 'first line'} {wanted}: it "
+    return (f"; the file's last line has {fields} fields, its {'header' if sep else 'first line'} {wanted}: it "
             "looks cut short (a truncated file)")
 
 
-def _field_count(line: str, comma: bool) -> int:
-    return len(next(csv.reader([line]))) if comma else len(line.split())
+def _field_count(line: str, sep: str | None) -> int:
+    return len(next(csv.reader([line], delimiter=sep))) if sep else len(line.split())
 
 
 def _line_numbers(path: Path, n_rows: int, header_lines: int) -> np.ndarray:
     """The file line (1-based) of each data row. pandas skips blank and whitespace-only lines, so the row index
-    gives the line only without them; with them the lines are counted (the file is read once more)."""
+    gives the line only without them; with them the lines are counted (the file is read once more). Both passes
+    stream the file: a full NGSIM file is ~1.5 GB."""
     simple = np.arange(header_lines + 1, header_lines + 1 + n_rows)
-    data = path.read_bytes()
-    if data.count(b"\n") + (not data.endswith(b"\n")) == header_lines + n_rows:    # no line was skipped
+    newlines, ends_with_newline = line_count(path)
+    if newlines + (not ends_with_newline) == header_lines + n_rows:    # no line was skipped
         return simple
-    lines = data.split(b"\n")
-    if lines and not lines[-1].strip():
-        lines.pop()
-    numbers = np.array([i + 1 for i, line in enumerate(lines) if line.strip()][header_lines:], dtype=np.int64)
+    numbers = np.fromiter(nonblank_line_numbers(path), dtype=np.int64)[header_lines:]
     return numbers if len(numbers) == n_rows else simple    # e.g. quoted line breaks: keep the row-based count
 
 
 def _read_table(path: Path, **kw) -> pd.DataFrame:
+    """``read_csv`` on the file's decompressed bytes (`textfile.open_binary`: what the sniffing saw)."""
     try:
-        df = pd.read_csv(path, **kw)
+        with open_binary(path) as fh:
+            df = pd.read_csv(fh, **kw)
     except pd.errors.EmptyDataError:
         raise DataError(f"{path}: empty file") from None
     except (pd.errors.ParserError, UnicodeDecodeError) as exc:
@@ -335,17 +330,46 @@ def _read_table(path: Path, **kw) -> pd.DataFrame:
     return df
 
 
+def _read_csv_rows(path: Path, report: DataReport) -> pd.DataFrame:
+    """A CSV file's data rows with their file lines (``_line``), delimiter and decimal mark sniffed. A header
+    repeated mid-file (concatenated exports) and rows of empty cells only (a spreadsheet's empty rows) are no
+    data: dropped, with a note, as pandas drops blank lines."""
+    raw = _read_table(path, low_memory=False, **csv_dialect(path))
+    raw["_line"] = _line_numbers(path, len(raw), 1)
+    first = raw.iloc[:, 0]
+    cells = raw.columns.drop("_line")
+    header = np.zeros(len(raw), dtype=bool)
+    if not pd.api.types.is_numeric_dtype(first):
+        maybe = (first.astype("string").str.strip() == str(cells[0]).strip()).fillna(False).to_numpy(dtype=bool)
+        if maybe.any():
+            names = pd.Series([str(c).strip() for c in cells], index=cells, dtype="string")
+            header[maybe] = raw.loc[maybe, cells].astype("string").apply(lambda c: c.str.strip()).eq(names) \
+                .all(axis=1).to_numpy()
+    empty = first.isna().to_numpy(copy=True)
+    if empty.any():
+        empty[empty] = raw.loc[empty, cells].isna().all(axis=1).to_numpy()
+    for mask, what in ((header, "repeated header line(s) dropped (concatenated exports?)"),
+                       (empty, "row(s) of empty cells only dropped")):
+        if mask.any():
+            report.notes.append(f"{path.name}: {int(mask.sum())} {what}, first at line "
+                                f"{int(raw['_line'].to_numpy()[mask][0])}")
+    drop = header | empty
+    if drop.all():
+        raise DataError(f"{path}: no data rows")
+    return raw.loc[~drop].reset_index(drop=True) if drop.any() else raw
+
+
 # ------------------------------------------------------------------------------------------- NGSIM
 NGSIM_NUMERIC = ["Vehicle_ID", "Frame_ID", "Global_Time", "Local_X", "Local_Y", "v_length", "v_Width",
                  "v_Class", "v_Vel", "v_Acc", "Lane_ID", "Preceding", "Following", "Space_Headway"]
 
 
 def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
-    with open(path, "r", errors="replace") as fh:
-        first = fh.readline()
-    if "," in first:
-        hint = " (it has a comma header: looks like a UTE or NGSIM CSV file)" if first.strip() else ""
-        raise DataError(f"{path}: not an NGSIM .txt file: line 1 has commas{hint}")
+    first = first_line(path)
+    marks = [name for mark, name in ((",", "commas"), (";", "semicolons")) if mark in first]
+    if marks:
+        raise DataError(f"{path}: not an NGSIM .txt file: line 1 has {marks[0]} (it has a header: looks like a UTE "
+                        f"or NGSIM CSV file)")
     raw = _read_table(path, sep=r"\s+", header=None, engine="c", low_memory=False)
     if raw.shape[1] != len(NGSIM_TXT_COLUMNS):
         raise DataError(f"{path}: NGSIM .txt needs {len(NGSIM_TXT_COLUMNS)} whitespace columns, "
@@ -356,7 +380,7 @@ def _read_ngsim_txt(path: Path, options: ReaderOptions, report: DataReport) -> t
     report.rows_read += len(raw)
     raw = _numeric(raw, NGSIM_NUMERIC, path, options, report)
     location = options.location or default_location(path)
-    recording = pd.Series(options.recording or path.stem, index=raw.index, dtype="string")
+    recording = pd.Series(options.recording or inner_name(path).stem, index=raw.index, dtype="string")
     return _ngsim_to_si(raw, pd.Series(location, index=raw.index, dtype="string"), recording, path,
                         options, report), False
 
@@ -374,17 +398,16 @@ def _recording_tags(offset_ms: np.ndarray) -> np.ndarray:
 
 
 def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> tuple[pd.DataFrame, bool]:
-    raw = _read_table(path, low_memory=False)
-    lower = {c.strip().lower(): c for c in raw.columns}
+    raw = _read_csv_rows(path, report)
+    lower = {c.strip().lower(): c for c in raw.columns.drop("_line")}
     need = [c for c in NGSIM_CSV_COLUMNS if c in NGSIM_NUMERIC + ["Location"]]
     missing = [c for c in need if c.lower() not in lower]
     if missing:
         looks_ute = _ute_field_of(set(lower), "vehicle_id") and _ute_field_of(set(lower), "x")
         hint = f"; the header looks like a UTE file: use {option_hint('format', 'ute')}" if looks_ute else ""
         raise DataError(f"{path}: NGSIM CSV column(s) {missing} missing (columns found: "
-                        f"{list(raw.columns)[:10]}...){hint}")
+                        f"{list(raw.columns.drop('_line'))[:10]}...){hint}")
     raw = raw.rename(columns={lower[c.lower()]: c for c in need})
-    raw["_line"] = _line_numbers(path, len(raw), 1)
     report.rows_read += len(raw)
     raw = _numeric(raw, NGSIM_NUMERIC, path, options, report)
     loc_col = raw["Location"].astype("string")
@@ -509,8 +532,8 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
     aliases = {k: list(v) for k, v in UTE_ALIASES.items()}
     for k, v in (options.aliases or {}).items():
         aliases[k] = list(v) + [a for a in aliases.get(k, []) if a not in v]
-    raw = _read_table(path, low_memory=False)
-    col = _resolve_aliases(list(raw.columns), aliases)
+    raw = _read_csv_rows(path, report)
+    col = _resolve_aliases(list(raw.columns.drop("_line")), aliases)
     required = ["vehicle_id", "x", "y", "lane"]
     missing = [r for r in required if r not in col]
     if "time" not in col and "frame" not in col:
@@ -523,9 +546,9 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
         fields = [m.split("|")[0] for m in missing]       # time|frame: either one names the time
         flags = " ".join(f"--ute-alias {f}=COLUMN" for f in fields)
         given = ", ".join(f"{f!r}: ['COLUMN']" for f in fields)
+        found = list(raw.columns.drop("_line"))[:12]
         raise DataError(f"{path}: UTE column(s) missing for {missing} (aliases tried: {tried}; columns found: "
-                        f"{list(raw.columns)[:12]}); name the file's column: aliases={{{given}}} ({flags}){hint}")
-    raw["_line"] = _line_numbers(path, len(raw), 1)
+                        f"{found}); name the file's column: aliases={{{given}}} ({flags}){hint}")
     report.rows_read += len(raw)
     numeric = [col[k] for k in ("vehicle_id", "frame", "time", "x", "y", "speed", "accel", "lane", "length",
                                 "width", "vclass", "leader_id", "follower_id", "leader_gap", "direction")
@@ -561,7 +584,7 @@ def _read_ute(path: Path, options: ReaderOptions, report: DataReport) -> tuple[p
                         f"is not plausible (cars are ~4.5 m): the data look like feet; "
                         f"pass {option_hint('units', 'ft')}")
     location = options.location or default_location(path)
-    recording = np.full(n, options.recording or path.stem, dtype=object)
+    recording = np.full(n, options.recording or inner_name(path).stem, dtype=object)
     if "direction" in col:
         d = g("direction").astype(np.int64)
         if len(np.unique(d)) > 1:

@@ -27,17 +27,6 @@ def require_file(path: Path) -> None:
         raise DataError(f"{path}: no such file")
 
 
-def require_text(path: Path, probe_bytes: int = 1 << 16) -> None:
-    """A recording is text: a NUL byte near its start marks a binary file (a checkpoint, a parquet table, an
-    archive) or UTF-16 text, which read as a header of garbage or, with ``--format ngsim_txt``, as "looks like a
-    UTE or NGSIM CSV file"."""
-    with open(path, "rb") as fh:
-        nul = fh.read(probe_bytes).find(b"\x00")
-    if nul >= 0:
-        raise DataError(f"{path}: not a text file (a NUL byte at offset {nul}: binary, or UTF-16 text); a recording "
-                        f"is NGSIM .txt / .csv or UTE .csv text in UTF-8")
-
-
 @dataclass
 class DataReport:
     """Counts of what reading and harmonising did, plus statistics of the resulting table."""

@@ -35,6 +35,7 @@ from .readers import ReaderOptions, default_location, read_tables
 from .report import DataError, DataReport, require_file
 from .scene import HIST_FIELDS, T_FUT, SceneWindow, build_scene
 from .schema import T_OBS, TRACK_KEY
+from .textfile import inner_name
 
 CACHE_VERSION = 1
 SPLITS: dict[str, tuple[tuple[str, float], ...]] = {
@@ -272,7 +273,7 @@ def load_dataset(paths, format: str | None = None, stride: int = 10, split: str 
                 "cache_version": CACHE_VERSION, "code": code_fingerprint()}
     files = [{"path": str(p), "sha256": file_digest(p)["sha256"]} for p in paths]
     # the readers take a file's location and recording from its path (site table, lane roles): part of the key
-    named = [[default_location(p), p.stem] for p in paths]
+    named = [[default_location(p), inner_name(p).stem] for p in paths]
     key = hashlib.sha256(json.dumps({"files": [f["sha256"] for f in files], "named": named, **settings},
                                     sort_keys=True, default=str).encode()).hexdigest()
     cache_file = Path(cache_dir) / f"scenes-{key[:20]}.pt" if cache_dir is not None else None
