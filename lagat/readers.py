@@ -427,10 +427,11 @@ def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> t
         if multi.any():
             tag = "/dir" + direction.astype("Int64").astype("string").fillna("NA")
             recording = recording.where(~multi, recording + tag)
-            for loc in sorted(set(location[multi])):
+            for loc in sorted(location[multi].unique()):
                 dirs = sorted(int(d) for d in direction[multi & (location == loc).to_numpy()].dropna().unique())
                 report.notes.append(f"{loc}: recordings split by the Direction column ({', '.join(map(str, dirs))})")
     df = _ngsim_to_si(raw, location, recording, path, options, report)
+    del raw, location, recording                # the file's table (~200 MiB a million rows), not needed on
     return _mirror_backward(df, report), False
 
 
@@ -438,24 +439,27 @@ def _mirror_backward(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
     """A recording whose vehicles move towards -Local_Y (the opposite direction of a two-way site) is mirrored
     (x = -Local_Y, y = -Local_X) so that x increases along travel; its centre is half a length behind the
     front along travel: x = -(x_front_centre + length/2) - length/2 = -x - length."""
-    s = df.sort_values(["location", "recording", "vehicle_id", "frame"], kind="stable")
-    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1]) & \
-           (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1]) & \
-           (s["location"].to_numpy()[1:] == s["location"].to_numpy()[:-1])
+    by_pair = df.groupby(["location", "recording"], sort=False, observed=True)
+    pair = by_pair.ngroup().to_numpy()
+    order = np.lexsort((df["frame"].to_numpy(), df["vehicle_id"].to_numpy(), pair))
+    vid, pair_sorted = df["vehicle_id"].to_numpy()[order], pair[order]
+    same = (vid[1:] == vid[:-1]) & (pair_sorted[1:] == pair_sorted[:-1])
     if not same.any():
         return df
     # decided per location and direction (the recordings of one direction together: a recording may hold a
-    # single row of it), per location and recording where the file has one direction
-    def group(t: pd.DataFrame) -> pd.Series:
-        return t["location"].astype(str) + "/" + t["recording"].astype(str).str.replace(
-            r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
-
-    key = group(s).to_numpy()[1:][same]
-    med = pd.Series(np.diff(s["x"].to_numpy())[same]).groupby(key).median()
-    back = sorted(med.index[med < 0])
-    if not back:
+    # single row of it), per location and recording where the file has one direction; the names are made
+    # once per recording, not per row (a million rows took seconds)
+    pairs = by_pair.size().index.to_frame(index=False)
+    names = pairs["location"].astype(str) + "/" + pairs["recording"].astype(str).str.replace(
+        r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
+    group_of_pair, groups = pd.factorize(names)
+    group = group_of_pair[pair]
+    med = pd.Series(np.diff(df["x"].to_numpy()[order])[same]).groupby(group[order][1:][same]).median()
+    back_codes = med.index[med < 0].to_numpy()
+    if not len(back_codes):
         return df
-    rows = group(df).isin(back).to_numpy()
+    back = sorted(groups[back_codes])
+    rows = np.isin(group, back_codes)
     df = df.copy()
     df.loc[rows, "x"] = -df.loc[rows, "x"] - df.loc[rows, "length"]
     df.loc[rows, "y"] = -df.loc[rows, "y"]
@@ -486,8 +490,8 @@ def _ngsim_to_si(raw: pd.DataFrame, location: pd.Series, recording: pd.Series, p
     front = raw["Local_Y"].to_numpy(dtype=float) * FEET
     lead = raw["Preceding"].to_numpy(dtype=np.int64)
     df = pd.DataFrame({
-        "location": raw["_loc"].astype("string").to_numpy(),
-        "recording": raw["_rec"].astype("string").to_numpy(),
+        "location": raw["_loc"].astype("string").array,        # not .to_numpy(): a Python str per row
+        "recording": raw["_rec"].astype("string").array,
         "vehicle_id": raw["Vehicle_ID"].to_numpy(dtype=np.int64),
         "frame": raw["Frame_ID"].to_numpy(dtype=np.int64),
         "t": raw["Frame_ID"].to_numpy(dtype=float) / FRAME_RATE_HZ,

@@ -157,3 +157,31 @@ def test_a_repeated_header_and_rows_of_empty_cells_are_dropped_with_a_note(tmp_p
                              "NGSIM.csv: 2 row(s) of empty cells only dropped, first at line 5003"]
     assert rep.notes[2:] == sample[1].notes
     assert rep.rows_read == sample[1].rows_read
+
+
+def test_mirroring_a_large_recording_holds_one_copy_of_the_table():
+    """A full NGSIM file has ~11 M rows. The direction check sorted a copy of the whole table and built two
+    Python strings per row (1 M rows: 12 s of a 34 s read); it now sorts row numbers and names each recording
+    once. Measured with tracemalloc (numpy and Python allocations), on 20 copies of the sample's tracks, all
+    turned to move backwards so that every row is mirrored (back to the table)."""
+    import tracemalloc
+
+    import numpy as np
+
+    from lagat.readers import ReaderOptions, _mirror_backward, _read_ngsim_csv
+    from lagat.report import DataReport
+
+    one, _ = _read_ngsim_csv(NGSIM_SAMPLE, ReaderOptions(), DataReport())
+    table = pd.concat([one.assign(vehicle_id=one["vehicle_id"] + 10_000 * k) for k in range(20)],
+                      ignore_index=True)
+    backwards = table.assign(x=-table["x"] - table["length"], y=-table["y"])
+    tracemalloc.start()
+    try:
+        out = _mirror_backward(backwards, DataReport())
+        peak = tracemalloc.get_traced_memory()[1]
+    finally:
+        tracemalloc.stop()
+    np.testing.assert_allclose(out["x"], table["x"], atol=1e-9)
+    np.testing.assert_allclose(out["y"], table["y"], atol=1e-9)
+    size = table.memory_usage(deep=True).sum()
+    assert peak < 2.3 * size, f"peak {peak / 2**20:.1f} MiB for a {size / 2**20:.1f} MiB table"
