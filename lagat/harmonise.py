@@ -178,22 +178,36 @@ def fill_gaps(df: pd.DataFrame, report: DataReport, max_gap: int = 3) -> pd.Data
         return df
     idx = np.flatnonzero(fill)
     k = d[idx] - 1
-    rep = np.repeat(idx, k)
+    # each row followed by the rows of the gap after it: the sorted order in one take (a concat and a second
+    # sort held two more copies of the table: a full NGSIM file has ~11 M rows)
+    extra = np.zeros(len(df), dtype=np.int64)
+    extra[idx] = k
+    take = np.repeat(np.arange(len(df)), extra + 1)
+    new = np.ones(len(take), dtype=bool)
+    new[np.cumsum(extra + 1) - (extra + 1)] = False
+    rep = take[new]
     step = np.arange(k.sum()) - np.repeat(np.cumsum(k) - k, k) + 1
     frac = step / np.repeat(d[idx], k)
-    new = df.iloc[rep].copy()
+    out = df.iloc[take].reset_index(drop=True)
+
+    def filled(col: str, values: np.ndarray) -> np.ndarray:
+        whole = df[col].to_numpy(dtype=values.dtype)[take]
+        whole[new] = values
+        return whole
+
     for col in CONTINUOUS:
         vals = df[col].to_numpy(dtype=float)
-        new[col] = vals[rep] + frac * (vals[rep + 1] - vals[rep])
+        out[col] = filled(col, vals[rep] + frac * (vals[rep + 1] - vals[rep]))
     gap = df["leader_gap"].to_numpy(dtype=float)
     lid = df["leader_id"].to_numpy()
     same_leader = lid[rep] == lid[rep + 1]
-    new["leader_gap"] = np.where(same_leader, gap[rep] + frac * (gap[rep + 1] - gap[rep]), gap[rep])
-    new["frame"] = frame[rep] + step
-    new["t"] = new["frame"].to_numpy() / FRAME_RATE_HZ
+    out["leader_gap"] = filled("leader_gap", np.where(same_leader, gap[rep] + frac * (gap[rep + 1] - gap[rep]),
+                                                      gap[rep]))
+    out["frame"] = filled("frame", frame[rep] + step)
+    out["t"] = filled("t", (frame[rep] + step) / FRAME_RATE_HZ)
     report.gaps_filled += int(len(idx))
     report.rows_interpolated += int(len(rep))
-    return sort_tracks(pd.concat([df, new], ignore_index=True))
+    return out
 
 
 def apply_x_offset(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
@@ -202,7 +216,7 @@ def apply_x_offset(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
         return df
     mins = df.groupby("location", observed=True)["x"].min()
     offsets = (-mins).clip(lower=0.0) + 0.0  # + 0.0: no "-0.0" in reports
-    df = df.copy()
+    df = df.copy(deep=False)          # x replaced, not written into: the caller's table stays as it was
     codes, uniques = pd.factorize(df["location"])
     df["x"] = df["x"].to_numpy(dtype=float) + offsets.reindex(uniques).to_numpy(dtype=float)[codes]
     for loc, off in offsets.items():

@@ -215,7 +215,7 @@ def _measured_rate(df: pd.DataFrame) -> float:
 
 def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> pd.DataFrame:
     """lane_count (the paper's l_max) and is_merge_lane from the options, the site table, or the data."""
-    df = df.copy()
+    df = df.copy(deep=False)          # the two columns added here only (copy-on-write: the caller's stays as is)
     obs_max = df.groupby(["location", "recording"], observed=True)["lane"].transform("max").to_numpy()
     codes, uniques = pd.factorize(df["location"])
     site = np.array([site_key(u) for u in uniques], dtype=object)[codes]

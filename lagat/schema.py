@@ -54,7 +54,7 @@ def to_canonical(df: pd.DataFrame, source: str = "<table>") -> pd.DataFrame:
     missing = [c for c in CANONICAL_COLUMNS if c not in df.columns]
     if missing:
         raise SchemaError(f"{source}: missing canonical column(s) {missing}")
-    out = df[CANONICAL_COLUMNS].copy()
+    out = df[CANONICAL_COLUMNS]        # a new frame already (a copy, or copy-on-write): no .copy() of every column
     for col in ("x", "y", "v", "t"):
         bad = ~np.isfinite(out[col].to_numpy(dtype=float))
         if bad.any():

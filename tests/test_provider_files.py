@@ -7,15 +7,17 @@ import bz2
 import gzip
 import io
 import lzma
+import tracemalloc
 import zipfile
 from pathlib import Path
 
+import numpy as np
 import pandas as pd
 import pytest
 
 from lagat.bench import synthetic_traffic, write_ngsim_txt
-from lagat.readers import read_trajectories
-from lagat.report import DataError
+from lagat.readers import ReaderOptions, _mirror_backward, _read_ngsim_csv, harmonise_table, read_trajectories
+from lagat.report import DataError, DataReport
 
 from fixtures_data import NGSIM_SAMPLE, ute_frame, write_csv
 
@@ -159,29 +161,39 @@ def test_a_repeated_header_and_rows_of_empty_cells_are_dropped_with_a_note(tmp_p
     assert rep.rows_read == sample[1].rows_read
 
 
-def test_mirroring_a_large_recording_holds_one_copy_of_the_table():
-    """A full NGSIM file has ~11 M rows. The direction check sorted a copy of the whole table and built two
-    Python strings per row (1 M rows: 12 s of a 34 s read); it now sorts row numbers and names each recording
-    once. Measured with tracemalloc (numpy and Python allocations), on 20 copies of the sample's tracks, all
-    turned to move backwards so that every row is mirrored (back to the table)."""
-    import tracemalloc
 
-    import numpy as np
-
-    from lagat.readers import ReaderOptions, _mirror_backward, _read_ngsim_csv
-    from lagat.report import DataReport
-
+@pytest.fixture(scope="module")
+def large() -> pd.DataFrame:
+    """The NGSIM reader's SI table of the sample, 20 times over with shifted vehicle ids (100 k rows)."""
     one, _ = _read_ngsim_csv(NGSIM_SAMPLE, ReaderOptions(), DataReport())
-    table = pd.concat([one.assign(vehicle_id=one["vehicle_id"] + 10_000 * k) for k in range(20)],
-                      ignore_index=True)
-    backwards = table.assign(x=-table["x"] - table["length"], y=-table["y"])
+    return pd.concat([one.assign(vehicle_id=one["vehicle_id"] + 10_000 * k) for k in range(20)], ignore_index=True)
+
+
+def _peak_ratio(table: pd.DataFrame, step) -> tuple[object, float]:
+    """``step()``'s result and its peak of traced (numpy and Python) allocations over the table's size."""
     tracemalloc.start()
     try:
-        out = _mirror_backward(backwards, DataReport())
+        out = step()
         peak = tracemalloc.get_traced_memory()[1]
     finally:
         tracemalloc.stop()
-    np.testing.assert_allclose(out["x"], table["x"], atol=1e-9)
-    np.testing.assert_allclose(out["y"], table["y"], atol=1e-9)
-    size = table.memory_usage(deep=True).sum()
-    assert peak < 2.3 * size, f"peak {peak / 2**20:.1f} MiB for a {size / 2**20:.1f} MiB table"
+    return out, peak / table.memory_usage(deep=True).sum()
+
+
+def test_mirroring_a_large_recording_holds_one_copy_of_the_table(large):
+    """A full NGSIM file has ~11 M rows. The direction check sorted a copy of the whole table and built two
+    Python strings per row (1 M rows: 12 s of a 39 s read); it now sorts row numbers and names each recording
+    once. Every track turned to move backwards, so that every row is mirrored (back to the table): 2.74x before."""
+    backwards = large.assign(x=-large["x"] - large["length"], y=-large["y"])
+    out, ratio = _peak_ratio(large, lambda: _mirror_backward(backwards, DataReport()))
+    np.testing.assert_allclose(out["x"], large["x"], atol=1e-9)
+    np.testing.assert_allclose(out["y"], large["y"], atol=1e-9)
+    assert ratio < 2.3
+
+
+def test_harmonising_a_large_recording_copies_the_table_less(large):
+    """Gap filling concatenated the new rows and sorted the whole table again (two more copies); the lane
+    columns, the x offset and the canonical cast each copied every column to add or replace one: 2.65x before."""
+    (df, rep), ratio = _peak_ratio(large, lambda: harmonise_table(large, ReaderOptions(), DataReport(), "large"))
+    assert (rep.gaps_filled, rep.rows_interpolated, len(df)) == (20 * 45, 20 * 85, 20 * 5_085)   # the sample's x 20
+    assert ratio < 2.4
