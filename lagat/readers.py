@@ -435,21 +435,28 @@ def _read_ngsim_csv(path: Path, options: ReaderOptions, report: DataReport) -> t
     return _mirror_backward(df, report), False
 
 
+def _track_order(df: pd.DataFrame, time_col: str) -> tuple[np.ndarray, np.ndarray, np.ndarray, pd.DataFrame]:
+    """The rows in track and time order, without sorting a copy of the table (a full NGSIM file has ~11 M rows,
+    and its string columns made a Python str per row): the sorting row numbers, whether each sorted row
+    continues the track of the one before, each row's (location, recording) code and those pairs by code."""
+    by_pair = df.groupby(["location", "recording"], sort=False, observed=True)
+    pair = by_pair.ngroup().to_numpy()
+    order = np.lexsort((df[time_col].to_numpy(), df["vehicle_id"].to_numpy(), pair))
+    vid, pair_sorted = df["vehicle_id"].to_numpy()[order], pair[order]
+    same = (vid[1:] == vid[:-1]) & (pair_sorted[1:] == pair_sorted[:-1])
+    return order, same, pair, by_pair.size().index.to_frame(index=False)
+
+
 def _mirror_backward(df: pd.DataFrame, report: DataReport) -> pd.DataFrame:
     """A recording whose vehicles move towards -Local_Y (the opposite direction of a two-way site) is mirrored
     (x = -Local_Y, y = -Local_X) so that x increases along travel; its centre is half a length behind the
     front along travel: x = -(x_front_centre + length/2) - length/2 = -x - length."""
-    by_pair = df.groupby(["location", "recording"], sort=False, observed=True)
-    pair = by_pair.ngroup().to_numpy()
-    order = np.lexsort((df["frame"].to_numpy(), df["vehicle_id"].to_numpy(), pair))
-    vid, pair_sorted = df["vehicle_id"].to_numpy()[order], pair[order]
-    same = (vid[1:] == vid[:-1]) & (pair_sorted[1:] == pair_sorted[:-1])
+    order, same, pair, pairs = _track_order(df, "frame")
     if not same.any():
         return df
     # decided per location and direction (the recordings of one direction together: a recording may hold a
     # single row of it), per location and recording where the file has one direction; the names are made
     # once per recording, not per row (a million rows took seconds)
-    pairs = by_pair.size().index.to_frame(index=False)
     names = pairs["location"].astype(str) + "/" + pairs["recording"].astype(str).str.replace(
         r"^.*/dir([^/]+)$", r"Direction \1", regex=True)
     group_of_pair, groups = pd.factorize(names)
@@ -654,11 +661,10 @@ def _derive_kinematics(df: pd.DataFrame) -> pd.DataFrame:
 
 def _check_speed_units(df: pd.DataFrame, path: Path, speed_col: str) -> None:
     """Feet positions with m/s speeds (or the reverse) show as a ~3.28 ratio of dx/dt to speed."""
-    s = df.sort_values(["recording", "vehicle_id", "t"], kind="stable")
-    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1])
-    dt = np.diff(s["t"].to_numpy())
-    dx = np.abs(np.diff(s["x"].to_numpy()))
-    v = s["v"].to_numpy()[1:]
+    order, same, _, _ = _track_order(df, "t")
+    dt = np.diff(df["t"].to_numpy()[order])
+    dx = np.abs(np.diff(df["x"].to_numpy()[order]))
+    v = df["v"].to_numpy()[order][1:]
     ok = same & (dt > 0) & (v > 2.0)
     if ok.sum() < 20:
         return
@@ -670,14 +676,12 @@ def _check_speed_units(df: pd.DataFrame, path: Path, speed_col: str) -> None:
 
 def _check_direction_of_travel(df: pd.DataFrame, path: Path) -> None:
     """x must increase along travel (DESIGN §3); a recording moving towards -x needs its own transform."""
-    s = df.sort_values(["recording", "vehicle_id", "t"], kind="stable")
-    same = (s["vehicle_id"].to_numpy()[1:] == s["vehicle_id"].to_numpy()[:-1]) & \
-           (s["recording"].to_numpy()[1:] == s["recording"].to_numpy()[:-1])
-    dx = np.diff(s["x"].to_numpy())[same]
-    rec = s["recording"].to_numpy()[1:][same]
+    order, same, pair, pairs = _track_order(df, "t")
+    dx = np.diff(df["x"].to_numpy()[order])[same]
     if len(dx) == 0:
         return
-    med = pd.Series(dx).groupby(rec).median()
+    recording = pairs["recording"].astype(str).to_numpy()[pair[order][1:][same]]
+    med = pd.Series(dx).groupby(recording).median()
     back = med[med < 0]
     if len(back):
         raise DataError(f"{path}: column x: vehicles of recording {back.index[0]!r} move towards -x; x must "

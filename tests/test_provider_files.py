@@ -16,7 +16,8 @@ import pandas as pd
 import pytest
 
 from lagat.bench import synthetic_traffic, write_ngsim_txt
-from lagat.readers import ReaderOptions, _mirror_backward, _read_ngsim_csv, harmonise_table, read_trajectories
+from lagat.readers import (ReaderOptions, _check_direction_of_travel, _check_speed_units, _mirror_backward,
+                           _read_ngsim_csv, harmonise_table, read_trajectories)
 from lagat.report import DataError, DataReport
 
 from fixtures_data import NGSIM_SAMPLE, ute_frame, write_csv
@@ -197,3 +198,13 @@ def test_harmonising_a_large_recording_copies_the_table_less(large):
     (df, rep), ratio = _peak_ratio(large, lambda: harmonise_table(large, ReaderOptions(), DataReport(), "large"))
     assert (rep.gaps_filled, rep.rows_interpolated, len(df)) == (20 * 45, 20 * 85, 20 * 5_085)   # the sample's x 20
     assert ratio < 2.4
+
+
+@pytest.mark.parametrize("check", ["speed units", "direction of travel"])
+def test_the_ute_checks_of_a_large_recording_copy_no_table(large, check):
+    """The UTE reader's speed-unit and direction checks each sorted a copy of the table (and made a Python str
+    per row of recording): 0.93x and 1.72x the table at peak, the direction check the peak of a 1 M-row read."""
+    step = {"speed units": lambda: _check_speed_units(large, Path("large.csv"), "v"),
+            "direction of travel": lambda: _check_direction_of_travel(large, Path("large.csv"))}[check]
+    _, ratio = _peak_ratio(large, step)
+    assert ratio < 0.8
