@@ -119,12 +119,6 @@ def _ngsim_export(sep: str, decimal: str, bom: bool = False, newline: str = "\n"
     return make
 
 
-def _ute_export(path: Path) -> Path:
-    write_csv(ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48}]), path)
-    path.write_text(pd.read_csv(path).to_csv(sep=";", decimal=",", index=False))
-    return path
-
-
 def _ute_plain(path: Path) -> Path:
     return write_csv(ute_frame([{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48}]), path)
 
