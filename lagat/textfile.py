@@ -114,10 +114,13 @@ def delimiter(header: str) -> str:
 
 
 def decimal_mark(line: str, sep: str) -> str:
-    """``,`` where a ``;``/tab-delimited data line holds decimal commas (``12,5``), else ``.``."""
+    """``,`` where a ``;``/tab-delimited data line holds decimal commas (``12,5``), else ``.``. A comma before
+    exactly three digits (``1,234``) may be a thousands separator: it alone decides nothing, so that such a file
+    is refused naming the value instead of reading 1.234."""
     if sep == ",":
         return "."
-    return "," if any(re.fullmatch(r"[+-]?\d*,\d+", f.strip().strip('"')) for f in line.split(sep)) else "."
+    decimal = re.compile(r"[+-]?\d*,(\d{1,2}|\d{4,})")
+    return "," if any(decimal.fullmatch(f.strip().strip('"')) for f in line.split(sep)) else "."
 
 
 def csv_dialect(path: Path) -> dict[str, str]:

@@ -142,6 +142,17 @@ def test_european_exports_read_as_the_comma_file(tmp_path, sample, make, plain):
     _same(got, sample if plain is None else read_trajectories(plain(tmp_path / "plain" / "NGSIM.csv")))
 
 
+def test_a_thousands_separator_in_a_tab_export_is_refused_not_read_as_decimals(tmp_path):
+    """``1,001`` in a tab file was taken for a decimal comma: vehicle 1001 read as 1.001, i.e. vehicle 1."""
+    df = pd.read_csv(_ute_plain(tmp_path / "plain.csv"))
+    df["VehicleID"] = (df["VehicleID"] + 1000).map("{:,}".format)
+    path = tmp_path / "export.tsv"
+    path.write_text(df.to_csv(sep="\t", index=False))
+    with pytest.raises(DataError, match=r"export\.tsv: column 'VehicleID', row 1 \(line 2\): non-numeric value "
+                                        r"'1,001'$"):
+        read_trajectories(path)
+
+
 def test_a_repeated_header_and_rows_of_empty_cells_are_dropped_with_a_note(tmp_path, sample):
     """Concatenated exports repeat the header; a spreadsheet's empty rows are delimiters only. Both were
     refused ("non-numeric value 'Vehicle_ID'"; "missing/NaN ... looks cut short")."""
