@@ -178,13 +178,9 @@ def without_separator(argv: list[str]) -> list[str]:
     return argv[1:] if argv[:1] == ["--"] else argv
 
 
-def main(argv: list[str] | None = None) -> int:
-    argv = sys.argv[1:] if argv is None else list(argv)
-    if argv[:1] == ["train"]:
-        parse_before_torch(train_parser(), without_separator(argv[1:]))     # before torch loads, with train_bench
-        from . import train_bench  # lazily: the model part owns it
-
-        return int(train_bench.main(argv[1:]) or 0)
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it;
+    ``train`` carries ``train_parser``'s flags, which ``main`` parses itself before torch loads."""
     parser = argparse.ArgumentParser(prog="python -m lagat.bench", description=__doc__.splitlines()[0])
     sub = parser.add_subparsers(dest="command", required=True)
     g = sub.add_parser("graphs", help="scene-graph build time and dataset build throughput")
@@ -192,9 +188,21 @@ def main(argv: list[str] | None = None) -> int:
     g.add_argument("--repeats", type=int, default=300)
     g.add_argument("--rows", type=int, default=1_000_000, help="rows of the synthetic NGSIM file")
     g.add_argument("--json", action="store_true")
-    sub.add_parser("train", help="training benchmark: python -m lagat.bench train --help (lagat.train_bench)")
-    args = parser.parse_args(argv)
-    refuse_below_one(g, args, "vehicles", "repeats", "rows")   # were a numpy traceback or an unbound variable
+    g.set_defaults(subparser=g)     # its usage errors name the subcommand
+    sub.add_parser("train", parents=[train_parser()], add_help=False,
+                   help="training benchmark: python -m lagat.bench train --help (lagat.train_bench)")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    argv = sys.argv[1:] if argv is None else list(argv)
+    if argv[:1] == ["train"]:
+        parse_before_torch(train_parser(), without_separator(argv[1:]))     # before torch loads, with train_bench
+        from . import train_bench  # lazily: the model part owns it
+
+        return int(train_bench.main(argv[1:]) or 0)
+    args = build_parser().parse_args(argv)
+    refuse_below_one(args.subparser, args, "vehicles", "repeats", "rows")  # was a numpy traceback / unbound name
     printed = False
     try:
         graph = bench_scene_graph(args.vehicles, args.repeats)

@@ -82,10 +82,16 @@ def comparison_markdown(runs: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     ap = argparse.ArgumentParser(prog="python -m lagat.compare", description=__doc__.split("\n")[0])
     ap.add_argument("dirs", nargs="+", help="folders holding a results.json each, optionally LABEL=DIR")
     ap.add_argument("--out", type=Path, default=None, help="write the Markdown here (default: print only)")
+    return ap
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = build_parser()
     a = ap.parse_args(argv)
     try:
         md = comparison_markdown(load_results(a.dirs))

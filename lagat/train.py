@@ -33,7 +33,7 @@ STAGES = {
 }
 
 
-def parser() -> argparse.ArgumentParser:
+def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="python -m lagat.train", description=__doc__.split("\n")[0])
     p.add_argument("stage", choices=list(STAGES))
     p.add_argument("--data", nargs="+", required=True, help="recording files (NGSIM .txt/.csv, UTE .csv)")
@@ -59,7 +59,7 @@ def parser() -> argparse.ArgumentParser:
 
 
 if __name__ == "__main__":      # python -m lagat.train: --help, usage errors and OMP_WAIT_POLICY before torch loads
-    parse_before_torch(parser(), sys.argv[1:])
+    parse_before_torch(build_parser(), sys.argv[1:])
 
 import torch  # noqa: E402
 from torch_geometric.data import Batch  # noqa: E402
@@ -366,7 +366,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = parser().parse_args(argv)
+    a = build_parser().parse_args(argv)
     with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: epochs saved, status interrupted, exit 143
         try:
             return _main(a)

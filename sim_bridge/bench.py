@@ -144,7 +144,8 @@ def _max_rss_mib() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     p = argparse.ArgumentParser(prog="python -m sim_bridge.bench", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="sqm_w2")
     p.add_argument("--duration", type=float, default=None, help="measured seconds (default: scenario's)")
@@ -175,6 +176,11 @@ def main(argv: list[str] | None = None) -> int:
                         "the first repeat, the trace time printed apart)")
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = build_parser()
     args = p.parse_args(argv)
     cfg = check_args(p, args)
     duration, warmup = cfg.duration_s, cfg.warmup_s

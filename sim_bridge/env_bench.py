@@ -115,7 +115,8 @@ def predictor_labels(parser: argparse.ArgumentParser, args: argparse.Namespace, 
     return {**dict(zip(models, (label for label, _ in spec))), **{n: "none" for n in names if n not in models}}
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.env_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="sqm_w2")
     parser.add_argument("--predictors", default="lagat,cv,none",
@@ -128,6 +129,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--warmup", type=float, default=30.0, help="env warmup_s")
     parser.add_argument("--frames-per-action", type=int, default=1)
     parser.add_argument("--torch-threads", type=int, default=1)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     passive_omp_wait(args.torch_threads)     # before torch loads (check_args resolves the predictors)
     from lagat.predictors import REFERENCE_CHECKPOINT

@@ -119,10 +119,8 @@ def parse_variants(parser: argparse.ArgumentParser, text: str) -> list[str]:
     return ["eager", *[n for n in dict.fromkeys(names) if n != "eager"]]   # eager is the reference, always first
 
 
-def main(argv: list[str] | None = None) -> int:
-    from lagat.cli_checks import interrupted, refuse_below_one
-    from sim_bridge.scenario import ScenarioError, load_scenario
-
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     p = argparse.ArgumentParser(prog="python -m sim_bridge.forward_bench", description=__doc__.splitlines()[0])
     p.add_argument("--scenario", default="sqm_w2")
     p.add_argument("--ticks", type=int, default=200, help="consecutive ticks recorded (0.1 s apart)")
@@ -131,6 +129,14 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--repeats", type=int, default=7)
     p.add_argument("--checkpoint", type=Path, help="model checkpoint (default results/reference/lagat_finetuned.pt)")
     p.add_argument("--variants", default="eager,no_grad,jit", help=f"comma list of {', '.join(VARIANTS)}")
+    return p
+
+
+def main(argv: list[str] | None = None) -> int:
+    from lagat.cli_checks import interrupted, refuse_below_one
+    from sim_bridge.scenario import ScenarioError, load_scenario
+
+    p = build_parser()
     args = p.parse_args(argv)
     refuse_below_one(p, args, "ticks", "repeats")
     names = parse_variants(p, args.variants)

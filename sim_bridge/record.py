@@ -271,13 +271,9 @@ def main(argv: list[str] | None = None) -> int:
             return write_failed(exc)
 
 
-def _main(argv: list[str] | None) -> int:
-    """``main``'s body: check, simulate (or read ``--from-run``), convert."""
-    from sim_bridge.run import (add_run_arguments, check_room, config_from_args, interrupted_exit_code, run,
-                                was_interrupted)
-    from sim_bridge.scenario import ScenarioError, config_dict
-    from sim_bridge.simulation import SimulationError, resolve_net
-    from sim_bridge.network import load_lane_map
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
+    from sim_bridge.run import add_run_arguments
 
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.record", description=__doc__.splitlines()[0])
     add_run_arguments(parser, recording=True)
@@ -288,6 +284,17 @@ def _main(argv: list[str] | None) -> int:
                         help="do nothing if --out already holds this recording, made by a complete run of the same "
                              "scenario settings, network and routes file (an edited scenario, --net or --routes "
                              "file is recorded again)")
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    """``main``'s body: check, simulate (or read ``--from-run``), convert."""
+    from sim_bridge.run import check_room, config_from_args, interrupted_exit_code, run, was_interrupted
+    from sim_bridge.scenario import ScenarioError, config_dict
+    from sim_bridge.simulation import SimulationError, resolve_net
+    from sim_bridge.network import load_lane_map
+
+    parser = build_parser()
     args = parser.parse_args(argv)
     if args.from_run:
         cfg_path = args.from_run / rf.CONFIG_JSON

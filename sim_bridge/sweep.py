@@ -429,14 +429,20 @@ def main(argv: list[str] | None = None) -> int:
         return write_failed(exc)
 
 
-def _main(argv: list[str] | None) -> int:
-    """``main``'s body: load the spec, run the grid, write the table."""
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.sweep", description=__doc__)
     parser.add_argument("spec", type=Path, help="sweep TOML (see scenarios/sweeps/demo.toml)")
     parser.add_argument("--workers", type=int, default=os.cpu_count() or 1)
     parser.add_argument("--out", type=Path, default=None, help="default results/sweeps/<name>")
     parser.add_argument("--backend", choices=["local", "ray"], default="local")
     parser.add_argument("--address", default=None, help="Ray cluster address (default: start a local Ray)")
+    return parser
+
+
+def _main(argv: list[str] | None) -> int:
+    """``main``'s body: load the spec, run the grid, write the table."""
+    parser = build_parser()
     args = parser.parse_args(argv)
     refuse_below_one(parser, args, "workers")     # Ray would start with no CPU and never schedule a run
     try:

@@ -29,7 +29,8 @@ def timed_pass(specs: list[RunSpec], workers: int) -> float:
     return wall
 
 
-def main(argv: list[str] | None = None) -> int:
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
     parser = argparse.ArgumentParser(prog="python -m sim_bridge.sweep_bench", description=__doc__.splitlines()[0])
     parser.add_argument("--scenario", default="sqm_w2")
     parser.add_argument("--runs", type=int, default=4)
@@ -37,6 +38,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--duration", type=float, default=60.0, help="simulated seconds per run after warm-up")
     parser.add_argument("--predictor", default="none", help="none, cv, lagat, ... (as in a sweep spec)")
     parser.add_argument("--json", action="store_true")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     # refused before any run: --runs 0 printed a meaningless speed-up, --workers 0 was a ProcessPool traceback,
     # a bad duration, scenario or predictor surfaced only as the first run's failure (exit 1); the duration by the

@@ -149,10 +149,17 @@ def build_net(site: str, source_dir: Path = SOURCE_DIR, build_dir: Path | None =
     return target
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description="Build the SUMO networks of the sites (cached).")
+def build_parser() -> argparse.ArgumentParser:
+    """The command line, built apart from ``main`` so that tests/test_docs.py checks the docs' flags against it."""
+    parser = argparse.ArgumentParser(prog="python -m sumo_nets.build",
+                                     description="Build the SUMO networks of the sites (cached).")
     parser.add_argument("sites", nargs="*", default=list(SITES))
     parser.add_argument("--force", action="store_true", help="rebuild even when the cache is fresh")
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
     args = parser.parse_args(argv)
     for site in args.sites:
         print(build_net(site, force=args.force))
