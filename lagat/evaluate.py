@@ -65,8 +65,8 @@ from lagat import plots  # noqa: E402
 from lagat.baselines import ConstantAcceleration, ConstantVelocity  # noqa: E402
 from lagat.bootstrap import cluster_keys, paired_markdown  # noqa: E402
 from lagat.checkpoint import CheckpointError  # noqa: E402
-from lagat.cli_checks import (interrupted, named_signal, signal_of, stop_name, stop_signals_interrupt,  # noqa: E402
-                              writable_out, write_failed)
+from lagat.cli_checks import (interrupted, named_signal, refuse_below_one, signal_of, stop_name,  # noqa: E402
+                              stop_signals_interrupt, writable_out, write_failed)
 from lagat.metrics import MetricAccumulator, SSMRateAccumulator, paired_horizons  # noqa: E402
 from lagat.predictors import ModelPredictor, Predictor, PredictorError, load_predictor, predictor_r_max  # noqa: E402
 from lagat.provenance import provenance, start_record  # noqa: E402
@@ -344,6 +344,7 @@ def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_se
 def main(argv: list[str] | None = None) -> int:
     ap = build_parser()
     a = ap.parse_args(argv)
+    refuse_below_one(ap, a, "batch_size", "stride", "threads")   # --threads 0 ran on all cores without a word
     with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: the scenes scored so far written, partial
         try:
             return _main(ap, a)

@@ -67,7 +67,8 @@ from tqdm import tqdm  # noqa: E402
 
 from lagat.atomic import WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
 from lagat.checkpoint import CheckpointError, load_checkpoint, read_checkpoint, save_checkpoint  # noqa: E402
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, write_failed  # noqa: E402
+from lagat.cli_checks import (interrupted, refuse_below_one, signal_of, stop_signals_interrupt,  # noqa: E402
+                              write_failed)
 from lagat.losses import LossConfig, lagat_loss  # noqa: E402
 from lagat.metrics import MetricAccumulator  # noqa: E402
 from lagat.model import LAGAT, ModelConfig  # noqa: E402
@@ -366,7 +367,10 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
 
 
 def main(argv: list[str] | None = None) -> int:
-    a = build_parser().parse_args(argv)
+    parser = build_parser()
+    a = parser.parse_args(argv)
+    # --threads 0 trained on all cores without a word; --epochs / --batch-size 0 named neither flag nor value
+    refuse_below_one(parser, a, "epochs", "batch_size", "stride", "threads")
     with stop_signals_interrupt():      # a SIGTERM takes Ctrl-C's path: epochs saved, status interrupted, exit 143
         try:
             return _main(a)

@@ -356,6 +356,25 @@ def test_benchmark_clis_refuse_bad_flags_in_one_line(tmp_path, capsys, module, a
     assert rc == 2 and re.search(pattern, err) and "Traceback" not in err, (rc, err)
 
 
+@pytest.mark.parametrize("module, argv", [
+    ("lagat.train", ["pretrain", "--epochs", "0"]), ("lagat.train", ["pretrain", "--batch-size", "0"]),
+    ("lagat.train", ["pretrain", "--stride", "0"]), ("lagat.train", ["pretrain", "--threads", "0"]),
+    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--batch-size", "0"]),
+    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--stride", "-1"]),
+    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--threads", "0"]),
+], ids=lambda v: " ".join(v) if isinstance(v, list) else v)
+def test_training_and_evaluation_refuse_counts_below_one(tmp_path, capsys, module, argv):
+    """A count below 1 is a usage error naming the flag and value before any data is read, as in every other CLI
+    (docs/ARCHITECTURE.md, ``refuse_below_one``): ``--threads 0`` ran on all cores without a word, ``--epochs 0``
+    said "epochs, batch size and lr must be positive", ``--stride 0`` was refused only after reading the data."""
+    import importlib
+    main = importlib.import_module(module).main
+    with pytest.raises(SystemExit) as stop:
+        main([*argv, "--data", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "out")])
+    flag, value = argv[-2:]
+    assert stop.value.code == 2 and f"error: {flag} {value}: must be >= 1" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
 CLI_MODULES = ["lagat.attention", "lagat.bench", "lagat.compare", "lagat.data", "lagat.evaluate", "lagat.reproduce",
                "lagat.train", "lagat.train_bench", "sim_bridge.bench", "sim_bridge.env_bench", "sim_bridge.pool",
                "sim_bridge.record", "sim_bridge.run", "sim_bridge.sweep", "sim_bridge.sweep_bench"]

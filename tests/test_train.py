@@ -142,15 +142,14 @@ def test_resume_with_a_damaged_status_json_names_it(tmp_path):
 
 
 def test_cli_errors_are_one_line_and_zero_is_not_the_default(tmp_path, capsys):
-    """Errors raised while training (a short file, a missing resume state) and a zero epoch count are
-    ``error:`` lines with exit status 2, not tracebacks or the default silently used."""
+    """Errors raised while training (a short file, a missing resume state) are ``error:`` lines with exit status
+    2, not tracebacks (a zero epoch count, a usage error: test_bad_input's counts below one)."""
     from fixtures_data import NGSIM_SAMPLE
     short = tmp_path / "short.csv"
     short.write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))   # 20 rows: no window
     cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-progress"]
     for args, pattern in ((["--data", str(short)], r"short\.csv: (no training scenes|cannot compute R_max)"),
-                          (["--data", str(NGSIM_SAMPLE), "--resume"], r"last\.pt does not exist"),
-                          (["--data", str(NGSIM_SAMPLE), "--epochs", "0"], "must be positive")):
+                          (["--data", str(NGSIM_SAMPLE), "--resume"], r"last\.pt does not exist")):
         assert main(["pretrain", *args, "--out", str(tmp_path / "t"), *cache]) == 2
         err = capsys.readouterr().err
         assert re.search(pattern, err) and "Traceback" not in err, err
