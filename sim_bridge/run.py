@@ -586,7 +586,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ScenarioError as exc:
         parser.exit(2, f"error: {exc}\n")
-    refuse_below_one(parser, args, "predict_every", "conflict_every")
+    refuse_below_one(parser, args, "predict_every", "conflict_every", "threads")   # --threads 0 was 1, silently
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
     passive_omp_wait(args.threads)

@@ -356,21 +356,26 @@ def test_benchmark_clis_refuse_bad_flags_in_one_line(tmp_path, capsys, module, a
     assert rc == 2 and re.search(pattern, err) and "Traceback" not in err, (rc, err)
 
 
+TRAIN = ["pretrain", "--data", "{tmp}/missing.csv", "--out", "{tmp}/out"]
+EVALUATE = ["--checkpoint", "results/reference/lagat_finetuned.pt", "--data", "{tmp}/missing.csv", "--out", "{tmp}/out"]
+RUN = ["--scenario", "sqm_w2", "--warmup", "0", "--duration", "0.1", "--predictors", "cv", "--out", "{tmp}/out"]
+
+
 @pytest.mark.parametrize("module, argv", [
-    ("lagat.train", ["pretrain", "--epochs", "0"]), ("lagat.train", ["pretrain", "--batch-size", "0"]),
-    ("lagat.train", ["pretrain", "--stride", "0"]), ("lagat.train", ["pretrain", "--threads", "0"]),
-    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--batch-size", "0"]),
-    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--stride", "-1"]),
-    ("lagat.evaluate", ["--checkpoint", "results/reference/lagat_finetuned.pt", "--threads", "0"]),
-], ids=lambda v: " ".join(v) if isinstance(v, list) else v)
-def test_training_and_evaluation_refuse_counts_below_one(tmp_path, capsys, module, argv):
-    """A count below 1 is a usage error naming the flag and value before any data is read, as in every other CLI
-    (docs/ARCHITECTURE.md, ``refuse_below_one``): ``--threads 0`` ran on all cores without a word, ``--epochs 0``
-    said "epochs, batch size and lr must be positive", ``--stride 0`` was refused only after reading the data."""
+    ("lagat.train", [*TRAIN, "--epochs", "0"]), ("lagat.train", [*TRAIN, "--batch-size", "0"]),
+    ("lagat.train", [*TRAIN, "--stride", "0"]), ("lagat.train", [*TRAIN, "--threads", "0"]),
+    ("lagat.evaluate", [*EVALUATE, "--batch-size", "0"]), ("lagat.evaluate", [*EVALUATE, "--stride", "-1"]),
+    ("lagat.evaluate", [*EVALUATE, "--threads", "0"]), ("sim_bridge.run", [*RUN, "--threads", "0"]),
+], ids=lambda v: " ".join(v[-2:]) if isinstance(v, list) else v)
+def test_training_evaluation_and_runs_refuse_counts_below_one(tmp_path, capsys, module, argv):
+    """A count below 1 is a usage error naming the flag and value before any data is read or SUMO starts, as in
+    every other CLI (docs/ARCHITECTURE.md, ``refuse_below_one``): ``lagat.train --threads 0`` ran on all cores
+    without a word and ``sim_bridge.run --threads 0`` on one, ``--epochs 0`` said "epochs, batch size and lr must
+    be positive", ``--stride 0`` was refused only after reading the data."""
     import importlib
     main = importlib.import_module(module).main
     with pytest.raises(SystemExit) as stop:
-        main([*argv, "--data", str(tmp_path / "missing.csv"), "--out", str(tmp_path / "out")])
+        main([a.replace("{tmp}", str(tmp_path)) for a in argv])
     flag, value = argv[-2:]
     assert stop.value.code == 2 and f"error: {flag} {value}: must be >= 1" in capsys.readouterr().err
     assert not (tmp_path / "out").exists()
