@@ -1,8 +1,8 @@
 """The commands README.md and docs/*.md show are the CLIs' own: each ``python -m MODULE`` names a module whose
-``build_parser()`` takes every flag shown with it (spelt out, not an abbreviation argparse would also take), every
-value shown for a flag with choices is one of them, and its usage line names the command as the docs do; a flag
-quoted anywhere else in the docs' code is one that some of these CLIs take. The parsers are built, nothing runs.
-After 26 sessions of changes this is the part of the docs that drifts without anyone noticing."""
+``build_parser()`` takes its subcommand and every flag shown with it (spelt out, not an abbreviation argparse would
+also take), every value shown for a flag with choices is one of them, and its usage line names the command as the
+docs do; a flag quoted anywhere else in the docs' code is one that some of these CLIs take. The parsers are built,
+nothing runs. A renamed or dropped flag still reads well in a doc: only a user running it would notice."""
 from __future__ import annotations
 
 import argparse
@@ -66,7 +66,9 @@ def command_problems(module: str, arguments: str) -> list[str]:
     problems = [] if parser.prog == f"python -m {module}" else [f"python -m {module}: usage names {parser.prog!r}"]
     words = arguments.split()
     subs = subcommands(parser)
-    if words and words[0] in subs:
+    if subs and not (words and words[0] in subs):
+        return [*problems, f"python -m {module}: {' '.join(words[:1]) or 'no subcommand'} is none of {list(subs)}"]
+    if subs:
         parser, words = subs[words[0]], words[1:]
     for i, word in enumerate(words):
         for flag in FLAG.findall(word):
@@ -86,14 +88,24 @@ def every_flag(parser: argparse.ArgumentParser) -> set[str]:
     return flags
 
 
+def known_flags(modules: set[str]) -> set[str]:
+    """The flags of every CLI in ``modules`` that has a parser (one without is reported by its commands)."""
+    flags = set(TOOL_FLAGS)
+    for module in modules:
+        try:
+            flags |= every_flag(cli_parser(module))
+        except (ImportError, AttributeError):
+            pass
+    return flags
+
+
 @pytest.mark.parametrize("doc", DOCS, ids=lambda p: p.name)
 def test_docs_commands_are_the_clis(doc: Path) -> None:
     text = doc.read_text(encoding="utf-8")
     problems = [p for module, arguments in commands(text) for p in command_problems(module, arguments)]
     modules = {m for path in DOCS for m, _ in commands(path.read_text(encoding="utf-8"))}
-    known = TOOL_FLAGS.union(*(every_flag(cli_parser(m)) for m in modules if not command_problems(m, "")))
     quoted = {flag for code in code_texts(text) for flag in FLAG.findall(code)}
-    problems += [f"{flag}: no CLI takes it" for flag in sorted(quoted - known)]
+    problems += [f"{flag}: no CLI takes it" for flag in sorted(quoted - known_flags(modules))]
     assert not problems, f"{doc.name}:\n" + "\n".join(problems)
 
 
@@ -104,3 +116,5 @@ def test_a_misspelt_flag_or_value_is_caught() -> None:
         "python -m sim_bridge.run --pipeline of: not one of ['auto', 'process', 'thread', 'off']"]
     assert command_problems("lagat.bench", "train --data x.csv --modle lstm") == [
         "python -m lagat.bench train: no flag --modle"]
+    assert command_problems("lagat.data", "inspct x.csv") == [
+        "python -m lagat.data: inspct is none of ['inspect']"]
