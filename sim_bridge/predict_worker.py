@@ -216,8 +216,9 @@ class PredictionWorker:
             child.close()
             # from a thread: the worker reads them once it has imported torch (seconds, which this process spends
             # predicting the ticks itself), and they are more than the pipe holds
-            threading.Thread(target=_send_quietly, args=(self.conn, pickled), name="lagat-predictors",
-                             daemon=True).start()
+            self._sender = threading.Thread(target=_send_quietly, args=(self.conn, pickled),
+                                            name="lagat-predictors", daemon=True)
+            self._sender.start()
 
     @property
     def ready(self) -> bool:
@@ -287,6 +288,12 @@ class PredictionWorker:
         self.process.join(timeout=10)
         if self.process.is_alive():
             self.process.kill()
+            self.process.join()      # reaped, not left a zombie until multiprocessing's next clean-up
+        # a worker stopped before it took the predictors leaves their sender mid-write: with nobody reading the
+        # pipe now its write fails at once (OSError). Closing the pipe under it instead made it write to a closed
+        # handle (a TypeError traceback on stderr, "Exception in thread lagat-predictors", after short runs) or
+        # to whatever file reused the descriptor number meanwhile
+        self._sender.join(timeout=10)
         self.conn.close()
 
 

@@ -109,3 +109,22 @@ def test_a_worker_process_traces_its_own_copies_with_jit_and_predicts_bit_for_bi
     raw, failed, _ = tick.answer
     expected = online.forward({30.0: scene})[0]["lagat"]
     assert not failed and all(torch.equal(raw["lagat"][t], expected[t]) for t in expected)
+
+
+def test_a_worker_stopped_before_it_took_the_predictors_leaves_no_sender_writing_to_its_pipe(monkeypatch) -> None:
+    """A run shorter than the worker's start-up (importing torch) stops it while the thread sending it the
+    predictors (more than the pipe holds) is mid-write. The pipe was closed under that thread: it then wrote to a
+    closed handle ("Exception in thread lagat-predictors ... TypeError" on stderr, after 1 in 10 short runs on a
+    loaded machine) or to whatever file had reused the descriptor number. Now the sender has ended when
+    ``shutdown`` returns, without an error."""
+    import threading
+    from lagat.predictors import load_predictor
+    errors: list[BaseException] = []
+    monkeypatch.setattr(threading, "excepthook", lambda args: errors.append(args.exc_value))
+    online = OnlinePredictor([load_predictor("lagat")])
+    for _ in range(8):
+        worker = PredictionWorker(online, "process")
+        worker.shutdown()
+        assert not worker.process.is_alive()
+        assert not [t for t in threading.enumerate() if t.name == "lagat-predictors"]
+    assert errors == []
