@@ -131,6 +131,15 @@ class ClosedLoopObserver:
         if self._spawned is not None:
             weakref.finalize(self, self._spawned.shutdown)
 
+    def release(self) -> None:
+        """Stop the worker process spawned for a run that did not start this observer (``run`` calls it at its end):
+        a run that failed before its measured steps (SUMO refused to start, an unknown network) left the worker
+        (~490 MiB) alive as long as the observer lived — in a notebook, as long as the error's traceback is kept. A
+        later run with this observer spawns a fresh one."""
+        worker, self._spawned = self._spawned, None
+        if worker is not None:
+            worker.shutdown()
+
     def inputs(self) -> dict[str, Path | None]:
         """Input files of this observer for provenance.json: each predictor's checkpoint (None: a baseline)."""
         return {f"checkpoint.{p.name}": getattr(p, "path", None) for p in self.online.predictors}

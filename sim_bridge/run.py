@@ -169,11 +169,15 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
     disk; SUMO's outputs cut short) raises ``WriteError`` naming it, once the folder is written as partial where it
     still fits.
     """
-    check_backend(backend)                 # an unknown one, or gui without a display: before the folder is made
     out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    with rf.held_run_folder(out):
-        return _run_in(config, out, observers, progress, quiet, ssm, command, backend)
+    try:
+        check_backend(backend)             # an unknown one, or gui without a display: before the folder is made
+        out.mkdir(parents=True, exist_ok=True)
+        with rf.held_run_folder(out):
+            return _run_in(config, out, observers, progress, quiet, ssm, command, backend)
+    finally:
+        for obs in observers:      # a worker process spawned for this run that the run never took (it failed first)
+            getattr(obs, "release", lambda: None)()
 
 
 def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver], progress: bool, quiet: bool,

@@ -649,3 +649,17 @@ def test_sigterm_to_the_pool_is_one_line_and_exit_143(w2_run: Path, tmp_path: Pa
     assert err.splitlines() == [f"interrupted (SIGTERM): the pooling did not finish; {out} may hold only some of its "
                                 "files"], err[-2000:]
     assert not list(out.glob(".*.tmp"))
+
+
+def test_a_run_that_fails_before_its_observers_start_stops_their_worker_process(tmp_path: Path) -> None:
+    """The worker process is spawned with the observer (its start-up overlaps SUMO's) and was stopped only by
+    ``on_end`` or the observer's collection: a run that failed before ``on_start`` (here an unknown network) left it
+    alive as long as the observer lived, which the caller's variable, or the error's traceback a notebook keeps,
+    makes as long as the session. Now ``run`` stops it on the way out."""
+    from sim_bridge.simulation import SimulationError
+    cfg = dataclasses.replace(load_scenario("sqm_w2"), net=str(tmp_path / "missing.net.xml"))
+    loop = ClosedLoopObserver([ConstantVelocity()], ClosedLoopConfig(pipeline="process", plots=False))
+    worker = loop._spawned
+    with pytest.raises(SimulationError, match="missing.net.xml"):
+        run(cfg, tmp_path / "run", [loop], progress=False)
+    assert worker.closed and not worker.process.is_alive()
