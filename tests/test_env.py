@@ -356,6 +356,39 @@ def test_two_envs_give_torch_its_own_thread_count_back_in_either_closing_order()
         torch.set_num_threads(before)
 
 
+def test_an_env_collected_without_close_gives_torch_its_thread_count_back() -> None:
+    """Only ``close()`` put the count back: an env dropped without it (a notebook's, rebound or deleted) left its
+    ``torch_threads`` (1) for the rest of the process. Now its collection does, once no other env holds one."""
+    import gc
+    import torch
+    before = torch.get_num_threads()
+    torch.set_num_threads(3)
+    try:
+        first, second = (gym.make(ENV_ID, predictor="cv", **FAST) for _ in range(2))
+        first.reset(seed=1)
+        second.reset(seed=1)
+        del first
+        gc.collect()
+        assert torch.get_num_threads() == 1                # the second env still holds its count
+        del second
+        gc.collect()
+        assert torch.get_num_threads() == 3
+    finally:
+        torch.set_num_threads(before)
+
+
+def test_close_and_reset_cycles_add_no_finalizer_each() -> None:
+    """The collection of an env is watched once: a watch registered at every reset after a close() piled up."""
+    import weakref
+    env = gym.make(ENV_ID, predictor="cv", warmup_s=2.0, duration_s=1.0)
+    counts = []
+    for seed in range(4):
+        env.reset(seed=seed)
+        env.close()
+        counts.append(len(weakref.finalize._registry))
+    assert counts[1:] == counts[:1] * 3
+
+
 def test_an_action_of_the_wrong_size_is_refused_naming_the_action_space() -> None:
     env = gym.make(ENV_ID, predictor="none", **FAST)
     try:

@@ -76,11 +76,14 @@ _SIGTERM_CLEANUPS: list[weakref.finalize] = []     # those folders' removals
 class TorchThreads:
     """Torch's thread count while envs of this process are open: the first env to set it records the process's
     own count, the last one to close puts it back, in whatever order they close (each env had put back the count
-    it saw at its reset, so closing the first env before the second left the first one's ``torch_threads``)."""
+    it saw at its reset, so closing the first env before the second left the first one's ``torch_threads``). An env
+    collected without ``close()`` lets go too: its count stayed for the rest of the process (a notebook that dropped
+    its env trained on one thread afterwards)."""
 
     def __init__(self) -> None:
         self._holders: weakref.WeakSet = weakref.WeakSet()
-        self._original: int | None = None     # kept when its holders were collected unclosed, for the next close
+        self._watched: weakref.WeakSet = weakref.WeakSet()   # envs whose collection is watched (one finalizer each)
+        self._original: int | None = None     # the process's own count while envs hold theirs
 
     def hold(self, env: object, threads: int) -> None:
         """``threads`` for ``env`` (the latest reset's count holds while several envs are open)."""
@@ -88,6 +91,9 @@ class TorchThreads:
         from sim_bridge.online import set_torch_threads
         if self._original is None:
             self._original = torch.get_num_threads()
+        if env not in self._watched:        # once per env, not per close() + reset()
+            weakref.finalize(env, self._put_back_unheld)      # collected without close()
+            self._watched.add(env)
         self._holders.add(env)
         set_torch_threads(threads)
 
@@ -96,7 +102,11 @@ class TorchThreads:
         if env not in self._holders:
             return
         self._holders.discard(env)
-        if not self._holders and self._original is not None:
+        self._put_back_unheld()
+
+    def _put_back_unheld(self) -> None:
+        """The process's own count back once no env holds one (a collected env is no longer in the set)."""
+        if self._original is not None and not any(True for _ in self._holders):
             import torch
             torch.set_num_threads(self._original)
             self._original = None
