@@ -8,12 +8,39 @@ edge_dim=5)`` because self-loop handling adds no parameters.
 """
 from __future__ import annotations
 
+import atexit
+import contextlib
+import os
+import sys
+import tempfile
+
 import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 from torch_geometric.nn import GATv2Conv
 
 LAMBDA_INIT = (0.0, 0.0, 0.0, 1.0)
+_PID = os.getpid()       # the process whose exit removes its template sources (not a child forked from it)
+
+
+def remove_template_sources() -> None:
+    """Delete the source files PyG wrote for this process's template modules (GATv2Conv's ``propagate`` and
+    ``edge_updater``). ``torch_geometric.template.module_from_template`` writes each into the temp dir with
+    ``delete=False``: every process that built or unpickled a GATv2Conv (each run, each pipeline worker, each test)
+    left two files (~14 KB) there for good (2,376 in this machine's /tmp). Called at exit, when nothing reads them
+    any more; the worker process, which exits without interpreter teardown, calls it itself."""
+    if os.getpid() != _PID:
+        return
+    tmp = os.path.realpath(tempfile.gettempdir())
+    for name, module in list(sys.modules.items()):
+        path = getattr(module, "__file__", None)
+        if (name.startswith("torch_geometric.") and path and os.path.basename(path).startswith(f"{name}_")
+                and os.path.dirname(os.path.realpath(path)) == tmp):
+            with contextlib.suppress(OSError):
+                os.remove(path)
+
+
+atexit.register(remove_template_sources)
 
 
 class LaneAwareGATv2(nn.Module):

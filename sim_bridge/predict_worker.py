@@ -37,6 +37,7 @@ from typing import Sequence
 import torch
 from torch_geometric.data import Data
 
+from lagat.lane_gat import remove_template_sources
 from lagat.predictors import prepare_models
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
@@ -109,6 +110,7 @@ def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> N
         if wire is None:
             outbox.close()
             conn.close()
+            remove_template_sources()     # atexit does not run after os._exit
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         raw, failed, seconds = _timed_forward(online, _scenes(wire))
         out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}

@@ -99,3 +99,14 @@ def test_cv_residual_flag_starts_near_constant_velocity(kind):
             p.zero_()
     mu = m(sc)[50][..., :2]
     assert torch.allclose(mu, sc.fut, atol=1e-3)  # constant-velocity scene: residual 0 is exact
+
+
+def test_a_process_that_built_the_model_leaves_no_pyg_template_sources_in_the_temp_dir(tmp_path) -> None:
+    """PyG writes GATv2Conv's generated ``propagate`` / ``edge_updater`` modules into the temp dir and never
+    removes them: every run, worker process and test left two files there (~14 KB) for good."""
+    import os
+    import subprocess
+    import sys
+    code = "from lagat.predictors import load_predictor; load_predictor('lagat')"
+    subprocess.run([sys.executable, "-c", code], check=True, env={**os.environ, "TMPDIR": str(tmp_path)})
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("torch_geometric")]

@@ -128,3 +128,18 @@ def test_a_worker_stopped_before_it_took_the_predictors_leaves_no_sender_writing
         assert not worker.process.is_alive()
         assert not [t for t in threading.enumerate() if t.name == "lagat-predictors"]
     assert errors == []
+
+
+def test_a_worker_process_leaves_no_pyg_template_sources_in_the_temp_dir(monkeypatch, tmp_path) -> None:
+    """The worker unpickles the model, for which PyG writes two modules' sources into the temp dir (never removed);
+    it ends with ``os._exit``, so no exit handler removed them either: each run with the pipeline left two files."""
+    from lagat.predictors import load_predictor
+    monkeypatch.setenv("TMPDIR", str(tmp_path))          # the spawned worker's temp dir
+    worker = PredictionWorker(OnlinePredictor([load_predictor("lagat")]), "process")
+    try:
+        while not worker.ready:
+            worker.poll(block=True)
+    finally:
+        worker.shutdown()
+    assert not worker.process.is_alive()
+    assert not [p.name for p in tmp_path.iterdir() if p.name.startswith("torch_geometric")]
