@@ -17,7 +17,8 @@ REPO = Path(__file__).resolve().parent.parent
 DOCS = [REPO / "README.md", *sorted((REPO / "docs").glob("*.md"))]
 COMMAND = re.compile(r"python -m ([\w.]+)([^;#\n]*)")      # up to a `;` (a shell loop) or a `# comment`
 FLAG = re.compile(r"(?<![\w-])--[A-Za-z][\w.-]*\w")
-TOOL_FLAGS = {"--device.ssm.trajectories", "--lanechange.duration", "--offset.disable-normalization"}  # SUMO's
+TOOL_FLAGS = {"--device.ssm.trajectories", "--lanechange.duration", "--offset.disable-normalization",  # SUMO's
+              "--additional-files", "--fcd-output", "--start", "--quit-on-end"}
 NOT_A_CLI = {"pytest", "pip", "venv"}
 
 
