@@ -17,16 +17,17 @@ import time
 import warnings
 from pathlib import Path
 from types import SimpleNamespace
-from typing import Protocol, Sequence, runtime_checkable
+from typing import TYPE_CHECKING, Protocol, Sequence, runtime_checkable
 
 import torch
 from torch import Tensor, nn
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
-from lagat.checkpoint import CheckpointError, load_checkpoint
-from lagat.model import LAGAT
 from lagat.scene import require_batch
 from lagat.schema import HORIZON_STEPS
+
+if TYPE_CHECKING:     # the model (and PyG under it) is imported where a checkpoint is loaded: not for cv / ca
+    from lagat.model import LAGAT
 
 # the shipped checkpoints (results/reference/), by model name: load_predictor("nolane"), --predictors nolane
 MODEL_FILES = {"lagat": "lagat_finetuned.pt", "nolane": "nolane_finetuned.pt", "lstm": "lstm_finetuned.pt"}
@@ -325,6 +326,7 @@ def load_predictor(name_or_checkpoint: str | Path, name: str | None = None) -> P
         return import_predictor(key, name)
     if key.lower() in BASELINE_NAMES:
         return BASELINE_NAMES[key.lower()]()
+    from lagat.checkpoint import CheckpointError, load_checkpoint
     named = key.lower() in MODEL_FILES
     path = REFERENCE_CHECKPOINT.parent / MODEL_FILES[key.lower()] if named else Path(key)
     if not named and not path.exists():

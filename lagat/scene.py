@@ -3,14 +3,21 @@
 ``build_scene(window, r_max)`` turns a `SceneWindow` (numpy arrays of the N vehicles with a full 30-frame
 history at frame t) into a ``torch_geometric.data.Data`` with exactly the fields of docs/ARCHITECTURE.md.
 Batch scenes with ``torch_geometric.data.Batch.from_data_list`` (edge indices are offset per scene).
+``scene_fields`` is the same scene as plain tensors and ``plain_batch`` batches them as PyG does, without
+importing PyG (~3 s of CPU): what an online run whose predictors are all baselines predicts on.
 """
 from __future__ import annotations
 
 from dataclasses import dataclass
+from types import SimpleNamespace
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
-from torch_geometric.data import Data
+from torch import Tensor
+
+if TYPE_CHECKING:
+    from torch_geometric.data import Data
 
 from .features import node_features
 from .graph import build_edges
@@ -76,6 +83,12 @@ def ids_to_rows(vehicle_id: np.ndarray, ref_id: np.ndarray) -> np.ndarray:
 
 def build_scene(window: SceneWindow, r_max: float) -> Data:
     """Scene graph at one prediction time: node features, edges with features, kinematics, targets."""
+    from torch_geometric.data import Data
+    return Data(**scene_fields(window, r_max))
+
+
+def scene_fields(window: SceneWindow, r_max: float) -> dict[str, Tensor | int]:
+    """``build_scene``'s fields (``num_nodes`` included) as a dict: the scene without PyG's ``Data``."""
     h = np.asarray(window.hist, dtype=np.float64)
     n = h.shape[0]
     feats = node_features(*(h[:, :, _F[f]] for f in HIST_FIELDS))
@@ -96,7 +109,7 @@ def build_scene(window: SceneWindow, r_max: float) -> Data:
         fut = np.zeros((n, T_FUT, 2))
     target = np.ones(n, dtype=bool) if window.target_mask is None else np.asarray(window.target_mask, bool)
     f32 = lambda a: torch.from_numpy(np.ascontiguousarray(a, dtype=np.float32))  # noqa: E731
-    return Data(
+    return dict(
         hist=torch.from_numpy(feats),
         edge_index=torch.from_numpy(edge_index),
         edge_attr=torch.from_numpy(edge_attr),
@@ -107,3 +120,17 @@ def build_scene(window: SceneWindow, r_max: float) -> Data:
         target_mask=torch.from_numpy(target),
         num_nodes=n,
     )
+
+
+def plain_batch(scenes: list[dict[str, Tensor | int]]) -> SimpleNamespace:
+    """``scene_fields`` of several scenes batched as ``Batch.from_data_list`` batches their ``Data`` (node fields
+    concatenated, ``edge_index`` offset, ``batch`` and ``ptr``; one scene stays unbatched, as the online loop
+    keeps a single Data), in a namespace: the baselines read its fields alike, and PyG is never imported."""
+    if len(scenes) == 1:
+        return SimpleNamespace(**scenes[0])
+    sizes = [int(s["num_nodes"]) for s in scenes]
+    ptr = torch.tensor([0, *np.cumsum(sizes)], dtype=torch.long)
+    fields = {k: torch.cat([s[k] for s in scenes]) for k in scenes[0] if k not in ("edge_index", "num_nodes")}
+    fields["edge_index"] = torch.cat([s["edge_index"] + int(p) for s, p in zip(scenes, ptr)], dim=1)
+    return SimpleNamespace(**fields, num_nodes=int(ptr[-1]), ptr=ptr,
+                           batch=torch.repeat_interleave(torch.arange(len(sizes)), torch.tensor(sizes)))

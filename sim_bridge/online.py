@@ -9,6 +9,8 @@ teleported vehicle back on a later edge within the same step, so a teleport need
 
 ``OnlinePredictor`` builds one scene per recording with ``build_scene``, batches them, and runs ONE forward
 pass per predictor per tick (``torch.inference_mode``); predictors that share an R_max share the graphs.
+Where every predictor is a baseline (cv, ca), the same scene fields are batched without PyG
+(``lagat.scene.plain_batch``): such a run never imports torch_geometric, whose import took ~3 s of CPU.
 Both classes hold no SUMO state: the gym env and offline replays feed them frames the same way.
 """
 from __future__ import annotations
@@ -17,17 +19,19 @@ import re
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import numpy as np
 import torch
-from torch_geometric.data import Batch, Data
 
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.predictors import MODEL_FILES, PredictorError, is_import_spec, predictor_r_max
-from lagat.scene import HIST_FIELDS, SceneWindow, build_scene
+from lagat.scene import HIST_FIELDS, SceneWindow, build_scene, plain_batch, scene_fields
 from lagat.schema import HORIZON_STEPS, T_OBS
 from sim_bridge.conflict_prediction import GROUND_TRUTH
 
+if TYPE_CHECKING:
+    from torch_geometric.data import Data
 
 CURRENT_FIELDS = ("length", "width", "is_merge_lane", "leader_id", "follower_id", "leader_gap")
 DEFAULT_R_MAX_M = 50.0   # graph radius when only baselines run (they ignore edges)
@@ -165,6 +169,7 @@ class OnlinePredictor:
         self.predictors = list(predictors)
         model_r = {predictor_r_max(p) for p in predictors} - {None}
         self.default_r_max = r_max or (min(model_r) if model_r else DEFAULT_R_MAX_M)
+        self.plain = all(type(p) in (ConstantVelocity, ConstantAcceleration) for p in predictors)
         self.timing: dict[str, float] = {"scenes": 0.0, **{p.name: 0.0 for p in predictors}}   # seconds
 
     @property
@@ -172,7 +177,11 @@ class OnlinePredictor:
         return [p.name for p in self.predictors]
 
     def scene_batch(self, windows: list[tuple[str, SceneWindow]], r_max: float) -> Data:
-        """THE offline scene code (``build_scene``) per recording, batched (a single scene stays a Data)."""
+        """THE offline scene code (``build_scene``) per recording, batched (a single scene stays a Data); for
+        baselines only (``plain``), its fields batched without PyG."""
+        if self.plain:
+            return plain_batch([scene_fields(w, r_max) for _, w in windows])
+        from torch_geometric.data import Batch
         scenes = [build_scene(w, r_max) for _, w in windows]
         return scenes[0] if len(scenes) == 1 else Batch.from_data_list(scenes)
 
@@ -304,13 +313,13 @@ def load_predictors(spec: list[tuple[str, Path | str | None]]) -> list:
     a synthetic scene by ``lagat.predictors.import_predictor``, which raises ``PredictorError``). A model's name
     promises its kind: ``lstm=FILE`` holding an LA-GAT would put LA-GAT's figures in the LSTM-only row, so it is
     refused (a label is the way)."""
-    from lagat.checkpoint import CheckpointError
     from lagat.predictors import load_predictor
     out = []
     for name, path in spec:
         p = load_predictor(name if path is None else path, name=name)
         kind = getattr(getattr(p, "model", None), "config", None)
         if name in MODEL_FILES and kind is not None and kind.kind != name:
+            from lagat.checkpoint import CheckpointError     # a model was loaded: its module is imported
             raise CheckpointError(f"predictor {name!r}: {path} holds a {kind.kind!r} model, not {name!r}; score it "
                                   f"under a label of its own (e.g. mine={path})")
         p.name = name

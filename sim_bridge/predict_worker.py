@@ -32,14 +32,16 @@ from collections import deque
 from concurrent.futures import Future, ThreadPoolExecutor
 from dataclasses import dataclass
 from multiprocessing.connection import Connection
-from typing import Sequence
+from typing import TYPE_CHECKING, Sequence
 
 import torch
-from torch_geometric.data import Data
 
 from lagat.lane_gat import remove_template_sources
 from lagat.predictors import prepare_models
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
+
+if TYPE_CHECKING:
+    from torch_geometric.data import Data
 
 log = logging.getLogger(__name__)
 PIPELINE_MODES = ("thread", "process")
@@ -78,11 +80,14 @@ def _dumps(obj) -> bytes:
 
 
 def _numpy(batches: dict[float, Data]) -> dict[float, tuple[dict, int]]:
-    return {r: ({k: v.numpy() for k, v in b.to_dict().items() if torch.is_tensor(v)}, int(b.num_nodes))
+    """The batches' tensors as numpy, for the pipe (a ``Data`` / ``Batch``, or a baselines-only run's namespace)."""
+    return {r: ({k: v.numpy() for k, v in (b.to_dict() if hasattr(b, "to_dict") else vars(b)).items()
+                 if torch.is_tensor(v)}, int(b.num_nodes))
             for r, b in batches.items()}
 
 
 def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
+    from torch_geometric.data import Data       # in the worker: the models it serves import PyG anyway
     return {r: Data(**{k: torch.from_numpy(v) for k, v in fields.items()}, num_nodes=n)
             for r, (fields, n) in wire.items()}
 

@@ -40,3 +40,14 @@ def test_help_and_usage_errors_answer_before_torch_loads(cli: str, args: list[st
     assert proc.returncode == rc, proc.stderr
     assert "usage:" in proc.stdout + proc.stderr
     assert proc.stdout.splitlines()[-1] == "heavy: []"
+
+
+def test_a_baselines_only_run_never_imports_torch_geometric(tmp_path: Path) -> None:
+    """cv and ca read a scene's kinematics only: their run batches the scene fields without PyG, whose import
+    (with torch._dynamo under it) took ~3 s of CPU of every such run."""
+    proc = subprocess.run([sys.executable, "-c", HEAVY_AT_EXIT, "sim_bridge.run", "--scenario", "sqm_w2",
+                           "--warmup", "1", "--duration", "4", "--predictors", "cv,ca", "--no-progress",
+                           "--out", str(tmp_path / "run")], cwd=REPO, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    assert (tmp_path / "run" / "metrics.json").is_file()
+    assert proc.stdout.splitlines()[-1] == "heavy: ['matplotlib', 'torch']"

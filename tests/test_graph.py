@@ -10,7 +10,7 @@ from torch_geometric.data import Batch
 
 from lagat.features import node_features
 from lagat.graph import R_LEFT, R_MERGING, R_RIGHT, R_SAME, build_edges
-from lagat.scene import SceneWindow, build_scene
+from lagat.scene import SceneWindow, build_scene, plain_batch, scene_fields
 
 NONE = np.array([-1])
 
@@ -205,3 +205,18 @@ def test_batch_offsets_edges():
     assert batch.num_nodes == 5 and batch.hist.shape == (5, 30, 6)
     assert torch.equal(batch.edge_index[:, a.edge_index.shape[1]:], b.edge_index + 3)
     assert batch.batch.tolist() == [0, 0, 0, 1, 1]
+
+
+def test_plain_batch_holds_what_pyg_batches():
+    """A baselines-only online run batches ``scene_fields`` without PyG (``plain_batch``): every field as
+    ``Batch.from_data_list`` gives it (edge indices offset, ``batch`` and ``ptr``), one scene as its own Data."""
+    windows = [_window(3, seed=1)[0], _window(2, seed=2)[0]]
+    pyg = Batch.from_data_list([build_scene(w, 5.0) for w in windows])
+    plain = plain_batch([scene_fields(w, 5.0) for w in windows])
+    assert set(vars(plain)) == set(pyg.keys()) and plain.num_nodes == pyg.num_nodes == 5
+    for key in set(pyg.keys()) - {"num_nodes"}:
+        assert torch.equal(getattr(plain, key), getattr(pyg, key)), key
+    one = build_scene(windows[0], 5.0)
+    single = plain_batch([scene_fields(windows[0], 5.0)])
+    assert set(vars(single)) == set(one.keys()) and not hasattr(single, "ptr")
+    assert all(torch.equal(getattr(single, k), getattr(one, k)) for k in one.keys() if k != "num_nodes")
