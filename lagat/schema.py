@@ -9,8 +9,12 @@ imports neither torch nor SUMO: a CLI can offer them in its arguments before it 
 """
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import numpy as np
-import pandas as pd
+
+if TYPE_CHECKING:     # pandas is imported where a table is made canonical: not for a CLI's --help
+    import pandas as pd
 
 FRAME_RATE_HZ = 10.0
 DT = 1.0 / FRAME_RATE_HZ

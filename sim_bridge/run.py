@@ -18,11 +18,9 @@ import sys
 import threading
 import time
 from pathlib import Path
-from typing import Iterator, NoReturn, Sequence, TextIO
+from typing import TYPE_CHECKING, Iterator, NoReturn, Sequence, TextIO
 
 import numpy as np
-import pandas as pd
-from tqdm import tqdm
 
 from lagat.atomic import OutputFolderError, WriteError, writable_folder
 from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name, write_failed
@@ -32,10 +30,10 @@ from sim_bridge import calibration, run_folder as rf
 from sim_bridge.network import role_notes
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
-from sim_bridge.simulation import (COLLISIONS_XML, SSM_XML, SUMO_LOG, Simulation, SimulationError,
-                                   cut_short_outputs)
 from sim_bridge.sumo_backend import BackendError, check_backend
-from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
+
+if TYPE_CHECKING:     # libsumo (simulation), pandas (ssm_device) and tqdm are imported where a run needs them,
+    from sim_bridge.simulation import Simulation     # so --help and a usage error answer without them
 
 
 #: the signals that stop a run between two steps, as partial_reason names them: Ctrl-C, the SIGTERM of `kill`,
@@ -183,6 +181,9 @@ def run(config: ScenarioConfig, out_dir: Path | str, observers: Sequence[StepObs
 def _run_in(config: ScenarioConfig, out: Path, observers: Sequence[StepObserver], progress: bool, quiet: bool,
             ssm: bool, command: list[str] | None, backend: str) -> dict:
     """``run``'s body, in a run folder this process holds."""
+    from tqdm import tqdm
+
+    from sim_bridge.simulation import Simulation, SimulationError
     removed = rf.clear_run_outputs(out, keep=(config.source, config.routes_file, config.net))
     if any(p.name == rf.CONFIG_JSON for p in removed):   # an earlier run's folder: say that it is replaced
         print(f"note: {out} held an earlier run; its files are replaced by this run's", file=sys.stderr)
@@ -263,6 +264,7 @@ def _close_outputs(writer: rf.TrajectoryWriter | None, out: Path) -> WriteError 
     """Close the trajectory file (SUMO has closed its outputs) and check SUMO's: a ``WriteError`` naming each file
     that could not be written to its end (a full disk), None when all were. A trajectory file that failed is
     removed, which gives the run's last files (metrics.json) the room it took."""
+    from sim_bridge.simulation import cut_short_outputs
     failures = []
     try:
         if writer is not None:
@@ -323,6 +325,10 @@ def interrupted_exit_code(metrics: dict) -> int:
 
 def _finish(config: ScenarioConfig, sim: Simulation, meta: RunMeta, stats: _SpeedStats, steps_done: int,
             wall: float, partial_reason: str | None, observers: Sequence[StepObserver], ssm: bool = True) -> dict:
+    import pandas as pd
+
+    from sim_bridge.simulation import COLLISIONS_XML, SSM_XML, SUMO_LOG
+    from sim_bridge.ssm_device import count_emergency_brakes, parse_collisions, read_ssm, ssm_summary
     out = meta.out_dir
     ids = sim.stream.ids if sim.stream is not None else {}
     conflicts, steps = read_ssm(out / SSM_XML, ids, window_start=config.warmup_s, clock_offset=config.step_s)
@@ -605,6 +611,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.exit(2, f"error: {exc}\n")
     if note:
         print(f"note: {note}", file=sys.stderr)
+    from sim_bridge.simulation import SimulationError
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command, backend=args.backend)

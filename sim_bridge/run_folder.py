@@ -12,16 +12,17 @@ import fcntl
 import json
 import os
 from pathlib import Path
-from typing import Any, Callable, Iterable, Iterator
+from functools import cache
+from typing import TYPE_CHECKING, Any, Callable, Iterable, Iterator
 
 import numpy as np
-import pandas as pd
-import pyarrow as pa
-import pyarrow.parquet as pq
 
 from lagat.atomic import WriteError, atomic_write, atomic_write_text, temp_path, writable_folder, write_error
 from lagat.provenance import file_digest
 from lagat.schema import CANONICAL_COLUMNS, CANONICAL_DTYPES, SchemaError
+
+if TYPE_CHECKING:     # pandas and pyarrow are imported where a table is read or written: not for --help
+    import pandas as pd
 
 METRICS_JSON = "metrics.json"
 SUMMARY_MD = "summary.md"
@@ -150,6 +151,9 @@ def read_parquet(file: Path, error: type[ValueError] = ValueError, columns: Iter
 
     Arrow's memory pool keeps the pages of the decoded file (about as much again as the table) after the
     conversion; they are handed back to the system, where the analysis that follows can use them."""
+    import pandas as pd
+    import pyarrow as pa
+    import pyarrow.parquet as pq
     try:
         if columns is not None:
             columns, names = list(columns), pq.read_schema(file).names
@@ -204,8 +208,12 @@ def merge_sections(base: dict, extra: dict) -> dict:
     return out
 
 
-_ARROW_TYPES = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
-TRAJ_SCHEMA = pa.schema([(c, _ARROW_TYPES[CANONICAL_DTYPES[c]]) for c in CANONICAL_COLUMNS])
+@cache
+def trajectory_schema():
+    """The arrow schema of trajectories.parquet: the canonical columns and their dtypes."""
+    import pyarrow as pa
+    types = {"string": pa.string(), "int64": pa.int64(), "float64": pa.float64(), "bool": pa.bool_()}
+    return pa.schema([(c, types[CANONICAL_DTYPES[c]]) for c in CANONICAL_COLUMNS])
 
 
 def read_trajectories(path: Path, columns: Iterable[str], error: type[ValueError] = SchemaError) -> pd.DataFrame:
@@ -225,12 +233,13 @@ class TrajectoryWriter:
     """
 
     def __init__(self, path: Path, flush_rows: int = 200_000) -> None:
+        import pyarrow.parquet as pq
         self.path = Path(path)
         self.flush_rows = flush_rows
         self._failed = False
         self._tmp = self._guarded(lambda: temp_path(self.path))
         try:
-            self._writer = self._guarded(lambda: pq.ParquetWriter(self._tmp, TRAJ_SCHEMA))
+            self._writer = self._guarded(lambda: pq.ParquetWriter(self._tmp, trajectory_schema()))
         except WriteError:
             self._tmp.unlink(missing_ok=True)
             raise
@@ -258,9 +267,11 @@ class TrajectoryWriter:
     def flush(self) -> None:
         if not self._buf or self._failed:
             return
+        import pyarrow as pa
         cols = {c: np.concatenate([f[c] for f in self._buf]) for c in CANONICAL_COLUMNS}
-        table = pa.table({c: pa.array(cols[c], type=TRAJ_SCHEMA.field(c).type) for c in CANONICAL_COLUMNS},
-                         schema=TRAJ_SCHEMA)
+        schema = trajectory_schema()
+        table = pa.table({c: pa.array(cols[c], type=schema.field(c).type) for c in CANONICAL_COLUMNS},
+                         schema=schema)
         self._guarded(lambda: self._writer.write_table(table))
         self.rows += table.num_rows
         self._buf, self._buf_rows = [], 0

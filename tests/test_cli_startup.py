@@ -17,7 +17,9 @@ sys.argv = sys.argv[1:]
 try:
     runpy.run_module(sys.argv[0], run_name="__main__", alter_sys=True)
 finally:
-    print("heavy:", sorted({m.partition(".")[0] for m in sys.modules} & {"torch", "torch_geometric", "matplotlib"}))
+    top = {m.partition(".")[0] for m in sys.modules}
+    print("sumo and tables:", sorted(top & {"libsumo", "pandas", "pyarrow"}))
+    print("heavy:", sorted(top & {"torch", "torch_geometric", "matplotlib"}))
 """
 
 
@@ -51,3 +53,14 @@ def test_a_baselines_only_run_never_imports_torch_geometric(tmp_path: Path) -> N
     assert proc.returncode == 0, proc.stderr
     assert (tmp_path / "run" / "metrics.json").is_file()
     assert proc.stdout.splitlines()[-1] == "heavy: ['matplotlib', 'torch']"
+
+
+def test_run_help_answers_before_sumo_and_pandas_load() -> None:
+    """``sim_bridge.run --help`` (and a usage error) imports neither libsumo nor pandas / pyarrow: they took ~0.7 s
+    of CPU, ~3 s of wall on the loaded two-core VM, before the usage text."""
+    for args, rc in ((["--help"], 0), (["--predict-every", "0", "--scenario", "sqm_w2"], 2)):
+        proc = subprocess.run([sys.executable, "-c", HEAVY_AT_EXIT, "sim_bridge.run", *args], cwd=REPO,
+                              capture_output=True, text=True, timeout=120)
+        assert proc.returncode == rc, proc.stderr
+        assert "usage:" in proc.stdout + proc.stderr
+        assert proc.stdout.splitlines()[-2:] == ["sumo and tables: []", "heavy: []"]
