@@ -25,6 +25,7 @@ import os
 import pickle
 import queue
 import signal
+import sys
 import threading
 import time
 import warnings
@@ -36,7 +37,6 @@ from typing import TYPE_CHECKING, Sequence
 
 import torch
 
-from lagat.lane_gat import remove_template_sources
 from lagat.predictors import prepare_models
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
@@ -115,7 +115,9 @@ def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> N
         if wire is None:
             outbox.close()
             conn.close()
-            remove_template_sources()     # atexit does not run after os._exit
+            lane_gat = sys.modules.get("lagat.lane_gat")   # only where a graph model was built: not imported
+            if lane_gat is not None:                      # for it (baselines alone never load PyG)
+                lane_gat.remove_template_sources()        # atexit does not run after os._exit
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
         raw, failed, seconds = _timed_forward(online, _scenes(wire))
         out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
