@@ -7,8 +7,8 @@ question; pooling them is what the README means by "a study of conflicts should 
 FDE and precision / recall / F1 are over every sample / (tick, pair) instance of every run; the paired
 differences resample whole vehicles as one run's ``prediction_paired`` and ``paired_f1`` do, stratified by
 run (each run's vehicles are drawn from that run, so every resample keeps each run's vehicle count: the runs
-are independent experiments of fixed size; a vehicle id in two runs is two vehicles), so pooling one run
-gives that run's own figures.
+are independent experiments of fixed size; a vehicle id in two runs is two vehicles; the strata in scenario and
+seed order, ``strata``, whatever the order the runs are given in), so pooling one run gives that run's own figures.
 
 Input: run folders (``metrics.json`` and the files ``prediction_vehicles.parquet``, ``conflict_pairs.parquet``
 and ``conflict_leads.parquet`` the closed loop writes; with ``ssm_pairs_ours.csv`` / ``ssm_pairs_device.csv``
@@ -226,6 +226,14 @@ def pool(runs: list[ScoredRun], allow_partial: bool = False, reference: str | No
             "ssm_agreement": pool_agreement(runs), "conflict_prediction": pool_conflicts(runs, ref)}
 
 
+def strata(runs: list[ScoredRun]) -> list[tuple[int, ScoredRun]]:
+    """(stratum, run) in one fixed order, scenario then seed then the rest of the run's traffic, whatever order
+    the runs were given in: the stratum is part of each vehicle's key, and the keys order the bootstrap's draws,
+    so ``pool B A`` gave other intervals than ``pool A B`` (and a sweep's folder, listed seed1, seed10, seed2,
+    other ones than its runs named in seed order)."""
+    return list(enumerate(sorted(runs, key=lambda r: (r.scenario, r.seed, r.simulation))))
+
+
 def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
     """Pooled ``prediction`` (per predictor and horizon: samples, mean ADE / FDE) and ``prediction_paired``
     (the reference − each other predictor, ``paired_bootstrap`` over the vehicles of all runs, drawn within
@@ -233,7 +241,7 @@ def pool_prediction(runs: list[ScoredRun], reference: str) -> dict:
     order = [list(pd.unique(r.vehicles["predictor"])) for r in runs]
     names = _reference_first([n for n in order[0] if all(n in o for o in order)], reference)
     table = pd.concat([r.vehicles.assign(vehicle=cluster_keys(i, r.vehicles["vehicle"]))
-                       for i, r in enumerate(runs)], ignore_index=True)
+                       for i, r in strata(runs)], ignore_index=True)
     prediction: dict = {}
     paired: dict = {}
     for h in HORIZONS:
@@ -258,7 +266,7 @@ def pool_agreement(runs: list[ScoredRun]) -> dict | None:
         return None
     tables = []
     for k in (0, 1):
-        parts = [_pair_keys(r.ssm_pairs[k], i) for i, r in enumerate(runs) if len(r.ssm_pairs[k])]
+        parts = [_pair_keys(r.ssm_pairs[k], i) for i, r in strata(runs) if len(r.ssm_pairs[k])]
         tables.append(pd.concat(parts, ignore_index=True) if parts else pd.DataFrame())
     sec = agreement(*tables)
     sec.update(method=f"the pair tables of {len(runs)} runs pooled (each: ssm_events on chunks of its streamed "
@@ -274,7 +282,7 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
     common = set.intersection(*(set(r.predictors) for r in runs))
     names = _reference_first([n for n in runs[0].predictors if n in common], reference)
     compared = [n for n in names if n != GROUND_TRUTH]
-    table = pd.concat([_pair_keys(r.pairs, i) for i, r in enumerate(runs)], ignore_index=True)
+    table = pd.concat([_pair_keys(r.pairs, i) for i, r in strata(runs)], ignore_index=True)
     first = runs[0].section
     out: dict = {"dropped": sorted({n for r in runs for n in r.predictors} - common),
                  "ttc_threshold_s": first["ttc_threshold_s"], "drac_threshold_mps2": first["drac_threshold_mps2"],
@@ -293,7 +301,7 @@ def pool_conflicts(runs: list[ScoredRun], reference: str) -> dict:
             mine = rows[rows["predictor"] == name]
             tp, fp, fn = (int(mine[c].sum()) for c in ("tp", "fp", "fn"))
             prec, rec, f1 = precision_recall_f1(tp, fp, fn)
-            leads = pd.concat([_pair_keys(_detections(r, name, h), i) for i, r in enumerate(runs)])
+            leads = pd.concat([_pair_keys(_detections(r, name, h), i) for i, r in strata(runs)])
             detected.append(leads)
             out.setdefault(name, {})[h] = {
                 "precision": prec, "recall": rec, "f1": f1, "tp": tp, "fp": fp, "fn": fn,
@@ -400,7 +408,7 @@ def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
     from sim_bridge import loop_plots
     try:
         cp = pooled["conflict_prediction"]
-        leads = pd.concat([_pair_keys(r.leads, i) for i, r in enumerate(runs)], ignore_index=True)
+        leads = pd.concat([_pair_keys(r.leads, i) for i, r in strata(runs)], ignore_index=True)
         run = runs_label(runs, pooled["partial"])
         return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png", run),
                 loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png", run),

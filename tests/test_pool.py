@@ -193,3 +193,21 @@ def test_the_pooled_summary_gives_the_runs_tick_spacing(tmp_path: Path) -> None:
     assert "(the first tick of every 10 steps, 9–12 steps apart)" in pooled_markdown(pool([one, two]))
     del two.section["spacing_steps"]                     # a run made before the spacing was recorded
     assert "(every 10 steps)" in pooled_markdown(pool([one, two]))
+
+
+def test_the_pooled_figures_do_not_depend_on_the_order_the_runs_are_given_in(tmp_path: Path) -> None:
+    """The run's place in the list was its stratum, part of every vehicle's key, and the keys order the bootstrap's
+    draws: ``pool B A`` gave other intervals (and P) than ``pool A B`` of the same runs (on three real sqm_w2 runs
+    29 of 274 values of pooled.json moved). Now the strata follow scenario and seed; only the runs' listing and the
+    default reference (the first run's first predictor) follow the order given."""
+    rng = np.random.default_rng(3)
+
+    def run(name: str, n_vehicles: int) -> ScoredRun:
+        errors = {p: {v: (10, float(rng.uniform(1, 5))) for v in range(1, n_vehicles + 1)} for p in ("a", "b")}
+        rows = [(p, v, v + 1, *map(int, rng.integers(0, 3, 3))) for p in ("a", "b") for v in range(1, n_vehicles)]
+        return _run(tmp_path, name, rows, vehicles=_vehicles(errors))
+
+    runs = [run("one", 6), run("three", 9), run("seven", 5)]
+    given, turned = pool(runs, reference="a"), pool(runs[::-1], reference="a")
+    assert given.pop("runs") == turned.pop("runs")[::-1]
+    assert given == turned
