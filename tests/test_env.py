@@ -734,3 +734,31 @@ def test_the_default_ego_of_a_routes_file_scenario_is_its_first_passenger_vtype(
         assert libsumo.vehicle.getLength("lagat_ego") == pytest.approx(4.5)
     finally:
         env.close()
+
+
+def test_a_vector_env_of_the_trained_model_starts_and_steps(checkpoint: Path, tmp_path: Path) -> None:
+    """gymnasium makes one env in the main process first (for the spaces): its model loading ran torch's OpenMP
+    pool, and each worker then forked from that process hung for ever in its own model's ``load_state_dict``
+    (the vector env of the default predictor never started; ``predictor="none"`` loads no model). Workers are
+    spawned now."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    script = tmp_path / "vec.py"
+    script.write_text("import numpy as np\nfrom sim_bridge.envs.merge_zone import make_vector_env\n"
+                      "if __name__ == '__main__':\n"
+                      f"    vec = make_vector_env(1, checkpoint={str(checkpoint)!r}, warmup_s=10.0, duration_s=1.0)\n"
+                      "    obs, _ = vec.reset(seed=3)\n"
+                      "    obs, *_ = vec.step(np.zeros((1, 1), np.float32))\n"
+                      "    vec.close()\n"
+                      "    print('stepped', obs.shape)\n")
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True)      # its own group: a hung worker is ended with it
+    try:
+        out, err = proc.communicate(timeout=90)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        pytest.fail("the vector env did not start within 90 s (a worker hung)")
+    assert proc.returncode == 0 and "stepped (1," in out, err[-2000:]

@@ -708,7 +708,8 @@ def _remove_and_terminate(signum: int, frame: object) -> None:
 
 def make_vector_env(num_envs: int = 1, **kwargs: Any) -> "MergeZoneVectorEnv":
     """``num_envs`` MergeZone envs, each in a process of its own (``MergeZoneVectorEnv``, an ``AsyncVectorEnv``);
-    ``kwargs`` go to ``gymnasium.make`` (config keys, ``render_mode``, ``max_episode_steps``).
+    ``kwargs`` go to ``gymnasium.make`` (config keys, ``render_mode``, ``max_episode_steps``). Workers are spawned
+    (a script needs the ``__main__`` guard): forked after the main process loaded a model, they hung.
 
     The env's ``vector_entry_point``, so that ``gymnasium.make_vec(id, num_envs=N)`` works: without one
     make_vec defaults to ``SyncVectorEnv``, all envs in one process, where libsumo runs one simulation, so each
@@ -736,7 +737,9 @@ class MergeZoneVectorEnv(gym.vector.AsyncVectorEnv):
         # the module-qualified id registers the env in a worker that did not inherit the registry (spawn)
         make = partial(gym.make, "sim_bridge.envs:lagat/MergeZone-v0", **{**kwargs, "temp_dir": folder})
         try:
-            super().__init__([make] * num_envs)
+            # spawned, not forked: gymnasium makes one env here first (for the spaces), whose model loading runs
+            # torch's OpenMP pool, and a worker forked after that hung in its own model's load_state_dict
+            super().__init__([make] * num_envs, context="spawn")
         except BaseException:
             self._remove_folder()
             raise
