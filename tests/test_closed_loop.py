@@ -427,8 +427,8 @@ def test_teleported_vehicles_are_masked_even_when_they_never_leave_the_frame(tmp
 
 def test_nan_prediction_is_logged_and_skipped(tmp_path: Path) -> None:
     model = LAGAT(ModelConfig(kind="lagat"))
-    with torch.no_grad():                      # a real forward pass that yields NaN on every tick
-        model.heads.heads["50"].mlp[2].bias.fill_(float("nan"))
+    with torch.no_grad():     # a real forward pass that overflows on every tick (a checkpoint's NaN weights are refused)
+        model.heads.heads["50"].mlp[2].weight.fill_(3.0e38)
     ck = save_checkpoint(tmp_path / "nan.pt", model, r_max=30.0)
     net = build_lane_drop_net(tmp_path / "net")
     routes = write_flow_routes(tmp_path / "r.rou.xml", end=30)
