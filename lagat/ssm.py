@@ -6,7 +6,8 @@ step where both are present, vectorised over pairs and steps:
 - collision (bbox): axis-aligned boxes in the road frame overlap (|Δx| < (Lᵢ+Lⱼ)/2 and |Δy| < (Wᵢ+Wⱼ)/2);
 - TTC, for j ahead of i (Δx = xⱼ − xᵢ > 0) with lateral overlap (|Δy| < (Wᵢ+Wⱼ)/2):
   gap = Δx − (Lᵢ+Lⱼ)/2 (bumper to bumper), closing = vᵢ − vⱼ (longitudinal speeds from the
-  trajectories, below), TTC = gap / closing when gap > 0 and closing > 0; violation if TTC < ``ttc_thr``;
+  trajectories, below), TTC = gap / closing when gap > 0 and closing > ``CLOSING_EPS`` (1e-6 m/s: below it
+  the closing is the line fit's round-off, so equal speeds have no TTC); violation if TTC < ``ttc_thr``;
 - DRAC = closing² / (2·gap) under the same conditions; exceedance if > ``drac_thr``.
 Longitudinal speeds are the slope of a least-squares line through the positions of the steps k − m … k + m
 (m = ``SPEED_HALF_WINDOW``, present steps only; ``start`` = positions at t, when given, is one more point
@@ -20,6 +21,8 @@ finite differences (RMS 0.04 / 0.07 vs 0.08 / 0.11 m/s on sqm_w2 / sqm_w1). m = 
 differences vₖ = (xₖ − xₖ₋₁)/dt (v₀ = v₁, or (x₀ − x_t)/dt with ``start``), for comparison. Results are per
 target (booleans and first-event step) and per pair (min TTC, max DRAC, first-event steps) so that the closed
 loop can compare pairs with SUMO's SSM device.
+A scene with no vehicles or no steps has no events; a non-finite position at a present step (or in
+``start``) is a ``ValueError`` naming it (it used to drop the pair from every SSM silently).
 """
 from __future__ import annotations
 
@@ -29,6 +32,9 @@ import numpy as np
 
 SSM_KINDS = ("collision_centre", "collision_bbox", "ttc_violation", "drac_exceedance")
 SPEED_HALF_WINDOW = 2      # steps each side of the local line fit that gives the speeds (see above)
+# closing speeds at or below this (m/s) are the line fit's round-off, not closing: two vehicles at the same
+# 27.7 m/s got a "closing" of ~1e-11 m/s and a finite TTC of 3.6e12 s instead of none
+CLOSING_EPS = 1e-6
 
 
 def _np(a, dtype=None) -> np.ndarray:
@@ -38,7 +44,9 @@ def _np(a, dtype=None) -> np.ndarray:
 
 
 def _first_step(flags: np.ndarray) -> np.ndarray:
-    """First True index along the last axis, -1 where none."""
+    """First True index along the last axis, -1 where none (also for no steps at all)."""
+    if flags.shape[-1] == 0:
+        return np.full(flags.shape[:-1], -1, dtype=np.int64)
     any_ = flags.any(axis=-1)
     return np.where(any_, flags.argmax(axis=-1), -1)
 
@@ -46,7 +54,7 @@ def _first_step(flags: np.ndarray) -> np.ndarray:
 def _first_over_others(pair_first: np.ndarray) -> np.ndarray:
     """Per target i: earliest first-event step over all j (``pair_first [N, N]`` with -1 = none)."""
     big = np.iinfo(np.int64).max
-    m = np.where(pair_first >= 0, pair_first, big).min(axis=1)
+    m = np.where(pair_first >= 0, pair_first, big).min(axis=1, initial=big)     # initial: N = 0
     return np.where(m == big, -1, m)
 
 
@@ -142,6 +150,19 @@ def candidate_pairs(y: np.ndarray, present: np.ndarray, half_w: np.ndarray, marg
     return np.nonzero(ok)
 
 
+def _require_finite(traj: np.ndarray, present: np.ndarray, start: np.ndarray | None) -> None:
+    """A NaN / inf position at a present step (or in ``start``) would drop the pair from every SSM at every
+    step without a word (its comparisons are all False): an error naming the first one instead."""
+    bad = present & ~np.isfinite(traj).all(axis=-1)
+    if bad.any():
+        i, k = (int(a[0]) for a in np.nonzero(bad))
+        raise ValueError(f"ssm_events: traj has a non-finite position at {int(bad.sum())} present step(s), first "
+                         f"vehicle row {i} step {k}: {traj[i, k].tolist()} (mark absent steps False in present)")
+    if start is not None and not np.isfinite(start).all():
+        i = int(np.nonzero(~np.isfinite(start).all(axis=-1))[0][0])
+        raise ValueError(f"ssm_events: start has a non-finite position at vehicle row {i}: {start[i].tolist()}")
+
+
 def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: float = 1.5,
                drac_thr: float = 3.4, collision_dist: float = 2.0, start=None, rows=None,
                speed_half_window: int = SPEED_HALF_WINDOW) -> SSMEvents:
@@ -160,9 +181,10 @@ def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: floa
     width = _np(width, np.float64).reshape(n)
     present = np.ones((n, t), bool) if present is None else _np(present, bool).reshape(n, t)
     rows = np.ones(n, bool) if rows is None else _np(rows, bool).reshape(n)
+    start = None if start is None else _np(start, np.float64).reshape(n, 2)
+    _require_finite(traj, present, start)
     x, y = traj[..., 0], traj[..., 1]
-    vx, vok = longitudinal_speed(x, present, dt, None if start is None else _np(start, np.float64)[:, 0],
-                                 speed_half_window)
+    vx, vok = longitudinal_speed(x, present, dt, None if start is None else start[:, 0], speed_half_window)
 
     half_w_all = 0.5 * (width[:, None] + width[None, :])
     i, j = candidate_pairs(y, present, half_w_all, collision_dist, rows) if t else (np.zeros(0, int),) * 2
@@ -176,7 +198,7 @@ def ssm_events(traj, length, width, present=None, dt: float = 0.1, ttc_thr: floa
     bbox = both & lat & (np.abs(dx) < half_l)
     gap = dx - half_l
     closing = vx[i] - vx[j]
-    follow = both & lat & (dx > 0) & (gap > 0) & (closing > 0) & vok[i] & vok[j]
+    follow = both & lat & (dx > 0) & (gap > 0) & (closing > CLOSING_EPS) & vok[i] & vok[j]
     safe_gap = np.where(follow, gap, 1.0)
     ttc = np.where(follow, safe_gap / np.where(follow, closing, 1.0), np.inf)
     drac = np.where(follow, closing * closing / (2.0 * safe_gap), 0.0)

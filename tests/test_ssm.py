@@ -169,3 +169,52 @@ def test_many_pairs_vectorised_and_pairs_listing():
 def test_bad_shape_is_clear_error():
     with pytest.raises(ValueError, match=r"\[N, T, 2\]"):
         ssm_events(np.zeros((3, 5)), np.ones(3), np.ones(3))
+
+
+def test_equal_speeds_have_no_ttc_at_any_speed_or_place():
+    # the line fit's round-off made a "closing" of ~1e-11 m/s out of two equal speeds: TTC 3.6e12 s, not none
+    for v in (10.0, 25.3, 27.7):
+        for x0 in (0.0, 300.0, 1000.0):
+            for steps in (50, 600):
+                traj, length, width = _pair(x0, v, x0 + 20.0, v, steps=steps)
+                ev = ssm_events(traj, length, width, dt=DT)
+                assert np.isinf(ev.min_ttc).all() and (ev.max_drac == 0).all() and ev.pairs() == [], (v, x0, steps)
+
+
+def test_no_vehicles_or_no_steps_give_no_events():
+    for n, t in ((0, 30), (0, 0), (2, 0)):
+        ev = ssm_events(np.zeros((n, t, 2)), np.full(n, L), np.full(n, W), dt=DT)
+        assert ev.min_ttc.shape == ev.max_drac.shape == (n, n) and np.isinf(ev.min_ttc).all()
+        assert ev.ttc_violation.shape == (n,) and not ev.ttc_violation.any() and ev.pairs() == []
+        assert all((f == -1).all() and f.shape == (n,) for f in ev.first_step.values())
+        assert all(f.shape == (n, n) for f in ev.pair_first_step.values())
+
+
+def test_non_finite_position_at_a_present_step_is_a_clear_error():
+    traj, length, width = _pair(0.0, 20.0, 30.0, 10.0)
+    traj[1, 10:] = np.nan                        # the leader's positions after it left
+    present = np.ones((2, 50), bool)
+    present[1, 10:] = False
+    masked = ssm_events(traj, length, width, present, dt=DT)
+    assert math.isclose(masked.min_ttc[0, 1], 1.6, rel_tol=1e-9)    # steps 0-9 still count: gap 16 m at step 9
+    with pytest.raises(ValueError, match=r"traj has a non-finite position at 40 present step\(s\), first "
+                                         r"vehicle row 1 step 10"):
+        ssm_events(traj, length, width, dt=DT)   # was: the pair dropped from every SSM, silently
+    with pytest.raises(ValueError, match=r"start has a non-finite position at vehicle row 0"):
+        ssm_events(traj[:, :10], length, width, dt=DT, start=np.array([[np.nan, 0.0], [29.0, 0.0]]))
+
+
+def test_edge_values_follow_the_definition():
+    # one step, speeds from ``start``: bumper gap 15 m closing 10 m/s → TTC exactly 1.5 s: not a violation ("<")
+    traj, length, width = _pair(0.0, 20.0, 20.0, 10.0, steps=1)       # centres 2 and 21 m, lengths 4 m
+    back = np.array([[2.0, 0.0], [1.0, 0.0]])                          # one step's travel at 20 / 10 m/s
+    ev = ssm_events(traj, length, width, dt=DT, start=traj[:, 0] - back)
+    assert ev.min_ttc[0, 1] == 1.5 and not ev.ttc_violation[0]
+    # overlapping boxes (gap ≤ 0) closing: a bbox collision, no TTC / DRAC (SUMO's device: TTC 0, DRAC NA)
+    ev = ssm_events(*_pair(0.0, 20.0, 3.0, 10.0, steps=5), dt=DT)
+    assert ev.collision_bbox[0] and np.isinf(ev.min_ttc[0, 1]) and ev.max_drac[0, 1] == 0.0
+    # a 1 nm gap closing at 10 m/s: a finite, tiny TTC and a huge DRAC, without a warning
+    traj, length, width = _pair(0.0, 20.0, 5.0 + 1e-9, 10.0, steps=1)   # gap 1e-9 m
+    with np.errstate(all="raise"):
+        ev = ssm_events(traj, length, width, dt=DT, start=traj[:, 0] - back)
+    assert 0 < ev.min_ttc[0, 1] < 1e-9 and ev.max_drac[0, 1] > 1e9 and ev.drac_exceedance[0]
