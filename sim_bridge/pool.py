@@ -23,8 +23,8 @@ every run; the reference is the first run's first predictor, or ``--reference NA
 several predictors can be read paired against any of them); the others are listed as dropped. The median
 lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``), and the paired lead
 difference over the conflicts both predictors detected in any run (``paired_leads``). ``--out DIR``
-writes ``pooled.json``, ``pooled.md``, ``provenance.json`` (the files read, with each run's own provenance) and
-a run's by-horizon and lead-time figures (``--no-plots``: none).
+writes ``pooled.md``, ``provenance.json`` (the files read, with each run's own provenance), a run's by-horizon
+and lead-time figures (``--no-plots``: none) and last ``pooled.json`` (``write_pooled``).
 """
 from __future__ import annotations
 
@@ -50,6 +50,7 @@ from sim_bridge.ssm_agreement import agreement, agreement_lines
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
 SSM_COLUMNS = ("a", "b", "min_ttc", "cls")      # what ssm_agreement.agreement reads of a pair table
+POOL_FIGURES = ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "conflict_leads.png")   # pool_plots'
 
 
 class PoolError(ValueError):
@@ -410,9 +411,10 @@ def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
         cp = pooled["conflict_prediction"]
         leads = pd.concat([_pair_keys(r.leads, i) for i, r in strata(runs)], ignore_index=True)
         run = runs_label(runs, pooled["partial"])
-        return [loop_plots.prediction_by_horizon(pooled["prediction"], out / "prediction_by_horizon.png", run),
-                loop_plots.conflict_pr_by_horizon(cp, out / "conflict_pr_by_horizon.png", run),
-                loop_plots.conflict_leads(leads, scored_predictors(cp), out / "conflict_leads.png", run)]
+        by_horizon, pr, lead = (out / name for name in POOL_FIGURES)
+        return [loop_plots.prediction_by_horizon(pooled["prediction"], by_horizon, run),
+                loop_plots.conflict_pr_by_horizon(cp, pr, run),
+                loop_plots.conflict_leads(leads, scored_predictors(cp), lead, run)]
     except Exception as exc:   # a plot must never cost the pooled figures
         print(f"warning: pooled plots failed: {exc}", file=sys.stderr)
         return []
@@ -456,13 +458,28 @@ def _main(args: argparse.Namespace) -> int:
         return 2
     text = pooled_markdown(pooled)
     if args.out:
-        rf.write_json(args.out / "pooled.json", pooled)
-        atomic_write_text(args.out / "pooled.md", text)
-        rf.write_json(args.out / rf.PROVENANCE_JSON, prov)
-        if not args.no_plots:
-            pool_plots(pooled, runs, args.out)
+        write_pooled(args.out, pooled, text, prov, runs if not args.no_plots else None)
     print(text, end="")
     return 0
+
+
+def write_pooled(out: Path, pooled: dict, text: str, prov: dict, runs: list[ScoredRun] | None) -> None:
+    """pooled.md, provenance.json, the figures (of ``runs``; None: none) and last pooled.json into ``out``.
+
+    pooled.json marks a whole pool, as results.json an evaluation (``lagat.evaluate.write_outputs``): the earlier
+    one and its figures are removed first, so that a write that fails (a full disk) or an interrupt leaves no
+    pooled.json beside files of another pool, and a figure that is not drawn (``--no-plots``, a failed plot) none
+    of another pool's; the ``WriteError`` says so."""
+    for old in ("pooled.json", *POOL_FIGURES):
+        (out / old).unlink(missing_ok=True)
+    try:
+        atomic_write_text(out / "pooled.md", text)
+        rf.write_json(out / rf.PROVENANCE_JSON, prov)
+        if runs is not None:
+            pool_plots(pooled, runs, out)
+        rf.write_json(out / "pooled.json", pooled)
+    except WriteError as exc:
+        raise WriteError(f"{exc}; {out} holds no pooled.json: its other files are incomplete") from exc
 
 
 if __name__ == "__main__":

@@ -3,6 +3,7 @@ runs is tested in test_closed_loop.py (one run pooled gives that run's own figur
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 
 import pandas as pd
@@ -211,3 +212,46 @@ def test_the_pooled_figures_do_not_depend_on_the_order_the_runs_are_given_in(tmp
     given, turned = pool(runs, reference="a"), pool(runs[::-1], reference="a")
     assert given.pop("runs") == turned.pop("runs")[::-1]
     assert given == turned
+
+
+@pytest.fixture(scope="module")
+def real_runs(tmp_path_factory) -> dict[str, Path]:
+    """Short real sqm_w2 runs (cv, ca; seeds 1 and 2) to pool, and seed 3 with cv alone over a longer duration."""
+    from sim_bridge.run import main as run_main
+    root = tmp_path_factory.mktemp("runs")
+    runs = {"s1": ("1", "cv,ca", "12"), "s2": ("2", "cv,ca", "12"), "s3": ("3", "cv", "16")}
+    for name, (seed, predictors, duration) in runs.items():
+        assert run_main(["--scenario", "sqm_w2", "--duration", duration, "--warmup", "20", "--seed", seed,
+                         "--predictors", predictors, "--pipeline", "off", "--no-plots", "--no-progress",
+                         "--out", str(root / name)]) == 0
+    return {name: root / name for name in runs}
+
+
+def test_pooled_json_is_written_last_and_an_earlier_pool_removed_first(real_runs, tmp_path, monkeypatch,
+                                                                        capsys) -> None:
+    """pooled.json marks a whole pool (as results.json an evaluation): it was written first, so a later file that
+    could not be written (the disk full by then, simulated as in test_full_disk) left the new pooled.json beside
+    the earlier pool's provenance.json and figures; and a pool with --no-plots into an earlier pool's --out kept
+    that pool's figures beside its new pooled.json."""
+    import errno
+    import os
+    out = tmp_path / "pooled"
+    assert main([str(real_runs["s1"]), "--out", str(out)]) == 0
+    assert (out / "prediction_by_horizon.png").is_file()
+    write_text = Path.write_text
+
+    def full_disk_for_provenance(self, text, *args, **kwargs):
+        if self.name.startswith(".provenance.json."):       # atomic_write's temp file of provenance.json
+            write_text(self, text[:10], *args, **kwargs)
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return write_text(self, text, *args, **kwargs)
+    with monkeypatch.context() as mp:
+        mp.setattr(Path, "write_text", full_disk_for_provenance)
+        capsys.readouterr()
+        assert main([str(real_runs["s1"]), str(real_runs["s2"]), "--out", str(out)]) == 1
+    assert not (out / "pooled.json").exists() and not list(out.glob("*.png")) and not list(out.glob(".*.tmp"))
+    assert capsys.readouterr().err.splitlines()[-1] == (
+        f"error: {out / 'provenance.json'}: cannot write ({os.strerror(errno.ENOSPC)}); {out} holds no pooled.json: "
+        f"its other files are incomplete")
+    assert main([str(real_runs["s1"]), str(real_runs["s2"]), "--out", str(out), "--no-plots"]) == 0
+    assert len(json.loads((out / "pooled.json").read_text())["runs"]) == 2 and not list(out.glob("*.png"))
