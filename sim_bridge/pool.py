@@ -50,7 +50,6 @@ from sim_bridge.ssm_agreement import agreement, agreement_lines
 
 HORIZONS = [HORIZON_NAMES[h] for h in HORIZON_STEPS]
 SSM_COLUMNS = ("a", "b", "min_ttc", "cls")      # what ssm_agreement.agreement reads of a pair table
-POOL_FIGURES = ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "conflict_leads.png")   # pool_plots'
 
 
 class PoolError(ValueError):
@@ -411,7 +410,7 @@ def pool_plots(pooled: dict, runs: list[ScoredRun], out: Path) -> list[Path]:
         cp = pooled["conflict_prediction"]
         leads = pd.concat([_pair_keys(r.leads, i) for i, r in strata(runs)], ignore_index=True)
         run = runs_label(runs, pooled["partial"])
-        by_horizon, pr, lead = (out / name for name in POOL_FIGURES)
+        by_horizon, pr, lead = (out / name for name in rf.PLOTS)
         return [loop_plots.prediction_by_horizon(pooled["prediction"], by_horizon, run),
                 loop_plots.conflict_pr_by_horizon(cp, pr, run),
                 loop_plots.conflict_leads(leads, scored_predictors(cp), lead, run)]
@@ -470,7 +469,7 @@ def write_pooled(out: Path, pooled: dict, text: str, prov: dict, runs: list[Scor
     one and its figures are removed first, so that a write that fails (a full disk) or an interrupt leaves no
     pooled.json beside files of another pool, and a figure that is not drawn (``--no-plots``, a failed plot) none
     of another pool's; the ``WriteError`` says so."""
-    for old in ("pooled.json", *POOL_FIGURES):
+    for old in ("pooled.json", *rf.PLOTS):
         (out / old).unlink(missing_ok=True)
     try:
         atomic_write_text(out / "pooled.md", text)
