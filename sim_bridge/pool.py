@@ -17,8 +17,8 @@ sweep's).
 Refused, with the folder named: a folder that is not such a run, a run that scored no prediction (too short for a
 tick with a full history and its future), a partial run (unless ``--allow-partial``),
 runs whose SSM thresholds or scoring tick spacing differ, and two runs of the same traffic (``config.json``
-equal but for its duration and the scenario file's path: a copy, a command run twice, or a shorter run of the
-same seed — its vehicles would count twice). Predictors compared: those of the first run present in
+equal but for its duration, warm-up and the scenario file's path: a copy, a command run twice, a shorter run of the
+same seed or one with another warm-up — its vehicles would count twice). Predictors compared: those of the first run present in
 every run; the reference is the first run's first predictor, or ``--reference NAME`` (so one run with
 several predictors can be read paired against any of them); the others are listed as dropped. The median
 lead time is over the detected device conflicts of all runs (``conflict_leads.parquet``), and the paired lead
@@ -105,10 +105,11 @@ def load_run(path: Path) -> ScoredRun:
     if vehicles.empty:          # else refused below as a run without its reference predictor
         raise PoolError(f"{path}: no prediction was scored ({rf.PREDICTION_VEHICLES} holds no sample): "
                         f"{_unsampled_reason(metrics)}")
-    # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix) and
-    # wherever the scenario file lies (its path differs between checkouts)
+    # the same scenario and seed give the same traffic whatever the duration (a shorter run is a prefix), the
+    # warm-up (it only moves the measured window over that traffic: the windows of two warm-ups share vehicles)
+    # and wherever the scenario file lies (its path differs between checkouts)
     traffic = {k: v for k, v in read_json(path / rf.CONFIG_JSON, PoolError).items()
-               if k not in ("duration_s", *rf.NON_SIMULATION_KEYS)}
+               if k not in ("duration_s", "warmup_s", *rf.NON_SIMULATION_KEYS)}
     simulation = json.dumps(traffic, sort_keys=True)
     return ScoredRun(path=path, scenario=str(metrics.get("scenario")), seed=int(metrics.get("seed", -1)),
                      partial=bool(metrics.get("partial")) or bool(section.get("partial")), section=section,

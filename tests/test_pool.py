@@ -13,7 +13,7 @@ import numpy as np
 
 from lagat.bootstrap import ClusterTotals, paired_bootstrap
 from sim_bridge.conflict_prediction import LEAD_COLUMNS, PAIR_COLUMNS, paired_from_pairs
-from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, main, pool, pooled_markdown
+from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, load_run, main, pool, pooled_markdown
 from sim_bridge.scoring import VEHICLE_COLUMNS
 
 
@@ -216,12 +216,14 @@ def test_the_pooled_figures_do_not_depend_on_the_order_the_runs_are_given_in(tmp
 
 @pytest.fixture(scope="module")
 def real_runs(tmp_path_factory) -> dict[str, Path]:
-    """Short real sqm_w2 runs (cv, ca; seeds 1 and 2) to pool, and seed 3 with cv alone over a longer duration."""
+    """Short real sqm_w2 runs (cv, ca; seeds 1 and 2) to pool, seed 3 with cv alone over a longer duration, and seed
+    1 again with a longer warm-up (its measured window overlaps s1's)."""
     from sim_bridge.run import main as run_main
     root = tmp_path_factory.mktemp("runs")
-    runs = {"s1": ("1", "cv,ca", "12"), "s2": ("2", "cv,ca", "12"), "s3": ("3", "cv", "16")}
-    for name, (seed, predictors, duration) in runs.items():
-        assert run_main(["--scenario", "sqm_w2", "--duration", duration, "--warmup", "20", "--seed", seed,
+    runs = {"s1": ("1", "cv,ca", "12", "20"), "s2": ("2", "cv,ca", "12", "20"), "s3": ("3", "cv", "16", "20"),
+            "s1_warmup25": ("1", "cv,ca", "10", "25")}
+    for name, (seed, predictors, duration, warmup) in runs.items():
+        assert run_main(["--scenario", "sqm_w2", "--duration", duration, "--warmup", warmup, "--seed", seed,
                          "--predictors", predictors, "--pipeline", "off", "--no-plots", "--no-progress",
                          "--out", str(root / name)]) == 0
     return {name: root / name for name in runs}
@@ -255,3 +257,13 @@ def test_pooled_json_is_written_last_and_an_earlier_pool_removed_first(real_runs
         f"its other files are incomplete")
     assert main([str(real_runs["s1"]), str(real_runs["s2"]), "--out", str(out), "--no-plots"]) == 0
     assert len(json.loads((out / "pooled.json").read_text())["runs"]) == 2 and not list(out.glob("*.png"))
+
+
+def test_a_run_of_the_same_seed_with_another_warm_up_is_the_same_traffic(real_runs) -> None:
+    """The warm-up only moves the measured window over one seed's traffic: s1 (20 + 12 s) and s1_warmup25 (25 + 10 s)
+    share 7 s of the same vehicles at the same places, which the pool counted twice as vehicles of two runs."""
+    one, other = (pd.read_parquet(real_runs[n] / "trajectories.parquet") for n in ("s1", "s1_warmup25"))
+    shared = one.merge(other, on=["t", "vehicle_id"], suffixes=("", "_other"))
+    assert len(shared) > 100 and (shared["x"] == shared["x_other"]).all() and (shared["y"] == shared["y_other"]).all()
+    with pytest.raises(PoolError, match=r"s1 and .*s1_warmup25: the same traffic"):
+        pool([load_run(real_runs["s1"]), load_run(real_runs["s1_warmup25"])])
