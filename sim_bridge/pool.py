@@ -38,7 +38,7 @@ from pathlib import Path
 import pandas as pd
 
 from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder
-from lagat.cli_checks import interrupted, signal_of, stop_signals_interrupt, write_failed
+from lagat.cli_checks import interrupted, say, signal_of, stop_signals_interrupt, write_failed
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS
@@ -78,15 +78,25 @@ class ScoredRun:
 
 
 def run_folders(paths: list[Path]) -> list[Path]:
-    """Each path itself if it is a run folder, else its direct subfolders that are (sorted), e.g. a sweep's."""
+    """Each path itself if it is a run folder, else its direct subfolders that are (sorted), e.g. a sweep's; a
+    subfolder with a run's files but no metrics.json (a sweep's run that failed, a run killed) is a ``note:`` line,
+    as it is not pooled: the pool of a sweep had dropped it without a word."""
     out = []
     for p in map(Path, paths):
         if (p / rf.METRICS_JSON).is_file():
             out.append(p)
             continue
-        inner = sorted(d for d in p.iterdir() if (d / rf.METRICS_JSON).is_file()) if p.is_dir() else []
+        if not p.exists():
+            raise PoolError(f"{p}: no such folder" + (" (a shell pattern that matched nothing)"
+                                                      if any(c in p.name for c in "*?[") else ""))
+        subfolders = sorted(d for d in p.iterdir() if d.is_dir()) if p.is_dir() else []
+        inner = [d for d in subfolders if (d / rf.METRICS_JSON).is_file()]
         if not inner:
             raise PoolError(f"{p}: not a run folder (no {rf.METRICS_JSON}) and holds none")
+        for d in subfolders:
+            if d not in inner and any((d / name).exists() for name in (*rf.RUN_OUTPUTS, rf.SWEEP_LOG)):
+                say(f"note: {d}: not pooled, no {rf.METRICS_JSON} (a run that did not finish: failed or killed)",
+                    file=sys.stderr)
         out += inner
     return out
 

@@ -50,6 +50,7 @@ ROUTES_XML = "routes.rou.xml"         # the routes generated from a scenario's [
 PLOTS = ("prediction_by_horizon.png", "conflict_pr_by_horizon.png", "conflict_leads.png")
 TIME_SPACE_PLOTS = "time_space_lane*.png"
 SUMO_DRIVEN_DIR = "sumo_driven"       # the --drive-share reference run (a run folder of its own)
+SWEEP_LOG = "sweep_stdout.log"        # a sweep's run's stdout and stderr, in its run folder (also a failed run's)
 
 # every file a run writes into its folder: removed before a run starts (``clear_run_outputs``)
 RUN_OUTPUTS = (METRICS_JSON, SUMMARY_MD, TRAJECTORIES, CONFLICTS, CONFLICTS_CSV, CONFLICT_STEPS, VEHICLE_IDS,

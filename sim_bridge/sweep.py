@@ -31,7 +31,8 @@ from lagat.cli_checks import (Stopped, refuse_below_one, say, signal_of, stop_si
                               write_failed)
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
-from sim_bridge.run_folder import METRICS_JSON, PROVENANCE_JSON, atomic_write_df, atomic_write_text, changed_inputs
+from sim_bridge.run_folder import (METRICS_JSON, PROVENANCE_JSON, SWEEP_LOG, atomic_write_df, atomic_write_text,
+                                  changed_inputs)
 from sim_bridge.scenario import ScenarioError, load_scenario, scenario_path
 from sim_bridge.sweep_spec import RunSpec, SweepSpecError, load_spec
 from sim_bridge.sweep_spec import predictor_tag, scenario_tag  # noqa: F401  (importable from here, as before)
@@ -133,7 +134,7 @@ def execute(spec: RunSpec, out_root: str, runs: LocalRuns | None = None) -> dict
         out.seek(0), err.seek(0)
         stdout, stderr = out.read(), err.read()
     try:
-        atomic_write_text(run_dir / "sweep_stdout.log", stdout + stderr)
+        atomic_write_text(run_dir / SWEEP_LOG, stdout + stderr)
         log_error = {}
     except WriteError as exc:            # a full disk: the row says so (it was a traceback that ended the sweep)
         log_error = {"error": str(exc)}

@@ -267,3 +267,24 @@ def test_a_run_of_the_same_seed_with_another_warm_up_is_the_same_traffic(real_ru
     assert len(shared) > 100 and (shared["x"] == shared["x_other"]).all() and (shared["y"] == shared["y_other"]).all()
     with pytest.raises(PoolError, match=r"s1 and .*s1_warmup25: the same traffic"):
         pool([load_run(real_runs["s1"]), load_run(real_runs["s1_warmup25"])])
+
+
+def test_a_sweep_folder_notes_the_run_it_does_not_pool_and_an_empty_pattern_says_so(real_runs, tmp_path,
+                                                                                     capsys) -> None:
+    """A sweep's run that failed leaves its folder with only its log (no metrics.json): the pool of the sweep's
+    folder dropped it without a word; and a shell pattern that matched nothing was 'not a run folder … holds none'."""
+    sweep = tmp_path / "sweep"
+    sweep.mkdir()
+    for name in ("s1", "s2"):                                 # a sweep folder's runs (symlinked here)
+        (sweep / f"sqm_w2__{name}").symlink_to(real_runs[name], target_is_directory=True)
+    (sweep / "sqm_w2__s9").mkdir()
+    (sweep / "sqm_w2__s9" / "sweep_stdout.log").write_text("error: SUMO failed\n")   # as sweep.execute leaves it
+    (sweep / "pooled").mkdir()                                # not a run's: no note
+    assert main([str(sweep)]) == 0
+    captured = capsys.readouterr()
+    assert captured.err.splitlines() == [f"note: {sweep / 'sqm_w2__s9'}: not pooled, no metrics.json (a run that did "
+                                         f"not finish: failed or killed)"]
+    assert "# 2 closed-loop runs pooled" in captured.out
+    assert main([str(tmp_path / "seed*")]) == 2
+    assert capsys.readouterr().err == (f"error: {tmp_path / 'seed*'}: no such folder (a shell pattern that matched "
+                                       f"nothing)\n")
