@@ -24,6 +24,7 @@ def load_results(dirs: list[str | Path]) -> dict[str, dict]:
     a bare ``DIR`` (also one whose name holds ``=``, if it is a folder) is labelled by its folder name and seed.
     """
     out = {}
+    folders: dict[Path, str] = {}       # each folder's real path → the argument: one given twice would count twice
     for spec in dirs:
         s = str(spec)
         given, _, d = s.partition("=") if "=" in s and not Path(s).is_dir() else ("", "", s)
@@ -31,6 +32,10 @@ def load_results(dirs: list[str | Path]) -> dict[str, dict]:
         path = d / "results.json"
         if not path.is_file():
             raise FileNotFoundError(f"{path}: no results.json (an output of lagat.evaluate / lagat.reproduce)")
+        if d.resolve() in folders:
+            raise ValueError(f"{s}: given twice (also as {folders[d.resolve()]}); its run would count twice in the "
+                             f"mean and range")
+        folders[d.resolve()] = s
         data = read_json(path)
         if data.get("partial"):
             raise ValueError(f"{path}: partial results (interrupted run) cannot be compared")

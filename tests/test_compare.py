@@ -103,3 +103,16 @@ def test_an_out_that_cannot_be_written_is_one_error_line(runs, tmp_path, capsys)
     out = tmp_path / "file" / "cmp.md"
     assert main([str(tmp_path / "a"), "--out", str(out)]) == 1
     assert capsys.readouterr().err == f"error: {out}: cannot write (File exists)\n"
+
+
+def test_a_folder_given_twice_is_refused_however_it_is_spelt(runs, tmp_path, capsys, monkeypatch):
+    """The same folder given twice was two columns of the table, its run counted twice in the mean and range (and a
+    third spelling of it, ``./a``, replaced the second column without a word); a symlink to it is the same run."""
+    _copy(runs, tmp_path, a="a", b="b")
+    (tmp_path / "link").symlink_to(tmp_path / "a", target_is_directory=True)
+    monkeypatch.chdir(tmp_path)
+    for second in ("a", "a/", "./a", "other=a", "link"):
+        assert main(["a", "b", second]) == 2
+        assert capsys.readouterr().err == (f"error: {second}: given twice (also as a); its run would count twice in "
+                                           f"the mean and range\n"), second
+    assert main(["a", "b"]) == 0
