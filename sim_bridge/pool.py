@@ -106,6 +106,10 @@ def load_run(path: Path) -> ScoredRun:
     section = metrics.get("conflict_prediction")
     if not section:
         raise PoolError(f"{path}: {rf.METRICS_JSON} has no conflict_prediction: {_unscored_reason(path, metrics)}")
+    missing = _missing_counts(section)
+    if missing:
+        raise PoolError(f"{path / rf.METRICS_JSON}: conflict_prediction lacks {', '.join(missing)} (a damaged file: "
+                        f"every run writes them)")
     pairs = _table(path / rf.CONFLICT_PAIRS, PAIR_COLUMNS, ("a", "b"))
     leads = _table(path / rf.CONFLICT_LEADS, LEAD_COLUMNS, ("a", "b"))
     ours, device = path / rf.SSM_PAIRS_OURS, path / rf.SSM_PAIRS_DEVICE
@@ -126,6 +130,15 @@ def load_run(path: Path) -> ScoredRun:
                      pairs=pairs, leads=leads, vehicles=vehicles, ssm_pairs=ssm_pairs, simulation=simulation,
                      teleport_breaks=(metrics.get("ssm_agreement") or {}).get("tracks_broken_at_teleports"),
                      checkpoints=_checkpoint_digests(path))
+
+
+def _missing_counts(section: dict) -> list[str]:
+    """The counts of a run's ``conflict_prediction`` that ``pool_conflicts`` adds up and ``section`` lacks (a
+    KeyError traceback, naming no file); every closed loop has written them."""
+    missing = [k for k in ("ticks", "device_conflicts") if k not in section]
+    return missing + [f"{name}.{h}.{k}" for name in scored_predictors(section) for h in HORIZONS
+                      for k in ("device_conflicts_in_scope", "device_conflicts_detected")
+                      if k not in (section[name].get(h) or {})]
 
 
 def _checkpoint_digests(path: Path) -> dict[str, str | None] | None:

@@ -288,3 +288,26 @@ def test_a_sweep_folder_notes_the_run_it_does_not_pool_and_an_empty_pattern_says
     assert main([str(tmp_path / "seed*")]) == 2
     assert capsys.readouterr().err == (f"error: {tmp_path / 'seed*'}: no such folder (a shell pattern that matched "
                                        f"nothing)\n")
+
+
+def test_a_run_of_an_older_version_pools_and_a_metrics_json_without_its_counts_is_named(real_runs, tmp_path,
+                                                                                       capsys) -> None:
+    """A run made before the encounter count, the tick spacing and the teleport count were written pools, those
+    figures None; a metrics.json without a count every run writes (a damaged file) was a KeyError traceback."""
+    import shutil
+    old = tmp_path / "old"
+    shutil.copytree(real_runs["s2"], old)
+    metrics = json.loads((old / "metrics.json").read_text())
+    for key in ("device_encounters", "spacing_steps"):
+        del metrics["conflict_prediction"][key]
+    del metrics["ssm_agreement"]["tracks_broken_at_teleports"]
+    (old / "metrics.json").write_text(json.dumps(metrics))
+    pooled = pool([load_run(real_runs["s1"]), load_run(old)])
+    assert pooled["conflict_prediction"]["device_encounters"] is None
+    assert pooled["conflict_prediction"]["spacing_steps"] is None
+    assert pooled["ssm_agreement"]["tracks_broken_at_teleports"] is None
+    del metrics["conflict_prediction"]["ticks"], metrics["conflict_prediction"]["cv"]["5s"]["device_conflicts_in_scope"]
+    (old / "metrics.json").write_text(json.dumps(metrics))
+    assert main([str(real_runs["s1"]), str(old)]) == 2
+    assert capsys.readouterr().err == (f"error: {old / 'metrics.json'}: conflict_prediction lacks ticks, "
+                                       f"cv.5s.device_conflicts_in_scope (a damaged file: every run writes them)\n")
