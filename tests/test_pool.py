@@ -311,3 +311,26 @@ def test_a_run_of_an_older_version_pools_and_a_metrics_json_without_its_counts_i
     assert main([str(real_runs["s1"]), str(old)]) == 2
     assert capsys.readouterr().err == (f"error: {old / 'metrics.json'}: conflict_prediction lacks ticks, "
                                        f"cv.5s.device_conflicts_in_scope (a damaged file: every run writes them)\n")
+
+
+def test_pooled_figures_of_real_runs_are_their_sample_weighted_sums(real_runs) -> None:
+    """Against each run's own metrics.json: pooled ADE / FDE is Σ n·mean / Σ n over runs of other sample counts (not
+    the mean of the runs' means), P / R / F1 are of the summed (tick, pair) counts, the counts add up."""
+    names = ("s1", "s2", "s3")
+    metrics = [json.loads((real_runs[n] / "metrics.json").read_text()) for n in names]
+    pooled = pool([load_run(real_runs[n]) for n in names])
+    assert pooled["prediction_dropped"] == ["ca"] and pooled["conflict_prediction"]["dropped"] == ["ca"]
+    for h in HORIZONS:
+        runs = [m["prediction"]["cv"][h] for m in metrics]
+        n = [r["n"] for r in runs]
+        assert len(set(n)) == len(n) and pooled["prediction"]["cv"][h]["n"] == sum(n)
+        for m in ("ade", "fde"):
+            weighted = sum(r["n"] * r[m] for r in runs) / sum(n)
+            assert pooled["prediction"]["cv"][h][m] == pytest.approx(weighted, rel=1e-6)
+            assert abs(weighted - sum(r[m] for r in runs) / len(runs)) > 1e-3       # the check tells them apart
+        cp = pooled["conflict_prediction"]["cv"][h]
+        tp, fp, fn = (sum(m["conflict_prediction"]["cv"][h][k] for m in metrics) for k in ("tp", "fp", "fn"))
+        assert (cp["tp"], cp["fp"], cp["fn"]) == (tp, fp, fn) and cp["f1"] == (2 * tp / (2 * tp + fp + fn)
+                                                                               if tp + fp + fn else None)
+    for key in ("ticks", "device_conflicts"):
+        assert pooled["conflict_prediction"][key] == sum(m["conflict_prediction"][key] for m in metrics)
