@@ -239,6 +239,18 @@ def check_full_futures(scenes: list, part: str, source: str = "") -> None:
         "short pieces: record longer (e.g. sim_bridge.record --duration)")
 
 
+class TrainingDiverged(ValueError):
+    """The loss became NaN / inf: every later step would be NaN too, and ``last.pt`` would hold NaN weights."""
+
+
+def check_finite_loss(loss: float, where: str, cfg: TrainConfig) -> None:
+    """Stop at the first non-finite loss (a NaN loss never improves on ``best``, so the run went on to its last
+    epoch, saved NaN weights as ``last.pt`` and reported an infinite best validation loss with no ``best.pt``)."""
+    if not math.isfinite(loss):
+        raise TrainingDiverged(f"training diverged: the loss is {loss} at {where} (--lr {cfg.lr:g}); train again "
+                               "with a lower --lr")
+
+
 def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, out_dir: str | Path,
           provenance: dict | None = None, resume: bool = False) -> TrainResult:
     """Train on in-memory scenes; the CLI and ``lagat.reproduce`` both call this."""
@@ -314,8 +326,9 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             bar = tqdm(batches(train_scenes, cfg.batch_size, g), total=n_b, disable=None if cfg.progress else True,
                        desc=f"{cfg.stage} {cfg.model} epoch {epoch}/{cfg.epochs}", file=sys.stderr, leave=False,
                        mininterval=1.0)
-            for b in bar:
+            for i, b in enumerate(bar, 1):
                 parts = lagat_loss(model(b), b, loss_cfg)
+                check_finite_loss(float(parts["total"].detach()), f"epoch {epoch}, batch {i} of {n_b}", cfg)
                 opt.zero_grad(set_to_none=True)
                 parts["total"].backward()
                 torch.nn.utils.clip_grad_norm_(params, cfg.clip)
@@ -328,6 +341,7 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
                 bar.set_postfix(loss=f"{float(parts['total'].detach()):.3f}", refresh=False)
             train_s = time.perf_counter() - te
             val = evaluate_loss(model, val_scenes, cfg.batch_size, loss_cfg)
+            check_finite_loss(val["total"], f"epoch {epoch}, validation", cfg)
             lr = opt.param_groups[0]["lr"]          # the rate this epoch trained at, before the plateau step
             sched.step(val["total"])
             row = {"epoch": epoch, "lr": lr, "threads": threads,
@@ -352,6 +366,12 @@ def train(cfg: TrainConfig, train_scenes: list, val_scenes: list, r_max: float, 
             tqdm.write(f"[{cfg.stage} {cfg.model}] epoch {epoch}: train {row['train_total']:.4f} "
                        f"val {val['total']:.4f} ADE@5s {val['ade_5s']:.3f} m "
                        f"({row['scenes_per_s']:.1f} scenes/s){' *' if improved else ''}\n", file=sys.stderr, end="")
+    except TrainingDiverged as exc:     # the epochs before stay as saved (their checkpoints finite)
+        done = status["epochs_done"]
+        status.update(partial=True, diverged=str(exc))
+        atomic_write_text(out / "status.json", json.dumps(status, indent=1))
+        raise TrainingDiverged(f"{exc}; {done} epoch(s) before it saved in {out}" if done else
+                               f"{exc}; no epoch saved in {out}") from exc
     except WriteError as exc:           # a full disk: the checkpoints of the epochs before are whole (atomic writes)
         done = status["epochs_done"]
         raise WriteError(f"{exc}; {done} epoch(s) saved in {out} (free some space, then --resume)" if done else

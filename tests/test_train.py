@@ -308,3 +308,15 @@ def test_sigterm_mid_training_takes_the_ctrl_c_path(tmp_path):
     assert json.loads(stdout)["partial"] is True and not list(out.glob(".*.tmp"))
     assert main([*common, "--epochs", str(status["epochs_done"] + 1), "--resume"]) == 0
     assert json.loads((out / "status.json").read_text())["epochs_done"] == status["epochs_done"] + 1
+
+
+def test_a_diverging_training_stops_at_the_first_nan_loss_and_saves_no_nan_checkpoint(tmp_path):
+    """A huge --lr made the loss NaN / inf from the second batch on; the run went on to its last epoch, wrote NaN
+    weights as last.pt (which --resume continued and every loader refused), no best.pt, and an infinite best loss.
+    Now it stops at that batch, naming epoch, batch and --lr, and keeps no checkpoint of NaN weights."""
+    tr, va = _data()
+    with pytest.raises(ValueError, match=r"loss is (nan|inf) at epoch 1, batch 2 of 3 \(--lr 1000\).*lower --lr"):
+        train(_cfg(epochs=2, lr=1e3), tr, va, 60.0, tmp_path)
+    assert not (tmp_path / "last.pt").exists() and not (tmp_path / "best.pt").exists()
+    status = json.loads((tmp_path / "status.json").read_text())
+    assert status["partial"] is True and status["epochs_done"] == 0 and "diverged" in status["diverged"]
