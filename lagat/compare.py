@@ -8,6 +8,7 @@ predictor's) paired ADE difference to each other predictor per run, with its int
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from pathlib import Path
 
@@ -47,6 +48,18 @@ def load_results(dirs: list[str | Path]) -> dict[str, dict]:
     return out
 
 
+HORIZONS = ("1s", "3s", "5s")
+
+
+def _finite(v: float | None) -> bool:
+    return v is not None and math.isfinite(v)
+
+
+def _metre(v: float | None) -> str:
+    """A cell in metres; ``—`` where a horizon had no samples (its ADE NaN), as in results.md (it read ``nan``)."""
+    return f"{v:.3f}" if _finite(v) else "—"
+
+
 def comparison_markdown(runs: dict[str, dict]) -> str:
     """ADE per predictor per run (mean, range) and the first predictor's paired differences per run."""
     labels = list(runs)
@@ -68,17 +81,21 @@ def comparison_markdown(runs: dict[str, dict]) -> str:
                   "ADE (m) per run, mean and range:", "",
                   "| Horizon | Predictor | " + " | ".join(labels) + " | mean | range |",
                   "|---|---|" + "---|" * (len(labels) + 2)]
-        for h in ("1s", "3s", "5s"):
+        for h in HORIZONS:
             for name in names:
                 v = [runs[k]["settings"][setting]["predictors"][name]["metrics"][h]["ade"] for k in labels]
-                lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(f"{x:.3f}" for x in v)
-                             + f" | {sum(v) / len(v):.3f} | {max(v) - min(v):.3f} |")
+                known = all(_finite(x) for x in v)
+                lines.append(f"| {h} | {PRETTY.get(name, name)} | " + " | ".join(map(_metre, v))
+                             + f" | {_metre(sum(v) / len(v) if known else None)} | "
+                             + f"{_metre(max(v) - min(v) if known else None)} |")
         paired = [runs[k]["settings"][setting].get("paired") or {} for k in labels]
-        if all(p.get("5s", {}).get("ade", {}).get("versus") for p in paired):
-            ref = paired[0]["5s"]["ade"]["reference"]
+        # per horizon: one without samples (n = 0 at 5 s) has no pairs, and dropped the other horizons' rows too
+        paired_h = [h for h in HORIZONS if all(p.get(h, {}).get("ade", {}).get("versus") for p in paired)]
+        if paired_h:
+            ref = paired[0][paired_h[0]]["ade"]["reference"]
             lines += ["", f"{PRETTY.get(ref, ref)} − other, ADE (m), 95 % vehicle-bootstrap interval per run:", "",
                       "| Horizon | versus | " + " | ".join(labels) + " |", "|---|---|" + "---|" * len(labels)]
-            for h in ("1s", "3s", "5s"):
+            for h in paired_h:
                 for name in paired[0][h]["ade"]["versus"]:
                     vs = [p[h]["ade"]["versus"][name] for p in paired]
                     cells = [format_interval(v["diff"], v["diff_ci"]) for v in vs]

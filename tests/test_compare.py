@@ -116,3 +116,19 @@ def test_a_folder_given_twice_is_refused_however_it_is_spelt(runs, tmp_path, cap
         assert capsys.readouterr().err == (f"error: {second}: given twice (also as a); its run would count twice in "
                                            f"the mean and range\n"), second
     assert main(["a", "b"]) == 0
+
+
+def test_a_horizon_without_samples_is_a_dash_and_keeps_the_other_horizons_pairs(tmp_path, capsys):
+    """Futures of 3.5 s leave the 5 s horizon no sample (ADE NaN, no pairs): its cells read ``nan`` (results.md
+    shows ``—``) and the paired table was dropped for 1 s and 3 s too, which have their pairs."""
+    for name, seed in (("a", 1), ("b", 2)):
+        scenes = synthetic_scenes(3, seed=seed, accel_std=0.5, n=6, fut_valid=35)
+        res = evaluate_predictors([ConstantAcceleration(), ConstantVelocity()], scenes, progress=False, ssm=False)
+        write_outputs({"short": res}, tmp_path / name)
+    assert res["predictors"]["cv"]["metrics"]["5s"]["n"] == 0
+    assert main([str(tmp_path / "a"), str(tmp_path / "b")]) == 0
+    md = capsys.readouterr().out
+    assert "nan" not in md.lower()
+    assert "| 5s | Constant velocity | — | — | — | — |" in md
+    paired = [line for line in md.splitlines() if "[" in line and line.startswith("| ")]
+    assert {line.split(" | ")[0] for line in paired} == {"| 1s", "| 3s"}
