@@ -157,12 +157,13 @@ def paired_bootstrap(totals: dict[str, ClusterTotals], reference: str, n_boot: i
     for j, name in enumerate(names):
         if j == r:
             continue
-        diff, ratio = boot[:, r] - boot[:, j], boot[:, r] / boot[:, j]
-        out["versus"][name] = {
-            "diff": float(full[r] - full[j]), "diff_ci": percentile_interval(diff, level),
-            "ratio": float(full[r] / full[j]), "ratio_ci": percentile_interval(ratio, level),
-            "p_lower": share_ahead(-diff),
-        }
+        with np.errstate(divide="ignore", invalid="ignore"):     # an error of 0 (a stopped vehicle's CV): no ratio
+            diff, ratio = boot[:, r] - boot[:, j], boot[:, r] / boot[:, j]
+            out["versus"][name] = {
+                "diff": float(full[r] - full[j]), "diff_ci": percentile_interval(diff, level),
+                "ratio": float(full[r] / full[j]), "ratio_ci": percentile_interval(ratio, level),
+                "p_lower": share_ahead(-diff),
+            }
     return out
 
 
@@ -188,6 +189,14 @@ def format_interval(value: float, interval: list[float]) -> str:
     return f"{value:+.3f} [{interval[0]:+.3f}, {interval[1]:+.3f}]"
 
 
+def format_ratio(value: float, interval: list[float] | None) -> str:
+    """``0.912 [0.870, 0.955]``; ``—`` where the other predictor's mean error is 0 (no finite ratio, no interval:
+    the table's write failed on it, a TypeError that left an evaluation without results)."""
+    if value is None or not np.isfinite(value):
+        return "—"
+    return f"{value:.3f}" if interval is None else f"{value:.3f} [{interval[0]:.3f}, {interval[1]:.3f}]"
+
+
 def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[str]:
     """Markdown lines of ``{horizon: {ade|fde: paired_bootstrap(...)}}``: differences with intervals, ratio."""
     first = next((v["ade"] for v in paired.values() if v["ade"]["versus"]), None)
@@ -205,6 +214,6 @@ def paired_markdown(paired: dict, pretty: dict[str, str] | None = None) -> list[
             f = pm["fde"]["versus"][name]
             lines.append(f"| {h} | {label(name, name)} | {pm['ade']['clusters']} | "
                          f"{format_interval(a['diff'], a['diff_ci'])} | "
-                         f"{a['ratio']:.3f} [{a['ratio_ci'][0]:.3f}, {a['ratio_ci'][1]:.3f}] | "
+                         f"{format_ratio(a['ratio'], a['ratio_ci'])} | "
                          f"{format_interval(f['diff'], f['diff_ci'])} | {a['p_lower']:.3f} |")
     return lines

@@ -115,3 +115,17 @@ def test_strata_keep_each_groups_cluster_count():
         resampled_means(np.ones((2, 1)), np.ones(2), n_boot=10, ends=pairs, strata=np.array([0, 1]))
     with pytest.raises(ValueError, match="3 strata for 2 rows"):
         resampled_means(np.ones((2, 1)), np.ones(2), n_boot=10, strata=np.zeros(3))
+
+
+def test_a_predictor_without_error_has_no_ratio_and_the_table_is_written(recwarn):
+    """Stopped vehicles (or a constant-speed recording): constant velocity's error is exactly 0, so the ratio
+    to it has no finite resample; its interval was None and ``paired_markdown`` failed on it with a TypeError
+    (``lagat.evaluate`` then wrote no results.json), after two divide-by-zero RuntimeWarnings on stderr."""
+    from lagat.bootstrap import paired_markdown
+    clusters = np.repeat(np.arange(4), 5)
+    res = paired_bootstrap({"lagat": np.full(20, 0.3), "cv": np.zeros(20)}, clusters, "lagat", n_boot=100)
+    v = res["versus"]["cv"]
+    assert v["diff"] == pytest.approx(0.3) and v["ratio_ci"] is None and not np.isfinite(v["ratio"])
+    lines = paired_markdown({"5s": {"ade": res, "fde": res}})
+    assert lines[-1] == "| 5s | cv | 4 | +0.300 [+0.300, +0.300] | — | +0.300 [+0.300, +0.300] | 0.000 |"
+    assert not [w for w in recwarn if issubclass(w.category, RuntimeWarning)]
