@@ -330,6 +330,17 @@ def scene_groups(ds, indices: np.ndarray) -> np.ndarray:
     return ds.packed["scene_recording"].numpy()[indices]
 
 
+def no_scenes_reason(ds, split: str, split_seed: int) -> str:
+    """Why ``split`` has no scene: a test part without any vehicle (a recording of a few vehicles) is not data
+    too short for a window, which the one message blamed, with no word of ``--split all``."""
+    n = len(ds.split_table)
+    if split == "test" and len(ds) and not (ds.split_table["part"] == "test").any():
+        return (f"the 70/15/15 split (seed {split_seed}) gave the test part none of the {n} vehicles: evaluate "
+                "the whole recording with --split all")
+    return (f"no evaluation scenes with target vehicles in split {split!r} (is the data too short for a 30-frame "
+            "history + future?)")
+
+
 def load_eval_scenes(paths, fmt, split: str, stride: int, r_max: float, split_seed: int,
                      cache_dir: str | os.PathLike | None, reader_options: dict | None = None):
     """(scenes, their recording groups, dataset) of ``split`` (``test`` or ``all`` vehicles as targets)."""
@@ -399,8 +410,7 @@ def _main(ap: argparse.ArgumentParser, a: argparse.Namespace) -> int:
         print(f"checkpoints trained with R_max {[graph_radius(m) for m in models]} m: each predicts on its own "
               "scene graphs, all are scored on the same samples", file=sys.stderr)
     if not scenes:
-        print(f"error: {', '.join(map(str, a.data))}: no evaluation scenes with target vehicles in split "
-              f"{a.split!r} (is the data too short for a 30-frame history + future?)", file=sys.stderr)
+        print(f"error: {', '.join(map(str, a.data))}: {no_scenes_reason(ds, a.split, split_seed)}", file=sys.stderr)
         return 2
     out = writable_out(ap, a.out)
     predictors: list[Predictor] = list(models) + ([] if a.no_baselines else [ConstantVelocity(), ConstantAcceleration()])

@@ -382,3 +382,19 @@ def test_a_results_json_that_cannot_be_written_leaves_none_beside_the_new_files(
     assert str(failed.value) == (f"{tmp_path / 'results.json'}: cannot write ({os.strerror(errno.ENOSPC)}); "
                                  f"{tmp_path} holds no results.json: its other files are incomplete")
     assert json.loads((tmp_path / "provenance.json").read_text())["started_utc"] != "2000-01-01T00:00:00Z"
+
+
+def test_a_test_part_without_vehicles_is_named_not_blamed_on_short_data(tmp_path, capsys):
+    """Two 12 s tracks: the 70/15/15 split gives the test part neither vehicle. The error asked whether the data
+    was too short for a 30-frame window (it holds 95 of them) and never named --split all."""
+    from fixtures_data import ute_frame, write_csv
+    from lagat.evaluate import main
+    two = [dict(id=1, x0=40.0, v=20.0, lane=1, n=300), dict(id=2, x0=10.0, v=20.0, lane=1, n=300)]
+    data = write_csv(ute_frame(two), tmp_path / "two.csv")
+    args = ["--checkpoint", "results/reference/lagat_finetuned.pt", "--data", str(data), "--out", str(tmp_path / "e"),
+            "--cache-dir", str(tmp_path / "cache"), "--threads", "1", "--no-ssm"]
+    assert main(args) == 2
+    last = capsys.readouterr().err.splitlines()[-1]
+    assert last == (f"error: {data}: the 70/15/15 split (seed 0) gave the test part none of the 2 vehicles: "
+                    "evaluate the whole recording with --split all"), last
+    assert main([*args, "--split", "all"]) == 0 and (tmp_path / "e" / "results.json").is_file()
