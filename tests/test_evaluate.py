@@ -147,7 +147,8 @@ def test_cli_refuses_data_without_a_window_and_a_model_that_gives_nan(tmp_path, 
     short.write_text("".join(NGSIM_SAMPLE.read_text().splitlines(keepends=True)[:21]))
     ref = "results/reference/lagat_finetuned.pt"
     ck = torch.load(ref, weights_only=True)
-    ck["state_dict"]["heads.heads.10.mlp.0.weight"].fill_(float("nan"))
+    # finite but huge weights: inf outputs (a NaN weight is refused at load already, another error line)
+    ck["state_dict"]["heads.heads.10.mlp.0.weight"].fill_(1e38)
     torch.save(ck, tmp_path / "nan.pt")
     cache = ["--cache-dir", str(tmp_path / "cache"), "--threads", "1"]
     for args, pattern in ((["--checkpoint", ref, "--data", str(short)], "short.csv: no evaluation scenes"),
