@@ -2,8 +2,9 @@
 
 How the ONE SSM function (``lagat.ssm.ssm_events``) is applied to a whole run: the streamed trajectories
 (``trajectories.parquet``, canonical frame) are cut per recording (carriageway) into chunks of
-``chunk_steps`` frames (default 100 = 10 s) that overlap by one frame, so that every step's finite-difference
-speed is defined inside a chunk; each chunk is one ``ssm_events`` call over all vehicles present in it (with
+``chunk_steps`` frames (default 100 = 10 s) that share their boundary frame, so that no pair of consecutive steps
+falls between two chunks (the speeds are local line fits, ``lagat.ssm.SPEED_HALF_WINDOW``, one-sided at a chunk's
+ends); each chunk is one ``ssm_events`` call over all vehicles present in it (with
 their presence mask); a vehicle's track is split where it teleported (the closed loop passes the frames), so no
 speed is fitted across a jump. Per unordered pair we keep the minimum TTC, maximum DRAC and the time and lanes
 of the first TTC/DRAC breach. Cost is O(N² · steps) per chunk, about a second for a 400 s sqm_w2 run.
