@@ -571,7 +571,7 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
                       choices=("auto", "process", "thread", "off"),
                       help="run the forward passes in a worker process (or thread) while SUMO computes the next "
                            "step; same numbers. auto (default): a process when 2+ cores are free to this process "
-                           "and a model predicts; off: inline")
+                           "and a model predicts; off: inline; --pipeline alone: process")
     speed = loop.add_mutually_exclusive_group()
     speed.add_argument("--compile", action="store_true",
                        help="torch.compile the models before the run (~10-15 s once; outputs equal to float "
