@@ -29,18 +29,23 @@ MIN_SOURCE_HZ, MAX_SOURCE_HZ = 1.0, 100.0    # a source rate outside this is a u
 
 @dataclass(frozen=True)
 class LaneRoles:
-    """Dataset knowledge about a site's lanes (lane numbers 1 = leftmost)."""
+    """Dataset knowledge about a site's lanes (lane numbers 1 = leftmost); merge_lanes None: not by lane number."""
 
-    merge_lanes: tuple[int, ...]
+    merge_lanes: tuple[int, ...] | None
     lane_count: int
 
 
 # Sites by a normalised key (lower case, letters and digits only). US-101: 1-5 mainline, 6 auxiliary,
 # 7 on-ramp, 8 off-ramp (merge/acceleration/ramp lanes 6, 7, 8 — DESIGN §4 counts ramp lanes, and the
 # simulator's LaneMap marks the off-ramp as a ramp lane too); I-80: 1-6 mainline (1 = HOV), 7 on-ramp.
+# SQM-W-1 / SQM-W-2 (UTE): 5 lanes per carriageway, as the networks' LaneMap counts them (the closed loop's
+# lane_count); without them a recording that leaves lane 5 empty got lane_count 4 (lane/lane_count shifted).
+# Their merge flags come per row with the UTE files (IsMergeLane, from the network): none here.
 LANE_ROLES: dict[str, LaneRoles] = {
     "us101": LaneRoles(merge_lanes=(6, 7, 8), lane_count=8),
     "i80": LaneRoles(merge_lanes=(7,), lane_count=7),
+    "sqmw1": LaneRoles(merge_lanes=None, lane_count=5),
+    "sqmw2": LaneRoles(merge_lanes=None, lane_count=5),
 }
 
 
@@ -223,15 +228,21 @@ def _lane_info(df: pd.DataFrame, options: ReaderOptions, report: DataReport) -> 
     table_count = np.array([counts.get(site_key(u), 0) for u in uniques], dtype=np.int64)[codes]
     if ((table_count > 0) & (obs_max > table_count)).any():
         report.notes.append("lanes above the site table's lane count found; lane_count raised to them")
+    inferred = sorted(str(u) for u in uniques if site_key(u) not in LANE_ROLES)
+    if inferred:      # a short or quiet recording that leaves the top lane empty shifts every lane feature
+        report.notes.append(f"lane_count of {', '.join(inferred)} (a site the readers do not know) is the highest "
+                            "lane number each recording uses: below the road's where a recording leaves its top "
+                            "lane empty")
     df["lane_count"] = np.maximum(table_count, obs_max).astype(np.int64)
     if options.merge_lanes is not None:
         df["is_merge_lane"] = df["lane"].isin(list(options.merge_lanes)).to_numpy()
     elif "is_merge_lane" not in df or df["is_merge_lane"].isna().all():
         merge = np.zeros(len(df), dtype=bool)
         for key, role in LANE_ROLES.items():
-            merge |= (site == key) & df["lane"].isin(role.merge_lanes).to_numpy()
+            merge |= (site == key) & df["lane"].isin(role.merge_lanes or ()).to_numpy()
         df["is_merge_lane"] = merge
-        unknown = sorted(str(u) for u in uniques if site_key(u) not in LANE_ROLES)
+        known = {key for key, role in LANE_ROLES.items() if role.merge_lanes is not None}
+        unknown = sorted(str(u) for u in uniques if site_key(u) not in known)
         if unknown:   # e.g. an NGSIM-layout file (no merge column) of a site the table does not know
             report.notes.append(f"no merge-lane information for {', '.join(unknown)}: every lane taken as a normal "
                                 "lane (pass merge_lanes= / --merge-lanes)")

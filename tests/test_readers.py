@@ -150,7 +150,20 @@ def test_ute_reader_and_derived_neighbours(tmp_path):
     assert one.loc[2, "leader_id"] == 0 and one.loc[3, "leader_id"] == 0
     assert one.loc[1, "leader_gap"] == pytest.approx(30.0)  # front-to-front, equal lengths
     assert any("derived" in n for n in rep.notes)
+    assert (df.lane_count == 5).all()       # the site's 5 lanes (site table), not the 2 this file uses
+
+
+def test_lane_count_of_a_site_the_table_does_not_know_is_noted(tmp_path):
+    """Its lane_count is the highest lane used: a recording that leaves the top lane empty shifts lane/lane_count
+    (lanes 1-2 used: lane 1 -> 0.5 where the road's 3 lanes give 0.333), so the report says where it came from."""
+    tracks = [{"id": 1, "x0": 0.0, "v": 20.0, "lane": 1, "n": 48}, {"id": 2, "x0": 0.0, "v": 20.0, "lane": 2, "n": 48}]
+    df, rep = read_trajectories(write_csv(ute_frame(tracks), tmp_path / "myroad_seed1.csv"))
     assert (df.lane_count == 2).all()
+    assert [n for n in rep.notes if "lane_count" in n] == [
+        "lane_count of myroad (a site the readers do not know) is the highest lane number each recording uses: "
+        "below the road's where a recording leaves its top lane empty"]
+    _, known = read_trajectories(write_csv(ute_frame(tracks), tmp_path / "sqm_w2_seed1.csv"))
+    assert not [n for n in known.notes if "lane_count" in n]
 
 
 def test_ute_two_way_split_by_direction(tmp_path):

@@ -9,6 +9,7 @@ import pandas as pd
 import pytest
 
 from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, UTE_FPS, UTE_WRITE_COLUMNS
+from lagat.readers import LANE_ROLES, read_trajectories, site_key
 from sim_bridge import run_folder as rf
 from sim_bridge.network import load_lane_map
 from sim_bridge.record import main as record_main
@@ -115,6 +116,27 @@ def test_recordings_read_back_through_lagat_readers(recorded) -> None:
     du, _ = readers.read_trajectories(ute_files[0], format="ute", x_offset=False)
     assert du["vehicle_id"].nunique() == traj["vehicle_id"].nunique()
     assert abs(du["x"].mean() - traj["x"].mean()) < 2.0
+
+
+def test_quiet_recording_reads_with_the_networks_lane_count(tmp_path: Path) -> None:
+    """sqm_w2 seed 6, 8 s after 30 s: no vehicle on lane 5. Its recordings (both layouts) read with the network's
+    lane_count, as the closed loop's features; it was the highest lane used (4: lane 1 -> 0.25, not 0.2)."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=8.0, warmup_s=30.0, seed=6)
+    run(cfg, tmp_path / "run", progress=False, ssm=False)
+    traj = pd.read_parquet(tmp_path / "run" / rf.TRAJECTORIES)
+    assert traj["lane"].max() == 4 and set(traj["lane_count"]) == {5}     # what makes the case: lane 5 empty
+    lm = load_lane_map(resolve_net(cfg.net))
+    for fmt in ("ngsim", "ute"):
+        (path,) = recording_files(traj, lm, "sqm_w2", 6, fmt, tmp_path / "rec")
+        table, _ = read_trajectories(path)
+        assert set(table["lane_count"]) == {5}, fmt
+
+
+@pytest.mark.parametrize("name", ["us101", "i80", "sqm_w1", "sqm_w2"])
+def test_site_table_lane_counts_are_the_networks(name: str) -> None:
+    """The readers' site table gives recordings of our sites the lane count the closed loop takes from the net."""
+    lm = load_lane_map(resolve_net(load_scenario(name).net))
+    assert {c.lane_count for c in lm.carriageways} == {LANE_ROLES[site_key(name)].lane_count}
 
 
 def test_record_cli_end_to_end(tmp_path: Path) -> None:
