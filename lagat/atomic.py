@@ -11,7 +11,7 @@ import contextlib
 import json
 import os
 import tempfile
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -81,6 +81,19 @@ def atomic_torch_save(obj: Any, path: str | Path) -> Path:
 def atomic_write_text(path: str | Path, text: str) -> Path:
     """Text atomically (training logs)."""
     return atomic_write(path, lambda tmp: Path(tmp).write_text(text, encoding="utf-8"))
+
+
+@contextlib.contextmanager
+def marked_outputs(folder: Path, marker: str, stale: tuple[str, ...] = ()) -> Iterator[None]:
+    """Around the writes of a folder whose file ``marker`` says it is whole (results.json, pooled.json), which the
+    block writes last: the earlier ``marker`` and the ``stale`` files are removed first, so that a write that fails
+    (a full disk) or an interrupt leaves no ``marker`` beside files of another output; the ``WriteError`` says so."""
+    for name in (marker, *stale):
+        (folder / name).unlink(missing_ok=True)
+    try:
+        yield
+    except WriteError as exc:
+        raise WriteError(f"{exc}; {folder} holds no {marker}: its other files are incomplete") from exc
 
 
 def read_json(path: str | Path, error: type[ValueError] = ValueError) -> dict:

@@ -73,7 +73,8 @@ from lagat.provenance import provenance, start_record  # noqa: E402
 from lagat.report import DataError  # noqa: E402
 from lagat.schema import HORIZON_NAMES, HORIZON_STEPS, PRETTY  # noqa: E402
 from lagat.ssm import SSM_KINDS  # noqa: E402
-from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder  # noqa: E402
+from lagat.atomic import (OutputFolderError, WriteError, atomic_write_text, marked_outputs, read_json,  # noqa: E402
+                          writable_folder)
 from lagat.train import set_threads  # noqa: E402
 
 BASELINE_NAMES = (ConstantVelocity.name, ConstantAcceleration.name)   # every table has them: not a label
@@ -248,19 +249,16 @@ def write_outputs(results: dict[str, dict], out: Path, histories: dict[str, list
     to the old one) and last results.json (with the ``loss_histories`` of ``histories``); returns the written paths.
 
     results.json marks a whole evaluation, as metrics.json a run folder: an earlier one is removed first and the new
-    one written last, so that a write that fails (a full disk) or an interrupt leaves no results.json beside files of
-    another evaluation (it left new provenance beside old results); the ``WriteError`` says so."""
+    one written last (``marked_outputs``): a write that fails (a full disk) or an interrupt left new provenance beside
+    old results."""
     out.mkdir(parents=True, exist_ok=True)
-    (out / "results.json").unlink(missing_ok=True)
     payload = {"partial": any(r.get("partial") for r in results.values()), "settings": results,
                "loss_histories": loss_histories(histories), **(extra or {})}
-    try:
+    with marked_outputs(out, "results.json"):
         atomic_write_text(out / "results.md", markdown_table(results) if markdown is None else markdown)
         figures = write_figures(results, out, payload["loss_histories"])
         atomic_write_text(out / "provenance.json", json.dumps(provenance(inputs, start=start), indent=1) + "\n")
         atomic_write_text(out / "results.json", json.dumps(payload, indent=1, default=float))
-    except WriteError as exc:
-        raise WriteError(f"{exc}; {out} holds no results.json: its other files are incomplete") from exc
     files = {"json": str(out / "results.json"), "markdown": str(out / "results.md"),
              "provenance": str(out / "provenance.json")}
     return {**files, **figures}

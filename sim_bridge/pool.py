@@ -37,7 +37,7 @@ from pathlib import Path
 
 import pandas as pd
 
-from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, read_json, writable_folder
+from lagat.atomic import OutputFolderError, WriteError, atomic_write_text, marked_outputs, read_json, writable_folder
 from lagat.cli_checks import interrupted, say, signal_of, stop_signals_interrupt, write_failed
 from lagat.bootstrap import GROUP_BITS, ClusterTotals, cluster_keys, paired_bootstrap, paired_markdown
 from lagat.provenance import provenance
@@ -463,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         except KeyboardInterrupt as exc:
             return interrupted("the pooling did not finish" + (f"; {args.out} may hold only some of its files"
                                                                if args.out else ""), signal_of(exc))
-        except WriteError as exc:           # a full disk: an earlier pooled.json there stays as it was
+        except WriteError as exc:           # a full disk: no pooled.json is left there (write_pooled)
             return write_failed(exc)
 
 
@@ -489,20 +489,15 @@ def _main(args: argparse.Namespace) -> int:
 def write_pooled(out: Path, pooled: dict, text: str, prov: dict, runs: list[ScoredRun] | None) -> None:
     """pooled.md, provenance.json, the figures (of ``runs``; None: none) and last pooled.json into ``out``.
 
-    pooled.json marks a whole pool, as results.json an evaluation (``lagat.evaluate.write_outputs``): the earlier
-    one and its figures are removed first, so that a write that fails (a full disk) or an interrupt leaves no
-    pooled.json beside files of another pool, and a figure that is not drawn (``--no-plots``, a failed plot) none
-    of another pool's; the ``WriteError`` says so."""
-    for old in ("pooled.json", *rf.PLOTS):
-        (out / old).unlink(missing_ok=True)
-    try:
+    pooled.json marks a whole pool, as results.json an evaluation (``lagat.atomic.marked_outputs``); the earlier
+    pool's figures are removed first too, so that a figure that is not drawn (``--no-plots``, a failed plot) leaves
+    none of another pool's."""
+    with marked_outputs(out, "pooled.json", stale=rf.PLOTS):
         atomic_write_text(out / "pooled.md", text)
         rf.write_json(out / rf.PROVENANCE_JSON, prov)
         if runs is not None:
             pool_plots(pooled, runs, out)
         rf.write_json(out / "pooled.json", pooled)
-    except WriteError as exc:
-        raise WriteError(f"{exc}; {out} holds no pooled.json: its other files are incomplete") from exc
 
 
 if __name__ == "__main__":
