@@ -9,7 +9,8 @@ importing PyG (~3 s of CPU): what an online run whose predictors are all baselin
 from __future__ import annotations
 
 from dataclasses import dataclass
-from types import SimpleNamespace
+from functools import cache
+from types import ModuleType, SimpleNamespace
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -83,8 +84,15 @@ def ids_to_rows(vehicle_id: np.ndarray, ref_id: np.ndarray) -> np.ndarray:
 
 def build_scene(window: SceneWindow, r_max: float) -> Data:
     """Scene graph at one prediction time: node features, edges with features, kinematics, targets."""
-    from torch_geometric.data import Data
-    return Data(**scene_fields(window, r_max))
+    return pyg_data().Data(**scene_fields(window, r_max))
+
+
+@cache
+def pyg_data() -> ModuleType:
+    """``torch_geometric.data``, imported at the first scene that needs PyG (~3 s of CPU, which a baselines-only
+    run never spends) and looked up once: scenes are built and batched at every tick, no import statement there."""
+    import torch_geometric.data
+    return torch_geometric.data
 
 
 def scene_fields(window: SceneWindow, r_max: float) -> dict[str, Tensor | int]:

@@ -26,7 +26,7 @@ import torch
 
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.predictors import MODEL_FILES, PredictorError, is_import_spec, predictor_r_max
-from lagat.scene import HIST_FIELDS, SceneWindow, build_scene, plain_batch, scene_fields
+from lagat.scene import HIST_FIELDS, SceneWindow, build_scene, plain_batch, pyg_data, scene_fields
 from lagat.schema import HORIZON_STEPS, T_OBS
 from sim_bridge.conflict_prediction import GROUND_TRUTH
 
@@ -181,9 +181,8 @@ class OnlinePredictor:
         baselines only (``plain``), its fields batched without PyG."""
         if self.plain:
             return plain_batch([scene_fields(w, r_max) for _, w in windows])
-        from torch_geometric.data import Batch
         scenes = [build_scene(w, r_max) for _, w in windows]
-        return scenes[0] if len(scenes) == 1 else Batch.from_data_list(scenes)
+        return scenes[0] if len(scenes) == 1 else pyg_data().Batch.from_data_list(scenes)
 
     def r_max_of(self, predictor) -> float:
         return predictor_r_max(predictor) or self.default_r_max

@@ -38,6 +38,7 @@ from typing import TYPE_CHECKING, Sequence
 import torch
 
 from lagat.predictors import prepare_models
+from lagat.scene import pyg_data
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 if TYPE_CHECKING:
@@ -87,8 +88,8 @@ def _numpy(batches: dict[float, Data]) -> dict[float, tuple[dict, int]]:
 
 
 def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
-    from torch_geometric.data import Data       # in the worker: the models it serves import PyG anyway
-    return {r: Data(**{k: torch.from_numpy(v) for k, v in fields.items()}, num_nodes=n)
+    data = pyg_data().Data       # in the worker: the models it serves import PyG anyway
+    return {r: data(**{k: torch.from_numpy(v) for k, v in fields.items()}, num_nodes=n)
             for r, (fields, n) in wire.items()}
 
 

@@ -31,6 +31,7 @@ from lagat.cli_checks import (Stopped, refuse_below_one, say, signal_of, stop_si
                               write_failed)
 from lagat.provenance import file_digest
 from sim_bridge.calibration import all_met, check_targets
+from sim_bridge.run import check_room_for
 from sim_bridge.run_folder import (METRICS_JSON, PROVENANCE_JSON, SWEEP_LOG, atomic_write_df, atomic_write_text,
                                   changed_inputs)
 from sim_bridge.scenario import ScenarioError, load_scenario, scenario_path
@@ -156,7 +157,6 @@ def check_sweep_room(specs: list[RunSpec], out_root: Path) -> str | None:
     each run checked only its own ``--duration`` as it started, so a 200-run sweep started and filled the disk at
     run 150. Refused (``ScenarioError``) where even the least they write would not fit; a note where the most
     would not; None where it would."""
-    from sim_bridge.run import check_room_for        # imports libsumo: not at the sweep's start-up
     durations: dict[str, float] = {}
     todo = [s for s in specs if not _done_before(s, out_root)]
     for s in todo:
