@@ -1,16 +1,21 @@
-"""Test helpers for the data layer: paths of the shared real sample and small synthetic files."""
+"""Test helpers for the data layer: paths of the shared real sample and small synthetic files; and a disk that
+fills up at one file (``full_disk_at``)."""
 from __future__ import annotations
 
+import errno
+import os
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
+import pytest
 
 from lagat.formats import UTE_ALIASES
 
 SHARED = Path(__file__).parents[1] / ".." / "shared" / "data"
 NGSIM_SAMPLE = SHARED / "ngsim_peachtree_sample" / "NGSIM.csv"
 UTE_COLS = {k: v[0] for k, v in UTE_ALIASES.items()}
+NO_SPACE = os.strerror(errno.ENOSPC)
 
 
 def ute_frame(tracks: list[dict], fps: float = 24.0) -> pd.DataFrame:
@@ -36,3 +41,16 @@ def ute_frame(tracks: list[dict], fps: float = 24.0) -> pd.DataFrame:
 def write_csv(df: pd.DataFrame, path: Path) -> Path:
     df.to_csv(path, index=False)
     return path
+
+
+def full_disk_at(monkeypatch: pytest.MonkeyPatch, name: str) -> None:
+    """``Path.write_text`` patched so that the disk fills up at the file ``name``: ``atomic_write``'s temp file of it
+    gets 10 characters, then ENOSPC; every other file is written whole."""
+    write_text = Path.write_text
+
+    def full_disk(self: Path, text: str, *args, **kwargs) -> int:
+        if self.name.startswith(f".{name}."):
+            write_text(self, text[:10], *args, **kwargs)
+            raise OSError(errno.ENOSPC, NO_SPACE)
+        return write_text(self, text, *args, **kwargs)
+    monkeypatch.setattr(Path, "write_text", full_disk)

@@ -10,6 +10,7 @@ from lagat.model import LAGAT
 from lagat.normalisation import fit_normaliser
 from lagat.predictors import ModelPredictor
 from lagat.synthetic import synthetic_scenes
+from fixtures_data import NO_SPACE, full_disk_at
 from processes import terminal_stderr, written
 
 REPO = Path(__file__).resolve().parent.parent
@@ -361,26 +362,17 @@ def test_sigterm_mid_evaluation_writes_the_scenes_scored_so_far_marked_partial(t
 def test_a_results_json_that_cannot_be_written_leaves_none_beside_the_new_files(tmp_path, monkeypatch):
     """results.json is an evaluation's last file: where it cannot be written (the disk full by then, simulated as in
     test_full_disk) the earlier evaluation's results.json is gone, not left beside the new provenance.json."""
-    import errno
-    import os
     import pytest
     from lagat.atomic import WriteError
     from lagat.provenance import start_record
     scenes = synthetic_scenes(2, seed=1, n=6)
     old = evaluate_predictors([ConstantVelocity()], scenes, progress=False)
     write_outputs({"earlier": old}, tmp_path, start={**start_record(), "started_utc": "2000-01-01T00:00:00Z"})
-    write_text = Path.write_text
-
-    def full_disk_for_results(self, text, *args, **kwargs):
-        if self.name.startswith(".results.json."):          # atomic_write's temp file of results.json
-            write_text(self, text[:10], *args, **kwargs)
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return write_text(self, text, *args, **kwargs)
-    monkeypatch.setattr(Path, "write_text", full_disk_for_results)
+    full_disk_at(monkeypatch, "results.json")
     with pytest.raises(WriteError) as failed:
         write_outputs({"new": evaluate_predictors([ConstantVelocity()], scenes[:1], progress=False)}, tmp_path)
     assert not (tmp_path / "results.json").exists() and not list(tmp_path.glob(".*.tmp"))
-    assert str(failed.value) == (f"{tmp_path / 'results.json'}: cannot write ({os.strerror(errno.ENOSPC)}); "
+    assert str(failed.value) == (f"{tmp_path / 'results.json'}: cannot write ({NO_SPACE}); "
                                  f"{tmp_path} holds no results.json: its other files are incomplete")
     assert json.loads((tmp_path / "provenance.json").read_text())["started_utc"] != "2000-01-01T00:00:00Z"
 

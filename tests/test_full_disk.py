@@ -14,10 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from fixtures_data import NGSIM_SAMPLE
+from fixtures_data import NGSIM_SAMPLE, NO_SPACE
 from lagat.atomic import atomic_write, read_json
-
-NO_SPACE = os.strerror(errno.ENOSPC)
 
 
 def _no_space(tmp: str) -> None:

@@ -11,6 +11,7 @@ import pytest
 
 import numpy as np
 
+from fixtures_data import NO_SPACE, full_disk_at
 from lagat.bootstrap import ClusterTotals, paired_bootstrap
 from sim_bridge.conflict_prediction import LEAD_COLUMNS, PAIR_COLUMNS, paired_from_pairs
 from sim_bridge.pool import HORIZONS, PoolError, ScoredRun, load_run, main, pool, pooled_markdown
@@ -235,25 +236,16 @@ def test_pooled_json_is_written_last_and_an_earlier_pool_removed_first(real_runs
     could not be written (the disk full by then, simulated as in test_full_disk) left the new pooled.json beside
     the earlier pool's provenance.json and figures; and a pool with --no-plots into an earlier pool's --out kept
     that pool's figures beside its new pooled.json."""
-    import errno
-    import os
     out = tmp_path / "pooled"
     assert main([str(real_runs["s1"]), "--out", str(out)]) == 0
     assert (out / "prediction_by_horizon.png").is_file()
-    write_text = Path.write_text
-
-    def full_disk_for_provenance(self, text, *args, **kwargs):
-        if self.name.startswith(".provenance.json."):       # atomic_write's temp file of provenance.json
-            write_text(self, text[:10], *args, **kwargs)
-            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
-        return write_text(self, text, *args, **kwargs)
     with monkeypatch.context() as mp:
-        mp.setattr(Path, "write_text", full_disk_for_provenance)
+        full_disk_at(mp, "provenance.json")
         capsys.readouterr()
         assert main([str(real_runs["s1"]), str(real_runs["s2"]), "--out", str(out)]) == 1
     assert not (out / "pooled.json").exists() and not list(out.glob("*.png")) and not list(out.glob(".*.tmp"))
     assert capsys.readouterr().err.splitlines()[-1] == (
-        f"error: {out / 'provenance.json'}: cannot write ({os.strerror(errno.ENOSPC)}); {out} holds no pooled.json: "
+        f"error: {out / 'provenance.json'}: cannot write ({NO_SPACE}); {out} holds no pooled.json: "
         f"its other files are incomplete")
     assert main([str(real_runs["s1"]), str(real_runs["s2"]), "--out", str(out), "--no-plots"]) == 0
     assert len(json.loads((out / "pooled.json").read_text())["runs"]) == 2 and not list(out.glob("*.png"))
