@@ -33,7 +33,7 @@ from lagat.formats import FEET, NGSIM_TIME_HEADWAY_STOPPED, NGSIM_TXT_COLUMNS, U
 from lagat.provenance import file_digest
 from sim_bridge import run_folder as rf
 from sim_bridge.network import LaneMap
-from sim_bridge.scenario import SEED_MAX, Bounds, _number_problem, _string_problem, folder_name_problem
+from sim_bridge.scenario import _string_problem, folder_name_problem, seed_problem
 
 NGSIM_BASE_TIME_MS = 1_600_000_000_000   # 2020-09-13T12:26:40Z; recordings are offset from it by seed
 _NGSIM_FMT = ["%d", "%d", "%d", "%d", "%.3f", "%.3f", "%.3f", "%.3f", "%.1f", "%.1f", "%d", "%.2f", "%.2f",
@@ -47,9 +47,6 @@ RECORD_COLUMNS = {
     "ute": ("recording", "vehicle_id", "t", "x", "y", "v", "a", "lane", "length", "width", "leader_id",
             "follower_id", "leader_gap", "vclass", "is_merge_lane"),
 }
-
-
-SEED_BOUNDS = Bounds(0, SEED_MAX)
 
 
 class RecordError(ValueError):
@@ -253,8 +250,7 @@ def run_identity(cfg_d: object, cfg_path: Path) -> tuple[str, int, str, str]:
     and seed name the recording's files under ``--out`` (a copied run folder's ``"name": "../x"`` wrote outside it)."""
     if not isinstance(cfg_d, dict):
         raise RecordError(f"{cfg_path}: expected a JSON object, got {type(cfg_d).__name__}")
-    for key, problem in (("name", folder_name_problem), ("seed", lambda v: _number_problem(v, SEED_BOUNDS, True)),
-                         ("net", _string_problem)):
+    for key, problem in (("name", folder_name_problem), ("seed", seed_problem), ("net", _string_problem)):
         why = problem(cfg_d.get(key)) if key in cfg_d else "missing"
         if why:
             raise RecordError(f"{cfg_path}: key {key!r}: {why}")

@@ -92,6 +92,7 @@ class Bounds:
 
 
 ANY, POSITIVE, NON_NEGATIVE, SHARE = Bounds(), Bounds(0.0, low_open=True), Bounds(0.0), Bounds(0.0, 1.0)
+SEEDS = Bounds(0, SEED_MAX)
 # the ranges SUMO 1.28 holds these vType attributes to (measured: outside them it refuses to start, after the run
 # folder is made); actionStepLength > 0 is this project's rule (SUMO only warns)
 VTYPE_BOUNDS: dict[str, Bounds] = {
@@ -248,7 +249,7 @@ class ScenarioConfig:
 # file's key has it, and whether it is an integer
 OVERRIDE_RULES: dict[str, tuple[str, Bounds, bool]] = {
     "duration_s": ("--duration", POSITIVE, False), "warmup_s": ("--warmup", NON_NEGATIVE, False),
-    "seed": ("--seed", Bounds(0, SEED_MAX), True)}
+    "seed": ("--seed", SEEDS, True)}
 
 
 def _override(key: str, value: Any) -> float | int:
@@ -327,6 +328,12 @@ def folder_name_problem(value: Any) -> str | None:
     """Why ``value`` cannot name a folder or file stem under an output folder (a scenario's, a sweep's, a run
     folder's ``config.json`` name): a ``/`` or a leading ``.`` would point outside it; None: it can."""
     return _id_problem(value, path_part=True)
+
+
+def seed_problem(value: Any) -> str | None:
+    """Why ``value`` cannot be a run's seed (a scenario's ``seed``, a run folder's ``config.json`` one): SUMO's
+    ``--seed``, a whole number in ``SEEDS``; None: it can."""
+    return _number_problem(value, SEEDS, integer=True)
 
 
 def _number_or_word_problem(value: Any, words: frozenset[str], what: str, integer: bool = False) -> str | None:
@@ -521,7 +528,7 @@ def parse_scenario(data: dict, source: str, default_name: str) -> ScenarioConfig
         name=ctx.value(data, "name", "", default_name, folder_name_problem), net=_file_key(ctx, data, "net"),
         duration_s=float(ctx.number(data, "duration_s", "", bounds=POSITIVE)),
         warmup_s=float(ctx.number(data, "warmup_s", "", 60.0, NON_NEGATIVE)), step_s=float(step),
-        seed=int(ctx.number(data, "seed", "", 1, Bounds(0, SEED_MAX), integer=True)),
+        seed=int(ctx.number(data, "seed", "", 1, SEEDS, integer=True)),
         description=ctx.string(data, "description", "", "", empty=True),
         vtypes=vtypes, flows=flows, routes_file=routes_file, ssm=ssm, lateral=lateral, sumo=sumo,
         checkpoint=checkpoint, targets=targets, source=source)
