@@ -15,7 +15,7 @@ from pathlib import Path
 from lagat.atomic import WriteError, atomic_write_text, read_json
 from lagat.bootstrap import format_interval
 from lagat.cli_checks import write_failed
-from lagat.schema import PRETTY
+from lagat.schema import HORIZON_NAMES, HORIZON_STEPS, PRETTY
 
 
 def load_results(dirs: list[str | Path]) -> dict[str, dict]:
@@ -48,7 +48,7 @@ def load_results(dirs: list[str | Path]) -> dict[str, dict]:
     return out
 
 
-HORIZONS = ("1s", "3s", "5s")
+HORIZONS = tuple(HORIZON_NAMES[t] for t in HORIZON_STEPS)     # 1s, 3s, 5s
 
 
 def _finite(v: float | None) -> bool:
