@@ -8,6 +8,7 @@ import io
 import os
 import re
 import select
+import signal
 import subprocess
 import termios
 import time
@@ -16,6 +17,12 @@ from pathlib import Path
 from typing import Callable, TextIO
 
 import pytest
+
+
+def hangup_as_default() -> None:
+    """A child's ``preexec_fn`` for the tests of SIGHUP's path: a suite started under ``nohup`` (or by a runner
+    that ignores SIGHUP) hands its children SIG_IGN, which a run keeps (as it should), so it never hung up."""
+    signal.signal(signal.SIGHUP, signal.SIG_DFL)
 
 
 def session_state(sid: int) -> str:

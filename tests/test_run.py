@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from lagat.schema import CANONICAL_COLUMNS, to_canonical
+from processes import hangup_as_default
 from sim_bridge import run_folder as rf
 from sim_bridge.calibration import all_met, check_targets
 from sim_bridge.run import main, run
@@ -812,7 +813,7 @@ def _run_on_a_terminal(out: Path) -> tuple[subprocess.Popen, int]:
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict",
                              "--warmup", "5", "--duration", "3600", "--seed", "2", "--out", str(out)], cwd=REPO,
                             stdin=slave, stdout=slave, stderr=slave, start_new_session=True,
-                            preexec_fn=lambda: fcntl.ioctl(0, termios.TIOCSCTTY, 0))
+                            preexec_fn=lambda: (hangup_as_default(), fcntl.ioctl(0, termios.TIOCSCTTY, 0)))
     os.close(slave)
     deadline = time.time() + 60
     while not (out / "routes.rou.xml").is_file() and time.time() < deadline:

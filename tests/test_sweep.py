@@ -10,6 +10,7 @@ from pathlib import Path
 import pandas as pd
 import pytest
 
+from processes import hangup_as_default
 from sim_bridge import pool
 from sim_bridge.scenario import SCENARIO_DIR
 from sim_bridge.sweep import (RunSpec, SweepSpecError, _base_row, load_spec, main, plot_table, predictor_tag,
@@ -259,7 +260,8 @@ def test_sigterm_or_sighup_to_the_sweep_stops_its_runs_and_leaves_a_table(tmp_pa
                   .replace("duration = 4", "duration = 300"))
     out = tmp_path / "out"
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.sweep", str(spec), "--workers", "1", "--out", str(out)],
-                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                            start_new_session=True, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=hangup_as_default)
     try:
         deadline = time.time() + 120
         while not any(out.glob("*/provenance.json")) and time.time() < deadline:   # a run is starting SUMO
