@@ -37,7 +37,7 @@ from sim_bridge.network import (LT_AX, LT_AY, LT_CW, LT_LANE, LT_LANE_COUNT, LT_
 # SSM_XML … ROUTES_XML: files a run writes into its folder (named in run_folder with the folder's other files)
 from sim_bridge.run_folder import COLLISIONS_XML, ROUTES_XML, SSM_XML, SUMO_LOG, atomic_write_text
 from sim_bridge.scenario import VCLASS_TO_NGSIM, ScenarioConfig
-from sim_bridge.sumo_backend import api, command, start_sumo
+from sim_bridge.sumo_backend import api, close_if_current, command, start_sumo
 
 LEADER_LOOKAHEAD_M = 150.0
 
@@ -455,6 +455,8 @@ class Simulation:
                 raise SimulationStartError(f"SUMO failed to start: {start_error(exc, text)} (SUMO's messages and "
                                            f"its command line are in {log})") from exc
             os.write(2, _read_back(captured).encode())   # its load-time warnings, where they would have gone
+        if self.backend != "libsumo":        # collected without close(): its server quits, not at the process's end
+            weakref.finalize(self, close_if_current, self.sumo.getConnection("default"))
         self._running = True
         global _ACTIVE, _API
         _ACTIVE, _API = weakref.ref(self), self.sumo

@@ -8,6 +8,7 @@ one simulation per process here (``traci``'s default connection), as the run loo
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 from types import ModuleType
 
@@ -55,7 +56,10 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
 
     TraCI is given a free port of its own: on its own choice, a SUMO that quit before it listened (an option it
     cannot parse) was started again on another port, 61 times (62 s, its reason 61 times in the error line).
-    TraCI's first connect comes before the server listens: ~1 s at each start (it waits 1 s to try again)."""
+    TraCI's first connect comes before the server listens: ~1 s at each start (it waits 1 s to try again).
+    The server is started here, not by ``traci.start``, so that a start that fails or is interrupted before it
+    connects (Ctrl-C or a notebook's interrupt in a gym env's ``reset``) ends it: ``traci.start`` left it
+    listening for ever, past the Python process's exit and deaf to SIGTERM."""
     sumo = api(backend)
     if backend == "libsumo":
         sumo.start(cmd)
@@ -63,4 +67,23 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
     from sumolib.miscutils import getFreeSocketPort
     if sumo.connection.has("default"):   # a superseded simulation's: a start replaces it, as libsumo's does
         sumo.close()
-    sumo.start(cmd, port=getFreeSocketPort())
+    port = getFreeSocketPort()
+    server = subprocess.Popen([*cmd, "--remote-port", str(port)])
+    try:
+        try:
+            sumo.init(port, label="default", proc=server)
+        except sumo.TraCIException as exc:     # it quit before it listened: its reason is on its stderr
+            raise sumo.FatalTraCIError(f"Could not connect ({exc}).") from exc
+    except BaseException:
+        server.kill()                        # SIGKILL: a server waiting for its client defers SIGTERM for ever
+        server.wait()
+        raise
+
+
+def close_if_current(connection: object) -> None:
+    """Close a TraCI ``connection`` (its server quits) unless a ``close`` or a newer start has let go of it: a
+    ``Simulation`` collected without ``close()`` (a gym env dropped unclosed) left its ``sumo`` server running
+    until the process ended."""
+    import traci
+    if traci.connection.has("default") and traci.getConnection("default") is connection:
+        traci.close()

@@ -2,8 +2,13 @@
 from __future__ import annotations
 
 import dataclasses
+import gc
 import json
+import os
 import re
+import signal
+import threading
+import time
 from pathlib import Path
 
 import gymnasium as gym
@@ -167,6 +172,48 @@ def test_the_env_refuses_a_bad_backend_naming_the_key(monkeypatch) -> None:
     monkeypatch.delenv("DISPLAY", raising=False)
     with pytest.raises(EnvConfigError, match="config key 'sumo_backend': sumo-gui needs a display"):
         MergeZoneEnv(sumo_backend="gui")
+
+
+def _sumo_servers() -> list[int]:
+    """The ``sumo`` processes this process started (TraCI servers) and that have not ended."""
+    found = []
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            name, rest = stat.read_text().rsplit(")", 1)
+        except OSError:                    # ended meanwhile
+            continue
+        state, ppid = rest.split()[:2]
+        if name.endswith("(sumo") and int(ppid) == os.getpid() and state != "Z":
+            found.append(int(stat.parent.name))
+    return found
+
+
+def _interrupt_when_a_server_starts() -> None:
+    """Ctrl-C (SIGINT to this process, as a notebook's interrupt sends it) once a sumo server of ours runs: before
+    TraCI has connected (it loads the net first, and TraCI waits 1 s after its first try)."""
+    deadline = time.time() + 30
+    while not _sumo_servers() and time.time() < deadline:
+        time.sleep(0.005)
+    os.kill(os.getpid(), signal.SIGINT)
+
+
+def test_an_interrupt_before_traci_connects_ends_the_sumo_server(tmp_path: Path) -> None:
+    """traci.start left the server it started listening for ever (past this process's exit, deaf to SIGTERM)."""
+    presser = threading.Thread(target=_interrupt_when_a_server_starts)
+    presser.start()
+    with pytest.raises(KeyboardInterrupt):
+        Simulation(_short(), tmp_path, ssm=False, backend="traci").start()
+    presser.join()
+    assert _sumo_servers() == []
+
+
+def test_an_env_on_traci_collected_without_close_ends_its_sumo_server() -> None:
+    env = gym.make("lagat/MergeZone-v0", sumo_backend="traci", predictor="none", warmup_s=1.0, duration_s=2.0)
+    env.reset(seed=1)
+    assert len(_sumo_servers()) == 1
+    del env
+    gc.collect()
+    assert _sumo_servers() == []
 
 
 class _PathProbe:
