@@ -119,7 +119,8 @@ def _as_list(value: object, path: Path, key: str, kind: type) -> list:
 def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path) -> argparse.Namespace:
     """``extra_args`` as the runs read them; refused where a run would refuse them: a value the run refuses, or
     beside a ``predictor = "none"`` point (run with ``--no-predict``) a flag that acts only on prediction; found at
-    load, not as failed rows after the other points ran. A flag the sweep sets itself (``SWEEP_FLAGS``) too."""
+    load, not as failed rows after the other points ran. A flag the sweep sets itself (``SWEEP_FLAGS``) too, and
+    ``--gui`` (a window per run: a sweep is a batch)."""
     from sim_bridge.run import read_partial_command
     try:
         own = read_partial_command(extra, tuple(SWEEP_FLAGS))[1]
@@ -131,6 +132,10 @@ def _check_extra_args(extra: tuple[str, ...], predictors: list[str], path: Path)
     if own:
         key = SWEEP_FLAGS[own[0].removeprefix("--").replace("-", "_")]
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {own[0]} is set by {key} for each run; give it there")
+    if args.backend == "gui":       # with DISPLAY unset, every run failed alike, as rows after the others started
+        raise SweepSpecError(f"{path}: key 'sweep.extra_args': --gui opens a sumo-gui window per run, --workers of "
+                             "them at once; sweep with --traci (the same numbers), watch one run with "
+                             "python -m sim_bridge.run --gui")
     if flags and "none" in predictors:
         verb = "act" if len(flags) > 1 else "acts"
         raise SweepSpecError(f"{path}: key 'sweep.extra_args': {', '.join(flags)} {verb} only with prediction on, "

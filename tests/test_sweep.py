@@ -96,6 +96,8 @@ def test_grid_expansion_and_names(tmp_path: Path) -> None:
     ('[sweep]\nextra_args = ["--duration", "5"]\n[grid]\nscenario = ["sqm_w2"]', "--duration is set by sweep.duration"),
     ('[sweep]\nextra_args = ["--predictors", "ca"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
      "--predictors is set by grid.predictor"),
+    # a sumo-gui window per run (with DISPLAY unset every run failed alike, as rows after the others started)
+    ('[sweep]\nextra_args = ["--gui"]\n[grid]\nscenario = ["sqm_w2"]', "'sweep.extra_args': --gui opens a sumo-gui window per run"),
     ('[sweep]\nextra_args = ["--predict-every", "abc"]\n[grid]\nscenario = ["sqm_w2"]\npredictor = ["cv"]',
      "sweep.extra_args': argument --predict-every: invalid int value"),
     # the runs' own predictor check (sim_bridge.run.predictor_spec): were failed rows after the other points ran
