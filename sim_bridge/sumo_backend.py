@@ -59,7 +59,10 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
     TraCI's first connect comes before the server listens: ~1 s at each start (it waits 1 s to try again).
     The server is started here, not by ``traci.start``, so that a start that fails or is interrupted before it
     connects (Ctrl-C or a notebook's interrupt in a gym env's ``reset``) ends it: ``traci.start`` left it
-    listening for ever, past the Python process's exit and deaf to SIGTERM."""
+    listening for ever, past the Python process's exit and deaf to SIGTERM. It runs in a process group of its own:
+    a terminal's Ctrl-C (or a sweep's stop, sent to a run's group) killed it while it loaded the net, and the run
+    stopped as "SUMO failed to start" (exit 1) instead of an interrupted run; this process ends it (above, or by
+    closing the connection, on which it quits)."""
     sumo = api(backend)
     if backend == "libsumo":
         sumo.start(cmd)
@@ -68,7 +71,7 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
     if sumo.connection.has("default"):   # a superseded simulation's: a start replaces it, as libsumo's does
         sumo.close()
     port = getFreeSocketPort()
-    server = subprocess.Popen([*cmd, "--remote-port", str(port)])
+    server = subprocess.Popen([*cmd, "--remote-port", str(port)], process_group=0)
     try:
         try:
             sumo.init(port, label="default", proc=server)

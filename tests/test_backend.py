@@ -7,6 +7,8 @@ import json
 import os
 import re
 import signal
+import subprocess
+import sys
 import threading
 import time
 from pathlib import Path
@@ -174,8 +176,8 @@ def test_the_env_refuses_a_bad_backend_naming_the_key(monkeypatch) -> None:
         MergeZoneEnv(sumo_backend="gui")
 
 
-def _sumo_servers() -> list[int]:
-    """The ``sumo`` processes this process started (TraCI servers) and that have not ended."""
+def _sumo_servers(parent: int | None = None) -> list[int]:
+    """The ``sumo`` processes ``parent`` (default: this process) started (TraCI servers) and that have not ended."""
     found = []
     for stat in Path("/proc").glob("[0-9]*/stat"):
         try:
@@ -183,7 +185,7 @@ def _sumo_servers() -> list[int]:
         except OSError:                    # ended meanwhile
             continue
         state, ppid = rest.split()[:2]
-        if name.endswith("(sumo") and int(ppid) == os.getpid() and state != "Z":
+        if name.endswith("(sumo") and int(ppid) == (parent or os.getpid()) and state != "Z":
             found.append(int(stat.parent.name))
     return found
 
@@ -205,6 +207,27 @@ def test_an_interrupt_before_traci_connects_ends_the_sumo_server(tmp_path: Path)
         Simulation(_short(), tmp_path, ssm=False, backend="traci").start()
     presser.join()
     assert _sumo_servers() == []
+
+
+@pytest.mark.parametrize("signum", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_a_terminals_signal_while_the_traci_server_loads_is_an_interrupted_run(tmp_path: Path, signum: int) -> None:
+    """Ctrl-C (SIGINT to the run's process group, as a terminal or a sweep's stop sends it) before the server
+    listened killed the server too: exit 1, "SUMO failed to start: Could not connect", no partial folder."""
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--no-predict", "--traci",
+                             "--warmup", "1", "--duration", "600", "--no-progress", "--out", str(tmp_path)],
+                            cwd=Path(__file__).resolve().parent.parent, start_new_session=True,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    try:
+        deadline = time.time() + 60
+        while not _sumo_servers(proc.pid) and time.time() < deadline:
+            time.sleep(0.005)
+        os.killpg(proc.pid, signum)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    assert proc.returncode == 128 + signum, err.decode()[-2000:]
+    m = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    assert m["partial"] is True and m["partial_reason"].startswith("interrupted")
 
 
 def test_an_env_on_traci_collected_without_close_ends_its_sumo_server() -> None:
