@@ -7,6 +7,8 @@ one simulation per process here (``traci``'s default connection), as the run loo
 """
 from __future__ import annotations
 
+import contextlib
+import io
 import os
 import subprocess
 import sys
@@ -16,6 +18,9 @@ BACKENDS = ("libsumo", "traci", "gui")
 
 #: sumo-gui options: start stepping at once and close when TraCI closes (sumo-rl passes the same)
 GUI_ARGS = ("--start", "--quit-on-end")
+
+#: how often and how long TraCI tries to connect to a server that is still loading (``_connect``)
+CONNECT_EVERY_S, CONNECT_TIMEOUT_S = 0.02, 60.0
 
 
 class BackendError(ValueError):
@@ -56,7 +61,7 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
 
     TraCI is given a free port of its own: on its own choice, a SUMO that quit before it listened (an option it
     cannot parse) was started again on another port, 61 times (62 s, its reason 61 times in the error line).
-    TraCI's first connect comes before the server listens: ~1 s at each start (it waits 1 s to try again).
+    TraCI's first connect comes before the server listens; it is tried again every ``CONNECT_EVERY_S`` (``_connect``).
     The server is started here, not by ``traci.start``, so that a start that fails or is interrupted before it
     connects (Ctrl-C or a notebook's interrupt in a gym env's ``reset``) ends it: ``traci.start`` left it
     listening for ever, past the Python process's exit and deaf to SIGTERM. It runs in a process group of its own:
@@ -74,13 +79,23 @@ def start_sumo(backend: str, cmd: list[str]) -> None:
     server = subprocess.Popen([*cmd, "--remote-port", str(port)], process_group=0)
     try:
         try:
-            sumo.init(port, label="default", proc=server)
+            _connect(sumo, port, server)
         except sumo.TraCIException as exc:     # it quit before it listened: its reason is on its stderr
             raise sumo.FatalTraCIError(f"Could not connect ({exc}).") from exc
     except BaseException:
         server.kill()                        # SIGKILL: a server waiting for its client defers SIGTERM for ever
         server.wait()
         raise
+
+
+def _connect(sumo: ModuleType, port: int, server: subprocess.Popen) -> None:
+    """Connect TraCI's default connection to ``server`` once it listens, for as long as ``traci.init`` would try
+    (60 s, for a large net to load). ``traci.init`` tried every second: ~1 s added to every start (every gym
+    ``reset``), and its " Retrying in 1 seconds" printed on stdout each time (the only line an env loop printed)."""
+    with contextlib.redirect_stdout(io.StringIO()):    # TraCI's retry lines
+        sumo.connect(port, numRetries=int(CONNECT_TIMEOUT_S / CONNECT_EVERY_S), proc=server,
+                     waitBetweenRetries=CONNECT_EVERY_S, label="default")
+    sumo.switch("default")
 
 
 def close_if_current(connection: object) -> None:

@@ -230,6 +230,15 @@ def test_a_terminals_signal_while_the_traci_server_loads_is_an_interrupted_run(t
     assert m["partial"] is True and m["partial_reason"].startswith("interrupted")
 
 
+def test_a_traci_start_prints_nothing_on_stdout(tmp_path: Path, capsys) -> None:
+    """traci.init's " Retrying in 1 seconds" at every start: the one line a gym env's every reset printed (and the
+    second it waited to try again, ~1 s of each reset's 1.1 s on sqm_w2, is now 0.02 s)."""
+    with Simulation(_short(), tmp_path, ssm=False, backend="traci") as sim:
+        sim.start()
+        sim.advance()
+    assert capsys.readouterr().out == ""
+
+
 def test_an_env_on_traci_collected_without_close_ends_its_sumo_server() -> None:
     env = gym.make("lagat/MergeZone-v0", sumo_backend="traci", predictor="none", warmup_s=1.0, duration_s=2.0)
     env.reset(seed=1)
