@@ -97,10 +97,7 @@ def test_ngsim_site_lane_ids(runs: dict[str, Path]) -> None:
     assert traj.loc[traj["lane"] >= 6, "is_merge_lane"].all() and not traj.loc[traj["lane"] <= 5, "is_merge_lane"].any()
 
 
-@pytest.mark.parametrize("name", ["sqm_w2", pytest.param("sqm_w1", marks=pytest.mark.xfail(strict=True, reason=(
-    "known artefact: eastbound, the lanes added at 150 m and 285 m are reached through junction connections "
-    "from the rightmost lane, which move a vehicle 3.5 m right within ~8 m (up to ~1.6 m per 0.1 s); fixing the "
-    "net changes every sqm_w1 recording and so every fine-tuned checkpoint"))), "us101", "i80"])
+@pytest.mark.parametrize("name", ["sqm_w2", "sqm_w1", "us101", "i80"])
 def test_largest_lateral_step_is_well_under_a_lane_width(runs: dict[str, Path], name: str) -> None:
     traj = pd.read_parquet(runs[name] / rf.TRAJECTORIES).sort_values(["vehicle_id", "frame"])
     same = (traj["vehicle_id"].diff() == 0) & (traj["frame"].diff() == 1)

@@ -4,12 +4,10 @@
     <connection from="eb_a" to="eb_b" fromLane="0" toLane="1"/>
     <connection from="eb_a" to="eb_b" fromLane="1" toLane="2"/>
     <connection from="eb_a" to="eb_b" fromLane="2" toLane="3"/>
-    <connection from="eb_a" to="eb_b" fromLane="0" toLane="0"/>
     <connection from="eb_b" to="eb_c" fromLane="0" toLane="1"/>
     <connection from="eb_b" to="eb_c" fromLane="1" toLane="2"/>
     <connection from="eb_b" to="eb_c" fromLane="2" toLane="3"/>
     <connection from="eb_b" to="eb_c" fromLane="3" toLane="4"/>
-    <connection from="eb_b" to="eb_c" fromLane="0" toLane="0"/>
     <connection from="wb_a" to="wb_b" fromLane="1" toLane="0"/>
     <connection from="wb_a" to="wb_b" fromLane="2" toLane="1"/>
     <connection from="wb_a" to="wb_b" fromLane="3" toLane="2"/>
