@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+import signal
 from collections.abc import Iterator
 
 import pytest
@@ -15,6 +16,13 @@ from lagat.omp import passive_omp_wait
 # (lagat.omp). tests/test_reproduce.py's --threads 2 test, in this process: 33 s spinning, 17 s passive. The tests
 # of that setting start their CLIs without any OMP_ variable.
 passive_omp_wait(os.cpu_count())
+
+# A suite started in the background by a non-interactive shell (`bash .ci/run &`, a runner's script) inherits SIGINT
+# ignored, and so would every CLI it starts, which keeps it as it should: the Ctrl-C tests' interrupts never arrived
+# (9 failed that way). Python's own handler here gives the children SIGINT's default again: an exec resets a handler
+# to the default, an ignored signal stays ignored.
+if signal.getsignal(signal.SIGINT) is signal.SIG_IGN:
+    signal.signal(signal.SIGINT, signal.default_int_handler)
 
 
 @pytest.fixture(autouse=True, scope="session")
