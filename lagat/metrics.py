@@ -160,19 +160,12 @@ class SSMRateAccumulator:
             if not any(s.any() for s in samples.values()):
                 continue
             start = last[sl]
+            # Each horizon's futures are scored on their own H steps, the true ones too: a speed fit that saw
+            # steps past H would give the truth events a perfect prediction of those H steps cannot have.
             disp = {t: fut[sl, :t] if self.truth else mu[t][sl] for t in HORIZON_STEPS}
-            if self.truth:
-                ev = ssm_events(start[:, None] + fut[sl], length[sl], width[sl], mask[sl], self.dt, start=start,
-                                rows=samples[min(HORIZON_STEPS)])
-                per_h = {t: ev.within(t) for t in HORIZON_STEPS}
-            else:
-                per_h = {}
-                for t in HORIZON_STEPS:
-                    if not samples[t].any():
-                        continue
-                    ev = ssm_events(start[:, None] + mu[t][sl], length[sl], width[sl], mask[sl, :t], self.dt,
-                                    start=start, rows=samples[t])
-                    per_h[t] = ev.within(t)
+            per_h = {t: ssm_events(start[:, None] + disp[t], length[sl], width[sl], mask[sl, :t], self.dt,
+                                   start=start, rows=samples[t]).within(t)
+                     for t in HORIZON_STEPS if samples[t].any()}
             for t in HORIZON_STEPS:
                 c = self.counts[HORIZON_NAMES[t]]
                 s = samples[t]

@@ -84,6 +84,18 @@ def test_ssm_rates_equal_on_truth_when_prediction_is_perfect():
     assert truth.result()["5s"]["collision_bbox"] > 0
 
 
+@pytest.mark.parametrize("seed", [1, 2, 4])
+def test_truth_rates_see_only_their_horizon(seed):
+    # Accelerating vehicles: a speed fit that reached past H (the truth scored on all 50 steps) flagged
+    # TTC / DRAC events at 1 s and 3 s that a perfect prediction of those H steps does not have.
+    sc = synthetic_scene(n=30, seed=seed, lanes=2, accel_std=3.0)
+    pred = SSMRateAccumulator()
+    pred.update(_pred_with_offset(sc, 0.0), sc)
+    truth = SSMRateAccumulator(truth=True)
+    truth.update(None, sc)
+    assert pred.result() == truth.result()
+
+
 def test_step_jitter_is_the_mean_second_difference():
     t = np.arange(1, 31) * 0.1
     start = np.zeros((3, 2))
