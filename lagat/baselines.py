@@ -46,15 +46,16 @@ class ConstantVelocity:
 
 
 class ConstantAcceleration:
-    """Mean from ``last_vel`` and ``last_acc`` (no reversing, see constant_acceleration_displacement).
+    """Mean from the velocity at t and ``last_acc`` (no reversing, see constant_acceleration_displacement).
 
-    ``last_vel`` is the backward difference, the velocity half a step (0.05 s) before t, so on an exactly
-    constant-acceleration track the mean is off by a·dt·τ/2 (0.25·|a| m at 5 s); kept, since every committed
-    table's CA row was computed so (a v_t = last_vel + a·dt/2 start would change them all)."""
+    ``last_vel`` is the backward difference, the velocity half a step (0.05 s) before t, so it is carried on to t
+    by a·dt/2: on an exactly constant-acceleration track the mean is then exact, as constant velocity's is on a
+    constant-velocity one (from ``last_vel`` itself the mean was off by a·dt·τ/2, 0.25·|a| m at 5 s)."""
     name = "ca"
     probabilistic = False
 
     def predict(self, batch) -> dict[int, Tensor]:
         require_batch(batch)
-        return {t: _pack(constant_acceleration_displacement(batch.last_vel, batch.last_acc, t, DT))
+        v_t = batch.last_vel + 0.5 * DT * batch.last_acc
+        return {t: _pack(constant_acceleration_displacement(v_t, batch.last_acc, t, DT))
                 for t in HORIZON_STEPS}

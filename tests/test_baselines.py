@@ -27,8 +27,8 @@ def test_constant_velocity_not_exact_when_accelerating_but_ca_is():
     cv.update(ConstantVelocity().predict(b), b)
     ca.update(ConstantAcceleration().predict(b), b)
     assert cv.result()["5s"]["fde"] > 1.0
-    # last_vel is a backward difference (velocity at t − 0.05 s), so CA is close, not exact.
-    assert ca.result()["5s"]["fde"] < 0.1 * cv.result()["5s"]["fde"]
+    # last_vel (velocity at t − 0.05 s) carried on to t: CA is exact on constant-acceleration tracks.
+    assert ca.result()["5s"]["fde"] < 1e-3 and max(ca.result()["rmse"].values()) < 1e-3
 
 
 def test_constant_acceleration_does_not_reverse():
