@@ -72,28 +72,28 @@ def test_horizon_samples_need_full_future_and_target():
     assert r["rmse_n"]["1s"] == 4 and r["rmse_n"]["4s"] == 3
 
 
-def test_ssm_rates_equal_on_truth_when_prediction_is_perfect():
-    sc = synthetic_scene(n=20, seed=3, lanes=2)
+def _rates_of_perfect_prediction_and_truth(sc):
     pred = SSMRateAccumulator()
     pred.update(_pred_with_offset(sc, 0.0), sc)
     truth = SSMRateAccumulator(truth=True)
     truth.update(None, sc)
-    assert pred.result() == truth.result()
-    assert truth.result()["5s"]["n"] == 20
+    return pred.result(), truth.result()
+
+
+def test_ssm_rates_equal_on_truth_when_prediction_is_perfect():
+    pred, truth = _rates_of_perfect_prediction_and_truth(synthetic_scene(n=20, seed=3, lanes=2))
+    assert pred == truth
+    assert truth["5s"]["n"] == 20
     # Synthetic lanes hold random, overlapping placements: some events must be found.
-    assert truth.result()["5s"]["collision_bbox"] > 0
+    assert truth["5s"]["collision_bbox"] > 0
 
 
 @pytest.mark.parametrize("seed", [1, 2, 4])
 def test_truth_rates_see_only_their_horizon(seed):
     # Accelerating vehicles: a speed fit that reached past H (the truth scored on all 50 steps) flagged
     # TTC / DRAC events at 1 s and 3 s that a perfect prediction of those H steps does not have.
-    sc = synthetic_scene(n=30, seed=seed, lanes=2, accel_std=3.0)
-    pred = SSMRateAccumulator()
-    pred.update(_pred_with_offset(sc, 0.0), sc)
-    truth = SSMRateAccumulator(truth=True)
-    truth.update(None, sc)
-    assert pred.result() == truth.result()
+    pred, truth = _rates_of_perfect_prediction_and_truth(synthetic_scene(n=30, seed=seed, lanes=2, accel_std=3.0))
+    assert pred == truth
 
 
 def test_step_jitter_is_the_mean_second_difference():
