@@ -444,7 +444,7 @@ def paired_section(reference: str, horizons: dict, **extra) -> dict:
 def conflict_table_lines(section: dict) -> list[str]:
     """Markdown: P / R / F1 and median lead per predictor and horizon, then the paired F1 and lead differences,
     of a ``conflict_prediction`` section (a run's, or runs pooled by ``sim_bridge.pool``)."""
-    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead 1/3/5 s |",
+    lines = ["| predictor | P 1s | R 1s | F1 1s | P 3s | R 3s | F1 3s | P 5s | R 5s | F1 5s | median lead (s) at 1/3/5 s |",
              "|---" * 11 + "|"]
     for name in scored_predictors(section):
         s = section[name]
