@@ -225,6 +225,12 @@ def markdown_table(results: dict[str, dict]) -> str:
             for name, pr in res["predictors"].items():
                 lines.append(f"| {PRETTY.get(name, name)} | "
                              + " | ".join(_f(v) for v in pr["metrics"]["rmse"].values()) + " |")
+            first = [(PRETTY.get(name, name), pr["metrics"].get("first_step_rmse"))
+                     for name, pr in res["predictors"].items()]
+            if all(v is not None for _, v in first):     # tables made before it was measured have none
+                n1 = any_pred["metrics"]["first_step_n"]
+                lines += ["", f"RMS error (m) of the first predicted step (0.1 s, 1 s head; n = {n1}), the step a "
+                          "closed-loop rollout applies: " + ", ".join(f"{k} {_f(v)}" for k, v in first) + "."]
         lines += paired_markdown(res.get("paired") or {}, PRETTY)
         lines.append("")
     return "\n".join(lines)

@@ -6,7 +6,9 @@ whose known future covers all T_H steps count, using that horizon's own head; ``
 50 % / 95 % ellipse. NLL alone cannot say whether a model's spreads are too narrow or too wide; these can
 (below the level: too narrow), and the two together show heavy tails (50 % over, 95 % under).
 RMSE at 1..5 s follows the CS-LSTM protocol: from the 5 s head, sqrt of the mean over samples of the
-squared Euclidean error at that step (samples with a known future at that step).
+squared Euclidean error at that step (samples with a known future at that step). ``first_step_rmse``: the same
+at the first predicted step (0.1 s) of the 1 s head, the step a closed-loop rollout applies (``sim_bridge.rollout``),
+where a model's error feeds back into its own history.
 SSM rates: share of the same samples with ≥ 1 event within H, on predicted futures (horizon H's head) and
 on the true futures, with the true presence mask for both (pairs and steps are identical in the two).
 """
@@ -46,6 +48,7 @@ class MetricAccumulator:
         self.sums: dict[str, dict[str, float]] = defaultdict(lambda: defaultdict(float))
         self.rmse_sq = defaultdict(float)
         self.rmse_n = defaultdict(int)
+        self.first_sq, self.first_n = 0.0, 0
 
     @torch.no_grad()
     def update(self, preds: dict[int, Tensor], batch, clusters: np.ndarray | None = None) -> None:
@@ -78,6 +81,11 @@ class MetricAccumulator:
                 e = p5[ok, k - 1, 0:2] - batch.fut[ok, k - 1]
                 self.rmse_sq[k] += float((e * e).sum())
                 self.rmse_n[k] += int(ok.sum())
+        ok = batch.target_mask & batch.fut_mask[:, 0]
+        if ok.any():
+            e = preds[min(HORIZON_STEPS)][ok, 0, 0:2] - batch.fut[ok, 0]
+            self.first_sq += float((e * e).sum())
+            self.first_n += int(ok.sum())
 
     def result(self) -> dict:
         out: dict = {}
@@ -96,6 +104,8 @@ class MetricAccumulator:
         out["rmse"] = {f"{k // 10}s": (math.sqrt(self.rmse_sq[k] / self.rmse_n[k]) if self.rmse_n[k] else math.nan)
                        for k in RMSE_STEPS}
         out["rmse_n"] = {f"{k // 10}s": int(self.rmse_n[k]) for k in RMSE_STEPS}
+        out["first_step_rmse"] = math.sqrt(self.first_sq / self.first_n) if self.first_n else math.nan
+        out["first_step_n"] = self.first_n
         return out
 
 

@@ -39,6 +39,8 @@ def test_evaluate_writes_table_and_plots(tmp_path):
     assert data["settings"]["synthetic"]["n_scenes"] == 5 and data["partial"] is False
     md = (tmp_path / "results.md").read_text()
     assert "*ground truth*" in md and "Constant velocity" in md and md == markdown_table({"synthetic": res})
+    assert res["predictors"]["cv"]["metrics"]["first_step_n"] == res["predictors"]["lagat"]["metrics"]["first_step_n"] > 0
+    assert "first predicted step (0.1 s, 1 s head; n = " in md
     for key in ("ade_fde", "loss_curves", "ssm_synthetic"):
         assert (tmp_path / files[key].split("/")[-1]).stat().st_size > 1000
 

@@ -60,6 +60,21 @@ def test_rmse_is_sqrt_of_mean_square_not_mean_of_errors():
     assert math.isclose(acc.result()["rmse"]["5s"], math.sqrt((1 + 9) / 2), rel_tol=1e-5)
 
 
+def test_first_step_rmse_is_the_1s_heads_first_step():
+    """The 0.1 s error of the 1 s head only (the step a rollout applies): the other heads and later steps are off."""
+    sc = synthetic_scene(n=3, seed=0)
+    pred = _pred_with_offset(sc, 0.0)
+    pred[10][0, 0, 0] += 0.3
+    pred[10][1, 0, 1] += 0.4
+    pred[10][:, 1:, 0] += 5.0            # later steps of the 1 s head
+    pred[50][:, 0, 0] += 7.0             # the 5 s head's first step
+    sc.fut_mask[2, 0] = False            # no known first step: not a sample
+    acc = MetricAccumulator(False)
+    acc.update(pred, sc)
+    r = acc.result()
+    assert r["first_step_n"] == 2
+    assert math.isclose(r["first_step_rmse"], math.sqrt((0.3 ** 2 + 0.4 ** 2) / 2), rel_tol=1e-5)
+
 def test_horizon_samples_need_full_future_and_target():
     sc = synthetic_scene(n=6, seed=1)
     sc.fut_mask[0, 35:] = False      # covers 1 s and 3 s, not 5 s
