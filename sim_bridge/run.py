@@ -276,7 +276,8 @@ def _close_outputs(writer: rf.TrajectoryWriter | None, out: Path) -> WriteError 
 
 
 #: bytes a run folder takes per simulated hour (README "Long runs"): free-flowing sqm_w2 (--no-predict, the least of
-#: the four sites) and congested sqm_w1 (the most; ssm.xml ~400 MB, trajectories.parquet ~170 MB)
+#: the four sites) and congested sqm_w1 (the most: ~540 MB on the fixed net, ssm.xml ~350 MB, trajectories.parquet
+#: ~175 MB; ~580 MB before the fix), rounded up
 BYTES_PER_HOUR = (50e6, 600e6)
 
 
