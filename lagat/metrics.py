@@ -74,18 +74,13 @@ class MetricAccumulator:
                 key = clusters[keep.numpy()]
                 self.clusters[HORIZON_NAMES[t]]["ade"].add(key, err.mean(dim=1).numpy())
                 self.clusters[HORIZON_NAMES[t]]["fde"].add(key, err[:, -1].numpy())
-        p5 = preds[max(HORIZON_STEPS)]
         for k in RMSE_STEPS:
-            ok = batch.target_mask & batch.fut_mask[:, k - 1]
-            if ok.any():
-                e = p5[ok, k - 1, 0:2] - batch.fut[ok, k - 1]
-                self.rmse_sq[k] += float((e * e).sum())
-                self.rmse_n[k] += int(ok.sum())
-        ok = batch.target_mask & batch.fut_mask[:, 0]
-        if ok.any():
-            e = preds[min(HORIZON_STEPS)][ok, 0, 0:2] - batch.fut[ok, 0]
-            self.first_sq += float((e * e).sum())
-            self.first_n += int(ok.sum())
+            sq, n = _squared_error(preds[max(HORIZON_STEPS)], batch, k)
+            self.rmse_sq[k] += sq
+            self.rmse_n[k] += n
+        sq, n = _squared_error(preds[min(HORIZON_STEPS)], batch, 1)
+        self.first_sq += sq
+        self.first_n += n
 
     def result(self) -> dict:
         out: dict = {}
@@ -107,6 +102,16 @@ class MetricAccumulator:
         out["first_step_rmse"] = math.sqrt(self.first_sq / self.first_n) if self.first_n else math.nan
         out["first_step_n"] = self.first_n
         return out
+
+
+def _squared_error(pred: Tensor, batch, step: int) -> tuple[float, int]:
+    """Sum of squared Euclidean errors at ``step`` (1-based) over the target nodes whose future is known there, and
+    their count: the parts of an RMSE that add up over batches."""
+    ok = batch.target_mask & batch.fut_mask[:, step - 1]
+    if not ok.any():
+        return 0.0, 0
+    e = pred[ok, step - 1, 0:2] - batch.fut[ok, step - 1]
+    return float((e * e).sum()), int(ok.sum())
 
 
 def _coverage_key(level: float) -> str:
