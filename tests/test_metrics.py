@@ -75,6 +75,7 @@ def test_first_step_rmse_is_the_1s_heads_first_step():
     assert r["first_step_n"] == 2
     assert math.isclose(r["first_step_rmse"], math.sqrt((0.3 ** 2 + 0.4 ** 2) / 2), rel_tol=1e-5)
 
+
 def test_horizon_samples_need_full_future_and_target():
     sc = synthetic_scene(n=6, seed=1)
     sc.fut_mask[0, 35:] = False      # covers 1 s and 3 s, not 5 s
