@@ -11,8 +11,9 @@ Missing recordings are generated with ``python -m sim_bridge.record`` into ``--d
 ``--out`` (default ``results/reference/``): ``results.json`` / ``results.md`` (tables, sample counts,
 training times), figures, and ``lagat_finetuned.pt`` (the checkpoint ``sim_bridge.run`` uses by default).
 Training runs live in ``--work-dir``: a finished run is reused and an interrupted one resumed only when its
-training config (threads aside) and its data (dataset cache key) match; otherwise it is trained again, and
-so is the fine-tune of a pre-training that was redone. ``--quick`` is a
+training config (threads aside) and its data (dataset cache key) match, a fine-tune's ``--init`` by its bytes
+(so a work dir copied elsewhere is reused); otherwise it is trained again, and so is the fine-tune of a
+pre-training that was redone. ``--quick`` is a
 small, fast version of the whole pipeline (short recordings, 1 epoch) for smoke tests. ``--models nolane lstm
 --out DIR`` trains the ablations alone (e.g. at the budget of an LA-GAT variant trained before), into DIR only.
 """
@@ -147,8 +148,9 @@ def ensure_recording(data_dir: Path, rec: Recording) -> list[Path]:
 def _why_not_reused(out: Path, cfg: TrainConfig, provenance: dict) -> str | None:
     """None if the stored run may be reused or resumed: trained with this config (threads and progress aside) on
     this data (the dataset cache key covers source files, settings and data-layer code), from the same --init
-    checkpoint (its sha256: the path stays when the pre-training is redone); else why not, a damaged status.json
-    or last.pt by name (it read as "other settings")."""
+    checkpoint (by its sha256 alone: the path stays when the pre-training is redone, and a work dir copied
+    elsewhere names another path for the same bytes); else why not, a damaged status.json or last.pt by name (it
+    read as "other settings")."""
     try:
         status = read_json(out / "status.json")
         stored = read_checkpoint(out / "last.pt")

@@ -184,7 +184,9 @@ class TrainResult:
         return self.stopped_by is not None
 
 
-VOLATILE_CONFIG = ("threads", "progress")         # not what is trained (threads: only its float rounding)
+# not what is trained: threads change only its float rounding, and the --init checkpoint is compared by its sha256
+# (a work dir copied elsewhere names another path for the same bytes)
+VOLATILE_CONFIG = ("threads", "progress", "init")
 RESUME_FREE = (*VOLATILE_CONFIG, "epochs")        # may differ on --resume: the epochs trained stay what they were
 
 

@@ -58,6 +58,31 @@ def test_stored_run_is_reused_only_with_the_same_settings_and_data(tmp_path):
                                may_reuse=False)["reused"]
 
 
+def test_a_fine_tune_is_reused_by_its_init_checkpoints_content_not_its_path(tmp_path):
+    """A work dir copied elsewhere keeps its fine-tunes: the --init path there differs, its bytes do not (the
+    thirty-second session's copied seed-1 work dir trained its fine-tune again); other bytes train it again."""
+    import shutil
+    from dataclasses import replace
+
+    from lagat.reproduce import _train_or_reuse
+    from lagat.synthetic import synthetic_scenes
+    from lagat.train import TrainConfig
+
+    tr, va = synthetic_scenes(16, seed=1, n=6), synthetic_scenes(4, seed=2, n=6)
+    pre = TrainConfig(epochs=1, batch_size=8, seed=0, threads=1, progress=False)
+    data = {"cache_key": "A"}
+    init = _train_or_reuse(pre, tr, va, 60.0, tmp_path / "pre", data)["best"]
+    other = _train_or_reuse(replace(pre, seed=1), tr, va, 60.0, tmp_path / "pre1", data)["best"]
+    moved = tmp_path / "moved" / "best.pt"
+    moved.parent.mkdir()
+    shutil.copyfile(init, moved)
+    ft = replace(pre, stage="finetune", lr=3e-4, init=str(init))
+    run = tmp_path / "ft"
+    assert not _train_or_reuse(ft, tr, va, 60.0, run, data)["reused"]
+    assert _train_or_reuse(replace(ft, init=str(moved)), tr, va, 60.0, run, data)["reused"]
+    assert not _train_or_reuse(replace(ft, init=str(other)), tr, va, 60.0, run, data)["reused"]
+
+
 def test_a_damaged_stored_run_is_trained_again_saying_what_is_damaged(tmp_path, capsys):
     """A status.json cut short read as "stored run has other settings, data or initialisation"."""
     from lagat.reproduce import _train_or_reuse
