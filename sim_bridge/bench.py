@@ -25,7 +25,9 @@ wall only where it predicted at least half the ticks of every repeat: a short ru
 ready, and then times the inline loop plus its start-up); ``--compile-variant``, ``--jit-variant`` and
 ``--threads-variant N`` add the loop with ``torch.compile``'d / TorchScript-traced models (prepared once before
 the timed runs) / with N torch threads; ``--compile`` / ``--jit`` prepare the models of every other loop variant
-so. Peak memory is this process's, and
+so. ``--tick-group-variant N`` adds ``loop_groupN`` and ``loop_pipelined_groupN``: the inline and the pipelined
+loop predicting blocks of N consecutive ticks in one forward pass per predictor (``--tick-group N`` of
+``sim_bridge.run``; ``--tick-group`` here sets it for every other loop variant). Peak memory is this process's, and
 the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:
 the warm-up runs SUMO alone in every variant (nothing is streamed or predicted), so including it would dilute
 every ratio towards 1 and flatter the real-time factors; the whole runs' walls are printed too. Without a
@@ -105,7 +107,7 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
                      pipeline: str | None = None, threads: int | None = None,
-                     compile: bool = False, jit: bool = False) -> tuple[float, float, dict]:
+                     compile: bool = False, jit: bool = False, tick_group: int = 1) -> tuple[float, float, dict]:
     """(cpu s, wall s of the measured steps, wall s of the whole ``run``, metrics) of one closed-loop run (run
     folder written into ``out_dir``); the measured span is ``closed_loop.measured_*_s``: the steps after the
     warm-up with their predictions and scoring, not the warm-up (no prediction) or the end-of-run analysis.
@@ -115,7 +117,8 @@ def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, p
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
                                                           plots=False, pipeline=pipeline,
-                                                          threads=threads, compile=compile, jit=jit))
+                                                          threads=threads, compile=compile, jit=jit,
+                                                          tick_group=tick_group))
     t0 = time.perf_counter()
     metrics = run(cfg, out_dir, [obs], progress=False)
     if was_interrupted(metrics):    # run() keeps a Ctrl-C as a partial run: its figures would pass for a measurement
@@ -136,7 +139,8 @@ def check_args(parser: argparse.ArgumentParser, args: argparse.Namespace) -> Sce
                                                           seed=args.seed)
     except ScenarioError as exc:
         parser.error(str(exc))
-    refuse_below_one(parser, args, "repeats", "predict_every", "conflict_every", "threads", "threads_variant")
+    refuse_below_one(parser, args, "repeats", "predict_every", "conflict_every", "threads", "threads_variant",
+                     "tick_group", "tick_group_variant")
     return cfg
 
 
@@ -176,6 +180,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "the first repeat, the trace time printed apart)")
     p.add_argument("--threads-variant", type=int, default=None, metavar="N",
                    help="also time the closed loop with N torch threads (loop_threadsN)")
+    p.add_argument("--tick-group", type=int, default=4, metavar="N",      # ClosedLoopConfig's (tested)
+                   help="ticks per forward pass of every other closed-loop variant (default 4, as sim_bridge.run)")
+    p.add_argument("--tick-group-variant", type=int, default=None, metavar="N",
+                   help="also time the inline and the pipelined loop with blocks of N ticks per forward pass "
+                        "(loop_groupN, loop_pipelined_groupN)")
     return p
 
 
@@ -198,7 +207,10 @@ def main(argv: list[str] | None = None) -> int:
         walls["loop"], cpus["loop"] = [], []
         extra = (["loop_pipelined"] if args.pipeline_variant != "off" else []) + \
             (["loop_compiled"] if args.compile_variant else []) + (["loop_jit"] if args.jit_variant else []) + \
-            ([f"loop_threads{args.threads_variant}"] if args.threads_variant else [])
+            ([f"loop_threads{args.threads_variant}"] if args.threads_variant else []) + \
+            ([f"loop_group{args.tick_group_variant}"] + ([f"loop_pipelined_group{args.tick_group_variant}"]
+                                                        if args.pipeline_variant != "off" else [])
+             if args.tick_group_variant else [])
         for name in extra:
             variants.append((name, None, True))
             walls[name], cpus[name] = [], []
@@ -228,9 +240,9 @@ def main(argv: list[str] | None = None) -> int:
                                 for name in walls if name.startswith("loop")}
                 # what sim_bridge.run would use for these predictors ("auto": a process where two cores are free)
                 pipeline = resolve_pipeline(args.pipeline_variant, preds)
-                if pipeline is None and "loop_pipelined" in walls:
-                    variants.remove(("loop_pipelined", None, True))
-                    del walls["loop_pipelined"], cpus["loop_pipelined"]
+                for name in [n for n in walls if n.startswith("loop_pipelined") and pipeline is None]:
+                    variants.remove((name, None, True))
+                    del walls[name], cpus[name]
             for r in range(args.repeats):
                 for name, stream, ssm in (variants if r % 2 == 0 else variants[::-1]):
                     if name.startswith("loop"):
@@ -238,9 +250,10 @@ def main(argv: list[str] | None = None) -> int:
                         cpu, wall, wall_all, m = time_closed_loop(
                             args.scenario, duration, warmup, args.seed, own.get(name, preds),
                             args.predict_every, args.conflict_every, Path(tmp) / f"{name}{r}",
-                            pipeline=pipeline if name == "loop_pipelined" else None,
+                            pipeline=pipeline if name.startswith("loop_pipelined") else None,
                             threads=args.threads_variant if name.startswith("loop_threads") else args.threads,
-                            compile=speedup_of(name, args)[0], jit=speedup_of(name, args)[1])
+                            compile=speedup_of(name, args)[0], jit=speedup_of(name, args)[1],
+                            tick_group=args.tick_group_variant if "_group" in name else args.tick_group)
                         if name == "loop":
                             loop_metrics.append(m)
                         shared.setdefault(name, []).append(m["closed_loop"])
@@ -265,7 +278,7 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.repeats}; {rows} frame rows streamed. Real-time factors and ratios are over the measured steps "
           f"(the warm-up streams and predicts nothing); the whole run's wall, warm-up included, in brackets")
     for name, _, _ in variants:
-        cpu = ("n/a (the worker's cpu is not this process's)" if name == "loop_pipelined" else
+        cpu = ("n/a (the worker's cpu is not this process's)" if name.startswith("loop_pipelined") else
                f"{med[name]:6.2f} s (real-time factor {simulated / med[name]:7.1f})")
         print(f"  {name:12s} cpu {cpu}   wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f})"
               f"   [whole run {statistics.median(whole[name]):6.2f} s]")
@@ -277,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"  SSM device cost: {med['sumo'] / med['sumo_no_ssm']:.2f}x cpu of SUMO without the device")
     if loop:
         print_closed_loop(loop_metrics, med, medw, simulated, source, rss_before, _max_rss_mib(),
-                          pipeline, shared.get("loop_pipelined", []), whole)
+                          pipeline, shared, whole)
         for what, seconds in prepared_times(prepared, args).items():
             print(f"  {what} time (once per process, before the timed runs): "
                   + ", ".join(f"{k} {v:.1f} s" for k, v in seconds.items()))
@@ -319,16 +332,26 @@ def pipelining_saving(medw: dict, worker_runs: list[dict]) -> str:
     return f"pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall"
 
 
+def print_worker_shares(worker_runs: list[dict]) -> None:
+    for cl_w in worker_runs:
+        share = worker_share(cl_w)
+        start, rss = cl_w["worker_start_s"], cl_w.get("worker_peak_rss_mib")
+        print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
+              f"ready after {start:.1f} s; its peak RSS {rss if rss is None else round(rss)} MiB)"
+              if start is not None else "    the worker never started")
+
+
 def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: float, source: str,
                       rss_before: float | None, rss_after: float, pipeline: str | None = None,
-                      worker_runs: list[dict] | None = None, whole: dict | None = None) -> None:
+                      shared: dict[str, list[dict]] | None = None, whole: dict | None = None) -> None:
     """The closed-loop figures (medians over repeats, over the measured steps; latencies and stage costs of
     the inline loop's median-wall repeat)."""
     walls = [m["closed_loop"]["measured_wall_s"] for m in metrics]
     m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
     cl = m["closed_loop"]
     print(f"\nclosed loop: predictors {','.join(cl['predictors'])} ({source}), every {cl['predict_every_steps']} "
-          f"step(s), conflicts every {cl['conflict_every_steps']}, {cl['torch_threads']} torch thread(s); "
+          f"step(s) in blocks of {cl['tick_group']} per forward pass, conflicts every {cl['conflict_every_steps']}, "
+          f"{cl['torch_threads']} torch thread(s); "
           f"{cl['ticks']} ticks" + (f", {cl['mean_nodes_per_tick']:.1f} vehicles per tick" if cl["ticks"] else ""))
     if not cl["ticks"]:      # no latency, no stage cost: the figures below would compare SUMO with itself
         print("  no prediction tick in the measured steps, so no closed-loop figure: "
@@ -347,17 +370,25 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
         if name in med:
             print(f"  with {what}: wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f}), "
                   f"{medw[name] / medw['sumo']:.2f}x SUMO alone; {medw[name] / medw['loop']:.2f}x the loop variant's wall")
+    shared = shared or {}
     if "loop_pipelined" in med:
         print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): "
               f"wall {medw['loop_pipelined']:6.2f} s (real-time "
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
-              f"alone; {pipelining_saving(medw, worker_runs or [])}")
-        for cl_w in worker_runs or []:
-            share = worker_share(cl_w)
-            start, rss = cl_w["worker_start_s"], cl_w.get("worker_peak_rss_mib")
-            print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
-                  f"ready after {start:.1f} s; its peak RSS {rss if rss is None else round(rss)} MiB)"
-                  if start is not None else "    the worker never started")
+              f"alone; {pipelining_saving(medw, shared.get('loop_pipelined', []))}")
+        print_worker_shares(shared.get("loop_pipelined", []))
+    for name in [k for k in med if k.startswith("loop_group")]:
+        n = name[len("loop_group"):]
+        piped = f"loop_pipelined_group{n}"
+        print(f"  with blocks of {n} ticks per forward pass (--tick-group {n}), inline: wall {medw[name]:6.2f} s "
+              f"(real-time factor {simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
+              f"{medw[name] / medw['loop']:.2f}x the loop variant's wall")
+        if piped in med:
+            print(f"    and with the prediction worker {pipeline}: wall {medw[piped]:6.2f} s (real-time factor "
+                  f"{simulated / medw[piped]:7.1f}), {medw[piped] / medw['sumo']:.2f}x SUMO alone"
+                  + (f"; {medw[piped] / medw['loop_pipelined']:.2f}x loop_pipelined's wall" if "loop_pipelined" in med
+                     else ""))
+            print_worker_shares(shared.get(piped, []))
     if whole:
         print("  whole runs, warm-up (no prediction) and end-of-run analysis included: " + ", ".join(
             f"{k} {statistics.median(v):.2f} s" for k, v in whole.items() if k.startswith("loop")))

@@ -78,6 +78,10 @@ class ClosedLoopConfig:
     pipeline: str | None = None     # "process" / "thread": tick t's forward passes in a worker (None = inline)
     compile: bool = False           # torch.compile the models before the first step (ModelPredictor.compile)
     jit: bool = False               # TorchScript-trace them instead (ModelPredictor.jit; same outputs bit for bit)
+    # Consecutive ticks per forward pass (``--tick-group``; predict_worker.TickPipeline): four cost ~0.75 × four
+    # passes on sqm_w2 and left every figure of the sqm_w1 and sqm_w2 runs checked equal to a pass per tick's;
+    # eight or sixteen saved no more wall (README "--tick-group")
+    tick_group: int = 4
     draw_paths: bool = False        # the first predictor's paths as SUMO polygons (gui_paths; --gui sets it)
 
     def __post_init__(self) -> None:
@@ -85,6 +89,8 @@ class ClosedLoopConfig:
             raise ValueError(f"predict_every must be >= 1, got {self.predict_every}")
         if self.conflict_every < 1:
             raise ValueError(f"conflict_every must be >= 1, got {self.conflict_every}")
+        if self.tick_group < 1:
+            raise ValueError(f"tick_group must be >= 1, got {self.tick_group}")
         if self.pipeline not in (None, *PIPELINE_MODES):
             raise ValueError(f"pipeline must be one of {PIPELINE_MODES} or None, got {self.pipeline!r}")
         if self.compile and self.jit:
@@ -158,7 +164,7 @@ class ClosedLoopObserver:
         if worker is None and self.config.pipeline is not None:
             worker = PredictionWorker(self.online, self.config.pipeline, self.threads, self.config.compile,
                                       self.config.jit)
-        self.pipeline = TickPipeline(self.online, worker)
+        self.pipeline = TickPipeline(self.online, worker, self.config.tick_group)
         self._span = [time.perf_counter(), time.process_time(), 0.0, 0.0]   # start; its last step's end (wall, cpu)
         thr = dict(zip(meta.config.ssm.measures, meta.config.ssm.thresholds))
         self.ttc_thr, self.drac_thr = float(thr.get("TTC", 1.5)), float(thr.get("DRAC", 3.4))
@@ -314,6 +320,7 @@ class ClosedLoopObserver:
         pred = self.timing["predict"]
         metrics["closed_loop"] = {
             "predictors": self.online.names, "predict_every_steps": self.config.predict_every,
+            "tick_group": self.config.tick_group,
             "pipeline": self.config.pipeline, **self._prepared("", self.compiled), **self._worker_metrics(),
             "conflict_every_steps": self.config.conflict_every, "torch_threads": self.threads,
             "ticks": self.ticks, "ticks_failed": self.failed_ticks, "failures": self.failures,

@@ -1,21 +1,25 @@
 """Where a tick's forward passes run (``--pipeline process|thread``): shared between the main thread and a worker.
 
-The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code). If the
-worker has room (fewer than ``PredictionWorker.capacity`` ticks unanswered), the tick's forward passes
-(``OnlinePredictor.forward``) go to the worker, and the main thread lets SUMO compute step t+1 and observes,
-scores and buffers it meanwhile; otherwise the main thread runs them itself, right away. Ticks are registered
-strictly in tick order (``TickPipeline``), so whichever side predicted a tick, the numbers are the same as
-without a pipeline; both cores compute, and the split follows their speeds without any tuning. Until a worker
+The main thread builds tick t's scene graphs (``OnlinePredictor.scene_batches``, the offline scene code). Ticks are
+predicted in blocks of ``--tick-group`` consecutive ticks (``sim_bridge.run``: 4), one forward pass per predictor
+over a block's scenes (``forward_ticks``): a pass over ~30 vehicles is mostly per-operation overhead, so eight
+ticks in one pass cost ~0.7 × eight passes. If the worker has room (fewer than ``PredictionWorker.capacity`` blocks
+unanswered), a block's forward passes go to the worker, and the main thread lets SUMO compute the next steps and
+observes, scores and buffers them meanwhile; otherwise the main thread runs them itself, right away. Blocks are
+made from the tick sequence alone (never from timing) and ticks are registered strictly in tick order
+(``TickPipeline``), so whichever side predicted a block, the numbers are the same as without a pipeline; both
+cores compute, and the split follows their speeds without any tuning. A block's outputs differ from one pass
+per tick by float rounding only (≤ ~3e-7 m, where a small tick alone takes other matrix kernels). Until a worker
 process has started (importing torch and PyG, ~3 s) every tick is predicted in the main thread, so its
 start-up costs no wall time.
 
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
 (spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. Over
-a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``, traced with ``--jit``), then one tick's
-scene tensors per message as numpy arrays, and returns the outputs the same way: multiprocessing's own pickler
+a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``, traced with ``--jit``),
+then one block's scene tensors per message as numpy arrays, and returns the outputs the same way: multiprocessing's own pickler
 would move every tensor through a new shared-memory segment (a file descriptor each), and pickled PyG scenes
 cost milliseconds per tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
-worker that dies costs the ticks it had not answered (at most ``capacity``); the rest run in the main thread.
+worker that dies costs the ticks it had not answered (at most ``capacity`` blocks); the rest run in the main thread.
 """
 from __future__ import annotations
 
@@ -37,8 +41,9 @@ from typing import TYPE_CHECKING, Sequence
 
 import torch
 
-from lagat.predictors import prepare_models
-from lagat.scene import pyg_data
+from lagat.baselines import ConstantAcceleration, ConstantVelocity
+from lagat.predictors import ModelPredictor, prepare_models
+from lagat.scene import plain_batch, pyg_data
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
 
 if TYPE_CHECKING:
@@ -76,14 +81,59 @@ def _timed_forward(online: OnlinePredictor, batches: dict[float, Data]) -> tuple
     return raw, failed, time.perf_counter() - t
 
 
+# Predictors whose output for a node depends on that node's own scene only: ticks may share their forward pass.
+# A predictor of one's own may look at a batch as a whole (its size, ``ptr``), so its ticks keep a pass each.
+GROUPABLE = (ModelPredictor, ConstantVelocity, ConstantAcceleration)
+
+
+def groupable(predictors: Sequence) -> bool:
+    return all(type(p) in GROUPABLE for p in predictors)
+
+
+def forward_ticks(online: OnlinePredictor, ticks: list[dict[float, Data]],
+                  group: bool) -> list[tuple[dict, dict, float]]:
+    """``(raw outputs, failures, seconds)`` of each tick of a block: with ``group``, one forward pass per predictor
+    over all of them (their scenes batched as PyG batches them; each tick's seconds its share of the pass by
+    vehicles), else one per tick. A failure in a shared pass is a tick's own, so that block is predicted again
+    tick by tick: which tick failed, and why, reads as it would have alone."""
+    if not group or len(ticks) == 1:
+        return [_timed_forward(online, t) for t in ticks]
+    t0 = time.perf_counter()
+    raw, failed = online.forward({r: _merged_scene([t[r] for t in ticks], online.plain) for r in ticks[0]})
+    seconds = time.perf_counter() - t0
+    if failed:
+        return [_timed_forward(online, t) for t in ticks]
+    sizes = [int(next(iter(t.values())).num_nodes) for t in ticks]
+    answers, start = [], 0
+    for n in sizes:
+        part = {name: {h: v[start:start + n] for h, v in out.items()} for name, out in raw.items()}
+        answers.append((part, {}, seconds * n / sum(sizes)))
+        start += n
+    return answers
+
+
+def _merged_scene(scenes: list, plain: bool):
+    """Several ticks' scenes as one: node and edge fields concatenated, ``edge_index`` offset (``plain_batch``);
+    a tick's own ``batch`` / ``ptr`` (two carriageways) are not carried over. A ``Data`` unless ``plain``
+    (baselines alone, which never import PyG)."""
+    fields = [{**{k: v for k, v in _fields(s).items() if torch.is_tensor(v) and k not in ("batch", "ptr")},
+               "num_nodes": int(s.num_nodes)} for s in scenes]
+    merged = plain_batch(fields)
+    return merged if plain else pyg_data().Data(**vars(merged))
+
+
+def _fields(scene) -> dict:
+    """A scene's fields: a ``Data`` / ``Batch``'s, or a baselines-only run's namespace's."""
+    return scene.to_dict() if hasattr(scene, "to_dict") else vars(scene)
+
+
 def _dumps(obj) -> bytes:
     return pickle.dumps(obj, protocol=pickle.HIGHEST_PROTOCOL)
 
 
 def _numpy(batches: dict[float, Data]) -> dict[float, tuple[dict, int]]:
     """The batches' tensors as numpy, for the pipe (a ``Data`` / ``Batch``, or a baselines-only run's namespace)."""
-    return {r: ({k: v.numpy() for k, v in (b.to_dict() if hasattr(b, "to_dict") else vars(b)).items()
-                 if torch.is_tensor(v)}, int(b.num_nodes))
+    return {r: ({k: v.numpy() for k, v in _fields(b).items() if torch.is_tensor(v)}, int(b.num_nodes))
             for r, b in batches.items()}
 
 
@@ -95,7 +145,7 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
 
 def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> None:
     """The worker process: receive the predictors (``pickled_predictors``, the pipe's first message), compile or trace,
-    report ready, then answer one tick per message until ``None``.
+    report ready, then answer one block of ticks per message until ``None``.
 
     A reader thread takes ticks off the pipe as they come: the main process hands over several before it
     reads an answer, and with both sides blocked sending into a full pipe neither would ever read (a deadlock
@@ -110,6 +160,7 @@ def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> N
     outbox = _Outbox(conn)
     set_torch_threads(threads)
     online = OnlinePredictor(predictors)
+    group = groupable(predictors)
     outbox.send(_dumps(prepare_models(predictors, compile, jit)))
     while True:
         wire = inbox.get()
@@ -120,9 +171,9 @@ def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> N
             if lane_gat is not None:                      # for it (baselines alone never load PyG)
                 lane_gat.remove_template_sources()        # atexit does not run after os._exit
             os._exit(0)      # nothing to flush; skips ~1 s of interpreter and torch teardown
-        raw, failed, seconds = _timed_forward(online, _scenes(wire))
-        out = {name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}
-        outbox.send(_dumps((out, failed, seconds, dict(online.timing))))
+        answers = [({name: {t: v.numpy() for t, v in o.items()} for name, o in raw.items()}, failed, seconds)
+                   for raw, failed, seconds in forward_ticks(online, [_scenes(w) for w in wire], group)]
+        outbox.send(_dumps((answers, dict(online.timing))))
 
 
 def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
@@ -139,7 +190,7 @@ def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
 
 class _Outbox:
     """The worker's answers, in order. A small one is sent directly; a large one (the main job's five
-    predictors answer ~0.3 MB per tick, more than the pipe holds) goes through a writer thread, so the
+    predictors answer ~0.3 MB per tick, a block of ticks more, more than the pipe holds) goes through a writer thread, so the
     forward passes go on instead of waiting until the main process next reads. A writer for every answer
     made LA-GAT alone (~60 kB answers, which fit the pipe) 2–24 % slower in three alternated sqm_w2 runs."""
     direct_max = 96 * 1024
@@ -191,11 +242,11 @@ class PendingPrediction:
 
 
 class PredictionWorker:
-    """One worker (thread or process) running every predictor's forward passes of the ticks handed to it."""
-    # Unanswered ticks it may hold. When it holds this many the main thread predicts the tick itself; with three
+    """One worker (thread or process) running every predictor's forward passes of the blocks handed to it."""
+    # Unanswered blocks it may hold. When it holds this many the main thread predicts the block itself; with three
     # the worker's backlog outlasts the main thread's own step plus an inline tick, so the worker never idles
-    # (with two it did: on LA-GAT-alone sqm_w2 runs it took 69–70 % of the ticks, and the loop 5–14 % longer
-    # than with three, 75 %).
+    # (measured with one-tick blocks: with two it idled: on LA-GAT-alone sqm_w2 runs it took 69–70 % of the ticks,
+    # and the loop 5–14 % longer than with three, 75 %).
     capacity = 3
 
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False,
@@ -206,7 +257,7 @@ class PredictionWorker:
         self.start_s: float | None = None        # spawn → ready (the main thread predicted meanwhile)
         self.compile_s: dict[str, float] = {}     # the worker's own compile / trace seconds (process)
         self.timing: dict[str, float] = {}        # the worker's cumulative forward seconds per predictor
-        self.unanswered: deque[PendingPrediction] = deque()
+        self.unanswered: deque[list[PendingPrediction]] = deque()    # blocks, oldest first
         self.closed = False
         self.peak_rss_mib: float | None = None    # the process's VmHWM, read when it is stopped
         self.pool: ThreadPoolExecutor | None = None
@@ -235,26 +286,28 @@ class PredictionWorker:
         return self.start_s is not None
 
     def has_room(self) -> bool:
-        """Ready and holding fewer than ``capacity`` unanswered ticks (answers that arrived are taken first)."""
+        """Ready and holding fewer than ``capacity`` unanswered blocks (answers that arrived are taken first)."""
         self.poll()
         return self.ready and len(self.unanswered) < self.capacity
 
     def poll(self, block: bool = False) -> None:
         """Take the ready message and every answer that has arrived, without waiting unless ``block`` (then
-        for the oldest unanswered tick). Raises RuntimeError when the process died."""
+        for the oldest unanswered block). Raises RuntimeError when the process died."""
         if self.pool is not None:
-            while self.unanswered and (self.unanswered[0].future.done() or block):
-                p = self.unanswered.popleft()
-                p.answer = p.future.result()
+            while self.unanswered and (self.unanswered[0][0].future.done() or block):
+                ticks = self.unanswered.popleft()
+                for p, answer in zip(ticks, ticks[0].future.result()):
+                    p.answer = answer
                 block = False
             return
         while not self.ready and (block or self.conn.poll()):
             self.compile_s = pickle.loads(self._recv())
             self.start_s = time.perf_counter() - self.t_spawn
         while self.unanswered and (block or self.conn.poll()):
-            out, failed, seconds, self.timing = pickle.loads(self._recv(ANSWER_TIMEOUT_S))
-            raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
-            self.unanswered.popleft().answer = (raw, failed, seconds)
+            answers, self.timing = pickle.loads(self._recv(ANSWER_TIMEOUT_S))
+            for p, (out, failed, seconds) in zip(self.unanswered.popleft(), answers):
+                raw = {name: {t: torch.from_numpy(v) for t, v in o.items()} for name, o in out.items()}
+                p.answer = (raw, failed, seconds)
             block = False
 
     def _recv(self, timeout_s: float | None = None) -> bytes:
@@ -271,14 +324,18 @@ class PredictionWorker:
         except (EOFError, OSError):
             raise RuntimeError(f"prediction worker process died (exit code {self.process.exitcode})") from None
 
-    def submit(self, pending: PendingPrediction) -> None:
-        """Hand a tick's forward passes over (OSError when the process is gone)."""
+    def submit(self, ticks: list[PendingPrediction]) -> None:
+        """Hand a block's forward passes over (OSError when the process is gone)."""
         if self.pool is not None:
-            pending.future = self.pool.submit(_timed_forward, self.online, pending.batches)
+            future = self.pool.submit(forward_ticks, self.online, [p.batches for p in ticks],
+                                      groupable(self.online.predictors))
+            for p in ticks:
+                p.future = future
         else:
-            self.conn.send_bytes(_dumps(_numpy(pending.batches)))
-        pending.in_worker = True
-        self.unanswered.append(pending)
+            self.conn.send_bytes(_dumps([_numpy(p.batches) for p in ticks]))
+        for p in ticks:
+            p.in_worker = True
+        self.unanswered.append(ticks)
 
     def shutdown(self) -> None:
         """Stop the worker (idempotent)."""
@@ -342,20 +399,30 @@ def _peak_rss_mib(pid: int) -> float | None:
 
 
 class TickPipeline:
-    """Prediction ticks in tick order, each predicted by the worker when it has room and here otherwise.
+    """Prediction ticks in tick order, in blocks of ``group`` ticks, each block predicted by the worker when it
+    has room and here otherwise.
 
-    ``put`` builds a tick's scenes and predicts it (or hands it over); ``collect``, called once per step,
-    returns the ticks that are done, oldest first, stopping at the first one still in the worker — it waits
-    for that one only when it was put ``max_lag_steps`` steps ago, or when ``final``. Without a worker every
-    tick is predicted in ``put``.
+    ``put`` builds a tick's scenes and adds it to the forming block, which is predicted (or handed over) once it
+    holds ``group`` ticks; ``collect``, called once per step, hands over a forming block whose first tick was put
+    ``max_form_steps`` steps ago (or when ``final``), then returns the ticks that are done, oldest first, stopping
+    at the first one not predicted yet — it waits for one in the worker only when it was put ``max_lag_steps``
+    steps ago, or when ``final``. Without a worker every block is predicted when it is complete.
     """
     # A tick's 5 s future spans 50 frames and the scorer's ring keeps 51: registered within 40 steps of being
     # made, a tick is scored exactly however late; a slow worker makes the main process wait, never loses one.
     max_lag_steps = 40
+    # A block is handed over at the latest this many steps after its first tick (with --predict-every 5, four
+    # ticks of a --tick-group 8): leaves the worker half the lag the scoring allows.
+    max_form_steps = 20
 
-    def __init__(self, online: OnlinePredictor, worker: PredictionWorker | None = None) -> None:
+    def __init__(self, online: OnlinePredictor, worker: PredictionWorker | None = None, group: int = 1) -> None:
+        if isinstance(group, bool) or not isinstance(group, int) or group < 1:
+            raise ValueError(f"tick group {group!r} is not a whole number >= 1")
         self.online = online
         self.worker = worker
+        self.group = group
+        self.groupable = groupable(online.predictors)
+        self.forming: list[PendingPrediction] = []
         self.queue: deque[PendingPrediction] = deque()
         self.steps = 0                   # collect calls so far (one per simulation step)
         self.in_worker = 0               # ticks the worker predicted
@@ -369,24 +436,36 @@ class TickPipeline:
         if not batches:
             p.answer = ({}, {}, 0.0)
         else:
-            try:
-                if self.worker is not None and self.worker.has_room():
-                    self.worker.submit(p)
-                    self.in_worker += 1
-            except (OSError, RuntimeError) as exc:   # the worker is gone: its ticks are lost, this one runs here
-                self._lose_worker(exc)
-            if not p.in_worker:
-                p.answer = _timed_forward(self.online, batches)
+            self.forming.append(p)
         self.queue.append(p)
+        if len(self.forming) >= self.group:
+            self._hand_over()
+
+    def _hand_over(self) -> None:
+        """The forming block to the worker when it has room, else predicted here."""
+        ticks, self.forming = self.forming, []
+        try:
+            if self.worker is not None and self.worker.has_room():
+                self.worker.submit(ticks)
+                self.in_worker += len(ticks)
+        except (OSError, RuntimeError) as exc:   # the worker is gone: its ticks are lost, this block runs here
+            self._lose_worker(exc)
+        if not ticks[0].in_worker:
+            for p, answer in zip(ticks, forward_ticks(self.online, [p.batches for p in ticks], self.groupable)):
+                p.answer = answer
 
     def collect(self, final: bool = False) -> list[tuple[tuple, TickPrediction | None, float, str | None]]:
         """``(job, tick or None, seconds on scenes and forward passes, why it was lost or None)`` of the ticks
         that are done, in tick order."""
         self.steps += 1
+        if self.forming and (final or self.steps - self.forming[0].step >= self.max_form_steps):
+            self._hand_over()
         done = []
         while self.queue:
             p = self.queue[0]
             if p.answer is None and p.lost is None:
+                if not p.in_worker:      # in the forming block
+                    break
                 wait = final or self.steps - p.step >= self.max_lag_steps
                 try:
                     self.worker.poll(block=wait)
@@ -416,7 +495,7 @@ class TickPipeline:
         log.warning(msg)
         warnings.warn(msg, RuntimeWarning, stacklevel=4)
         self.worker_timing = dict(self.worker.timing)    # its last cumulative forward seconds
-        for p in self.worker.unanswered:
+        for p in (p for ticks in self.worker.unanswered for p in ticks):
             p.lost = self.worker_failed
         self.worker.unanswered.clear()
         self.worker.shutdown()

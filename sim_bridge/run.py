@@ -496,7 +496,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
                           pipeline=resolve_pipeline(getattr(args, "pipeline", "off"), predictors),
                           compile=getattr(args, "compile", False), jit=getattr(args, "jit", False),
-                          draw_paths=getattr(args, "backend", "libsumo") == "gui")
+                          tick_group=getattr(args, "tick_group", 4), draw_paths=getattr(args, "backend", "libsumo") == "gui")
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -515,7 +515,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
 
 #: flags (argparse dests) that only act on prediction: ``build_observers`` reads none of them with --no-predict
 PREDICTION_FLAGS = ("checkpoint", "predictors", "predict_every", "conflict_every", "threads", "no_plots",
-                    "pipeline", "compile", "jit", "drive_share", "drive_predictor")
+                    "pipeline", "compile", "jit", "tick_group", "drive_share", "drive_predictor")
 
 
 def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
@@ -573,6 +573,9 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
                       help="run the forward passes in a worker process (or thread) while SUMO computes the next "
                            "step; same numbers. auto (default): a process when 2+ cores are free to this process "
                            "and a model predicts; off: inline; --pipeline alone: process")
+    loop.add_argument("--tick-group", type=int, default=4, metavar="N",   # ClosedLoopConfig's (tested)
+                      help="predict N consecutive ticks in one forward pass per predictor (default 4; 1: a pass "
+                           "per tick); outputs equal to 1's to float rounding, the same N gives the same numbers")
     speed = loop.add_mutually_exclusive_group()
     speed.add_argument("--compile", action="store_true",
                        help="torch.compile the models before the run (~10-15 s once; outputs equal to float "
@@ -597,7 +600,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ScenarioError as exc:
         parser.exit(2, f"error: {exc}\n")
-    refuse_below_one(parser, args, "predict_every", "conflict_every", "threads")   # --threads 0 was 1, silently
+    refuse_below_one(parser, args, "predict_every", "conflict_every", "threads", "tick_group")   # --threads 0 was 1, silently
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
     passive_omp_wait(args.threads)

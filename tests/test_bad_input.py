@@ -366,6 +366,7 @@ RUN = ["--scenario", "sqm_w2", "--warmup", "0", "--duration", "0.1", "--predicto
     ("lagat.train", [*TRAIN, "--stride", "0"]), ("lagat.train", [*TRAIN, "--threads", "0"]),
     ("lagat.evaluate", [*EVALUATE, "--batch-size", "0"]), ("lagat.evaluate", [*EVALUATE, "--stride", "-1"]),
     ("lagat.evaluate", [*EVALUATE, "--threads", "0"]), ("sim_bridge.run", [*RUN, "--threads", "0"]),
+    ("sim_bridge.run", [*RUN, "--tick-group", "0"]),
 ], ids=lambda v: " ".join(v[-2:]) if isinstance(v, list) else v)
 def test_training_evaluation_and_runs_refuse_counts_below_one(tmp_path, capsys, module, argv):
     """A count below 1 is a usage error naming the flag and value before any data is read or SUMO starts, as in

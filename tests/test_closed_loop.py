@@ -200,6 +200,60 @@ def test_ticks_shared_on_a_two_carriageway_site_give_the_inline_numbers(ckpt_dir
     assert a["prediction"]["lagat"]["1s"]["n"] > 0 and b["closed_loop"]["ticks_in_worker"] > 0
 
 
+def _assert_close(a, b, path: str = "") -> None:
+    """Equal keys, counts and flags; floats equal to float rounding (outputs of blocks of ticks, ``--tick-group``)."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), path
+        for k in a:
+            _assert_close(a[k], b[k], f"{path}.{k}")
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), path
+        for k, (x, y) in enumerate(zip(a, b)):
+            _assert_close(x, y, f"{path}[{k}]")
+    elif isinstance(a, float) and not isinstance(b, bool):
+        assert b == pytest.approx(a, rel=1e-6, abs=1e-9, nan_ok=True), path
+    else:
+        assert a == b, path
+
+
+def test_a_pass_per_tick_gives_the_default_blocks_numbers_to_float_rounding(w2_run: Path, ckpt_dir: Path,
+                                                                           tmp_path: Path) -> None:
+    """``--tick-group 1`` (a forward pass per tick) against the default blocks of four (w2_run: same scenario, seed
+    and predictors): the same counts, the scores equal to float rounding. That blocks predicted here or in the
+    worker give identical numbers: test_ticks_shared_between_worker_and_main_process_give_the_same_numbers."""
+    rc = main(["--scenario", "sqm_w2", "--duration", "15", "--warmup", "30", "--seed", "2", "--out", str(tmp_path),
+               "--checkpoint", str(ckpt_dir / "lagat_finetuned.pt"), "--no-progress", "--conflict-every", "5",
+               "--no-plots", "--pipeline", "off", "--tick-group", "1"])
+    assert rc == 0
+    one = json.loads((tmp_path / rf.METRICS_JSON).read_text())
+    four = json.loads((w2_run / rf.METRICS_JSON).read_text())
+    assert one["closed_loop"]["tick_group"] == 1 and four["closed_loop"]["tick_group"] == 4
+    _assert_close(one["prediction"], four["prediction"])
+    _assert_close(one["conflict_prediction"], four["conflict_prediction"])
+
+
+def test_the_command_lines_default_tick_group_is_the_loops() -> None:
+    from sim_bridge.bench import build_parser as bench_parser
+    from sim_bridge.run import build_parser as run_parser
+    default = ClosedLoopConfig().tick_group
+    assert run_parser().get_default("tick_group") == default == bench_parser().get_default("tick_group")
+
+
+def test_a_block_of_sparse_ticks_is_predicted_before_its_first_ticks_future_is_gone(tmp_path: Path) -> None:
+    """Ticks every 10 steps in blocks of 8 would wait 70 steps for the block to fill, past the scorer's 51-frame
+    ring; the block is handed over 20 steps after its first tick (``TickPipeline.max_form_steps``), so constant
+    velocity (the same numbers however batched) scores exactly as with a pass per tick."""
+    cfg = load_scenario("sqm_w2").with_overrides(duration_s=25.0, warmup_s=30.0, seed=2)
+    out = {}
+    for group in (1, 8):
+        loop = ClosedLoopObserver([ConstantVelocity()], ClosedLoopConfig(predict_every=10, plots=False,
+                                                                         ssm_agreement=False, tick_group=group))
+        out[group] = run(cfg, tmp_path / str(group), [loop], progress=False)
+    assert "observer_errors" not in out[8] and out[8]["prediction"]["cv"]["5s"]["n"] > 0
+    assert out[1]["prediction"] == out[8]["prediction"]
+    assert out[1]["conflict_prediction"] == out[8]["conflict_prediction"]
+
+
 class _SlowInWorkerCV(ConstantVelocity):
     """Constant velocity that takes 0.3 s in a worker thread and no time on the main thread: a worker far
     slower than the main process (e.g. on a contended core), with the same numbers."""
@@ -455,9 +509,9 @@ def test_a_killed_worker_process_costs_the_ticks_in_flight_and_the_run_goes_on_i
     assert m["partial"] is False and "observer_errors" not in m
     assert cl["worker_failed"]                   # why, e.g. "RuntimeError: prediction worker process died (…)"
     # found when polling for answers or handing over the next tick: the ticks it had not answered (at most its
-    # capacity) are lost, the rest are predicted in the main process
+    # capacity, in blocks of --tick-group ticks) are lost, the rest are predicted in the main process
     n = cl["ticks_failed"]
-    assert cl["failures"] == ({"worker": n} if n else {}) and n <= PredictionWorker.capacity
+    assert cl["failures"] == ({"worker": n} if n else {}) and n <= PredictionWorker.capacity * cl["tick_group"]
     assert cl["ticks"] + cl["ticks_failed"] == 120 - (30 - 1)    # a tick every step from the 30th frame on
     assert m["prediction"]["cv"]["1s"]["n"] > 0
 

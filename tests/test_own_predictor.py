@@ -132,7 +132,7 @@ def test_the_worker_process_builds_a_predictor_from_the_working_directory(own_cw
         scene = synthetic_scene(n=7, seed=3)
         tick = PendingPrediction(job=(), windows=[], batches={50.0: scene}, frame=0, scene_s=0.0)
         worker.poll(block=True)                    # ready: the predictor was unpickled there
-        worker.submit(tick)
+        worker.submit([tick])
         worker.poll(block=True)
         raw, failed, _ = tick.answer
     finally:

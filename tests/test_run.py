@@ -564,7 +564,8 @@ def test_overrides_from_python_get_the_checks_of_the_cli(overrides: dict, messag
 
 PREDICTION_ONLY = [["--checkpoint", "results/reference/lagat_finetuned.pt"], ["--predictors", "cv"],
                    ["--predict-every", "2"], ["--conflict-every", "20"], ["--threads", "2"], ["--no-plots"],
-                   ["--pipeline"], ["--compile"], ["--jit"], ["--drive-share", "0"], ["--drive-predictor", "cv"]]
+                   ["--pipeline"], ["--tick-group", "4"], ["--compile"], ["--jit"], ["--drive-share", "0"],
+                   ["--drive-predictor", "cv"]]
 
 
 def test_cli_refuses_compile_with_jit(tmp_path: Path, capsys) -> None:
