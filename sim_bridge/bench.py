@@ -332,6 +332,12 @@ def pipelining_saving(medw: dict, worker_runs: list[dict]) -> str:
     return f"pipelining saves {100 * (1 - medw['loop_pipelined'] / medw['loop']):.0f} % wall"
 
 
+def median_run(runs: list[dict]) -> dict:
+    """The ``closed_loop`` metrics of the median-wall repeat."""
+    walls = [cl["measured_wall_s"] for cl in runs]
+    return runs[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
+
+
 def print_worker_shares(worker_runs: list[dict]) -> None:
     for cl_w in worker_runs:
         share = worker_share(cl_w)
@@ -346,9 +352,7 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
                       shared: dict[str, list[dict]] | None = None, whole: dict | None = None) -> None:
     """The closed-loop figures (medians over repeats, over the measured steps; latencies and stage costs of
     the inline loop's median-wall repeat)."""
-    walls = [m["closed_loop"]["measured_wall_s"] for m in metrics]
-    m = metrics[sorted(range(len(walls)), key=walls.__getitem__)[len(walls) // 2]]
-    cl = m["closed_loop"]
+    cl = median_run([m["closed_loop"] for m in metrics])
     print(f"\nclosed loop: predictors {','.join(cl['predictors'])} ({source}), every {cl['predict_every_steps']} "
           f"step(s) in blocks of {cl['tick_group']} per forward pass, conflicts every {cl['conflict_every_steps']}, "
           f"{cl['torch_threads']} torch thread(s); "
@@ -380,9 +384,11 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
     for name in [k for k in med if k.startswith("loop_group")]:
         n = name[len("loop_group"):]
         piped = f"loop_pipelined_group{n}"
+        lat_n = median_run(shared.get(name, []))["tick_latency_ms"]
         print(f"  with blocks of {n} ticks per forward pass (--tick-group {n}), inline: wall {medw[name]:6.2f} s "
               f"(real-time factor {simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
-              f"{medw[name] / medw['loop']:.2f}x the loop variant's wall")
+              f"{medw[name] / medw['loop']:.2f}x the loop variant's wall; per-tick latency p50 {lat_n['p50']:.2f} ms, "
+              f"p99 {lat_n['p99']:.2f} ms")
         if piped in med:
             print(f"    and with the prediction worker {pipeline}: wall {medw[piped]:6.2f} s (real-time factor "
                   f"{simulated / medw[piped]:7.1f}), {medw[piped] / medw['sumo']:.2f}x SUMO alone"
@@ -393,7 +399,8 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
         print("  whole runs, warm-up (no prediction) and end-of-run analysis included: " + ", ".join(
             f"{k} {statistics.median(v):.2f} s" for k, v in whole.items() if k.startswith("loop")))
     lat = cl["tick_latency_ms"]
-    print(f"  inline loop, per-tick prediction latency: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max "
+    share = f" (a tick's share of its block's pass, blocks of {cl['tick_group']})" if cl["tick_group"] > 1 else ""
+    print(f"  inline loop, per-tick prediction latency{share}: p50 {lat['p50']:.2f} ms, p99 {lat['p99']:.2f} ms, max "
           f"{lat['max']:.2f} ms; "
           f"observer per step p50 {cl['observer_step_ms']['p50']:.2f} ms, p99 {cl['observer_step_ms']['p99']:.2f} ms")
     print("  stage cost (ms per measured step): " + ", ".join(f"{k} {v:.3f}" for k, v in cl["stage_ms_per_step"].items()))

@@ -280,6 +280,8 @@ class ClosedLoopObserver:
     def _end(self) -> dict:
         meta = self.meta
         w0, c0 = time.perf_counter(), time.process_time()
+        # this process's forward seconds inside the steps: the last block, not full yet, is predicted after them
+        self._forward_in_steps = dict(self.online.timing)
         try:
             self._collect_timed(final=True)
         finally:
@@ -358,18 +360,21 @@ class ClosedLoopObserver:
         observe span less the scoring and conflict spans nested in it, ``hand_over_and_other`` the steps less
         every other stage of this process (handing ticks to a worker, bookkeeping). So none is negative and
         those of this process sum to ``observer_wall_s``; the work after the last step is ``after_last_step_s``
-        (it was counted here, so scoring exceeded the observe span it was subtracted from). ``forward_*`` are
-        wherever they ran: a worker's beside the steps, not in them."""
+        (it was counted here, so scoring exceeded the observe span it was subtracted from; so is the last block
+        of ``--tick-group`` ticks, not full when the steps ended). ``forward_*`` are wherever they ran: a worker's
+        beside the steps, not in them."""
         n = max(n_steps, 1)
         inside = {"wait_for_prediction": self.timing["wait"],
                   "future_ring_and_resolve": sum(self.timing["observe"]) - self.timing["score"]
                   - self.timing["conflicts"],
                   "scoring": self.timing["score"], "conflict_ssm": self.timing["conflicts"],
                   "history_buffer": self.timing["buffer"], "scene_graphs": self.online.timing["scenes"]}
-        here = sum(inside.values()) + sum(v for k, v in self.online.timing.items() if k != "scenes")
+        here = sum(inside.values()) + sum(v for k, v in self._forward_in_steps.items() if k != "scenes")
         inside["hand_over_and_other"] = sum(self.timing["step"]) - here
         out = {k: 1e3 * v / n for k, v in inside.items()}
-        out.update({f"forward_{k}": 1e3 * v / n for k, v in self.pipeline.forward_timing().items() if k != "scenes"})
+        after = {k: v - self._forward_in_steps[k] for k, v in self.online.timing.items()}   # in after_last_step_s
+        out.update({f"forward_{k}": 1e3 * (v - after[k]) / n for k, v in self.pipeline.forward_timing().items()
+                    if k != "scenes"})
         return out
 
     def _plots(self, metrics: dict, traj: pd.DataFrame) -> list[str]:

@@ -655,11 +655,22 @@ def test_the_end_of_run_columns_are_all_that_its_readers_need(tmp_path: Path) ->
         rf.read_trajectories(path, ["x", "flux"])
 
 
-def test_stage_costs_are_spans_inside_the_steps_and_sum_to_the_observers_wall(tmp_path: Path) -> None:
+class _SleepyCV(ConstantVelocity):
+    """Constant velocity that takes 30 ms a pass: the forward passes of a run's last block weigh."""
+
+    def predict(self, batch):
+        time.sleep(0.03)
+        return super().predict(batch)
+
+
+@pytest.mark.parametrize("predictor", [ConstantVelocity, _SleepyCV], ids=["cv", "sleepy_cv"])
+def test_stage_costs_are_spans_inside_the_steps_and_sum_to_the_observers_wall(tmp_path: Path, predictor) -> None:
     """future_ring_and_resolve was the observe span less every scoring, but the futures cut short by the run's
     end are scored after the last step (and the last ticks collected then): negative (−0.25 ms per step here,
-    every tick's future cut short; −2.98 ms in a --threads 2 run). Now every stage is a span inside the steps."""
-    obs = ClosedLoopObserver(load_predictors(resolve_predictors(["cv"], None)), ClosedLoopConfig(plots=False))
+    every tick's future cut short; −2.98 ms in a --threads 2 run). Now every stage is a span inside the steps.
+    So is the forward: the last block of ``--tick-group`` ticks (51 ticks here: three left over) is predicted after
+    the last step, and hand_over_and_other went negative with the 90 ms of its passes counted in the steps."""
+    obs = ClosedLoopObserver([predictor()], ClosedLoopConfig(plots=False))
     cfg = load_scenario("sqm_w2").with_overrides(duration_s=8.0, warmup_s=0.0, seed=1)
     cl = run(cfg, tmp_path / "run", [obs], progress=False)["closed_loop"]
     stages, n = cl["stage_ms_per_step"], len(obs.timing["step"])
