@@ -16,9 +16,9 @@ start-up costs no wall time.
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
 (spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. Over
 a pipe it receives the predictors once (pickled by value; compiled there with ``--compile``, traced with ``--jit``),
-then one block's scene tensors per message as numpy arrays, and returns the outputs the same way: multiprocessing's own pickler
-would move every tensor through a new shared-memory segment (a file descriptor each), and pickled PyG scenes
-cost milliseconds per tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
+then one block's scene tensors per message as numpy arrays, and returns the outputs the same way:
+multiprocessing's own pickler would move every tensor through a new shared-memory segment (a file descriptor
+each), and pickled PyG scenes cost milliseconds per tick. It ignores Ctrl-C (the main process decides when to stop) and exits without interpreter teardown. A
 worker that dies costs the ticks it had not answered (at most ``capacity`` blocks); the rest run in the main thread.
 """
 from __future__ import annotations
@@ -190,9 +190,10 @@ def _read(conn: Connection, inbox: queue.SimpleQueue) -> None:
 
 class _Outbox:
     """The worker's answers, in order. A small one is sent directly; a large one (the main job's five
-    predictors answer ~0.3 MB per tick, a block of ticks more, more than the pipe holds) goes through a writer thread, so the
-    forward passes go on instead of waiting until the main process next reads. A writer for every answer
-    made LA-GAT alone (~60 kB answers, which fit the pipe) 2–24 % slower in three alternated sqm_w2 runs."""
+    predictors answer ~0.3 MB per tick, a block of four ~1.2 MB: more than the pipe holds) goes through a writer
+    thread, so the forward passes go on instead of waiting until the main process next reads. A writer for every
+    answer made LA-GAT alone (~60 kB answers, which fit the pipe) 2–24 % slower in three alternated sqm_w2 runs of
+    one-tick blocks; its blocks of four (~240 kB) take the writer."""
     direct_max = 96 * 1024
 
     def __init__(self, conn: Connection) -> None:
