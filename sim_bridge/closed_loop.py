@@ -282,6 +282,8 @@ class ClosedLoopObserver:
         w0, c0 = time.perf_counter(), time.process_time()
         # this process's forward seconds inside the steps: the last block, not full yet, is predicted after them
         self._forward_in_steps = dict(self.online.timing)
+        # the simulation has ended (a GUI's connection is closed): the ticks registered now are scored, not drawn
+        self.paths = None
         try:
             self._collect_timed(final=True)
         finally:

@@ -99,7 +99,7 @@ def forward_ticks(online: OnlinePredictor, ticks: list[dict[float, Data]],
     if not group or len(ticks) == 1:
         return [_timed_forward(online, t) for t in ticks]
     t0 = time.perf_counter()
-    raw, failed = online.forward({r: _merged_scene([t[r] for t in ticks], online.plain) for r in ticks[0]})
+    raw, failed = online.forward({r: merged_scene([t[r] for t in ticks], online.plain) for r in ticks[0]})
     seconds = time.perf_counter() - t0
     if failed:
         return [_timed_forward(online, t) for t in ticks]
@@ -112,7 +112,7 @@ def forward_ticks(online: OnlinePredictor, ticks: list[dict[float, Data]],
     return answers
 
 
-def _merged_scene(scenes: list, plain: bool):
+def merged_scene(scenes: list, plain: bool):
     """Several ticks' scenes as one: node and edge fields concatenated, ``edge_index`` offset (``plain_batch``);
     a tick's own ``batch`` / ``ptr`` (two carriageways) are not carried over. A ``Data`` unless ``plain``
     (baselines alone, which never import PyG)."""

@@ -74,6 +74,21 @@ def test_forward_benchmark_times_the_variants_on_recorded_ticks(capsys) -> None:
     assert "--variants 'gpu': choose from eager, no_grad, jit, compile" in capsys.readouterr().err
 
 
+def test_forward_benchmark_times_blocks_of_ticks_and_says_where_a_pass_spends_its_time(capsys) -> None:
+    """``--tick-group 3`` on 5 ticks: blocks of 3 and 2 as the loop makes them, timed per tick; ``--profile``'s
+    parts (BiLSTM, the rest of the encoder, both GAT layers, the heads, the rest) sum to its pass."""
+    from sim_bridge import forward_bench
+    assert forward_bench.main(["--ticks", "5", "--warmup", "5", "--repeats", "1", "--variants", "eager",
+                               "--tick-group", "3", "--profile"]) == 0
+    out = capsys.readouterr().out
+    assert "blocks of 3 tick(s) per pass" in out
+    parts = {line[:50].strip(): float(line[50:].split("%")[0]) for line in out.split("spends its time")[1].splitlines()
+             if line.startswith("  ")}
+    assert list(parts) == ["BiLSTM", "encoder projection", "GAT layer 1", "GAT layer 2", "heads",
+                           "the rest (graph edges, normalisation, outputs)"]
+    assert all(v >= 0 for v in list(parts.values())[:-1]) and sum(parts.values()) == pytest.approx(100, abs=0.5)
+
+
 def test_env_benchmark_does_not_time_the_processes_first_env(monkeypatch, capsys) -> None:
     """The first env of a process pays its imports and libsumo's first start (~0.6 s in its first reset):
     an untimed pass goes first, so no variant's figures carry it (a fake bench_variant: the first call is slow)."""
