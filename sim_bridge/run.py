@@ -496,7 +496,8 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
                           threads=getattr(args, "threads", None), plots=not getattr(args, "no_plots", False),
                           pipeline=resolve_pipeline(getattr(args, "pipeline", "off"), predictors),
                           compile=getattr(args, "compile", False), jit=getattr(args, "jit", False),
-                          tick_group=getattr(args, "tick_group", 4), draw_paths=getattr(args, "backend", "libsumo") == "gui")
+                          tick_group=getattr(args, "tick_group", 4),
+                          draw_paths=getattr(args, "backend", "libsumo") == "gui")
     observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
@@ -600,7 +601,8 @@ def main(argv: list[str] | None = None) -> int:
         cfg = config_from_args(args)
     except ScenarioError as exc:
         parser.exit(2, f"error: {exc}\n")
-    refuse_below_one(parser, args, "predict_every", "conflict_every", "threads", "tick_group")   # --threads 0 was 1, silently
+    # --threads 0 was 1, silently
+    refuse_below_one(parser, args, "predict_every", "conflict_every", "threads", "tick_group")
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
     passive_omp_wait(args.threads)
