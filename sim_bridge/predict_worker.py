@@ -244,11 +244,12 @@ class PendingPrediction:
 
 class PredictionWorker:
     """One worker (thread or process) running every predictor's forward passes of the blocks handed to it."""
-    # Unanswered blocks it may hold. When it holds this many the main thread predicts the block itself; with three
-    # the worker's backlog outlasts the main thread's own step plus an inline tick, so the worker never idles
-    # (measured with one-tick blocks: with two it idled: on LA-GAT-alone sqm_w2 runs it took 69–70 % of the ticks,
-    # and the loop 5–14 % longer than with three, 75 %).
-    capacity = 3
+    # Unanswered blocks it may hold. When it holds this many the main thread predicts the block itself; enough that
+    # the worker's backlog outlasts the main thread's own step plus an inline block, so the worker never idles. With
+    # one-tick blocks two were too few (LA-GAT-alone sqm_w2 runs: the worker took 69–70 % of the ticks and the loop
+    # ran 5–14 % longer than with three, 75 %); with blocks of four, two rounds of 400 s sqm_w2 runs alternated gave
+    # 21.37 / 20.76 s wall with two, 19.21 / 19.85 with three, 18.87 / 18.75 with four, 18.41 / 19.18 with six.
+    capacity = 4
 
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False,
                  jit: bool = False) -> None:
