@@ -107,7 +107,7 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
                      pipeline: str | None = None, threads: int | None = None,
-                     compile: bool = False, jit: bool = False, tick_group: int = 1) -> tuple[float, float, dict]:
+                     compile: bool = False, jit: bool = False, tick_group: int = 4) -> tuple[float, float, dict]:
     """(cpu s, wall s of the measured steps, wall s of the whole ``run``, metrics) of one closed-loop run (run
     folder written into ``out_dir``); the measured span is ``closed_loop.measured_*_s``: the steps after the
     warm-up with their predictions and scoring, not the warm-up (no prediction) or the end-of-run analysis.
