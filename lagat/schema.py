@@ -22,6 +22,7 @@ T_OBS = 30                      # history frames (3 s)
 HORIZON_STEPS = (10, 30, 50)    # 1 s, 3 s, 5 s at 10 Hz
 HORIZON_NAMES = {10: "1s", 30: "3s", 50: "5s"}
 MODEL_KINDS = ("lagat", "nolane", "lstm")   # ``lagat.model.ModelConfig.kind``: LA-GAT and its two ablations
+BASELINES = ("cv", "ca")        # the untrained predictors' names (``--predictors``)
 PRETTY = {"lagat": "LA-GAT", "nolane": "LA-GAT (no lane bias)", "lstm": "LSTM-only", "cv": "Constant velocity",
           "ca": "Constant acceleration"}    # a predictor's name in tables and figures (another: its label)
 

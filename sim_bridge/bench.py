@@ -22,7 +22,10 @@ process before and after the loop runs). ``loop`` runs inline; ``--pipeline-vari
 worker process where two cores are free, as ``sim_bridge.run`` does) adds ``loop_pipelined`` with the prediction
 worker (and the share of ticks the worker predicted, with how long it took to start; its saving over the inline
 wall only where it predicted at least half the ticks of every repeat: a short run can end before the worker is
-ready, and then times the inline loop plus its start-up); ``--compile-variant``, ``--jit-variant`` and
+ready, and then times the inline loop plus its start-up). Its worker process is started, and its imports awaited,
+before the run, as ``sim_bridge.run``'s is by the first tick (that CLI spawns it before importing torch:
+``closed_loop.ticks_before_worker_ready`` 0); ``--cold-worker-variant`` adds ``loop_pipelined_cold``, whose worker
+the observer spawns, its ~3.5 s start-up in the measured steps (a Python caller of ``run`` passing none); ``--compile-variant``, ``--jit-variant`` and
 ``--threads-variant N`` add the loop with ``torch.compile``'d / TorchScript-traced models (prepared once before
 the timed runs) / with N torch threads; ``--compile`` / ``--jit`` prepare the models of every other loop variant
 so. ``--tick-group-variant N`` adds ``loop_groupN`` and ``loop_pipelined_groupN``: the inline and the pipelined
@@ -107,18 +110,26 @@ def loop_predictors(names: list[str], checkpoint: Path | None, tmp: Path) -> tup
 def time_closed_loop(scenario: str, duration: float, warmup: float, seed: int, predictors: list,
                      predict_every: int, conflict_every: int, out_dir: Path,
                      pipeline: str | None = None, threads: int | None = None,
-                     compile: bool = False, jit: bool = False, tick_group: int = 4) -> tuple[float, float, dict]:
+                     compile: bool = False, jit: bool = False, tick_group: int = 4,
+                     cold_worker: bool = False) -> tuple[float, float, dict]:
     """(cpu s, wall s of the measured steps, wall s of the whole ``run``, metrics) of one closed-loop run (run
     folder written into ``out_dir``); the measured span is ``closed_loop.measured_*_s``: the steps after the
     warm-up with their predictions and scoring, not the warm-up (no prediction) or the end-of-run analysis.
-    The cpu is this process's (a worker process's is not in it)."""
+    The cpu is this process's (a worker process's is not in it). A worker process is started and its imports
+    awaited before the run, as ``sim_bridge.run``'s (spawned before its own imports) is by the first tick;
+    ``cold_worker``: spawned by the observer instead, as for a caller of ``run`` who passes none."""
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.run import run
+    from sim_bridge.worker_process import spawn
     cfg = load_scenario(scenario).with_overrides(duration_s=duration, warmup_s=warmup, seed=seed)
+    early = None
+    if pipeline == "process" and not cold_worker:
+        early = spawn(preload=True)
+        early.wait_booted()
     obs = ClosedLoopObserver(predictors, ClosedLoopConfig(predict_every=predict_every, conflict_every=conflict_every,
                                                           plots=False, pipeline=pipeline,
                                                           threads=threads, compile=compile, jit=jit,
-                                                          tick_group=tick_group))
+                                                          tick_group=tick_group), worker_process=early)
     t0 = time.perf_counter()
     metrics = run(cfg, out_dir, [obs], progress=False)
     if was_interrupted(metrics):    # run() keeps a Ctrl-C as a partial run: its figures would pass for a measurement
@@ -185,6 +196,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--tick-group-variant", type=int, default=None, metavar="N",
                    help="also time the inline and the pipelined loop with blocks of N ticks per forward pass "
                         "(loop_groupN, loop_pipelined_groupN)")
+    p.add_argument("--cold-worker-variant", action="store_true",
+                   help="also time the pipelined loop with its worker process spawned by the observer, its start-up "
+                        "in the measured steps (loop_pipelined_cold; a Python caller of run() who passes no "
+                        "worker_process), not started before the run as sim_bridge.run's is")
     return p
 
 
@@ -206,6 +221,7 @@ def main(argv: list[str] | None = None) -> int:
         variants.append(("loop", None, True))
         walls["loop"], cpus["loop"] = [], []
         extra = (["loop_pipelined"] if args.pipeline_variant != "off" else []) + \
+            (["loop_pipelined_cold"] if args.cold_worker_variant and args.pipeline_variant != "off" else []) + \
             (["loop_compiled"] if args.compile_variant else []) + (["loop_jit"] if args.jit_variant else []) + \
             ([f"loop_threads{args.threads_variant}"] if args.threads_variant else []) + \
             ([f"loop_group{args.tick_group_variant}"] + ([f"loop_pipelined_group{args.tick_group_variant}"]
@@ -253,7 +269,8 @@ def main(argv: list[str] | None = None) -> int:
                             pipeline=pipeline if name.startswith("loop_pipelined") else None,
                             threads=args.threads_variant if name.startswith("loop_threads") else args.threads,
                             compile=speedup_of(name, args)[0], jit=speedup_of(name, args)[1],
-                            tick_group=args.tick_group_variant if "_group" in name else args.tick_group)
+                            tick_group=args.tick_group_variant if "_group" in name else args.tick_group,
+                            cold_worker=name == "loop_pipelined_cold")
                         if name == "loop":
                             loop_metrics.append(m)
                         shared.setdefault(name, []).append(m["closed_loop"])
@@ -343,7 +360,8 @@ def print_worker_shares(worker_runs: list[dict]) -> None:
         share = worker_share(cl_w)
         start, rss = cl_w["worker_start_s"], cl_w.get("worker_peak_rss_mib")
         print(f"    the worker predicted {100 * share:.0f} % of the ticks, the main process the rest (worker "
-              f"ready after {start:.1f} s; its peak RSS {rss if rss is None else round(rss)} MiB)"
+              f"ready {start:.1f} s after its spawn, {cl_w.get('ticks_before_worker_ready')} ticks predicted here "
+              f"before; its peak RSS {rss if rss is None else round(rss)} MiB)"
               if start is not None else "    the worker never started")
 
 
@@ -381,6 +399,12 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
               f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
               f"alone; {pipelining_saving(medw, shared.get('loop_pipelined', []))}")
         print_worker_shares(shared.get("loop_pipelined", []))
+    if "loop_pipelined_cold" in med:
+        print(f"  with the worker spawned by the observer, its start-up in the measured steps: wall "
+              f"{medw['loop_pipelined_cold']:6.2f} s (real-time factor {simulated / medw['loop_pipelined_cold']:7.1f}), "
+              f"{medw['loop_pipelined_cold'] / medw['sumo']:.2f}x SUMO alone; loop_pipelined "
+              f"{medw['loop_pipelined'] / medw['loop_pipelined_cold']:.2f}x its wall")
+        print_worker_shares(shared.get("loop_pipelined_cold", []))
     for name in [k for k in med if k.startswith("loop_group")]:
         n = name[len("loop_group"):]
         piped = f"loop_pipelined_group{n}"

@@ -40,6 +40,7 @@ from sim_bridge.observers import RunMeta
 from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePredictor, TickPrediction,
                                set_torch_threads)
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
+from sim_bridge.worker_process import WorkerProcess
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import AGREEMENT_COLUMNS, agreement_lines, ssm_agreement
 
@@ -124,16 +125,22 @@ class ClosedLoopObserver:
     """A ``StepObserver`` running predictors online and scoring them against the simulation."""
 
     def __init__(self, predictors: Sequence, config: ClosedLoopConfig = ClosedLoopConfig(),
-                 teleports: Callable[[], set[int]] | None = None) -> None:
+                 teleports: Callable[[], set[int]] | None = None, worker_process: WorkerProcess | None = None) -> None:
+        """``worker_process``: one spawned ahead (``sim_bridge.worker_process.spawn``), used with ``pipeline``
+        ``"process"`` and stopped otherwise."""
         self.config = config
         self.online = OnlinePredictor(predictors)
         self.probabilistic = {p.name: bool(getattr(p, "probabilistic", False)) for p in predictors}
         self._teleports = teleports
         self.meta: RunMeta | None = None
-        # A worker process is spawned now so that its start-up (importing torch and PyG, ~3 s) overlaps SUMO's
-        # start and warm-up; it is shut down at the end of the run, or when this observer is collected.
-        self._spawned = (PredictionWorker(self.online, "process", config.threads, config.compile, config.jit)
-                         if config.pipeline == "process" else None)
+        # A worker process is taken (or spawned) now so that its start-up (importing torch and PyG, ~3.5 s) overlaps
+        # SUMO's start and warm-up; it is shut down at the end of the run, or when this observer is collected.
+        self._spawned = None
+        if config.pipeline == "process":
+            self._spawned = PredictionWorker(self.online, "process", config.threads, config.compile, config.jit,
+                                             process=worker_process)
+        elif worker_process is not None:
+            worker_process.stop()
         if self._spawned is not None:
             weakref.finalize(self, self._spawned.shutdown)
 
@@ -347,6 +354,7 @@ class ClosedLoopObserver:
         w, pl = self.pipeline.worker, self.pipeline
         return {"worker_start_s": w.start_s if w is not None else None, "worker_failed": pl.worker_failed,
                 **self._prepared("worker_", w.compile_s if w is not None else {}), "ticks_in_worker": pl.in_worker,
+                "ticks_before_worker_ready": pl.before_ready if w is not None else None,
                 "worker_peak_rss_mib": w.peak_rss_mib if w is not None else None}
 
     def _prepared(self, prefix: str, seconds: dict[str, float]) -> dict[str, dict[str, float]]:

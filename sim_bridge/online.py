@@ -27,7 +27,7 @@ import torch
 from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.predictors import MODEL_FILES, PredictorError, is_import_spec, predictor_r_max
 from lagat.scene import HIST_FIELDS, SceneWindow, build_scene, plain_batch, pyg_data, scene_fields
-from lagat.schema import HORIZON_STEPS, T_OBS
+from lagat.schema import BASELINES, HORIZON_STEPS, T_OBS
 from sim_bridge.conflict_prediction import GROUND_TRUTH
 
 if TYPE_CHECKING:
@@ -236,7 +236,6 @@ class OnlinePredictor:
 
 
 # ------------------------------------------------------------------------------------- predictor loading
-BASELINES = ("cv", "ca")
 LABEL = re.compile(r"[a-z][a-z0-9_-]*")   # a predictor's name: a key of metrics.json and a table row
 
 

@@ -10,8 +10,8 @@ made from the tick sequence alone (never from timing) and ticks are registered s
 (``TickPipeline``), so whichever side predicted a block, the numbers are the same as without a pipeline; both
 cores compute, and the split follows their speeds without any tuning. A block's outputs differ from one pass
 per tick by float rounding only (≤ ~3e-7 m, where a small tick alone takes other matrix kernels). Until a worker
-process has started (importing torch and PyG, ~3 s) every tick is predicted in the main thread, so its
-start-up costs no wall time.
+process has started (importing torch and PyG, ~3.5 s) every tick is predicted in the main thread; ``sim_bridge.run``
+spawns it before importing torch itself (``sim_bridge.worker_process``), so that it is ready by the first tick.
 
 A *thread* shares the GIL with the main thread (the forward pass's Python parts wait for it); a *process*
 (spawned, never forked: libsumo and OpenMP already run in the parent) has its own interpreter and core. Over
@@ -24,11 +24,9 @@ worker that dies costs the ticks it had not answered (at most ``capacity`` block
 from __future__ import annotations
 
 import logging
-import multiprocessing
 import os
 import pickle
 import queue
-import signal
 import sys
 import threading
 import time
@@ -45,6 +43,7 @@ from lagat.baselines import ConstantAcceleration, ConstantVelocity
 from lagat.predictors import ModelPredictor, prepare_models
 from lagat.scene import plain_batch, pyg_data
 from sim_bridge.online import OnlinePredictor, TickPrediction, set_torch_threads
+from sim_bridge.worker_process import BOOTED, WorkerProcess, spawn, usable_cores
 
 if TYPE_CHECKING:
     from torch_geometric.data import Data
@@ -67,11 +66,6 @@ def resolve_pipeline(choice: str | None, predictors: Sequence) -> str | None:
         return choice
     from lagat.predictors import ModelPredictor
     return "process" if usable_cores() >= 2 and any(isinstance(p, ModelPredictor) for p in predictors) else None
-
-
-def usable_cores() -> int:
-    """CPUs this process may run on (its affinity mask, e.g. under a batch scheduler), not the machine's."""
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
 
 
 def _timed_forward(online: OnlinePredictor, batches: dict[float, Data]) -> tuple[dict, dict, float]:
@@ -143,16 +137,17 @@ def _scenes(wire: dict[float, tuple[dict, int]]) -> dict[float, Data]:
             for r, (fields, n) in wire.items()}
 
 
-def _serve(conn: Connection, threads: int | None, compile: bool, jit: bool) -> None:
-    """The worker process: receive the predictors (``pickled_predictors``, the pipe's first message), compile or trace,
-    report ready, then answer one block of ticks per message until ``None``.
+def serve(conn: Connection) -> None:
+    """The worker process (``sim_bridge.worker_process``): receive the predictors (``pickled_predictors``) and the
+    thread count, compile and trace flags (the pipe's first message), compile or trace, report ready, then answer
+    one block of ticks per message until ``None``.
 
     A reader thread takes ticks off the pipe as they come: the main process hands over several before it
     reads an answer, and with both sides blocked sending into a full pipe neither would ever read (a deadlock
     seen on sqm_w1, whose ticks are ~0.2 MB). Answers go out through ``_Outbox``."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
-        predictors = [pickle.loads(p) for p in pickle.loads(conn.recv_bytes())]
+        pickled, threads, compile, jit = pickle.loads(conn.recv_bytes())
+        predictors = [pickle.loads(p) for p in pickled]
     except (EOFError, OSError):      # the main process is gone (or stopped this worker before it had started)
         os._exit(0)
     inbox: queue.SimpleQueue = queue.SimpleQueue()
@@ -252,10 +247,14 @@ class PredictionWorker:
     capacity = 4
 
     def __init__(self, online: OnlinePredictor, mode: str, threads: int | None = None, compile: bool = False,
-                 jit: bool = False) -> None:
+                 jit: bool = False, process: WorkerProcess | None = None) -> None:
+        """``process``: a worker process spawned earlier (``sim_bridge.worker_process.spawn``), adopted here; a new
+        one is spawned without it (mode ``"process"`` only)."""
         if mode not in PIPELINE_MODES:
             raise ValueError(f"pipeline mode {mode!r} not in {PIPELINE_MODES}")
-        self.t_spawn = time.perf_counter()
+        if process is not None and mode != "process":
+            raise ValueError(f"a worker process given to a {mode!r} pipeline")
+        self.t_spawn = time.perf_counter() if process is None else process.t_spawn
         self.start_s: float | None = None        # spawn → ready (the main thread predicted meanwhile)
         self.compile_s: dict[str, float] = {}     # the worker's own compile / trace seconds (process)
         self.timing: dict[str, float] = {}        # the worker's cumulative forward seconds per predictor
@@ -270,13 +269,15 @@ class PredictionWorker:
             self.pool = ThreadPoolExecutor(1, thread_name_prefix="lagat-predict")
             self.start_s = 0.0
         else:
-            pickled = _dumps(pickled_predictors(online.predictors))
-            ctx = multiprocessing.get_context("spawn")
-            self.conn, child = ctx.Pipe()
-            self.process = ctx.Process(target=_serve, args=(child, threads, compile, jit), name="lagat-predict",
-                                       daemon=True)
-            self.process.start()
-            child.close()
+            try:
+                pickled = _dumps((pickled_predictors(online.predictors), threads, compile, jit))
+            except ValueError:
+                if process is not None:
+                    process.stop()
+                raise
+            spawned = process if process is not None else spawn()
+            spawned.adopted = True
+            self.process, self.conn = spawned.process, spawned.conn
             # from a thread: the worker reads them once it has imported torch (seconds, which this process spends
             # predicting the ticks itself), and they are more than the pipe holds
             self._sender = threading.Thread(target=_send_quietly, args=(self.conn, pickled),
@@ -303,7 +304,10 @@ class PredictionWorker:
                 block = False
             return
         while not self.ready and (block or self.conn.poll()):
-            self.compile_s = pickle.loads(self._recv())
+            message = self._recv()
+            if message == BOOTED:        # a preloading worker's imports are done: the ready message follows
+                continue
+            self.compile_s = pickle.loads(message)
             self.start_s = time.perf_counter() - self.t_spawn
         while self.unanswered and (block or self.conn.poll()):
             answers, self.timing = pickle.loads(self._recv(ANSWER_TIMEOUT_S))
@@ -428,6 +432,7 @@ class TickPipeline:
         self.queue: deque[PendingPrediction] = deque()
         self.steps = 0                   # collect calls so far (one per simulation step)
         self.in_worker = 0               # ticks the worker predicted
+        self.before_ready = 0            # ticks predicted here while the worker was still starting
         self.worker_failed: str | None = None
         self.worker_timing: dict[str, float] = {}
 
@@ -453,6 +458,8 @@ class TickPipeline:
         except (OSError, RuntimeError) as exc:   # the worker is gone: its ticks are lost, this block runs here
             self._lose_worker(exc)
         if not ticks[0].in_worker:
+            if self.worker is not None and not self.worker.ready:
+                self.before_ready += len(ticks)
             for p, answer in zip(ticks, forward_ticks(self.online, [p.batches for p in ticks], self.groupable)):
                 p.answer = answer
 

@@ -26,11 +26,14 @@ from lagat.atomic import OutputFolderError, WriteError, writable_folder
 from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name, write_failed
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
+from lagat.schema import BASELINES
 from sim_bridge import calibration, run_folder as rf
 from sim_bridge.network import role_notes
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.sumo_backend import BackendError, check_backend
+from sim_bridge.worker_process import WorkerProcess, usable_cores
+from sim_bridge.worker_process import spawn as spawn_worker
 
 if TYPE_CHECKING:     # libsumo (simulation), pandas (ssm_device) and tqdm are imported where a run needs them,
     from sim_bridge.simulation import Simulation     # so --help and a usage error answer without them
@@ -477,11 +480,15 @@ def predictor_spec(predictors: str | None, checkpoint: str | Path | None,
     return spec, ckpt
 
 
-def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[StepObserver]:
+def build_observers(args: argparse.Namespace, config: ScenarioConfig,
+                    worker_process: WorkerProcess | None = None) -> list[StepObserver]:
     """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
     predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
-    SUMO starts; a bad one raises ``CheckpointError`` / ``FileNotFoundError`` / ``ValueError``."""
+    SUMO starts; a bad one raises ``CheckpointError`` / ``FileNotFoundError`` / ``ValueError``.
+    ``worker_process`` (``early_worker``) is the closed loop's if it predicts in a process, else stopped."""
     if getattr(args, "no_predict", False):   # main refused every PREDICTION_FLAGS flag given with it
+        if worker_process is not None:
+            worker_process.stop()
         return []
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.online import load_predictors
@@ -498,7 +505,7 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
                           compile=getattr(args, "compile", False), jit=getattr(args, "jit", False),
                           tick_group=getattr(args, "tick_group", 4),
                           draw_paths=getattr(args, "backend", "libsumo") == "gui")
-    observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl)]
+    observers: list[StepObserver] = [ClosedLoopObserver(predictors, cl, worker_process=worker_process)]
     if getattr(args, "drive_share", 0.0):
         from sim_bridge.rollout import RolloutConfig, RolloutObserver
         drive_name = getattr(args, "drive_predictor", "lagat")
@@ -517,6 +524,21 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig) -> list[St
 #: flags (argparse dests) that only act on prediction: ``build_observers`` reads none of them with --no-predict
 PREDICTION_FLAGS = ("checkpoint", "predictors", "predict_every", "conflict_every", "threads", "no_plots",
                     "pipeline", "compile", "jit", "tick_group", "drive_share", "drive_predictor")
+
+
+def early_worker(args: argparse.Namespace) -> WorkerProcess | None:
+    """The prediction worker process, spawned before this process imports torch, where the run will likely predict
+    in one (``--pipeline auto`` with two or more usable cores, or ``process``): the two start-ups (~3.5 s each:
+    torch and PyG) then run side by side, and the worker is ready for the first tick instead of ~3 s into the
+    measured steps. Whether ``auto`` means a process is known only once the predictors are loaded (baselines
+    alone: inline); a worker not needed then is stopped during its start-up (``build_observers``), and none is
+    spawned for a ``--predictors`` list of baselines alone."""
+    if getattr(args, "no_predict", False) or getattr(args, "pipeline", "off") not in ("auto", "process"):
+        return None
+    listed = [n.strip() for n in (getattr(args, "predictors", None) or "").split(",") if n.strip()]
+    if args.pipeline == "auto" and (usable_cores() < 2 or (listed and set(listed) <= set(BASELINES))):
+        return None
+    return spawn_worker(preload=True)
 
 
 def parse_args_noting_given(parser: argparse.ArgumentParser, argv: Sequence[str] | None,
@@ -605,10 +627,13 @@ def main(argv: list[str] | None = None) -> int:
     refuse_below_one(parser, args, "predict_every", "conflict_every", "threads", "tick_group")
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
-    passive_omp_wait(args.threads)
+    passive_omp_wait(args.threads)      # before the worker is spawned: it inherits the environment
+    spare = early_worker(args)
     try:
-        observers = build_observers(args, cfg)
+        observers = build_observers(args, cfg, spare)
     except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
+        if spare is not None and not spare.adopted:
+            spare.stop()
         parser.exit(2, f"error: {exc}\n")
     try:
         note = check_room(cfg, args.out or Path("results"))    # before the folder is made: a refusal leaves none

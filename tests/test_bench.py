@@ -34,15 +34,22 @@ def test_closed_loop_benchmark_without_a_prediction_tick_says_so(capsys) -> None
 
 
 def test_pipelining_is_not_compared_when_the_worker_took_no_tick(capsys) -> None:
-    """6 s of constant velocity end before the worker process is ready: the pipelined loop is the inline one
-    plus the worker's start-up, and the bench printed that as a negative "pipelining saves … % wall"."""
+    """6 s of constant velocity end before a worker process spawned with the run is ready (``loop_pipelined_cold``):
+    that loop is the inline one plus the worker's start-up. ``loop_pipelined``'s worker, started before the run as
+    the CLI's is, predicts. And where a worker took no tick, the bench printed a negative
+    "pipelining saves … % wall"."""
     assert main(["--duration", "6", "--warmup", "5", "--repeats", "1", "--no-ssm-variant", "--loop-predictors", "cv",
-                 "--pipeline-variant", "process"]) == 0
+                 "--pipeline-variant", "process", "--cold-worker-variant"]) == 0
     out = capsys.readouterr().out
-    assert "pipelining not compared: the worker took no tick in 1 of 1 repeat(s)" in out
-    assert "the worker never started" in out and "pipelining saves" not in out
+    cold = out.split("with the worker spawned by the observer")[1]
+    assert "the worker never started" in cold
+    started = out.split("with the prediction worker process")[1].split(cold)[0]
+    assert "the worker predicted" in started and "never started" not in started
     from sim_bridge.bench import pipelining_saving
     walls = {"loop": 10.0, "loop_pipelined": 6.0}
+    none = [{"ticks_in_worker": 0, "ticks": 60, "ticks_failed": 0}]
+    assert pipelining_saving(walls, none) == ("pipelining not compared: the worker took no tick in 1 of 1 repeat(s) "
+                                              "(a longer --duration gives it time to start)")
     runs = [{"ticks_in_worker": 75, "ticks": 100, "ticks_failed": 0}, {"ticks_in_worker": 70, "ticks": 100,
                                                                        "ticks_failed": 0}]
     assert pipelining_saving(walls, runs) == "pipelining saves 40 % wall"
