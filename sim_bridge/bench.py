@@ -25,10 +25,10 @@ wall only where it predicted at least half the ticks of every repeat: a short ru
 ready, and then times the inline loop plus its start-up). Its worker process is started, and its imports awaited,
 before the run, as ``sim_bridge.run``'s is by the first tick (that CLI spawns it before importing torch:
 ``closed_loop.ticks_before_worker_ready`` 0); ``--cold-worker-variant`` adds ``loop_pipelined_cold``, whose worker
-the observer spawns, its ~3.5 s start-up in the measured steps (a Python caller of ``run`` passing none); ``--compile-variant``, ``--jit-variant`` and
-``--threads-variant N`` add the loop with ``torch.compile``'d / TorchScript-traced models (prepared once before
-the timed runs) / with N torch threads; ``--compile`` / ``--jit`` prepare the models of every other loop variant
-so. ``--tick-group-variant N`` adds ``loop_groupN`` and ``loop_pipelined_groupN``: the inline and the pipelined
+the observer spawns, its ~3.5 s start-up in the measured steps (a Python caller of ``run`` passing none).
+``--compile-variant``, ``--jit-variant`` and ``--threads-variant N`` add the loop with ``torch.compile``'d /
+TorchScript-traced models (prepared once before the timed runs) / with N torch threads; ``--compile`` / ``--jit``
+prepare the models of every other loop variant so. ``--tick-group-variant N`` adds ``loop_groupN`` and ``loop_pipelined_groupN``: the inline and the pipelined
 loop predicting blocks of N consecutive ticks in one forward pass per predictor (``--tick-group N`` of
 ``sim_bridge.run``; ``--tick-group`` here sets it for every other loop variant). Peak memory is this process's, and
 the worker process's own peak is printed beside it. Real-time factors and ratios are over the measured steps:

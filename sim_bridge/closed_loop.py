@@ -40,9 +40,9 @@ from sim_bridge.observers import RunMeta
 from sim_bridge.online import (BASELINES, MODEL_FILES, HistoryBuffer, OnlinePredictor, TickPrediction,
                                set_torch_threads)
 from sim_bridge.predict_worker import PIPELINE_MODES, PredictionWorker, TickPipeline
-from sim_bridge.worker_process import WorkerProcess
 from sim_bridge.scoring import FutureScorer, PendingTick
 from sim_bridge.ssm_agreement import AGREEMENT_COLUMNS, agreement_lines, ssm_agreement
+from sim_bridge.worker_process import WorkerProcess
 
 log = logging.getLogger(__name__)
 TIME_SPACE_DEFAULT = ("lagat", "cv")   # of the built-in predictors, the two one lane's diagram shows legibly

@@ -32,8 +32,7 @@ from sim_bridge.network import role_notes
 from sim_bridge.observers import RunMeta, StepObserver
 from sim_bridge.scenario import ScenarioConfig, ScenarioError, config_dict, load_scenario, user_scenario
 from sim_bridge.sumo_backend import BackendError, check_backend
-from sim_bridge.worker_process import WorkerProcess, usable_cores
-from sim_bridge.worker_process import spawn as spawn_worker
+from sim_bridge.worker_process import WorkerProcess, usable_cores, spawn as spawn_worker
 
 if TYPE_CHECKING:     # libsumo (simulation), pandas (ssm_device) and tqdm are imported where a run needs them,
     from sim_bridge.simulation import Simulation     # so --help and a usage error answer without them

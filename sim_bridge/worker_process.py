@@ -2,7 +2,7 @@
 
 Importing torch and PyG takes the worker ~3.5 s. Spawned by ``ClosedLoopObserver`` (after the predictors are loaded),
 its start-up fell in the measured steps: on sqm_w2 it was ready 3 s after the first measured step, and the main
-thread predicted the ~500 ticks before that itself, at half the loop's speed. ``sim_bridge.run`` therefore spawns it
+thread predicted the ~400 ticks before that itself, at the inline loop's speed. ``sim_bridge.run`` therefore spawns it
 first thing (``spawn(preload=True)``), before importing torch itself, so that the two processes' imports run side by
 side on the two cores; the observer adopts it (``sim_bridge.predict_worker.PredictionWorker``) and sends it the
 predictors. This module imports neither torch nor SUMO, so a CLI may call it before either loads.
@@ -17,7 +17,6 @@ from dataclasses import dataclass
 from multiprocessing.connection import Connection
 
 BOOTED = b"booted"     # a preloading worker's first message: its imports are done
-
 
 
 @dataclass
