@@ -383,39 +383,35 @@ def print_closed_loop(metrics: list[dict], med: dict, medw: dict, simulated: flo
           f"wall {medw['loop']:6.2f} s (real-time factor {simulated / medw['loop']:7.1f})  (target >= 20x)")
     print(f"  closed loop / SUMO alone (both with SSM device): {med['loop'] / med['sumo']:.2f}x cpu, "
           f"{medw['loop'] / medw['sumo']:.2f}x wall  (target <= 5x)")
+    def wall(name: str) -> str:
+        return (f"wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f}), "
+                f"{medw[name] / medw['sumo']:.2f}x SUMO alone")
     for name in [k for k in med if k.startswith("loop_threads")]:
-        print(f"  with {name[len('loop_threads'):]} torch threads (--threads): wall {medw[name]:6.2f} s (real-time factor "
-              f"{simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
+        print(f"  with {name[len('loop_threads'):]} torch threads (--threads): {wall(name)}; "
               f"{medw[name] / medw['loop']:.2f}x the 1-thread loop's wall")
     for name, what in (("loop_compiled", "torch.compile'd models (--compile)"),
                        ("loop_jit", "TorchScript-traced models (--jit)")):
         if name in med:
-            print(f"  with {what}: wall {medw[name]:6.2f} s (real-time factor {simulated / medw[name]:7.1f}), "
-                  f"{medw[name] / medw['sumo']:.2f}x SUMO alone; {medw[name] / medw['loop']:.2f}x the loop variant's wall")
+            print(f"  with {what}: {wall(name)}; {medw[name] / medw['loop']:.2f}x the loop variant's wall")
     shared = shared or {}
     if "loop_pipelined" in med:
-        print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): "
-              f"wall {medw['loop_pipelined']:6.2f} s (real-time "
-              f"factor {simulated / medw['loop_pipelined']:7.1f}), {medw['loop_pipelined'] / medw['sumo']:.2f}x SUMO "
-              f"alone; {pipelining_saving(medw, shared.get('loop_pipelined', []))}")
+        print(f"  with the prediction worker {pipeline} (--pipeline {pipeline}): {wall('loop_pipelined')}; "
+              f"{pipelining_saving(medw, shared.get('loop_pipelined', []))}")
         print_worker_shares(shared.get("loop_pipelined", []))
     if "loop_pipelined_cold" in med:
-        print(f"  with the worker spawned by the observer, its start-up in the measured steps: wall "
-              f"{medw['loop_pipelined_cold']:6.2f} s (real-time factor {simulated / medw['loop_pipelined_cold']:7.1f}), "
-              f"{medw['loop_pipelined_cold'] / medw['sumo']:.2f}x SUMO alone; loop_pipelined "
+        print(f"  with the worker spawned by the observer, its start-up in the measured steps: "
+              f"{wall('loop_pipelined_cold')}; loop_pipelined "
               f"{medw['loop_pipelined'] / medw['loop_pipelined_cold']:.2f}x its wall")
         print_worker_shares(shared.get("loop_pipelined_cold", []))
     for name in [k for k in med if k.startswith("loop_group")]:
         n = name[len("loop_group"):]
         piped = f"loop_pipelined_group{n}"
         lat_n = median_run(shared.get(name, []))["tick_latency_ms"]
-        print(f"  with blocks of {n} ticks per forward pass (--tick-group {n}), inline: wall {medw[name]:6.2f} s "
-              f"(real-time factor {simulated / medw[name]:7.1f}), {medw[name] / medw['sumo']:.2f}x SUMO alone; "
+        print(f"  with blocks of {n} ticks per forward pass (--tick-group {n}), inline: {wall(name)}; "
               f"{medw[name] / medw['loop']:.2f}x the loop variant's wall; per-tick latency p50 {lat_n['p50']:.2f} ms, "
               f"p99 {lat_n['p99']:.2f} ms")
         if piped in med:
-            print(f"    and with the prediction worker {pipeline}: wall {medw[piped]:6.2f} s (real-time factor "
-                  f"{simulated / medw[piped]:7.1f}), {medw[piped] / medw['sumo']:.2f}x SUMO alone"
+            print(f"    and with the prediction worker {pipeline}: {wall(piped)}"
                   + (f"; {medw[piped] / medw['loop_pipelined']:.2f}x loop_pipelined's wall" if "loop_pipelined" in med
                      else ""))
             print_worker_shares(shared.get(piped, []))
