@@ -142,6 +142,9 @@ def test_same_seed_gives_the_same_numbers_with_or_without_the_pipeline(w2_run: P
     assert a["ssm_agreement"]["pairs_ours"] == b["ssm_agreement"]["pairs_ours"]
     auto = "process" if usable_cores() >= 2 else None     # w2_run is the CLI default, auto
     assert a["closed_loop"]["pipeline"] == auto and b["closed_loop"]["pipeline"] == (None if mode == "off" else mode)
+    for m in (a, b):      # the ticks predicted here while the worker started: a count with a worker, else None
+        before = m["closed_loop"]["ticks_before_worker_ready"]
+        assert before is None if m["closed_loop"]["pipeline"] is None else 0 <= before <= m["closed_loop"]["ticks"]
 
 
 class _WaitForWorker:
