@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Iterator, NoReturn, Sequence, TextIO
 import numpy as np
 
 from lagat.atomic import OutputFolderError, WriteError, writable_folder
-from lagat.cli_checks import named_signal, refuse_below_one, say, stop_name, write_failed
+from lagat.cli_checks import (interrupted, named_signal, refuse_below_one, say, signal_of, stop_name,
+                               write_failed)
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
 from lagat.schema import BASELINES
@@ -612,6 +613,36 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
     return parser
 
 
+def _signal_named(name: str) -> int:
+    """``stop_name``'s inverse."""
+    return signal.SIGINT if name == "Ctrl-C" else signal.Signals[name]
+
+
+def _before_run(parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: ScenarioConfig,
+                stop: list[str | bool]) -> tuple[list[StepObserver], Path | None]:
+    """The observers (predictors loaded and checked, the worker spawned first) and the run folder, or a usage
+    error (exit 2) before SUMO starts; no folder (None) once ``stop`` (``stop_between_steps``'s flag) is set."""
+    spare = early_worker(args)
+    try:
+        observers = build_observers(args, cfg, spare)
+    except (ValueError, FileNotFoundError, KeyboardInterrupt) as exc:   # CheckpointError is a ValueError
+        if spare is not None and not spare.adopted:
+            spare.stop()         # reaped here, not left to the exit handlers (a zombie in the process group)
+        if isinstance(exc, KeyboardInterrupt):
+            raise
+        parser.exit(2, f"error: {exc}\n")      # refused before SUMO starts
+    if stop[0]:
+        return observers, None
+    try:
+        note = check_room(cfg, args.out or Path("results"))    # before the folder is made: a refusal leaves none
+        out = writable_folder(args.out) if args.out else rf.default_run_dir(cfg.name, cfg.seed)
+    except (ScenarioError, OutputFolderError) as exc:
+        parser.exit(2, f"error: {exc}\n")
+    if note:
+        print(f"note: {note}", file=sys.stderr)
+    return observers, out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args, given = parse_args_noting_given(parser, argv, PREDICTION_FLAGS)
@@ -627,21 +658,20 @@ def main(argv: list[str] | None = None) -> int:
     if not 0.0 <= args.drive_share <= 1.0:
         parser.exit(2, f"error: --drive-share {args.drive_share}: must be within [0, 1]\n")
     passive_omp_wait(args.threads)      # before the worker is spawned: it inherits the environment
-    spare = early_worker(args)
+    # Seconds of imports and checkpoint loading come before the run's own signal handling: a Ctrl-C there was a
+    # KeyboardInterrupt traceback, a SIGTERM a silent end. Taken between the steps of the start-up instead (raised
+    # inside torch's import, an exception from a handler can abort the process in its C++ code); a second one stops
+    # at once.
     try:
-        observers = build_observers(args, cfg, spare)
-    except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
-        if spare is not None and not spare.adopted:
-            spare.stop()
-        parser.exit(2, f"error: {exc}\n")
-    try:
-        note = check_room(cfg, args.out or Path("results"))    # before the folder is made: a refusal leaves none
-        out = writable_folder(args.out) if args.out else rf.default_run_dir(cfg.name, cfg.seed)
-    except (ScenarioError, OutputFolderError) as exc:
-        parser.exit(2, f"error: {exc}\n")
-    if note:
-        print(f"note: {note}", file=sys.stderr)
-    from sim_bridge.simulation import SimulationError
+        with stop_between_steps() as stop:
+            observers, out = _before_run(parser, args, cfg, stop)
+            from sim_bridge.simulation import SimulationError
+    except KeyboardInterrupt as exc:
+        stop, observers = [stop_name(signal_of(exc))], []
+    if stop[0]:
+        for observer in observers:    # the worker process, stopped now rather than by the exit handlers
+            getattr(observer, "release", lambda: None)()
+        return interrupted("before the simulation started; nothing was run", _signal_named(stop[0]))
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command, backend=args.backend)

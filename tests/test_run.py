@@ -872,3 +872,29 @@ def test_a_sighup_ignored_by_nohup_stays_ignored(tmp_path: Path) -> None:
     finally:
         proc.kill()
     assert proc.returncode == 143, err.decode()[-2000:]
+
+
+@pytest.mark.parametrize("signum, code, name", [(signal.SIGINT, 130, "Ctrl-C"), (signal.SIGTERM, 143, "SIGTERM")])
+def test_a_stop_while_the_cli_loads_its_predictors_is_one_line(tmp_path: Path, signum: int, code: int,
+                                                               name: str) -> None:
+    """The seconds before the run starts (torch, PyG, the checkpoints; the worker spawned beside them): a Ctrl-C
+    there, sent to the whole process group as a terminal sends it, was a KeyboardInterrupt traceback, a SIGTERM a
+    silent end by the signal. Now either is one line and 128 + the signal, with no folder made and no worker left."""
+    import time
+    out = tmp_path / "run"
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.run", "--scenario", "sqm_w2", "--predictors", "lagat",
+                             "--out", str(out), "--no-progress"], cwd=REPO, stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True, start_new_session=True,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    time.sleep(0.8)              # importing torch (~1.5 s alone) for the checkpoints
+    os.killpg(proc.pid, signum)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == code and err == f"interrupted ({name}): before the simulation started; nothing was run\n", err
+    assert not out.exists()
+    deadline = time.monotonic() + 10      # no live process left in the group (multiprocessing's resource tracker
+    while True:                           # may linger as a zombie until init reaps it)
+        states = subprocess.run(["ps", "-o", "stat=", "-g", str(proc.pid)], capture_output=True, text=True).stdout
+        if all(st.startswith("Z") for st in states.split()) or time.monotonic() > deadline:
+            break
+        time.sleep(0.1)
+    assert all(st.startswith("Z") for st in states.split()), states
