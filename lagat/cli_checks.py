@@ -50,10 +50,15 @@ def stop_name(signum: int) -> str:
     return "Ctrl-C" if signum == signal.SIGINT else signal.Signals(signum).name
 
 
+def stop_signal(name: str) -> int:
+    """``stop_name``'s inverse: the signal of ``Ctrl-C`` or ``SIGTERM``."""
+    return signal.SIGINT if name == "Ctrl-C" else signal.Signals[name]
+
+
 def named_signal(reason: str | None) -> int:
     """The signal an ``interrupted (NAME)`` reason names (``stop_name``'s spelling); SIGINT for Ctrl-C or no name."""
     match = re.search(r"interrupted \((SIG[A-Z]+)\)", reason or "")
-    return signal.Signals[match.group(1)] if match else signal.SIGINT
+    return stop_signal(match.group(1)) if match else signal.SIGINT
 
 
 def say(*args: object, **kwargs: object) -> None:

@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING, Iterator, NoReturn, Sequence, TextIO
 import numpy as np
 
 from lagat.atomic import OutputFolderError, WriteError, writable_folder
-from lagat.cli_checks import (interrupted, named_signal, refuse_below_one, say, signal_of, stop_name,
+from lagat.cli_checks import (interrupted, named_signal, refuse_below_one, say, signal_of, stop_name, stop_signal,
                                write_failed)
 from lagat.omp import passive_omp_wait
 from lagat.provenance import provenance
@@ -613,11 +613,6 @@ def build_parser(exit_on_error: bool = True) -> argparse.ArgumentParser:
     return parser
 
 
-def _signal_named(name: str) -> int:
-    """``stop_name``'s inverse."""
-    return signal.SIGINT if name == "Ctrl-C" else signal.Signals[name]
-
-
 def _before_run(parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: ScenarioConfig,
                 stop: list[str | bool]) -> tuple[list[StepObserver], Path | None]:
     """The observers (predictors loaded and checked, the worker spawned first) and the run folder, or a usage
@@ -671,7 +666,7 @@ def main(argv: list[str] | None = None) -> int:
     if stop[0]:
         for observer in observers:    # the worker process, stopped now rather than by the exit handlers
             getattr(observer, "release", lambda: None)()
-        return interrupted("before the simulation started; nothing was run", _signal_named(stop[0]))
+        return interrupted("before the simulation started; nothing was run", stop_signal(stop[0]))
     try:
         command = None if argv is None else [sys.executable, "-m", "sim_bridge.run", *argv]
         metrics = run(cfg, out, observers, progress=not args.no_progress, command=command, backend=args.backend)
