@@ -485,10 +485,9 @@ def build_observers(args: argparse.Namespace, config: ScenarioConfig,
     """Observers of a CLI run: the closed loop (sim_bridge.closed_loop) unless ``--no-predict``, and the
     predictor-driven rollout with ``--drive-share``. Checkpoints are loaded and validated here, before
     SUMO starts; a bad one raises ``CheckpointError`` / ``FileNotFoundError`` / ``ValueError``.
-    ``worker_process`` (``early_worker``) is the closed loop's if it predicts in a process, else stopped."""
+    ``worker_process`` (``early_worker``) is the closed loop's if it predicts in a process (the observer stops it
+    otherwise)."""
     if getattr(args, "no_predict", False):   # main refused every PREDICTION_FLAGS flag given with it
-        if worker_process is not None:
-            worker_process.stop()
         return []
     from sim_bridge.closed_loop import ClosedLoopConfig, ClosedLoopObserver
     from sim_bridge.online import load_predictors
@@ -620,12 +619,11 @@ def _before_run(parser: argparse.ArgumentParser, args: argparse.Namespace, cfg: 
     spare = early_worker(args)
     try:
         observers = build_observers(args, cfg, spare)
-    except (ValueError, FileNotFoundError, KeyboardInterrupt) as exc:   # CheckpointError is a ValueError
+    except (ValueError, FileNotFoundError) as exc:   # CheckpointError is a ValueError: refused before SUMO starts
+        parser.exit(2, f"error: {exc}\n")
+    finally:     # one no worker took (a refusal, a second Ctrl-C): reaped here, not left to the exit handlers
         if spare is not None and not spare.adopted:
-            spare.stop()         # reaped here, not left to the exit handlers (a zombie in the process group)
-        if isinstance(exc, KeyboardInterrupt):
-            raise
-        parser.exit(2, f"error: {exc}\n")      # refused before SUMO starts
+            spare.stop()
     if stop[0]:
         return observers, None
     try:
